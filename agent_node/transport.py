@@ -1,0 +1,32 @@
+"""In-memory transport for the in-process engine: delivers one round of neighbour messages.
+
+Every payload goes through the wire codec (agent_node.wire), so byte counts are real and the
+receiver gets exactly what a network peer would.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import wire
+
+
+class InMemoryTransport:
+    def __init__(self, n_agents: int, neighbours: list[tuple[int, ...]]):
+        self.n_agents = n_agents
+        self._neighbours = [set(nb) for nb in neighbours]
+        self.messages_sent = np.zeros(n_agents, dtype=np.int64)
+        self.bytes_sent = np.zeros(n_agents, dtype=np.int64)
+
+    def exchange(self, outgoing: dict[int, dict[int, object]]) -> dict[int, dict[int, object]]:
+        """outgoing[i][j] = payload from i to j -> inbox[j][i] = decoded payload."""
+        inbox: dict[int, dict[int, object]] = {i: {} for i in outgoing}
+        for i, per_dest in outgoing.items():
+            for j, payload in per_dest.items():
+                if j not in self._neighbours[i]:
+                    raise ValueError(f"agent {i} tried to send to non-neighbour {j}")
+                data = wire.pack(payload)
+                self.messages_sent[i] += 1
+                self.bytes_sent[i] += len(data)
+                inbox.setdefault(j, {})[i] = wire.unpack(data)
+        return inbox

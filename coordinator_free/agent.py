@@ -1,0 +1,262 @@
+"""One agent of Algorithm 3 as a transport-agnostic state machine.
+
+`DistributedAgent.iteration(t)` is a generator. It yields requests and is sent the responses:
+
+    EnvRequest(t, h, actions)            -> EnvResponse(states (E,), rewards (E, M) | None)
+    NeighbourRequest(t, phase, rnd, out) -> dict {neighbour id: payload} of what arrived
+
+A host (the in-process engine, or the Zenoh agent process) only carries these payloads; the
+agent never sees a transport. Because both hosts drive this same generator with the same
+inputs, they produce the same bits.
+
+One policy iteration t (Algorithm 3):
+ 1. rollout: E = critic_episodes + actor_episodes episodes from s_0, stepped together for H steps.
+    Critic episodes act with pi^eps (Algorithm 1, line 3), actor episodes with pi_theta (line 8).
+    Actions depend on the agent's own state only, so no neighbour data is needed while acting.
+ 2. relay (kappa rounds): trajectories (states of all episodes, rewards of the critic episodes)
+    travel hop by hop, so that agent i ends with those of every j in N_i^kappa (Alg. 1 line 5,
+    Alg. 3 line 9).
+ 3. critic: TD(0) on the critic episodes with the local TD error (12).
+ 4. actor: g_i^m from (13)-(14) on the actor episodes.
+ 5. lambda-hat: Algorithm 2 (K_lambda Frank-Wolfe steps, each with M parallel consensus runs of
+    L Metropolis rounds) or Gram mode (one consensus of L rounds on the local Gram matrix).
+ 6. updates (17) and (18).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .actor import policy_gradient_estimate
+from .consensus import frank_wolfe_update, metropolis_step
+from .critic import SparseLinearQ
+from .features import OneHotFeatures
+from .graph import Graph, hop_distances, khop, metropolis_row
+from .minnorm import frank_wolfe_weights, min_norm_weights
+from .params import AlgorithmParams
+from .policy import exploration_policy, sample_actions, softmax_policy
+
+# Seed-sequence spawn keys: one independent stream per purpose (and per agent).
+STREAM_ENV = 0
+STREAM_AGENT_ACTIONS = 1
+STREAM_AGENT_INIT = 2
+STREAM_UNIFORM_ITERATE = 3
+
+PHASE_RELAY = "relay"
+PHASE_ALG2 = "alg2"
+PHASE_GRAM = "gram"
+
+
+def agent_rng(seed: int, stream: int, agent_id: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(stream, agent_id)))
+
+
+def uniform_iterate(seed: int, iterations: int) -> int:
+    """T-hat of Algorithm 3 line 17, drawn uniformly from 1..T; every agent draws the same one."""
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(STREAM_UNIFORM_ITERATE,)))
+    return int(rng.integers(1, iterations + 1))
+
+
+@dataclass(frozen=True)
+class EnvRequest:
+    t: int
+    h: int  # -1: ask for s_0 (no actions); 0..H-1: actions for step h
+    actions: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class EnvResponse:
+    states: np.ndarray  # (E,) own local state after the step (s_0 for h = -1)
+    rewards: np.ndarray | None  # (E, M) own reward of step h (None for h = -1)
+
+
+@dataclass(frozen=True)
+class NeighbourRequest:
+    t: int
+    phase: str
+    rnd: int
+    outgoing: dict[int, dict]  # neighbour id -> payload
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """What an agent knows about the environment: sizes and discounts, not the dynamics."""
+
+    n_agents: int
+    n_local_states: int
+    n_local_actions: int
+    gamma: tuple[float, ...]
+
+    @property
+    def n_objectives(self) -> int:
+        return len(self.gamma)
+
+
+@dataclass
+class IterationReport:
+    """Diagnostics of one agent after iteration t (for metrics; not used by the algorithm)."""
+
+    t: int
+    agent_id: int
+    lambda_hat: np.ndarray
+    lam: np.ndarray
+    g_sq_norm: float  # ||g_{i,t}||^2 with g_{i,t} = sum_m lambda_t^m g_{i,t}^m
+    g_obj_sq_norms: np.ndarray  # (M,) ||g_{i,t}^m||^2
+    critic_keys: int
+    missing: dict[str, int] = field(default_factory=dict)
+
+
+class DistributedAgent:
+    """Agent i of Algorithm 3."""
+
+    def __init__(self, agent_id: int, graph: Graph, env_spec: EnvSpec, params: AlgorithmParams, seed: int):
+        self.id = agent_id
+        self.graph = graph
+        self.spec = env_spec
+        self.params = params
+        self.seed = seed
+        self.gamma = np.asarray(env_spec.gamma, dtype=np.float64)
+        self.neighbours = graph.neighbours(agent_id)
+        self.members = khop(graph, agent_id, params.kappa)  # N_i^kappa, i included, sorted
+        self.weights = metropolis_row(graph, agent_id)
+        self.features = OneHotFeatures(len(self.members), env_spec.n_local_states, env_spec.n_local_actions)
+        self.critic = SparseLinearQ(env_spec.n_objectives)
+        self._action_rng = agent_rng(seed, STREAM_AGENT_ACTIONS, agent_id)
+        init_rng = agent_rng(seed, STREAM_AGENT_INIT, agent_id)
+        self.theta = params.theta_init_std * init_rng.standard_normal(
+            (env_spec.n_local_states, env_spec.n_local_actions)
+        )
+        m = env_spec.n_objectives
+        self.lam = np.full(m, 1.0 / m)  # lambda_{i,0}
+        self.t_hat = uniform_iterate(seed, params.iterations) if params.keep_uniform_iterate else None
+        self.theta_at_t_hat: np.ndarray | None = None
+        self.last_report: IterationReport | None = None
+        self._relay_plan = self._plan_relay()
+        self._state_dtype = np.uint8 if env_spec.n_local_states <= 256 else np.int32
+
+    # ----- relay plan: which trajectories go to which neighbour in which round -----
+    def _plan_relay(self) -> list[dict[int, list[int]]]:
+        """plan[r-1][n] = agents j whose trajectory i sends to neighbour n in round r.
+
+        Flooding restricted to shortest paths: i forwards j to n in round r = d(i, j) + 1 when
+        d(n, j) = d(i, j) + 1 <= kappa, i.e. n needs j (for itself or to pass it on) and i is one
+        hop closer to j. After kappa rounds every agent holds N_i^kappa.
+        """
+        kappa = self.params.kappa
+        d_i = hop_distances(self.graph, self.id, kappa)
+        d_n = {n: hop_distances(self.graph, n, kappa) for n in self.neighbours}
+        plan: list[dict[int, list[int]]] = [dict() for _ in range(kappa)]
+        for j, dij in sorted(d_i.items()):
+            if dij >= kappa:
+                continue
+            for n in self.neighbours:
+                if d_n[n].get(j) == dij + 1:
+                    plan[dij].setdefault(n, []).append(j)
+        return plan
+
+    # ----- helpers -----
+    def _act(self, states: np.ndarray) -> np.ndarray:
+        """Actions for all E episodes: pi^eps for critic episodes, pi_theta for actor episodes."""
+        n_c = self.params.critic_episodes
+        probs = np.empty((len(states), self.spec.n_local_actions))
+        probs[:n_c] = exploration_policy(self.theta, self.params.epsilon)[states[:n_c]]
+        probs[n_c:] = softmax_policy(self.theta)[states[n_c:]]
+        return sample_actions(probs, self._action_rng)
+
+    def iteration(self, t: int):
+        """Generator running policy iteration t (see the module docstring)."""
+        p = self.params
+        n_c, horizon = p.critic_episodes, p.horizon
+        missing: dict[str, int] = {}
+
+        # 1. rollout
+        resp = yield EnvRequest(t, -1, None)
+        states = np.empty((p.episodes, horizon), dtype=np.int64)
+        actions = np.empty((p.episodes, horizon), dtype=np.int64)
+        rewards = np.empty((p.episodes, horizon, self.spec.n_objectives))
+        current = np.asarray(resp.states, dtype=np.int64)
+        for h in range(horizon):
+            states[:, h] = current
+            actions[:, h] = self._act(current)
+            resp = yield EnvRequest(t, h, actions[:, h].copy())
+            rewards[:, h] = resp.rewards
+            current = np.asarray(resp.states, dtype=np.int64)
+
+        # 2. relay kappa hops
+        known = {self.id: {"s": states.astype(self._state_dtype), "r": rewards[:n_c]}}
+        for rnd, sends in enumerate(self._relay_plan):
+            outgoing = {n: {"traj": {j: known[j] for j in js}} for n, js in sends.items()}
+            received = yield NeighbourRequest(t, PHASE_RELAY, rnd, outgoing)
+            for msg in received.values():
+                for j, traj in msg["traj"].items():
+                    known.setdefault(int(j), traj)
+        absent = [j for j in self.members if j not in known]
+        if absent:
+            missing["relay"] = len(absent)
+            raise RuntimeError(f"agent {self.id}: no trajectory from {absent} after {p.kappa} relay rounds")
+        member_states = np.stack([np.asarray(known[j]["s"], dtype=np.int64) for j in self.members], axis=-1)
+        keys = self.features.keys(member_states, actions)  # (E, H)
+
+        # 3. critic (Algorithm 1); the TD reward is (1/N) sum_{j in N_i^kappa} r_j (12)
+        if not p.critic_warm_start:
+            self.critic.reset()
+        rbar = sum(np.asarray(known[j]["r"]) for j in self.members) / self.spec.n_agents
+        self.critic.td0(keys[:n_c, :, None], rbar, self.gamma, p.eta_w)
+
+        # 4. actor (13)-(14)
+        q = self.critic.values(keys[n_c:, :, None])  # (M, B, H)
+        g = policy_gradient_estimate(self.theta, states[n_c:], actions[n_c:], q, self.gamma)
+        g_flat = g.reshape(self.spec.n_objectives, -1)
+
+        # 5. lambda-hat
+        if p.consensus == "algorithm2":
+            lam_hat = yield from self._algorithm2(t, g_flat)
+        else:
+            lam_hat = yield from self._gram_mode(t, g_flat)
+
+        # 6. updates (17), (18)
+        eta_l = p.eta_lambda_at(t)
+        self.lam = (1.0 - eta_l) * self.lam + eta_l * lam_hat
+        direction = np.tensordot(self.lam, g, axes=1)  # g_{i,t} = sum_m lambda_t^m g_{i,t}^m
+        self.theta = self.theta + p.eta_theta * direction
+        if self.t_hat == t:
+            self.theta_at_t_hat = self.theta.copy()  # pi_{theta_{T-hat}} is the policy used in iteration T-hat
+        self.last_report = IterationReport(
+            t=t, agent_id=self.id, lambda_hat=lam_hat, lam=self.lam.copy(),
+            g_sq_norm=float(np.sum(direction**2)), g_obj_sq_norms=np.sum(g_flat**2, axis=1),
+            critic_keys=self.critic.n_keys, missing=missing,
+        )
+
+    def _consensus(self, t: int, phase: str, rnd0: int, value: np.ndarray, key: str):
+        """L Metropolis rounds on `value`; yields one NeighbourRequest per round."""
+        for rnd in range(self.params.consensus_rounds):
+            outgoing = {n: {key: value} for n in self.neighbours}
+            received = yield NeighbourRequest(t, phase, rnd0 + rnd, outgoing)
+            value = metropolis_step(self.id, value, {j: np.asarray(m[key]) for j, m in received.items()},
+                                    self.weights)
+        return value
+
+    def _algorithm2(self, t: int, g_flat: np.ndarray):
+        """Algorithm 2: Frank-Wolfe on (15) with consensus-averaged gradients of J^g."""
+        p = self.params
+        m = self.spec.n_objectives
+        lam = np.full(m, 1.0 / m)
+        for k in range(p.k_lambda):
+            x = lam @ g_flat  # x_{i,t}(k) = sum_m lambda_{i,m}(k) g_{i,t}^m
+            y = g_flat @ x  # y_{i,t}^m(k, 0) = <x_{i,t}(k), g_{i,t}^m>, the M runs side by side
+            y = yield from self._consensus(t, PHASE_ALG2, k * p.consensus_rounds, y, "y")
+            lam = frank_wolfe_update(lam, y, k)
+        return lam
+
+    def _gram_mode(self, t: int, g_flat: np.ndarray):
+        """Gram mode: average the local Gram matrices, then solve the M x M problem (15) locally."""
+        gram = g_flat @ g_flat.T
+        gram = yield from self._consensus(t, PHASE_GRAM, 0, gram, "G")
+        if self.params.gram_solver == "exact":
+            return min_norm_weights(gram)[0]
+        return frank_wolfe_weights(gram, self.params.k_lambda)
+
+    def policy_probs(self) -> np.ndarray:
+        return softmax_policy(self.theta)

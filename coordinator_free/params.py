@@ -1,0 +1,95 @@
+"""Hyper-parameters of the distributed algorithm (Algorithm 3) and of the centralized baseline.
+
+Plain stdlib dataclasses so that coordinator_free stays numpy-only; the launcher's pydantic
+config embeds them (pydantic validates stdlib dataclasses field by field and runs __post_init__).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+CONSENSUS_MODES = ("algorithm2", "gram")
+GRAM_SOLVERS = ("frank_wolfe", "exact")
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ValueError(msg)
+
+
+@dataclass(frozen=True)
+class AlgorithmParams:
+    """Parameters shared by the distributed algorithm and the centralized baseline.
+
+    Sample budget per policy iteration: (critic_episodes + actor_episodes) episodes of `horizon`
+    joint steps, all started from s_0; the critic (Algorithm 1) learns from the critic episodes,
+    run with the epsilon-exploration policy; the actor estimate (13)-(14) uses the B actor episodes,
+    run with pi_theta.
+    """
+
+    kappa: int = 1
+    """kappa: agent i's critic sees the states and rewards of its kappa-hop neighbourhood N_i^kappa."""
+    iterations: int = 300
+    """T: number of policy iterations (Algorithm 3, line 3)."""
+    horizon: int = 20
+    """H: steps per episode, for both the critic and the actor episodes."""
+    actor_episodes: int = 10
+    """B: episodes per iteration for the policy-gradient estimate (13)-(14)."""
+    critic_episodes: int = 10
+    """Episodes per iteration for the TD critic; K = critic_episodes * (horizon - 1) TD samples."""
+    epsilon: float = 0.1
+    """epsilon of the exploration policy pi^eps = (1 - eps) pi_theta + eps / |A_i| used by the critic."""
+    eta_w: float = 0.2
+    """eta_w: constant TD learning rate of Algorithm 1 (the same for every objective)."""
+    critic_warm_start: bool = True
+    """Start Algorithm 1 from the previous iteration's w instead of w = 0 (the paper resets to 0)."""
+    eta_theta: float = 5.0
+    """eta_theta: policy step size of update (18), constant over t."""
+    eta_lambda: Literal["inverse_square"] | float = "inverse_square"
+    """eta_lambda,t of update (17): "inverse_square" = 1/(t+1)^2 as in Theorem 2, or a constant in (0, 1]."""
+    k_lambda: int = 10
+    """K_lambda: Frank-Wolfe steps of Algorithm 2 (and of Gram mode with the frank_wolfe solver)."""
+    consensus_rounds: int = 40
+    """L: Metropolis averaging rounds per consensus run (exact agreement would need infinitely many)."""
+    consensus: Literal["algorithm2", "gram"] = "algorithm2"
+    """algorithm2: Algorithm 2 as written (K_lambda runs of L rounds, M values each);
+    gram: one run of L rounds on the local M x M Gram matrices, then each agent solves (15) itself."""
+    gram_solver: Literal["frank_wolfe", "exact"] = "frank_wolfe"
+    """Gram mode's local solver: K_lambda Frank-Wolfe steps (same lambda-hat as Algorithm 2 under exact
+    consensus) or the exact min-norm solution."""
+    theta_init_std: float = 0.1
+    """Standard deviation of the Gaussian initial theta_{i,1} (Algorithm 3, line 2)."""
+    keep_uniform_iterate: bool = True
+    """Also keep theta at the iterate T-hat drawn uniformly from 1..T (Algorithm 3, line 17)."""
+
+    def __post_init__(self) -> None:
+        _check(self.kappa >= 0, f"kappa must be >= 0, got {self.kappa}")
+        _check(self.iterations >= 1, f"iterations must be >= 1, got {self.iterations}")
+        _check(self.horizon >= 2, f"horizon must be >= 2 (TD needs a next step), got {self.horizon}")
+        _check(self.actor_episodes >= 1, f"actor_episodes must be >= 1, got {self.actor_episodes}")
+        _check(self.critic_episodes >= 1, f"critic_episodes must be >= 1, got {self.critic_episodes}")
+        _check(0.0 <= self.epsilon <= 1.0, f"epsilon must be in [0, 1], got {self.epsilon}")
+        _check(self.eta_w > 0.0, f"eta_w must be > 0, got {self.eta_w}")
+        _check(self.eta_theta > 0.0, f"eta_theta must be > 0, got {self.eta_theta}")
+        if isinstance(self.eta_lambda, str):
+            _check(self.eta_lambda == "inverse_square",
+                   f"eta_lambda must be 'inverse_square' or a number in (0, 1], got {self.eta_lambda!r}")
+        else:
+            _check(0.0 < float(self.eta_lambda) <= 1.0, f"eta_lambda must be in (0, 1], got {self.eta_lambda}")
+        _check(self.k_lambda >= 1, f"k_lambda must be >= 1, got {self.k_lambda}")
+        _check(self.consensus_rounds >= 0, f"consensus_rounds must be >= 0, got {self.consensus_rounds}")
+        _check(self.consensus in CONSENSUS_MODES, f"consensus must be one of {CONSENSUS_MODES}, got {self.consensus!r}")
+        _check(self.gram_solver in GRAM_SOLVERS, f"gram_solver must be one of {GRAM_SOLVERS}, got {self.gram_solver!r}")
+        _check(self.theta_init_std >= 0.0, f"theta_init_std must be >= 0, got {self.theta_init_std}")
+
+    @property
+    def episodes(self) -> int:
+        """E: episodes stepped in parallel per iteration (critic episodes first, then actor episodes)."""
+        return self.critic_episodes + self.actor_episodes
+
+    def eta_lambda_at(self, t: int) -> float:
+        """eta_lambda,t for iteration t >= 1."""
+        if isinstance(self.eta_lambda, str):
+            return 1.0 / (t + 1) ** 2
+        return float(self.eta_lambda)

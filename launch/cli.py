@@ -1,0 +1,122 @@
+"""`momarl` command line: a thin layer that parses flags into configs and calls main(config)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .config import ConfigError, load_config
+
+
+class UserError(Exception):
+    """A mistake of the user's: printed as one line, exit status 2, no traceback."""
+
+
+def _train_overrides(args) -> dict:
+    o: dict = {"env": {}, "params": {}}
+    if args.agents is not None:
+        o["env"]["n_agents"] = args.agents
+    if args.graph is not None:
+        o["env"]["graph"] = args.graph
+    if args.graph_radius is not None:
+        o["env"]["graph_radius"] = args.graph_radius
+    if args.edges_file is not None:
+        o["env"]["edges_file"] = args.edges_file
+    if args.kappa is not None:
+        o["params"]["kappa"] = args.kappa
+    if args.iterations is not None:
+        o["params"]["iterations"] = args.iterations
+    if args.consensus is not None:
+        o["params"]["consensus"] = args.consensus
+    if args.seed is not None:
+        o["seed"] = args.seed
+    if args.algorithm is not None:
+        o["algorithm"] = args.algorithm
+    if args.out is not None:
+        o["out"] = args.out
+    if args.run_name is not None:
+        o["run_name"] = args.run_name
+    if args.no_progress:
+        o["progress"] = False
+    return {k: v for k, v in o.items() if v != {}}
+
+
+def add_train_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, help="TOML file with [env] and [params] tables (flags override it)")
+    p.add_argument("--agents", type=int, help="number of agents N (default 10)")
+    p.add_argument("--graph", help="ring (default), line, grid, complete, random_geometric, edges")
+    p.add_argument("--graph-radius", type=float, help="radius for --graph random_geometric")
+    p.add_argument("--edges-file", type=Path, help="edge list file for --graph edges ('i j' per line)")
+    p.add_argument("--kappa", type=int, help="neighbourhood radius kappa (default 1)")
+    p.add_argument("--iterations", type=int, help="policy iterations T")
+    p.add_argument("--consensus", help="algorithm2 (default) or gram")
+    p.add_argument("--seed", type=int, help="seed (default 0)")
+    p.add_argument("--algorithm", help="distributed (default) or centralized")
+    p.add_argument("--out", type=Path, help="parent folder of run directories (default runs/)")
+    p.add_argument("--run-name", help="run directory name (default: derived from the config)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--eval-episodes", type=int, default=500, help="Monte Carlo episodes for summary.json")
+
+
+def cmd_train(args) -> int:
+    from .run import train
+
+    cfg = load_config(args.config, _train_overrides(args))
+    if args.eval_episodes < 1:
+        raise UserError("--eval-episodes must be >= 1")
+    summary = train(cfg, eval_episodes=args.eval_episodes)
+    j = summary["final_J"]
+    se = summary["final_J_se"]
+    print("final J: " + ", ".join(f"J{m + 1} = {a:.4f} +/- {b:.4f}" for m, (a, b) in enumerate(zip(j, se, strict=True))))
+    print(f"wall time {summary['wall_time_s']:.1f} s; run directory {summary['run_dir']}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from . import evaluate
+
+    return evaluate.main(evaluate.EvaluateConfig(path=args.path, episodes=args.episodes, exact=args.exact,
+                                                 json=args.json, seed=args.seed))
+
+
+def cmd_plot(args) -> int:
+    from . import plot
+
+    return plot.main(plot.PlotConfig(run_dirs=args.run_dirs, out=args.out))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="momarl", description="Distributed multi-objective multi-agent RL")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("train", help="train in one process (deterministic in-memory transport)")
+    add_train_flags(p)
+    p.set_defaults(func=cmd_train)
+    p = sub.add_parser("evaluate", help="Monte Carlo (and exact, small N) J^m of a saved policy")
+    p.add_argument("path", type=Path, help="policy.npz or a run directory")
+    p.add_argument("--episodes", type=int, default=2000, help="Monte Carlo episodes (default 2000)")
+    p.add_argument("--exact", action="store_true", help="also exact J^m and Pareto-stationarity (N <= 4)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--seed", type=int, default=0, help="seed of the Monte Carlo rollouts")
+    p.set_defaults(func=cmd_evaluate)
+    p = sub.add_parser("plot", help="PNGs of J^m(theta_t) and ||g_t|| over t, runs overlaid")
+    p.add_argument("run_dirs", type=Path, nargs="+", help="run directories")
+    p.add_argument("--out", type=Path, help="output folder (default: the first run directory)")
+    p.set_defaults(func=cmd_plot)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, UserError, FileExistsError) as e:
+        print(f"momarl: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("momarl: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

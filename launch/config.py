@@ -1,0 +1,155 @@
+"""The run configuration: one typed object per run, from defaults, a TOML file and CLI flags.
+
+Defaults reproduce the paper's setting (Section 5): N = 10 agents on a ring, kappa = 1, M = 3
+objectives, starts b1..b5, b1..b5. `RunConfig.model_dump()` is written to every run directory.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from coordinator_free.graph import GRAPH_KINDS, Graph, build_graph, parse_edge_list
+from coordinator_free.params import AlgorithmParams
+
+
+class ConfigError(ValueError):
+    """A user mistake in the configuration; its message is one readable line per problem."""
+
+
+class EnvConfig(BaseModel):
+    """The environment: the paper's robot path network (../shared/spec/path_network.md)."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
+
+    name: Literal["path_network"] = "path_network"
+    """Environment name; only the path network so far."""
+    n_agents: int = Field(10, ge=1, le=100_000)
+    """N: number of agents (robots); agent i starts at b_{(i mod 5)+1}."""
+    graph: str = "ring"
+    """Communication graph G: ring, line, grid, complete, random_geometric, edges."""
+    graph_radius: float | None = Field(None, gt=0)
+    """Connection radius of random_geometric (points uniform in the unit square)."""
+    graph_seed: int = 0
+    """Seed of the random_geometric point positions."""
+    edges_file: Path | None = None
+    """File of 'i j' lines (0-based agent ids) for graph = edges."""
+    p_block: float = Field(0.5, ge=0.0, le=1.0)
+    """Probability that a move onto a node occupied by a 1-hop neighbour is blocked."""
+    bonuses: tuple[float, float, float] = (0.5, 1.5, 1.0)
+    """Arrival bonus at e1, e2, e3 (objectives 1, 2, 3)."""
+    gamma: tuple[float, float, float] = (0.9, 0.9, 0.9)
+    """Discount factor gamma^m of each objective, in (0, 1)."""
+
+    @field_validator("graph")
+    @classmethod
+    def _known_graph(cls, v: str) -> str:
+        if v not in GRAPH_KINDS:
+            raise ValueError(f"unknown graph {v!r}; choose one of {', '.join(GRAPH_KINDS)}")
+        return v
+
+    @field_validator("gamma")
+    @classmethod
+    def _gamma_range(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(0.0 < g < 1.0 for g in v):
+            raise ValueError(f"every gamma must lie in (0, 1), got {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _graph_options(self) -> EnvConfig:
+        if self.graph == "random_geometric" and self.graph_radius is None:
+            raise ValueError("graph = random_geometric needs graph_radius (e.g. 0.3)")
+        if self.graph == "edges" and self.edges_file is None:
+            raise ValueError("graph = edges needs edges_file")
+        return self
+
+
+class RunConfig(BaseModel):
+    """Everything a training run needs; logged at the start of every run."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
+
+    algorithm: Literal["distributed", "centralized"] = "distributed"
+    """distributed: Algorithm 3 (one state machine per agent); centralized: the MOAC baseline."""
+    seed: int = Field(0, ge=0)
+    """Seed of every random stream (initial theta, actions, transitions, T-hat)."""
+    env: EnvConfig = EnvConfig()
+    """The environment."""
+    params: AlgorithmParams = AlgorithmParams()
+    """Algorithm hyper-parameters (coordinator_free.params.AlgorithmParams)."""
+    out: Path = Path("runs")
+    """Parent folder of run directories."""
+    run_name: str | None = None
+    """Run directory name; default <algorithm>-N<n>-<graph>-k<kappa>-T<iterations>-s<seed>."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def resolved_run_name(self) -> str:
+        if self.run_name:
+            return self.run_name
+        e, p = self.env, self.params
+        return f"{self.algorithm}-N{e.n_agents}-{e.graph}-k{p.kappa}-T{p.iterations}-s{self.seed}"
+
+    def run_dir(self) -> Path:
+        return self.out / self.resolved_run_name()
+
+
+def _format_validation_error(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(x) for x in e["loc"] if not str(x).startswith("function-"))
+        msg = e["msg"].removeprefix("Value error, ")
+        lines.append(f"{loc}: {msg}" if loc else msg)
+    return "; ".join(dict.fromkeys(lines))
+
+
+def load_config(path: Path | None = None, overrides: dict | None = None) -> RunConfig:
+    """Defaults <- TOML file <- overrides (nested dicts, e.g. {"env": {"n_agents": 4}})."""
+    data: dict = {}
+    if path is not None:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {path}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{path}: invalid TOML: {e}") from None
+    for key, value in (overrides or {}).items():
+        if isinstance(value, dict):
+            section = data.setdefault(key, {})
+            if not isinstance(section, dict):
+                raise ConfigError(f"{key} must be a table")
+            section.update(value)
+        else:
+            data[key] = value
+    try:
+        return RunConfig.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_format_validation_error(e)) from None
+
+
+def build_graph_from_config(env: EnvConfig) -> Graph:
+    edges = None
+    if env.graph == "edges":
+        try:
+            text = Path(env.edges_file).read_text()
+        except OSError as e:
+            raise ConfigError(f"cannot read edges_file {env.edges_file}: {e.strerror}") from None
+        edges = parse_edge_list(text)
+    try:
+        return build_graph(env.graph, env.n_agents, radius=env.graph_radius, seed=env.graph_seed, edges=edges)
+    except ValueError as e:
+        raise ConfigError(f"env.graph: {e}") from None
+
+
+def build_env(env: EnvConfig):
+    from env_server.path_network import PathNetworkEnv
+
+    graph = build_graph_from_config(env)
+    try:
+        return PathNetworkEnv(n_agents=env.n_agents, graph=graph, p_block=env.p_block,
+                              bonuses=env.bonuses, gamma=env.gamma)
+    except ValueError as e:
+        raise ConfigError(f"env: {e}") from None

@@ -1,0 +1,163 @@
+"""In-process engines: the environment and all agents in one process, deterministic.
+
+`DistributedEngine` hosts N `DistributedAgent` state machines (the same code the Zenoh agent
+process hosts) and moves their messages through the in-memory transport. `CentralizedEngine`
+hosts the centralized baseline with the same env-server core and sample budget.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent_node.transport import InMemoryTransport
+from coordinator_free.agent import (
+    STREAM_ENV,
+    DistributedAgent,
+    EnvRequest,
+    EnvResponse,
+    EnvSpec,
+    NeighbourRequest,
+    agent_rng,
+)
+from coordinator_free.centralized import CentralizedMOAC
+from coordinator_free.params import AlgorithmParams
+from env_server.server import EnvServerCore
+
+
+@dataclass
+class IterationRecord:
+    """One line of metrics.jsonl."""
+
+    t: int
+    j_mean: list[float]  # per objective: estimate of J^m(theta_t) from the B actor episodes
+    j_se: list[float]  # its standard error
+    g_norm: float  # ||g_t||_2 over all agents, g_t = sum_m lambda_t^m g_t^m
+    lam_mean: list[float]  # mean over agents of lambda_{i,t}
+    lam_disagreement: float  # max_i ||lambda_hat_i - mean_j lambda_hat_j||_1
+    wall_time: float  # seconds spent in this iteration
+    samples: int  # joint environment steps used in this iteration
+    messages_per_agent: float  # agent-to-agent messages sent per agent in this iteration (mean)
+    bytes_per_agent: float  # agent-to-agent payload bytes sent per agent in this iteration (mean)
+
+    def to_json(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def env_spec_of(env) -> EnvSpec:
+    return EnvSpec(env.n_agents, env.n_local_states, env.n_local_actions, tuple(float(g) for g in env.gamma))
+
+
+def make_env_server(env, params: AlgorithmParams, seed: int) -> EnvServerCore:
+    return EnvServerCore(env, params.episodes, params.horizon, slice(params.critic_episodes, None),
+                         agent_rng(seed, STREAM_ENV, 0))
+
+
+class LockstepError(RuntimeError):
+    pass
+
+
+class DistributedEngine:
+    def __init__(self, env, params: AlgorithmParams, seed: int):
+        self.env = env
+        self.params = params
+        spec = env_spec_of(env)
+        self.agents = [DistributedAgent(i, env.graph, spec, params, seed) for i in range(env.n_agents)]
+        self.server = make_env_server(env, params, seed)
+        self.transport = InMemoryTransport(env.n_agents, [a.neighbours for a in self.agents])
+
+    def _serve(self, t: int, reqs: list) -> list:
+        first = reqs[0]
+        if isinstance(first, EnvRequest):
+            if any(not isinstance(r, EnvRequest) or r.h != first.h for r in reqs):
+                raise LockstepError(f"iteration {t}: agents out of step at env step {first.h}")
+            if first.h < 0:
+                states = self.server.begin(t)
+                return [EnvResponse(states[:, i], None) for i in range(len(reqs))]
+            actions = np.stack([r.actions for r in reqs], axis=1)
+            nxt, rew = self.server.step(actions)
+            return [EnvResponse(nxt[:, i], rew[:, i]) for i in range(len(reqs))]
+        if any(not isinstance(r, NeighbourRequest) or (r.phase, r.rnd) != (first.phase, first.rnd) for r in reqs):
+            raise LockstepError(f"iteration {t}: agents out of step at {first.phase} round {first.rnd}")
+        inbox = self.transport.exchange({i: r.outgoing for i, r in enumerate(reqs)})
+        return [inbox[i] for i in range(len(reqs))]
+
+    def run_iteration(self, t: int) -> IterationRecord:
+        start = time.perf_counter()
+        msgs0, bytes0 = self.transport.messages_sent.copy(), self.transport.bytes_sent.copy()
+        gens = [a.iteration(t) for a in self.agents]
+        reqs = [next(g) for g in gens]
+        while True:
+            responses = self._serve(t, reqs)
+            nxt, finished = [], 0
+            for g, resp in zip(gens, responses, strict=True):
+                try:
+                    nxt.append(g.send(resp))
+                except StopIteration:
+                    finished += 1
+            if finished == len(gens):
+                break
+            if finished:
+                raise LockstepError(f"iteration {t}: {finished} agents finished while others did not")
+            reqs = nxt
+        returns = self.server.finish()
+        reports = [a.last_report for a in self.agents]
+        lam_hat = np.stack([r.lambda_hat for r in reports])
+        n = len(self.agents)
+        return IterationRecord(
+            t=t,
+            j_mean=returns.j_mean.tolist(),
+            j_se=returns.j_se.tolist(),
+            g_norm=float(np.sqrt(sum(r.g_sq_norm for r in reports))),
+            lam_mean=np.mean([r.lam for r in reports], axis=0).tolist(),
+            lam_disagreement=float(np.abs(lam_hat - lam_hat.mean(axis=0)).sum(axis=1).max()),
+            wall_time=time.perf_counter() - start,
+            samples=returns.env_steps,
+            messages_per_agent=float((self.transport.messages_sent - msgs0).sum() / n),
+            bytes_per_agent=float((self.transport.bytes_sent - bytes0).sum() / n),
+        )
+
+    def theta(self) -> np.ndarray:
+        return np.stack([a.theta for a in self.agents])
+
+    def theta_at_t_hat(self) -> np.ndarray | None:
+        if any(a.theta_at_t_hat is None for a in self.agents):
+            return None
+        return np.stack([a.theta_at_t_hat for a in self.agents])
+
+
+class CentralizedEngine:
+    def __init__(self, env, params: AlgorithmParams, seed: int):
+        self.env = env
+        self.params = params
+        self.learner = CentralizedMOAC(env_spec_of(env), params, seed)
+        self.server = make_env_server(env, params, seed)
+
+    def run_iteration(self, t: int) -> IterationRecord:
+        start = time.perf_counter()
+        p = self.params
+        n = self.env.n_agents
+        current = self.server.begin(t)
+        states = np.empty((p.episodes, p.horizon, n), dtype=np.int64)
+        actions = np.empty_like(states)
+        rewards = np.empty((p.episodes, p.horizon, n, len(self.env.gamma)))
+        for h in range(p.horizon):
+            states[:, h] = current
+            actions[:, h] = self.learner.act(current)
+            current, rewards[:, h] = self.server.step(actions[:, h])
+        self.learner.learn(t, states, actions, rewards)
+        returns = self.server.finish()
+        return IterationRecord(
+            t=t, j_mean=returns.j_mean.tolist(), j_se=returns.j_se.tolist(),
+            g_norm=float(np.sqrt(self.learner.last_g_sq_norm)), lam_mean=self.learner.lam.tolist(),
+            lam_disagreement=0.0, wall_time=time.perf_counter() - start, samples=returns.env_steps,
+            messages_per_agent=0.0, bytes_per_agent=0.0,
+        )
+
+    def theta(self) -> np.ndarray:
+        return self.learner.theta.copy()
+
+    def theta_at_t_hat(self) -> np.ndarray | None:
+        return None

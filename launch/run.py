@@ -1,0 +1,146 @@
+"""A training run: the run directory and the training loop around an engine.
+
+Run directory (named by what was run and its seed, see RunConfig.resolved_run_name):
+  config.json     the resolved RunConfig
+  metrics.jsonl   one IterationRecord per line, appended and flushed as training goes
+  policy.npz      theta (N, 18, 4) float64 + metadata (and theta_t_hat, the uniform iterate)
+  summary.json    final J^m (Monte Carlo, with standard errors), wall time, iterations
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from .config import RunConfig, build_env
+from .engine import CentralizedEngine, DistributedEngine, IterationRecord
+
+POLICY_FORMAT_VERSION = 1
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write via a temporary file and rename, so a crash never leaves a half-written file."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: Path, obj) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, default=str) + "\n").encode())
+
+
+def save_policy(path: Path, theta: np.ndarray, cfg: RunConfig, theta_t_hat: np.ndarray | None = None,
+                t_hat: int | None = None) -> None:
+    import io
+
+    meta = {
+        "format_version": POLICY_FORMAT_VERSION,
+        "algorithm": cfg.algorithm,
+        "seed": cfg.seed,
+        "n_agents": cfg.env.n_agents,
+        "graph": cfg.env.graph,
+        "kappa": cfg.params.kappa,
+        "iterations": cfg.params.iterations,
+        "config_json": cfg.model_dump_json(),
+    }
+    arrays = {"theta": np.asarray(theta, dtype=np.float64), "gamma": np.asarray(cfg.env.gamma, dtype=np.float64)}
+    if theta_t_hat is not None:
+        arrays["theta_t_hat"] = np.asarray(theta_t_hat, dtype=np.float64)
+        arrays["t_hat"] = np.asarray(t_hat)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays, **{k: np.asarray(v) for k, v in meta.items()})
+    atomic_write_bytes(path, buf.getvalue())
+
+
+class MetricsWriter:
+    """Append-only JSON lines; each line is written whole and flushed."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._f = open(path, "a", buffering=1)
+
+    def write(self, record: dict) -> None:
+        self._f.write(json.dumps(record) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def make_engine(cfg: RunConfig, env):
+    cls = DistributedEngine if cfg.algorithm == "distributed" else CentralizedEngine
+    return cls(env, cfg.params, cfg.seed)
+
+
+def prepare_run_dir(cfg: RunConfig) -> Path:
+    run_dir = cfg.run_dir()
+    if (run_dir / "metrics.jsonl").exists():
+        raise FileExistsError(f"run directory {run_dir} already holds a run; pass another --out or --run-name")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run_dir / "config.json", json.loads(cfg.model_dump_json()))
+    return run_dir
+
+
+def final_evaluation(env, theta: np.ndarray, episodes: int, seed: int) -> dict:
+    from env_server.rollout import monte_carlo_returns
+
+    res = monte_carlo_returns(env, theta, episodes=episodes, horizon=None, seed=seed)
+    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in res.items() if k != "returns"}
+
+
+def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None = None,
+          eval_episodes: int = 500, log=print) -> dict:
+    """Train per cfg; writes the run directory and returns the summary dict."""
+    env = build_env(cfg.env)
+    run_dir = prepare_run_dir(cfg)
+    log(f"run directory: {run_dir}")
+    log(f"config: {cfg.model_dump_json()}")
+    engine = make_engine(cfg, env)
+    writer = MetricsWriter(run_dir / "metrics.jsonl")
+    bar = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.params.iterations, desc=cfg.algorithm, unit="it", file=sys.stderr, dynamic_ncols=True)
+    start = time.perf_counter()
+    try:
+        for t in range(1, cfg.params.iterations + 1):
+            rec = engine.run_iteration(t)
+            writer.write(rec.to_json())
+            if on_iteration:
+                on_iteration(rec)
+            if bar is not None:
+                bar.set_postfix_str("J=" + ",".join(f"{j:.3f}" for j in rec.j_mean) + f" |g|={rec.g_norm:.3g}")
+                bar.update(1)
+    finally:
+        writer.close()
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - start
+    theta = engine.theta()
+    t_hat_theta = engine.theta_at_t_hat()
+    t_hat = engine.agents[0].t_hat if t_hat_theta is not None else None
+    save_policy(run_dir / "policy.npz", theta, cfg, t_hat_theta, t_hat)
+    evaluation = final_evaluation(env, theta, eval_episodes, cfg.seed + 1_000_003)
+    summary = {
+        "algorithm": cfg.algorithm,
+        "seed": cfg.seed,
+        "iterations": cfg.params.iterations,
+        "wall_time_s": wall,
+        "wall_time_per_iteration_s": wall / cfg.params.iterations,
+        "final_J": evaluation.get("mean"),
+        "final_J_se": evaluation.get("se"),
+        "final_eval": evaluation,
+        "run_dir": str(run_dir),
+    }
+    atomic_write_json(run_dir / "summary.json", summary)
+    return summary
