@@ -22,10 +22,13 @@ class InMemoryTransport:
         """outgoing[i][j] = payload from i to j -> inbox[j][i] = decoded payload."""
         inbox: dict[int, dict[int, object]] = {i: {} for i in outgoing}
         for i, per_dest in outgoing.items():
+            encoded: dict[int, bytes] = {}  # a payload broadcast to several neighbours is encoded once
             for j, payload in per_dest.items():
                 if j not in self._neighbours[i]:
                     raise ValueError(f"agent {i} tried to send to non-neighbour {j}")
-                data = wire.pack(payload)
+                data = encoded.get(id(payload))
+                if data is None:
+                    data = encoded[id(payload)] = wire.pack(payload)
                 self.messages_sent[i] += 1
                 self.bytes_sent[i] += len(data)
                 inbox.setdefault(j, {})[i] = wire.unpack(data)

@@ -133,6 +133,7 @@ class DistributedAgent:
         self.t_hat = uniform_iterate(seed, params.iterations) if params.keep_uniform_iterate else None
         self.theta_at_t_hat: np.ndarray | None = None
         self.last_report: IterationReport | None = None
+        self.last_member_states: np.ndarray | None = None
         self._relay_plan = self._plan_relay()
         self._state_dtype = np.uint8 if env_spec.n_local_states <= 256 else np.int32
 
@@ -198,6 +199,7 @@ class DistributedAgent:
             raise RuntimeError(f"agent {self.id}: no trajectory from {absent} after {p.kappa} relay rounds")
         member_states = np.stack([np.asarray(known[j]["s"], dtype=np.int64) for j in self.members], axis=-1)
         keys = self.features.keys(member_states, actions)  # (E, H)
+        self.last_member_states = member_states  # s_{N_i^kappa} of every step, for diagnostics and tests
 
         # 3. critic (Algorithm 1); the TD reward is (1/N) sum_{j in N_i^kappa} r_j (12)
         if not p.critic_warm_start:
@@ -232,7 +234,8 @@ class DistributedAgent:
     def _consensus(self, t: int, phase: str, rnd0: int, value: np.ndarray, key: str):
         """L Metropolis rounds on `value`; yields one NeighbourRequest per round."""
         for rnd in range(self.params.consensus_rounds):
-            outgoing = {n: {key: value} for n in self.neighbours}
+            payload = {key: value}  # one object for all neighbours: the same value is broadcast
+            outgoing = dict.fromkeys(self.neighbours, payload)
             received = yield NeighbourRequest(t, phase, rnd0 + rnd, outgoing)
             value = metropolis_step(self.id, value, {j: np.asarray(m[key]) for j, m in received.items()},
                                     self.weights)

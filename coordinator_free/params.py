@@ -44,7 +44,7 @@ class AlgorithmParams:
     """eta_w: constant TD learning rate of Algorithm 1 (the same for every objective)."""
     critic_warm_start: bool = True
     """Start Algorithm 1 from the previous iteration's w instead of w = 0 (the paper resets to 0)."""
-    eta_theta: float = 5.0
+    eta_theta: float = 20.0
     """eta_theta: policy step size of update (18), constant over t."""
     eta_lambda: Literal["inverse_square"] | float = "inverse_square"
     """eta_lambda,t of update (17): "inverse_square" = 1/(t+1)^2 as in Theorem 2, or a constant in (0, 1]."""

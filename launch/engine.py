@@ -59,6 +59,34 @@ class LockstepError(RuntimeError):
     pass
 
 
+def run_lockstep(gens: list, serve) -> list:
+    """Drive agent generators in lockstep: all yield one request, serve(requests) answers all.
+
+    Returns the generators' return values. Every agent must finish at the same step.
+    """
+    results: list = [None] * len(gens)
+    reqs, done = [], 0
+    for k, g in enumerate(gens):
+        try:
+            reqs.append(next(g))
+        except StopIteration as stop:
+            results[k] = stop.value
+            done += 1
+    while done < len(gens):
+        if done:
+            raise LockstepError(f"{done} agents finished while others did not")
+        responses = serve(reqs)
+        nxt = []
+        for k, (g, resp) in enumerate(zip(gens, responses, strict=True)):
+            try:
+                nxt.append(g.send(resp))
+            except StopIteration as stop:
+                results[k] = stop.value
+                done += 1
+        reqs = nxt
+    return results
+
+
 class DistributedEngine:
     def __init__(self, env, params: AlgorithmParams, seed: int):
         self.env = env
@@ -87,21 +115,7 @@ class DistributedEngine:
     def run_iteration(self, t: int) -> IterationRecord:
         start = time.perf_counter()
         msgs0, bytes0 = self.transport.messages_sent.copy(), self.transport.bytes_sent.copy()
-        gens = [a.iteration(t) for a in self.agents]
-        reqs = [next(g) for g in gens]
-        while True:
-            responses = self._serve(t, reqs)
-            nxt, finished = [], 0
-            for g, resp in zip(gens, responses, strict=True):
-                try:
-                    nxt.append(g.send(resp))
-                except StopIteration:
-                    finished += 1
-            if finished == len(gens):
-                break
-            if finished:
-                raise LockstepError(f"iteration {t}: {finished} agents finished while others did not")
-            reqs = nxt
+        run_lockstep([a.iteration(t) for a in self.agents], lambda reqs: self._serve(t, reqs))
         returns = self.server.finish()
         reports = [a.last_report for a in self.agents]
         lam_hat = np.stack([r.lambda_hat for r in reports])

@@ -138,7 +138,7 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
         "wall_time_s": wall,
         "wall_time_per_iteration_s": wall / cfg.params.iterations,
         "final_J": evaluation.get("mean"),
-        "final_J_se": evaluation.get("se"),
+        "final_J_se": evaluation.get("stderr"),
         "final_eval": evaluation,
         "run_dir": str(run_dir),
     }
