@@ -195,28 +195,31 @@ class DistributedAgent:
                     known.setdefault(int(j), traj)
         absent = [j for j in self.members if j not in known]
         if absent:
+            # A hop did not deliver before its deadline: without s_{N_i^kappa} there are no features, so
+            # this agent skips its critic and actor step (g_i = 0) but still takes part in consensus.
             missing["relay"] = len(absent)
-            raise RuntimeError(f"agent {self.id}: no trajectory from {absent} after {p.kappa} relay rounds")
-        member_states = np.stack([np.asarray(known[j]["s"], dtype=np.int64) for j in self.members], axis=-1)
-        keys = self.features.keys(member_states, actions)  # (E, H)
-        self.last_member_states = member_states  # s_{N_i^kappa} of every step, for diagnostics and tests
+            g = np.zeros((self.spec.n_objectives,) + self.theta.shape)
+        else:
+            member_states = np.stack([np.asarray(known[j]["s"], dtype=np.int64) for j in self.members], axis=-1)
+            keys = self.features.keys(member_states, actions)  # (E, H)
+            self.last_member_states = member_states  # s_{N_i^kappa} of every step, for diagnostics and tests
 
-        # 3. critic (Algorithm 1); the TD reward is (1/N) sum_{j in N_i^kappa} r_j (12)
-        if not p.critic_warm_start:
-            self.critic.reset()
-        rbar = sum(np.asarray(known[j]["r"]) for j in self.members) / self.spec.n_agents
-        self.critic.td0(keys[:n_c, :, None], rbar, self.gamma, p.eta_w)
+            # 3. critic (Algorithm 1); the TD reward is (1/N) sum_{j in N_i^kappa} r_j (12)
+            if not p.critic_warm_start:
+                self.critic.reset()
+            rbar = sum(np.asarray(known[j]["r"]) for j in self.members) / self.spec.n_agents
+            self.critic.td0(keys[:n_c, :, None], rbar, self.gamma, p.eta_w)
 
-        # 4. actor (13)-(14)
-        q = self.critic.values(keys[n_c:, :, None])  # (M, B, H)
-        g = policy_gradient_estimate(self.theta, states[n_c:], actions[n_c:], q, self.gamma)
+            # 4. actor (13)-(14)
+            q = self.critic.values(keys[n_c:, :, None])  # (M, B, H)
+            g = policy_gradient_estimate(self.theta, states[n_c:], actions[n_c:], q, self.gamma)
         g_flat = g.reshape(self.spec.n_objectives, -1)
 
         # 5. lambda-hat
         if p.consensus == "algorithm2":
-            lam_hat = yield from self._algorithm2(t, g_flat)
+            lam_hat = yield from self._algorithm2(t, g_flat, missing)
         else:
-            lam_hat = yield from self._gram_mode(t, g_flat)
+            lam_hat = yield from self._gram_mode(t, g_flat, missing)
 
         # 6. updates (17), (18)
         eta_l = p.eta_lambda_at(t)
@@ -231,32 +234,46 @@ class DistributedAgent:
             critic_keys=self.critic.n_keys, missing=missing,
         )
 
-    def _consensus(self, t: int, phase: str, rnd0: int, value: np.ndarray, key: str):
-        """L Metropolis rounds on `value`; yields one NeighbourRequest per round."""
+    def _consensus(self, t: int, phase: str, rnd0: int, value: np.ndarray, key: str, missing: dict):
+        """L Metropolis rounds on `value`; yields one NeighbourRequest per round.
+
+        A neighbour whose value did not arrive before the round's deadline is replaced by the last
+        value received from it in this run (footnote 1 of the paper), or by the agent's own value if
+        none came yet; the count of such substitutions is reported in `missing`.
+        """
+        last: dict[int, np.ndarray] = {}
         for rnd in range(self.params.consensus_rounds):
             payload = {key: value}  # one object for all neighbours: the same value is broadcast
             outgoing = dict.fromkeys(self.neighbours, payload)
             received = yield NeighbourRequest(t, phase, rnd0 + rnd, outgoing)
-            value = metropolis_step(self.id, value, {j: np.asarray(m[key]) for j, m in received.items()},
-                                    self.weights)
+            for j, msg in received.items():
+                last[j] = np.asarray(msg[key])
+            values = {}
+            for j in self.neighbours:
+                if j not in received:
+                    missing[phase] = missing.get(phase, 0) + 1
+                values[j] = last.get(j, value)
+            value = metropolis_step(self.id, value, values, self.weights)
         return value
 
-    def _algorithm2(self, t: int, g_flat: np.ndarray):
+    def _algorithm2(self, t: int, g_flat: np.ndarray, missing: dict | None = None):
         """Algorithm 2: Frank-Wolfe on (15) with consensus-averaged gradients of J^g."""
         p = self.params
         m = self.spec.n_objectives
+        missing = {} if missing is None else missing
         lam = np.full(m, 1.0 / m)
         for k in range(p.k_lambda):
             x = lam @ g_flat  # x_{i,t}(k) = sum_m lambda_{i,m}(k) g_{i,t}^m
             y = g_flat @ x  # y_{i,t}^m(k, 0) = <x_{i,t}(k), g_{i,t}^m>, the M runs side by side
-            y = yield from self._consensus(t, PHASE_ALG2, k * p.consensus_rounds, y, "y")
+            y = yield from self._consensus(t, PHASE_ALG2, k * p.consensus_rounds, y, "y", missing)
             lam = frank_wolfe_update(lam, y, k)
         return lam
 
-    def _gram_mode(self, t: int, g_flat: np.ndarray):
+    def _gram_mode(self, t: int, g_flat: np.ndarray, missing: dict | None = None):
         """Gram mode: average the local Gram matrices, then solve the M x M problem (15) locally."""
+        missing = {} if missing is None else missing
         gram = g_flat @ g_flat.T
-        gram = yield from self._consensus(t, PHASE_GRAM, 0, gram, "G")
+        gram = yield from self._consensus(t, PHASE_GRAM, 0, gram, "G", missing)
         if self.params.gram_solver == "exact":
             return min_norm_weights(gram)[0]
         return frank_wolfe_weights(gram, self.params.k_lambda)
