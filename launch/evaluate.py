@@ -49,7 +49,7 @@ class LoadedPolicy:
     path: Path
     theta: np.ndarray  # (N, 18, 4) float64, finite
     config: RunConfig | None  # from config_json, if the file has one
-    meta: dict = field(default_factory=dict)  # algorithm, seed, iterations, graph, kappa, t_hat (when present)
+    meta: dict = field(default_factory=dict)  # algorithm, seed, iterations, graph, kappa, t_hat (if present)
 
     @property
     def n_agents(self) -> int:
@@ -91,11 +91,13 @@ def load_policy(path: Path) -> LoadedPolicy:
             raw = archive["theta"]
             extras = {k: archive[k] for k in archive.files if k != "theta"}
         except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-            raise UserError(f"{p}: cannot read its arrays ({type(e).__name__}: {e})".splitlines()[0]) from None
+            msg = f"{p}: cannot read its arrays ({type(e).__name__}: {e})"
+            raise UserError(msg.splitlines()[0]) from None
     if not (np.issubdtype(raw.dtype, np.floating) or np.issubdtype(raw.dtype, np.integer)):
         raise UserError(f"{p}: theta must be a real numeric array, got dtype {raw.dtype}")
     if raw.ndim != 3 or raw.shape[0] < 1 or raw.shape[1:] != (N_LOCAL_STATES, N_LOCAL_ACTIONS):
-        raise UserError(f"{p}: theta must have shape (N, {N_LOCAL_STATES}, {N_LOCAL_ACTIONS}), got {raw.shape}")
+        want = f"(N, {N_LOCAL_STATES}, {N_LOCAL_ACTIONS})"
+        raise UserError(f"{p}: theta must have shape {want}, got {raw.shape}")
     theta = raw.astype(np.float64)
     if not np.all(np.isfinite(theta)):
         bad = int((~np.isfinite(theta)).sum())

@@ -163,7 +163,8 @@ def plot_runs(runs: list[RunMetrics], out: Path) -> list[Path]:
             members = [r for r in members if m < r.j_mean.shape[1]]
             if len(members) > 1:
                 t, mean = _common_mean(members, lambda r, m=m: r.j_mean[:, m])
-                ax.plot(t, mean, color=mean_colour[alg], linewidth=2.4, label=f"{alg} mean ({len(members)} runs)")
+                ax.plot(t, mean, color=mean_colour[alg], linewidth=2.4,
+                        label=f"{alg} mean ({len(members)} runs)")
         ax.set_title(rf"$J^{{{m + 1}}}(\theta_t)$ (objective {m + 1})")
         ax.set_xlabel("iteration $t$")
         ax.grid(True, alpha=0.3)
