@@ -69,6 +69,36 @@ def _random_batch(env, e: int, rng: np.random.Generator) -> tuple[np.ndarray, np
     return rng.integers(0, s, size=(e, n)), rng.integers(0, a, size=(e, n))
 
 
+def _state_pools(env, e: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, a pool of local states to draw every agent's state from: (perm (e, S), size (e,)).
+
+    The first size[r] entries of perm[r] are row r's pool. Small pools make agents share states
+    often, which is where interactions (blocking, collisions, ...) live; uniform states would rarely
+    hit them. Half the pools are {x} plus the states reachable from x in one step (found through
+    env.next_state_probs), so some agents sit exactly where others are heading.
+    """
+    s, a, n = env.n_local_states, env.n_local_actions, env.n_agents
+    perm = np.argsort(rng.random((e, s)), axis=1)
+    size = np.minimum(np.array([1, 2, 3, s])[rng.integers(0, 4, size=e)], s)
+    xs = np.sort(rng.choice(s, size=min(s, 32), replace=False))
+    st = np.repeat(xs, a)[:, None] * np.ones((1, n), dtype=np.int64)
+    ac = np.tile(np.arange(a), len(xs))[:, None] * np.ones((1, n), dtype=np.int64)
+    support = (env.next_state_probs(st, ac) > 0).any(axis=1).reshape(len(xs), a, s).any(axis=1)
+    for r in np.nonzero(rng.random(e) < 0.5)[0]:
+        k = int(rng.integers(len(xs)))
+        pool = [int(xs[k])] + [int(y) for y in rng.permutation(np.nonzero(support[k])[0]) if y != xs[k]]
+        rest = [int(y) for y in perm[r] if y not in pool]
+        perm[r] = pool + rest
+        size[r] = len(pool)
+    return perm, size
+
+
+def _draw_from_pools(pools, n: int, rng: np.random.Generator) -> np.ndarray:
+    perm, size = pools
+    idx = np.minimum((rng.random((len(size), n)) * size[:, None]).astype(np.int64), size[:, None] - 1)
+    return perm[np.arange(len(size))[:, None], idx]
+
+
 def _check_attributes(env) -> None:
     for name in ("n_agents", "n_objectives", "n_local_states", "n_local_actions", "interaction_hops"):
         v = getattr(env, name, None)
@@ -139,7 +169,8 @@ def _check_statistics(env, rng: np.random.Generator) -> None:
     n, s = env.n_agents, env.n_local_states
     # Pick the candidate joint configurations with the most non-degenerate transitions, so the test
     # has power even when most (state, action) pairs are deterministic.
-    cand_s, cand_a = _random_batch(env, 64, rng)
+    cand_a = _random_batch(env, 64, rng)[1]
+    cand_s = _draw_from_pools(_state_pools(env, 64, rng), n, rng)
     cand_p = env.next_state_probs(cand_s, cand_a)
     score = (cand_p.max(axis=-1) < 1 - 1e-12).sum(axis=1)
     k = 4
@@ -147,7 +178,11 @@ def _check_statistics(env, rng: np.random.Generator) -> None:
     reps = int(min(4000, max(200, 200_000 // (k * n))))
     states = np.repeat(cand_s[best], reps, axis=0)
     actions = np.repeat(cand_a[best], reps, axis=0)
-    ns, _ = env.step(states, actions, np.random.default_rng(rng.integers(2**63)))
+    step_seed = int(rng.integers(2**63))
+    ns, _ = env.step(states, actions, np.random.default_rng(step_seed))
+    # These configurations are chosen to be stochastic, so this also catches hidden randomness.
+    again, _ = env.step(states, actions, np.random.default_rng(step_seed))
+    _check(np.array_equal(ns, again), "step is not reproducible for a fixed rng seed")
     cfg = np.repeat(np.arange(k), reps)[:, None]
     flat = (cfg * n + np.arange(n)[None, :]) * s + ns
     observed = np.bincount(flat.ravel(), minlength=k * n * s).reshape(k, n, s).astype(np.float64)
@@ -173,39 +208,36 @@ def _check_statistics(env, rng: np.random.Generator) -> None:
         _check(chi2 <= limit, f"step draws: chi-square {chi2:.1f} over {dof} dof exceeds {limit:.1f}")
 
 
-def _check_locality(env, rng: np.random.Generator, max_agents: int = 16, reps: int = 4) -> None:
+def _check_locality(env, rng: np.random.Generator, max_agents: int = 16, rows: int = 512) -> None:
     """Agent i's rewards and next-state probs depend only on s_{N_i^hops} and a_i."""
-    n, s, a = env.n_agents, env.n_local_states, env.n_local_actions
+    n, a = env.n_agents, env.n_local_actions
     agents = np.arange(n) if n <= max_agents else np.sort(rng.choice(n, size=max_agents, replace=False))
-    base_s, base_a = _random_batch(env, reps, rng)
-    base_r = env.rewards(base_s, base_a)
-    base_p = env.next_state_probs(base_s, base_a)
+    reps = max(1, rows // len(agents))
     rows = len(agents) * reps
     who = np.repeat(agents, reps)  # row -> the agent whose outputs must not change
-    src = np.tile(np.arange(reps), len(agents))  # row -> base configuration
+    # Every row has its own base configuration; perturbed states come from the same small pool.
+    pools = _state_pools(env, rows, rng)
+    base_s = _draw_from_pools(pools, n, rng)
+    base_a = rng.integers(0, a, size=(rows, n))
     outside = np.ones((rows, n), dtype=bool)
-    for r_, i in enumerate(who):
-        outside[r_, list(khop(env.graph, int(i), env.interaction_hops))] = False
+    for k, i in enumerate(agents):
+        outside[k * reps : (k + 1) * reps, list(khop(env.graph, int(i), env.interaction_hops))] = False
     other = np.ones((rows, n), dtype=bool)
     other[np.arange(rows), who] = False
-    pert_s = np.where(outside, rng.integers(0, s, size=(rows, n)), base_s[src])
-    pert_a = np.where(other, rng.integers(0, a, size=(rows, n)), base_a[src])
-    r = env.rewards(pert_s, pert_a)[np.arange(rows), who]
-    p = env.next_state_probs(pert_s, pert_a)[np.arange(rows), who]
-    bad_r = ~np.all(np.isclose(r, base_r[src, who], rtol=0, atol=1e-12), axis=-1)
-    bad_p = ~np.all(np.isclose(p, base_p[src, who], rtol=0, atol=1e-12), axis=-1)
-    if bad_r.any():
-        i = int(who[np.argmax(bad_r)])
-        _fail(
-            f"rewards of agent {i} change when states outside N_{i}^{env.interaction_hops} "
-            f"or other agents' actions change"
-        )
-    if bad_p.any():
-        i = int(who[np.argmax(bad_p)])
-        _fail(
-            f"next_state_probs of agent {i} change when states outside N_{i}^{env.interaction_hops} "
-            f"or other agents' actions change"
-        )
+    pert_s = np.where(outside, _draw_from_pools(pools, n, rng), base_s)
+    pert_a = np.where(other, rng.integers(0, a, size=(rows, n)), base_a)
+    at = (np.arange(rows), who)
+    base_r, base_p = env.rewards(base_s, base_a)[at], env.next_state_probs(base_s, base_a)[at]
+    r, p = env.rewards(pert_s, pert_a)[at], env.next_state_probs(pert_s, pert_a)[at]
+    bad_r = ~np.all(np.isclose(r, base_r, rtol=0, atol=1e-12), axis=-1)
+    bad_p = ~np.all(np.isclose(p, base_p, rtol=0, atol=1e-12), axis=-1)
+    for bad, what in ((bad_r, "rewards"), (bad_p, "next_state_probs")):
+        if bad.any():
+            i = int(who[np.argmax(bad)])
+            _fail(
+                f"{what} of agent {i} change when only states outside N_{i}^{env.interaction_hops} "
+                f"and other agents' actions change (locality violated)"
+            )
 
 
 def check_env_conformance(env, seed: int = 0) -> None:
