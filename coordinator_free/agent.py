@@ -30,11 +30,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .actor import policy_gradient_estimate
-from .consensus import frank_wolfe_update, metropolis_step
+from .consensus import metropolis_step
 from .critic import SparseLinearQ
 from .features import OneHotFeatures
 from .graph import Graph, hop_distances, khop, metropolis_row
-from .minnorm import frank_wolfe_weights, min_norm_weights
+from .minnorm import frank_wolfe_update, frank_wolfe_weights, min_norm_weights
 from .params import AlgorithmParams
 from .policy import exploration_policy, sample_actions, softmax_policy
 
@@ -208,7 +208,8 @@ class DistributedAgent:
             if not p.critic_warm_start:
                 self.critic.reset()
             rbar = sum(np.asarray(known[j]["r"]) for j in self.members) / self.spec.n_agents
-            self.critic.td0(keys[:n_c, :, None], rbar, self.gamma, p.eta_w)
+            self.critic.td0(keys[:n_c, :, None], rbar, self.gamma, p.eta_w,
+                           visit_harmonic=p.eta_w_schedule == "visit_harmonic")
 
             # 4. actor (13)-(14)
             q = self.critic.values(keys[n_c:, :, None])  # (M, B, H)

@@ -66,7 +66,8 @@ class CentralizedMOAC:
         keys = self.feature_keys(states, actions)  # (E, H, N + 1)
         if not p.critic_warm_start:
             self.critic.reset()
-        self.critic.td0(keys[:n_c], rewards[:n_c].mean(axis=2), self.gamma, p.eta_w)
+        self.critic.td0(keys[:n_c], rewards[:n_c].mean(axis=2), self.gamma, p.eta_w,
+                           visit_harmonic=p.eta_w_schedule == "visit_harmonic")
         q = self.critic.values(keys[n_c:])  # (M, B, H)
         g = np.stack(
             [policy_gradient_estimate(self.theta[i], states[n_c:, :, i], actions[n_c:, :, i], q, self.gamma)

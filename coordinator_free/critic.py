@@ -9,7 +9,12 @@ Update rule. (11) as printed multiplies delta_k by phi at k + 1; we use standard
 multiplies by phi at k (the gradient of the prediction phi_k^T w being corrected):
 
     delta_k = phi_k^T w - rbar_k - gamma phi_{k+1}^T w        (12)
-    w      <- w - eta_w * delta_k * phi_k
+    w      <- w - eta_k * delta_k * phi_k
+
+Step size: eta_k = eta_w (the paper's constant rate), or with `visit_harmonic` the per-key
+eta_k = max(eta_w, 1 / n_k), n_k the number of updates of that key so far: a key's first updates
+average its targets (fast start from w = 0 on keys seen a few times only), then the constant
+rate takes over (tracking the moving policy).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ class SparseLinearQ:
         self.n_objectives = n_objectives
         self._slot_of: dict[int, int] = {}
         self._w = np.zeros((n_objectives, initial_capacity))
+        self._visits = np.zeros(initial_capacity, dtype=np.int64)
 
     @property
     def n_keys(self) -> int:
@@ -34,6 +40,7 @@ class SparseLinearQ:
         """Back to w = 0 (Algorithm 1, line 2)."""
         self._slot_of.clear()
         self._w[:] = 0.0
+        self._visits[:] = 0
 
     def _slots(self, keys: np.ndarray, create: bool) -> np.ndarray:
         """Slot index of every key; unknown keys get a new zero slot (create) or -1."""
@@ -53,7 +60,9 @@ class SparseLinearQ:
         if create and len(slot_of) > self._w.shape[1]:
             grown = np.zeros((self.n_objectives, max(len(slot_of), 2 * self._w.shape[1])))
             grown[:, : self._w.shape[1]] = self._w
-            self._w = grown
+            visits = np.zeros(grown.shape[1], dtype=np.int64)
+            visits[: len(self._visits)] = self._visits
+            self._w, self._visits = grown, visits
         return out[inverse].reshape(keys.shape)
 
     def values(self, keys: np.ndarray) -> np.ndarray:
@@ -66,7 +75,8 @@ class SparseLinearQ:
         """w^m of individual keys (...,) -> (M, ...), 0 for unseen keys."""
         return self.values(keys[..., None])
 
-    def td0(self, keys: np.ndarray, rbar: np.ndarray, gamma: np.ndarray, eta: float) -> None:
+    def td0(self, keys: np.ndarray, rbar: np.ndarray, gamma: np.ndarray, eta: float,
+            visit_harmonic: bool = False) -> None:
         """Algorithm 1, lines 6-9, over trajectories in order.
 
         keys (n_traj, H, nnz): active feature keys of (s_{N_i^kappa,k}, a_{i,k});
@@ -75,7 +85,7 @@ class SparseLinearQ:
         """
         n_traj, horizon, nnz = keys.shape
         slots = self._slots(keys, create=True)
-        w = self._w
+        w, visits = self._w, self._visits
         g = np.asarray(gamma, dtype=np.float64)
         if nnz == 1:
             # One-hot fast path: one column per sample.
@@ -84,11 +94,19 @@ class SparseLinearQ:
                 se, re = s[e].tolist(), rbar[e]
                 for k in range(horizon - 1):
                     a, b = se[k], se[k + 1]
+                    step = eta
+                    if visit_harmonic:
+                        visits[a] += 1
+                        step = max(eta, 1.0 / visits[a])
                     delta = w[:, a] - re[k] - g * w[:, b]
-                    w[:, a] -= eta * delta
+                    w[:, a] -= step * delta
             return
         for e in range(n_traj):
             for k in range(horizon - 1):
                 a, b = slots[e, k], slots[e, k + 1]
+                step = eta
+                if visit_harmonic:
+                    visits[a] += 1
+                    step = np.maximum(eta, 1.0 / visits[a])[None, :]
                 delta = w[:, a].sum(axis=1) - rbar[e, k] - g * w[:, b].sum(axis=1)
-                w[:, a] -= eta * delta[:, None]
+                w[:, a] -= step * delta[:, None]

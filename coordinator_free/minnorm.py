@@ -95,9 +95,17 @@ def frank_wolfe_weights(gram: np.ndarray, n_steps: int) -> np.ndarray:
     m = g.shape[0]
     lam = np.full(m, 1.0 / m)
     for k in range(n_steps):
-        y = g @ lam
-        u = int(np.argmin(y))
-        alpha = 2.0 / (k + 2.0)
-        lam = (1.0 - alpha) * lam
-        lam[u] += alpha
+        lam = frank_wolfe_update(lam, g @ lam, k)
     return lam
+
+
+def frank_wolfe_update(lam: np.ndarray, y: np.ndarray, k: int) -> np.ndarray:
+    """Algorithm 2 lines 12-13: u = argmin_m y^m, lambda <- (1 - a_k) lambda + a_k e_u, a_k = 2/(k+2).
+
+    y is (proportional to) the gradient G lambda of J^g; ties go to the smallest index (np.argmin),
+    the same on every agent.
+    """
+    alpha = 2.0 / (k + 2.0)
+    out = (1.0 - alpha) * lam
+    out[int(np.argmin(y))] += alpha
+    return out

@@ -42,6 +42,9 @@ class AlgorithmParams:
     """epsilon of the exploration policy pi^eps = (1 - eps) pi_theta + eps / |A_i| used by the critic."""
     eta_w: float = 0.2
     """eta_w: constant TD learning rate of Algorithm 1 (the same for every objective)."""
+    eta_w_schedule: Literal["constant", "visit_harmonic"] = "visit_harmonic"
+    """constant: eta_w at every update (the paper); visit_harmonic: per feature key max(eta_w, 1/visits),
+    which averages a key's first targets instead of creeping up from w = 0 (see coordinator_free.critic)."""
     critic_warm_start: bool = True
     """Start Algorithm 1 from the previous iteration's w instead of w = 0 (the paper resets to 0)."""
     eta_theta: float = 20.0
@@ -71,6 +74,8 @@ class AlgorithmParams:
         _check(self.critic_episodes >= 1, f"critic_episodes must be >= 1, got {self.critic_episodes}")
         _check(0.0 <= self.epsilon <= 1.0, f"epsilon must be in [0, 1], got {self.epsilon}")
         _check(self.eta_w > 0.0, f"eta_w must be > 0, got {self.eta_w}")
+        _check(self.eta_w_schedule in ("constant", "visit_harmonic"),
+               f"eta_w_schedule must be 'constant' or 'visit_harmonic', got {self.eta_w_schedule!r}")
         _check(self.eta_theta > 0.0, f"eta_theta must be > 0, got {self.eta_theta}")
         if isinstance(self.eta_lambda, str):
             _check(self.eta_lambda == "inverse_square",
