@@ -1,7 +1,8 @@
 """Local policy-gradient estimate (13)-(14).
 
-    ghat_i^{m,b} = sum_{h<H} (gamma^m)^h Qhat_i^m(s_{N_i^kappa,h}^b, a_{i,h}^b) grad log pi_{theta_i}(a_{i,h}^b | s_{i,h}^b)   (14)
-    g_i^m(b+1)   = b/(b+1) g_i^m(b) + 1/(b+1) ghat_i^{m,b},  g_i^m = g_i^m(B)                                   (13)
+    ghat_i^{m,b} = sum_{h<H} (gamma^m)^h Qhat_i^m(s_{N_i^kappa,h}^b, a_{i,h}^b)
+                     * grad log pi_{theta_i}(a_{i,h}^b | s_{i,h}^b)                       (14)
+    g_i^m(b+1)   = b/(b+1) g_i^m(b) + 1/(b+1) ghat_i^{m,b},  g_i^m = g_i^m(B)            (13)
 
 (13) is the running mean of the B per-episode estimates; it is computed here as their mean.
 """

@@ -68,7 +68,8 @@ def cmd_train(args) -> int:
     summary = train(cfg, eval_episodes=args.eval_episodes)
     j = summary["final_J"]
     se = summary["final_J_se"]
-    print("final J: " + ", ".join(f"J{m + 1} = {a:.4f} +/- {b:.4f}" for m, (a, b) in enumerate(zip(j, se, strict=True))))
+    parts = [f"J{m + 1} = {a:.4f} +/- {b:.4f}" for m, (a, b) in enumerate(zip(j, se, strict=True))]
+    print("final J: " + ", ".join(parts))
     print(f"wall time {summary['wall_time_s']:.1f} s; run directory {summary['run_dir']}")
     return 0
 
