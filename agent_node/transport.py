@@ -12,14 +12,17 @@ from . import wire
 
 
 class InMemoryTransport:
-    def __init__(self, n_agents: int, neighbours: list[tuple[int, ...]]):
+    def __init__(self, n_agents: int, neighbours: list[tuple[int, ...]], fault_model=None):
         self.n_agents = n_agents
+        self.fault_model = fault_model  # agent_node.faults.FaultModel or None
         self._neighbours = [set(nb) for nb in neighbours]
         self.messages_sent = np.zeros(n_agents, dtype=np.int64)
         self.bytes_sent = np.zeros(n_agents, dtype=np.int64)
 
-    def exchange(self, outgoing: dict[int, dict[int, object]]) -> dict[int, dict[int, object]]:
-        """outgoing[i][j] = payload from i to j -> inbox[j][i] = decoded payload."""
+    def exchange(self, outgoing: dict[int, dict[int, object]], t: int = 0, phase: str = "",
+                 rnd: int = 0) -> dict[int, dict[int, object]]:
+        """outgoing[i][j] = payload from i to j -> inbox[j][i] = decoded payload (absent if lost)."""
+        faults = self.fault_model
         inbox: dict[int, dict[int, object]] = {i: {} for i in outgoing}
         for i, per_dest in outgoing.items():
             encoded: dict[int, bytes] = {}  # a payload broadcast to several neighbours is encoded once
@@ -31,5 +34,7 @@ class InMemoryTransport:
                     data = encoded[id(payload)] = wire.pack(payload)
                 self.messages_sent[i] += 1
                 self.bytes_sent[i] += len(data)
+                if faults is not None and faults.delivered_in_round(i, j, t, phase, rnd) == 0:
+                    continue  # lost, partitioned or late: the receiver's round closes without it
                 inbox.setdefault(j, {})[i] = wire.unpack(data)
         return inbox

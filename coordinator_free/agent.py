@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .actor import policy_gradient_estimate
-from .consensus import metropolis_step
+from .consensus import RatioConsensus, metropolis_step
 from .critic import SparseLinearQ
 from .features import OneHotFeatures
 from .graph import Graph, hop_distances, khop, metropolis_row
@@ -105,6 +105,7 @@ class IterationReport:
     g_sq_norm: float  # ||g_{i,t}||^2 with g_{i,t} = sum_m lambda_t^m g_{i,t}^m
     g_obj_sq_norms: np.ndarray  # (M,) ||g_{i,t}^m||^2
     critic_keys: int
+    consensus_value: np.ndarray | None = None  # the last averaged quantity (y of Algorithm 2 or the Gram matrix)
     missing: dict[str, int] = field(default_factory=dict)
 
 
@@ -134,6 +135,7 @@ class DistributedAgent:
         self.theta_at_t_hat: np.ndarray | None = None
         self.last_report: IterationReport | None = None
         self.last_member_states: np.ndarray | None = None
+        self._last_consensus_value: np.ndarray | None = None
         self._relay_plan = self._plan_relay()
         self._state_dtype = np.uint8 if env_spec.n_local_states <= 256 else np.int32
 
@@ -185,14 +187,21 @@ class DistributedAgent:
             rewards[:, h] = resp.rewards
             current = np.asarray(resp.states, dtype=np.int64)
 
-        # 2. relay kappa hops
+        # 2. relay kappa hops; each hop takes relay_repeats rounds, and every message acknowledges what the
+        #    sender holds ("have"), so later rounds re-send only what a neighbour is still missing.
         known = {self.id: {"s": states.astype(self._state_dtype), "r": rewards[:n_c]}}
-        for rnd, sends in enumerate(self._relay_plan):
-            outgoing = {n: {"traj": {j: known[j] for j in js}} for n, js in sends.items()}
-            received = yield NeighbourRequest(t, PHASE_RELAY, rnd, outgoing)
-            for msg in received.values():
-                for j, traj in msg["traj"].items():
-                    known.setdefault(int(j), traj)
+        for hop, sends in enumerate(self._relay_plan):
+            acked: dict[int, set[int]] = {n: set() for n in self.neighbours}
+            for rep in range(p.relay_repeats):
+                outgoing = {}
+                for n in self.neighbours:
+                    todo = [j for j in sends.get(n, ()) if j in known and j not in acked[n]]
+                    outgoing[n] = {"traj": {j: known[j] for j in todo}, "have": sorted(known)}
+                received = yield NeighbourRequest(t, PHASE_RELAY, hop * p.relay_repeats + rep, outgoing)
+                for n, msg in received.items():
+                    acked.setdefault(n, set()).update(int(x) for x in msg["have"])
+                    for j, traj in msg["traj"].items():
+                        known.setdefault(int(j), traj)
         absent = [j for j in self.members if j not in known]
         if absent:
             # A hop did not deliver before its deadline: without s_{N_i^kappa} there are no features, so
@@ -232,16 +241,27 @@ class DistributedAgent:
         self.last_report = IterationReport(
             t=t, agent_id=self.id, lambda_hat=lam_hat, lam=self.lam.copy(),
             g_sq_norm=float(np.sum(direction**2)), g_obj_sq_norms=np.sum(g_flat**2, axis=1),
-            critic_keys=self.critic.n_keys, missing=missing,
+            critic_keys=self.critic.n_keys, consensus_value=self._last_consensus_value, missing=missing,
         )
 
     def _consensus(self, t: int, phase: str, rnd0: int, value: np.ndarray, key: str, missing: dict):
         """L Metropolis rounds on `value`; yields one NeighbourRequest per round.
 
-        A neighbour whose value did not arrive before the round's deadline is replaced by the last
-        value received from it in this run (footnote 1 of the paper), or by the agent's own value if
-        none came yet; the count of such substitutions is reported in `missing`.
+        protocol "ratio": robust ratio consensus (a lost message's mass arrives with the next one).
+        protocol "metropolis": Metropolis averaging (16); a neighbour whose value did not arrive before the
+        round's deadline is replaced by the last value received from it in this run (footnote 1 of the
+        paper), or by the agent's own value if none came yet.
+        Missing messages are counted in `missing`.
         """
+        if self.params.consensus_protocol == "ratio":
+            ratio = RatioConsensus(self.id, self.neighbours, value)
+            for rnd in range(self.params.consensus_rounds):
+                outgoing = dict.fromkeys(self.neighbours, ratio.message())  # one payload, broadcast; key unused
+                received = yield NeighbourRequest(t, phase, rnd0 + rnd, outgoing)
+                ratio.receive(received)
+                self._count_missing(missing, phase, received)
+            self._last_consensus_value = ratio.estimate()
+            return self._last_consensus_value
         last: dict[int, np.ndarray] = {}
         for rnd in range(self.params.consensus_rounds):
             payload = {key: value}  # one object for all neighbours: the same value is broadcast
@@ -249,13 +269,15 @@ class DistributedAgent:
             received = yield NeighbourRequest(t, phase, rnd0 + rnd, outgoing)
             for j, msg in received.items():
                 last[j] = np.asarray(msg[key])
-            values = {}
-            for j in self.neighbours:
-                if j not in received:
-                    missing[phase] = missing.get(phase, 0) + 1
-                values[j] = last.get(j, value)
-            value = metropolis_step(self.id, value, values, self.weights)
+            self._count_missing(missing, phase, received)
+            value = metropolis_step(self.id, value, {j: last.get(j, value) for j in self.neighbours}, self.weights)
+        self._last_consensus_value = value
         return value
+
+    def _count_missing(self, missing: dict, phase: str, received: dict) -> None:
+        absent = sum(1 for j in self.neighbours if j not in received)
+        if absent:
+            missing[phase] = missing.get(phase, 0) + absent
 
     def _algorithm2(self, t: int, g_flat: np.ndarray, missing: dict | None = None):
         """Algorithm 2: Frank-Wolfe on (15) with consensus-averaged gradients of J^g."""

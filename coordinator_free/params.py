@@ -58,6 +58,13 @@ class AlgorithmParams:
     consensus: Literal["algorithm2", "gram"] = "algorithm2"
     """algorithm2: Algorithm 2 as written (K_lambda runs of L rounds, M values each);
     gram: one run of L rounds on the local M x M Gram matrices, then each agent solves (15) itself."""
+    consensus_protocol: Literal["ratio", "metropolis"] = "ratio"
+    """How an average is agreed on: ratio = robust ratio consensus with running sums (exact average under
+    packet loss; the default); metropolis = plain averaging with the Metropolis weights (16), a missing
+    value replaced by the last one received (biased under loss)."""
+    relay_repeats: int = 2
+    """Rounds per relay hop: the first carries the trajectories, later ones re-send only what the receiver
+    has not acknowledged (acks ride on every relay message), so a lost trajectory gets another chance."""
     gram_solver: Literal["frank_wolfe", "exact"] = "frank_wolfe"
     """Gram mode's local solver: K_lambda Frank-Wolfe steps (same lambda-hat as Algorithm 2 under exact
     consensus) or the exact min-norm solution."""
@@ -85,6 +92,9 @@ class AlgorithmParams:
         _check(self.k_lambda >= 1, f"k_lambda must be >= 1, got {self.k_lambda}")
         _check(self.consensus_rounds >= 0, f"consensus_rounds must be >= 0, got {self.consensus_rounds}")
         _check(self.consensus in CONSENSUS_MODES, f"consensus must be one of {CONSENSUS_MODES}, got {self.consensus!r}")
+        _check(self.consensus_protocol in ("ratio", "metropolis"),
+               f"consensus_protocol must be 'ratio' or 'metropolis', got {self.consensus_protocol!r}")
+        _check(self.relay_repeats >= 1, f"relay_repeats must be >= 1, got {self.relay_repeats}")
         _check(self.gram_solver in GRAM_SOLVERS, f"gram_solver must be one of {GRAM_SOLVERS}, got {self.gram_solver!r}")
         _check(self.theta_init_std >= 0.0, f"theta_init_std must be >= 0, got {self.theta_init_std}")
 

@@ -39,7 +39,48 @@ def _train_overrides(args) -> dict:
         o["run_name"] = args.run_name
     if args.no_progress:
         o["progress"] = False
+    faults: dict = {}
+    if args.fault_schedule is not None:
+        faults.update(_read_schedule(args.fault_schedule))
+    links = dict(faults.get("links", {}))
+    if args.drop is not None:
+        links["drop"] = args.drop
+    if args.delay is not None:
+        links["delay_ms"] = _parse_ms(args.delay, "--delay")
+    if args.jitter is not None:
+        links["jitter_ms"] = _parse_ms(args.jitter, "--jitter")
+    if links:
+        faults["links"] = links
+    if args.fault_seed is not None:
+        faults["seed"] = args.fault_seed
+    if faults:
+        o["faults"] = faults
     return {k: v for k, v in o.items() if v != {}}
+
+
+def _parse_ms(text: str, flag: str) -> float:
+    """'20ms', '0.5s' or a bare number of milliseconds."""
+    t = text.strip().lower()
+    try:
+        if t.endswith("ms"):
+            return float(t[:-2])
+        if t.endswith("s"):
+            return 1000.0 * float(t[:-1])
+        return float(t)
+    except ValueError:
+        raise UserError(f"{flag}: cannot read a duration from {text!r} (use e.g. 20ms or 0.1s)") from None
+
+
+def _read_schedule(path: Path) -> dict:
+    """A TOML fault schedule: [[partitions]], [[crashes]], [links], [per_link], seed, round_timeout_ms."""
+    import tomllib
+
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise UserError(f"fault schedule not found: {path}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"{path}: invalid TOML: {e}") from None
 
 
 def add_train_flags(p: argparse.ArgumentParser) -> None:
@@ -56,6 +97,11 @@ def add_train_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, help="parent folder of run directories (default runs/)")
     p.add_argument("--run-name", help="run directory name (default: derived from the config)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--drop", type=float, help="drop probability of every agent-to-agent message")
+    p.add_argument("--delay", help="fixed delay of every agent-to-agent message (e.g. 20ms)")
+    p.add_argument("--jitter", help="extra uniform delay in [0, JITTER] per message (e.g. 10ms)")
+    p.add_argument("--fault-schedule", type=Path, help="TOML file with [[partitions]] / [[crashes]] (see docs)")
+    p.add_argument("--fault-seed", type=int, help="seed of the fault decisions (default 0)")
     p.add_argument("--eval-episodes", type=int, default=500, help="Monte Carlo episodes for summary.json")
 
 

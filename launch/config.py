@@ -12,6 +12,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from agent_node.faults import FaultConfig
 from coordinator_free.graph import GRAPH_KINDS, Graph, build_graph, parse_edge_list
 from coordinator_free.params import AlgorithmParams
 
@@ -80,6 +81,8 @@ class RunConfig(BaseModel):
     """The environment."""
     params: AlgorithmParams = AlgorithmParams()
     """Algorithm hyper-parameters (coordinator_free.params.AlgorithmParams)."""
+    faults: FaultConfig = FaultConfig()
+    """Injected link faults (drops, delays, duplicates, partitions, crashes); none by default."""
     out: Path = Path("runs")
     """Parent folder of run directories."""
     run_name: str | None = None

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent_node.faults import FaultConfig, FaultModel, FaultTally
 from agent_node.transport import InMemoryTransport
 from coordinator_free.agent import (
     STREAM_ENV,
@@ -41,9 +42,23 @@ class IterationRecord:
     samples: int  # joint environment steps used in this iteration
     messages_per_agent: float  # agent-to-agent messages sent per agent in this iteration (mean)
     bytes_per_agent: float  # agent-to-agent payload bytes sent per agent in this iteration (mean)
+    messages_lost: int = 0  # messages dropped, partitioned or late (injected faults) in this iteration
+    values_missing: int = 0  # neighbour values an agent had to do without at a round deadline (all agents)
+    lam_hat_mean: list[float] | None = None  # mean over agents of lambda-hat_{i,t}
+    consensus_disagreement: float = 0.0  # max_i |v_i - mean v|_inf / |mean v|_inf of the last averaged value
 
     def to_json(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def consensus_disagreement(values: list) -> float:
+    """Relative spread of what the agents agreed on: max_i |v_i - mean v|_inf / |mean v|_inf."""
+    if not values or any(v is None for v in values):
+        return 0.0
+    v = np.stack([np.asarray(x, dtype=np.float64).ravel() for x in values])
+    mean = v.mean(axis=0)
+    scale = float(np.abs(mean).max())
+    return float(np.abs(v - mean).max() / scale) if scale > 0 else 0.0
 
 
 def env_spec_of(env) -> EnvSpec:
@@ -88,13 +103,16 @@ def run_lockstep(gens: list, serve) -> list:
 
 
 class DistributedEngine:
-    def __init__(self, env, params: AlgorithmParams, seed: int):
+    def __init__(self, env, params: AlgorithmParams, seed: int, faults: FaultConfig | None = None):
         self.env = env
         self.params = params
         spec = env_spec_of(env)
         self.agents = [DistributedAgent(i, env.graph, spec, params, seed) for i in range(env.n_agents)]
         self.server = make_env_server(env, params, seed)
-        self.transport = InMemoryTransport(env.n_agents, [a.neighbours for a in self.agents])
+        self.fault_model = (FaultModel(faults, env.n_agents, env.graph.edges)
+                            if faults is not None and faults.active else None)
+        self.last_fault_tally: FaultTally | None = None
+        self.transport = InMemoryTransport(env.n_agents, [a.neighbours for a in self.agents], self.fault_model)
 
     def _serve(self, t: int, reqs: list) -> list:
         first = reqs[0]
@@ -109,7 +127,7 @@ class DistributedEngine:
             return [EnvResponse(nxt[:, i], rew[:, i]) for i in range(len(reqs))]
         if any(not isinstance(r, NeighbourRequest) or (r.phase, r.rnd) != (first.phase, first.rnd) for r in reqs):
             raise LockstepError(f"iteration {t}: agents out of step at {first.phase} round {first.rnd}")
-        inbox = self.transport.exchange({i: r.outgoing for i, r in enumerate(reqs)})
+        inbox = self.transport.exchange({i: r.outgoing for i, r in enumerate(reqs)}, t, first.phase, first.rnd)
         return [inbox[i] for i in range(len(reqs))]
 
     def run_iteration(self, t: int) -> IterationRecord:
@@ -120,6 +138,10 @@ class DistributedEngine:
         reports = [a.last_report for a in self.agents]
         lam_hat = np.stack([r.lambda_hat for r in reports])
         n = len(self.agents)
+        lost = 0
+        if self.fault_model is not None:
+            self.last_fault_tally = self.fault_model.take_tally()
+            lost = sum(self.last_fault_tally.total(k) for k in ("dropped", "partitioned", "late"))
         return IterationRecord(
             t=t,
             j_mean=returns.j_mean.tolist(),
@@ -131,6 +153,10 @@ class DistributedEngine:
             samples=returns.env_steps,
             messages_per_agent=float((self.transport.messages_sent - msgs0).sum() / n),
             bytes_per_agent=float((self.transport.bytes_sent - bytes0).sum() / n),
+            messages_lost=lost,
+            values_missing=int(sum(sum(r.missing.values()) for r in reports)),
+            lam_hat_mean=lam_hat.mean(axis=0).tolist(),
+            consensus_disagreement=consensus_disagreement([r.consensus_value for r in reports]),
         )
 
     def theta(self) -> np.ndarray:
@@ -167,7 +193,7 @@ class CentralizedEngine:
             t=t, j_mean=returns.j_mean.tolist(), j_se=returns.j_se.tolist(),
             g_norm=float(np.sqrt(self.learner.last_g_sq_norm)), lam_mean=self.learner.lam.tolist(),
             lam_disagreement=0.0, wall_time=time.perf_counter() - start, samples=returns.env_steps,
-            messages_per_agent=0.0, bytes_per_agent=0.0,
+            messages_per_agent=0.0, bytes_per_agent=0.0, lam_hat_mean=self.learner.last_lambda_hat.tolist(),
         )
 
     def theta(self) -> np.ndarray:

@@ -5,6 +5,8 @@ Run directory (named by what was run and its seed, see RunConfig.resolved_run_na
   metrics.jsonl   one IterationRecord per line, appended and flushed as training goes
   policy.npz      theta (N, 18, 4) float64 + metadata (and theta_t_hat, the uniform iterate)
   summary.json    final J^m (Monte Carlo, with standard errors), wall time, iterations
+  faults.jsonl    (with faults) per iteration, per directed link: messages dropped / partitioned / late /
+                  duplicated by the fault model
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import RunConfig, build_env
+from .config import ConfigError, RunConfig, build_env
 from .engine import CentralizedEngine, DistributedEngine, IterationRecord
 
 POLICY_FORMAT_VERSION = 1
@@ -77,8 +79,11 @@ class MetricsWriter:
 
 
 def make_engine(cfg: RunConfig, env):
-    cls = DistributedEngine if cfg.algorithm == "distributed" else CentralizedEngine
-    return cls(env, cfg.params, cfg.seed)
+    if cfg.algorithm == "distributed":
+        return DistributedEngine(env, cfg.params, cfg.seed, cfg.faults)
+    if cfg.faults.active:
+        raise ConfigError("faults apply to the distributed algorithm's links; the centralized baseline has none")
+    return CentralizedEngine(env, cfg.params, cfg.seed)
 
 
 def prepare_run_dir(cfg: RunConfig) -> Path:
@@ -106,6 +111,7 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
     log(f"config: {cfg.model_dump_json()}")
     engine = make_engine(cfg, env)
     writer = MetricsWriter(run_dir / "metrics.jsonl")
+    fault_log = MetricsWriter(run_dir / "faults.jsonl") if cfg.faults.active else None
     bar = None
     if cfg.progress:
         from tqdm import tqdm
@@ -116,6 +122,8 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
         for t in range(1, cfg.params.iterations + 1):
             rec = engine.run_iteration(t)
             writer.write(rec.to_json())
+            if fault_log is not None and engine.last_fault_tally is not None:
+                fault_log.write({"t": t, **engine.last_fault_tally.to_json()})
             if on_iteration:
                 on_iteration(rec)
             if bar is not None:
@@ -123,6 +131,8 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
                 bar.update(1)
     finally:
         writer.close()
+        if fault_log is not None:
+            fault_log.close()
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - start
