@@ -1,0 +1,107 @@
+"""`momarl train` end to end, config validation and its error messages."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from launch.cli import main
+from launch.config import ConfigError, RunConfig, load_config
+
+TINY = ["--iterations", "2", "--no-progress", "--eval-episodes", "20"]
+
+
+def _tiny_toml(tmp_path, extra: str = "") -> str:
+    p = tmp_path / "tiny.toml"
+    p.write_text(
+        "[env]\nn_agents = 4\n[params]\nhorizon = 5\nactor_episodes = 2\ncritic_episodes = 2\n"
+        "consensus_rounds = 3\nk_lambda = 2\n" + extra
+    )
+    return str(p)
+
+
+def test_defaults_are_the_papers_setting():
+    cfg = RunConfig()
+    assert (cfg.env.n_agents, cfg.env.graph, cfg.params.kappa, len(cfg.env.gamma)) == (10, "ring", 1, 3)
+    assert cfg.algorithm == "distributed"
+
+
+def test_train_writes_the_run_directory(tmp_path, capsys):
+    rc = main(["train", "--config", _tiny_toml(tmp_path), "--out", str(tmp_path), "--seed", "3", *TINY])
+    assert rc == 0
+    run = tmp_path / "distributed-N4-ring-k1-T2-s3"
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["env"]["n_agents"] == 4 and cfg["seed"] == 3
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["t"] for x in lines] == [1, 2]
+    for key in ("j_mean", "j_se", "g_norm", "lam_mean", "wall_time", "samples", "messages_per_agent",
+                "bytes_per_agent"):
+        assert key in lines[0]
+    assert len(lines[0]["j_mean"]) == 3 and lines[0]["samples"] == 4 * 5
+    pol = np.load(run / "policy.npz")
+    assert pol["theta"].shape == (4, 18, 4) and pol["theta"].dtype == np.float64
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["iterations"] == 2 and len(summary["final_J"]) == 3 and len(summary["final_J_se"]) == 3
+    assert "final J" in capsys.readouterr().out
+    # the same run directory again is refused, nothing is overwritten
+    before = (run / "metrics.jsonl").read_text()
+    assert main(["train", "--config", _tiny_toml(tmp_path), "--out", str(tmp_path), "--seed", "3", *TINY]) == 2
+    assert (run / "metrics.jsonl").read_text() == before
+
+
+def test_train_centralized_and_same_seed_same_policy(tmp_path):
+    for name in ("a", "b"):
+        assert main(["train", "--config", _tiny_toml(tmp_path), "--out", str(tmp_path), "--run-name", name,
+                     "--algorithm", "centralized", *TINY]) == 0
+    a, b = (np.load(tmp_path / n / "policy.npz")["theta"] for n in ("a", "b"))
+    assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize(
+    "argv,fragment",
+    [
+        (["--agents", "0"], "n_agents"),
+        (["--graph", "star"], "unknown graph 'star'"),
+        (["--kappa", "-1"], "kappa must be >= 0"),
+        (["--iterations", "0"], "iterations must be >= 1"),
+        (["--algorithm", "magic"], "algorithm"),
+        (["--consensus", "vote"], "params.consensus: Input should be"),
+        (["--graph", "random_geometric"], "needs graph_radius"),
+        (["--graph", "random_geometric", "--graph-radius", "0.01", "--agents", "30"], "not connected"),
+        (["--graph", "edges"], "needs edges_file"),
+        (["--graph", "edges", "--edges-file", "/nonexistent/edges.txt"], "cannot read edges_file"),
+        (["--config", "/nonexistent/cfg.toml"], "config file not found"),
+        (["--drop", "1.5"], "faults.links.drop"),
+        (["--delay", "soon"], "cannot read a duration"),
+        (["--algorithm", "centralized", "--drop", "0.1"], "centralized baseline has none"),
+    ],
+)
+def test_bad_input_is_one_clear_line(argv, fragment, tmp_path, capsys):
+    rc = main(["train", "--out", str(tmp_path), *TINY, *argv])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert err.startswith("momarl: error:") and "\n" not in err and "Traceback" not in err
+    assert fragment in err
+
+
+def test_toml_errors(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[env\nn_agents = 3\n")
+    assert main(["train", "--config", str(bad), *TINY]) == 2
+    assert "invalid TOML" in capsys.readouterr().err
+    typo = tmp_path / "typo.toml"
+    typo.write_text("[params]\nkapa = 2\n")
+    with pytest.raises(ConfigError, match="kapa"):
+        load_config(typo)
+
+
+def test_edges_file_graph(tmp_path):
+    edges = tmp_path / "e.txt"
+    edges.write_text("# a path\n0 1\n1 2\n2 3\n")
+    cfg = load_config(None, {"env": {"n_agents": 4, "graph": "edges", "edges_file": str(edges)}})
+    from launch.config import build_env
+
+    env = build_env(cfg.env)
+    assert env.graph.neighbours(0) == (1,) and env.graph.neighbours(1) == (0, 2)
