@@ -136,6 +136,7 @@ class DistributedAgent:
         self.last_report: IterationReport | None = None
         self.last_member_states: np.ndarray | None = None
         self._last_consensus_value: np.ndarray | None = None
+        self.completed_iterations = 0
         self._relay_plan = self._plan_relay()
         self._state_dtype = np.uint8 if env_spec.n_local_states <= 256 else np.int32
 
@@ -235,9 +236,10 @@ class DistributedAgent:
         eta_l = p.eta_lambda_at(t)
         self.lam = (1.0 - eta_l) * self.lam + eta_l * lam_hat
         direction = np.tensordot(self.lam, g, axes=1)  # g_{i,t} = sum_m lambda_t^m g_{i,t}^m
-        self.theta = self.theta + p.eta_theta * direction
         if self.t_hat == t:
-            self.theta_at_t_hat = self.theta.copy()  # pi_{theta_{T-hat}} is the policy used in iteration T-hat
+            self.theta_at_t_hat = self.theta.copy()  # theta_{T-hat}: the policy iteration T-hat ran with
+        self.theta = self.theta + p.eta_theta * direction
+        self.completed_iterations = t
         self.last_report = IterationReport(
             t=t, agent_id=self.id, lambda_hat=lam_hat, lam=self.lam.copy(),
             g_sq_norm=float(np.sum(direction**2)), g_obj_sq_norms=np.sum(g_flat**2, axis=1),
@@ -303,3 +305,58 @@ class DistributedAgent:
 
     def policy_probs(self) -> np.ndarray:
         return softmax_policy(self.theta)
+
+    # ----- checkpoints (crash and restart) -----
+    CHECKPOINT_VERSION = 1
+
+    def checkpoint(self) -> dict:
+        """Everything that evolves across iterations, as arrays and plain values (no I/O here).
+
+        Taken between iterations; `restore` of it continues bit for bit as if never interrupted.
+        """
+        rng_state = self._action_rng.bit_generator.state
+        return {
+            "version": self.CHECKPOINT_VERSION,
+            "agent_id": self.id,
+            "seed": self.seed,
+            "completed_iterations": self.completed_iterations,
+            "theta": self.theta.copy(),
+            "lam": self.lam.copy(),
+            "theta_at_t_hat": None if self.theta_at_t_hat is None else self.theta_at_t_hat.copy(),
+            "critic": self.critic.export(),
+            # 128-bit generator words do not fit msgpack/npz integers: keep them as text
+            "rng_state": _stringify_ints(rng_state),
+        }
+
+    def restore(self, ckpt: dict) -> None:
+        if ckpt.get("version") != self.CHECKPOINT_VERSION:
+            raise ValueError(f"checkpoint version {ckpt.get('version')} != {self.CHECKPOINT_VERSION}")
+        if ckpt["agent_id"] != self.id or ckpt["seed"] != self.seed:
+            raise ValueError(f"checkpoint of agent {ckpt['agent_id']} seed {ckpt['seed']} given to agent "
+                             f"{self.id} seed {self.seed}")
+        theta = np.asarray(ckpt["theta"], dtype=np.float64)
+        if theta.shape != self.theta.shape:
+            raise ValueError(f"checkpoint theta shape {theta.shape} != {self.theta.shape}")
+        self.completed_iterations = int(ckpt["completed_iterations"])
+        self.theta = theta.copy()
+        self.lam = np.asarray(ckpt["lam"], dtype=np.float64).copy()
+        t_hat = ckpt.get("theta_at_t_hat")
+        self.theta_at_t_hat = None if t_hat is None else np.asarray(t_hat, dtype=np.float64).copy()
+        self.critic = SparseLinearQ.from_export(ckpt["critic"])
+        self._action_rng.bit_generator.state = _unstringify_ints(ckpt["rng_state"])
+
+
+def _stringify_ints(obj):
+    if isinstance(obj, dict):
+        return {k: _stringify_ints(v) for k, v in obj.items()}
+    if isinstance(obj, bool) or not isinstance(obj, int):
+        return obj
+    return {"__int__": str(obj)}
+
+
+def _unstringify_ints(obj):
+    if isinstance(obj, dict):
+        if set(obj) == {"__int__"}:
+            return int(obj["__int__"])
+        return {k: _unstringify_ints(v) for k, v in obj.items()}
+    return obj

@@ -42,6 +42,22 @@ class SparseLinearQ:
         self._w[:] = 0.0
         self._visits[:] = 0
 
+    def export(self) -> dict:
+        """The whole store as arrays (keys in slot order), for checkpoints."""
+        n = len(self._slot_of)
+        keys = np.fromiter(self._slot_of.keys(), dtype=np.int64, count=n)
+        return {"keys": keys, "w": self._w[:, :n].copy(), "visits": self._visits[:n].copy()}
+
+    @classmethod
+    def from_export(cls, data: dict) -> SparseLinearQ:
+        keys = np.asarray(data["keys"], dtype=np.int64)
+        w = np.asarray(data["w"], dtype=np.float64)
+        q = cls(w.shape[0], initial_capacity=max(256, len(keys)))
+        q._slot_of = {int(k): n for n, k in enumerate(keys.tolist())}
+        q._w[:, : len(keys)] = w
+        q._visits[: len(keys)] = np.asarray(data["visits"], dtype=np.int64)
+        return q
+
     def _slots(self, keys: np.ndarray, create: bool) -> np.ndarray:
         """Slot index of every key; unknown keys get a new zero slot (create) or -1."""
         flat = keys.reshape(-1)

@@ -205,3 +205,28 @@ def test_relay_delivers_exactly_the_kappa_hop_trajectories(graph, kappa):
         members = khop(graph, agent.id, kappa)
         assert agent.members == members
         np.testing.assert_array_equal(agent.last_member_states, joint[:, :, list(members)])
+
+
+def test_checkpoint_restore_continues_bit_for_bit():
+    from agent_node import wire
+
+    env = PathNetworkEnv(n_agents=4)
+    params = _tiny_params(iterations=4)
+    ref = DistributedEngine(env, params, 5)
+    for t in range(1, 5):
+        ref.run_iteration(t)
+    eng = DistributedEngine(env, params, 5)
+    for t in (1, 2):
+        eng.run_iteration(t)
+    # "crash" every agent after iteration 2: rebuild from checkpoints that went through the wire codec
+    ckpts = [wire.unpack(wire.pack(a.checkpoint())) for a in eng.agents]
+    fresh = DistributedEngine(env, params, 5)
+    fresh.server = eng.server  # the env server keeps running
+    for agent, ck in zip(fresh.agents, ckpts, strict=True):
+        agent.restore(ck)
+        assert agent.completed_iterations == 2
+    for t in (3, 4):
+        fresh.run_iteration(t)
+    assert np.array_equal(fresh.theta(), ref.theta())
+    with pytest.raises(ValueError, match="given to agent"):
+        fresh.agents[1].restore(ckpts[0])
