@@ -1,0 +1,270 @@
+"""The multi-process runtime's run-config file: the RunConfig plus a `network` section.
+
+`<run_dir>/run_config.json` holds the fields of launch.config.RunConfig at the top level and one
+extra key, `network` (NetworkConfig below): the run id, every process's listen endpoint, the
+deadlines and the optional usrpwd authentication. Every process of a run (env server, agents)
+reads this one file, so agents may sit on different hosts: endpoints are plain Zenoh locators
+(tcp/<host>:<port>).
+
+This module also builds each process's Zenoh configuration (see docs/PROTOCOL.md, "Sessions").
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import secrets
+import socket
+import tempfile
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+RUN_CONFIG_FILE = "run_config.json"
+ENV_PRINCIPAL = "env"
+_RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic)/.+:\d{1,5}$")
+
+
+def agent_principal(i: int) -> str:
+    return f"agent-{i}"
+
+
+class Deadlines(BaseModel):
+    """Every wait of every process ends at one of these deadlines (seconds)."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
+
+    env_step_timeout_s: float = Field(30.0, gt=0)
+    """Agent: longest wait for the env server's reply to one request (then it exits with an error).
+    Env server: longest wait, after the first action of a step arrived, for the other agents' actions
+    (then the missing ones are replaced by `missing_action`, or the server stops if that is null)."""
+    neighbour_round_timeout_s: float = Field(10.0, gt=0)
+    """Agent: longest wait for the neighbours' messages of one round; at the deadline the agent goes on with
+    what arrived (the state machine substitutes stale values and counts the miss)."""
+    startup_timeout_s: float = Field(60.0, gt=0)
+    """Every process: longest wait for its peers to be up (liveliness) and for the first env reply;
+    the launcher: longest wait for the whole run to be ready."""
+    idle_timeout_s: float = Field(600.0, gt=0)
+    """Env server: longest time without any valid action (e.g. all agents gone); then it exits with an error."""
+
+
+class UsrPwdAuth(BaseModel):
+    """Zenoh usrpwd authentication: one user per process; a listener accepts only its graph neighbours."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
+
+    enabled: bool = True
+    """Turn authentication on."""
+    passwords: dict[str, str]
+    """Principal ("agent-<i>" or "env") -> password."""
+
+    @field_validator("passwords")
+    @classmethod
+    def _no_colons(cls, v: dict[str, str]) -> dict[str, str]:
+        for user, pw in v.items():
+            if ":" in user or "\n" in user or "\n" in pw or not pw:
+                raise ValueError(f"bad credentials for {user!r} (no ':' or newlines, non-empty password)")
+        return v
+
+
+class NetworkConfig(BaseModel):
+    """Where every process listens, how long every wait lasts, and who may connect to whom."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
+
+    run_id: str
+    """Key-expression chunk naming this run (letters, digits, '_' and '-'); every message carries it."""
+    agents: list[str]
+    """Listen endpoint of agent i (a Zenoh locator such as tcp/10.0.0.7:17447); neighbours connect there."""
+    env_server: str
+    """Listen endpoint of the env server; every agent connects there."""
+    deadlines: Deadlines = Deadlines()
+    """Deadlines of every wait."""
+    auth: UsrPwdAuth | None = None
+    """usrpwd authentication (None: off)."""
+    missing_action: int | None = Field(0, ge=0)
+    """Action the env server uses for an agent whose action missed the deadline (0 = stay in the path
+    network); null: the env server stops with an error instead."""
+    max_message_bytes: int | None = Field(None, gt=0)
+    """Receivers drop larger messages before decoding; None: a bound derived from the run's sizes."""
+    express: bool = True
+    """Send every message at once (Zenoh express) instead of batching; lowers latency."""
+
+    @field_validator("run_id")
+    @classmethod
+    def _run_id(cls, v: str) -> str:
+        if not _RUN_ID.match(v):
+            raise ValueError(f"run_id must match {_RUN_ID.pattern}, got {v!r}")
+        return v
+
+    @field_validator("agents")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        for e in v:
+            if not _ENDPOINT.match(e):
+                raise ValueError(f"not a Zenoh endpoint (proto/host:port): {e!r}")
+        if len(set(v)) != len(v):
+            raise ValueError("agent endpoints must be distinct")
+        return v
+
+    @field_validator("env_server")
+    @classmethod
+    def _env_endpoint(cls, v: str) -> str:
+        if not _ENDPOINT.match(v):
+            raise ValueError(f"not a Zenoh endpoint (proto/host:port): {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _auth_complete(self) -> NetworkConfig:
+        if self.env_server in self.agents:
+            raise ValueError("the env server endpoint must differ from every agent endpoint")
+        if self.auth is not None and self.auth.enabled:
+            need = [ENV_PRINCIPAL] + [agent_principal(i) for i in range(len(self.agents))]
+            absent = [p for p in need if p not in self.auth.passwords]
+            if absent:
+                raise ValueError(f"auth.passwords lacks {', '.join(absent)}")
+        return self
+
+    @property
+    def auth_on(self) -> bool:
+        return self.auth is not None and self.auth.enabled
+
+
+# ----------------------------------------------------------------------------- the run-config file
+def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """n distinct TCP ports that are free right now (bound and released; a small race remains)."""
+    socks, ports = [], []
+    try:
+        while len(ports) < n:
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.bind((host, 0))
+            socks.append(s)
+            ports.append(s.getsockname()[1])
+    finally:
+        for s in socks:
+            s.close()
+    return ports
+
+
+def default_network(n_agents: int, run_id: str | None = None, host: str = "127.0.0.1", auth: bool = False,
+                    deadlines: Deadlines | None = None, **kw) -> NetworkConfig:
+    """Loopback (or `host`) endpoints on free ports; random passwords when auth is on."""
+    ports = free_ports(n_agents + 1, host)
+    passwords = None
+    if auth:
+        names = [ENV_PRINCIPAL] + [agent_principal(i) for i in range(n_agents)]
+        passwords = UsrPwdAuth(passwords={p: secrets.token_hex(16) for p in names})
+    return NetworkConfig(
+        run_id=run_id or secrets.token_hex(6),
+        agents=[f"tcp/{host}:{p}" for p in ports[1:]],
+        env_server=f"tcp/{host}:{ports[0]}",
+        deadlines=deadlines or Deadlines(),
+        auth=passwords,
+        **kw,
+    )
+
+
+def write_run_config(path: Path, cfg, net: NetworkConfig) -> None:
+    """cfg: launch.config.RunConfig. Written atomically, readable by the owner only (it may hold passwords)."""
+    data = json.loads(cfg.model_dump_json())
+    data["network"] = json.loads(net.model_dump_json())
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(json.dumps(data, indent=2) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_run_config(path: Path):
+    """-> (RunConfig, NetworkConfig). Raises launch.config.ConfigError on a bad file."""
+    from pydantic import ValidationError
+
+    from launch.config import ConfigError, RunConfig, _format_validation_error
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"run config not found: {path}") from None
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path}: invalid JSON: {e}") from None
+    if not isinstance(data, dict) or "network" not in data:
+        raise ConfigError(f"{path}: no 'network' section (write it with `momarl launch`)")
+    net_data = data.pop("network")
+    try:
+        cfg = RunConfig.model_validate(data)
+        net = NetworkConfig.model_validate(net_data)
+    except ValidationError as e:
+        raise ConfigError(f"{path}: {_format_validation_error(e)}") from None
+    if len(net.agents) != cfg.env.n_agents:
+        raise ConfigError(f"{path}: network.agents lists {len(net.agents)} endpoints for {cfg.env.n_agents} agents")
+    return cfg, net
+
+
+# ----------------------------------------------------------------------------- Zenoh session configs
+def _base(listen: list[str], connect: list[str]) -> dict:
+    return {
+        "mode": "peer",
+        # No discovery at all: a process talks only to the endpoints it is told to connect to.
+        "scouting": {"delay": 0, "multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        # Refuse client-mode sessions, which a peer would relay.
+        "gateway": {"south": []},
+        "listen": {"endpoints": listen},
+        "connect": {"endpoints": connect, "retry": {"period_init_ms": 50, "period_max_ms": 500}},
+    }
+
+
+def _auth_section(net: NetworkConfig, me: str, allowed: list[str], dictionary_dir: Path) -> dict:
+    """usrpwd: my own credentials for the links I open, a dictionary of who may open links to me."""
+    pw = net.auth.passwords
+    fd, name = tempfile.mkstemp(prefix=f"momarl-{me}-", suffix=".users", dir=dictionary_dir)
+    with os.fdopen(fd, "w") as f:
+        f.write("".join(f"{u}:{pw[u]}\n" for u in allowed))
+    return {"usrpwd": {"user": me, "password": pw[me], "dictionary_file": name}}
+
+
+def agent_session_config(net: NetworkConfig, i: int, neighbours: tuple[int, ...],
+                         dictionary_dir: Path | None = None) -> tuple[dict, Path | None]:
+    """Agent i listens on its endpoint and connects to its lower-index neighbours and the env server.
+
+    Returns (config dict, dictionary file to delete once the session is open, or None).
+    """
+    connect = [net.agents[j] for j in neighbours if j < i] + [net.env_server]
+    conf = _base([net.agents[i]], connect)
+    dict_file = None
+    if net.auth_on:
+        sec = _auth_section(net, agent_principal(i), [agent_principal(j) for j in neighbours],
+                            dictionary_dir or Path(tempfile.gettempdir()))
+        dict_file = Path(sec["usrpwd"]["dictionary_file"])
+        conf["transport"] = {"auth": sec}
+    return conf, dict_file
+
+
+def env_session_config(net: NetworkConfig, dictionary_dir: Path | None = None) -> tuple[dict, Path | None]:
+    """The env server only listens; every agent connects to it."""
+    conf = _base([net.env_server], [])
+    dict_file = None
+    if net.auth_on:
+        sec = _auth_section(net, ENV_PRINCIPAL, [agent_principal(i) for i in range(len(net.agents))],
+                            dictionary_dir or Path(tempfile.gettempdir()))
+        dict_file = Path(sec["usrpwd"]["dictionary_file"])
+        conf["transport"] = {"auth": sec}
+    return conf, dict_file
+
+
+def open_session(conf: dict, dict_file: Path | None = None):
+    """Open a Zenoh session from a config dict; the dictionary file is removed once it has been read."""
+    import zenoh
+
+    try:
+        return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    finally:
+        if dict_file is not None:
+            try:
+                dict_file.unlink()
+            except OSError:
+                pass

@@ -1,0 +1,388 @@
+"""Messages of the multi-process runtime: key expressions, pydantic schemas, encode and validate.
+
+Three kinds (docs/PROTOCOL.md is the normative description):
+
+  nb   agent src -> agent dst   momarl/<run>/link/<src>/<dst>/nb   one round of one phase
+  act  agent i  -> env server   momarl/<run>/env/<i>/act           the actions of step h (all E episodes)
+  obs  env      -> agent i      momarl/<run>/env/<i>/obs           own next state and reward (all E episodes)
+
+Every message is a msgpack map (agent_node.wire: numpy arrays as raw bytes with dtype and shape)
+with the envelope v (protocol version), kind, run (run id), src (sender; -1 = env server), t.
+A receiver validates in this order and counts a rejection by its reason: size (`oversized`),
+msgpack (`not_msgpack`), `version`, `run_id`, `schema` (pydantic, with the run's sizes as
+context), `sender` (the sender named by the key and by the envelope must agree and be allowed
+on that key), `range` (t, h, round or array values out of range).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator, model_validator
+
+from coordinator_free.agent import PHASE_ALG2, PHASE_GRAM, PHASE_RELAY
+
+from . import wire
+
+PROTOCOL_VERSION = wire.PROTOCOL_VERSION
+ENV_SENDER = -1
+PHASE_ORDER = {PHASE_RELAY: 0, PHASE_ALG2: 1, PHASE_GRAM: 1}
+REJECT_REASONS = ("oversized", "not_msgpack", "version", "run_id", "schema", "sender", "range", "key")
+
+
+# ----------------------------------------------------------------------------- key expressions
+def link_key(run: str, src: int, dst: int) -> str:
+    return f"momarl/{run}/link/{src}/{dst}/nb"
+
+
+def link_sub_key(run: str, dst: int) -> str:
+    """What agent dst subscribes to: every link towards it (a non-neighbour sender is rejected)."""
+    return f"momarl/{run}/link/*/{dst}/nb"
+
+
+def act_key(run: str, i: int) -> str:
+    return f"momarl/{run}/env/{i}/act"
+
+
+def act_sub_key(run: str) -> str:
+    return f"momarl/{run}/env/*/act"
+
+
+def obs_key(run: str, i: int) -> str:
+    return f"momarl/{run}/env/{i}/obs"
+
+
+def alive_key(run: str, who: str) -> str:
+    """Liveliness token of a process: who = "agent/<i>" or "env"."""
+    return f"momarl/{run}/alive/{who}"
+
+
+def done_key(run: str, who: str) -> str:
+    """Liveliness token of a process that has finished and sent everything it had to send."""
+    return f"momarl/{run}/done/{who}"
+
+
+def liveliness_sub_key(run: str) -> str:
+    return f"momarl/{run}/**"
+
+
+def ready_key(run: str, i: int) -> str:
+    """Liveliness token agent i declares once it sees all its neighbours and the env server."""
+    return f"momarl/{run}/ready/agent/{i}"
+
+
+def parse_link_key(key: str, run: str) -> tuple[int, int] | None:
+    parts = key.split("/")
+    if len(parts) != 6 or parts[0] != "momarl" or parts[1] != run or parts[2] != "link" or parts[5] != "nb":
+        return None
+    try:
+        return int(parts[3]), int(parts[4])
+    except ValueError:
+        return None
+
+
+def parse_env_key(key: str, run: str, suffix: str) -> int | None:
+    parts = key.split("/")
+    if len(parts) != 5 or parts[0] != "momarl" or parts[1] != run or parts[2] != "env" or parts[4] != suffix:
+        return None
+    try:
+        return int(parts[3])
+    except ValueError:
+        return None
+
+
+# ----------------------------------------------------------------------------- validation context
+@dataclass
+class Context:
+    """What a receiver knows about the run; the schemas check messages against it."""
+
+    run: str
+    n_agents: int
+    iterations: int
+    episodes: int  # E
+    critic_episodes: int
+    horizon: int  # H
+    n_objectives: int  # M
+    n_states: int
+    n_actions: int
+    state_dtype: np.dtype
+    relay_rounds: int  # kappa (hops)
+    relay_repeats: int  # rounds per hop
+    consensus_protocol: str  # metropolis or ratio
+    consensus_phase: str  # alg2 or gram
+    consensus_rounds_total: int  # K_lambda * L (alg2) or L (gram)
+    me: int  # receiver id (ENV_SENDER for the env server)
+    # relay_expect[(src, hop)] = agents whose trajectories src may send me in relay hop `hop`
+    relay_expect: dict[tuple[int, int], frozenset[int]] = field(default_factory=dict)
+    max_bytes: int = 1 << 20
+
+
+def action_dtype(n_actions: int) -> np.dtype:
+    return np.dtype(np.uint8) if n_actions <= 256 else np.dtype(np.int32)
+
+
+def state_dtype(n_states: int) -> np.dtype:
+    # the same rule as DistributedAgent._state_dtype
+    return np.dtype(np.uint8) if n_states <= 256 else np.dtype(np.int32)
+
+
+def make_context(cfg, spec, run_id: str, me: int, relay_expect=None, max_bytes: int | None = None,
+                 graph=None) -> Context:
+    """cfg: RunConfig; spec: EnvSpec; me: the receiver (ENV_SENDER for the env server)."""
+    p = cfg.params
+    phase = PHASE_ALG2 if p.consensus == "algorithm2" else PHASE_GRAM
+    total = p.k_lambda * p.consensus_rounds if phase == PHASE_ALG2 else p.consensus_rounds
+    e, h, m = p.episodes, p.horizon, spec.n_objectives
+    if max_bytes is None:
+        n_traj = spec.n_agents if graph is None or me < 0 else len(_khop(graph, me, p.kappa))
+        traj = e * h * 4 + p.critic_episodes * h * m * 8 + 128
+        max_bytes = 2 * (n_traj * traj + e * (8 + 8 * m) + (m * m * 8) + 4096)
+    return Context(
+        run=run_id, n_agents=spec.n_agents, iterations=p.iterations, episodes=e,
+        critic_episodes=p.critic_episodes, horizon=h, n_objectives=m, n_states=spec.n_local_states,
+        n_actions=spec.n_local_actions, state_dtype=state_dtype(spec.n_local_states), relay_rounds=p.kappa,
+        relay_repeats=int(getattr(p, "relay_repeats", 1)),
+        consensus_protocol=str(getattr(p, "consensus_protocol", "metropolis")),
+        consensus_phase=phase, consensus_rounds_total=total, me=me, relay_expect=dict(relay_expect or {}),
+        max_bytes=max_bytes,
+    )
+
+
+def _khop(graph, i, kappa):
+    from coordinator_free.graph import khop
+
+    return khop(graph, i, kappa)
+
+
+# ----------------------------------------------------------------------------- schemas
+def _ctx(info: ValidationInfo) -> Context:
+    ctx = info.context
+    if not isinstance(ctx, Context):
+        raise ValueError("validation needs a protocol Context")
+    return ctx
+
+
+def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: bool = False,
+           upper: int | None = None) -> np.ndarray:
+    if not isinstance(x, np.ndarray):
+        raise ValueError(f"{what} must be an array")
+    if x.dtype != dtype:
+        raise ValueError(f"{what} must have dtype {dtype}, got {x.dtype}")
+    if x.shape != shape:
+        raise ValueError(f"{what} must have shape {shape}, got {x.shape}")
+    if finite and not np.isfinite(x).all():
+        raise ValueError(f"{what} has non-finite values")
+    if upper is not None and x.size and int(x.max()) >= upper:
+        raise ValueError(f"{what} has values >= {upper}")
+    if upper is not None and x.size and np.issubdtype(x.dtype, np.signedinteger) and int(x.min()) < 0:
+        raise ValueError(f"{what} has negative values")
+    return x
+
+
+class _Envelope(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, arbitrary_types_allowed=True, frozen=True)
+
+    v: Literal[1]
+    run: str
+    src: int
+    t: int
+
+    @field_validator("t")
+    @classmethod
+    def _t_range(cls, v: int, info: ValidationInfo) -> int:
+        if not 1 <= v <= _ctx(info).iterations:
+            raise ValueError(f"t = {v} outside 1..T")
+        return v
+
+
+class NeighbourMsg(_Envelope):
+    """One round of one phase from agent src to its neighbour dst.
+
+    body None: "nothing for you this round" (the state machine sent dst no payload). Every agent sends
+    every neighbour one message per round, so a receiver always knows whom to wait for. Payloads:
+      relay             {"traj": {j: {"s": states (E, H), "r": rewards (critic E, H, M)}}, ["have": [ids]]}
+      alg2 / gram       metropolis: {"y": (M,)} / {"G": (M, M)};  ratio: {"sy": same shape, "sz": float > 0}
+    """
+
+    kind: Literal["nb"]
+    dst: int
+    phase: Literal["relay", "alg2", "gram"]
+    rnd: int
+    body: dict | None
+
+    @model_validator(mode="after")
+    def _body(self, info: ValidationInfo) -> NeighbourMsg:
+        c = _ctx(info)
+        if self.dst != c.me:
+            raise ValueError(f"dst {self.dst} is not this agent ({c.me})")
+        if self.phase == PHASE_RELAY:
+            if not 0 <= self.rnd < c.relay_rounds * c.relay_repeats:
+                raise ValueError(f"relay round {self.rnd} outside 0..{c.relay_rounds * c.relay_repeats - 1}")
+            if self.body is not None:
+                _relay_body(self.body, c, c.relay_expect.get((self.src, self.rnd // c.relay_repeats), frozenset()))
+        else:
+            if self.phase != c.consensus_phase:
+                raise ValueError(f"phase {self.phase} is not this run's consensus ({c.consensus_phase})")
+            if not 0 <= self.rnd < c.consensus_rounds_total:
+                raise ValueError(f"round {self.rnd} outside 0..{c.consensus_rounds_total - 1}")
+            if self.body is not None:
+                _consensus_body(self.body, c, self.phase)
+        return self
+
+
+def _relay_body(body: dict, c: Context, allowed: frozenset[int]) -> None:
+    if "traj" not in body or not set(body) <= {"traj", "have"} or not isinstance(body["traj"], dict):
+        raise ValueError("relay body must be {'traj': {j: {'s', 'r'}}, 'have': [ids]}")
+    for j, tr in body["traj"].items():
+        if j not in allowed:
+            raise ValueError(f"trajectory of agent {j!r:.20} may not come over this link in this round")
+        if not isinstance(tr, dict) or set(tr) != {"s", "r"}:
+            raise ValueError(f"trajectory of {j} must be {{'s', 'r'}}")
+        _array(tr["s"], f"traj[{j}].s", c.state_dtype, (c.episodes, c.horizon), upper=c.n_states)
+        _array(tr["r"], f"traj[{j}].r", np.dtype(np.float64), (c.critic_episodes, c.horizon, c.n_objectives),
+               finite=True)
+    if "have" in body:
+        have = body["have"]
+        if (not isinstance(have, list) or len(have) > c.n_agents
+                or not all(type(x) is int and 0 <= x < c.n_agents for x in have)):
+            raise ValueError("have must be a list of agent ids")
+
+
+def _consensus_body(body: dict, c: Context, phase: str) -> None:
+    m = c.n_objectives
+    key, shape = ("y", (m,)) if phase == PHASE_ALG2 else ("G", (m, m))
+    if c.consensus_protocol == "ratio":
+        if set(body) != {"sy", "sz"}:
+            raise ValueError("ratio consensus body must be {'sy', 'sz'}")
+        _array(body["sy"], "sy", np.dtype(np.float64), shape, finite=True)
+        sz = body["sz"]
+        if type(sz) is not float or not (0.0 < sz < float("inf")):
+            raise ValueError("sz must be a positive finite float")
+    else:
+        if set(body) != {key}:
+            raise ValueError(f"{phase} body must be {{'{key}'}}")
+        _array(body[key], key, np.dtype(np.float64), shape, finite=True)
+
+
+class ActMsg(_Envelope):
+    """Agent src's actions for step h of iteration t (h = -1: ask for s_0, no actions)."""
+
+    kind: Literal["act"]
+    h: int
+    a: Any
+
+    @model_validator(mode="after")
+    def _actions(self, info: ValidationInfo) -> ActMsg:
+        c = _ctx(info)
+        if not -1 <= self.h < c.horizon:
+            raise ValueError(f"h = {self.h} outside -1..H-1")
+        if self.h < 0:
+            if self.a is not None:
+                raise ValueError("h = -1 carries no actions")
+        else:
+            _array(self.a, "a", action_dtype(c.n_actions), (c.episodes,), upper=c.n_actions)
+        return self
+
+
+class ObsMsg(_Envelope):
+    """The env server's reply to agent dst for step h: own next local states and rewards."""
+
+    kind: Literal["obs"]
+    dst: int
+    h: int
+    s: Any
+    r: Any
+
+    @model_validator(mode="after")
+    def _obs(self, info: ValidationInfo) -> ObsMsg:
+        c = _ctx(info)
+        if self.dst != c.me:
+            raise ValueError(f"dst {self.dst} is not this agent ({c.me})")
+        if not -1 <= self.h < c.horizon:
+            raise ValueError(f"h = {self.h} outside -1..H-1")
+        _array(self.s, "s", c.state_dtype, (c.episodes,), upper=c.n_states)
+        if self.h < 0:
+            if self.r is not None:
+                raise ValueError("h = -1 carries no rewards")
+        else:
+            _array(self.r, "r", np.dtype(np.float64), (c.episodes, c.n_objectives), finite=True)
+        return self
+
+
+SCHEMAS: dict[str, type[_Envelope]] = {"nb": NeighbourMsg, "act": ActMsg, "obs": ObsMsg}
+
+
+class Rejected(Exception):
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+def decode(data: bytes, kind: str, ctx: Context) -> _Envelope:
+    """bytes -> validated message of `kind`, or raise Rejected(reason). Never raises anything else."""
+    if len(data) > ctx.max_bytes:
+        raise Rejected("oversized", f"{len(data)} bytes")
+    try:
+        obj = wire.unpack(data)
+    except Exception as e:  # noqa: BLE001 - any decoding failure is a rejection
+        raise Rejected("not_msgpack", type(e).__name__) from None
+    if not isinstance(obj, dict):
+        raise Rejected("schema", "not a map")
+    if obj.get("v") != PROTOCOL_VERSION:
+        raise Rejected("version", repr(obj.get("v"))[:40])
+    if obj.get("run") != ctx.run:
+        raise Rejected("run_id", repr(obj.get("run"))[:40])
+    if obj.get("kind") != kind:
+        raise Rejected("schema", f"kind {obj.get('kind')!r:.40} on a {kind} key")
+    try:
+        return SCHEMAS[kind].model_validate(obj, context=ctx)
+    except ValidationError as e:
+        first = e.errors()[0]
+        loc = ".".join(str(x) for x in first["loc"])
+        raise Rejected("range" if "outside" in first["msg"] else "schema", f"{loc}: {first['msg']}"[:200]) from None
+    except Exception as e:  # noqa: BLE001 - e.g. a comparison on an odd object inside a validator
+        raise Rejected("schema", type(e).__name__) from None
+
+
+# ----------------------------------------------------------------------------- encoders
+def encode_nb(run: str, src: int, dst: int, t: int, phase: str, rnd: int, body: dict | None) -> bytes:
+    return wire.pack({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src, "t": t, "dst": dst,
+                      "phase": phase, "rnd": rnd, "body": body})
+
+
+def encode_nb_many(run: str, src: int, t: int, phase: str, rnd: int,
+                   bodies: dict[int, dict | None]) -> dict[int, bytes]:
+    """encode_nb for several destinations; a body object shared by several of them is packed once.
+
+    A msgpack map is its entries one after the other, so the envelope is assembled from packed pieces;
+    the bytes decode to exactly what encode_nb gives.
+    """
+    common = wire.pack({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src, "t": t, "phase": phase,
+                        "rnd": rnd})[1:]  # 7 entries without the map header
+    packed: dict[int, bytes] = {}
+    out = {}
+    for dst, body in bodies.items():
+        b = packed.get(id(body))
+        if b is None:
+            b = packed[id(body)] = wire.pack(body)
+        out[dst] = b"\x89" + common + _DST + wire.pack(dst) + _BODY + b
+    return out
+
+
+_DST = wire.pack("dst")
+_BODY = wire.pack("body")
+
+
+def encode_act(run: str, src: int, t: int, h: int, actions: np.ndarray | None, n_actions: int) -> bytes:
+    a = None if actions is None else np.asarray(actions).astype(action_dtype(n_actions))
+    return wire.pack({"v": PROTOCOL_VERSION, "kind": "act", "run": run, "src": src, "t": t, "h": h, "a": a})
+
+
+def encode_obs(run: str, dst: int, t: int, h: int, states: np.ndarray, rewards: np.ndarray | None,
+               n_states: int) -> bytes:
+    s = np.asarray(states).astype(state_dtype(n_states))
+    r = None if rewards is None else np.ascontiguousarray(rewards, dtype=np.float64)
+    return wire.pack({"v": PROTOCOL_VERSION, "kind": "obs", "run": run, "src": ENV_SENDER, "t": t, "dst": dst,
+                      "h": h, "s": s, "r": r})

@@ -1,0 +1,180 @@
+"""What the agent and env-server processes share: inbox, counters, watchdog, signals, files."""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+PARENT_ENV = "MOMARL_PARENT_PID"
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_CONFIG = 2
+EXIT_ENV = 3  # env server gone or its reply missed the deadline (agent); an agent's action missing (env)
+EXIT_STARTUP = 4  # peers not up before startup_timeout_s
+EXIT_ORPHAN = 70  # the launcher died
+
+
+class ProcessFailure(RuntimeError):
+    """A defined failure of a runtime process: logged as one line, exit status `code`."""
+
+    def __init__(self, msg: str, code: int):
+        super().__init__(msg)
+        self.code = code
+
+
+def setup_logging(name: str) -> logging.Logger:
+    logging.basicConfig(stream=sys.stderr, level=logging.INFO,
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s")
+    return logging.getLogger(name)
+
+
+def install_signal_handlers() -> None:
+    """SIGTERM/SIGINT -> SystemExit in the main thread, so `finally` closes the Zenoh session."""
+
+    def _exit(signum, _frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, _exit)
+    signal.signal(signal.SIGINT, _exit)
+
+
+def start_parent_watchdog(period: float = 0.5) -> None:
+    """If started by `momarl launch` (MOMARL_PARENT_PID set), exit when the launcher is gone."""
+    raw = os.environ.get(PARENT_ENV)
+    if not raw:
+        return
+    parent = int(raw)
+
+    def _watch():
+        while True:
+            time.sleep(period)
+            if os.getppid() != parent:
+                os._exit(EXIT_ORPHAN)
+
+    threading.Thread(target=_watch, name="parent-watchdog", daemon=True).start()
+
+
+class Inbox:
+    """Zenoh callbacks put (channel, key, payload) here; the main thread takes them with a deadline."""
+
+    def __init__(self):
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+
+    def data_callback(self, channel: str):
+        q = self.q
+
+        def _cb(sample):
+            q.put((channel, str(sample.key_expr), sample.payload.to_bytes()))
+
+        return _cb
+
+    def liveliness_callback(self):
+        import zenoh
+
+        q = self.q
+
+        def _cb(sample):
+            q.put(("live", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+        return _cb
+
+    def get(self, deadline: float):
+        """Next item, or None at the deadline (time.monotonic())."""
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            try:
+                return self.q.get_nowait()
+            except queue.Empty:
+                return None
+        try:
+            return self.q.get(timeout=remaining)
+        except queue.Empty:
+            return None
+
+
+class Counters:
+    """Monotone counters; `delta()` gives what changed since the last call."""
+
+    def __init__(self):
+        self.c: Counter = Counter()
+        self._last: Counter = Counter()
+
+    def add(self, key: str, n: int = 1) -> None:
+        self.c[key] += n
+
+    def delta(self) -> dict[str, int]:
+        d = {k: v - self._last.get(k, 0) for k, v in self.c.items() if v - self._last.get(k, 0)}
+        self._last = Counter(self.c)
+        return d
+
+    def total(self) -> dict[str, int]:
+        return dict(self.c)
+
+
+def rejected_view(counts: dict[str, int]) -> dict[str, int]:
+    return {k.removeprefix("rejected."): v for k, v in counts.items() if k.startswith("rejected.")}
+
+
+class JsonlWriter:
+    """Append-only JSON lines, each written whole and flushed."""
+
+    def __init__(self, path: Path):
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(path, "a", buffering=1)
+
+    def write(self, rec: dict) -> None:
+        self._f.write(json.dumps(rec) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_save_npy(path: Path, arr: np.ndarray) -> None:
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(arr))
+    atomic_write(path, buf.getvalue())
+
+
+def atomic_write_json(path: Path, obj) -> None:
+    atomic_write(path, (json.dumps(obj, indent=2, default=str) + "\n").encode())
+
+
+def percentiles(xs: list[float]) -> dict[str, float]:
+    if not xs:
+        return {}
+    a = np.asarray(xs)
+    return {"mean": float(a.mean()), "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
+            "max": float(a.max()), "n": len(xs)}
+
+
+
+def callback_factory(zenoh):
+    """Callback-handler constructor for subscribers (Zenoh runs them on a Python thread of its own)."""
+
+    def make(fn):
+        return zenoh.handlers.Callback(fn)
+
+    return make

@@ -1,0 +1,463 @@
+"""Test and benchmark tools for the multi-process runtime: a launched run, an intruder, a fuzzer, ping-pong.
+
+`python -m agent_node.testing intruder|fuzz|pingpong ...` runs one of them as its own OS process (its
+own Zenoh session; a test process itself never opens one) and prints one JSON line with what it saw.
+`LaunchedRun` starts `momarl launch` as a child process group and always ends it (and every process
+it started, by pid) on exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import protocol as P
+from . import wire
+from .netconfig import RUN_CONFIG_FILE, _base, open_session, read_run_config
+
+
+# ----------------------------------------------------------------------------- process helpers
+def pid_alive(pid: int) -> bool:
+    """True if pid exists and is not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            state = f.read().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+def wait_for(pred, timeout: float, what: str, poll: float = 0.02, check=None):
+    """Poll pred() until true (returns its value); raise TimeoutError after `timeout` s.
+    check(): called every poll, may raise (e.g. when a process died)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        v = pred()
+        if v:
+            return v
+        if check is not None:
+            check()
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(poll)
+
+
+class LaunchedRun:
+    """`momarl launch ARGS` in its own process group; ended (with every pid it started) on exit."""
+
+    def __init__(self, args: list[str], run_dir: Path, log_path: Path | None = None):
+        self.args = list(args)
+        self.run_dir = Path(run_dir)
+        self.log_path = Path(log_path) if log_path else self.run_dir.parent / (self.run_dir.name + ".launcher.log")
+        self.proc: subprocess.Popen | None = None
+        self._log = None
+
+    def __enter__(self) -> LaunchedRun:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen([sys.executable, "-m", "launch.cli", "launch", *self.args],
+                                     stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+        return self
+
+    def _check_running(self) -> None:
+        if self.proc.poll() is not None:
+            raise RuntimeError(f"momarl launch exited with {self.proc.returncode}:\n{self.output()}")
+
+    def wait_ready(self, timeout: float = 60.0) -> dict:
+        path = self.run_dir / "ready.json"
+        wait_for(path.exists, timeout, "ready.json", check=self._check_running)
+        return json.loads(path.read_text())
+
+    def wait_iterations(self, k: int, timeout: float = 60.0) -> None:
+        path = self.run_dir / "env_metrics.jsonl"
+
+        def enough():
+            return path.exists() and path.read_bytes().count(b"\n") >= k
+
+        wait_for(enough, timeout, f"{k} iterations", check=self._check_running)
+
+    def wait(self, timeout: float = 120.0) -> int:
+        return self.proc.wait(timeout=timeout)
+
+    def output(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def pids(self) -> dict[str, int]:
+        try:
+            return json.loads((self.run_dir / "pids.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            return {}
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            try:
+                self.proc.wait(timeout=8)
+            except subprocess.TimeoutExpired:
+                pass
+        if self.proc is not None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            self.proc.wait(timeout=5)
+        for pid in self.pids().values():  # whatever the launcher started, should it have failed to end it
+            try:
+                os.killpg(pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+        if self._log is not None:
+            self._log.close()
+
+
+def run_tool(args: list[str], timeout: float) -> dict:
+    """`python -m agent_node.testing ARGS` in its own process group; its JSON line. Killed on timeout."""
+    proc = subprocess.Popen([sys.executable, "-m", "agent_node.testing", *args], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=5)
+    if proc.returncode != 0:
+        raise RuntimeError(f"agent_node.testing {args[0]} exited with {proc.returncode}: {err[-2000:]}")
+    return json.loads(out.strip().splitlines()[-1])
+
+
+# ----------------------------------------------------------------------------- an intruder
+def _peer_conf(connect: list[str], user: str | None, password: str | None, listen: list[str] | None = None) -> dict:
+    conf = _base(listen or [], connect)
+    if user is not None:
+        conf["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
+    return conf
+
+
+def intruder(run_config: Path, connect: list[str], user: str | None, password: str | None, publish: list[str],
+             duration: float, link_wait: float) -> dict:
+    """Connect to `connect`, subscribe to everything of the run (data and liveliness), publish garbage on
+    `publish` for `duration` s; report whether a link came up and which keys were seen."""
+    import zenoh
+
+    _cfg, net = read_run_config(run_config)
+    session = open_session(_peer_conf(connect, user, password))
+    seen: dict[str, int] = {}
+    live: set[str] = set()
+    try:
+        session.declare_subscriber(f"momarl/{net.run_id}/**", lambda s: seen.__setitem__(
+            str(s.key_expr), seen.get(str(s.key_expr), 0) + 1))
+        session.liveliness().declare_subscriber(f"momarl/{net.run_id}/**", lambda s: live.add(str(s.key_expr)),
+                                                history=True)
+        deadline = time.monotonic() + link_wait
+        while not session.info.peers_zid() and time.monotonic() < deadline:
+            time.sleep(0.02)  # polling for a link that (with auth) must never come up
+        peers = len(session.info.peers_zid())
+        pubs = [session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in publish]
+        sent = 0
+        end = time.monotonic() + duration
+        rng = random.Random(1)
+        while time.monotonic() < end:
+            for p in pubs:
+                p.put(rng.randbytes(rng.randint(1, 64)))
+                sent += 1
+            time.sleep(0.002)
+        time.sleep(0.2)
+        peers_end = len(session.info.peers_zid())
+    finally:
+        session.close()
+    return {"peers": peers, "peers_end": peers_end, "sent": sent, "seen": dict(seen), "liveliness": sorted(live)}
+
+
+# ----------------------------------------------------------------------------- a fuzzer
+def _templates(cfg, spec, run: str, i: int, graph) -> dict[str, dict]:
+    """One valid message of every kind towards agent i (and from it, for the env server)."""
+    from coordinator_free.agent import PHASE_ALG2, PHASE_GRAM
+
+    p = cfg.params
+    e, h, m = p.episodes, p.horizon, spec.n_objectives
+    j = graph.neighbours(i)[0]
+    sdt = P.state_dtype(spec.n_local_states)
+    phase = PHASE_ALG2 if p.consensus == "algorithm2" else PHASE_GRAM
+    shape = (m,) if phase == PHASE_ALG2 else (m, m)
+    if getattr(p, "consensus_protocol", "metropolis") == "ratio":
+        cons = {"sy": np.ones(shape), "sz": 0.5}
+    else:
+        cons = {"y" if phase == PHASE_ALG2 else "G": np.ones(shape)}
+    base = {"v": P.PROTOCOL_VERSION, "run": run, "t": 1}
+    traj = {"s": np.zeros((e, h), sdt), "r": np.zeros((p.critic_episodes, h, m))}
+    return {
+        "nb": {**base, "kind": "nb", "src": j, "dst": i, "phase": phase, "rnd": 0, "body": cons},
+        "relay": {**base, "kind": "nb", "src": j, "dst": i, "phase": "relay", "rnd": 0,
+                  "body": {"traj": {j: traj}, "have": [j]}},
+        "obs": {**base, "kind": "obs", "src": P.ENV_SENDER, "dst": i, "h": 0,
+                "s": np.zeros(e, sdt), "r": np.zeros((e, m))},
+        "act": {**base, "kind": "act", "src": i, "h": 0, "a": np.zeros(e, P.action_dtype(spec.n_local_actions))},
+    }
+
+
+def _mutations(tpl: dict, ctx, rng: random.Random) -> bytes:
+    """A payload derived from a valid message `tpl` that is invalid in at least one way."""
+    msg = json_free_copy(tpl)
+    k = rng.randrange(16)
+    if k == 0:
+        return rng.randbytes(rng.randint(0, 200))  # mostly not msgpack at all
+    if k == 1:
+        return wire.pack(rng.choice([[1, 2, 3], 7, "x", None, b"raw", 1.5]))
+    if k == 2:
+        msg["v"] = rng.choice([0, 2, 99, "1", None])
+    elif k == 3:
+        msg["run"] = rng.choice(["", "other", msg["run"] + "x", 5])
+    elif k == 4:
+        msg["kind"] = rng.choice(["obs", "act", "nb", "hello", 3])
+        if msg["kind"] == tpl["kind"]:
+            msg["kind"] = "bogus"
+    elif k == 5:
+        del msg[rng.choice([x for x in msg if x not in ("v", "run", "kind")])]
+    elif k == 6:
+        msg[rng.choice(["extra", "zzz"])] = 1
+    elif k == 7:
+        f = rng.choice([x for x in ("t", "rnd", "h", "src", "dst") if x in msg])
+        msg[f] = rng.choice(["1", 1.0, True, None, [1]])
+    elif k == 8:
+        msg["t"] = rng.choice([0, -1, ctx.iterations + 1, 10**12])
+    elif k == 9:
+        if "rnd" in msg:
+            msg["rnd"] = rng.choice([-1, 10**9])
+        else:
+            msg["h"] = rng.choice([-2, ctx.horizon, 10**9])
+    elif k == 10:
+        return b"\x00" * (ctx.max_bytes + 1 + rng.randint(0, 1000))  # oversized
+    elif k == 11:  # a sender that may not use this key
+        msg["src"] = rng.choice([x for x in range(-1, ctx.n_agents + 2) if x != tpl["src"]])
+    elif k == 12 and "dst" in msg:
+        msg["dst"] = rng.choice([x for x in range(-1, ctx.n_agents + 2) if x != tpl["dst"]])
+    else:  # a broken array or body
+        _break_array(msg, rng)
+    return wire.pack(msg)
+
+
+def json_free_copy(o):
+    if isinstance(o, dict):
+        return {k: json_free_copy(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [json_free_copy(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return o.copy()
+    return o
+
+
+def _break_array(msg: dict, rng: random.Random) -> None:
+    if msg["kind"] == "act":
+        a = msg["a"]
+        msg["a"] = rng.choice([a.astype(np.int64), a[:-1], np.full_like(a, 200), a.reshape(1, -1), "x"])
+    elif msg["kind"] == "obs":
+        key = rng.choice(["s", "r"])
+        v = msg[key]
+        if key == "s":
+            msg["s"] = rng.choice([v.astype(np.float64), v[:-1], np.full_like(v, 255), None])
+        else:
+            bad = v.copy()
+            bad.flat[0] = np.nan
+            msg["r"] = rng.choice([bad, v.astype(np.float32), v[:, :-1], None, [1.0]])
+    elif msg["phase"] == "relay":
+        body = msg["body"]
+        j = next(iter(body["traj"]))
+        choice = rng.randrange(5)
+        if choice == 0:
+            body["traj"] = {99: body["traj"][j]}  # an agent not allowed over this link
+        elif choice == 1:
+            body["traj"][j]["s"] = body["traj"][j]["s"][:, :-1]
+        elif choice == 2:
+            body["traj"][j]["r"] = np.full_like(body["traj"][j]["r"], np.inf)
+        elif choice == 3:
+            body["have"] = ["x"]
+        else:
+            body["junk"] = 1
+    else:
+        body = msg["body"]
+        key = next(iter(body))
+        v = body[key]
+        choice = rng.randrange(4)
+        if choice == 0 and isinstance(v, np.ndarray):
+            body[key] = v.astype(np.float32)
+        elif choice == 1 and isinstance(v, np.ndarray):
+            body[key] = np.append(v.ravel(), 1.0)
+        elif choice == 2:
+            body[key] = np.array([np.nan] * (v.size if isinstance(v, np.ndarray) else 3))
+        else:
+            body["other"] = 1.0
+
+
+def build_fuzz(run_config: Path, count: int, seed: int) -> list[tuple[str, bytes]]:
+    """`count` (key, payload) pairs aimed at every key of every agent and the env server of the run.
+    Every payload is checked here to be rejected by its receiver's validator."""
+    from launch.config import build_env
+    from launch.engine import env_spec_of
+
+    from .process import relay_expectations
+
+    cfg, net = read_run_config(run_config)
+    env = build_env(cfg.env)
+    spec = env_spec_of(env)
+    run, n = net.run_id, cfg.env.n_agents
+    rng = random.Random(seed)
+    targets = []  # (key, kind, template, receiver context, key check)
+    env_ctx = P.make_context(cfg, spec, run, P.ENV_SENDER, None, net.max_message_bytes)
+    for i in range(n):
+        ctx = P.make_context(cfg, spec, run, i, relay_expectations(env.graph, i, cfg.params.kappa),
+                             net.max_message_bytes, env.graph)
+        tpl = _templates(cfg, spec, run, i, env.graph)
+        non_nb = [k for k in range(n) if k != i and k not in env.graph.neighbours(i)]
+        for j in env.graph.neighbours(i):
+            targets.append((P.link_key(run, j, i), "nb", {**tpl["nb"], "src": j}, ctx, False))
+            targets.append((P.link_key(run, j, i), "nb", {**tpl["relay"], "src": j, "body": {
+                "traj": {j: tpl["relay"]["body"]["traj"][j]}, "have": [j]}}, ctx, False))
+        for k in non_nb[:1]:
+            targets.append((P.link_key(run, k, i), "nb", {**tpl["nb"], "src": k}, ctx, True))
+        targets.append((P.obs_key(run, i), "obs", tpl["obs"], ctx, False))
+        targets.append((P.act_key(run, i), "act", tpl["act"], env_ctx, False))
+    targets.append((P.act_key(run, n + 5), "act", {**_templates(cfg, spec, run, 0, env.graph)["act"], "src": n + 5},
+                    env_ctx, True))
+    out = []
+    for c in range(count):
+        key, kind, tpl, ctx, key_rejects = targets[c % len(targets)]
+        while True:
+            data = _mutations(tpl, ctx, rng)
+            if key_rejects:
+                break  # the key alone is refused (non-neighbour / unknown agent)
+            try:
+                P.decode(data, kind, ctx)
+            except P.Rejected:
+                break
+            # The mutation happened to leave a valid message, except for the sender/key relation the
+            # receiver checks after decoding (e.g. src changed to another neighbour): only keep those.
+            msg = wire.unpack(data)
+            if msg.get("src") != tpl["src"]:
+                break
+        out.append((key, data))
+    return out
+
+
+def fuzz(run_config: Path, count: int, seed: int) -> dict:
+    """Connect straight to every agent and the env server (the run must have auth off) and push `count`
+    malformed payloads at all their keys."""
+    import zenoh
+
+    _cfg, net = read_run_config(run_config)
+    items = build_fuzz(run_config, count, seed)
+    session = open_session(_peer_conf(list(net.agents) + [net.env_server], None, None))
+    try:
+        wait_for(lambda: len(session.info.peers_zid()) == len(net.agents) + 1, 20.0, "links to every process")
+        pubs: dict[str, object] = {}
+        start = time.monotonic()
+        by_key: dict[str, int] = {}
+        for key, data in items:
+            pub = pubs.get(key)
+            if pub is None:
+                pub = pubs[key] = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            pub.put(data)
+            by_key[key] = by_key.get(key, 0) + 1
+        elapsed = time.monotonic() - start
+        time.sleep(0.3)  # let the last puts leave before the session closes
+    finally:
+        session.close()
+    return {"sent": len(items), "seconds": elapsed, "keys": len(by_key), "by_key": by_key}
+
+
+# ----------------------------------------------------------------------------- ping-pong (the floor)
+def pingpong(role: str, listen: str, connect: str, count: int, size: int, express: bool) -> dict:
+    """Raw Zenoh round trips between two processes, with the runtime's session settings."""
+    import queue
+
+    import zenoh
+
+    session = open_session(_base([listen], [connect] if role == "ping" else []))
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    try:
+        mine, other = ("pp/ping", "pp/pong") if role == "ping" else ("pp/pong", "pp/ping")
+        session.declare_subscriber(mine, zenoh.handlers.Callback(lambda s: q.put(s.payload.to_bytes())))
+        live: queue.SimpleQueue = queue.SimpleQueue()
+        session.liveliness().declare_subscriber(f"pp/alive/{'pong' if role == 'ping' else 'ping'}",
+                                                zenoh.handlers.Callback(lambda s: live.put(1)), history=True)
+        session.liveliness().declare_token(f"pp/alive/{role}")
+        live.get(timeout=20)
+        pub = session.declare_publisher(other, congestion_control=zenoh.CongestionControl.BLOCK, express=express)
+        payload = b"x" * size
+        if role == "pong":
+            while True:
+                m = q.get(timeout=30)
+                if m == b"stop":
+                    return {"role": "pong"}
+                pub.put(m)
+        for _ in range(50):  # warm-up (also makes sure the pong side's subscriber is known)
+            pub.put(payload)
+            q.get(timeout=10)
+        rtts = []
+        for _ in range(count):
+            t0 = time.perf_counter()
+            pub.put(payload)
+            q.get(timeout=10)
+            rtts.append(time.perf_counter() - t0)
+        pub.put(b"stop")
+        time.sleep(0.1)
+        a = np.asarray(rtts)
+        return {"role": "ping", "n": count, "size": size, "p50_s": float(np.percentile(a, 50)),
+                "p90_s": float(np.percentile(a, 90)), "p99_s": float(np.percentile(a, 99)), "mean_s": float(a.mean())}
+    finally:
+        session.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m agent_node.testing")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("intruder")
+    p.add_argument("--run-config", type=Path, required=True)
+    p.add_argument("--connect", action="append", default=[])
+    p.add_argument("--user")
+    p.add_argument("--password")
+    p.add_argument("--publish", action="append", default=[])
+    p.add_argument("--duration", type=float, default=1.0)
+    p.add_argument("--link-wait", type=float, default=1.0)
+    p = sub.add_parser("fuzz")
+    p.add_argument("--run-config", type=Path, required=True)
+    p.add_argument("--count", type=int, default=10_000)
+    p.add_argument("--seed", type=int, default=0)
+    p = sub.add_parser("pingpong")
+    p.add_argument("--role", choices=["ping", "pong"], required=True)
+    p.add_argument("--listen", required=True)
+    p.add_argument("--connect", required=True)
+    p.add_argument("--count", type=int, default=2000)
+    p.add_argument("--size", type=int, default=128)
+    p.add_argument("--no-express", action="store_true")
+    a = ap.parse_args(argv)
+    if a.cmd == "intruder":
+        res = intruder(a.run_config, a.connect, a.user, a.password, a.publish, a.duration, a.link_wait)
+    elif a.cmd == "fuzz":
+        res = fuzz(a.run_config, a.count, a.seed)
+    else:
+        res = pingpong(a.role, a.listen, a.connect, a.count, a.size, not a.no_express)
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = ["LaunchedRun", "RUN_CONFIG_FILE", "build_fuzz", "pid_alive", "run_tool", "wait_for"]

@@ -1,0 +1,271 @@
+"""The env-server OS process of a multi-process run over Zenoh.
+
+    momarl env-server --run-config RUN_DIR/run_config.json      (or python -m env_server.process ...)
+
+It owns the environment (launch.config.build_env) and the same EnvServerCore the in-process engine
+uses (launch.engine.make_env_server: same RNG stream, hence the same trajectories). For every step
+it waits for every agent's action (deadline), steps the joint transition once for all E episodes
+and sends each agent one message with only its own local states and rewards. It never relays
+anything between agents. Protocol: docs/PROTOCOL.md.
+
+Outputs in the run directory: env_metrics.jsonl (one line per iteration: EnvServerCore.finish()
+and the server's network counters), ready.json (when every agent is ready), env_server.summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agent_node import protocol as P
+from agent_node.netconfig import NetworkConfig, env_session_config, open_session, read_run_config
+from agent_node.runtime import (
+    EXIT_CONFIG,
+    EXIT_ENV,
+    EXIT_ERROR,
+    EXIT_STARTUP,
+    Counters,
+    Inbox,
+    JsonlWriter,
+    ProcessFailure,
+    atomic_write_json,
+    callback_factory,
+    install_signal_handlers,
+    rejected_view,
+    setup_logging,
+    start_parent_watchdog,
+)
+
+MAX_FUTURE_ACTS = 1 << 14
+
+
+class EnvServerHost:
+    def __init__(self, cfg, net: NetworkConfig, run_dir: Path, log):
+        from launch.config import build_env
+        from launch.engine import env_spec_of, make_env_server
+
+        self.cfg, self.net, self.log = cfg, net, log
+        self.rid = net.run_id
+        self.env = build_env(cfg.env)
+        self.spec = env_spec_of(self.env)
+        self.core = make_env_server(self.env, cfg.params, cfg.seed)
+        self.n = cfg.env.n_agents
+        self.ctx = P.make_context(cfg, self.spec, self.rid, P.ENV_SENDER, None, net.max_message_bytes)
+        self.dl = net.deadlines
+        self.run_dir = Path(run_dir)
+        self.counters = Counters()
+        self.inbox = Inbox()
+        self.tokens: set[str] = set()
+        self.acts: dict[tuple[int, int], dict[int, np.ndarray | None]] = {}
+        self.n_buffered = 0
+        self.passed: tuple[int, int] = (0, -2)  # (t, h) already stepped; older actions are stale
+        self.ready_written = False
+        self.t0 = time.monotonic()
+
+    # ------------------------------------------------------------------ receive path
+    def _handle(self, item) -> None:
+        channel, key, data = item
+        if channel == "live":
+            who = key.removeprefix(f"momarl/{self.rid}/")
+            if data:
+                self.tokens.add(who)
+            else:
+                self.tokens.discard(who)
+                if who.startswith("alive/"):
+                    self.log.warning("%s left (liveliness token gone)", who.removeprefix("alive/"))
+            return
+        self.counters.add("received")
+        try:
+            self._on_act(key, data)
+        except P.Rejected as e:
+            self.counters.add(f"rejected.{e.reason}")
+            if self.counters.c[f"rejected.{e.reason}"] <= 3:
+                self.log.warning("rejected a message on %s: %s", key[:120], e)
+
+    def _on_act(self, key: str, data: bytes) -> None:
+        key_src = P.parse_env_key(key, self.rid, "act")
+        if key_src is None:
+            raise P.Rejected("key", key[:80])
+        if not 0 <= key_src < self.n:
+            raise P.Rejected("sender", f"agent {key_src} is not in this run")
+        msg = P.decode(data, "act", self.ctx)
+        if msg.src != key_src:
+            raise P.Rejected("sender", f"envelope src {msg.src} on the key of agent {key_src}")
+        pos = (msg.t, msg.h)
+        if pos <= self.passed:
+            self.counters.add("stale")
+            return
+        slot = self.acts.setdefault(pos, {})
+        if msg.src in slot:
+            self.counters.add("duplicate")
+            return
+        if self.n_buffered >= MAX_FUTURE_ACTS:
+            self.counters.add("overflow")
+            return
+        slot[msg.src] = msg.a
+        self.n_buffered += 1
+
+    def _pump(self, deadline: float) -> bool:
+        item = self.inbox.get(deadline)
+        if item is None:
+            return False
+        self._handle(item)
+        self._check_ready()
+        return True
+
+    def _check_ready(self) -> None:
+        if self.ready_written:
+            return
+        if all(f"ready/agent/{i}" in self.tokens for i in range(self.n)):
+            self.ready_written = True
+            startup = time.monotonic() - self.t0
+            atomic_write_json(self.run_dir / "ready.json", {"run_id": self.rid, "agents": self.n,
+                                                            "ready_after_s": startup, "time": time.time()})
+            self.log.info("all %d agents ready after %.3f s", self.n, startup)
+
+    # ------------------------------------------------------------------ stepping
+    def _collect(self, t: int, h: int) -> dict[int, np.ndarray | None]:
+        """Wait for every agent's request (t, h). Deadline: env_step_timeout_s after the first one arrived
+        (startup_timeout_s for the first step of the run), idle_timeout_s while none has arrived."""
+        pos = (t, h)
+        first = t == 1 and h < 0
+        idle_s = self.dl.startup_timeout_s if first else self.dl.idle_timeout_s
+        idle_deadline = time.monotonic() + idle_s
+        step_deadline = None
+        while len(self.acts.get(pos, ())) < self.n:
+            if self.acts.get(pos) and step_deadline is None:
+                step_deadline = time.monotonic() + (self.dl.startup_timeout_s if first else
+                                                    self.dl.env_step_timeout_s)
+            if not self._pump(idle_deadline if step_deadline is None else step_deadline):
+                if step_deadline is None:
+                    if first:
+                        absent = [i for i in range(self.n) if f"ready/agent/{i}" not in self.tokens]
+                        raise ProcessFailure(f"env server: no agent started within {idle_s} s (not ready: "
+                                             f"{absent})", EXIT_STARTUP)
+                    raise ProcessFailure(f"env server: no action at all for iteration {t} step {h} within "
+                                         f"{idle_s} s", EXIT_ENV)
+                break
+        slot = self.acts.pop(pos, {})
+        self.n_buffered -= len(slot)
+        self.passed = pos
+        for k in [k for k in self.acts if k <= pos]:
+            self.n_buffered -= len(self.acts.pop(k))
+        missing = [i for i in range(self.n) if i not in slot]
+        if missing:
+            self.counters.add("missing_actions", len(missing))
+            if self.net.missing_action is None or (h < 0 and t == 1):
+                raise ProcessFailure(f"env server: no action from agents {missing} for iteration {t} step {h} "
+                                     f"within the deadline", EXIT_ENV)
+            self.log.warning("iteration %d step %d: agents %s missed the deadline; using action %d", t, h,
+                             missing, self.net.missing_action)
+            for i in missing:
+                slot[i] = None if h < 0 else np.full(self.cfg.params.episodes, self.net.missing_action)
+        return slot
+
+    def _reply(self, t: int, h: int, states: np.ndarray, rewards: np.ndarray | None) -> None:
+        for i in range(self.n):
+            data = P.encode_obs(self.rid, i, t, h, states[:, i], None if rewards is None else rewards[:, i],
+                                self.spec.n_local_states)
+            self.obs_pubs[i].put(data)
+            self.counters.add("messages_sent")
+            self.counters.add("bytes_sent", len(data))
+
+    def _iteration(self, t: int) -> dict:
+        start = time.perf_counter()
+        self._collect(t, -1)
+        states = self.core.begin(t)
+        self._reply(t, -1, states, None)
+        for h in range(self.cfg.params.horizon):
+            slot = self._collect(t, h)
+            actions = np.stack([np.asarray(slot[i], dtype=np.int64) for i in range(self.n)], axis=1)
+            nxt, rew = self.core.step(actions)
+            self._reply(t, h, nxt, rew)
+        ret = self.core.finish()
+        d = self.counters.delta()
+        return {
+            "t": t, "j_mean": ret.j_mean.tolist(), "j_se": ret.j_se.tolist(), "samples": int(ret.env_steps),
+            "env_wall_time": time.perf_counter() - start,
+            "messages_sent": d.get("messages_sent", 0), "bytes_sent": d.get("bytes_sent", 0),
+            "received": d.get("received", 0), "rejected": rejected_view(d),
+            "rejected_total": sum(rejected_view(d).values()), "stale": d.get("stale", 0),
+            "duplicate": d.get("duplicate", 0), "overflow": d.get("overflow", 0),
+            "missing_actions": d.get("missing_actions", 0),
+        }
+
+    def run(self) -> None:
+        import zenoh
+
+        conf, dict_file = env_session_config(self.net, self.run_dir)
+        metrics = JsonlWriter(self.run_dir / "env_metrics.jsonl")
+        session = open_session(conf, dict_file)
+        try:
+            cb = callback_factory(zenoh)
+            session.declare_subscriber(P.act_sub_key(self.rid), cb(self.inbox.data_callback("act")))
+            session.liveliness().declare_subscriber(P.liveliness_sub_key(self.rid),
+                                                    cb(self.inbox.liveliness_callback()), history=True)
+            qos = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": self.net.express}
+            self.obs_pubs = [session.declare_publisher(P.obs_key(self.rid, i), **qos) for i in range(self.n)]
+            tokens = [session.liveliness().declare_token(P.alive_key(self.rid, "env"))]
+            self.log.info("listening on %s for %d agents", self.net.env_server, self.n)
+            for t in range(1, self.cfg.params.iterations + 1):
+                metrics.write(self._iteration(t))
+            tokens.append(session.liveliness().declare_token(P.done_key(self.rid, "env")))
+            # Close only once every agent has its last reply (PROTOCOL.md, "End of run").
+            deadline = time.monotonic() + self.dl.startup_timeout_s
+            while any(f"done/agent/{i}" not in self.tokens and f"alive/agent/{i}" in self.tokens
+                      for i in range(self.n)):
+                if not self._pump(deadline):
+                    self.log.warning("agents not done within %.1f s; closing anyway", self.dl.startup_timeout_s)
+                    break
+            while (item := self.inbox.get(0.0)) is not None:
+                self._handle(item)
+            totals = self.counters.total()
+            atomic_write_json(self.run_dir / "env_server.summary.json", {
+                "counters": totals, "rejected": rejected_view(totals), "wall_time_s": time.monotonic() - self.t0})
+            self.log.info("done: %d iterations; rejected %s", self.cfg.params.iterations,
+                          rejected_view(totals) or "none")
+        finally:
+            metrics.close()
+            session.close()
+
+
+def add_env_server_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run-config", type=Path, required=True, help="run_config.json written by `momarl launch`")
+    p.add_argument("--run-dir", type=Path, help="where to write outputs (default: the run config's folder)")
+
+
+def run_env_server(run_config: Path, run_dir: Path | None = None) -> int:
+    log = setup_logging("env-server")
+    install_signal_handlers()
+    start_parent_watchdog()
+    try:
+        from launch.config import ConfigError
+
+        try:
+            cfg, net = read_run_config(run_config)
+        except ConfigError as e:
+            raise ProcessFailure(str(e), EXIT_CONFIG) from None
+        EnvServerHost(cfg, net, run_dir or Path(run_config).parent, log).run()
+        return 0
+    except ProcessFailure as e:
+        log.error("%s", e)
+        print(f"momarl env-server: error: {e}", file=sys.stderr)
+        return e.code
+    except Exception:
+        log.exception("env server failed")
+        return EXIT_ERROR
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="momarl env-server", description="the env server of a multi-process run")
+    add_env_server_flags(p)
+    args = p.parse_args(argv)
+    return run_env_server(args.run_config, args.run_dir)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,426 @@
+"""`momarl launch`: the multi-process run over Zenoh on this machine.
+
+Same options and the same run directory as `momarl train` (config.json, metrics.jsonl, policy.npz,
+summary.json), plus:
+  run_config.json         the RunConfig + the `network` section every process reads
+  logs/<process>.log      stdout and stderr of env_server and agent_<i>
+  env_metrics.jsonl       written by the env server (J estimates, its network counters)
+  agents/                 written by the agents (per-iteration reports, theta_<i>.npy)
+  net_metrics.jsonl       per iteration: messages, rejected/stale/missing counts, env round trips
+  ready.json              written by the env server once every agent is ready (the start barrier)
+  pids.json               process name -> pid (each is also its process group id)
+
+It spawns the env server and N agent processes (subprocess, each in its own process group; the
+launcher never opens a Zenoh session), waits for the readiness handshake, shows progress from
+env_metrics.jsonl, merges the env's and agents' lines into metrics.jsonl (the keys of
+launch.engine.IterationRecord) and, on completion, Ctrl-C or the failure of any process, ends
+them all (SIGTERM, then SIGKILL, to each process group).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from agent_node.netconfig import RUN_CONFIG_FILE, Deadlines, default_network, write_run_config
+from agent_node.runtime import PARENT_ENV
+
+from .config import RunConfig, build_env
+from .engine import IterationRecord
+from .run import MetricsWriter, atomic_write_json, final_evaluation, prepare_run_dir, save_policy
+
+POLL_S = 0.02
+TERM_GRACE_S = 3.0
+
+
+class LaunchError(RuntimeError):
+    """A process of the run failed (or the run did not get ready); the message names it."""
+
+
+@dataclass
+class LaunchOptions:
+    run: RunConfig
+    eval_episodes: int = 500
+    auth: bool = False
+    host: str = "127.0.0.1"
+    deadlines: Deadlines = field(default_factory=Deadlines)
+    run_id: str | None = None
+    express: bool = True
+    python: str = sys.executable
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.proc is None else self.proc.pid
+
+    def describe_exit(self, rc: int) -> str:
+        if rc < 0:
+            try:
+                sig = signal.Signals(-rc).name
+            except ValueError:
+                sig = str(-rc)
+            how = f"was killed by {sig}"
+        else:
+            how = f"exited with status {rc}"
+        tail = last_lines(self.log_path, 3)
+        return f"{self.name} (pid {self.pid}) {how}; log {self.log_path}" + (f":\n{tail}" if tail else "")
+
+
+def last_lines(path: Path, n: int) -> str:
+    try:
+        lines = Path(path).read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return "\n".join("    " + ln for ln in lines[-n:])
+
+
+class JsonlTail:
+    """Reads the complete lines appended to a file since the last call."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.offset = 0
+        self.partial = b""
+
+    def read(self) -> list[dict]:
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self.offset)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        self.offset += len(data)
+        data = self.partial + data
+        *lines, self.partial = data.split(b"\n")
+        return [json.loads(ln) for ln in lines if ln.strip()]
+
+
+class MetricsMerger:
+    """Joins the env server's line and the N agent reports of each iteration into one IterationRecord."""
+
+    def __init__(self, run_dir: Path, n: int):
+        self.n = n
+        self.env_tail = JsonlTail(run_dir / "env_metrics.jsonl")
+        self.agent_tails = [JsonlTail(run_dir / "agents" / f"agent_{i}.jsonl") for i in range(n)]
+        self.env: dict[int, dict] = {}
+        self.agents: dict[int, dict[int, dict]] = {}
+        self.next_t = 1
+
+    def poll(self) -> tuple[list[dict], list[IterationRecord], list[dict]]:
+        """-> (new env lines, newly complete records, their network lines) in order of t."""
+        new_env = self.env_tail.read()
+        for e in new_env:
+            self.env[e["t"]] = e
+        for i, tail in enumerate(self.agent_tails):
+            for r in tail.read():
+                self.agents.setdefault(r["t"], {})[i] = r
+        records, nets = [], []
+        while self.next_t in self.env and len(self.agents.get(self.next_t, {})) == self.n:
+            t = self.next_t
+            rec, net = merge_iteration(self.env.pop(t), [self.agents[t][i] for i in range(self.n)])
+            del self.agents[t]
+            records.append(rec)
+            nets.append(net)
+            self.next_t += 1
+        return new_env, records, nets
+
+
+def merge_iteration(env: dict, reports: list[dict]) -> tuple[IterationRecord, dict]:
+    n = len(reports)
+    lam_hat = np.array([r["lambda_hat"] for r in reports])
+    fields = {
+        "t": env["t"],
+        "j_mean": env["j_mean"],
+        "j_se": env["j_se"],
+        "g_norm": float(np.sqrt(sum(r["g_sq_norm"] for r in reports))),
+        "lam_mean": np.mean([r["lam"] for r in reports], axis=0).tolist(),
+        "lam_disagreement": float(np.abs(lam_hat - lam_hat.mean(axis=0)).sum(axis=1).max()),
+        "wall_time": float(max(r["wall_time"] for r in reports)),
+        "samples": env["samples"],
+        "messages_per_agent": float(sum(r["messages_sent"] for r in reports) / n),
+        "bytes_per_agent": float(sum(r["bytes_sent"] for r in reports) / n),
+        # fields the in-process engine may add (kept only if IterationRecord has them)
+        "messages_lost": int(sum(r["missing_messages"] for r in reports)),
+        "values_missing": int(sum(sum(r["missing"].values()) for r in reports)),
+        "lam_hat_mean": lam_hat.mean(axis=0).tolist(),
+    }
+    if "consensus_disagreement" in IterationRecord.__dataclass_fields__:
+        from .engine import consensus_disagreement
+
+        fields["consensus_disagreement"] = consensus_disagreement([r.get("consensus_value") for r in reports])
+    rec = IterationRecord(**{k: v for k, v in fields.items() if k in IterationRecord.__dataclass_fields__})
+    rtt_p50 = [r["env_rtt_s"].get("p50") for r in reports if r.get("env_rtt_s")]
+    net = {
+        "t": env["t"],
+        "messages_per_agent": rec.messages_per_agent,
+        "bytes_per_agent": rec.bytes_per_agent,
+        "env_messages_per_agent": sum(r["env_messages_sent"] for r in reports) / n,
+        "env_bytes_per_agent": sum(r["env_bytes_sent"] for r in reports) / n,
+        "env_server_messages_sent": env["messages_sent"],
+        "env_server_bytes_sent": env["bytes_sent"],
+        "rejected_agents": [r["rejected_total"] for r in reports],
+        "rejected_env_server": env["rejected_total"],
+        "rejected_total": sum(r["rejected_total"] for r in reports) + env["rejected_total"],
+        "rejected_by_reason": _sum_dicts([r["rejected"] for r in reports] + [env["rejected"]]),
+        "stale": sum(r["stale"] for r in reports) + env["stale"],
+        "duplicate": sum(r["duplicate"] for r in reports) + env["duplicate"],
+        "round_deadline_misses": sum(r["round_deadline_misses"] for r in reports),
+        "missing_messages": sum(r["missing_messages"] for r in reports),
+        "missing_actions": env["missing_actions"],
+        "agent_missing": _sum_dicts([r["missing"] for r in reports]),
+        "env_rtt_p50_s": float(np.median(rtt_p50)) if rtt_p50 else None,
+        "env_rtt_max_s": max((r["env_rtt_s"].get("max", 0.0) for r in reports if r.get("env_rtt_s")), default=None),
+        "env_wall_time": env["env_wall_time"],
+    }
+    return rec, net
+
+
+def _sum_dicts(ds: list[dict]) -> dict:
+    out: dict = {}
+    for d in ds:
+        for k, v in d.items():
+            out[k] = out.get(k, 0) + v
+    return out
+
+
+class ProcessGroup:
+    """The run's child processes; each in its own process group, all ended together."""
+
+    def __init__(self, children: list[Child]):
+        self.children = children
+        self._logs = []
+
+    def start(self) -> None:
+        env = dict(os.environ)
+        env[PARENT_ENV] = str(os.getpid())
+        env["PYTHONUNBUFFERED"] = "1"
+        for c in self.children:
+            c.log_path.parent.mkdir(parents=True, exist_ok=True)
+            log = open(c.log_path, "wb")
+            self._logs.append(log)
+            c.proc = subprocess.Popen(c.argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                      start_new_session=True, env=env)
+
+    def failed(self) -> tuple[Child, int] | None:
+        for c in self.children:
+            rc = c.proc.poll() if c.proc is not None else None
+            if rc not in (None, 0):
+                return c, rc
+        return None
+
+    def all_done(self) -> bool:
+        return all(c.proc is not None and c.proc.poll() == 0 for c in self.children)
+
+    def kill_all(self) -> None:
+        live = [c for c in self.children if c.proc is not None]
+        for c in live:
+            _killpg(c.proc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + TERM_GRACE_S
+        for c in live:
+            try:
+                c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for c in live:
+            _killpg(c.proc.pid, signal.SIGKILL)  # also whatever is left of a group whose leader exited
+            try:
+                c.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
+        for log in self._logs:
+            log.close()
+        self._logs = []
+
+
+def _killpg(pgid: int, sig: int) -> None:
+    try:
+        os.killpg(pgid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def children_for(run_dir: Path, n: int, python: str) -> list[Child]:
+    rc = str(run_dir / RUN_CONFIG_FILE)
+    logs = run_dir / "logs"
+    out = [Child("env_server", [python, "-m", "env_server.process", "--run-config", rc], logs / "env_server.log")]
+    out += [Child(f"agent_{i}", [python, "-m", "agent_node", "--run-config", rc, "--agent", str(i)],
+                  logs / f"agent_{i}.log") for i in range(n)]
+    return out
+
+
+def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
+    """Run per opts; writes the run directory and returns the summary dict. Raises LaunchError."""
+    cfg = opts.run
+    if cfg.algorithm != "distributed":
+        raise LaunchError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
+    faults = getattr(cfg, "faults", None)
+    if faults is not None and getattr(faults, "active", False):
+        raise LaunchError("injected faults (--drop, --delay, --fault-schedule, ...) are simulated by the in-process "
+                          "engine only (`momarl train`); `momarl launch` runs over real links")
+    env = build_env(cfg.env)
+    n = cfg.env.n_agents
+    run_dir = prepare_run_dir(cfg)
+    net = default_network(n, run_id=opts.run_id, host=opts.host, auth=opts.auth, deadlines=opts.deadlines,
+                          express=opts.express)
+    write_run_config(run_dir / RUN_CONFIG_FILE, cfg, net)
+    log(f"run directory: {run_dir}")
+    log(f"config: {cfg.model_dump_json()}")
+    group = ProcessGroup(children_for(run_dir, n, opts.python))
+    merger = MetricsMerger(run_dir, n)
+    writer = MetricsWriter(run_dir / "metrics.jsonl")
+    net_writer = MetricsWriter(run_dir / "net_metrics.jsonl")
+    bar = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.params.iterations, desc="launch", unit="it", file=sys.stderr, dynamic_ncols=True)
+    start = time.perf_counter()
+    ready_at = None
+    ready_deadline = time.monotonic() + opts.deadlines.startup_timeout_s + 10.0
+    try:
+        group.start()
+        atomic_write_json(run_dir / "pids.json", {c.name: c.pid for c in group.children})
+        while True:
+            bad = group.failed()
+            if bad is not None:
+                raise LaunchError(bad[0].describe_exit(bad[1]))
+            if ready_at is None:
+                if (run_dir / "ready.json").exists():
+                    ready_at = time.perf_counter() - start
+                    log(f"all {n} agents and the env server ready after {ready_at:.2f} s")
+                elif time.monotonic() > ready_deadline:
+                    raise LaunchError(f"the run was not ready within {opts.deadlines.startup_timeout_s:.0f} s; "
+                                      f"see {run_dir / 'logs'}")
+            new_env, records, nets = merger.poll()
+            for rec, netrec in zip(records, nets, strict=True):
+                writer.write(rec.to_json())
+                net_writer.write(netrec)
+                if on_iteration:
+                    on_iteration(rec)
+            if bar is not None:
+                for e in new_env:
+                    bar.set_postfix_str("J=" + ",".join(f"{j:.3f}" for j in e["j_mean"]))
+                    bar.update(1)
+            if group.all_done():
+                new_env, records, nets = merger.poll()
+                for rec, netrec in zip(records, nets, strict=True):
+                    writer.write(rec.to_json())
+                    net_writer.write(netrec)
+                break
+            time.sleep(POLL_S)
+    finally:
+        group.kill_all()
+        writer.close()
+        net_writer.close()
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - start
+    if merger.next_t != cfg.params.iterations + 1:
+        raise LaunchError(f"every process exited but only {merger.next_t - 1} of {cfg.params.iterations} "
+                          "iterations were reported")
+    agents_dir = run_dir / "agents"
+    theta = np.stack([np.load(agents_dir / f"theta_{i}.npy") for i in range(n)])
+    t_hat_files = [agents_dir / f"theta_t_hat_{i}.npy" for i in range(n)]
+    theta_t_hat, t_hat = None, None
+    if all(p.exists() for p in t_hat_files):
+        theta_t_hat = np.stack([np.load(p) for p in t_hat_files])
+        t_hat = json.loads((agents_dir / "agent_0.summary.json").read_text())["t_hat"]
+    save_policy(run_dir / "policy.npz", theta, cfg, theta_t_hat, t_hat)
+    evaluation = final_evaluation(env, theta, opts.eval_episodes, cfg.seed + 1_000_003)
+    summary = {
+        "algorithm": cfg.algorithm,
+        "seed": cfg.seed,
+        "iterations": cfg.params.iterations,
+        "wall_time_s": wall,
+        "wall_time_per_iteration_s": wall / cfg.params.iterations,
+        "final_J": evaluation.get("mean"),
+        "final_J_se": evaluation.get("stderr"),
+        "final_eval": evaluation,
+        "run_dir": str(run_dir),
+        "runtime": "zenoh",
+        "startup_s": ready_at,
+        "network": network_totals(run_dir, n),
+    }
+    atomic_write_json(run_dir / "summary.json", summary)
+    return summary
+
+
+def network_totals(run_dir: Path, n: int) -> dict:
+    agents = [json.loads((run_dir / "agents" / f"agent_{i}.summary.json").read_text()) for i in range(n)]
+    env = json.loads((run_dir / "env_server.summary.json").read_text())
+    return {
+        "rejected_agents": [sum(a["rejected"].values()) for a in agents],
+        "rejected_env_server": sum(env["rejected"].values()),
+        "rejected_by_reason": _sum_dicts([a["rejected"] for a in agents] + [env["rejected"]]),
+        "stale": sum(a["counters"].get("stale", 0) for a in agents) + env["counters"].get("stale", 0),
+        "round_deadline_misses": sum(a["counters"].get("round_deadline_misses", 0) for a in agents),
+        "missing_actions": env["counters"].get("missing_actions", 0),
+        "agent_startup_s": [a["startup_s"] for a in agents],
+    }
+
+
+# ----------------------------------------------------------------------------- command line
+def add_launch_flags(p: argparse.ArgumentParser) -> None:
+    from .cli import add_train_flags
+
+    add_train_flags(p)
+    p.add_argument("--auth", action="store_true", help="Zenoh usrpwd authentication: only neighbours may connect")
+    p.add_argument("--host", default="127.0.0.1", help="address every process listens on (default 127.0.0.1)")
+    p.add_argument("--env-step-timeout", type=float, help="deadline (s) for an env step (default 30)")
+    p.add_argument("--neighbour-timeout", type=float, help="deadline (s) for one neighbour round (default 10)")
+    p.add_argument("--startup-timeout", type=float, help="deadline (s) for all processes to be ready (default 60)")
+
+
+def options_from_args(args) -> LaunchOptions:
+    from .cli import UserError, _train_overrides
+    from .config import load_config
+
+    cfg = load_config(args.config, _train_overrides(args))
+    if args.eval_episodes < 1:
+        raise UserError("--eval-episodes must be >= 1")
+    dl = {}
+    for flag, key in (("env_step_timeout", "env_step_timeout_s"), ("neighbour_timeout", "neighbour_round_timeout_s"),
+                      ("startup_timeout", "startup_timeout_s")):
+        v = getattr(args, flag)
+        if v is not None:
+            if v <= 0:
+                raise UserError(f"--{flag.replace('_', '-')} must be > 0")
+            dl[key] = v
+    return LaunchOptions(run=cfg, eval_episodes=args.eval_episodes, auth=args.auth, host=args.host,
+                         deadlines=Deadlines(**dl))
+
+
+def _sigterm(signum, _frame):
+    raise KeyboardInterrupt  # unwinds through launch()'s `finally`, which ends every process of the run
+
+
+def main(opts: LaunchOptions) -> int:
+    previous = signal.signal(signal.SIGTERM, _sigterm)
+    try:
+        summary = launch(opts)
+    except LaunchError as e:
+        print(f"momarl launch: error: {e}", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    j, se = summary["final_J"], summary["final_J_se"]
+    parts = [f"J{m + 1} = {a:.4f} +/- {b:.4f}" for m, (a, b) in enumerate(zip(j, se, strict=True))]
+    print("final J: " + ", ".join(parts))
+    print(f"wall time {summary['wall_time_s']:.1f} s; run directory {summary['run_dir']}")
+    return 0

@@ -1,0 +1,189 @@
+"""Wire format, message schemas and the run-config file of the Zenoh runtime (no processes started)."""
+
+from __future__ import annotations
+
+import json
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from agent_node import protocol as P
+from agent_node import wire
+from agent_node.netconfig import (
+    Deadlines,
+    NetworkConfig,
+    agent_session_config,
+    default_network,
+    env_session_config,
+    read_run_config,
+    write_run_config,
+)
+from agent_node.process import relay_expectations
+from coordinator_free.agent import DistributedAgent
+from coordinator_free.graph import build_graph
+from launch.config import ConfigError, build_env, load_config
+from launch.engine import env_spec_of
+
+pytestmark = pytest.mark.zenoh
+
+RUN = "testrun"
+
+
+def _old_pack(obj) -> bytes:
+    return msgpack.packb(obj, default=wire._default, use_bin_type=True)
+
+
+@pytest.mark.parametrize("obj", [
+    {"sy": np.arange(3.0), "sz": 0.25},
+    {"traj": {np.int64(3): {"s": np.zeros((4, 5), np.uint8), "r": np.ones((2, 5, 3))}}, "have": [1, np.int32(2)]},
+    (1, 2.5, "x", b"y", None, True, [np.float32(1.5), np.int16(-3)]),
+    {"G": np.eye(3)[:, ::2]},  # not contiguous
+    np.zeros((0, 3)),
+])
+def test_pack_is_byte_identical_to_the_default_hook(obj):
+    assert wire.pack(obj) == _old_pack(obj)
+
+
+def test_pack_still_refuses_object_arrays_and_unknown_types():
+    for bad in (np.array([object()]), {"x": object()}):
+        with pytest.raises(TypeError):
+            wire.pack(bad)
+
+
+def _ctx(cfg_over=None, me=1):
+    cfg = load_config(None, cfg_over or {"env": {"n_agents": 4}, "params": {"horizon": 3, "actor_episodes": 2,
+                                                                          "critic_episodes": 2, "iterations": 5}})
+    env = build_env(cfg.env)
+    spec = env_spec_of(env)
+    return cfg, env, P.make_context(cfg, spec, RUN, me, relay_expectations(env.graph, me, cfg.params.kappa),
+                                    None, env.graph)
+
+
+def _cons_body(cfg, m=3):
+    if cfg.params.consensus_protocol == "ratio":
+        return {"sy": np.ones(m), "sz": 0.5}
+    return {"y": np.ones(m)}
+
+
+def test_valid_messages_decode_and_broken_ones_are_rejected_by_reason():
+    cfg, env, ctx = _ctx()
+    body = _cons_body(cfg)
+    ok = P.encode_nb(RUN, 0, 1, 1, "alg2", 3, body)
+    msg = P.decode(ok, "nb", ctx)
+    assert msg.src == 0 and msg.rnd == 3
+    assert P.decode(P.encode_nb(RUN, 0, 1, 1, "alg2", 3, None), "nb", ctx).body is None
+
+    def reason(data, kind="nb"):
+        with pytest.raises(P.Rejected) as e:
+            P.decode(data, kind, ctx)
+        return e.value.reason
+
+    obj = wire.unpack(ok)
+    assert reason(b"\xc1garbage") == "not_msgpack"
+    assert reason(b"\x00" * (ctx.max_bytes + 1)) == "oversized"
+    assert reason(wire.pack({**obj, "v": 2})) == "version"
+    assert reason(wire.pack({**obj, "run": "other"})) == "run_id"
+    assert reason(wire.pack({**obj, "kind": "obs"})) == "schema"
+    assert reason(wire.pack({**obj, "t": 0})) == "range"
+    assert reason(wire.pack({**obj, "t": True})) == "schema"
+    assert reason(wire.pack({**obj, "dst": 2})) == "schema"
+    assert reason(wire.pack({**obj, "extra": 1})) == "schema"
+    assert reason(wire.pack({**obj, "body": {k: (np.full(3, np.nan) if isinstance(v, np.ndarray) else v)
+                                             for k, v in body.items()}})) == "schema"
+    assert reason(wire.pack({**obj, "phase": "gram"})) == "schema"
+    assert reason(wire.pack([1, 2])) == "schema"
+    # relay: only the agents the plan routes over this link in this hop
+    e, h, m = cfg.params.episodes, cfg.params.horizon, 3
+    traj = {"s": np.zeros((e, h), np.uint8), "r": np.zeros((cfg.params.critic_episodes, h, m))}
+    assert P.decode(P.encode_nb(RUN, 0, 1, 1, "relay", 0, {"traj": {0: traj}, "have": [0]}), "nb", ctx)
+    assert reason(P.encode_nb(RUN, 0, 1, 1, "relay", 0, {"traj": {2: traj}, "have": [0]})) == "schema"
+    bad = {"s": np.full((e, h), 18, np.uint8), "r": traj["r"]}
+    assert reason(P.encode_nb(RUN, 0, 1, 1, "relay", 0, {"traj": {0: bad}})) == "schema"
+    # obs and act
+    obs = P.encode_obs(RUN, 1, 2, 0, np.zeros(e, np.int64), np.zeros((e, m)), 18)
+    assert P.decode(obs, "obs", ctx).h == 0
+    assert reason(P.encode_obs(RUN, 1, 2, -1, np.zeros(e, np.int64), np.zeros((e, m)), 18), "obs") == "schema"
+    act = P.encode_act(RUN, 1, 2, 0, np.zeros(e, np.int64), 4)
+    assert P.decode(act, "act", ctx).a.dtype == np.uint8
+    assert reason(P.encode_act(RUN, 1, 2, 0, np.full(e, 7), 4), "act") == "schema"
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=300) | st.builds(lambda x: wire.pack(x), st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**63 - 1) | st.floats() | st.text(max_size=8),
+    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c, max_size=5), max_leaves=20)))
+def test_decode_never_raises_anything_but_rejected(data):
+    _cfg, _env, ctx = _ctx()
+    for kind in ("nb", "obs", "act"):
+        try:
+            P.decode(data, kind, ctx)
+        except P.Rejected:
+            pass
+
+
+def test_encode_nb_many_decodes_like_encode_nb():
+    body = {"sy": np.arange(3.0), "sz": 0.5}
+    many = P.encode_nb_many(RUN, 3, 2, "alg2", 7, {2: body, 4: body, 5: None})
+    for dst, data in many.items():
+        a = wire.unpack(data)
+        b = wire.unpack(P.encode_nb(RUN, 3, dst, 2, "alg2", 7, body if dst != 5 else None))
+        assert a.keys() == b.keys()
+        for k in a:
+            if k == "body" and a[k] is not None:
+                assert np.array_equal(a[k]["sy"], b[k]["sy"]) and a[k]["sz"] == b[k]["sz"]
+            else:
+                assert a[k] == b[k]
+
+
+@pytest.mark.parametrize("kind,n,kappa", [("ring", 10, 1), ("line", 6, 2), ("grid", 9, 2), ("complete", 5, 1),
+                                          ("ring", 8, 3)])
+def test_relay_expectations_match_the_senders_plans(kind, n, kappa):
+    """What agent i accepts from neighbour k in hop r is exactly what k's plan routes to i."""
+    graph = build_graph(kind, n)
+    cfg = load_config(None, {"env": {"n_agents": n}, "params": {"kappa": kappa}})
+    spec = env_spec_of(build_env(cfg.env))
+    agents = [DistributedAgent(i, graph, spec, cfg.params, 0) for i in range(n)]
+    for i in range(n):
+        exp = relay_expectations(graph, i, kappa)
+        for k in graph.neighbours(i):
+            for hop, sends in enumerate(agents[k]._plan_relay()):
+                assert set(sends.get(i, ())) == set(exp.get((k, hop), ())), (i, k, hop)
+
+
+def test_run_config_roundtrip_and_session_configs(tmp_path):
+    cfg = load_config(None, {"env": {"n_agents": 4}})
+    net = default_network(4, run_id="abc", auth=True, deadlines=Deadlines(env_step_timeout_s=3))
+    path = tmp_path / "run_config.json"
+    write_run_config(path, cfg, net)
+    assert oct(path.stat().st_mode & 0o777) == "0o600"
+    cfg2, net2 = read_run_config(path)
+    assert cfg2 == cfg and net2 == net
+    data = json.loads(path.read_text())
+    assert set(data) == set(json.loads(cfg.model_dump_json())) | {"network"}
+    graph = build_graph("ring", 4)
+    conf, dict_file = agent_session_config(net, 2, graph.neighbours(2), tmp_path)
+    assert conf["mode"] == "peer" and conf["gateway"] == {"south": []}
+    assert conf["scouting"]["multicast"]["enabled"] is False and conf["scouting"]["gossip"]["enabled"] is False
+    assert conf["listen"]["endpoints"] == [net.agents[2]]
+    assert conf["connect"]["endpoints"] == [net.agents[1], net.env_server]  # lower-index neighbours + env
+    users = dict(ln.split(":", 1) for ln in dict_file.read_text().splitlines())
+    assert set(users) == {"agent-1", "agent-3"}  # only its neighbours may open a link to agent 2
+    conf, dict_file = env_session_config(net, tmp_path)
+    assert conf["connect"]["endpoints"] == []
+    assert len(dict_file.read_text().splitlines()) == 4
+
+
+def test_network_config_rejects_bad_values(tmp_path):
+    with pytest.raises(ValueError):
+        NetworkConfig(run_id="bad id", agents=["tcp/127.0.0.1:1"], env_server="tcp/127.0.0.1:2")
+    with pytest.raises(ValueError):
+        NetworkConfig(run_id="a", agents=["tcp/127.0.0.1:1", "tcp/127.0.0.1:1"], env_server="tcp/127.0.0.1:2")
+    with pytest.raises(ValueError):
+        NetworkConfig(run_id="a", agents=["127.0.0.1:1"], env_server="tcp/127.0.0.1:2")
+    path = tmp_path / "run_config.json"
+    path.write_text(json.dumps(json.loads(load_config(None, {}).model_dump_json())))
+    with pytest.raises(ConfigError, match="network"):
+        read_run_config(path)
