@@ -133,6 +133,24 @@ def cmd_plot(args) -> int:
     return plot.main(plot.PlotConfig(run_dirs=args.run_dirs, out=args.out))
 
 
+def cmd_launch(args) -> int:
+    from . import launch
+
+    return launch.main(launch.options_from_args(args))
+
+
+def cmd_agent(args) -> int:
+    from agent_node.process import run_agent
+
+    return run_agent(args.run_config, args.agent, args.run_dir)
+
+
+def cmd_env_server(args) -> int:
+    from env_server.process import run_env_server
+
+    return run_env_server(args.run_config, args.run_dir)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="momarl", description="Distributed multi-objective multi-agent RL")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -150,6 +168,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dirs", type=Path, nargs="+", help="run directories")
     p.add_argument("--out", type=Path, help="output folder (default: the first run directory)")
     p.set_defaults(func=cmd_plot)
+    from agent_node.process import add_agent_flags
+    from env_server.process import add_env_server_flags
+
+    from .launch import add_launch_flags
+
+    p = sub.add_parser("launch", help="train with one OS process per agent and an env server, over Zenoh")
+    add_launch_flags(p)
+    p.set_defaults(func=cmd_launch)
+    p = sub.add_parser("agent", help="one agent process of a `launch` run (reads its run_config.json)")
+    add_agent_flags(p)
+    p.set_defaults(func=cmd_agent)
+    p = sub.add_parser("env-server", help="the env-server process of a `launch` run")
+    add_env_server_flags(p)
+    p.set_defaults(func=cmd_env_server)
     return parser
 
 
