@@ -142,6 +142,9 @@ def run_tool(args: list[str], timeout: float) -> dict:
 
 
 # ----------------------------------------------------------------------------- an intruder
+INTRUDER_MARK = b"\xc1INTRUDER"  # 0xc1 is never used by msgpack: the payload is garbage to every receiver
+
+
 def _peer_conf(connect: list[str], user: str | None, password: str | None, listen: list[str] | None = None) -> dict:
     conf = _base(listen or [], connect)
     if user is not None:
@@ -160,8 +163,11 @@ def intruder(run_config: Path, connect: list[str], user: str | None, password: s
     seen: dict[str, int] = {}
     live: set[str] = set()
     try:
-        session.declare_subscriber(f"momarl/{net.run_id}/**", lambda s: seen.__setitem__(
-            str(s.key_expr), seen.get(str(s.key_expr), 0) + 1))
+        def on_sample(s):
+            if not s.payload.to_bytes().startswith(INTRUDER_MARK):  # not our own puts, delivered locally
+                seen[str(s.key_expr)] = seen.get(str(s.key_expr), 0) + 1
+
+        session.declare_subscriber(f"momarl/{net.run_id}/**", on_sample)
         session.liveliness().declare_subscriber(f"momarl/{net.run_id}/**", lambda s: live.add(str(s.key_expr)),
                                                 history=True)
         deadline = time.monotonic() + link_wait
@@ -174,7 +180,7 @@ def intruder(run_config: Path, connect: list[str], user: str | None, password: s
         rng = random.Random(1)
         while time.monotonic() < end:
             for p in pubs:
-                p.put(rng.randbytes(rng.randint(1, 64)))
+                p.put(INTRUDER_MARK + rng.randbytes(rng.randint(1, 64)))
                 sent += 1
             time.sleep(0.002)
         time.sleep(0.2)
@@ -327,7 +333,7 @@ def build_fuzz(run_config: Path, count: int, seed: int) -> list[tuple[str, bytes
         for j in env.graph.neighbours(i):
             targets.append((P.link_key(run, j, i), "nb", {**tpl["nb"], "src": j}, ctx, False))
             targets.append((P.link_key(run, j, i), "nb", {**tpl["relay"], "src": j, "body": {
-                "traj": {j: tpl["relay"]["body"]["traj"][j]}, "have": [j]}}, ctx, False))
+                "traj": {j: next(iter(tpl["relay"]["body"]["traj"].values()))}, "have": [j]}}, ctx, False))
         for k in non_nb[:1]:
             targets.append((P.link_key(run, k, i), "nb", {**tpl["nb"], "src": k}, ctx, True))
         targets.append((P.obs_key(run, i), "obs", tpl["obs"], ctx, False))

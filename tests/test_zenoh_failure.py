@@ -1,0 +1,75 @@
+"""A process of a `momarl launch` run dies: the launcher ends the others, names it, exits non-zero."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+
+from agent_node.testing import LaunchedRun, pid_alive, wait_for
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(120)]
+
+LONG = ["--agents", "4", "--iterations", "400", "--no-progress", "--eval-episodes", "5"]
+
+
+def small_toml(tmp_path):
+    p = tmp_path / "small.toml"
+    p.write_text("[params]\nhorizon = 4\nactor_episodes = 3\ncritic_episodes = 3\nconsensus_rounds = 10\n"
+                 "k_lambda = 3\n")
+    return p
+
+
+def start(tmp_path, name):
+    out = tmp_path / "runs"
+    return LaunchedRun([*LONG, "--config", str(small_toml(tmp_path)), "--out", str(out), "--run-name", name],
+                       out / name)
+
+
+def assert_all_gone(pids: dict, within: float = 10.0) -> None:
+    wait_for(lambda: not any(pid_alive(p) for p in pids.values()), within,
+             "every process of the run to be gone: " + str({n: p for n, p in pids.items() if pid_alive(p)}))
+
+
+@pytest.mark.parametrize("victim", ["agent_2", "env_server"])
+def test_killing_a_process_ends_the_run_and_names_it(tmp_path, victim):
+    with start(tmp_path, victim) as run:
+        run.wait_ready(60)
+        run.wait_iterations(2, 60)
+        pids = run.pids()
+        assert len(pids) == 5 and all(pid_alive(p) for p in pids.values())
+        t0 = time.monotonic()
+        os.kill(pids[victim], signal.SIGKILL)
+        rc = run.wait(timeout=20)
+        elapsed = time.monotonic() - t0
+        out = run.output()
+    assert rc != 0
+    assert elapsed < 10, elapsed
+    assert f"{victim} (pid {pids[victim]}) was killed by SIGKILL" in out, out
+    assert_all_gone(pids)
+
+
+def test_ctrl_c_ends_every_process(tmp_path):
+    with start(tmp_path, "sigint") as run:
+        run.wait_ready(60)
+        run.wait_iterations(1, 60)
+        pids = run.pids()
+        os.kill(run.proc.pid, signal.SIGINT)
+        rc = run.wait(timeout=20)
+        out = run.output()
+    assert rc == 130, out
+    assert "interrupted" in out
+    assert_all_gone(pids)
+
+
+def test_children_exit_when_the_launcher_is_killed(tmp_path):
+    """Even a SIGKILLed launcher (no clean-up at all) leaves no orphans: each child watches its parent."""
+    with start(tmp_path, "orphans") as run:
+        run.wait_ready(60)
+        pids = run.pids()
+        os.kill(run.proc.pid, signal.SIGKILL)
+        run.wait(timeout=10)
+        # do not let LaunchedRun's clean-up do the work: check before leaving the block
+        assert_all_gone(pids, within=10.0)
