@@ -1,0 +1,324 @@
+"""Benchmark a: paper reproduction (Section 5, Fig. 1(b,c)) — distributed Algorithm 3 vs the centralized
+MOAC baseline on the default setting (RunConfig defaults: N = 10 ring, kappa = 1, M = 3, T = 300).
+
+For every seed and both algorithms: `launch.run.train` (progress off) into a run directory under
+benchmarks/results/paper/runs/ (git-ignored), then from the run directories:
+  * per-iteration J^m estimate (metrics.jsonl j_mean, B actor episodes of pi_theta_t): mean over seeds with
+    a 95% Student-t band -> J_curves.png; ||g_t|| -> grad_norm.png;
+  * final J^m of the final theta_T by Monte Carlo (env_server.rollout.monte_carlo_returns via train's
+    final evaluation, --eval-episodes episodes, to absorption) with a 95% CI across seeds, and for the
+    distributed runs also the uniformly drawn iterate theta_T-hat of Algorithm 3 line 17;
+  * wall time per iteration (IterationRecord.wall_time), samples per iteration (checked equal).
+
+    python benchmarks/bench_paper.py            # 10 seeds, T = 300, 2000 evaluation episodes
+    python benchmarks/bench_paper.py --quick    # 2 seeds, T = 15, 200 episodes (smoke test)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import (  # noqa: E402
+    RESULTS,
+    ROOT,
+    command_line,
+    fmt,
+    fmt_ci,
+    machine_info,
+    machine_line,
+    md_table,
+    mean_ci95,
+    publish,
+    t_quantile_975,
+    welch_ci95,
+)
+
+from coordinator_free.params import AlgorithmParams  # noqa: E402
+from env_server.rollout import monte_carlo_returns  # noqa: E402
+from launch.config import RunConfig, build_env  # noqa: E402
+from launch.run import train  # noqa: E402
+
+NAME = "bench_paper"
+ALGORITHMS = ("distributed", "centralized")
+COLOURS = {"distributed": "tab:blue", "centralized": "tab:orange"}
+
+
+def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, eval_episodes: int) -> dict:
+    name = f"{algorithm}-s{seed}"
+    run_dir = runs_dir / name
+    if run_dir.exists():
+        shutil.rmtree(run_dir)  # results are regenerated from scratch
+    cfg = RunConfig(algorithm=algorithm, seed=seed, out=runs_dir, run_name=name, progress=False, params=params)
+    start = time.perf_counter()
+    summary = train(cfg, eval_episodes=eval_episodes, log=lambda *a, **k: None)
+    total = time.perf_counter() - start
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    out = {
+        "algorithm": algorithm,
+        "seed": seed,
+        "run_dir": str(run_dir.relative_to(ROOT)),
+        "summary": summary,
+        "train_call_s": total,
+        "j_mean": np.array([r["j_mean"] for r in records]),
+        "g_norm": np.array([r["g_norm"] for r in records]),
+        "wall_time": np.array([r["wall_time"] for r in records]),
+        "samples": np.array([r["samples"] for r in records]),
+        "bytes_per_agent": np.array([r["bytes_per_agent"] for r in records]),
+        "messages_per_agent": np.array([r["messages_per_agent"] for r in records]),
+    }
+    pol = np.load(run_dir / "policy.npz")
+    if "theta_t_hat" in pol.files:
+        env = build_env(cfg.env)
+        res = monte_carlo_returns(env, pol["theta_t_hat"], episodes=eval_episodes, horizon=None,
+                                  seed=seed + 2_000_003)
+        out["t_hat"] = int(pol["t_hat"])
+        out["t_hat_J"] = res["mean"].tolist()
+        out["t_hat_J_se"] = res["stderr"].tolist()
+    return out
+
+
+def band(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean over seeds (axis 0) and the 95% Student-t half-width."""
+    n = curves.shape[0]
+    mean = curves.mean(axis=0)
+    if n < 2:
+        return mean, np.zeros_like(mean)
+    return mean, t_quantile_975(n - 1) * curves.std(axis=0, ddof=1) / np.sqrt(n)
+
+
+def plot(runs: dict[str, list[dict]], out_dir: Path, iterations: int, setting: str, title: str) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.arange(1, iterations + 1)
+    n_obj = runs[ALGORITHMS[0]][0]["j_mean"].shape[1]
+    fig, axes = plt.subplots(1, n_obj, figsize=(4.8 * n_obj, 4.0), squeeze=False, sharey=True)
+    for m, ax in enumerate(axes[0]):
+        for alg in ALGORITHMS:
+            curves = np.stack([r["j_mean"][:, m] for r in runs[alg]])
+            mean, half = band(curves)
+            c = COLOURS[alg]
+            ax.fill_between(t, mean - half, mean + half, color=c, alpha=0.25, linewidth=0)
+            ax.plot(t, mean, color=c, linewidth=1.4, label=f"{alg} (mean of {len(runs[alg])} seeds, 95% CI)")
+            finals = np.array([r["summary"]["final_J"][m] for r in runs[alg]])
+            fm, fh = mean_ci95(finals)
+            ax.errorbar([iterations + 4], [fm], yerr=[fh] if np.isfinite(fh) else None, fmt="o", color=c,
+                        capsize=3, markersize=4)
+        ax.set_title(rf"$J^{{{m + 1}}}(\theta_t)$, objective {m + 1}")
+        ax.set_xlabel("iteration $t$ (dot at the right: final $J^m$ by Monte Carlo)")
+        ax.grid(True, alpha=0.3)
+    axes[0][0].set_ylabel(r"per-iteration estimate of $J^m(\theta_t)$")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, frameon=False)
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    paths = [out_dir / f"J_curves_{setting}.png"]
+    fig.savefig(paths[0], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for alg in ALGORITHMS:
+        curves = np.stack([r["g_norm"] for r in runs[alg]])
+        mean, half = band(curves)
+        c = COLOURS[alg]
+        floor = 1e-8  # a zero norm (a saturated softmax) is drawn at this floor of the log axis
+        ax.fill_between(t, np.maximum(mean - half, floor), np.maximum(mean + half, floor), color=c, alpha=0.25,
+                        linewidth=0)
+        ax.plot(t, np.maximum(mean, floor), color=c, linewidth=1.4, label=f"{alg} (mean, 95% CI)")
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration $t$")
+    ax.set_ylabel(r"$\|g_t\|_2$")
+    ax.set_title(r"$\|g_t\|_2$ (0 drawn at 1e-8), " + title, fontsize="small")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    paths.append(out_dir / f"grad_norm_{setting}.png")
+    fig.savefig(paths[1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+SETTINGS = {
+    "default": ({}, "AlgorithmParams defaults (critic eta_w_schedule = visit_harmonic)"),
+    "constant_eta_w": ({"eta_w_schedule": "constant"},
+                       "defaults but eta_w_schedule = constant (the paper's constant TD rate), both algorithms"),
+}
+
+
+def run_setting(setting: str, overrides: dict, n_seeds: int, iterations: int, eval_episodes: int,
+                out_dir: Path) -> tuple[dict, dict[str, list[dict]]]:
+    params = AlgorithmParams(**{"iterations": iterations, **overrides})
+    runs_dir = out_dir / "runs" / setting
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    runs: dict[str, list[dict]] = {a: [] for a in ALGORITHMS}
+    for seed in range(n_seeds):
+        for alg in ALGORITHMS:
+            r = run_one(alg, seed, params, runs_dir, eval_episodes)
+            runs[alg].append(r)
+            j = r["summary"]["final_J"]
+            print(f"[{setting}] {alg:12s} seed {seed}: final J = {np.round(j, 3).tolist()}, "
+                  f"{r['wall_time'].mean():.4f} s/it, train() {r['train_call_s']:.1f} s", flush=True)
+
+    samples = {a: sorted({int(s) for r in runs[a] for s in r["samples"]}) for a in ALGORITHMS}
+    equal_samples = all(len(v) == 1 for v in samples.values()) and len({v[0] for v in samples.values()}) == 1
+    n_obj = runs["distributed"][0]["j_mean"].shape[1]
+    stats: dict = {"params": params.__dict__, "samples_per_iteration": samples, "equal_samples": equal_samples,
+                   "per_algorithm": {}, "difference_distributed_minus_centralized": []}
+    for alg in ALGORITHMS:
+        finals = np.array([r["summary"]["final_J"] for r in runs[alg]])  # (S, M)
+        last20 = np.array([r["j_mean"][-20:].mean(axis=0) for r in runs[alg]])
+        wall = np.array([r["wall_time"].mean() for r in runs[alg]])
+        d = {
+            "final_J_per_seed": finals.tolist(),
+            "final_J_mc_se_per_seed": [r["summary"]["final_J_se"] for r in runs[alg]],
+            "final_J_mean_ci95": [mean_ci95(finals[:, m]) for m in range(n_obj)],
+            "last20_estimate_mean_ci95": [mean_ci95(last20[:, m]) for m in range(n_obj)],
+            "first_iteration_estimate_mean_ci95": [mean_ci95([r["j_mean"][0, m] for r in runs[alg]])
+                                                   for m in range(n_obj)],
+            "wall_time_per_iteration_s_mean_ci95": mean_ci95(wall),
+            "train_call_s_per_seed": [r["train_call_s"] for r in runs[alg]],
+            "g_norm_first_iteration_mean": float(np.mean([r["g_norm"][0] for r in runs[alg]])),
+            "g_norm_last20_mean_ci95": mean_ci95([r["g_norm"][-20:].mean() for r in runs[alg]]),
+            "samples_per_iteration": samples[alg],
+            "messages_per_agent_per_iteration": float(np.mean([r["messages_per_agent"].mean() for r in runs[alg]])),
+            "bytes_per_agent_per_iteration": float(np.mean([r["bytes_per_agent"].mean() for r in runs[alg]])),
+            "run_dirs": [r["run_dir"] for r in runs[alg]],
+        }
+        if alg == "distributed" and "t_hat_J" in runs[alg][0]:
+            th = np.array([r["t_hat_J"] for r in runs[alg]])
+            d["t_hat_per_seed"] = [r["t_hat"] for r in runs[alg]]
+            d["t_hat_J_per_seed"] = th.tolist()
+            d["t_hat_J_mean_ci95"] = [mean_ci95(th[:, m]) for m in range(n_obj)]
+        stats["per_algorithm"][alg] = d
+    fd = np.array(stats["per_algorithm"]["distributed"]["final_J_per_seed"])
+    fc = np.array(stats["per_algorithm"]["centralized"]["final_J_per_seed"])
+    for m in range(n_obj):
+        diff, half, p = welch_ci95(fd[:, m], fc[:, m])
+        stats["difference_distributed_minus_centralized"].append(
+            {"objective": m + 1, "diff": diff, "ci95_half": half, "welch_p": p})
+    stats["distributed_higher_in_every_objective_95ci"] = all(
+        x["diff"] - x["ci95_half"] > 0 for x in stats["difference_distributed_minus_centralized"])
+    return stats, runs
+
+
+def setting_markdown(setting: str, title: str, stats: dict, pngs: list[Path], n_seeds: int) -> str:
+    n_obj = len(stats["difference_distributed_minus_centralized"])
+    pa = stats["per_algorithm"]
+    rows = []
+    for alg in ALGORITHMS:
+        rows.append([f"{alg}, J estimate at t = 1"] + [fmt_ci(*pa[alg]["first_iteration_estimate_mean_ci95"][m])
+                                                      for m in range(n_obj)])
+    for alg in ALGORITHMS:
+        rows.append([f"**{alg}, final θ_T (Monte Carlo)**"] + [fmt_ci(*pa[alg]["final_J_mean_ci95"][m])
+                                                              for m in range(n_obj)])
+    if "t_hat_J_mean_ci95" in pa["distributed"]:
+        rows.append(["distributed, uniform iterate θ_T̂ (Monte Carlo)"] +
+                    [fmt_ci(*pa["distributed"]["t_hat_J_mean_ci95"][m]) for m in range(n_obj)])
+    rows.append(["difference distributed − centralized, final θ_T (Welch 95% CI, p)"] +
+                [f"{x['diff']:+.3f} ± {x['ci95_half']:.3f} (p = {x['welch_p']:.2g})"
+                 for x in stats["difference_distributed_minus_centralized"]])
+    table_j = md_table(["", *[f"J^{m + 1}" for m in range(n_obj)]], rows)
+    rows2 = []
+    for alg in ALGORITHMS:
+        d = pa[alg]
+        rows2.append([alg, ", ".join(str(s) for s in d["samples_per_iteration"]),
+                      fmt_ci(*d["wall_time_per_iteration_s_mean_ci95"], digits=4),
+                      fmt(float(np.mean(d["train_call_s_per_seed"])), 1),
+                      f"{d['g_norm_first_iteration_mean']:.3g}",
+                      f"{d['g_norm_last20_mean_ci95'][0]:.3g} ± {d['g_norm_last20_mean_ci95'][1]:.2g}",
+                      fmt(d["messages_per_agent_per_iteration"], 0), fmt(d["bytes_per_agent_per_iteration"], 0)])
+    table_cost = md_table(["algorithm", "joint env steps / it.", "wall time / it. [s] (95% CI)",
+                           "train() incl. evaluation [s]", "‖g_1‖", "‖g_t‖, mean of last 20 it.",
+                           "messages / agent / it.", "bytes / agent / it."], rows2)
+    rows3 = []
+    for alg in ALGORITHMS:
+        for s, (fj, se) in enumerate(zip(pa[alg]["final_J_per_seed"], pa[alg]["final_J_mc_se_per_seed"],
+                                         strict=True)):
+            rows3.append([alg, s] + [f"{fj[m]:.3f} ± {1.96 * se[m]:.3f}" for m in range(n_obj)])
+    table_seeds = md_table(["algorithm", "seed", *[f"J^{m + 1} (MC ± 1.96 SE)" for m in range(n_obj)]], rows3)
+    rel = ["../" + p.relative_to(ROOT).as_posix() for p in pngs]  # docs/BENCHMARKS.md -> the PNGs
+    return "\n".join([
+        f"#### Setting `{setting}`: {title}",
+        "",
+        f"{n_seeds} seeds per algorithm; samples per iteration equal for both algorithms: "
+        f"**{stats['equal_samples']}** ({stats['samples_per_iteration']}).",
+        "",
+        table_j,
+        "",
+        f"Distributed higher than centralized in every objective (95% CI of the difference above 0): "
+        f"**{stats['distributed_higher_in_every_objective_95ci']}**.",
+        "",
+        table_cost,
+        "",
+        f"![J curves, {setting}]({rel[0]})",
+        "",
+        f"![grad norm, {setting}]({rel[1]})",
+        "",
+        "<details><summary>final J^m per seed</summary>",
+        "",
+        table_seeds,
+        "",
+        "</details>",
+    ])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="2 seeds, T = 15, 200 evaluation episodes")
+    ap.add_argument("--seeds", type=int, default=None, help="number of seeds (0..n-1); default 10 (quick: 2)")
+    ap.add_argument("--eval-episodes", type=int, default=None, help="Monte Carlo episodes (default 2000)")
+    ap.add_argument("--settings", default=",".join(SETTINGS), help=f"comma list of {', '.join(SETTINGS)}")
+    args = ap.parse_args()
+    quick = args.quick
+    n_seeds = args.seeds or (2 if quick else 10)
+    eval_episodes = args.eval_episodes or (200 if quick else 2000)
+    iterations = 15 if quick else AlgorithmParams().iterations
+    out_dir = (RESULTS / "quick" / "paper") if quick else (RESULTS / "paper")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    settings = [s for s in args.settings.split(",") if s]
+    unknown = [s for s in settings if s not in SETTINGS]
+    if unknown:
+        ap.error(f"unknown setting(s) {unknown}; choose from {list(SETTINGS)}")
+    info = machine_info()
+    cmd = command_line()
+    data: dict = {"benchmark": NAME, "command": cmd, "machine": info, "quick": quick, "seeds": list(range(n_seeds)),
+                  "iterations": iterations, "eval_episodes": eval_episodes, "settings": {}}
+    sections = []
+    start = time.perf_counter()
+    for setting in settings:
+        overrides, title = SETTINGS[setting]
+        stats, runs = run_setting(setting, overrides, n_seeds, iterations, eval_episodes, out_dir)
+        pngs = plot(runs, out_dir, iterations, setting, title)
+        stats["plots"] = [str(p.relative_to(ROOT)) for p in pngs]
+        data["settings"][setting] = stats
+        sections.append(setting_markdown(setting, title, stats, pngs, n_seeds))
+    data["total_wall_s"] = time.perf_counter() - start
+    md = "\n".join([
+        f"Command: `{cmd}` (total {data['total_wall_s'] / 60:.1f} min)",
+        "",
+        machine_line(info),
+        "",
+        f"Setting: RunConfig defaults (N = 10 ring, kappa = 1, M = 3, starts b1..b5, b1..b5), T = {iterations}, "
+        f"seeds {list(range(n_seeds))}, both algorithms with the same AlgorithmParams and the same sample budget. "
+        f"J at t = 1 and the curves: the per-iteration estimate (metrics.jsonl j_mean, B actor episodes). Final "
+        f"J^m: Monte Carlo with {eval_episodes} episodes of the final policy, run to absorption (train()'s "
+        f"evaluation). ± is the 95% Student-t CI across seeds; wall time is IterationRecord.wall_time.",
+        "",
+        *[s + "\n" for s in sections],
+    ])
+    publish(NAME, quick, data, md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,203 @@
+"""Benchmark b: per-agent cost vs N — the in-process distributed engine on a ring, kappa = 1 and 2, with the
+default AlgorithmParams (same per-iteration work at every N; only the number of iterations run is small).
+
+Every configuration runs in a fresh subprocess (`--worker`), so peak memory (ru_maxrss) does not mix
+between configurations. In the worker: build the env and the engine, run WARMUP iterations, then time
+DistributedEngine.run_iteration (CentralizedEngine.run_iteration for the baseline) until at least
+MIN_ITERS iterations and MIN_SECONDS seconds are measured. Reported per configuration:
+  * wall time per iteration (median over the measured iterations) and per agent (/ N);
+  * process CPU time per iteration and per agent (less sensitive to other jobs on the shared cores);
+  * peak RSS of the worker, and its increase over the RSS after imports (the engine's own memory).
+
+Target (issue 2): per-agent time at N = 1000 within 1.5x of N = 10.
+
+    python benchmarks/bench_scaling.py            # N = 10, 100, 1000; kappa = 1, 2; centralized
+    python benchmarks/bench_scaling.py --quick    # N = 10, 100 only, few iterations (smoke test)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, command_line, machine_info, machine_line, md_table, publish  # noqa: E402
+
+NAME = "bench_scaling"
+TARGET_RATIO = 1.5
+WARMUP = 2
+MIN_ITERS = 5
+MIN_SECONDS = 5.0
+MAX_ITERS = 200
+
+
+def rss_mb() -> float:
+    """Current resident set size (Linux /proc), MB."""
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except OSError:
+        return float("nan")
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KB on Linux
+
+
+def worker(algorithm: str, n: int, kappa: int, warmup: int, min_iters: int, min_seconds: float) -> dict:
+    import numpy as np
+
+    from coordinator_free.params import AlgorithmParams
+    from launch.config import EnvConfig, build_env
+    from launch.engine import CentralizedEngine, DistributedEngine
+
+    rss_imports = rss_mb()
+    peak_imports = peak_rss_mb()
+    params = AlgorithmParams(kappa=kappa)
+    env = build_env(EnvConfig(n_agents=n, graph="ring"))
+    t0 = time.perf_counter()
+    engine = (DistributedEngine if algorithm == "distributed" else CentralizedEngine)(env, params, 0)
+    build_s = time.perf_counter() - t0
+    rss_built = rss_mb()
+    t = 0
+    for _ in range(warmup):
+        t += 1
+        engine.run_iteration(t)
+    walls, cpus, recs = [], [], []
+    start = time.perf_counter()
+    while len(walls) < min_iters or (time.perf_counter() - start < min_seconds and len(walls) < MAX_ITERS):
+        t += 1
+        c0, w0 = time.process_time(), time.perf_counter()
+        rec = engine.run_iteration(t)
+        walls.append(time.perf_counter() - w0)
+        cpus.append(time.process_time() - c0)
+        recs.append(rec)
+    out = {
+        "algorithm": algorithm, "n": n, "kappa": kappa if algorithm == "distributed" else None,
+        "warmup": warmup, "iterations_measured": len(walls), "build_s": build_s,
+        "wall_per_it_median": float(np.median(walls)), "wall_per_it_min": float(np.min(walls)),
+        "wall_per_it_mean": float(np.mean(walls)), "cpu_per_it_median": float(np.median(cpus)),
+        "record_wall_time_median": float(np.median([r.wall_time for r in recs])),
+        "samples_per_it": recs[-1].samples,
+        "messages_per_agent": recs[-1].messages_per_agent, "bytes_per_agent": recs[-1].bytes_per_agent,
+        "rss_after_imports_mb": rss_imports, "peak_rss_after_imports_mb": peak_imports,
+        "rss_after_build_mb": rss_built, "rss_end_mb": rss_mb(), "peak_rss_mb": peak_rss_mb(),
+        "walls": walls, "cpus": cpus,
+    }
+    if algorithm == "distributed":
+        keys = [a.critic.n_keys for a in engine.agents]
+        out["critic_keys_per_agent_mean"] = float(np.mean(keys))
+        out["critic_keys_per_agent_max"] = int(np.max(keys))
+        out["feature_dim_per_agent"] = int(engine.agents[0].features.dim)
+    else:
+        out["critic_keys"] = int(engine.learner.critic.n_keys)
+    return out
+
+
+def run_config(algorithm: str, n: int, kappa: int, warmup: int, min_iters: int, min_seconds: float) -> dict:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", algorithm, str(n), str(kappa),
+           str(warmup), str(min_iters), str(min_seconds)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if proc.returncode != 0:
+        return {"algorithm": algorithm, "n": n, "kappa": kappa, "error": proc.stderr.strip().splitlines()[-1:]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="N = 10, 100; 1 warm-up + 2 measured iterations")
+    ap.add_argument("--worker", nargs=6, metavar=("ALG", "N", "KAPPA", "WARMUP", "MIN_ITERS", "MIN_S"),
+                    help=argparse.SUPPRESS)
+    ap.add_argument("--ns", default=None, help="comma list of N (default 10,100,1000)")
+    args = ap.parse_args()
+    if args.worker:
+        alg, n, kappa, warmup, min_iters, min_s = args.worker
+        print(json.dumps(worker(alg, int(n), int(kappa), int(warmup), int(min_iters), float(min_s))))
+        return 0
+    quick = args.quick
+    ns = [int(x) for x in (args.ns or ("10,100" if quick else "10,100,1000")).split(",")]
+    warmup, min_iters, min_s = (1, 2, 0.0) if quick else (WARMUP, MIN_ITERS, MIN_SECONDS)
+    info = machine_info()
+    cmd = command_line()
+    configs = [("distributed", n, k) for k in (1, 2) for n in ns] + [("centralized", n, 1) for n in ns]
+    results = []
+    start = time.perf_counter()
+    for alg, n, k in configs:
+        r = run_config(alg, n, k, warmup, min_iters, min_s)
+        results.append(r)
+        if "error" in r:
+            print(f"{alg} N={n} kappa={k}: FAILED {r['error']}", flush=True)
+        else:
+            print(f"{alg} N={n} kappa={k}: {r['wall_per_it_median']:.4f} s/it wall, "
+                  f"{1e3 * r['wall_per_it_median'] / n:.3f} ms/agent, "
+                  f"{1e3 * r['cpu_per_it_median'] / n:.3f} ms CPU/agent, "
+                  f"peak RSS {r['peak_rss_mb']:.0f} MB ({r['iterations_measured']} its)", flush=True)
+    total = time.perf_counter() - start
+
+    def base_of(r):
+        return next((b for b in results if b["algorithm"] == r["algorithm"] and b.get("kappa") == r.get("kappa")
+                     and b["n"] == min(ns) and "error" not in b), None)
+
+    rows, ratios = [], {}
+    for r in results:
+        if "error" in r:
+            rows.append([r["algorithm"], r["n"], r.get("kappa"), "failed: " + " ".join(r["error"])] + [""] * 11)
+            continue
+        b = base_of(r)
+        wall_pa = r["wall_per_it_median"] / r["n"]
+        cpu_pa = r["cpu_per_it_median"] / r["n"]
+        ratio_w = wall_pa / (b["wall_per_it_median"] / b["n"])
+        ratio_c = cpu_pa / (b["cpu_per_it_median"] / b["n"])
+        ratios[f"{r['algorithm']}-N{r['n']}-k{r.get('kappa')}"] = {"wall": ratio_w, "cpu": ratio_c}
+        grow = r["peak_rss_mb"] - r["rss_after_imports_mb"]
+        keys = (f"{r['critic_keys_per_agent_mean']:.0f} of {r['feature_dim_per_agent']}"
+                if r["algorithm"] == "distributed" else f"{r['critic_keys']} (global)")
+        rows.append([r["algorithm"], r["n"], r["kappa"] if r["kappa"] is not None else "—",
+                     r["iterations_measured"], f"{r['wall_per_it_median']:.4f}", f"{1e3 * wall_pa:.3f}",
+                     f"{1e3 * cpu_pa:.3f}", f"**{ratio_w:.2f}** / {ratio_c:.2f}",
+                     f"{r['peak_rss_mb']:.0f}", f"{grow:.1f}", f"{1024 * grow / r['n']:.1f}", keys,
+                     f"{r['messages_per_agent']:.0f}", f"{r['bytes_per_agent']:.0f}", f"{r['build_s']:.2f}"])
+    table = md_table(["algorithm", "N", "kappa", "its measured", "wall s / it (median)", "wall ms / agent / it",
+                      "CPU ms / agent / it", f"per-agent ratio vs N = {min(ns)} (wall / CPU)", "peak RSS [MB]",
+                      "peak RSS − RSS after imports [MB]", "… per agent [KB]", "critic keys / agent (of d_i)",
+                      "messages / agent / it", "bytes / agent / it", "engine build [s]"], rows)
+    big = max(ns)
+    verdicts = []
+    for k in (1, 2):
+        key = f"distributed-N{big}-k{k}"
+        if key in ratios:
+            ok = ratios[key]["wall"] <= TARGET_RATIO
+            verdicts.append(f"kappa = {k}: per-agent wall time at N = {big} is {ratios[key]['wall']:.2f}x N = "
+                            f"{min(ns)} (CPU {ratios[key]['cpu']:.2f}x) -> target ≤ {TARGET_RATIO}x "
+                            f"**{'met' if ok else 'missed'}**")
+    md = "\n".join([
+        f"Command: `{cmd}` (total {total / 60:.1f} min)",
+        "",
+        machine_line(info),
+        "",
+        f"Ring, default AlgorithmParams (H = 20, 10 + 10 episodes, Algorithm 2 with K_lambda = 10, L = 40), "
+        f"seed 0; one fresh subprocess per row; {warmup} warm-up iterations, then at least {min_iters} "
+        f"iterations and {min_s:g} s measured; time = median over the measured iterations of the "
+        f"run_iteration call. Memory: ru_maxrss of the subprocess; the RSS after imports (numpy, scipy, "
+        f"pydantic, ...) is subtracted in the next column.",
+        "",
+        table,
+        "",
+        *[f"- {v}" for v in verdicts],
+    ])
+    data = {"benchmark": NAME, "command": cmd, "machine": info, "quick": quick, "ns": ns, "warmup": warmup,
+            "min_iters": min_iters, "min_seconds": min_s, "target_ratio": TARGET_RATIO, "results": results,
+            "per_agent_ratios": ratios, "total_wall_s": total}
+    publish(NAME, quick, data, md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
