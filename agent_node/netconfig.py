@@ -37,9 +37,11 @@ class Deadlines(BaseModel):
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
 
     env_step_timeout_s: float = Field(30.0, gt=0)
-    """Agent: longest wait for the env server's reply to one request (then it exits with an error).
-    Env server: longest wait, after the first action of a step arrived, for the other agents' actions
+    """Env server: longest wait, after the first action of a step arrived, for the other agents' actions
     (then the missing ones are replaced by `missing_action`, or the server stops if that is null)."""
+    env_reply_timeout_s: float | None = Field(None, gt=0)
+    """Agent: longest wait for the env server's reply to one request, then it exits with an error; must exceed
+    env_step_timeout_s (the server may wait that long for a slow agent). None: 2 * env_step_timeout_s + 1."""
     neighbour_round_timeout_s: float = Field(10.0, gt=0)
     """Agent: longest wait for the neighbours' messages of one round; at the deadline the agent goes on with
     what arrived (the state machine substitutes stale values and counts the miss)."""
@@ -48,6 +50,16 @@ class Deadlines(BaseModel):
     the launcher: longest wait for the whole run to be ready."""
     idle_timeout_s: float = Field(600.0, gt=0)
     """Env server: longest time without any valid action (e.g. all agents gone); then it exits with an error."""
+
+    @model_validator(mode="after")
+    def _reply_after_step(self) -> Deadlines:
+        if self.env_reply_timeout_s is not None and self.env_reply_timeout_s <= self.env_step_timeout_s:
+            raise ValueError("env_reply_timeout_s must exceed env_step_timeout_s")
+        return self
+
+    @property
+    def env_reply_s(self) -> float:
+        return self.env_reply_timeout_s if self.env_reply_timeout_s is not None else 2 * self.env_step_timeout_s + 1
 
 
 class UsrPwdAuth(BaseModel):

@@ -40,6 +40,7 @@ from .runtime import (
     atomic_save_npy,
     atomic_write_json,
     callback_factory,
+    configure_zenoh_runtime,
     install_signal_handlers,
     percentiles,
     rejected_view,
@@ -90,7 +91,6 @@ class AgentHost:
         self.inbox = Inbox()
         # receive state
         self.alive: set[str] = set()
-        self.seen: set[str] = set()
         self.startup_s: float | None = None
         self.nb_buf: dict[tuple, dict[int, dict]] = {}
         self.nb_buffered = 0
@@ -107,7 +107,6 @@ class AgentHost:
             who = key.removeprefix(f"momarl/{self.rid}/")
             if data:
                 self.alive.add(who)
-                self.seen.add(who)
             else:
                 self.alive.discard(who)
                 if who.startswith("alive/"):
@@ -189,7 +188,7 @@ class AgentHost:
         self.act_pub.put(data)
         self.counters.add("env_messages_sent")
         self.counters.add("env_bytes_sent", len(data))
-        deadline = start + (self.dl.startup_timeout_s if first else self.dl.env_step_timeout_s)
+        deadline = start + (self.dl.startup_timeout_s + self.dl.env_reply_s if first else self.dl.env_reply_s)
         pos = (req.t, req.h)
         while pos not in self.obs_buf:
             if "alive/env" not in self.alive:
@@ -300,10 +299,13 @@ class AgentHost:
             self.startup_s = time.monotonic() - t0
             self.log.info("ready after %.3f s (neighbours %s)", self.startup_s, list(self.neighbours))
             for t in range(1, self.cfg.params.iterations + 1):
-                start = time.perf_counter()
+                start, cpu0, main0 = time.perf_counter(), time.process_time(), time.thread_time()
                 self._iteration(t)
                 self._drain()
-                reports.write(self._report(t, time.perf_counter() - start))
+                rec = self._report(t, time.perf_counter() - start)
+                rec["cpu_s"] = time.process_time() - cpu0  # this process, all threads (Zenoh's included)
+                rec["main_thread_cpu_s"] = time.thread_time() - main0
+                reports.write(rec)
             atomic_save_npy(self.out_dir / f"theta_{self.i}.npy", self.agent.theta)
             if self.agent.theta_at_t_hat is not None:
                 atomic_save_npy(self.out_dir / f"theta_t_hat_{self.i}.npy", self.agent.theta_at_t_hat)
@@ -368,6 +370,7 @@ def run_agent(run_config: Path, agent: int, run_dir: Path | None = None) -> int:
     log = setup_logging(f"agent-{agent}")
     install_signal_handlers()
     start_parent_watchdog()
+    configure_zenoh_runtime()
     try:
         from launch.config import ConfigError
 

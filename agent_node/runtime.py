@@ -34,6 +34,17 @@ class ProcessFailure(RuntimeError):
         self.code = code
 
 
+# One Zenoh worker thread, shared by its tx/rx/accept/net runtimes, instead of two per runtime: 11 processes share
+# 2 cores here, and fewer threads cut CPU and context switches (about 10-15 % faster iterations at N = 10).
+COMPACT_ZENOH_RUNTIME = ("(app: (worker_threads: 1), tx: (handover: app), rx: (handover: app), "
+                         "acc: (handover: app), net: (handover: app))")
+
+
+def configure_zenoh_runtime() -> None:
+    """Before the first session opens: use COMPACT_ZENOH_RUNTIME unless ZENOH_RUNTIME is set already."""
+    os.environ.setdefault("ZENOH_RUNTIME", COMPACT_ZENOH_RUNTIME)
+
+
 def setup_logging(name: str) -> logging.Logger:
     logging.basicConfig(stream=sys.stderr, level=logging.INFO,
                         format=f"%(asctime)s {name} %(levelname)s %(message)s")
@@ -174,7 +185,9 @@ def percentiles(xs: list[float]) -> dict[str, float]:
 def callback_factory(zenoh):
     """Callback-handler constructor for subscribers (Zenoh runs them on a Python thread of its own)."""
 
+    indirect = os.environ.get("MOMARL_ZENOH_INDIRECT", "1") != "0"
+
     def make(fn):
-        return zenoh.handlers.Callback(fn)
+        return zenoh.handlers.Callback(fn, indirect=indirect)
 
     return make

@@ -393,6 +393,9 @@ def pingpong(role: str, listen: str, connect: str, count: int, size: int, expres
 
     import zenoh
 
+    from .runtime import configure_zenoh_runtime
+
+    configure_zenoh_runtime()  # the agents' runtime settings
     session = open_session(_base([listen], [connect] if role == "ping" else []))
     q: queue.SimpleQueue = queue.SimpleQueue()
     try:
@@ -401,7 +404,7 @@ def pingpong(role: str, listen: str, connect: str, count: int, size: int, expres
         live: queue.SimpleQueue = queue.SimpleQueue()
         session.liveliness().declare_subscriber(f"pp/alive/{'pong' if role == 'ping' else 'ping'}",
                                                 zenoh.handlers.Callback(lambda s: live.put(1)), history=True)
-        session.liveliness().declare_token(f"pp/alive/{role}")
+        token = session.liveliness().declare_token(f"pp/alive/{role}")  # noqa: F841 (kept alive)
         live.get(timeout=20)
         pub = session.declare_publisher(other, congestion_control=zenoh.CongestionControl.BLOCK, express=express)
         payload = b"x" * size

@@ -34,6 +34,7 @@ from agent_node.runtime import (
     ProcessFailure,
     atomic_write_json,
     callback_factory,
+    configure_zenoh_runtime,
     install_signal_handlers,
     rejected_view,
     setup_logging,
@@ -178,17 +179,22 @@ class EnvServerHost:
         start = time.perf_counter()
         self._collect(t, -1)
         states = self.core.begin(t)
+        begin_epoch = time.time()
         self._reply(t, -1, states, None)
+        first_step_epoch = None
         for h in range(self.cfg.params.horizon):
             slot = self._collect(t, h)
             actions = np.stack([np.asarray(slot[i], dtype=np.int64) for i in range(self.n)], axis=1)
             nxt, rew = self.core.step(actions)
+            if first_step_epoch is None:
+                first_step_epoch = time.time()
             self._reply(t, h, nxt, rew)
         ret = self.core.finish()
         d = self.counters.delta()
         return {
             "t": t, "j_mean": ret.j_mean.tolist(), "j_se": ret.j_se.tolist(), "samples": int(ret.env_steps),
             "env_wall_time": time.perf_counter() - start,
+            "begin_epoch": begin_epoch, "first_step_epoch": first_step_epoch,
             "messages_sent": d.get("messages_sent", 0), "bytes_sent": d.get("bytes_sent", 0),
             "received": d.get("received", 0), "rejected": rejected_view(d),
             "rejected_total": sum(rejected_view(d).values()), "stale": d.get("stale", 0),
@@ -242,6 +248,7 @@ def run_env_server(run_config: Path, run_dir: Path | None = None) -> int:
     log = setup_logging("env-server")
     install_signal_handlers()
     start_parent_watchdog()
+    configure_zenoh_runtime()
     try:
         from launch.config import ConfigError
 

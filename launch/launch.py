@@ -293,6 +293,7 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     start = time.perf_counter()
     ready_at = None
     ready_deadline = time.monotonic() + opts.deadlines.startup_timeout_s + 10.0
+    spawned_epoch = time.time()
     try:
         group.start()
         atomic_write_json(run_dir / "pids.json", {c.name: c.pid for c in group.children})
@@ -355,10 +356,16 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
         "run_dir": str(run_dir),
         "runtime": "zenoh",
         "startup_s": ready_at,
+        "startup_to_first_step_s": _first_step(run_dir) - spawned_epoch,
         "network": network_totals(run_dir, n),
     }
     atomic_write_json(run_dir / "summary.json", summary)
     return summary
+
+
+def _first_step(run_dir: Path) -> float:
+    with open(run_dir / "env_metrics.jsonl") as f:
+        return float(json.loads(f.readline())["first_step_epoch"])
 
 
 def network_totals(run_dir: Path, n: int) -> dict:
@@ -382,7 +389,8 @@ def add_launch_flags(p: argparse.ArgumentParser) -> None:
     add_train_flags(p)
     p.add_argument("--auth", action="store_true", help="Zenoh usrpwd authentication: only neighbours may connect")
     p.add_argument("--host", default="127.0.0.1", help="address every process listens on (default 127.0.0.1)")
-    p.add_argument("--env-step-timeout", type=float, help="deadline (s) for an env step (default 30)")
+    p.add_argument("--env-step-timeout", type=float,
+                   help="env server: wait (s) for late actions of a step (default 30); agents: 2x + 1 s for a reply")
     p.add_argument("--neighbour-timeout", type=float, help="deadline (s) for one neighbour round (default 10)")
     p.add_argument("--startup-timeout", type=float, help="deadline (s) for all processes to be ready (default 60)")
 

@@ -73,3 +73,30 @@ def test_children_exit_when_the_launcher_is_killed(tmp_path):
         run.wait(timeout=10)
         # do not let LaunchedRun's clean-up do the work: check before leaving the block
         assert_all_gone(pids, within=10.0)
+
+
+def test_frozen_agent_makes_the_others_use_their_deadlines(tmp_path):
+    """SIGSTOP an agent for a while: its neighbours close rounds at the deadline (stale values, counted), the
+    env server steps with the default action for it, and once resumed it catches up; the run completes."""
+    out = tmp_path / "runs"
+    args = ["--agents", "4", "--iterations", "60", "--no-progress", "--eval-episodes", "5", "--config",
+            str(small_toml(tmp_path)), "--out", str(out), "--run-name", "frozen", "--neighbour-timeout", "0.1",
+            "--env-step-timeout", "0.3"]
+    with LaunchedRun(args, out / "frozen") as run:
+        run.wait_ready(60)
+        run.wait_iterations(2, 60)
+        pid = run.pids()["agent_2"]
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            k = (out / "frozen" / "env_metrics.jsonl").read_bytes().count(b"\n")
+            run.wait_iterations(k + 1, 30)  # the others go on without it
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        rc = run.wait(timeout=90)
+        assert rc == 0, run.output()
+    import json
+
+    net = [json.loads(x) for x in (out / "frozen" / "net_metrics.jsonl").read_text().splitlines()]
+    assert sum(r["round_deadline_misses"] for r in net) > 0
+    assert sum(r["missing_actions"] for r in net) > 0
+    assert sum(r["stale"] for r in net) > 0  # what agent 2 sent late was dropped as stale

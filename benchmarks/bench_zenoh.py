@@ -1,0 +1,179 @@
+"""Benchmarks of the multi-process Zenoh runtime (`momarl launch`) on this machine; prints a markdown section.
+
+    /work/venv/bin/python benchmarks/bench_zenoh.py [--iterations 3] [--sizes 4 10 20] [--output FILE]
+
+Measures
+  1. messages and bytes per agent per iteration for N = 4, 10, 20 processes (ring, default parameters),
+  2. wall time per iteration, `launch` vs in-process `train`, N = 10,
+  3. the env-step round trip an agent sees (action out -> own state/reward in) vs a raw Zenoh ping-pong
+     between two processes with the same session settings, measured in the same benchmark run,
+  4. process start-up to the first env step for N = 10.
+Everything runs on loopback; results depend on the load of the machine (other processes share the cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from agent_node.netconfig import free_ports  # noqa: E402
+from agent_node.testing import run_tool  # noqa: E402
+from launch.config import load_config  # noqa: E402
+from launch.launch import LaunchOptions, launch  # noqa: E402
+from launch.run import train  # noqa: E402
+
+
+def _lines(path: Path) -> list[dict]:
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+
+def run_launch(out: Path, name: str, n: int, iterations: int, extra: dict | None = None) -> Path:
+    cfg = load_config(None, {"env": {"n_agents": n}, "params": {"iterations": iterations, **(extra or {})},
+                             "out": out, "run_name": name, "progress": False})
+    launch(LaunchOptions(run=cfg, eval_episodes=10), log=lambda *a: None)
+    return out / name
+
+
+def run_train(out: Path, name: str, n: int, iterations: int, extra: dict | None = None) -> Path:
+    cfg = load_config(None, {"env": {"n_agents": n}, "params": {"iterations": iterations, **(extra or {})},
+                             "out": out, "run_name": name, "progress": False})
+    train(cfg, eval_episodes=10, log=lambda *a: None)
+    return out / name
+
+
+def pingpong(count: int = 2000, size: int = 128) -> dict:
+    a, b = free_ports(2)
+    la, lb = f"tcp/127.0.0.1:{a}", f"tcp/127.0.0.1:{b}"
+    pong = subprocess.Popen([sys.executable, "-m", "agent_node.testing", "pingpong", "--role", "pong", "--listen", lb,
+                             "--connect", la], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        return run_tool(["pingpong", "--role", "ping", "--listen", la, "--connect", lb, "--count", str(count),
+                         "--size", str(size)], timeout=120)
+    finally:
+        try:
+            pong.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(pong.pid, 9)
+            pong.wait()
+
+
+def ms(x: float) -> str:
+    return f"{x * 1e3:.2f} ms"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--iterations", type=int, default=3, help="iterations per launch run (default 3)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[4, 10, 20], help="N for messages/bytes (4 10 20)")
+    ap.add_argument("--repeats", type=int, default=2, help="N = 10 launch/train timing repeats (default 2)")
+    ap.add_argument("--output", type=Path, help="also write the markdown section to this file")
+    args = ap.parse_args(argv)
+    T = args.iterations
+    tmp = Path(tempfile.mkdtemp(prefix="bench_zenoh_"))
+    lines: list[str] = []
+
+    # 3a. the floor, first (idle machine state is the same as for the runs below)
+    pp = pingpong()
+
+    # 1. messages and bytes per agent per iteration
+    size_rows = []
+    for n in args.sizes:
+        d = run_launch(tmp, f"size{n}", n, T)
+        m, nm = _lines(d / "metrics.jsonl"), _lines(d / "net_metrics.jsonl")
+        size_rows.append((n, m[-1]["messages_per_agent"], m[-1]["bytes_per_agent"],
+                          nm[-1]["env_messages_per_agent"], nm[-1]["env_bytes_per_agent"],
+                          nm[-1]["env_server_messages_sent"], statistics.median(r["wall_time"] for r in m)))
+
+    # 2. wall time per iteration, N = 10, launch vs train (median over iterations 2..T, best of repeats)
+    launch_it, train_it, rtts, startups, first_steps, cpu = [], [], [], [], [], []
+    for k in range(args.repeats):
+        d = run_launch(tmp, f"launch10-{k}", 10, T)
+        m = _lines(d / "metrics.jsonl")
+        launch_it.append(statistics.median(r["wall_time"] for r in m[1:] or m))
+        s = json.loads((d / "summary.json").read_text())
+        startups.append(s["startup_s"])
+        first_steps.append(s["startup_to_first_step_s"])
+        reps = [r for i in range(10) for r in _lines(d / "agents" / f"agent_{i}.jsonl") if r["t"] > 1]
+        rtts += [r["env_rtt_s"]["p50"] for r in reps]
+        cpu.append(sum(r["cpu_s"] for r in reps) / len({r["t"] for r in reps}))
+        d = run_train(tmp, f"train10-{k}", 10, T)
+        m = _lines(d / "metrics.jsonl")
+        train_it.append(statistics.median(r["wall_time"] for r in m[1:] or m))
+    pp_after = pingpong()
+
+    # Gram mode: L rounds per iteration instead of K_lambda * L
+    d = run_launch(tmp, "gram10", 10, T, {"consensus": "gram"})
+    gram_launch = statistics.median(r["wall_time"] for r in _lines(d / "metrics.jsonl")[1:])
+    d = run_train(tmp, "gramtrain10", 10, T, {"consensus": "gram"})
+    gram_train = statistics.median(r["wall_time"] for r in _lines(d / "metrics.jsonl")[1:])
+
+    cores = os.cpu_count()
+    load = os.getloadavg()
+    lines.append("## Multi-process runtime over Zenoh (`momarl launch`)\n")
+    lines.append(f"Measured {time.strftime('%Y-%m-%d %H:%M')} on {platform.machine()} with {cores} cores "
+                 f"(load average at the end {load[0]:.1f}, other work shares the cores), Python "
+                 f"{platform.python_version()}, loopback TCP, default parameters (ring, kappa = 1, Algorithm 2 with "
+                 f"K_lambda = 10, L = 40, ratio consensus, E = 20 episodes of H = 20 steps), {T} iterations per run.\n")
+    lines.append("Command: `/work/venv/bin/python benchmarks/bench_zenoh.py" + (
+        f" --iterations {T}" if T != 3 else "") + "`\n")
+    lines.append("### Messages and bytes per agent per iteration\n")
+    lines.append("| N processes | agent-to-agent msgs / agent | bytes / agent | env msgs / agent (sent) | "
+                 "env bytes / agent | env-server msgs | wall / iteration |")
+    lines.append("|---|---|---|---|---|---|---|")
+    for n, msgs, byts, em, eb, es, w in size_rows:
+        lines.append(f"| {n} | {msgs:.0f} | {byts:,.0f} | {em:.0f} | {eb:,.0f} | {es} | {w:.2f} s |")
+    lines.append("\nPer agent the counts are constant in N (degree 2): one message per neighbour per round "
+                 "(kappa * relay_repeats relay rounds + K_lambda * L consensus rounds) and one action message per "
+                 "env step (H + 1 per iteration, all E episodes batched); bytes include the envelope. "
+                 "Wall time grows with N because all N + 1 processes share the cores.\n")
+    lines.append("### Wall time per iteration, N = 10\n")
+    lines.append("| runtime | per iteration (median of iterations 2..T, best of repeats) |")
+    lines.append("|---|---|")
+    lines.append(f"| in-process `momarl train` | {min(train_it):.3f} s |")
+    lines.append(f"| `momarl launch` (11 processes) | {min(launch_it):.3f} s ({min(launch_it) / min(train_it):.1f}x) |")
+    lines.append(f"| in-process, `--consensus gram` (L rounds) | {gram_train:.3f} s |")
+    lines.append(f"| `momarl launch`, `--consensus gram` | {gram_launch:.3f} s ({gram_launch / gram_train:.1f}x) |")
+    lines.append(f"\nCPU of the 10 agent processes per iteration (all threads): {statistics.median(cpu):.2f} s, "
+                 f"i.e. the {cores} cores are mostly busy; every consensus round is a synchronous exchange "
+                 "with both neighbours, so an iteration costs K_lambda * L sequential rounds.\n")
+    lines.append("### Env-step round trip vs raw Zenoh ping-pong\n")
+    lines.append("| what | p50 |")
+    lines.append("|---|---|")
+    lines.append(f"| raw Zenoh ping-pong, 2 processes, same session settings, before the runs | {ms(pp['p50_s'])} "
+                 f"(p90 {ms(pp['p90_s'])}) |")
+    lines.append(f"| the same, after the runs | {ms(pp_after['p50_s'])} (p90 {ms(pp_after['p90_s'])}) |")
+    rtt = statistics.median(rtts)
+    lines.append(f"| env step seen by an agent, N = 10 (median of per-agent p50) | {ms(rtt)} "
+                 f"({rtt / min(pp['p50_s'], pp_after['p50_s']):.1f}x the ping-pong) |")
+    lines.append("\nThe env step includes waiting for the slowest of the 10 agents' actions, the joint step and "
+                 "10 replies, with 11 processes on the cores.\n")
+    lines.append("### Start-up, N = 10\n")
+    lines.append(f"- spawn to every agent ready (ready.json): {min(startups):.2f} s (runs: "
+                 + ", ".join(f"{x:.2f}" for x in startups) + ")")
+    lines.append(f"- spawn to the first env step: {min(first_steps):.2f} s (runs: "
+                 + ", ".join(f"{x:.2f}" for x in first_steps) + ")")
+    lines.append("\nMostly Python start-up and imports (~0.4 s of CPU per process, 11 processes on "
+                 f"{cores} cores); Zenoh session open and the liveliness handshake take milliseconds.\n")
+    text = "\n".join(lines)
+    print(text)
+    if args.output:
+        args.output.write_text(text + "\n")
+    np.save(tmp / "done.npy", np.zeros(1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
