@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator, model_validator
 
@@ -359,8 +360,8 @@ def encode_nb_many(run: str, src: int, t: int, phase: str, rnd: int,
     A msgpack map is its entries one after the other, so the envelope is assembled from packed pieces;
     the bytes decode to exactly what encode_nb gives.
     """
-    common = wire.pack({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src, "t": t, "phase": phase,
-                        "rnd": rnd})[1:]  # 7 entries without the map header
+    common = _packb({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src, "t": t, "phase": phase,
+                     "rnd": rnd})[1:]  # 7 entries without the map header
     packed: dict[int, bytes] = {}
     out = {}
     for dst, body in bodies.items():
@@ -375,14 +376,24 @@ _DST = wire.pack("dst")
 _BODY = wire.pack("body")
 
 
+def _ext(a: np.ndarray | None):
+    return None if a is None else wire._default(a)
+
+
+def _packb(flat: dict) -> bytes:
+    """wire.pack for a map of plain values and ext-encoded arrays (no numpy left inside): the same bytes."""
+    return msgpack.packb(flat, use_bin_type=True)
+
+
 def encode_act(run: str, src: int, t: int, h: int, actions: np.ndarray | None, n_actions: int) -> bytes:
     a = None if actions is None else np.asarray(actions).astype(action_dtype(n_actions))
-    return wire.pack({"v": PROTOCOL_VERSION, "kind": "act", "run": run, "src": src, "t": t, "h": h, "a": a})
+    return _packb({"v": PROTOCOL_VERSION, "kind": "act", "run": run, "src": int(src), "t": int(t), "h": int(h),
+                   "a": _ext(a)})
 
 
 def encode_obs(run: str, dst: int, t: int, h: int, states: np.ndarray, rewards: np.ndarray | None,
                n_states: int) -> bytes:
     s = np.asarray(states).astype(state_dtype(n_states))
-    r = None if rewards is None else np.ascontiguousarray(rewards, dtype=np.float64)
-    return wire.pack({"v": PROTOCOL_VERSION, "kind": "obs", "run": run, "src": ENV_SENDER, "t": t, "dst": dst,
-                      "h": h, "s": s, "r": r})
+    r = None if rewards is None else np.asarray(rewards, dtype=np.float64)
+    return _packb({"v": PROTOCOL_VERSION, "kind": "obs", "run": run, "src": ENV_SENDER, "t": int(t),
+                   "dst": int(dst), "h": int(h), "s": _ext(s), "r": _ext(r)})

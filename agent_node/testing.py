@@ -432,6 +432,98 @@ def pingpong(role: str, listen: str, connect: str, count: int, size: int, expres
         session.close()
 
 
+def floor(kind: str, i: int, endpoints: list[str], count: int, size: int) -> dict:
+    """The transport floor of the runtime's two exchange patterns, with minimal Python around Zenoh.
+
+    kind "ring": processes 0..n-1 on a ring do `count` sequential rounds, each sending `size` bytes to both
+    neighbours and waiting for both (a consensus round without the algorithm). kind "env": process 0 is a
+    server that waits for one message from each of processes 1..n-1 and answers each (an env step without the
+    env); `count` steps. Same session settings as the runtime. -> per-round (per-step) seconds, measured by 0.
+    """
+    import queue
+
+    import zenoh
+
+    from .runtime import configure_zenoh_runtime
+
+    configure_zenoh_runtime()
+    n = len(endpoints)
+    if kind == "ring":
+        peers = sorted({(i - 1) % n, (i + 1) % n} - {i})
+        connect = [endpoints[j] for j in peers if j < i]
+    else:
+        peers = list(range(1, n)) if i == 0 else [0]
+        connect = [] if i == 0 else [endpoints[0]]
+    session = open_session(_base([endpoints[i]], connect))
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    live: queue.SimpleQueue = queue.SimpleQueue()
+    try:
+        session.declare_subscriber(f"floor/*/{i}", zenoh.handlers.Callback(
+            lambda s: q.put((str(s.key_expr), s.payload.to_bytes()))))
+        session.liveliness().declare_subscriber("floor/alive/*", zenoh.handlers.Callback(
+            lambda s: live.put(str(s.key_expr))), history=True)
+        token = session.liveliness().declare_token(f"floor/alive/{i}")  # noqa: F841 (kept alive)
+        need = {f"floor/alive/{j}" for j in peers}
+        seen: set[str] = set()
+        while not need <= seen:
+            seen.add(live.get(timeout=30))
+        pubs = {j: session.declare_publisher(f"floor/{i}/{j}", congestion_control=zenoh.CongestionControl.BLOCK,
+                                             express=True) for j in peers}
+        pad = b"x" * size
+        buf: dict[int, int] = {}
+
+        def wait_round(r: int, k: int) -> None:
+            while buf.get(r, 0) < k:
+                _key, d = q.get(timeout=30)
+                rr = int.from_bytes(d[:4], "little")
+                buf[rr] = buf.get(rr, 0) + 1
+            del buf[r]
+
+        warm = 20
+        start = 0.0
+        for r in range(count + warm):
+            if r == warm:
+                start = time.perf_counter()
+            head = r.to_bytes(4, "little")
+            if kind == "ring":
+                for p in pubs.values():
+                    p.put(head + pad)
+                wait_round(r, len(peers))
+            elif i == 0:
+                wait_round(r, len(peers))
+                for p in pubs.values():
+                    p.put(head + pad)
+            else:
+                pubs[0].put(head + pad)
+                wait_round(r, 1)
+        per = (time.perf_counter() - start) / count
+        time.sleep(0.3)  # let the neighbours finish their last round before this session goes
+    finally:
+        session.close()
+    return {"kind": kind, "n": n, "i": i, "count": count, "per_round_s": per}
+
+
+def run_floor(kind: str, n: int, count: int = 1000, size: int = 128, timeout: float = 120.0) -> dict:
+    """Spawn the n processes of `floor(kind, ...)`; the result of process 0."""
+    from .netconfig import free_ports
+
+    eps = ",".join(f"tcp/127.0.0.1:{p}" for p in free_ports(n))
+    procs = [subprocess.Popen([sys.executable, "-m", "agent_node.testing", "floor", "--kind", kind, "--i", str(i),
+                               "--endpoints", eps, "--count", str(count), "--size", str(size)],
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
+                              start_new_session=True, text=True) for i in range(n)]
+    try:
+        out, _ = procs[0].communicate(timeout=timeout)
+        for p in procs[1:]:
+            p.wait(timeout=30)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(timeout=5)
+    return json.loads(out.strip().splitlines()[-1])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agent_node.testing")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -454,8 +546,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--count", type=int, default=2000)
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--no-express", action="store_true")
+    p = sub.add_parser("floor")
+    p.add_argument("--kind", choices=["ring", "env"], required=True)
+    p.add_argument("--i", type=int, required=True)
+    p.add_argument("--endpoints", required=True, help="comma-separated, one per process")
+    p.add_argument("--count", type=int, default=1000)
+    p.add_argument("--size", type=int, default=128)
     a = ap.parse_args(argv)
-    if a.cmd == "intruder":
+    if a.cmd == "floor":
+        res = floor(a.kind, a.i, a.endpoints.split(","), a.count, a.size)
+    elif a.cmd == "intruder":
         res = intruder(a.run_config, a.connect, a.user, a.password, a.publish, a.duration, a.link_wait)
     elif a.cmd == "fuzz":
         res = fuzz(a.run_config, a.count, a.seed)

@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agent_node.netconfig import free_ports  # noqa: E402
-from agent_node.testing import run_tool  # noqa: E402
+from agent_node.testing import run_floor, run_tool  # noqa: E402
 from launch.config import load_config  # noqa: E402
 from launch.launch import LaunchOptions, launch  # noqa: E402
 from launch.run import train  # noqa: E402
@@ -113,6 +113,10 @@ def main(argv=None) -> int:
         m = _lines(d / "metrics.jsonl")
         train_it.append(statistics.median(r["wall_time"] for r in m[1:] or m))
     pp_after = pingpong()
+    ring_floor = min(run_floor("ring", 10, 1000)["per_round_s"] for _ in range(2))
+    env_floor = min(run_floor("env", 11, 1000)["per_round_s"] for _ in range(2))
+    rounds = json.loads((tmp / "launch10-0" / "metrics.jsonl").read_text().splitlines()[-1])["messages_per_agent"] / 2
+    it_floor = rounds * ring_floor + 21 * env_floor
 
     # Gram mode: L rounds per iteration instead of K_lambda * L
     d = run_launch(tmp, "gram10", 10, T, {"consensus": "gram"})
@@ -146,6 +150,8 @@ def main(argv=None) -> int:
     lines.append(f"| `momarl launch` (11 processes) | {min(launch_it):.3f} s ({min(launch_it) / min(train_it):.1f}x) |")
     lines.append(f"| in-process, `--consensus gram` (L rounds) | {gram_train:.3f} s |")
     lines.append(f"| `momarl launch`, `--consensus gram` | {gram_launch:.3f} s ({gram_launch / gram_train:.1f}x) |")
+    lines.append(f"| transport floor: {rounds:.0f} bare ring rounds + 21 bare env steps, 11 processes (see below) | "
+                 f"{it_floor:.3f} s ({it_floor / min(train_it):.1f}x) |")
     lines.append(f"\nCPU of the 10 agent processes per iteration (all threads): {statistics.median(cpu):.2f} s, "
                  f"i.e. the {cores} cores are mostly busy; every consensus round is a synchronous exchange "
                  "with both neighbours, so an iteration costs K_lambda * L sequential rounds.\n")
@@ -158,6 +164,9 @@ def main(argv=None) -> int:
     rtt = statistics.median(rtts)
     lines.append(f"| env step seen by an agent, N = 10 (median of per-agent p50) | {ms(rtt)} "
                  f"({rtt / min(pp['p50_s'], pp_after['p50_s']):.1f}x the ping-pong) |")
+    lines.append(f"| floor: bare env step, 1 server + 10 processes, 128-byte messages, no env, no validation | "
+                 f"{ms(env_floor)} |")
+    lines.append(f"| floor: bare ring round, 10 processes, 128 bytes to both neighbours | {ms(ring_floor)} |")
     lines.append("\nThe env step includes waiting for the slowest of the 10 agents' actions, the joint step and "
                  "10 replies, with 11 processes on the cores.\n")
     lines.append("### Start-up, N = 10\n")
