@@ -16,6 +16,7 @@ on that key), `range` (t, h, round or array values out of range).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -173,7 +174,7 @@ def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: b
         raise ValueError(f"{what} must have dtype {dtype}, got {x.dtype}")
     if x.shape != shape:
         raise ValueError(f"{what} must have shape {shape}, got {x.shape}")
-    if finite and not np.isfinite(x).all():
+    if finite and not (all(map(math.isfinite, x.ravel().tolist())) if x.size <= 64 else np.isfinite(x).all()):
         raise ValueError(f"{what} has non-finite values")
     if upper is not None and x.size and int(x.max()) >= upper:
         raise ValueError(f"{what} has values >= {upper}")

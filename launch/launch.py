@@ -396,19 +396,27 @@ def add_launch_flags(p: argparse.ArgumentParser) -> None:
 
 
 def options_from_args(args) -> LaunchOptions:
-    from .cli import UserError, _train_overrides
-    from .config import load_config
+    from .cli import _train_overrides
+    from .config import ConfigError, load_config
+
+    # ConfigError, not cli.UserError: both print one line and exit 2, and ConfigError is the same class
+    # whether the CLI runs as `momarl` or as `python -m launch.cli`.
 
     cfg = load_config(args.config, _train_overrides(args))
     if args.eval_episodes < 1:
-        raise UserError("--eval-episodes must be >= 1")
+        raise ConfigError("--eval-episodes must be >= 1")
+    if cfg.algorithm != "distributed":
+        raise ConfigError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
+    if getattr(getattr(cfg, "faults", None), "active", False):
+        raise ConfigError("injected faults (--drop, --delay, --fault-schedule, ...) are simulated by `momarl train` "
+                        "only; `momarl launch` runs over real links")
     dl = {}
     for flag, key in (("env_step_timeout", "env_step_timeout_s"), ("neighbour_timeout", "neighbour_round_timeout_s"),
                       ("startup_timeout", "startup_timeout_s")):
         v = getattr(args, flag)
         if v is not None:
             if v <= 0:
-                raise UserError(f"--{flag.replace('_', '-')} must be > 0")
+                raise ConfigError(f"--{flag.replace('_', '-')} must be > 0")
             dl[key] = v
     return LaunchOptions(run=cfg, eval_episodes=args.eval_episodes, auth=args.auth, host=args.host,
                          deadlines=Deadlines(**dl))
