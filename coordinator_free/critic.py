@@ -9,7 +9,7 @@ Update rule. (11) as printed multiplies delta_k by phi at k + 1; we use standard
 multiplies by phi at k (the gradient of the prediction phi_k^T w being corrected):
 
     delta_k = phi_k^T w - rbar_k - gamma phi_{k+1}^T w        (12)
-    w      <- w - eta_k * delta_k * phi_k
+    w      <- w - eta_k * delta_k * phi_k / nnz      (nnz = active features per sample; 1 for one-hot)
 
 Step size: eta_k = eta_w (the paper's constant rate), or with `visit_harmonic` the per-key
 eta_k = max(eta_w, 1 / n_k), n_k the number of updates of that key so far: a key's first updates
@@ -117,6 +117,8 @@ class SparseLinearQ:
                     delta = w[:, a] - re[k] - g * w[:, b]
                     w[:, a] -= step * delta
             return
+        # Several active keys: each gets 1/nnz of the step, so one update moves the prediction by
+        # step * delta as in the one-hot case (an unnormalized step of nnz * eta diverges once > 2).
         for e in range(n_traj):
             for k in range(horizon - 1):
                 a, b = slots[e, k], slots[e, k + 1]
@@ -125,4 +127,4 @@ class SparseLinearQ:
                     visits[a] += 1
                     step = np.maximum(eta, 1.0 / visits[a])[None, :]
                 delta = w[:, a].sum(axis=1) - rbar[e, k] - g * w[:, b].sum(axis=1)
-                w[:, a] -= step * delta[:, None]
+                w[:, a] -= (step / nnz) * delta[:, None]

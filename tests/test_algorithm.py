@@ -55,8 +55,8 @@ def test_td0_multi_hot_is_sum_of_active_weights():
     q = SparseLinearQ(1)
     keys = np.array([[[0, 5], [0, 6]]])
     q.td0(keys, np.array([[[1.0], [0.0]]]), np.array([0.9]), eta=0.5)
-    # delta = 0 - 1 - 0.9*0 = -1 ; both active weights move by +0.5
-    np.testing.assert_allclose(q.values(keys)[0, 0], [1.0, 0.5])
+    # delta = 0 - 1 - 0.9*0 = -1 ; each of the 2 active weights moves by 0.5 / 2: Q(first) = 0.5
+    np.testing.assert_allclose(q.values(keys)[0, 0], [0.5, 0.25])
 
 
 def test_policy_gradient_estimate_matches_dense_formula_14():
