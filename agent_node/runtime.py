@@ -185,9 +185,7 @@ def percentiles(xs: list[float]) -> dict[str, float]:
 def callback_factory(zenoh):
     """Callback-handler constructor for subscribers (Zenoh runs them on a Python thread of its own)."""
 
-    indirect = os.environ.get("MOMARL_ZENOH_INDIRECT", "1") != "0"
-
     def make(fn):
-        return zenoh.handlers.Callback(fn, indirect=indirect)
+        return zenoh.handlers.Callback(fn)
 
     return make
