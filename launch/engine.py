@@ -51,6 +51,31 @@ class IterationRecord:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
+def build_iteration_record(t: int, j_mean, j_se, samples: int, reports: list[dict], wall_time: float,
+                           messages_per_agent: float, bytes_per_agent: float, messages_lost: int) -> IterationRecord:
+    """One metrics line from the env server's returns and every agent's report (both engines use this).
+
+    reports[i]: lambda_hat, lam, g_sq_norm, missing (dict of counts), consensus_value (or None).
+    """
+    lam_hat = np.array([r["lambda_hat"] for r in reports], dtype=np.float64)
+    return IterationRecord(
+        t=t,
+        j_mean=[float(x) for x in j_mean],
+        j_se=[float(x) for x in j_se],
+        g_norm=float(np.sqrt(sum(float(r["g_sq_norm"]) for r in reports))),
+        lam_mean=np.mean([r["lam"] for r in reports], axis=0).tolist(),
+        lam_disagreement=float(np.abs(lam_hat - lam_hat.mean(axis=0)).sum(axis=1).max()),
+        wall_time=float(wall_time),
+        samples=int(samples),
+        messages_per_agent=float(messages_per_agent),
+        bytes_per_agent=float(bytes_per_agent),
+        messages_lost=int(messages_lost),
+        values_missing=int(sum(sum(r["missing"].values()) for r in reports)),
+        lam_hat_mean=lam_hat.mean(axis=0).tolist(),
+        consensus_disagreement=consensus_disagreement([r.get("consensus_value") for r in reports]),
+    )
+
+
 def consensus_disagreement(values: list) -> float:
     """Relative spread of what the agents agreed on: max_i |v_i - mean v|_inf / |mean v|_inf."""
     if not values or any(v is None for v in values):
@@ -135,28 +160,17 @@ class DistributedEngine:
         msgs0, bytes0 = self.transport.messages_sent.copy(), self.transport.bytes_sent.copy()
         run_lockstep([a.iteration(t) for a in self.agents], lambda reqs: self._serve(t, reqs))
         returns = self.server.finish()
-        reports = [a.last_report for a in self.agents]
-        lam_hat = np.stack([r.lambda_hat for r in reports])
         n = len(self.agents)
         lost = 0
         if self.fault_model is not None:
             self.last_fault_tally = self.fault_model.take_tally()
             lost = sum(self.last_fault_tally.total(k) for k in ("dropped", "partitioned", "late"))
-        return IterationRecord(
-            t=t,
-            j_mean=returns.j_mean.tolist(),
-            j_se=returns.j_se.tolist(),
-            g_norm=float(np.sqrt(sum(r.g_sq_norm for r in reports))),
-            lam_mean=np.mean([r.lam for r in reports], axis=0).tolist(),
-            lam_disagreement=float(np.abs(lam_hat - lam_hat.mean(axis=0)).sum(axis=1).max()),
+        return build_iteration_record(
+            t, returns.j_mean, returns.j_se, returns.env_steps, [vars(a.last_report) for a in self.agents],
             wall_time=time.perf_counter() - start,
-            samples=returns.env_steps,
             messages_per_agent=float((self.transport.messages_sent - msgs0).sum() / n),
             bytes_per_agent=float((self.transport.bytes_sent - bytes0).sum() / n),
             messages_lost=lost,
-            values_missing=int(sum(sum(r.missing.values()) for r in reports)),
-            lam_hat_mean=lam_hat.mean(axis=0).tolist(),
-            consensus_disagreement=consensus_disagreement([r.consensus_value for r in reports]),
         )
 
     def theta(self) -> np.ndarray:

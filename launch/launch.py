@@ -35,7 +35,7 @@ from agent_node.netconfig import RUN_CONFIG_FILE, Deadlines, default_network, wr
 from agent_node.runtime import PARENT_ENV
 
 from .config import RunConfig, build_env
-from .engine import IterationRecord
+from .engine import IterationRecord, build_iteration_record
 from .run import MetricsWriter, atomic_write_json, final_evaluation, prepare_run_dir, save_policy
 
 POLL_S = 0.02
@@ -143,28 +143,13 @@ class MetricsMerger:
 
 def merge_iteration(env: dict, reports: list[dict]) -> tuple[IterationRecord, dict]:
     n = len(reports)
-    lam_hat = np.array([r["lambda_hat"] for r in reports])
-    fields = {
-        "t": env["t"],
-        "j_mean": env["j_mean"],
-        "j_se": env["j_se"],
-        "g_norm": float(np.sqrt(sum(r["g_sq_norm"] for r in reports))),
-        "lam_mean": np.mean([r["lam"] for r in reports], axis=0).tolist(),
-        "lam_disagreement": float(np.abs(lam_hat - lam_hat.mean(axis=0)).sum(axis=1).max()),
-        "wall_time": float(max(r["wall_time"] for r in reports)),
-        "samples": env["samples"],
-        "messages_per_agent": float(sum(r["messages_sent"] for r in reports) / n),
-        "bytes_per_agent": float(sum(r["bytes_sent"] for r in reports) / n),
-        # fields the in-process engine may add (kept only if IterationRecord has them)
-        "messages_lost": int(sum(r["missing_messages"] for r in reports)),
-        "values_missing": int(sum(sum(r["missing"].values()) for r in reports)),
-        "lam_hat_mean": lam_hat.mean(axis=0).tolist(),
-    }
-    if "consensus_disagreement" in IterationRecord.__dataclass_fields__:
-        from .engine import consensus_disagreement
-
-        fields["consensus_disagreement"] = consensus_disagreement([r.get("consensus_value") for r in reports])
-    rec = IterationRecord(**{k: v for k, v in fields.items() if k in IterationRecord.__dataclass_fields__})
+    rec = build_iteration_record(
+        env["t"], env["j_mean"], env["j_se"], env["samples"], reports,
+        wall_time=max(r["wall_time"] for r in reports),
+        messages_per_agent=sum(r["messages_sent"] for r in reports) / n,
+        bytes_per_agent=sum(r["bytes_sent"] for r in reports) / n,
+        messages_lost=sum(r["missing_messages"] for r in reports),
+    )
     rtt_p50 = [r["env_rtt_s"].get("p50") for r in reports if r.get("env_rtt_s")]
     net = {
         "t": env["t"],
