@@ -92,6 +92,11 @@ class NetworkConfig(BaseModel):
     """Listen endpoint of agent i (a Zenoh locator such as tcp/10.0.0.7:17447); neighbours connect there."""
     env_server: str
     """Listen endpoint of the env server; every agent connects there."""
+    agents_listen: list[str] | None = None
+    """Where agent i's session listens when that differs from agents[i], the address the others connect to
+    (e.g. tcp/0.0.0.0:7447 in a container that its neighbours reach as tcp/agent-3:7447); None: agents[i]."""
+    env_server_listen: str | None = None
+    """Where the env server's session listens when that differs from env_server; None: env_server."""
     deadlines: Deadlines = Deadlines()
     """Deadlines of every wait."""
     auth: UsrPwdAuth | None = None
@@ -121,11 +126,19 @@ class NetworkConfig(BaseModel):
             raise ValueError("agent endpoints must be distinct")
         return v
 
-    @field_validator("env_server")
+    @field_validator("env_server", "env_server_listen")
     @classmethod
-    def _env_endpoint(cls, v: str) -> str:
-        if not _ENDPOINT.match(v):
+    def _env_endpoint(cls, v: str | None) -> str | None:
+        if v is not None and not _ENDPOINT.match(v):
             raise ValueError(f"not a Zenoh endpoint (proto/host:port): {v!r}")
+        return v
+
+    @field_validator("agents_listen")
+    @classmethod
+    def _listen_endpoints(cls, v: list[str] | None) -> list[str] | None:
+        for e in v or ():
+            if not _ENDPOINT.match(e):
+                raise ValueError(f"not a Zenoh endpoint (proto/host:port): {e!r}")
         return v
 
     @model_validator(mode="after")
@@ -137,7 +150,18 @@ class NetworkConfig(BaseModel):
             absent = [p for p in need if p not in self.auth.passwords]
             if absent:
                 raise ValueError(f"auth.passwords lacks {', '.join(absent)}")
+        if self.agents_listen is not None and len(self.agents_listen) != len(self.agents):
+            raise ValueError(f"agents_listen lists {len(self.agents_listen)} endpoints for {len(self.agents)} agents")
         return self
+
+    def agent_listen(self, i: int) -> str:
+        """The endpoint agent i's session listens on."""
+        return self.agents[i] if self.agents_listen is None else self.agents_listen[i]
+
+    @property
+    def env_listen(self) -> str:
+        """The endpoint the env server's session listens on."""
+        return self.env_server if self.env_server_listen is None else self.env_server_listen
 
     @property
     def auth_on(self) -> bool:
@@ -246,7 +270,7 @@ def agent_session_config(net: NetworkConfig, i: int, neighbours: tuple[int, ...]
     Returns (config dict, dictionary file to delete once the session is open, or None).
     """
     connect = [net.agents[j] for j in neighbours if j < i] + [net.env_server]
-    conf = _base([net.agents[i]], connect)
+    conf = _base([net.agent_listen(i)], connect)
     dict_file = None
     if net.auth_on:
         sec = _auth_section(net, agent_principal(i), [agent_principal(j) for j in neighbours],
@@ -258,7 +282,7 @@ def agent_session_config(net: NetworkConfig, i: int, neighbours: tuple[int, ...]
 
 def env_session_config(net: NetworkConfig, dictionary_dir: Path | None = None) -> tuple[dict, Path | None]:
     """The env server only listens; every agent connects to it."""
-    conf = _base([net.env_server], [])
+    conf = _base([net.env_listen], [])
     dict_file = None
     if net.auth_on:
         sec = _auth_section(net, ENV_PRINCIPAL, [agent_principal(i) for i in range(len(net.agents))],
