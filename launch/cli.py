@@ -139,6 +139,23 @@ def cmd_launch(args) -> int:
     return launch.main(launch.options_from_args(args))
 
 
+def cmd_finalize(args) -> int:
+    from .launch import LaunchError, finalize_run
+
+    if args.eval_episodes < 1:
+        raise UserError("--eval-episodes must be >= 1")
+    try:
+        summary = finalize_run(args.run_dir, args.eval_episodes)
+    except LaunchError as e:
+        print(f"momarl finalize: error: {e}", file=sys.stderr)
+        return 1
+    parts = [f"J{m + 1} = {a:.4f} +/- {b:.4f}" for m, (a, b) in enumerate(zip(summary["final_J"],
+                                                                               summary["final_J_se"], strict=True))]
+    print("final J: " + ", ".join(parts))
+    print(f"wall time {summary['wall_time_s']:.1f} s; run directory {summary['run_dir']}")
+    return 0
+
+
 def cmd_agent(args) -> int:
     from agent_node.process import run_agent
 
@@ -176,6 +193,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("launch", help="train with one OS process per agent and an env server, over Zenoh")
     add_launch_flags(p)
     p.set_defaults(func=cmd_launch)
+    p = sub.add_parser("finalize", help="metrics.jsonl, policy.npz, summary.json of a finished multi-process run")
+    p.add_argument("run_dir", type=Path, help="run directory (holds run_config.json and the processes' outputs)")
+    p.add_argument("--eval-episodes", type=int, default=500, help="Monte Carlo episodes for summary.json")
+    p.set_defaults(func=cmd_finalize)
     p = sub.add_parser("agent", help="one agent process of a `launch` run (reads its run_config.json)")
     add_agent_flags(p)
     p.set_defaults(func=cmd_agent)

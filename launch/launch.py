@@ -258,7 +258,7 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     if faults is not None and getattr(faults, "active", False):
         raise LaunchError("injected faults (--drop, --delay, --fault-schedule, ...) are simulated by the in-process "
                           "engine only (`momarl train`); `momarl launch` runs over real links")
-    env = build_env(cfg.env)
+    build_env(cfg.env)  # fails early on a bad graph, before any process starts
     n = cfg.env.n_agents
     run_dir = prepare_run_dir(cfg)
     net = default_network(n, run_id=opts.run_id, host=opts.host, auth=opts.auth, deadlines=opts.deadlines,
@@ -320,7 +320,49 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     if merger.next_t != cfg.params.iterations + 1:
         raise LaunchError(f"every process exited but only {merger.next_t - 1} of {cfg.params.iterations} "
                           "iterations were reported")
+    return finalize_run(run_dir, opts.eval_episodes, cfg=cfg, merge=False, wall_time_s=wall, startup_s=ready_at,
+                        spawned_epoch=spawned_epoch)
+
+
+def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | None = None, merge: bool = True,
+                 wall_time_s: float | None = None, startup_s: float | None = None,
+                 spawned_epoch: float | None = None) -> dict:
+    """The end of a multi-process run: policy.npz, summary.json (and, with merge, metrics.jsonl and
+    net_metrics.jsonl) from what the processes left in run_dir (env_metrics.jsonl, agents/agent_<i>.jsonl,
+    agents/theta_<i>.npy, the *.summary.json files). Used by `momarl launch` and by `momarl finalize RUN_DIR`
+    (the last service of a `momarl compose` run). Timings not given are taken from the files (env server's
+    wall time, ready.json). Raises LaunchError when the run is incomplete. Returns the summary."""
+    run_dir = Path(run_dir)
+    if cfg is None:
+        from agent_node.netconfig import read_run_config
+
+        cfg, _ = read_run_config(run_dir / RUN_CONFIG_FILE)
+    n, iterations = cfg.env.n_agents, cfg.params.iterations
     agents_dir = run_dir / "agents"
+    absent = [p.name for p in [run_dir / "env_metrics.jsonl", run_dir / "env_server.summary.json"]
+              + [agents_dir / f"{stem}_{i}{ext}" for i in range(n)
+                 for stem, ext in (("agent", ".jsonl"), ("theta", ".npy"), ("agent", ".summary.json"))]
+              if not p.exists()]
+    if absent:
+        raise LaunchError(f"{run_dir} is not a finished run: {', '.join(absent[:6])}"
+                          + (f" and {len(absent) - 6} more" if len(absent) > 6 else "") + " missing")
+    if merge:
+        merger = MetricsMerger(run_dir, n)
+        _, records, nets = merger.poll()
+        if merger.next_t != iterations + 1:
+            raise LaunchError(f"{run_dir}: only {merger.next_t - 1} of {iterations} iterations were reported "
+                              "by the env server and every agent")
+        for name, lines in (("metrics.jsonl", [r.to_json() for r in records]), ("net_metrics.jsonl", nets)):
+            tmp = run_dir / (name + ".tmp")
+            tmp.unlink(missing_ok=True)  # MetricsWriter appends
+            writer = MetricsWriter(tmp)
+            for line in lines:
+                writer.write(line)
+            writer.close()
+            os.replace(tmp, run_dir / name)
+    if not (run_dir / "config.json").exists():
+        atomic_write_json(run_dir / "config.json", json.loads(cfg.model_dump_json()))
+    env = build_env(cfg.env)
     theta = np.stack([np.load(agents_dir / f"theta_{i}.npy") for i in range(n)])
     t_hat_files = [agents_dir / f"theta_t_hat_{i}.npy" for i in range(n)]
     theta_t_hat, t_hat = None, None
@@ -328,20 +370,27 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
         theta_t_hat = np.stack([np.load(p) for p in t_hat_files])
         t_hat = json.loads((agents_dir / "agent_0.summary.json").read_text())["t_hat"]
     save_policy(run_dir / "policy.npz", theta, cfg, theta_t_hat, t_hat)
-    evaluation = final_evaluation(env, theta, opts.eval_episodes, cfg.seed + 1_000_003)
+    evaluation = final_evaluation(env, theta, eval_episodes, cfg.seed + 1_000_003)
+    ready = json.loads((run_dir / "ready.json").read_text()) if (run_dir / "ready.json").exists() else {}
+    if wall_time_s is None:
+        wall_time_s = float(json.loads((run_dir / "env_server.summary.json").read_text())["wall_time_s"])
+    if startup_s is None:
+        startup_s = ready.get("ready_after_s")
+    if spawned_epoch is None and ready:
+        spawned_epoch = ready["time"] - ready["ready_after_s"]  # when the env server started
     summary = {
         "algorithm": cfg.algorithm,
         "seed": cfg.seed,
-        "iterations": cfg.params.iterations,
-        "wall_time_s": wall,
-        "wall_time_per_iteration_s": wall / cfg.params.iterations,
+        "iterations": iterations,
+        "wall_time_s": wall_time_s,
+        "wall_time_per_iteration_s": wall_time_s / iterations,
         "final_J": evaluation.get("mean"),
         "final_J_se": evaluation.get("stderr"),
         "final_eval": evaluation,
         "run_dir": str(run_dir),
         "runtime": "zenoh",
-        "startup_s": ready_at,
-        "startup_to_first_step_s": _first_step(run_dir) - spawned_epoch,
+        "startup_s": startup_s,
+        "startup_to_first_step_s": None if spawned_epoch is None else _first_step(run_dir) - spawned_epoch,
         "network": network_totals(run_dir, n),
     }
     atomic_write_json(run_dir / "summary.json", summary)
