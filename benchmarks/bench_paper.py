@@ -152,7 +152,62 @@ SETTINGS = {
     "default": ({}, "AlgorithmParams defaults (critic eta_w_schedule = visit_harmonic)"),
     "constant_eta_w": ({"eta_w_schedule": "constant"},
                        "defaults but eta_w_schedule = constant (the paper's constant TD rate), both algorithms"),
+    "stable_critic": ({"eta_w_schedule": "constant", "eta_w": 0.2 / 11, "eta_theta": 2.0},
+                      "both algorithms with eta_w_schedule = constant, eta_w = 0.2/(N+1) = 0.0182 (keeps linear TD "
+                      "stable with the centralized critic's N + 1 = 11 active features) and eta_theta = 2"),
 }
+# Centralized baseline alone with the stable critic rate, over eta_theta (cheap: ~3 s per run); compared with
+# the distributed runs of the "default" setting.
+CENTRAL_SWEEP = [{"eta_w_schedule": "constant", "eta_w": 0.2 / 11, "eta_theta": e} for e in (20.0, 2.0, 0.2)]
+
+
+def central_sweep(n_seeds: int, iterations: int, eval_episodes: int, out_dir: Path, reference: dict | None) -> dict:
+    out = {"configs": []}
+    for overrides in CENTRAL_SWEEP:
+        params = AlgorithmParams(**{"iterations": iterations, **overrides})
+        runs_dir = out_dir / "runs" / f"central_sweep_eta_theta_{overrides['eta_theta']:g}"
+        runs_dir.mkdir(parents=True, exist_ok=True)
+        finals, ses = [], []
+        for seed in range(n_seeds):
+            r = run_one("centralized", seed, params, runs_dir, eval_episodes)
+            finals.append(r["summary"]["final_J"])
+            ses.append(r["summary"]["final_J_se"])
+        finals = np.array(finals)
+        entry = {"overrides": overrides, "final_J_per_seed": finals.tolist(), "final_J_mc_se_per_seed": ses,
+                 "final_J_mean_ci95": [mean_ci95(finals[:, m]) for m in range(finals.shape[1])],
+                 "deterministic_final_policy_seeds": int(sum(all(x == 0 for x in se) for se in ses))}
+        if reference is not None:
+            fd = np.array(reference["per_algorithm"]["distributed"]["final_J_per_seed"])
+            entry["difference_distributed_default_minus_this"] = [
+                dict(zip(("diff", "ci95_half", "welch_p"), welch_ci95(fd[:, m], finals[:, m]), strict=True))
+                for m in range(finals.shape[1])]
+        print(f"[central sweep] {overrides}: {np.round(finals.mean(axis=0), 3).tolist()}", flush=True)
+        out["configs"].append(entry)
+    return out
+
+
+def sweep_markdown(sweep: dict, reference: dict | None, n_seeds: int) -> str:
+    rows = []
+    if reference is not None:
+        d = reference["per_algorithm"]["distributed"]
+        rows.append(["distributed, `default` setting (eta_theta = 20, visit_harmonic)"] +
+                    [fmt_ci(*x) for x in d["final_J_mean_ci95"]] + ["—", "—"])
+    for e in sweep["configs"]:
+        o = e["overrides"]
+        diff = e.get("difference_distributed_default_minus_this")
+        rows.append([f"centralized, eta_w = {o['eta_w']:.4f} constant, eta_theta = {o['eta_theta']:g}"] +
+                     [fmt_ci(*x) for x in e["final_J_mean_ci95"]] +
+                     [f"{e['deterministic_final_policy_seeds']}/{n_seeds}",
+                      ", ".join(f"{x['diff']:+.3f} ± {x['ci95_half']:.3f}" for x in diff) if diff else "—"])
+    return "\n".join([
+        "#### Centralized baseline alone, stable critic rate, over eta_theta",
+        "",
+        f"{n_seeds} seeds each; final J^m by Monte Carlo as above; the last column is distributed (`default`) "
+        "minus this row, per objective, with its Welch 95% CI.",
+        "",
+        md_table(["", "J^1", "J^2", "J^3", "seeds with a deterministic final policy (MC SE = 0)",
+                  "distributed − this (J^1, J^2, J^3)"], rows),
+    ])
 
 
 def run_setting(setting: str, overrides: dict, n_seeds: int, iterations: int, eval_episodes: int,
@@ -256,7 +311,10 @@ def setting_markdown(setting: str, title: str, stats: dict, pngs: list[Path], n_
         table_j,
         "",
         f"Distributed higher than centralized in every objective (95% CI of the difference above 0): "
-        f"**{stats['distributed_higher_in_every_objective_95ci']}**.",
+        f"**{stats['distributed_higher_in_every_objective_95ci']}**. Seeds whose final policy is deterministic "
+        f"(Monte Carlo SE = 0 in every objective): "
+        + ", ".join(f"{alg} {sum(all(x == 0 for x in se) for se in pa[alg]['final_J_mc_se_per_seed'])}/{n_seeds}"
+                    for alg in ALGORITHMS) + ".",
         "",
         table_cost,
         "",
@@ -278,6 +336,7 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=None, help="number of seeds (0..n-1); default 10 (quick: 2)")
     ap.add_argument("--eval-episodes", type=int, default=None, help="Monte Carlo episodes (default 2000)")
     ap.add_argument("--settings", default=",".join(SETTINGS), help=f"comma list of {', '.join(SETTINGS)}")
+    ap.add_argument("--no-sweep", action="store_true", help="skip the centralized eta_theta sweep")
     args = ap.parse_args()
     quick = args.quick
     n_seeds = args.seeds or (2 if quick else 10)
@@ -302,6 +361,10 @@ def main() -> int:
         stats["plots"] = [str(p.relative_to(ROOT)) for p in pngs]
         data["settings"][setting] = stats
         sections.append(setting_markdown(setting, title, stats, pngs, n_seeds))
+    if not args.no_sweep:
+        reference = data["settings"].get("default")
+        data["central_sweep"] = central_sweep(n_seeds, iterations, eval_episodes, out_dir, reference)
+        sections.append(sweep_markdown(data["central_sweep"], reference, n_seeds))
     data["total_wall_s"] = time.perf_counter() - start
     md = "\n".join([
         f"Command: `{cmd}` (total {data['total_wall_s'] / 60:.1f} min)",
