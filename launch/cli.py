@@ -139,6 +139,12 @@ def cmd_launch(args) -> int:
     return launch.main(launch.options_from_args(args))
 
 
+def cmd_compose(args) -> int:
+    from . import compose
+
+    return compose.main(compose.options_from_args(args))
+
+
 def cmd_finalize(args) -> int:
     from .launch import LaunchError, finalize_run
 
@@ -193,6 +199,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("launch", help="train with one OS process per agent and an env server, over Zenoh")
     add_launch_flags(p)
     p.set_defaults(func=cmd_launch)
+    from .compose import add_compose_flags
+
+    p = sub.add_parser("compose", help="write a docker-compose file that runs `launch`'s processes as containers")
+    add_compose_flags(p)
+    p.set_defaults(func=cmd_compose)
     p = sub.add_parser("finalize", help="metrics.jsonl, policy.npz, summary.json of a finished multi-process run")
     p.add_argument("run_dir", type=Path, help="run directory (holds run_config.json and the processes' outputs)")
     p.add_argument("--eval-episodes", type=int, default=500, help="Monte Carlo episodes for summary.json")

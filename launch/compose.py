@@ -1,0 +1,396 @@
+"""`momarl compose`: a docker-compose file that runs the multi-process training as containers.
+
+    momarl compose [train flags] [--image IMG] [--output docker-compose.yml] [--config-dir compose]
+                   [--runs-dir runs] [--network-mode auto|per-link|shared] [--max-networks 30] ...
+    docker-compose up            # (or `docker compose up`) next to the written file
+
+It writes the compose file and, in the config folder next to it, run_config.json (the RunConfig plus the
+`network` section every process reads, see docs/PROTOCOL.md); both are deterministic for a given command
+line except for the passwords of `--auth`. The top-level docker-compose.yml and compose/run_config.json
+of this repository are exactly its output for the defaults (the paper's setting: N = 10 on a ring).
+
+Services (all from one image, momarl:latest by default; entry point `momarl`):
+  prepare      one-shot, root: creates <runs>/<run name> owned by uid 1000 (the image's user), copies the
+               run config (and an edges file) into it; refuses a run directory that already holds a run
+  env-server   `momarl env-server`, hostname env-server
+  agent-<i>    `momarl agent --agent i`, hostname agent-<i>, one per agent
+  finalize     one-shot, after every other service exited 0 (depends_on: service_completed_successfully):
+               `momarl finalize` -> metrics.jsonl, net_metrics.jsonl, policy.npz, summary.json
+Every process listens on tcp/0.0.0.0:7447 in its own container and is reached as tcp/<service>:7447
+through Docker's DNS.
+
+Networks (the graph, enforced by Docker):
+  per-link   one internal bridge network per graph edge (edge-<i>-<j>) and one per agent-env link (env-<i>):
+             agent i shares a network only with its graph neighbours and with the env server, so it cannot
+             resolve or reach any other agent; needs |E| + N networks.
+  shared     one internal network for all; Zenoh usrpwd authentication (random passwords in the run config)
+             enforces neighbour-only links instead (a non-neighbour's link is refused at set-up).
+  auto       per-link if |E| + N <= --max-networks, else shared, with a warning.
+Docker's default address pools give 30 bridge networks besides the default bridge (172.18-31.0.0/16 and
+16 x 192.168.0.0/20; measured in docs/DOCKER.md), shared with every other network on the engine;
+`--max-networks` tells the generator about an engine configured with larger `default-address-pools`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import secrets
+import shlex
+import sys
+import textwrap
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from agent_node.netconfig import (
+    ENV_PRINCIPAL,
+    RUN_CONFIG_FILE,
+    Deadlines,
+    NetworkConfig,
+    UsrPwdAuth,
+    agent_principal,
+    write_run_config,
+)
+
+from .config import ConfigError, RunConfig, build_graph_from_config
+
+DEFAULT_IMAGE = "momarl:latest"
+DEFAULT_MAX_NETWORKS = 30  # Docker's default address pools minus the default bridge (docs/DOCKER.md)
+PORT = 7447
+CONTAINER_RUNS = "/home/momarl/runs"  # the image's user's home (Dockerfile)
+CONTAINER_CONFIG = "/etc/momarl"
+IMAGE_UID = 1000
+NETWORK_MODES = ("auto", "per-link", "shared")
+RESTART_POLICIES = ("no", "on-failure", "unless-stopped", "always")
+_RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+@dataclass
+class ComposeOptions:
+    run: RunConfig
+    image: str = DEFAULT_IMAGE
+    output: Path = Path("docker-compose.yml")
+    config_dir: Path = Path("compose")
+    """Folder of run_config.json; relative: to the compose file's folder (as every path in a compose file)."""
+    runs_dir: Path = Path("runs")
+    """Host folder of run directories, mounted at /home/momarl/runs; relative: to the compose file's folder."""
+    network_mode: str = "auto"
+    max_networks: int = DEFAULT_MAX_NETWORKS
+    auth: bool | None = None
+    """usrpwd authentication; None: on for the shared network, off for per-link networks."""
+    deadlines: Deadlines = field(default_factory=Deadlines)
+    eval_episodes: int = 500
+    restart: str = "no"
+    """Restart policy of the env-server and agent services."""
+
+
+@dataclass
+class ComposeResult:
+    compose_file: Path
+    run_config: Path
+    network_mode: str
+    networks: int
+    services: int
+    run_name: str
+    warnings: list[str]
+
+
+def default_run_name(cfg: RunConfig) -> str:
+    e, p = cfg.env, cfg.params
+    return f"compose-N{e.n_agents}-{e.graph}-k{p.kappa}-T{p.iterations}-s{cfg.seed}"
+
+
+def _mount_path(p: Path) -> str:
+    """A bind-mount source as compose wants it: absolute, or ./relative to the compose file's folder."""
+    s = p.as_posix()
+    if p.is_absolute() or s.startswith("./") or s.startswith("../"):
+        return s
+    return "./" + s
+
+
+# ----------------------------------------------------------------------------- YAML (a small, fixed subset)
+def _scalar(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    return json.dumps(str(v))  # a JSON string is a YAML double-quoted scalar
+
+
+def _key(k: str) -> str:
+    return k if re.fullmatch(r"[A-Za-z_][A-Za-z0-9_.-]*", k) else json.dumps(k)
+
+
+def to_yaml(obj, indent: int = 0) -> list[str]:
+    """Block-style YAML for dicts, lists and scalars; multi-line strings as literal blocks."""
+    pad = "  " * indent
+    out: list[str] = []
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if isinstance(v, list) and v and to_yaml(v)[0].startswith("["):
+                out.append(f"{pad}{_key(k)}: {to_yaml(v)[0]}")
+            elif isinstance(v, dict | list) and v:
+                out.append(f"{pad}{_key(k)}:")
+                out += to_yaml(v, indent + 1)
+            elif isinstance(v, dict | list):
+                out.append(f"{pad}{_key(k)}: {'{}' if isinstance(v, dict) else '[]'}")
+            elif isinstance(v, str) and "\n" in v:
+                out.append(f"{pad}{_key(k)}: |-")
+                out += [f"{pad}  {ln}" if ln else "" for ln in v.split("\n")]
+            else:
+                out.append(f"{pad}{_key(k)}: {_scalar(v)}")
+    elif isinstance(obj, list):
+        if all(not isinstance(v, dict | list) and not (isinstance(v, str) and "\n" in v) for v in obj):
+            return [pad + "[" + ", ".join(_scalar(v) for v in obj) + "]"]  # flow style for scalars
+        for v in obj:
+            if isinstance(v, dict | list) and v:
+                inner = to_yaml(v, indent + 1)
+                out.append(f"{pad}- {inner[0].lstrip()}")
+                out += inner[1:]
+            elif isinstance(v, str) and "\n" in v:
+                out.append(f"{pad}- |-")
+                out += [f"{pad}  {ln}" if ln else "" for ln in v.split("\n")]
+            else:
+                out.append(f"{pad}- {_scalar(v)}")
+    else:
+        out.append(pad + _scalar(obj))
+    return out
+
+
+# ----------------------------------------------------------------------------- the compose file
+def plan_networks(graph, mode: str, max_networks: int) -> tuple[str, list[str]]:
+    """-> (per-link or shared, warnings). Raises ConfigError for per-link above the limit."""
+    need = len(graph.edges) + graph.n
+    if mode == "per-link" and need > max_networks:
+        raise ConfigError(
+            f"--network-mode per-link needs {need} networks ({len(graph.edges)} edges + {graph.n} agent-env links) "
+            f"but --max-networks is {max_networks} (Docker's default address pools allow {DEFAULT_MAX_NETWORKS}); use "
+            "--network-mode shared "
+            "(one network, usrpwd authentication) or configure larger default-address-pools in the engine and "
+            "pass --max-networks")
+    if mode == "auto":
+        if need <= max_networks:
+            return "per-link", []
+        return "shared", [
+            f"{len(graph.edges)} edges + {graph.n} agent-env links need {need} networks, more than --max-networks "
+            f"{max_networks} (Docker's default address pools allow {DEFAULT_MAX_NETWORKS}): using ONE shared network, "
+            "on which every container can reach every other; Zenoh usrpwd authentication (random passwords in the "
+            "run config) enforces the neighbour-only links instead"]
+    return mode, []
+
+
+def _prepare_script(run_name: str, extra_files: list[str]) -> str:
+    d = f"{CONTAINER_RUNS}/{run_name}"
+    copies = [f"cp {CONTAINER_CONFIG}/{RUN_CONFIG_FILE} \"$d/{RUN_CONFIG_FILE}\""]
+    copies += [f"cp {CONTAINER_CONFIG}/{f} \"$d/{f}\"" for f in extra_files]
+    return "\n".join([
+        "set -eu",
+        f"d={d}",
+        "if [ -d \"$d\" ] && [ -n \"$(ls -A \"$d\")\" ]; then",
+        f"  echo \"prepare: the run directory {run_name} in the runs folder already holds a run: move it away "
+        "(or generate the compose file with another --run-name)\" >&2",
+        "  exit 2",
+        "fi",
+        "mkdir -p \"$d\"",
+        *copies,
+        f"chown -R {IMAGE_UID}:{IMAGE_UID} \"$d\"",
+        f"chmod 0600 \"$d/{RUN_CONFIG_FILE}\"",
+        "# a runs folder the engine created for the bind mount is root's: give it to the image's user",
+        f"if [ \"$(stat -c %u {CONTAINER_RUNS})\" = 0 ]; then chown {IMAGE_UID}:{IMAGE_UID} {CONTAINER_RUNS}; fi",
+        "echo \"prepare: $d ready\"",
+    ])
+
+
+def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig, ComposeResult, list[str]]:
+    """-> (compose dict, run config, network config, result, header comment lines). Raises ConfigError."""
+    cfg = opts.run
+    if cfg.algorithm != "distributed":
+        raise ConfigError("momarl compose runs algorithm = distributed only (use `momarl train` for centralized)")
+    if getattr(getattr(cfg, "faults", None), "active", False):
+        raise ConfigError("injected faults (--drop, --delay, --fault-schedule, ...) are simulated by `momarl train` "
+                          "only; the containers run over real links (fault settings here: --neighbour-timeout, "
+                          "--env-step-timeout, --startup-timeout, --restart)")
+    if opts.network_mode not in NETWORK_MODES:
+        raise ConfigError(f"--network-mode must be one of {', '.join(NETWORK_MODES)}")
+    if opts.restart not in RESTART_POLICIES and not re.fullmatch(r"on-failure:\d+", opts.restart):
+        raise ConfigError(f"--restart must be one of {', '.join(RESTART_POLICIES)} or on-failure:N")
+    if opts.max_networks < 0:
+        raise ConfigError("--max-networks must be >= 0")
+    if opts.eval_episodes < 1:
+        raise ConfigError("--eval-episodes must be >= 1")
+    graph = build_graph_from_config(cfg.env)  # also reads an edges file
+    n = graph.n
+    run_name = cfg.run_name or default_run_name(cfg)
+    if not _RUN_ID.match(run_name):
+        raise ConfigError(f"--run-name must match {_RUN_ID.pattern} for a compose run, got {run_name!r}")
+    mode, warnings = plan_networks(graph, opts.network_mode, opts.max_networks)
+    auth = opts.auth if opts.auth is not None else mode == "shared"
+
+    # The run config the containers read: paths as the containers see them.
+    extra_files = []
+    env_over = {}
+    if cfg.env.graph == "edges":
+        extra_files.append("edges.txt")
+        env_over["edges_file"] = Path(f"{CONTAINER_RUNS}/{run_name}/edges.txt")
+    run_cfg = cfg.model_copy(update={"out": Path(CONTAINER_RUNS), "run_name": run_name, "progress": False,
+                                     "env": cfg.env.model_copy(update=env_over)})
+    passwords = None
+    if auth:
+        names = [ENV_PRINCIPAL] + [agent_principal(i) for i in range(n)]
+        passwords = UsrPwdAuth(passwords={p: secrets.token_hex(16) for p in names})
+    net = NetworkConfig(run_id=run_name, agents=[f"tcp/agent-{i}:{PORT}" for i in range(n)],
+                        env_server=f"tcp/env-server:{PORT}", agents_listen=[f"tcp/0.0.0.0:{PORT}"] * n,
+                        env_server_listen=f"tcp/0.0.0.0:{PORT}", deadlines=opts.deadlines, auth=passwords)
+
+    run_dir = f"{CONTAINER_RUNS}/{run_name}"
+    rc = f"{run_dir}/{RUN_CONFIG_FILE}"
+    runs_mount = f"{_mount_path(opts.runs_dir)}:{CONTAINER_RUNS}"
+    after_prepare = {"prepare": {"condition": "service_completed_successfully"}}
+    edge_nets = {(a, b): f"edge-{a}-{b}" for a, b in graph.edges}
+
+    def proc_service(host: str, command: list[str], networks: list[str]) -> dict:
+        s = {"image": opts.image, "hostname": host, "command": command, "volumes": [runs_mount],
+             "networks": networks, "depends_on": after_prepare}
+        if opts.restart != "no":
+            s["restart"] = opts.restart
+        return s
+
+    services: dict = {
+        "prepare": {"image": opts.image, "user": "0:0", "entrypoint": ["sh", "-c"],
+                    # compose interpolates $VAR: $$ is a literal $
+                    "command": [_prepare_script(run_name, extra_files).replace("$", "$$")], "network_mode": "none",
+                    "volumes": [f"{_mount_path(opts.config_dir)}:{CONTAINER_CONFIG}:ro", runs_mount]},
+    }
+    shared = ["momarl"]
+    services["env-server"] = proc_service("env-server", ["env-server", "--run-config", rc],
+                                          [f"env-{i}" for i in range(n)] if mode == "per-link" else shared)
+    for i in range(n):
+        nets = ([edge_nets[(min(i, j), max(i, j))] for j in graph.neighbours(i)] + [f"env-{i}"]
+                if mode == "per-link" else shared)
+        services[f"agent-{i}"] = proc_service(f"agent-{i}", ["agent", "--run-config", rc, "--agent", str(i)], nets)
+    services["finalize"] = {
+        "image": opts.image, "command": ["finalize", run_dir, "--eval-episodes", str(opts.eval_episodes)],
+        "network_mode": "none", "volumes": [runs_mount],
+        "depends_on": {s: {"condition": "service_completed_successfully"} for s in services if s != "prepare"},
+    }
+    if mode == "per-link":
+        networks = {name: {"internal": True} for name in edge_nets.values()}
+        networks.update({f"env-{i}": {"internal": True} for i in range(n)})
+    else:
+        networks = {"momarl": {"internal": True}}
+    compose = {"services": services, "networks": networks}
+
+    e, p = cfg.env, cfg.params
+    header = [
+        "Generated by `momarl compose` (launch/compose.py); regenerate it rather than edit it.",
+        f"Distributed training: {n} agents, graph {e.graph}, kappa {p.kappa}, {p.iterations} iterations, seed "
+        f"{cfg.seed}, as containers of {opts.image}.",
+    ]
+    if mode == "per-link":
+        header.append(f"Networks: one per graph edge and one per agent-env link ({len(networks)}), so an agent "
+                      "container can reach only its graph neighbours and the env server.")
+    else:
+        header += [f"WARNING: {w}." for w in warnings] or [
+            "Networks: one shared network; Zenoh usrpwd authentication enforces neighbour-only links."]
+    header += [
+        "Run:     docker/build-image.sh && docker-compose up     (or `docker compose up`)",
+        f"Results: {_mount_path(opts.runs_dir)}/{run_name}/ (metrics.jsonl, policy.npz, summary.json);"
+        " `docker-compose down` afterwards.",
+    ]
+    result = ComposeResult(compose_file=opts.output, run_config=_config_dir(opts) / RUN_CONFIG_FILE,
+                           network_mode=mode, networks=len(networks), services=len(services), run_name=run_name,
+                           warnings=warnings)
+    return compose, run_cfg, net, result, header
+
+
+def _config_dir(opts: ComposeOptions) -> Path:
+    d = Path(opts.config_dir)
+    return d if d.is_absolute() else Path(opts.output).parent / d
+
+
+def render(compose: dict, header: list[str]) -> str:
+    lines = [w for ln in header for w in textwrap.wrap(ln, 110, subsequent_indent="  ", break_on_hyphens=False)]
+    return "".join(f"# {ln}\n" for ln in lines) + "\n".join(to_yaml(compose)) + "\n"
+
+
+def write_compose(opts: ComposeOptions) -> ComposeResult:
+    compose, run_cfg, net, result, header = build_compose(opts)
+    out = Path(opts.output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cdir = _config_dir(opts)
+    cdir.mkdir(parents=True, exist_ok=True)
+    if opts.run.env.graph == "edges":
+        (cdir / "edges.txt").write_text(Path(opts.run.env.edges_file).read_text())
+    write_run_config(cdir / RUN_CONFIG_FILE, run_cfg, net)
+    if not net.auth_on:  # nothing secret in it; the checked-in copy is 0644 too (git keeps no modes)
+        (cdir / RUN_CONFIG_FILE).chmod(0o644)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(render(compose, header))
+    tmp.replace(out)
+    return result
+
+
+# ----------------------------------------------------------------------------- command line
+def add_compose_flags(p: argparse.ArgumentParser) -> None:
+    from .cli import add_train_flags
+
+    add_train_flags(p)
+    p.add_argument("--image", default=DEFAULT_IMAGE, help=f"image of every service (default {DEFAULT_IMAGE})")
+    p.add_argument("--output", "-o", type=Path, default=Path("docker-compose.yml"),
+                   help="compose file to write (default docker-compose.yml)")
+    p.add_argument("--config-dir", type=Path, default=Path("compose"),
+                   help="folder for run_config.json, relative to the compose file's folder (default compose)")
+    p.add_argument("--runs-dir", type=Path,
+                   help="host folder of run directories, relative to the compose file's folder (default runs; "
+                        "--out is the same)")
+    p.add_argument("--network-mode", choices=NETWORK_MODES, default="auto",
+                   help="per-link: one network per edge and per agent-env link; shared: one network + usrpwd "
+                        "auth; auto (default): per-link if it fits in --max-networks")
+    p.add_argument("--max-networks", type=int, default=DEFAULT_MAX_NETWORKS,
+                   help=f"networks the engine can create (default {DEFAULT_MAX_NETWORKS}: Docker's default pools)")
+    p.add_argument("--auth", action=argparse.BooleanOptionalAction, default=None,
+                   help="Zenoh usrpwd authentication (default: on with a shared network only)")
+    p.add_argument("--env-step-timeout", type=float,
+                   help="env server: wait (s) for late actions of a step (default 30); agents: 2x + 1 s for a reply")
+    p.add_argument("--neighbour-timeout", type=float, help="deadline (s) for one neighbour round (default 10)")
+    p.add_argument("--startup-timeout", type=float, help="deadline (s) for all processes to be up (default 60)")
+    p.add_argument("--restart", default="no",
+                   help="restart policy of the env-server and agent services: no (default), on-failure[:N], ...")
+
+
+def options_from_args(args, argv: list[str] | None = None) -> ComposeOptions:
+    from .cli import _train_overrides
+    from .config import load_config
+
+    if args.out is not None and args.runs_dir is not None and args.out != args.runs_dir:
+        raise ConfigError("--out and --runs-dir name the same folder; give one")
+    runs_dir = args.runs_dir or args.out or Path("runs")
+    args.out = None  # the run config holds the containers' path
+    cfg = load_config(args.config, _train_overrides(args))
+    dl = {}
+    for flag, key in (("env_step_timeout", "env_step_timeout_s"), ("neighbour_timeout", "neighbour_round_timeout_s"),
+                      ("startup_timeout", "startup_timeout_s")):
+        v = getattr(args, flag)
+        if v is not None:
+            if v <= 0:
+                raise ConfigError(f"--{flag.replace('_', '-')} must be > 0")
+            dl[key] = v
+    opts = ComposeOptions(run=cfg, image=args.image, output=args.output, config_dir=args.config_dir,
+                          runs_dir=runs_dir, network_mode=args.network_mode, max_networks=args.max_networks,
+                          auth=args.auth, deadlines=Deadlines(**dl), eval_episodes=args.eval_episodes,
+                          restart=args.restart)
+    return opts
+
+
+def main(opts: ComposeOptions, log=print) -> int:
+    res = write_compose(opts)
+    for w in res.warnings:
+        print(f"momarl compose: warning: {w}", file=sys.stderr)
+    log(f"wrote {res.compose_file} ({res.services} services, {res.networks} {res.network_mode} network"
+        f"{'s' if res.networks != 1 else ''}) and {res.run_config}")
+    here = Path(opts.output).parent
+    cd = "" if str(here) in ("", ".") else f"cd {shlex.quote(str(here))} && "
+    f = "" if Path(opts.output).name == "docker-compose.yml" else f" -f {shlex.quote(Path(opts.output).name)}"
+    log(f"run it: {cd}docker-compose{f} up     (results in {_mount_path(opts.runs_dir)}/{res.run_name}/)")
+    return 0
