@@ -174,15 +174,144 @@ class FaultModel:
             delays.append((lf.delay_ms + lf.jitter_ms * u_jit2) / 1000.0)
         return tuple(delays)
 
+    def send_fate(self, src: int, dst: int, t: int, phase: str, rnd: int) -> tuple[float, ...]:
+        """`fate` plus the tally of copies delayed beyond the round deadline ("late").
+
+        What a sender does with one message: the in-memory transport (delivered_in_round) and the Zenoh link
+        layer (agent_node.linkfaults) both call this, so both record the same history for the same scenario.
+        """
+        delays = self.fate(src, dst, t, phase, rnd)
+        deadline = self.config.round_timeout_ms / 1000.0
+        if any(d > deadline for d in delays):
+            self.tally.add("late", (src, dst))
+        return delays
+
     def delivered_in_round(self, src: int, dst: int, t: int, phase: str, rnd: int) -> int:
         """Copies that reach dst before the round deadline (0 = the receiver sees it as missing)."""
         deadline = self.config.round_timeout_ms / 1000.0
-        delays = self.fate(src, dst, t, phase, rnd)
-        on_time = sum(1 for d in delays if d <= deadline)
-        if delays and on_time < len(delays):
-            self.tally.add("late", (src, dst))
-        return on_time
+        return sum(1 for d in self.send_fate(src, dst, t, phase, rnd) if d <= deadline)
 
     def take_tally(self) -> FaultTally:
         out, self.tally = self.tally, FaultTally()
         return out
+
+
+# ----------------------------------------------------------------------------- live changes
+OVERRIDE_FILE = "faults_override.json"
+
+
+class FaultOverride(BaseModel):
+    """`<run_dir>/faults_override.json`: the fault configuration that replaces the run's from the next
+    iteration boundary on (written by `momarl fault`, read by the agents and by the in-process engine)."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
+
+    version: int = Field(ge=1)
+    """Incremented by every change; a reader applies a version greater than the one it has."""
+    written_at: float = 0.0
+    """Unix time of the change."""
+    faults: FaultConfig
+    """The whole fault configuration in force from this version on (crashes are not re-read)."""
+
+
+def read_override(run_dir) -> FaultOverride | None:
+    """The current override of a run directory, or None. Raises ValueError on a malformed file."""
+    import json
+    from pathlib import Path
+
+    try:
+        text = (Path(run_dir) / OVERRIDE_FILE).read_text()
+    except FileNotFoundError:
+        return None
+    try:
+        return FaultOverride.model_validate(json.loads(text))
+    except Exception as e:  # noqa: BLE001 - JSON or schema error: reported as one line
+        raise ValueError(f"{OVERRIDE_FILE}: {str(e).splitlines()[0]}") from None
+
+
+def write_override(run_dir, change, base: FaultConfig) -> FaultOverride:
+    """Apply change(current FaultConfig) -> FaultConfig and write the next version atomically.
+
+    current = the last override's faults, or `base` (the run's configured faults) if there is none. A lock
+    file serialises concurrent writers, so versions never repeat.
+    """
+    import fcntl
+    import json
+    import os
+    import time
+    from pathlib import Path
+
+    run_dir = Path(run_dir)
+    with open(run_dir / (OVERRIDE_FILE + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        prev = read_override(run_dir)
+        current = prev.faults if prev is not None else base
+        new = FaultOverride(version=(prev.version if prev is not None else 0) + 1, written_at=time.time(),
+                            faults=FaultConfig.model_validate(change(current).model_dump()))
+        tmp = run_dir / (OVERRIDE_FILE + ".tmp")
+        with open(tmp, "w") as f:
+            f.write(json.dumps(json.loads(new.model_dump_json()), indent=2) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, run_dir / OVERRIDE_FILE)
+    return new
+
+
+def changed_faults(current: FaultConfig, *, drop: float | None = None, delay_ms: float | None = None,
+                   jitter_ms: float | None = None, duplicate: float | None = None,
+                   partition_halves: tuple[int, int] | None = None, round_timeout_ms: float | None = None,
+                   seed: int | None = None, clear: bool = False) -> FaultConfig:
+    """The `momarl fault` flags applied to a fault configuration.
+
+    clear first removes every link fault, per-link override and partition (crashes stay: they are the
+    launcher's schedule); then drop / delay / jitter / duplicate set the faults of every link, a partition of
+    the graph into halves for iterations START <= t < END is added, and the round deadline or seed replaced.
+    """
+    data = current.model_dump()
+    if clear:
+        data.update(links={}, per_link={}, partitions=[])
+    links = dict(data["links"])
+    for key, v in (("drop", drop), ("delay_ms", delay_ms), ("jitter_ms", jitter_ms), ("duplicate", duplicate)):
+        if v is not None:
+            links[key] = v
+    data["links"] = links
+    if partition_halves is not None:
+        data["partitions"] = list(data["partitions"]) + [{"start": partition_halves[0], "end": partition_halves[1],
+                                                           "halves": True}]
+    if round_timeout_ms is not None:
+        data["round_timeout_ms"] = round_timeout_ms
+    if seed is not None:
+        data["seed"] = seed
+    return FaultConfig.model_validate(data)
+
+
+class OverrideWatcher:
+    """Polls a run directory for a newer override (one stat per call while nothing changed)."""
+
+    def __init__(self, run_dir, version: int = 0):
+        from pathlib import Path
+
+        self.path = Path(run_dir) / OVERRIDE_FILE
+        self.version = version
+        self._stamp = None
+        self.error: str | None = None
+
+    def poll(self) -> FaultOverride | None:
+        """The override if its version is newer than the last one returned, else None (never raises)."""
+        try:
+            st = self.path.stat()
+        except OSError:
+            return None
+        stamp = (st.st_ino, st.st_mtime_ns, st.st_size)
+        if stamp == self._stamp:
+            return None
+        self._stamp = stamp
+        try:
+            ov = read_override(self.path.parent)
+        except (ValueError, OSError) as e:
+            self.error = str(e)
+            return None
+        if ov is None or ov.version <= self.version:
+            return None
+        self.version = ov.version
+        return ov

@@ -8,14 +8,24 @@ EnvRequest through the env server (own actions out, own state and reward in), Ne
 through one Zenoh key per directed link to each graph neighbour. It never steps the environment
 (the env is built from the config only for its graph and sizes). Protocol: docs/PROTOCOL.md.
 
-Outputs in the run directory: agents/agent_<i>.jsonl (one report per iteration), agents/theta_<i>.npy
-and agents/theta_t_hat_<i>.npy (written atomically at the end), agents/agent_<i>.summary.json.
+Outputs in the run directory: agents/agent_<i>.jsonl (one report per iteration; {"t", "agent", "skipped":
+true} for an iteration a restarted agent sat out), agents/faults_<i>.jsonl (the faults injected on its outgoing
+links per iteration, and fault-override events), agents/ckpt_<i>.msgpack (checkpoint after every iteration),
+agents/theta_<i>.npy and agents/theta_t_hat_<i>.npy (written atomically at the end), agents/agent_<i>.summary.json.
+
+Faults (cfg.faults, changed live through <run_dir>/faults_override.json): the sender applies
+FaultModel.send_fate to every outgoing agent-to-agent message (agent_node.linkfaults); with faults active the
+neighbour rounds of an iteration run on a schedule of round_timeout_ms slots (see AgentHost._round).
+Restart: started again with the same command, the process restores its checkpoint, learns the iteration the
+run is at from the env server's messages, sits out the iterations in between (keeping its theta) and takes
+part again from the one its liveliness token names (docs/PROTOCOL.md, "Crash and restart").
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -27,6 +37,9 @@ from coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, Ne
 from coordinator_free.graph import hop_distances
 
 from . import protocol as P
+from .checkpoint import Persister, checkpoint_path, encode_checkpoint, load_checkpoint
+from .faults import FaultConfig, FaultModel, OverrideWatcher
+from .linkfaults import DelayedSender
 from .netconfig import NetworkConfig, agent_session_config, open_session, read_run_config
 from .runtime import (
     EXIT_CONFIG,
@@ -38,11 +51,13 @@ from .runtime import (
     JsonlWriter,
     ProcessFailure,
     atomic_save_npy,
+    atomic_write,
     atomic_write_json,
     callback_factory,
     configure_zenoh_runtime,
     install_signal_handlers,
     percentiles,
+    read_jsonl,
     rejected_view,
     setup_logging,
     start_parent_watchdog,
@@ -99,12 +114,29 @@ class AgentHost:
         self.obs_passed: tuple[int, int] = (0, 0)
         self._env_rtts: list[float] = []
         self._round_waits: list[float] = []
+        self.part = P.Participation()
+        # faults
+        self.fault_model = self._fault_model(cfg.faults)
+        self.overrides = OverrideWatcher(self.run_dir)
+        self.sender: DelayedSender | None = None
+        self._slot_base: float | None = None  # when the last env reply of this iteration came
+        self._round_k = 0  # neighbour rounds so far in this iteration
+        # crash and restart
+        self.persister: Persister | None = None
+        self.ckpt_path = checkpoint_path(self.out_dir, i)
+        self.restored_from: int | None = None
+        self.rejoined_at: int | None = None
+        self.skipped: list[int] = []
+
+    def _fault_model(self, faults: FaultConfig) -> FaultModel | None:
+        return FaultModel(faults, self.cfg.env.n_agents, self.graph.edges) if faults.active else None
 
     # ------------------------------------------------------------------ receive path
     def _handle(self, item) -> None:
         channel, key, data = item
         if channel == "live":
             who = key.removeprefix(f"momarl/{self.rid}/")
+            self.part.update(who, bool(data))
             if data:
                 self.alive.add(who)
             else:
@@ -182,7 +214,7 @@ class AgentHost:
 
     # ------------------------------------------------------------------ requests
     def _env(self, req: EnvRequest) -> EnvResponse:
-        first = req.t == 1 and req.h < 0
+        first = req.h < 0 and req.t in (1, self.rejoined_at)
         data = P.encode_act(self.rid, self.i, req.t, req.h, req.actions, self.spec.n_local_actions)
         start = time.monotonic()
         self.act_pub.put(data)
@@ -198,8 +230,9 @@ class AgentHost:
                 raise ProcessFailure(
                     f"agent {self.i}: no env server reply for iteration {req.t} step {req.h} within "
                     f"{deadline - start:.1f} s", EXIT_ENV)
+        self._slot_base = time.monotonic()
         if req.h >= 0:
-            self._env_rtts.append(time.monotonic() - start)
+            self._env_rtts.append(self._slot_base - start)
         msg = self.obs_buf.pop(pos)
         self.obs_passed = pos
         for k in [k for k in self.obs_buf if k <= pos]:
@@ -213,8 +246,17 @@ class AgentHost:
         # receiver always waits for all its (live) neighbours.
         encoded = P.encode_nb_many(self.rid, self.i, req.t, req.phase, req.rnd,
                                    {j: req.outgoing.get(j) for j in self.neighbours})
+        fm = self.fault_model
+        start = time.monotonic()
         for j, data in encoded.items():
-            self.link_pubs[j].put(data)
+            if fm is None:
+                self.link_pubs[j].put(data)
+            else:  # injected faults: the same decision as the in-memory transport's for this message
+                for delay in fm.send_fate(self.i, j, req.t, req.phase, req.rnd):
+                    if delay <= 0.0:
+                        self.link_pubs[j].put(data)
+                    else:
+                        self.sender.schedule(start + delay, self.link_pubs[j].put, data)
             if req.outgoing.get(j) is None:
                 self.counters.add("empty_messages_sent")
                 self.counters.add("empty_bytes_sent", len(data))
@@ -227,11 +269,22 @@ class AgentHost:
                                  EXIT_ERROR)
         pos = (req.t, P.PHASE_ORDER[req.phase], req.rnd)
         expected = self.neighbours
-        start = time.monotonic()
-        deadline = start + self.dl.neighbour_round_timeout_s
+        if fm is None:
+            deadline = start + self.dl.neighbour_round_timeout_s
+        else:
+            # Synchronous rounds, as the in-process engine models them: round k of the iteration closes at the
+            # end of slot k, slot_base + (k + 1) * round_timeout, counted from the last env reply (which reaches
+            # every agent at about the same time). A neighbour that waited a whole slot for a lost message is
+            # late by that much in the next round, but its message still arrives before the slot's end, so a
+            # copy delayed by less than round_timeout (minus scheduling noise) is never missed. Overloaded (more
+            # than half a slot behind), the agent waits at least half a slot.
+            slot_s = fm.config.round_timeout_ms / 1000.0
+            base = self._slot_base if self._slot_base is not None else start
+            deadline = max(base + (self._round_k + 1) * slot_s, start + slot_s / 2)
+        self._round_k += 1
         while True:
             slot = self.nb_buf.get(pos, {})
-            waiting = [j for j in expected if j not in slot and f"alive/agent/{j}" in self.alive]
+            waiting = [j for j in expected if j not in slot and self.part.takes_part(j, req.t)]
             if not waiting or not self._pump(deadline):
                 break
         self._round_waits.append(time.monotonic() - start)
@@ -246,6 +299,7 @@ class AgentHost:
         return {j: slot[j] for j in expected if slot.get(j) is not None}
 
     def _iteration(self, t: int) -> None:
+        self._slot_base, self._round_k = None, 0
         gen = self.agent.iteration(t)
         req = next(gen)
         while True:
@@ -256,31 +310,113 @@ class AgentHost:
                 return
 
     # ------------------------------------------------------------------ the process
-    def _wait_for_peers(self) -> None:
-        need = {f"alive/agent/{j}" for j in self.neighbours} | {"alive/env"}
-        deadline = time.monotonic() + self.dl.startup_timeout_s
-        while not need <= self.alive:
+    def _wait_for_peers(self, timeout_s: float | None = None) -> None:
+        timeout_s = self.dl.startup_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout_s
+        while "alive/env" not in self.alive or not all(self.part.alive(j) for j in self.neighbours):
             if not self._pump(deadline):
-                absent = sorted(need - self.alive)
-                if "alive/env" in absent:
+                absent = [f"agent/{j}" for j in self.neighbours if not self.part.alive(j)]
+                if "alive/env" not in self.alive:
                     raise ProcessFailure(f"agent {self.i}: env server not up within "
                                          f"{self.dl.startup_timeout_s} s", EXIT_STARTUP)
-                self.log.warning("neighbours %s not up within %.1f s; going on without them", absent,
-                                 self.dl.startup_timeout_s)
+                self.log.warning("neighbours %s not up within %.1f s; going on without them", absent, timeout_s)
                 return
 
     def _wait_for_neighbours_done(self) -> None:
         deadline = time.monotonic() + self.dl.startup_timeout_s
-        while any(f"done/agent/{j}" not in self.alive and f"alive/agent/{j}" in self.alive for j in self.neighbours):
+        while any(f"done/agent/{j}" not in self.alive and self.part.alive(j) for j in self.neighbours):
             if not self._pump(deadline):
                 self.log.warning("neighbours not done within %.1f s; closing anyway", self.dl.startup_timeout_s)
                 return
 
+    def _apply_override(self, t: int, fault_log: JsonlWriter) -> None:
+        """At an iteration boundary: a newer <run_dir>/faults_override.json replaces the fault configuration."""
+        ov = self.overrides.poll()
+        if ov is None:
+            if self.overrides.error:
+                self.log.warning("ignoring %s", self.overrides.error)
+                self.overrides.error = None
+            return
+        self.fault_model = self._fault_model(ov.faults)
+        self.persister.line(fault_log, {"t": t, "agent": self.i, "event": "fault_override", "version": ov.version,
+                                        "faults": json.loads(ov.faults.model_dump_json())})
+        self.log.info("iteration %d: fault override version %d applied", t, ov.version)
+
+    def _checkpoint_bytes(self, t: int, report: dict | None, fault_line: dict | None) -> bytes:
+        return encode_checkpoint(self.rid, self.i, t, self.agent.checkpoint(), report, fault_line,
+                                 self.overrides.version)
+
+    def _skip(self, reports: JsonlWriter, ts) -> None:
+        for t in ts:
+            self.skipped.append(t)
+            self.persister.line(reports, {"t": t, "agent": self.i, "skipped": True,
+                                          "restored_from": self.restored_from})
+
+    def _rejoin(self, ck: dict, reports: JsonlWriter, fault_log: JsonlWriter) -> int | None:
+        """Restarted: restore the checkpoint, find the iteration the run is at, skip to the next-but-one.
+
+        Returns the iteration to take part from, or None if the run has no iteration left for this agent.
+        """
+        c = int(ck["t"])
+        self.agent.restore(ck["state"])
+        self.restored_from = c
+        iterations = self.cfg.params.iterations
+        last = max((int(r["t"]) for r in read_jsonl(reports.path)), default=0)
+        if c > last and ck.get("report") is not None:  # killed between the checkpoint and its report line
+            if ck.get("fault_line") is not None:
+                self.persister.line(fault_log, ck["fault_line"])
+            self.persister.line(reports, ck["report"])
+            last = c
+        self.log.warning("restarted: restored the checkpoint of iteration %d", c)
+        if c >= iterations or (self.run_dir / "env_server.summary.json").exists():
+            self._skip(reports, range(last + 1, iterations + 1))
+            return None
+        deadline = time.monotonic() + self.dl.startup_timeout_s
+        while "alive/env" not in self.alive:
+            if not self._pump(deadline):
+                raise ProcessFailure(f"agent {self.i}: restarted, but no env server within "
+                                     f"{self.dl.startup_timeout_s} s", EXIT_ENV)
+        self._wait_for_peers(min(self.dl.startup_timeout_s, 3.0))  # links to live neighbours are up again
+        deadline = time.monotonic() + self.dl.startup_timeout_s + self.dl.env_reply_s
+        while not self.obs_buf:  # the env server steps every iteration for every agent, dead or not
+            if "done/env" in self.alive:
+                self._skip(reports, range(last + 1, iterations + 1))
+                return None
+            if "alive/env" not in self.alive:
+                raise ProcessFailure(f"agent {self.i}: the env server left while this agent was rejoining", EXIT_ENV)
+            if not self._pump(deadline):
+                raise ProcessFailure(f"agent {self.i}: restarted, but no env server message within "
+                                     f"{deadline - time.monotonic():.0f} s", EXIT_ENV)
+        t_now = max(t for t, _ in self.obs_buf)
+        # The next-but-one iteration: its s_0 request reaches the env server long before that iteration starts,
+        # so every peer agrees on the iteration from which this agent takes part (its liveliness token says so).
+        t_join = t_now + 2
+        self._skip(reports, range(last + 1, min(t_join, iterations + 1)))
+        if t_join > iterations:
+            return None
+        self.obs_passed = (t_join - 1, self.cfg.params.horizon)
+        self.obs_buf = {k: v for k, v in self.obs_buf.items() if k > self.obs_passed}
+        self.nb_passed = (t_join - 1, max(P.PHASE_ORDER.values()) + 1, 0)
+        self.nb_buf = {k: v for k, v in self.nb_buf.items() if k > self.nb_passed}
+        self.nb_buffered = sum(len(v) for v in self.nb_buf.values())
+        self.agent.completed_iterations = t_join - 1
+        self.rejoined_at = t_join
+        self.log.warning("the run is at iteration %d; sitting out %d..%d, taking part again from %d", t_now,
+                         last + 1, t_join - 1, t_join)
+        return t_join
+
     def run(self) -> None:
         import zenoh
 
+        try:
+            ck = load_checkpoint(self.ckpt_path, self.rid, self.i)
+        except (ValueError, OSError) as e:
+            raise ProcessFailure(f"agent {self.i}: cannot use checkpoint {self.ckpt_path}: {e}", EXIT_CONFIG) from None
         conf, dict_file = agent_session_config(self.net, self.i, self.neighbours, self.out_dir)
         reports = JsonlWriter(self.out_dir / f"agent_{self.i}.jsonl")
+        fault_log = JsonlWriter(self.out_dir / f"faults_{self.i}.jsonl")
+        self.persister = Persister()
+        self.sender = DelayedSender()
         t0 = time.monotonic()
         session = open_session(conf, dict_file)
         try:
@@ -293,35 +429,60 @@ class AgentHost:
             self.link_pubs = {j: session.declare_publisher(P.link_key(self.rid, self.i, j), **qos)
                               for j in self.neighbours}
             self.act_pub = session.declare_publisher(P.act_key(self.rid, self.i), **qos)
-            tokens = [session.liveliness().declare_token(P.alive_key(self.rid, f"agent/{self.i}"))]
-            self._wait_for_peers()
-            tokens.append(session.liveliness().declare_token(P.ready_key(self.rid, self.i)))
+            tokens = []
+            if ck is None:
+                tokens.append(session.liveliness().declare_token(P.alive_key(self.rid, f"agent/{self.i}")))
+                self._wait_for_peers()
+                atomic_write(self.ckpt_path, self._checkpoint_bytes(0, None, None))  # a restart always finds one
+                tokens.append(session.liveliness().declare_token(P.ready_key(self.rid, self.i)))
+                first_t = 1
+            else:
+                first_t = self._rejoin(ck, reports, fault_log)
+                if first_t is not None:
+                    tokens.append(session.liveliness().declare_token(P.alive_from_key(self.rid, self.i, first_t)))
             self.startup_s = time.monotonic() - t0
             self.log.info("ready after %.3f s (neighbours %s)", self.startup_s, list(self.neighbours))
-            for t in range(1, self.cfg.params.iterations + 1):
+            for t in range(first_t or self.cfg.params.iterations + 1, self.cfg.params.iterations + 1):
+                self._apply_override(t, fault_log)
                 start, cpu0, main0 = time.perf_counter(), time.process_time(), time.thread_time()
                 self._iteration(t)
                 self._drain()
                 rec = self._report(t, time.perf_counter() - start)
                 rec["cpu_s"] = time.process_time() - cpu0  # this process, all threads (Zenoh's included)
                 rec["main_thread_cpu_s"] = time.thread_time() - main0
-                reports.write(rec)
+                fault_line = None
+                if self.fault_model is not None:
+                    fault_line = {"t": t, "agent": self.i, **self.fault_model.take_tally().to_json()}
+                # checkpoint first: a report line on disk always has its checkpoint (a restart re-adds a lost line)
+                self.persister.checkpoint(self.ckpt_path, self._checkpoint_bytes(t, rec, fault_line))
+                if fault_line is not None:
+                    self.persister.line(fault_log, fault_line)
+                self.persister.line(reports, rec)
+                self.persister.check()
+            self.sender.close()  # delayed copies still due go out before this agent says it is done
             atomic_save_npy(self.out_dir / f"theta_{self.i}.npy", self.agent.theta)
             if self.agent.theta_at_t_hat is not None:
                 atomic_save_npy(self.out_dir / f"theta_t_hat_{self.i}.npy", self.agent.theta_at_t_hat)
-            # Close only once no neighbour still waits for a message of ours (see PROTOCOL.md, "End of run").
-            tokens.append(session.liveliness().declare_token(P.done_key(self.rid, f"agent/{self.i}")))
-            self._wait_for_neighbours_done()
+            self.persister.close()
+            if tokens:
+                # Close only once no neighbour still waits for a message of ours (see PROTOCOL.md, "End of run").
+                tokens.append(session.liveliness().declare_token(P.done_key(self.rid, f"agent/{self.i}")))
+                self._wait_for_neighbours_done()
             self._drain()
             totals = self.counters.total()
             atomic_write_json(self.out_dir / f"agent_{self.i}.summary.json", {
                 "agent": self.i, "t_hat": self.agent.t_hat, "counters": totals,
                 "rejected": rejected_view(totals), "startup_s": self.startup_s, "wall_time_s": time.monotonic() - t0,
+                "restored_from": self.restored_from, "rejoined_at": self.rejoined_at, "skipped": self.skipped,
+                "delayed_sends": self.sender.sent, "delayed_send_max_lateness_s": self.sender.max_lateness_s,
             })
             self.log.info("done: %d iterations in %.2f s; rejected %s", self.cfg.params.iterations,
                           time.monotonic() - t0, rejected_view(totals) or "none")
         finally:
+            self.sender.close(0.0)
+            self.persister.close()
             reports.close()
+            fault_log.close()
             session.close()
 
     def _report(self, t: int, wall: float) -> dict:

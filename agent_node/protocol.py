@@ -61,6 +61,51 @@ def alive_key(run: str, who: str) -> str:
     return f"momarl/{run}/alive/{who}"
 
 
+def alive_from_key(run: str, i: int, t_join: int) -> str:
+    """Liveliness token of a restarted agent i that takes part again from iteration t_join on."""
+    return f"momarl/{run}/alive/agent/{i}/from/{t_join}"
+
+
+def parse_alive_agent(who: str) -> tuple[int, int] | None:
+    """'alive/agent/<i>' -> (i, 1); 'alive/agent/<i>/from/<t>' -> (i, t); anything else -> None."""
+    parts = who.split("/")
+    try:
+        if len(parts) == 3 and parts[:2] == ["alive", "agent"]:
+            return int(parts[2]), 1
+        if len(parts) == 5 and parts[:2] == ["alive", "agent"] and parts[3] == "from":
+            return int(parts[2]), int(parts[4])
+    except ValueError:
+        return None
+    return None
+
+
+class Participation:
+    """Which agents take part in which iteration, from their liveliness tokens.
+
+    An agent's first process declares alive/agent/<i> (from iteration 1); a restarted one
+    alive/agent/<i>/from/<t> (from t on). A token disappears when its process dies.
+    """
+
+    def __init__(self):
+        self._from: dict[int, set[int]] = {}
+
+    def update(self, who: str, present: bool) -> None:
+        parsed = parse_alive_agent(who)
+        if parsed is None:
+            return
+        i, t_from = parsed
+        if present:
+            self._from.setdefault(i, set()).add(t_from)
+        else:
+            self._from.get(i, set()).discard(t_from)
+
+    def alive(self, i: int) -> bool:
+        return bool(self._from.get(i))
+
+    def takes_part(self, i: int, t: int) -> bool:
+        return any(f <= t for f in self._from.get(i, ()))
+
+
 def done_key(run: str, who: str) -> str:
     """Liveliness token of a process that has finished and sent everything it had to send."""
     return f"momarl/{run}/done/{who}"

@@ -139,18 +139,56 @@ def rejected_view(counts: dict[str, int]) -> dict[str, int]:
 
 
 class JsonlWriter:
-    """Append-only JSON lines, each written whole and flushed."""
+    """Append-only JSON lines. Each line goes to the file in one write() call (a killed process leaves whole
+    lines only) and is fsynced (fsync=True). Opening cuts a torn last line (no final newline, e.g. after a
+    power loss) so that appending continues on a line boundary."""
 
-    def __init__(self, path: Path):
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(path, "a", buffering=1)
+    def __init__(self, path: Path, fsync: bool = True):
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.fsync = fsync
+        self._fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
+        _cut_torn_tail(self._fd)
 
     def write(self, rec: dict) -> None:
-        self._f.write(json.dumps(rec) + "\n")
-        self._f.flush()
+        data = (json.dumps(rec) + "\n").encode()
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self._fd, view):]
+        if self.fsync:
+            os.fsync(self._fd)
 
     def close(self) -> None:
-        self._f.close()
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
+def _cut_torn_tail(fd: int) -> None:
+    size = os.fstat(fd).st_size
+    if size == 0 or os.pread(fd, 1, size - 1) == b"\n":
+        return
+    pos = size
+    while pos > 0:
+        start = max(0, pos - 65536)
+        chunk = os.pread(fd, pos - start, start)
+        k = chunk.rfind(b"\n")
+        if k >= 0:
+            os.ftruncate(fd, start + k + 1)
+            return
+        pos = start
+    os.ftruncate(fd, 0)
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    """The complete lines of a JSON-lines file ([] if absent); a torn last line is ignored."""
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        return []
+    lines = data.split(b"\n")
+    return [json.loads(x) for x in lines[:-1] if x.strip()]
 
 
 def atomic_write(path: Path, data: bytes) -> None:

@@ -61,6 +61,9 @@ class EnvServerHost:
         self.counters = Counters()
         self.inbox = Inbox()
         self.tokens: set[str] = set()
+        self.agents_live = P.Participation()
+        self.part: set[int] = set()  # agents taking part in the current iteration (their s_0 request came)
+        self._last_missing: tuple = ()
         self.acts: dict[tuple[int, int], dict[int, np.ndarray | None]] = {}
         self.n_buffered = 0
         self.passed: tuple[int, int] = (0, -2)  # (t, h) already stepped; older actions are stale
@@ -72,6 +75,7 @@ class EnvServerHost:
         channel, key, data = item
         if channel == "live":
             who = key.removeprefix(f"momarl/{self.rid}/")
+            self.agents_live.update(who, bool(data))
             if data:
                 self.tokens.add(who)
             else:
@@ -129,15 +133,27 @@ class EnvServerHost:
             self.log.info("all %d agents ready after %.3f s", self.n, startup)
 
     # ------------------------------------------------------------------ stepping
+    def _expected(self, t: int, h: int) -> set[int]:
+        """Whose request (t, h) to wait for: before the start barrier every agent; then the agents whose liveliness
+        token says they take part in iteration t, and for h >= 0 only those whose s_0 request of t came (a dead
+        agent is not waited for; a restarted one from the iteration its token names)."""
+        if not self.ready_written:
+            return set(range(self.n))
+        live = {i for i in range(self.n) if self.agents_live.takes_part(i, t)}
+        return live if h < 0 else live & self.part
+
     def _collect(self, t: int, h: int) -> dict[int, np.ndarray | None]:
-        """Wait for every agent's request (t, h). Deadline: env_step_timeout_s after the first one arrived
-        (startup_timeout_s for the first step of the run), idle_timeout_s while none has arrived."""
+        """Wait for the requests (t, h) of the agents taking part. Deadline: env_step_timeout_s after the first one
+        arrived (startup_timeout_s for the first step of the run), idle_timeout_s while none has arrived."""
         pos = (t, h)
         first = t == 1 and h < 0
         idle_s = self.dl.startup_timeout_s if first else self.dl.idle_timeout_s
         idle_deadline = time.monotonic() + idle_s
         step_deadline = None
-        while len(self.acts.get(pos, ())) < self.n:
+        while True:
+            need = self._expected(t, h)
+            if need and need <= set(self.acts.get(pos, ())):
+                break
             if self.acts.get(pos) and step_deadline is None:
                 step_deadline = time.monotonic() + (self.dl.startup_timeout_s if first else
                                                     self.dl.env_step_timeout_s)
@@ -150,21 +166,31 @@ class EnvServerHost:
                     raise ProcessFailure(f"env server: no action at all for iteration {t} step {h} within "
                                          f"{idle_s} s", EXIT_ENV)
                 break
+        if first and not self.ready_written and len(self.acts.get(pos, ())) < self.n:
+            absent = [i for i in range(self.n) if f"ready/agent/{i}" not in self.tokens]
+            raise ProcessFailure(f"env server: agents {absent} not ready within {idle_s} s", EXIT_STARTUP)
         slot = self.acts.pop(pos, {})
         self.n_buffered -= len(slot)
         self.passed = pos
         for k in [k for k in self.acts if k <= pos]:
             self.n_buffered -= len(self.acts.pop(k))
+        if h < 0:
+            self.part = set(slot)  # the participants of iteration t: an agent that missed s_0 sits t out
+        else:
+            for i in [i for i in slot if i not in self.part]:
+                del slot[i]  # not taking part in t (it missed s_0): its actions are replaced for the whole of t
         missing = [i for i in range(self.n) if i not in slot]
         if missing:
             self.counters.add("missing_actions", len(missing))
-            if self.net.missing_action is None or (h < 0 and t == 1):
+            if self.net.missing_action is None:
                 raise ProcessFailure(f"env server: no action from agents {missing} for iteration {t} step {h} "
                                      f"within the deadline", EXIT_ENV)
-            self.log.warning("iteration %d step %d: agents %s missed the deadline; using action %d", t, h,
-                             missing, self.net.missing_action)
+            if tuple(missing) != self._last_missing:
+                self.log.warning("iteration %d step %d: no action from agents %s (dead or late); using action %d",
+                                 t, h, missing, self.net.missing_action)
             for i in missing:
                 slot[i] = None if h < 0 else np.full(self.cfg.params.episodes, self.net.missing_action)
+        self._last_missing = tuple(missing)
         return slot
 
     def _reply(self, t: int, h: int, states: np.ndarray, rewards: np.ndarray | None) -> None:
@@ -222,8 +248,7 @@ class EnvServerHost:
             tokens.append(session.liveliness().declare_token(P.done_key(self.rid, "env")))
             # Close only once every agent has its last reply (PROTOCOL.md, "End of run").
             deadline = time.monotonic() + self.dl.startup_timeout_s
-            while any(f"done/agent/{i}" not in self.tokens and f"alive/agent/{i}" in self.tokens
-                      for i in range(self.n)):
+            while any(f"done/agent/{i}" not in self.tokens and self.agents_live.alive(i) for i in range(self.n)):
                 if not self._pump(deadline):
                     self.log.warning("agents not done within %.1f s; closing anyway", self.dl.startup_timeout_s)
                     break

@@ -134,10 +134,15 @@ class DistributedEngine:
         spec = env_spec_of(env)
         self.agents = [DistributedAgent(i, env.graph, spec, params, seed) for i in range(env.n_agents)]
         self.server = make_env_server(env, params, seed)
-        self.fault_model = (FaultModel(faults, env.n_agents, env.graph.edges)
-                            if faults is not None and faults.active else None)
         self.last_fault_tally: FaultTally | None = None
-        self.transport = InMemoryTransport(env.n_agents, [a.neighbours for a in self.agents], self.fault_model)
+        self.transport = InMemoryTransport(env.n_agents, [a.neighbours for a in self.agents])
+        self.set_faults(faults)
+
+    def set_faults(self, faults: FaultConfig | None) -> None:
+        """Replace the fault configuration (between iterations; `momarl fault` on a running train)."""
+        self.fault_model = (FaultModel(faults, self.env.n_agents, self.env.graph.edges)
+                            if faults is not None and faults.active else None)
+        self.transport.fault_model = self.fault_model
 
     def _serve(self, t: int, reqs: list) -> list:
         first = reqs[0]
@@ -162,6 +167,7 @@ class DistributedEngine:
         returns = self.server.finish()
         n = len(self.agents)
         lost = 0
+        self.last_fault_tally = None
         if self.fault_model is not None:
             self.last_fault_tally = self.fault_model.take_tally()
             lost = sum(self.last_fault_tally.total(k) for k in ("dropped", "partitioned", "late"))

@@ -6,7 +6,8 @@ Run directory (named by what was run and its seed, see RunConfig.resolved_run_na
   policy.npz      theta (N, 18, 4) float64 + metadata (and theta_t_hat, the uniform iterate)
   summary.json    final J^m (Monte Carlo, with standard errors), wall time, iterations
   faults.jsonl    (with faults) per iteration, per directed link: messages dropped / partitioned / late /
-                  duplicated by the fault model
+                  duplicated by the fault model; and events, e.g. {"t", "event": "fault_override", "version",
+                  "faults"} when `momarl fault RUN_DIR ...` changed the faults (applied before iteration t)
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+
+from agent_node.faults import OverrideWatcher
 
 from .config import ConfigError, RunConfig, build_env
 from .engine import CentralizedEngine, DistributedEngine, IterationRecord
@@ -64,18 +67,20 @@ def save_policy(path: Path, theta: np.ndarray, cfg: RunConfig, theta_t_hat: np.n
 
 
 class MetricsWriter:
-    """Append-only JSON lines; each line is written whole and flushed."""
+    """Append-only JSON lines; each line is written whole (one write call), flushed and fsynced, so a crash
+    never leaves half a line (a torn tail from a power loss is cut off when the file is opened again)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, fsync: bool = True):
+        from agent_node.runtime import JsonlWriter
+
         self.path = path
-        self._f = open(path, "a", buffering=1)
+        self._w = JsonlWriter(path, fsync=fsync)
 
     def write(self, record: dict) -> None:
-        self._f.write(json.dumps(record) + "\n")
-        self._f.flush()
+        self._w.write(record)
 
     def close(self) -> None:
-        self._f.close()
+        self._w.close()
 
 
 def make_engine(cfg: RunConfig, env):
@@ -112,6 +117,7 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
     engine = make_engine(cfg, env)
     writer = MetricsWriter(run_dir / "metrics.jsonl")
     fault_log = MetricsWriter(run_dir / "faults.jsonl") if cfg.faults.active else None
+    overrides = OverrideWatcher(run_dir)
     bar = None
     if cfg.progress:
         from tqdm import tqdm
@@ -120,6 +126,13 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
     start = time.perf_counter()
     try:
         for t in range(1, cfg.params.iterations + 1):
+            ov = overrides.poll()  # `momarl fault RUN_DIR ...`: new faults from this iteration on
+            if ov is not None and hasattr(engine, "set_faults"):
+                engine.set_faults(ov.faults)
+                fault_log = fault_log or MetricsWriter(run_dir / "faults.jsonl")
+                fault_log.write({"t": t, "event": "fault_override", "version": ov.version,
+                                 "faults": json.loads(ov.faults.model_dump_json())})
+                log(f"iteration {t}: fault override version {ov.version} applied")
             rec = engine.run_iteration(t)
             writer.write(rec.to_json())
             if fault_log is not None and engine.last_fault_tally is not None:
