@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 PHASE_CODES = {"relay": 0, "alg2": 1, "gram": 2}
 
@@ -74,7 +74,12 @@ class Crash(BaseModel):
     at_iteration: int = Field(ge=1)
     """Kill when the run reaches this iteration."""
     restart_after_s: float | None = Field(1.0, ge=0.0)
-    """Seconds until the same command starts it again; None = never restarted."""
+    """Seconds until the same command starts it again; None (in TOML: "never") = never restarted."""
+
+    @field_validator("restart_after_s", mode="before")
+    @classmethod
+    def _never(cls, v):
+        return None if v == "never" else v
 
 
 class FaultConfig(BaseModel):
@@ -208,6 +213,9 @@ class FaultOverride(BaseModel):
 
     version: int = Field(ge=1)
     """Incremented by every change; a reader applies a version greater than the one it has."""
+    from_iteration: int = Field(1, ge=1)
+    """Applied at the first iteration boundary t >= from_iteration (at once if that has passed), so that every
+    agent switches at the same iteration; `momarl fault` sets it a few iterations ahead of the run's progress."""
     written_at: float = 0.0
     """Unix time of the change."""
     faults: FaultConfig
@@ -229,7 +237,7 @@ def read_override(run_dir) -> FaultOverride | None:
         raise ValueError(f"{OVERRIDE_FILE}: {str(e).splitlines()[0]}") from None
 
 
-def write_override(run_dir, change, base: FaultConfig) -> FaultOverride:
+def write_override(run_dir, change, base: FaultConfig, from_iteration: int = 1) -> FaultOverride:
     """Apply change(current FaultConfig) -> FaultConfig and write the next version atomically.
 
     current = the last override's faults, or `base` (the run's configured faults) if there is none. A lock
@@ -247,6 +255,7 @@ def write_override(run_dir, change, base: FaultConfig) -> FaultOverride:
         prev = read_override(run_dir)
         current = prev.faults if prev is not None else base
         new = FaultOverride(version=(prev.version if prev is not None else 0) + 1, written_at=time.time(),
+                            from_iteration=from_iteration,
                             faults=FaultConfig.model_validate(change(current).model_dump()))
         tmp = run_dir / (OVERRIDE_FILE + ".tmp")
         with open(tmp, "w") as f:
@@ -293,25 +302,33 @@ class OverrideWatcher:
 
         self.path = Path(run_dir) / OVERRIDE_FILE
         self.version = version
+        self.pending: FaultOverride | None = None  # read, waiting for its from_iteration
         self._stamp = None
         self.error: str | None = None
 
-    def poll(self) -> FaultOverride | None:
-        """The override if its version is newer than the last one returned, else None (never raises)."""
+    def _read(self) -> None:
         try:
             st = self.path.stat()
         except OSError:
-            return None
+            return
         stamp = (st.st_ino, st.st_mtime_ns, st.st_size)
         if stamp == self._stamp:
-            return None
+            return
         self._stamp = stamp
         try:
             ov = read_override(self.path.parent)
         except (ValueError, OSError) as e:
             self.error = str(e)
+            return
+        if ov is not None and ov.version > max(self.version, self.pending.version if self.pending else 0):
+            self.pending = ov  # a newer version supersedes one still waiting
+
+    def poll(self, t: int) -> FaultOverride | None:
+        """At the boundary before iteration t: the override to apply now, else None (never raises)."""
+        self._read()
+        ov = self.pending
+        if ov is None or t < ov.from_iteration:
             return None
-        if ov is None or ov.version <= self.version:
-            return None
+        self.pending = None
         self.version = ov.version
         return ov

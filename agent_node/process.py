@@ -331,7 +331,7 @@ class AgentHost:
 
     def _apply_override(self, t: int, fault_log: JsonlWriter) -> None:
         """At an iteration boundary: a newer <run_dir>/faults_override.json replaces the fault configuration."""
-        ov = self.overrides.poll()
+        ov = self.overrides.poll(t)
         if ov is None:
             if self.overrides.error:
                 self.log.warning("ignoring %s", self.overrides.error)

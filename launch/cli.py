@@ -162,6 +162,48 @@ def cmd_finalize(args) -> int:
     return 0
 
 
+def cmd_fault(args) -> int:
+    """Change the faults of a running (or about to run) training: <run_dir>/faults_override.json."""
+    import json
+
+    from agent_node.faults import changed_faults, write_override
+
+    run_dir = Path(args.run_dir)
+    cfg_file = run_dir / "config.json"
+    if not cfg_file.exists():
+        raise UserError(f"{run_dir} is not a run directory (no config.json)")
+    base = load_config(None, {k: v for k, v in json.loads(cfg_file.read_text()).items() if k == "faults"}).faults
+    flags = {"drop": args.drop, "delay_ms": None if args.delay is None else _parse_ms(args.delay, "--delay"),
+             "jitter_ms": None if args.jitter is None else _parse_ms(args.jitter, "--jitter"),
+             "duplicate": args.duplicate, "round_timeout_ms": None if args.round_timeout is None
+             else _parse_ms(args.round_timeout, "--round-timeout"), "seed": args.fault_seed}
+    halves = tuple(args.partition_halves) if args.partition_halves else None
+    if not args.clear and halves is None and all(v is None for v in flags.values()):
+        raise UserError("nothing to change: give --drop, --delay, --jitter, --duplicate, --partition-halves, "
+                        "--round-timeout, --fault-seed or --clear")
+    at = args.at if args.at is not None else _progress(run_dir) + 3
+    try:
+        ov = write_override(run_dir, lambda cur: changed_faults(cur, partition_halves=halves, clear=args.clear,
+                                                                **flags), base, from_iteration=max(1, at))
+    except ValueError as e:  # pydantic: a value out of range
+        raise UserError(str(e).splitlines()[0] if "validation error" not in str(e) else
+                        "; ".join(ln.strip() for ln in str(e).splitlines()[1:3])) from None
+    print(f"fault override version {ov.version} written to {run_dir / 'faults_override.json'}; it applies from "
+          f"iteration {ov.from_iteration} (or the next iteration boundary, if that has passed)")
+    print(ov.faults.model_dump_json())
+    return 0
+
+
+def _progress(run_dir: Path) -> int:
+    """Iterations a run has finished: env_metrics.jsonl (momarl launch) or metrics.jsonl (momarl train)."""
+    for name in ("env_metrics.jsonl", "metrics.jsonl"):
+        try:
+            return (run_dir / name).read_bytes().count(b"\n")
+        except FileNotFoundError:
+            continue
+    return 0
+
+
 def cmd_agent(args) -> int:
     from agent_node.process import run_agent
 
@@ -208,6 +250,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir", type=Path, help="run directory (holds run_config.json and the processes' outputs)")
     p.add_argument("--eval-episodes", type=int, default=500, help="Monte Carlo episodes for summary.json")
     p.set_defaults(func=cmd_finalize)
+    p = sub.add_parser("fault", help="change the injected faults of a running train/launch run (next iteration)")
+    p.add_argument("run_dir", type=Path, help="the run directory")
+    p.add_argument("--drop", type=float, help="drop probability of every agent-to-agent message")
+    p.add_argument("--delay", help="fixed delay of every agent-to-agent message (e.g. 20ms)")
+    p.add_argument("--jitter", help="extra uniform delay in [0, JITTER] (e.g. 10ms)")
+    p.add_argument("--duplicate", type=float, help="probability that a delivered message is delivered twice")
+    p.add_argument("--partition-halves", type=int, nargs=2, metavar=("START", "END"),
+                   help="cut the graph into halves for iterations START <= t < END")
+    p.add_argument("--round-timeout", help="round deadline (e.g. 200ms): a copy delayed beyond it misses its round")
+    p.add_argument("--fault-seed", type=int, help="seed of the fault decisions")
+    p.add_argument("--clear", action="store_true", help="first remove every link fault and partition")
+    p.add_argument("--at", type=int, metavar="T", help="apply from iteration T (default: the run's progress + 3, "
+                   "so that every agent switches at the same iteration)")
+    p.set_defaults(func=cmd_fault)
     p = sub.add_parser("agent", help="one agent process of a `launch` run (reads its run_config.json)")
     add_agent_flags(p)
     p.set_defaults(func=cmd_agent)

@@ -37,6 +37,7 @@ from agent_node.runtime import PARENT_ENV
 from .config import RunConfig, build_env
 from .engine import IterationRecord, build_iteration_record
 from .run import MetricsWriter, atomic_write_json, final_evaluation, prepare_run_dir, save_policy
+from .supervise import Supervisor
 
 POLL_S = 0.02
 TERM_GRACE_S = 3.0
@@ -56,6 +57,7 @@ class LaunchOptions:
     run_id: str | None = None
     express: bool = True
     python: str = sys.executable
+    restart_agents: int = 0  # restarts of a crashed agent process before the run fails (launch.supervise)
 
 
 @dataclass
@@ -121,9 +123,13 @@ class MetricsMerger:
         self.env: dict[int, dict] = {}
         self.agents: dict[int, dict[int, dict]] = {}
         self.next_t = 1
+        self.gone: set[int] = set()  # agents dead for good: not waited for (launch.supervise)
 
     def poll(self) -> tuple[list[dict], list[IterationRecord], list[dict]]:
-        """-> (new env lines, newly complete records, their network lines) in order of t."""
+        """-> (new env lines, newly complete records, their network lines) in order of t.
+
+        An iteration is complete when every agent reported it, sat it out (a restarted agent's "skipped" line)
+        or is gone for good; the record is built from the reports of the agents that took part."""
         new_env = self.env_tail.read()
         for e in new_env:
             self.env[e["t"]] = e
@@ -131,13 +137,19 @@ class MetricsMerger:
             for r in tail.read():
                 self.agents.setdefault(r["t"], {})[i] = r
         records, nets = [], []
-        while self.next_t in self.env and len(self.agents.get(self.next_t, {})) == self.n:
+        while self.next_t in self.env and all(i in self.agents.get(self.next_t, {}) or i in self.gone
+                                              for i in range(self.n)):
             t = self.next_t
-            rec, net = merge_iteration(self.env.pop(t), [self.agents[t][i] for i in range(self.n)])
-            del self.agents[t]
+            got = self.agents.pop(t, {})
+            reports = [got[i] for i in sorted(got) if not got[i].get("skipped")]
+            env = self.env.pop(t)
+            self.next_t += 1
+            if not reports:
+                continue  # no agent took part (all dead): nothing to merge
+            rec, net = merge_iteration(env, reports)
+            net["agents_absent"] = [i for i in range(self.n) if i not in got or got[i].get("skipped")]
             records.append(rec)
             nets.append(net)
-            self.next_t += 1
         return new_env, records, nets
 
 
@@ -192,15 +204,24 @@ class ProcessGroup:
         self._logs = []
 
     def start(self) -> None:
+        for c in self.children:
+            self.start_child(c)
+
+    def start_child(self, c: Child, append: bool = False) -> None:
+        """Start (or, append=True, restart with the same command, appending to its log) one child."""
         env = dict(os.environ)
         env[PARENT_ENV] = str(os.getpid())
         env["PYTHONUNBUFFERED"] = "1"
-        for c in self.children:
-            c.log_path.parent.mkdir(parents=True, exist_ok=True)
-            log = open(c.log_path, "wb")
-            self._logs.append(log)
-            c.proc = subprocess.Popen(c.argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                      start_new_session=True, env=env)
+        c.log_path.parent.mkdir(parents=True, exist_ok=True)
+        log = open(c.log_path, "ab" if append else "wb")
+        self._logs.append(log)
+        c.proc = subprocess.Popen(c.argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                  start_new_session=True, env=env)
+
+    def write_pids(self) -> None:
+        if self.children:
+            atomic_write_json(self.children[0].log_path.parent.parent / "pids.json",
+                              {c.name: c.pid for c in self.children})
 
     def failed(self) -> tuple[Child, int] | None:
         for c in self.children:
@@ -254,10 +275,6 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     cfg = opts.run
     if cfg.algorithm != "distributed":
         raise LaunchError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
-    faults = getattr(cfg, "faults", None)
-    if faults is not None and getattr(faults, "active", False):
-        raise LaunchError("injected faults (--drop, --delay, --fault-schedule, ...) are simulated by the in-process "
-                          "engine only (`momarl train`); `momarl launch` runs over real links")
     build_env(cfg.env)  # fails early on a bad graph, before any process starts
     n = cfg.env.n_agents
     run_dir = prepare_run_dir(cfg)
@@ -268,6 +285,8 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     log(f"config: {cfg.model_dump_json()}")
     group = ProcessGroup(children_for(run_dir, n, opts.python))
     merger = MetricsMerger(run_dir, n)
+    sup = Supervisor(run_dir, cfg, group, opts.restart_agents, log)
+    merger.gone = sup.gone
     writer = MetricsWriter(run_dir / "metrics.jsonl")
     net_writer = MetricsWriter(run_dir / "net_metrics.jsonl")
     bar = None
@@ -283,9 +302,7 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
         group.start()
         atomic_write_json(run_dir / "pids.json", {c.name: c.pid for c in group.children})
         while True:
-            bad = group.failed()
-            if bad is not None:
-                raise LaunchError(bad[0].describe_exit(bad[1]))
+            sup.check(ready_at is not None)  # failures (restart policy), the crash schedule
             if ready_at is None:
                 if (run_dir / "ready.json").exists():
                     ready_at = time.perf_counter() - start
@@ -294,6 +311,7 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
                     raise LaunchError(f"the run was not ready within {opts.deadlines.startup_timeout_s:.0f} s; "
                                       f"see {run_dir / 'logs'}")
             new_env, records, nets = merger.poll()
+            sup.iterations_done([rec.t for rec in records])
             for rec, netrec in zip(records, nets, strict=True):
                 writer.write(rec.to_json())
                 net_writer.write(netrec)
@@ -303,8 +321,9 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
                 for e in new_env:
                     bar.set_postfix_str("J=" + ",".join(f"{j:.3f}" for j in e["j_mean"]))
                     bar.update(1)
-            if group.all_done():
+            if sup.all_done():
                 new_env, records, nets = merger.poll()
+                sup.iterations_done([rec.t for rec in records])
                 for rec, netrec in zip(records, nets, strict=True):
                     writer.write(rec.to_json())
                     net_writer.write(netrec)
@@ -312,6 +331,7 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
             time.sleep(POLL_S)
     finally:
         group.kill_all()
+        sup.close()
         writer.close()
         net_writer.close()
         if bar is not None:
@@ -320,6 +340,9 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     if merger.next_t != cfg.params.iterations + 1:
         raise LaunchError(f"every process exited but only {merger.next_t - 1} of {cfg.params.iterations} "
                           "iterations were reported")
+    lost = sup.finish_lost_agents(cfg, net.run_id)
+    if lost:
+        log(f"agents {lost} were lost for good; policy.npz holds their last checkpoint's theta")
     return finalize_run(run_dir, opts.eval_episodes, cfg=cfg, merge=False, wall_time_s=wall, startup_s=ready_at,
                         spawned_epoch=spawned_epoch)
 
@@ -360,6 +383,9 @@ def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | No
                 writer.write(line)
             writer.close()
             os.replace(tmp, run_dir / name)
+        from .supervise import write_fault_history
+
+        write_fault_history(run_dir, n)  # faults.jsonl from agents/faults_<i>.jsonl, if the run had faults
     if not (run_dir / "config.json").exists():
         atomic_write_json(run_dir / "config.json", json.loads(cfg.model_dump_json()))
     env = build_env(cfg.env)
@@ -427,6 +453,8 @@ def add_launch_flags(p: argparse.ArgumentParser) -> None:
                    help="env server: wait (s) for late actions of a step (default 30); agents: 2x + 1 s for a reply")
     p.add_argument("--neighbour-timeout", type=float, help="deadline (s) for one neighbour round (default 10)")
     p.add_argument("--startup-timeout", type=float, help="deadline (s) for all processes to be ready (default 60)")
+    p.add_argument("--restart-agents", type=int, default=0, metavar="K",
+                   help="restart a crashed agent process (same command) up to K times instead of failing the run")
 
 
 def options_from_args(args) -> LaunchOptions:
@@ -441,9 +469,8 @@ def options_from_args(args) -> LaunchOptions:
         raise ConfigError("--eval-episodes must be >= 1")
     if cfg.algorithm != "distributed":
         raise ConfigError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
-    if getattr(getattr(cfg, "faults", None), "active", False):
-        raise ConfigError("injected faults (--drop, --delay, --fault-schedule, ...) are simulated by `momarl train` "
-                        "only; `momarl launch` runs over real links")
+    if args.restart_agents < 0:
+        raise ConfigError("--restart-agents must be >= 0")
     dl = {}
     for flag, key in (("env_step_timeout", "env_step_timeout_s"), ("neighbour_timeout", "neighbour_round_timeout_s"),
                       ("startup_timeout", "startup_timeout_s")):
@@ -453,7 +480,7 @@ def options_from_args(args) -> LaunchOptions:
                 raise ConfigError(f"--{flag.replace('_', '-')} must be > 0")
             dl[key] = v
     return LaunchOptions(run=cfg, eval_episodes=args.eval_episodes, auth=args.auth, host=args.host,
-                         deadlines=Deadlines(**dl))
+                         deadlines=Deadlines(**dl), restart_agents=args.restart_agents)
 
 
 def _sigterm(signum, _frame):

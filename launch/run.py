@@ -126,7 +126,7 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
     start = time.perf_counter()
     try:
         for t in range(1, cfg.params.iterations + 1):
-            ov = overrides.poll()  # `momarl fault RUN_DIR ...`: new faults from this iteration on
+            ov = overrides.poll(t)  # `momarl fault RUN_DIR ...`: new faults from this iteration on
             if ov is not None and hasattr(engine, "set_faults"):
                 engine.set_faults(ov.faults)
                 fault_log = fault_log or MetricsWriter(run_dir / "faults.jsonl")

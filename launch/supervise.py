@@ -1,0 +1,253 @@
+"""Supervision of a `momarl launch` run: restart policy, the crash schedule and the fault history.
+
+- Restart policy (`--restart-agents K`): an agent process that dies (any non-zero exit, a signal) is started
+  again with the same command, up to K times per agent, instead of failing the run. The env server is never
+  restarted: its death fails the run (the agents stop by themselves with a clear error, see PROTOCOL.md).
+- Crash schedule (`faults.crashes` of the run config): agent i is killed with SIGKILL (its whole process
+  group) as soon as it has finished iteration at_iteration - 1, i.e. early in iteration at_iteration, and
+  started again with the same command restart_after_s later (never, if that is null: the run completes
+  without it, and its last checkpoint's theta goes into policy.npz).
+- Fault history: `<run_dir>/faults.jsonl` merges the agents' `agents/faults_<i>.jsonl` (per iteration and
+  per directed link, what each sender's fault model injected) into the in-process engine's format
+  `{"t": t, "dropped": [[src, dst, n], ...], "late": ..., "duplicated": ..., "partitioned": ...}`, plus
+  events: `{"t", "event": "fault_override", "version", "faults", "agents"}` (agents that applied a
+  `momarl fault` change before iteration t), `{"t", "event": "crash", "agent", "scheduled", ...}` and
+  `{"t", "event": "restart", "agent", "attempt", ...}` (t = the iteration the run was in).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agent_node.checkpoint import checkpoint_path, load_checkpoint
+from agent_node.runtime import atomic_save_npy, atomic_write_json, read_jsonl
+
+KINDS = ("dropped", "late", "duplicated", "partitioned")
+
+
+class _Tail:
+    """Complete JSON lines appended to a file since the last call."""
+
+    def __init__(self, path: Path):
+        self.path, self.offset, self.partial = Path(path), 0, b""
+
+    def read(self) -> list[dict]:
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self.offset)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        self.offset += len(data)
+        *lines, self.partial = (self.partial + data).split(b"\n")
+        return [json.loads(x) for x in lines if x.strip()]
+
+
+def merge_tallies(lines: list[dict]) -> dict:
+    """Per-sender tally lines of one iteration -> one line in FaultTally.to_json() form (links sorted)."""
+    return {k: sorted(([int(a), int(b), int(n)] for ln in lines for a, b, n in ln.get(k, ()))) for k in KINDS}
+
+
+class FaultHistory:
+    """Builds <run_dir>/faults.jsonl from the agents' files (and the supervisor's own events)."""
+
+    def __init__(self, run_dir: Path, n: int):
+        from .run import MetricsWriter
+
+        self._writer_cls = MetricsWriter
+        self.path = Path(run_dir) / "faults.jsonl"
+        self.tails = [_Tail(Path(run_dir) / "agents" / f"faults_{i}.jsonl") for i in range(n)]
+        self.tallies: dict[int, dict[int, dict]] = {}
+        self.overrides: dict[int, dict[int, dict]] = {}  # t -> version -> event
+        self._writer = None
+
+    def _write(self, rec: dict) -> None:
+        if self._writer is None:
+            self._writer = self._writer_cls(self.path)
+        self._writer.write(rec)
+
+    def _read(self) -> None:
+        for i, tail in enumerate(self.tails):
+            for ln in tail.read():
+                t = int(ln["t"])
+                if ln.get("event") == "fault_override":
+                    ev = self.overrides.setdefault(t, {}).setdefault(
+                        int(ln["version"]), {"t": t, "event": "fault_override", "version": int(ln["version"]),
+                                             "faults": ln["faults"], "agents": []})
+                    ev["agents"].append(i)
+                else:
+                    self.tallies.setdefault(t, {})[i] = ln
+
+    def event(self, rec: dict) -> None:
+        self._write(rec)
+
+    def iterations_done(self, ts) -> None:
+        """Write the lines of iterations whose metrics are complete (their agents' fault lines precede them)."""
+        self._read()
+        for t in ts:
+            for _, ev in sorted(self.overrides.pop(t, {}).items()):
+                ev["agents"].sort()
+                self._write(ev)
+            lines = self.tallies.pop(t, {})
+            if lines:
+                self._write({"t": t, **merge_tallies([lines[i] for i in sorted(lines)])})
+
+    def close(self) -> None:
+        self._read()
+        for t in sorted(set(self.tallies) | set(self.overrides)):  # iterations never completed: still history
+            self.iterations_done([t])
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+
+class Supervisor:
+    """Called from the launcher's poll loop: restarts, scheduled crashes, failures, completion."""
+
+    def __init__(self, run_dir: Path, cfg, group, restart_agents: int = 0, log=print):
+        self.run_dir = Path(run_dir)
+        self.n = cfg.env.n_agents
+        self.group = group
+        self.log = log
+        self.restart_agents = restart_agents
+        self.by_name = {c.name: c for c in group.children}
+        self.env_tail = _Tail(self.run_dir / "env_metrics.jsonl")
+        self.env_t = 0  # iterations the env server has finished
+        self.report_tails = [_Tail(self.run_dir / "agents" / f"agent_{i}.jsonl") for i in range(self.n)]
+        self.reported = [0] * self.n  # last iteration each agent reported (or sat out)
+        self.crashes = sorted(cfg.faults.crashes, key=lambda c: (c.at_iteration, c.agent))
+        self.restart_due: dict[int, float] = {}  # agent -> time.monotonic() of its restart
+        self.restarts = [0] * self.n  # restarts after unplanned deaths (limited by restart_agents)
+        self.starts = [1] * self.n
+        self.gone: set[int] = set()  # agents dead for good (the run goes on without them)
+        self.history = FaultHistory(self.run_dir, self.n)
+
+    def _agent(self, i: int):
+        return self.by_name[f"agent_{i}"]
+
+    def _progress(self) -> None:
+        self.env_t += len(self.env_tail.read())
+        for i, tail in enumerate(self.report_tails):
+            for r in tail.read():
+                self.reported[i] = max(self.reported[i], int(r["t"]))
+
+    def _event(self, t: int | None = None, **rec) -> None:
+        rec = {"t": self.env_t + 1 if t is None else t, **rec, "time": time.time()}
+        self.history.event(rec)
+        self.log(f"fault history: {json.dumps(rec)}")
+
+    def _kill(self, c) -> int:
+        from .launch import _killpg
+
+        _killpg(c.proc.pid, signal.SIGKILL)
+        return c.proc.wait(timeout=10)
+
+    def check(self, ready: bool) -> None:
+        """Raises LaunchError when the run cannot go on."""
+        from .launch import LaunchError
+
+        self._progress()
+        env = self.by_name["env_server"]
+        rc = env.proc.poll() if env.proc is not None else None
+        if rc not in (None, 0):
+            raise LaunchError(env.describe_exit(rc))
+        now = time.monotonic()
+        # the crash schedule
+        for crash in list(self.crashes) if ready else []:
+            if self.reported[crash.agent] < crash.at_iteration - 1:
+                continue
+            self.crashes.remove(crash)
+            c = self._agent(crash.agent)
+            if c.proc is None or c.proc.poll() is not None or crash.agent in self.restart_due:
+                continue  # not running (done, or already down): nothing to kill
+            self._kill(c)
+            self._event(t=self.reported[crash.agent] + 1, event="crash", agent=crash.agent, scheduled=True,
+                        signal="SIGKILL", pid=c.pid, restart_after_s=crash.restart_after_s)
+            if crash.restart_after_s is None:
+                self.gone.add(crash.agent)
+            else:
+                self.restart_due[crash.agent] = now + crash.restart_after_s
+        # unplanned deaths
+        for i in range(self.n):
+            c = self._agent(i)
+            if i in self.gone or i in self.restart_due or c.proc is None:
+                continue
+            rc = c.proc.poll()
+            if rc in (None, 0):
+                continue
+            if self.restarts[i] >= self.restart_agents:
+                raise LaunchError(c.describe_exit(rc) + (f" (after {self.restarts[i]} restarts)" if self.restarts[i]
+                                                         else ""))
+            self._event(t=self.reported[i] + 1, event="crash", agent=i, scheduled=False, exit=rc, pid=c.pid)
+            self.restarts[i] += 1
+            self.restart_due[i] = now
+        # restarts that are due
+        for i, due in sorted(self.restart_due.items()):
+            if due <= now:
+                del self.restart_due[i]
+                c = self._agent(i)
+                self.group.start_child(c, append=True)
+                self.starts[i] += 1
+                self._event(event="restart", agent=i, pid=c.pid, attempt=self.starts[i] - 1)
+                self.group.write_pids()
+
+    def all_done(self) -> bool:
+        if self.restart_due:
+            return False
+        for c in self.group.children:
+            if c.name.startswith("agent_") and int(c.name.removeprefix("agent_")) in self.gone:
+                continue
+            if c.proc is None or c.proc.poll() != 0:
+                return False
+        return True
+
+    def iterations_done(self, ts) -> None:
+        self.history.iterations_done(ts)
+
+    def close(self) -> None:
+        self.history.close()
+
+    def finish_lost_agents(self, cfg, run_id: str) -> list[int]:
+        """An agent gone for good leaves its last checkpoint's theta (and an agent summary saying so)."""
+        agents_dir = self.run_dir / "agents"
+        lost = []
+        for i in sorted(self.gone):
+            if (agents_dir / f"theta_{i}.npy").exists():
+                continue
+            ck = load_checkpoint(checkpoint_path(agents_dir, i), run_id, i)
+            if ck is None:
+                continue
+            state = ck["state"]
+            atomic_save_npy(agents_dir / f"theta_{i}.npy", np.asarray(state["theta"]))
+            if state.get("theta_at_t_hat") is not None:
+                atomic_save_npy(agents_dir / f"theta_t_hat_{i}.npy", np.asarray(state["theta_at_t_hat"]))
+            if not (agents_dir / f"agent_{i}.summary.json").exists():
+                from coordinator_free.agent import uniform_iterate
+
+                p = cfg.params
+                atomic_write_json(agents_dir / f"agent_{i}.summary.json", {
+                    "agent": i, "lost": True, "last_checkpoint": int(ck["t"]),
+                    "t_hat": uniform_iterate(cfg.seed, p.iterations) if p.keep_uniform_iterate else None,
+                    "counters": {}, "rejected": {}, "startup_s": None,
+                })
+            lost.append(i)
+        return lost
+
+
+def write_fault_history(run_dir: Path, n: int) -> bool:
+    """faults.jsonl from the agents' files of a finished run (for `momarl finalize`); False if there are none."""
+    run_dir = Path(run_dir)
+    if not any(read_jsonl(run_dir / "agents" / f"faults_{i}.jsonl") for i in range(n)):
+        return False
+    tmp = run_dir / "faults.jsonl.tmp"
+    tmp.unlink(missing_ok=True)
+    h = FaultHistory(run_dir, n)
+    h.path = tmp
+    h.close()
+    tmp.replace(run_dir / "faults.jsonl")
+    return True
