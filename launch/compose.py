@@ -207,10 +207,10 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
     cfg = opts.run
     if cfg.algorithm != "distributed":
         raise ConfigError("momarl compose runs algorithm = distributed only (use `momarl train` for centralized)")
-    if getattr(getattr(cfg, "faults", None), "active", False):
-        raise ConfigError("injected faults (--drop, --delay, --fault-schedule, ...) are simulated by `momarl train` "
-                          "only; the containers run over real links (fault settings here: --neighbour-timeout, "
-                          "--env-step-timeout, --startup-timeout, --restart)")
+    if cfg.faults.crashes:
+        raise ConfigError("faults.crashes (scheduled SIGKILL + restart) needs `momarl launch`'s supervisor; with "
+                          "compose, crash an agent with `docker kill` and restart it with `docker start` (it resumes "
+                          "from its checkpoint), or let --restart on-failure restart crashed processes")
     if opts.network_mode not in NETWORK_MODES:
         raise ConfigError(f"--network-mode must be one of {', '.join(NETWORK_MODES)}")
     if opts.restart not in RESTART_POLICIES and not re.fullmatch(r"on-failure:\d+", opts.restart):

@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
+import subprocess
+import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +18,9 @@ from agent_node.netconfig import NetworkConfig, agent_session_config, env_sessio
 from launch.cli import main as cli_main
 from launch.compose import ComposeOptions, build_compose
 from launch.config import load_config
+from launch.engine import IterationRecord
 from launch.launch import LaunchOptions, finalize_run, launch
+from launch.run import train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -130,7 +137,10 @@ def test_above_the_network_limit_shared_network_with_auth(tmp_path, capsys):
 
 def test_compose_usage_errors(tmp_path, capsys):
     out = str(tmp_path / "x.yml")
-    for argv, msg in [(["--algorithm", "centralized"], "distributed only"), (["--drop", "0.1"], "injected faults"),
+    crash = tmp_path / "crash.toml"
+    crash.write_text("[[crashes]]\nagent = 1\nat_iteration = 3\n")
+    for argv, msg in [(["--algorithm", "centralized"], "distributed only"),
+                      (["--fault-schedule", str(crash)], "faults.crashes (scheduled SIGKILL + restart) needs"),
                       (["--run-name", "a b"], "--run-name must match"), (["--restart", "sometimes"], "--restart"),
                       (["--neighbour-timeout", "0"], "--neighbour-timeout must be > 0"),
                       (["--out", "a", "--runs-dir", "b"], "--out and --runs-dir")]:
@@ -148,3 +158,372 @@ def test_edges_file_travels_with_the_run_config(tmp_path):
     assert rc["env"]["edges_file"] == "/home/momarl/runs/compose-N3-edges-k1-T300-s0/edges.txt"
     assert (tmp_path / "compose" / "edges.txt").read_text() == "0 1\n1 2\n"
     assert "edges.txt" in (tmp_path / "c.yml").read_text()
+
+
+# ============================================================================= on the real Docker Engine
+IMAGE = "momarl:latest"
+BASE_SCRIPT = ROOT / "docker" / "build-base-image.sh"
+IMAGE_SCRIPT = ROOT / "docker" / "build-image.sh"
+BUILD_TIMEOUT = 1800  # s, per build script (cold: ~3 min here)
+CMD_TIMEOUT = 120  # s, per docker / docker-compose command
+RUN_TIMEOUT = 300  # s, a whole `docker-compose up`
+SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_rounds": 4, "k_lambda": 2}
+
+
+def _docker_unusable_reason() -> str | None:
+    for exe in ("docker", "docker-compose"):
+        if shutil.which(exe) is None:
+            return f"{exe} is not on PATH"
+    try:
+        r = subprocess.run(["docker", "info"], capture_output=True, text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        return "the Docker engine is not reachable (`docker info` timed out)"
+    if r.returncode != 0:
+        return f"the Docker engine is not reachable (`docker info` failed: {r.stderr.strip()[-300:]})"
+    return None
+
+
+_REASON = _docker_unusable_reason()
+
+
+def on_docker(f):
+    """Marked docker; skipped, with the reason, only when there is no usable engine."""
+    return pytest.mark.docker(pytest.mark.skipif(_REASON is not None, reason=_REASON or "")(f))
+
+
+def _run(cmd: list[str], timeout: float = CMD_TIMEOUT, check: bool = True, **kw) -> subprocess.CompletedProcess:
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, **kw)
+    if check and r.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} exited {r.returncode}\n--- stdout ---\n{r.stdout[-3000:]}"
+                             f"\n--- stderr ---\n{r.stderr[-3000:]}")
+    return r
+
+
+@pytest.fixture(scope="module")
+def image() -> str:
+    """python:3.11-slim (debootstrap, offline) and momarl:latest (host wheelhouse), both cached."""
+    _run(["bash", str(BASE_SCRIPT)], BUILD_TIMEOUT, cwd=ROOT)
+    _run(["bash", str(IMAGE_SCRIPT)], BUILD_TIMEOUT, cwd=ROOT, env={**os.environ, "MOMARL_SKIP_BASE": "1"})
+    return IMAGE
+
+
+class ComposeProject:
+    """A generated compose file in its own folder under a unique project name; always taken down on exit
+    (containers, networks, and the throwaway containers the test started)."""
+
+    def __init__(self, folder: Path, compose_args: list[str], params: dict | None = None, env: dict | None = None):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.project = f"momarltest{uuid.uuid4().hex[:10]}"
+        toml = self.folder / "run.toml"
+        lines = ["[env]"] + [f"{k} = {json.dumps(v)}" for k, v in (env or {}).items()]
+        lines += ["[params]"] + [f"{k} = {json.dumps(v)}" for k, v in (params or {}).items()]
+        toml.write_text("\n".join(lines) + "\n")
+        self.toml = toml
+        self.file = self.folder / "docker-compose.yml"
+        assert cli_main(["compose", "--config", str(toml), "--output", str(self.file), *compose_args]) == 0
+        self.compose = (self.folder / "compose" / "run_config.json")
+        rc = json.loads(self.compose.read_text())
+        self.run_dir = self.folder / "runs" / rc["run_name"]
+        self.throwaway: list[str] = []
+        self.up_proc: subprocess.Popen | None = None
+
+    def dc(self, *args: str, timeout: float = CMD_TIMEOUT, check: bool = True) -> subprocess.CompletedProcess:
+        return _run(["docker-compose", "-p", self.project, "-f", str(self.file), *args], timeout, check,
+                    cwd=self.folder)
+
+    def up(self, timeout: float = RUN_TIMEOUT) -> subprocess.CompletedProcess:
+        """`docker-compose up`, attached, until every service has exited."""
+        return self.dc("up", "--no-color", timeout=timeout, check=False)
+
+    def start_up(self) -> None:
+        """`docker-compose up` in the background (see wait_up)."""
+        self._up_log = open(self.folder / "up.log", "wb")
+        cmd = ["docker-compose", "-p", self.project, "-f", str(self.file), "up", "--no-color"]
+        self.up_proc = subprocess.Popen(cmd, cwd=self.folder, stdin=subprocess.DEVNULL, stdout=self._up_log,
+                                        stderr=subprocess.STDOUT, start_new_session=True)
+
+    def wait_up(self, timeout: float = RUN_TIMEOUT) -> int:
+        try:
+            return self.up_proc.wait(timeout=timeout)
+        finally:
+            self._up_log.close()
+
+    def up_output(self) -> str:
+        return (self.folder / "up.log").read_text(errors="replace")
+
+    def container(self, service: str) -> str:
+        cid = self.dc("ps", "-q", service).stdout.strip()
+        assert cid, f"no container for {service}"
+        return cid
+
+    def exit_codes(self) -> dict[str, int | str]:
+        ids = self.dc("ps", "-a", "-q").stdout.split()
+        out = {}
+        for cid in ids:
+            r = _run(["docker", "inspect", "-f",
+                      '{{index .Config.Labels "com.docker.compose.service"}} {{.State.Status}} {{.State.ExitCode}}',
+                      cid])
+            svc, status, code = r.stdout.split()
+            out[svc] = int(code) if status == "exited" else status
+        return out
+
+    def wait_iterations(self, k: int, timeout: float = 120.0) -> None:
+        path = self.run_dir / "env_metrics.jsonl"
+        deadline = time.monotonic() + timeout
+        while not (path.exists() and path.read_bytes().count(b"\n") >= k):
+            if self.up_proc is not None and self.up_proc.poll() is not None:
+                raise AssertionError(f"docker-compose up ended early:\n{self.up_output()[-3000:]}")
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no {k} iterations within {timeout} s:\n{self.logs()}")
+            time.sleep(0.1)
+
+    def network(self, name: str) -> str:
+        return f"{self.project}_{name}"
+
+    def logs(self) -> str:
+        return self.dc("logs", "--no-color", "--tail", "30", check=False).stdout[-6000:]
+
+    def docker_run(self, network: str, script: str, timeout: float = 60) -> dict:
+        """A throwaway container of the image on one of the project's networks runs python -c script."""
+        name = f"{self.project}-probe-{uuid.uuid4().hex[:6]}"
+        self.throwaway.append(name)
+        r = _run(["docker", "run", "--rm", "--name", name, "--network", network, "--entrypoint", "python", IMAGE,
+                  "-c", script], timeout)
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    def __enter__(self) -> ComposeProject:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            if self.up_proc is not None and self.up_proc.poll() is None:
+                os.killpg(self.up_proc.pid, signal.SIGKILL)
+                self.up_proc.wait(timeout=10)
+            for name in self.throwaway:
+                _run(["docker", "rm", "-f", name], check=False)
+        finally:
+            self.dc("down", "-v", "--remove-orphans", "-t", "2", timeout=180, check=False)
+        left = _run(["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={self.project}"]).stdout
+        nets = _run(["docker", "network", "ls", "-q", "--filter", f"name={self.project}"]).stdout
+        assert not left.strip() and not nets.strip(), f"left behind: containers {left.split()}, networks {nets.split()}"
+
+
+def _inproc_theta(p: ComposeProject, tmp_path: Path) -> np.ndarray:
+    cfg = load_config(p.toml, {"out": tmp_path / "inproc", "run_name": p.project, "progress": False})
+    train(cfg, eval_episodes=5, log=lambda *a: None)
+    return np.load(tmp_path / "inproc" / p.project / "policy.npz")["theta"]
+
+
+def _check_run_dir(p: ComposeProject, n: int, iterations: int) -> dict:
+    d = p.run_dir
+    theta = np.load(d / "policy.npz")["theta"]
+    assert theta.shape == (n, 18, 4)
+    lines = [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines()]
+    assert [r["t"] for r in lines] == list(range(1, iterations + 1))
+    assert set(lines[0]) == set(IterationRecord.__dataclass_fields__)
+    summary = json.loads((d / "summary.json").read_text())
+    assert summary["iterations"] == iterations and len(summary["final_J"]) == 3 and summary["runtime"] == "zenoh"
+    return summary
+
+
+# A probe run inside a container: resolve each host, connect to each (host, port); one JSON line.
+PROBE = """
+import json, socket, sys
+out = {}
+for host, port in json.loads(sys.argv[1]):
+    try:
+        ips = sorted({a[4][0] for a in socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_STREAM)})
+    except OSError as e:
+        out[host] = {"resolve": False, "error": type(e).__name__}
+        continue
+    try:
+        socket.create_connection((host, port), timeout=3).close()
+        out[host] = {"resolve": True, "ips": ips, "connect": True}
+    except OSError as e:
+        out[host] = {"resolve": True, "ips": ips, "connect": False, "error": type(e).__name__}
+print(json.dumps(out))
+"""
+
+
+def _probe_script(targets: list[tuple[str, int]]) -> str:
+    return f"import sys; sys.argv[1:] = [{json.dumps(json.dumps(targets))}]\n" + PROBE
+
+
+def _ips(cid: str) -> list[str]:
+    r = _run(["docker", "inspect", "-f", "{{range .NetworkSettings.Networks}}{{.IPAddress}} {{end}}", cid])
+    return r.stdout.split()
+
+
+@pytest.mark.parametrize("n", [10])
+@pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
+@on_docker
+def test_compose_up_equals_train(image, tmp_path, n):
+    """The default layout (N = 10 ring, 20 networks) with a small budget: `docker-compose up` runs to completion,
+    every service exits 0, the run directory holds the assembled results, and theta == in-process `momarl train`."""
+    iterations = 2
+    with ComposeProject(tmp_path / "c", ["--eval-episodes", "20"], {**SMALL, "iterations": iterations},
+                        {"n_agents": n}) as p:
+        t0 = time.perf_counter()
+        r = p.up()
+        wall = time.perf_counter() - t0
+        assert r.returncode == 0, f"{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+        codes = p.exit_codes()
+        assert codes == {s: 0 for s in ["prepare", "env-server", "finalize"] + [f"agent-{i}" for i in range(n)]}
+        summary = _check_run_dir(p, n, iterations)
+        assert summary["network"]["round_deadline_misses"] == 0 and summary["network"]["rejected_by_reason"] == {}
+        assert "final J: J1 = " in r.stdout
+        # the results belong to the image's user, who may write them; the run config is private
+        st = (p.run_dir / "policy.npz").stat()
+        assert st.st_uid == 1000 and (p.run_dir / "run_config.json").stat().st_mode & 0o777 == 0o600
+        # a second `up` refuses to mix runs in one run directory
+        again = p.up()
+        assert again.returncode != 0 and p.exit_codes()["prepare"] == 2
+        assert "already holds a run" in p.dc("logs", "--no-color", "prepare").stdout
+    theta = np.load(p.run_dir / "policy.npz")["theta"]
+    assert np.abs(theta - _inproc_theta(p, tmp_path)).max() <= 1e-9
+    print(f"\ncompose up, N={n}, T={iterations}: {wall:.1f} s")
+
+
+@pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
+@on_docker
+def test_non_neighbour_cannot_reach_an_agent(image, tmp_path):
+    """Ring of 4: agent 0's neighbours are 1 and 3. From agent 0's container, agent 2 neither resolves nor answers
+    at any of its addresses, while 1, 3 and the env server do; a throwaway container on the edge network of
+    agents 0 and 1 reaches exactly those two."""
+    with ComposeProject(tmp_path / "c", ["--eval-episodes", "5"], {**SMALL, "iterations": 100_000},
+                        {"n_agents": 4}) as p:
+        p.start_up()
+        p.wait_iterations(1)
+        a2_ips = _ips(p.container("agent-2"))
+        env_ips = _ips(p.container("env-server"))
+        assert len(a2_ips) == 3 and len(env_ips) == 4  # two edges + env link; four env links
+        targets = [["agent-1", 7447], ["agent-3", 7447], ["env-server", 7447], ["agent-2", 7447]]
+        targets += [[ip, 7447] for ip in a2_ips]
+        r = _run(["docker", "exec", p.container("agent-0"), "python", "-c", _probe_script(targets)])
+        seen = json.loads(r.stdout.strip().splitlines()[-1])
+        for host in ("agent-1", "agent-3", "env-server"):
+            assert seen[host]["connect"], (host, seen)
+        assert not seen["agent-2"]["resolve"], seen
+        for ip in a2_ips:
+            assert not seen[ip]["connect"], (ip, seen)
+        # a container that is not a process of the run, attached to the edge network of agents 0 and 1
+        targets = [["agent-0", 7447], ["agent-1", 7447], ["agent-2", 7447], ["agent-3", 7447], ["env-server", 7447]]
+        targets += [[ip, 7447] for ip in a2_ips + env_ips]
+        seen = p.docker_run(p.network("edge-0-1"), _probe_script(targets))
+        assert seen["agent-0"]["connect"] and seen["agent-1"]["connect"], seen
+        for host in ["agent-2", "agent-3", "env-server"]:
+            assert not seen[host]["resolve"], (host, seen)
+        for ip in a2_ips + env_ips:
+            assert not seen[ip]["connect"], (ip, seen)
+
+
+@pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
+@on_docker
+def test_shared_network_auth_refuses_a_non_neighbour(image, tmp_path):
+    """Above the network limit (forced here with --max-networks 0): one shared network, where every container
+    reaches every other, and Zenoh usrpwd refuses a link from agent 2's credentials to agent 0 (not a neighbour)
+    but accepts agent 1's."""
+    with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--max-networks", "0"],
+                        {**SMALL, "iterations": 100_000}, {"n_agents": 4}) as p:
+        text = p.file.read_text()
+        assert "# WARNING:" in text and 'networks: ["momarl"]' in text
+        pw = json.loads(p.compose.read_text())["network"]["auth"]["passwords"]
+        p.start_up()
+        p.wait_iterations(1)
+        seen = {}
+        for user in ("agent-1", "agent-2"):  # agent-0 is alive for both: a long run, ended by `down`
+            name = f"{p.project}-intruder-{user}"
+            p.throwaway.append(name)
+            cmd = ["docker", "run", "--rm", "--name", name, "--network", p.network("momarl"), "-v",
+                   f"{p.compose}:/tmp/rc.json:ro", "--user", "0", "--entrypoint", "python",
+                   IMAGE, "-m", "agent_node.testing", "intruder", "--run-config", "/tmp/rc.json",
+                   "--connect", "tcp/agent-0:7447", "--user", user, "--password", pw[user],
+                   "--duration", "0.5", "--link-wait", "3"]
+            seen[user] = json.loads(_run(cmd, 90).stdout.strip().splitlines()[-1])
+        assert seen["agent-2"]["peers"] == 0, seen
+        assert seen["agent-1"]["peers"] == 1, seen
+        # every container reaches every other on the shared network: the refusal above is Zenoh's
+        seen = json.loads(_run(["docker", "exec", p.container("agent-0"), "python", "-c",
+                                _probe_script([["agent-2", 7447]])]).stdout.strip().splitlines()[-1])
+        assert seen["agent-2"]["connect"], seen
+
+
+def _agent_reports(run_dir: Path, i: int) -> list[dict]:
+    return [json.loads(x) for x in (run_dir / "agents" / f"agent_{i}.jsonl").read_text().splitlines() if x.strip()]
+
+
+@pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
+@on_docker
+def test_network_disconnect_and_connect_mid_run(image, tmp_path):
+    """`docker network disconnect` agent 1 from its edge network with agent 2 for 6 s (less than Zenoh's 10 s
+    lease, so the session survives) and connect it again: meanwhile their rounds end at the 1 s neighbour
+    deadline with stale values; afterwards the link carries messages again and the run completes."""
+    iterations = 300
+    with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--neighbour-timeout", "1"],
+                        {**SMALL, "iterations": iterations}, {"n_agents": 4}) as p:
+        p.start_up()
+        p.wait_iterations(5)
+        a1, net = p.container("agent-1"), p.network("edge-1-2")
+        _run(["docker", "network", "disconnect", net, a1])
+        t_cut = (p.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
+        time.sleep(6)
+        # compose gave the container its service name as an alias on each network; connect puts it back
+        _run(["docker", "network", "connect", "--alias", "agent-1", net, a1])
+        t_back = (p.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
+        assert t_back < iterations - 20, "the run was nearly over before the link came back; raise iterations"
+        assert p.wait_up() == 0, p.up_output()[-3000:]
+        assert all(c == 0 for c in p.exit_codes().values()), p.exit_codes()
+        summary = _check_run_dir(p, 4, iterations)
+    assert summary["network"]["round_deadline_misses"] > 0
+    for i in (1, 2):
+        reps = _agent_reports(p.run_dir, i)
+        missed = [r["t"] for r in reps if r["missing_messages"]]
+        assert missed and min(missed) >= t_cut - 1, (i, missed[:10], t_cut)
+        assert not [r for r in reps[-10:] if r["missing_messages"]], f"agent {i}: link not back ({missed[-5:]})"
+    # (agents 0 and 3 may miss some too: while 1 and 2 wait out their deadlines, their messages to 0 and 3 are late)
+    print(f"\ndisconnected at t={t_cut}, connected at t={t_back}; agent 1 missed messages in "
+          f"{len([r for r in _agent_reports(p.run_dir, 1) if r['missing_messages']])} iterations")
+
+
+@pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
+@on_docker
+def test_docker_kill_and_start_an_agent_mid_run(image, tmp_path):
+    """`docker kill` agent 2's container (SIGKILL) and `docker start` it again: the process restores its checkpoint,
+    sits out the iterations it missed and takes part again; the run completes and finalize assembles it.
+
+    The processes are brought up with `up -d` and finalize run afterwards with `run --no-deps`: compose v1's
+    service_completed_successfully gate would see the killed container's exit code 137 and fail the `up`."""
+    iterations = 200  # ~0.15 s each: the restarted agent rejoins 2 iterations after the one it sees (see xfail)
+    with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--env-step-timeout", "5"],
+                        {**SMALL, "consensus_rounds": 20, "k_lambda": 5, "iterations": iterations},
+                        {"n_agents": 4}) as p:
+        procs = ["env-server"] + [f"agent-{i}" for i in range(4)]
+        p.dc("up", "-d", "--no-color", *procs, timeout=RUN_TIMEOUT)
+        p.wait_iterations(5)
+        victim = p.container("agent-2")
+        _run(["docker", "kill", victim])
+        t_kill = (p.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
+        time.sleep(1)
+        _run(["docker", "start", victim])
+        deadline = time.monotonic() + RUN_TIMEOUT
+        while any(v == "running" for k, v in p.exit_codes().items() if k in procs):
+            assert time.monotonic() < deadline, p.logs()
+            time.sleep(0.5)
+        codes = p.exit_codes()
+        assert all(codes[s] == 0 for s in procs + ["prepare"]), (codes, p.logs())
+        assert t_kill < iterations - 50, "the run was nearly over at the kill; raise iterations"
+        fin = p.dc("run", "--rm", "--no-deps", "finalize", timeout=RUN_TIMEOUT)
+        assert "final J: J1 = " in fin.stdout
+        _check_run_dir(p, 4, iterations)
+        restarts = _run(["docker", "inspect", "-f", "{{.RestartCount}} {{.State.StartedAt}}", victim]).stdout
+    s2 = json.loads((p.run_dir / "agents" / "agent_2.summary.json").read_text())
+    # (the checkpoint is written behind the iterations, on a thread of its own: it may be a few iterations old)
+    assert 0 <= s2["restored_from"] <= t_kill < s2["rejoined_at"] <= iterations, s2
+    reports = _agent_reports(p.run_dir, 2)  # whole lines only, every iteration exactly once
+    assert sorted(r["t"] for r in reports) == list(range(1, iterations + 1))
+    assert {r["t"] for r in reports if r.get("skipped")} == set(range(s2["restored_from"] + 1, s2["rejoined_at"]))
+    net = [json.loads(x) for x in (p.run_dir / "net_metrics.jsonl").read_text().splitlines()]
+    assert any(2 in r["agents_absent"] for r in net) and net[-1]["agents_absent"] == []
+    print(f"\nkilled at t={t_kill}; restored the checkpoint of t={s2['restored_from']}, took part again from "
+          f"t={s2['rejoined_at']} ({restarts.strip()})")
