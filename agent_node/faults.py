@@ -10,6 +10,10 @@ fault scenario replays exactly from its seed.
 
 A message copy whose delay exceeds the round deadline (`round_timeout_ms`) misses its round; the
 receiver treats it as missing (the algorithm then uses its stale-value / running-sum rules).
+
+Users: the in-memory transport (agent_node.transport) and the Zenoh agents' link layer (agent_node.process,
+agent_node.linkfaults) both call `FaultModel.send_fate`. Live changes: `<run_dir>/faults_override.json`
+(`FaultOverride`, written by `momarl fault`), read at iteration boundaries through `OverrideWatcher`.
 """
 
 from __future__ import annotations

@@ -352,10 +352,11 @@ class AgentHost:
             self.persister.line(reports, {"t": t, "agent": self.i, "skipped": True,
                                           "restored_from": self.restored_from})
 
-    def _rejoin(self, ck: dict, reports: JsonlWriter, fault_log: JsonlWriter) -> int | None:
+    def _rejoin(self, session, ck: dict, reports: JsonlWriter, fault_log: JsonlWriter, tokens: list) -> int | None:
         """Restarted: restore the checkpoint, find the iteration the run is at, skip to the next-but-one.
 
-        Returns the iteration to take part from, or None if the run has no iteration left for this agent.
+        Returns the iteration to take part from (its liveliness token declared into `tokens`), or None if the
+        run has no iteration left for this agent.
         """
         c = int(ck["t"])
         self.agent.restore(ck["state"])
@@ -387,13 +388,28 @@ class AgentHost:
             if not self._pump(deadline):
                 raise ProcessFailure(f"agent {self.i}: restarted, but no env server message within "
                                      f"{deadline - time.monotonic():.0f} s", EXIT_ENV)
-        t_now = max(t for t, _ in self.obs_buf)
-        # The next-but-one iteration: its s_0 request reaches the env server long before that iteration starts,
-        # so every peer agrees on the iteration from which this agent takes part (its liveliness token says so).
-        t_join = t_now + 2
-        self._skip(reports, range(last + 1, min(t_join, iterations + 1)))
-        if t_join > iterations:
-            return None
+        t_join, token = last + 1, None
+        for _attempt in range(20):
+            t_now = max(t for t, _ in self.obs_buf)
+            if t_now < t_join:
+                break  # the run has not passed the s_0 step of t_join yet
+            # The next-but-one iteration: its s_0 request normally reaches the env server long before that
+            # iteration starts, so every peer agrees from which iteration on this agent takes part (its token
+            # says so). The env server does not wait for it at t_join: if the request comes too late (a loaded
+            # machine), the run went past t_join and this agent picks a later one.
+            self._skip(reports, range(t_join, min(t_now + 2, iterations + 1)))
+            t_join = t_now + 2
+            if token is not None:
+                token.undeclare()
+                tokens.remove(token)
+                token = None
+            if t_join > iterations:
+                return None
+            token = session.liveliness().declare_token(P.alive_from_key(self.rid, self.i, t_join))
+            tokens.append(token)
+            self._drain()
+        if token is None:
+            tokens.append(session.liveliness().declare_token(P.alive_from_key(self.rid, self.i, t_join)))
         self.obs_passed = (t_join - 1, self.cfg.params.horizon)
         self.obs_buf = {k: v for k, v in self.obs_buf.items() if k > self.obs_passed}
         self.nb_passed = (t_join - 1, max(P.PHASE_ORDER.values()) + 1, 0)
@@ -437,9 +453,7 @@ class AgentHost:
                 tokens.append(session.liveliness().declare_token(P.ready_key(self.rid, self.i)))
                 first_t = 1
             else:
-                first_t = self._rejoin(ck, reports, fault_log)
-                if first_t is not None:
-                    tokens.append(session.liveliness().declare_token(P.alive_from_key(self.rid, self.i, first_t)))
+                first_t = self._rejoin(session, ck, reports, fault_log, tokens)
             self.startup_s = time.monotonic() - t0
             self.log.info("ready after %.3f s (neighbours %s)", self.startup_s, list(self.neighbours))
             for t in range(first_t or self.cfg.params.iterations + 1, self.cfg.params.iterations + 1):

@@ -105,6 +105,10 @@ class Participation:
     def takes_part(self, i: int, t: int) -> bool:
         return any(f <= t for f in self._from.get(i, ()))
 
+    def joining(self, i: int, t: int) -> bool:
+        """A restarted agent at the iteration it takes part from (t > 1): the env server does not wait for it."""
+        return t > 1 and min(self._from.get(i, ()), default=0) == t
+
 
 def done_key(run: str, who: str) -> str:
     """Liveliness token of a process that has finished and sent everything it had to send."""

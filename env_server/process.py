@@ -136,11 +136,13 @@ class EnvServerHost:
     def _expected(self, t: int, h: int) -> set[int]:
         """Whose request (t, h) to wait for: before the start barrier every agent; then the agents whose liveliness
         token says they take part in iteration t, and for h >= 0 only those whose s_0 request of t came (a dead
-        agent is not waited for; a restarted one from the iteration its token names)."""
+        agent is not waited for; a restarted one only after the iteration its token names)."""
         if not self.ready_written:
             return set(range(self.n))
         live = {i for i in range(self.n) if self.agents_live.takes_part(i, t)}
-        return live if h < 0 else live & self.part
+        if h < 0:  # a restarted agent joins if its s_0 request is there in time; never waited for (it may lag)
+            return {i for i in live if not self.agents_live.joining(i, t)}
+        return live & self.part
 
     def _collect(self, t: int, h: int) -> dict[int, np.ndarray | None]:
         """Wait for the requests (t, h) of the agents taking part. Deadline: env_step_timeout_s after the first one
