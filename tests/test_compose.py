@@ -527,3 +527,35 @@ def test_docker_kill_and_start_an_agent_mid_run(image, tmp_path):
     assert any(2 in r["agents_absent"] for r in net) and net[-1]["agents_absent"] == []
     print(f"\nkilled at t={t_kill}; restored the checkpoint of t={s2['restored_from']}, took part again from "
           f"t={s2['rejoined_at']} ({restarts.strip()})")
+
+
+@pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
+@on_docker
+def test_compose_with_injected_faults_equals_train(image, tmp_path):
+    """The fault settings travel in the run config: seeded drops, duplicates and a partition of link 0-1, injected
+    by the agents in their containers, give the same theta and fault history as `momarl train` (no delays, and a
+    round deadline well above a round's time, so the outcome does not depend on timing; each drop costs a
+    deadline: a dropped message is waited for until then)."""
+    iterations = 4
+    sched = tmp_path / "faults.toml"
+    sched.write_text("seed = 5\nround_timeout_ms = 300\n[links]\ndrop = 0.3\nduplicate = 0.2\n"
+                     "[[partitions]]\nstart = 2\nend = 3\nlinks = [[0, 1]]\n")
+    with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--fault-schedule", str(sched)],
+                        {**SMALL, "iterations": iterations}, {"n_agents": 4}) as p:
+        r = p.up()
+        assert r.returncode == 0 and all(c == 0 for c in p.exit_codes().values()), (p.exit_codes(), r.stdout[-3000:])
+        _check_run_dir(p, 4, iterations)
+    cfg = load_config(p.toml, {"out": tmp_path / "inproc", "run_name": "f", "progress": False,
+                               **_fault_override(sched)})
+    train(cfg, eval_episodes=5, log=lambda *a: None)
+    a, b = tmp_path / "inproc" / "f", p.run_dir
+    assert np.abs(np.load(a / "policy.npz")["theta"] - np.load(b / "policy.npz")["theta"]).max() <= 1e-9
+    fa = [json.loads(x) for x in (a / "faults.jsonl").read_text().splitlines()]
+    fb = [json.loads(x) for x in (b / "faults.jsonl").read_text().splitlines()]
+    assert fa == fb and fa, "fault histories differ"
+
+
+def _fault_override(path: Path) -> dict:
+    import tomllib
+
+    return {"faults": tomllib.loads(path.read_text())}
