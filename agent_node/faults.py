@@ -3,10 +3,10 @@
 Per directed link: drop probability, delay (fixed + uniform jitter), duplication; partitions (a set
 of links down for an interval of iterations, then healed); agent crashes (multi-process runtime).
 
-Every decision is a pure function of (fault seed, src, dst, t, phase, round): its random numbers come
-from a generator seeded with exactly those values. So the in-memory transport and the Zenoh link
-layer take the same decision for the same message whatever order messages are processed in, and a
-fault scenario replays exactly from its seed.
+Every decision is a pure function of (fault seed, src, dst, t, phase, round): its random numbers are a
+splitmix64 hash of exactly those values (`_uniforms`: pure Python, a few us per message). So the in-memory
+transport and the Zenoh link layer take the same decision for the same message whatever order messages
+are processed in, and a fault scenario replays exactly from its seed.
 
 A message copy whose delay exceeds the round deadline (`round_timeout_ms`) misses its round; the
 receiver treats it as missing (the algorithm then uses its stale-value / running-sum rules).
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 PHASE_CODES = {"relay": 0, "alg2": 1, "gram": 2}
@@ -118,6 +117,29 @@ class FaultConfig(BaseModel):
                 or bool(self.crashes))
 
 
+_M64 = (1 << 64) - 1
+
+
+def _mix(s: int) -> tuple[int, int]:
+    """One splitmix64 step: (new state, output)."""
+    s = (s + 0x9E3779B97F4A7C15) & _M64
+    z = ((s ^ (s >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+    return s, z ^ (z >> 31)
+
+
+def _uniforms(key: tuple[int, ...], n: int = 4) -> list[float]:
+    """n uniforms in [0, 1) determined by the non-negative integers in key (splitmix64 over the key)."""
+    s = 0
+    for k in key:
+        _, s = _mix(s ^ (k & _M64))
+    out = []
+    for _ in range(n):
+        s, z = _mix(s)
+        out.append((z >> 11) * (1.0 / (1 << 53)))
+    return out
+
+
 @dataclass
 class FaultTally:
     """What was injected, per directed link, since the last `take`."""
@@ -172,8 +194,7 @@ class FaultModel:
         lf = self.link_faults(src, dst)
         if not lf.active:
             return (0.0,)
-        rng = np.random.default_rng([self.config.seed, src, dst, t, PHASE_CODES.get(phase, 9), rnd])
-        u_drop, u_jit, u_dup, u_jit2 = rng.random(4)
+        u_drop, u_jit, u_dup, u_jit2 = _uniforms((self.config.seed, src, dst, t, PHASE_CODES.get(phase, 9), rnd))
         if u_drop < lf.drop:
             self.tally.add("dropped", link)
             return ()

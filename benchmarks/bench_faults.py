@@ -1,0 +1,281 @@
+"""Benchmark: the algorithm under injected link faults, Metropolis vs robust ratio consensus.
+
+1. In-process engine (`DistributedEngine` with `FaultConfig`; the same seeded fault model as `momarl launch`),
+   default setting (N = 10 ring, kappa = 1, M = 3, T = 300, K_lambda = 10, L = 40; Algorithm 2), drop rates
+   0 / 10 / 30 / 50 % on every directed agent-agent link, both consensus protocols, SEEDS seeds each (the
+   fault seed = the run seed). Reported: final J^m (Monte Carlo, EVAL_EPISODES episodes of theta_T to
+   absorption), its relative change vs the fault-free run of the same protocol, lambda-hat disagreement
+   max_i ||lambda-hat_i - mean_j lambda-hat_j||_1 per iteration (median / fraction above 1e-3 / max over the
+   T iterations, mean over seeds), the same for lambda_{i,T} of update (17) at the end, messages lost per
+   agent and iteration, and the in-process wall time per iteration. A second block repeats drop 0 and 30 %
+   with L = 150 rounds.
+   Delays do not change the in-process result as long as they are below faults.round_timeout_ms (200 ms
+   default): checked bit for bit for 20 and 100 ms at 30 % drop.
+2. Launched runs (`momarl launch`, one process per agent + env server over Zenoh, loopback, 2 cores), N = 10
+   ring, a short setting (K_lambda = 2, L = 10: 22 neighbour rounds per iteration; default E = 20, H = 20),
+   T = LAUNCH_T iterations, drops 0 / 10 / 30 / 50 % x delays 0 / 20 / 100 ms on every agent-agent link, both
+   protocols; round_timeout_ms = delay + 50 ms. Reported: wall time per iteration (metrics.jsonl, max over
+   agents; median over iterations) and per neighbour round ((iteration - env phase) / rounds), from which the
+   default setting's 402 rounds per iteration can be extrapolated.
+
+    python benchmarks/bench_faults.py            # everything (about 40 min on 2 shared cores)
+    python benchmarks/bench_faults.py --quick    # T = 20, 1 seed, 2 launched runs (smoke test)
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
+
+NAME = "bench_faults"
+DROPS = (0.0, 0.1, 0.3, 0.5)
+DELAYS_MS = (0, 20, 100)
+PROTOCOLS = ("metropolis", "ratio")
+EVAL_EPISODES = 1000
+LAUNCH_T = 3
+LAUNCH_PARAMS = {"k_lambda": 2, "consensus_rounds": 10}
+
+
+# ----------------------------------------------------------------------------- 1. in-process
+def inprocess_job(job: dict) -> dict:
+    from agent_node.faults import FaultConfig, LinkFaults
+    from coordinator_free.params import AlgorithmParams
+    from launch.config import EnvConfig, build_env
+    from launch.engine import DistributedEngine
+    from launch.run import final_evaluation
+
+    env = build_env(EnvConfig())
+    params = AlgorithmParams(iterations=job["T"], consensus_protocol=job["protocol"], consensus_rounds=job["L"],
+                             relay_repeats=job.get("relay_repeats", 2))
+    faults = None
+    if job["drop"] > 0 or job.get("delay_ms", 0) > 0:
+        faults = FaultConfig(seed=job["seed"], links=LinkFaults(drop=job["drop"], delay_ms=job.get("delay_ms", 0)))
+    eng = DistributedEngine(env, params, job["seed"], faults)
+    recs = [eng.run_iteration(t) for t in range(1, job["T"] + 1)]
+    lam = np.stack([a.lam for a in eng.agents])
+    theta = eng.theta()
+    out = {**job,
+           "lam_hat_disagreement": [r.lam_disagreement for r in recs],
+           "consensus_disagreement": [r.consensus_disagreement for r in recs],
+           "lam_final_disagreement": float(np.abs(lam - lam.mean(axis=0)).sum(axis=1).max()),
+           "messages_lost_per_agent": float(np.mean([r.messages_lost for r in recs]) / env.n_agents),
+           "messages_per_agent": float(np.mean([r.messages_per_agent for r in recs])),
+           "wall_per_it": float(np.median([r.wall_time for r in recs])),
+           "theta_digest": float(np.abs(theta).sum())}
+    if job.get("evaluate", True):
+        ev = final_evaluation(env, theta, EVAL_EPISODES, job["seed"] + 1_000_003)
+        out["final_J"] = list(ev["mean"])
+    else:
+        out["theta"] = theta
+    return out
+
+
+def summarize(results: list[dict], groups: list[tuple[str, str, int, tuple]], L: int) -> tuple[list[list], dict]:
+    """groups: (label, protocol, relay_repeats, drops). The fault-free reference of every group is its protocol's
+    run with relay_repeats = 2 (without loss relay_repeats changes nothing: nothing is re-sent)."""
+    rows, data = [], {}
+    by: dict = {}
+    for r in results:
+        if r["L"] == L:
+            by.setdefault((r["protocol"], r.get("relay_repeats", 2), r["drop"]), []).append(r)
+    for label, proto, repeats, drops in groups:
+        base = np.mean([r["final_J"] for r in by[(proto, 2, 0.0)]], axis=0)
+        for drop in drops:
+            rs = by[(proto, repeats if drop > 0 else 2, drop)]
+            js = np.array([r["final_J"] for r in rs])
+            jm = [mean_ci95(js[:, m]) for m in range(js.shape[1])]
+            rel = (js.mean(axis=0) - base) / np.abs(base)
+            dis = np.array([r["lam_hat_disagreement"] for r in rs])
+            cdis = np.array([r["consensus_disagreement"] for r in rs])
+            d = {
+                "final_J_mean": js.mean(axis=0).tolist(), "final_J_ci95": [h for _, h in jm],
+                "rel_change_vs_fault_free": rel.tolist(),
+                "lam_hat_dis_median": float(np.median(dis)), "lam_hat_dis_frac_above_1e-3": float((dis > 1e-3).mean()),
+                "lam_hat_dis_max": float(dis.max()), "lam_hat_dis_last50_max": float(dis[:, -50:].max()),
+                "consensus_dis_median": float(np.median(cdis)),
+                "lam_final_dis_max": float(max(r["lam_final_disagreement"] for r in rs)),
+                "messages_lost_per_agent": float(np.mean([r["messages_lost_per_agent"] for r in rs])),
+                "messages_per_agent": float(np.mean([r["messages_per_agent"] for r in rs])),
+                "wall_per_it": float(np.median([r["wall_per_it"] for r in rs])), "seeds": len(rs),
+            }
+            data[f"{label}/drop{drop}/L{L}"] = d
+            j_cell = " / ".join(f"{m:.3f} ± {h:.3f}" if np.isfinite(h) else f"{m:.3f}" for m, h in jm)
+            rows.append([label, f"{drop:.0%}", j_cell, " / ".join(f"{x:+.1%}" for x in rel),
+                         f"{d['lam_hat_dis_median']:.1e}", f"{d['lam_hat_dis_frac_above_1e-3']:.1%}",
+                         f"{d['lam_hat_dis_max']:.2f}", f"{d['lam_final_dis_max']:.1e}",
+                         f"{d['consensus_dis_median']:.1e}", f"{d['messages_lost_per_agent']:.0f}",
+                         f"{d['wall_per_it']:.3f}"])
+    return rows, data
+
+
+# ----------------------------------------------------------------------------- 2. launched
+def launched_run(tmp: Path, name: str, drop: float, delay_ms: float, protocol: str, T: int) -> dict:
+    import json
+
+    from agent_node.testing import LaunchedRun
+
+    cfg = tmp / f"{name}.toml"
+    cfg.write_text("[params]\n" + "".join(f"{k} = {v}\n" for k, v in {**LAUNCH_PARAMS, "iterations": T}.items())
+                   + f'consensus_protocol = "{protocol}"\n')
+    sched = tmp / f"{name}.faults.toml"
+    sched.write_text(f"round_timeout_ms = {delay_ms + 50}\n[links]\ndrop = {drop}\ndelay_ms = {delay_ms}\n")
+    out = tmp / "runs"
+    args = ["--config", str(cfg), "--fault-schedule", str(sched), "--out", str(out), "--run-name", name,
+            "--no-progress", "--eval-episodes", "5", "--startup-timeout", "60"]
+    t0 = time.perf_counter()
+    with LaunchedRun(args, out / name) as run:
+        rc = run.wait(timeout=900)
+        if rc != 0:
+            raise RuntimeError(f"launch {name} failed:\n{run.output()[-3000:]}")
+    total = time.perf_counter() - t0
+    run_dir = out / name
+    metrics = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    rounds = 2 + LAUNCH_PARAMS["k_lambda"] * LAUNCH_PARAMS["consensus_rounds"]  # relay (kappa x repeats) + Alg. 2
+    walls = [m["wall_time"] for m in metrics]
+    env_phase, per_round = [], []  # per agent and iteration: its env round trips, the rest per neighbour round
+    for i in range(10):
+        for rep in (json.loads(x) for x in (run_dir / "agents" / f"agent_{i}.jsonl").read_text().splitlines()):
+            e = rep["env_rtt_s"]["mean"] * rep["env_rtt_s"]["n"]
+            env_phase.append(e)
+            per_round.append((rep["wall_time"] - e) / rounds)
+    net = [json.loads(x) for x in (run_dir / "net_metrics.jsonl").read_text().splitlines()]
+    return {"drop": drop, "delay_ms": delay_ms, "protocol": protocol, "T": T, "rounds_per_iteration": rounds,
+            "wall_per_it_median": float(np.median(walls)), "wall_per_it": walls,
+            "round_s_median": float(np.median(per_round)), "env_phase_s_median": float(np.median(env_phase)),
+            "missing_messages_per_it": float(np.mean([n["missing_messages"] for n in net])),
+            "launch_total_s": total, "lam_hat_disagreement": [m["lam_disagreement"] for m in metrics]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="T = 20, 1 seed, drops 0 / 30 %%, 2 launched runs")
+    ap.add_argument("--seeds", type=int, default=3, help="seeds per in-process configuration (default 3)")
+    ap.add_argument("--workers", type=int, default=2, help="in-process runs in parallel (default 2)")
+    ap.add_argument("--seeds-l150", type=int, default=1, help="seeds of the L = 150 block (default 1)")
+    args = ap.parse_args()
+    quick = args.quick
+    info = machine_info()
+    cmd = command_line()
+    start = time.perf_counter()
+    T = 20 if quick else 300
+    seeds = list(range(1 if quick else args.seeds))
+    drops = (0.0, 0.3) if quick else DROPS
+    jobs = [{"protocol": p, "drop": d, "L": 40, "seed": s, "T": T} for p in PROTOCOLS for d in drops for s in seeds]
+    jobs += [{"protocol": "ratio", "drop": 0.3, "L": 40, "seed": s, "T": T, "relay_repeats": 4} for s in seeds]
+    seeds150 = seeds[:args.seeds_l150]
+    jobs += [{"protocol": p, "drop": d, "L": 150, "seed": s, "T": T} for p in PROTOCOLS for d in (0.0, 0.3)
+             for s in seeds150]
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(args.workers) as pool:
+        results = []
+        for k, r in enumerate(pool.imap_unordered(inprocess_job, jobs), 1):
+            results.append(r)
+            print(f"[{k}/{len(jobs)}] {r['protocol']} drop {r['drop']} L {r['L']} seed {r['seed']}: "
+                  f"J {np.round(r['final_J'], 3).tolist()} {r['wall_per_it']:.3f} s/it", flush=True)
+    t_inproc = time.perf_counter() - start
+    groups = [(p, p, 2, drops) for p in PROTOCOLS] + [("ratio, relay_repeats = 4", "ratio", 4, (0.3,))]
+    rows40, data40 = summarize(results, groups, 40)
+    rows150, data150 = summarize(results, [(p, p, 2, (0.0, 0.3)) for p in PROTOCOLS], 150)
+
+    # delays below the deadline change nothing in-process (bit for bit)
+    delay_check = {}
+    base = inprocess_job({"protocol": "ratio", "drop": 0.3, "L": 40, "seed": 0, "T": 10, "evaluate": False})
+    for d in (20, 100):
+        r = inprocess_job({"protocol": "ratio", "drop": 0.3, "L": 40, "seed": 0, "T": 10, "evaluate": False,
+                           "delay_ms": d})
+        delay_check[d] = bool(np.array_equal(r["theta"], base["theta"]))
+
+    # launched timing
+    grid = [(0.0, 0), (0.3, 20)] if quick else [(d, ms) for ms in DELAYS_MS for d in DROPS]
+    protos = ("ratio",) if quick else PROTOCOLS
+    launched = []
+    with tempfile.TemporaryDirectory(prefix="bench_faults_") as tmp:
+        for ms in sorted({ms for _, ms in grid}):
+            for d in [d for d, m in grid if m == ms]:
+                for p in protos:
+                    r = launched_run(Path(tmp), f"{p}-d{int(d * 100)}-ms{ms}", d, ms, p, 2 if quick else LAUNCH_T)
+                    launched.append(r)
+                    print(f"launch {p} drop {d} delay {ms} ms: {r['wall_per_it_median']:.3f} s/it, "
+                          f"{r['round_s_median'] * 1000:.1f} ms/round", flush=True)
+    total = time.perf_counter() - start
+
+    headers = ["protocol", "drop", "final J^1 / J^2 / J^3 (MC, ± 95% CI over seeds)", "vs fault-free (J^1/J^2/J^3)",
+               "λ̂ disagr. median", "iterations with λ̂ disagr. > 1e-3", "λ̂ disagr. max", "λ_{i,T} disagr. (17)",
+               "consensus rel. spread median", "messages lost / agent / it", "wall s / it (in-process)"]
+    lrows = []
+    by = {(r["protocol"], r["drop"], r["delay_ms"]): r for r in launched}
+    for ms in sorted({r["delay_ms"] for r in launched}):
+        for d in sorted({r["drop"] for r in launched if r["delay_ms"] == ms}):
+            cells = [f"{ms} ms", f"{d:.0%}", str(ms + 50)]
+            for p in protos:
+                r = by.get((p, d, ms))
+                cells += ([f"{r['wall_per_it_median']:.2f}", f"{r['round_s_median'] * 1000:.1f}"] if r else ["", ""])
+            r0 = by.get((protos[-1], d, ms))
+            cells += [f"{r0['env_phase_s_median']:.2f}",
+                      f"{r0['env_phase_s_median'] + 402 * r0['round_s_median']:.1f}"]
+            lrows.append(cells)
+    lheaders = ["delay", "drop", "round_timeout_ms"]
+    for p in protos:
+        lheaders += [f"s / it, {p}", f"ms / round, {p}"]
+    lheaders += ["env phase s / it", "extrapolated s / it, default setting (402 rounds)"]
+    r30 = data40.get("ratio/drop0.3/L40", {})
+    r30_150 = data150.get("ratio/drop0.3/L150", {})
+    md = "\n".join([
+        f"Command: `{cmd}` (total {total / 60:.1f} min; in-process part {t_inproc / 60:.1f} min)",
+        "",
+        machine_line(info),
+        "",
+        f"**In-process engine**, default setting (N = 10 ring, kappa = 1, Algorithm 2 with K_lambda = 10, T = {T}), "
+        f"drop probability on every directed agent-agent link, seeds {seeds} (fault seed = run seed), final J^m "
+        f"from {EVAL_EPISODES} Monte Carlo episodes of θ_T. λ̂ disagreement = max_i ‖λ̂_i − mean_j λ̂_j‖₁ "
+        "(IterationRecord.lam_disagreement) over all T iterations and seeds; λ_{i,T} = the agents' λ of update "
+        "(17) at the end; consensus rel. spread = IterationRecord.consensus_disagreement (relative spread of the "
+        "averaged y of the last Frank-Wolfe step).",
+        "",
+        "L = 40 consensus rounds (the default):",
+        "",
+        md_table(headers, rows40),
+        "",
+        f"L = 150 consensus rounds (seeds {seeds150}):",
+        "",
+        md_table(headers, rows150),
+        "",
+        f"Target check (ratio consensus, 30 % drop): λ̂ disagreement median {r30.get('lam_hat_dis_median', 0):.1e}, "
+        f"max {r30.get('lam_hat_dis_max', 0):.2f}, λ_{{i,T}} disagreement {r30.get('lam_final_dis_max', 0):.1e}; "
+        f"J change vs fault-free {', '.join(f'{x:+.1%}' for x in r30.get('rel_change_vs_fault_free', []))}. "
+        f"With L = 150: λ̂ max {r30_150.get('lam_hat_dis_max', 0):.2e}, λ_{{i,T}} "
+        f"{r30_150.get('lam_final_dis_max', 0):.1e}, J change "
+        f"{', '.join(f'{x:+.1%}' for x in r30_150.get('rel_change_vs_fault_free', []))}.",
+        "",
+        "Delays in the in-process engine: with 30 % drop, ratio consensus, 10 iterations, θ with every message "
+        f"delayed by 20 ms identical to no delay: **{delay_check[20]}**; by 100 ms: **{delay_check[100]}** "
+        "(both below round_timeout_ms = 200; a copy later than that would be missing).",
+        "",
+        f"**Launched runs** (`momarl launch`, N = 10 ring over Zenoh on loopback, K_lambda = "
+        f"{LAUNCH_PARAMS['k_lambda']}, L = {LAUNCH_PARAMS['consensus_rounds']}: "
+        f"{2 + LAUNCH_PARAMS['k_lambda'] * LAUNCH_PARAMS['consensus_rounds']} neighbour rounds per iteration, "
+        f"E = 20 episodes, H = 20, T = {2 if quick else LAUNCH_T}): wall time per iteration (median; "
+        "metrics.jsonl wall_time = slowest agent) and per neighbour round; the extrapolation to the default "
+        "setting is env phase + 402 rounds x the measured round time.",
+        "",
+        md_table(lheaders, lrows),
+    ])
+    data = {"machine": info, "command": cmd, "inprocess": results, "summary_L40": data40, "summary_L150": data150,
+            "delay_check_identical": delay_check, "launched": launched, "total_s": total}
+    for r in data["inprocess"]:
+        r.pop("theta", None)
+    publish(NAME, quick, data, md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
