@@ -127,6 +127,7 @@ class AgentHost:
         self.restored_from: int | None = None
         self.rejoined_at: int | None = None
         self.skipped: list[int] = []
+        self.env_done_seen = False
 
     def _fault_model(self, faults: FaultConfig) -> FaultModel | None:
         return FaultModel(faults, self.cfg.env.n_agents, self.graph.edges) if faults.active else None
@@ -137,6 +138,8 @@ class AgentHost:
         if channel == "live":
             who = key.removeprefix(f"momarl/{self.rid}/")
             self.part.update(who, bool(data))
+            if who == "done/env" and data:
+                self.env_done_seen = True
             if data:
                 self.alive.add(who)
             else:
@@ -310,15 +313,14 @@ class AgentHost:
                 return
 
     # ------------------------------------------------------------------ the process
-    def _wait_for_peers(self, timeout_s: float | None = None) -> None:
+    def _wait_for_peers(self, timeout_s: float | None = None, need_env: bool = True) -> None:
         timeout_s = self.dl.startup_timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout_s
         while "alive/env" not in self.alive or not all(self.part.alive(j) for j in self.neighbours):
             if not self._pump(deadline):
                 absent = [f"agent/{j}" for j in self.neighbours if not self.part.alive(j)]
-                if "alive/env" not in self.alive:
-                    raise ProcessFailure(f"agent {self.i}: env server not up within "
-                                         f"{self.dl.startup_timeout_s} s", EXIT_STARTUP)
+                if "alive/env" not in self.alive and need_env:
+                    raise ProcessFailure(f"agent {self.i}: env server not up within {timeout_s} s", EXIT_STARTUP)
                 self.log.warning("neighbours %s not up within %.1f s; going on without them", absent, timeout_s)
                 return
 
@@ -369,20 +371,28 @@ class AgentHost:
             self.persister.line(reports, ck["report"])
             last = c
         self.log.warning("restarted: restored the checkpoint of iteration %d", c)
-        if c >= iterations or (self.run_dir / "env_server.summary.json").exists():
+
+        def run_over() -> bool:  # the env server has stepped its last iteration (then it declares done/env)
+            return self.env_done_seen or (self.run_dir / "env_server.summary.json").exists()
+
+        def finished() -> None:
+            self.log.warning("the run is over: nothing left to take part in")
             self._skip(reports, range(last + 1, iterations + 1))
-            return None
+
+        if c >= iterations or run_over():
+            return finished()
         deadline = time.monotonic() + self.dl.startup_timeout_s
         while "alive/env" not in self.alive:
+            if run_over():
+                return finished()
             if not self._pump(deadline):
                 raise ProcessFailure(f"agent {self.i}: restarted, but no env server within "
                                      f"{self.dl.startup_timeout_s} s", EXIT_ENV)
-        self._wait_for_peers(min(self.dl.startup_timeout_s, 3.0))  # links to live neighbours are up again
+        self._wait_for_peers(min(self.dl.startup_timeout_s, 3.0), need_env=False)  # links to live neighbours
         deadline = time.monotonic() + self.dl.startup_timeout_s + self.dl.env_reply_s
         while not self.obs_buf:  # the env server steps every iteration for every agent, dead or not
-            if "done/env" in self.alive:
-                self._skip(reports, range(last + 1, iterations + 1))
-                return None
+            if run_over():
+                return finished()
             if "alive/env" not in self.alive:
                 raise ProcessFailure(f"agent {self.i}: the env server left while this agent was rejoining", EXIT_ENV)
             if not self._pump(deadline):
