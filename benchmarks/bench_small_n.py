@@ -168,7 +168,8 @@ def plot(results: list[dict], path: Path) -> None:
             axes[0].plot(t, [c["gap_closed"] for c in r["curve"]], color=colour, alpha=0.7, label=label)
             axes[1].plot(t, [max(c["ps"], 1e-14) for c in r["curve"]], color=colour, alpha=0.7, label=label)
     axes[0].axhline(TARGET_GAP, color="k", linestyle="--", linewidth=0.8)
-    axes[0].set_ylim(-0.5, 1.2)
+    lowest = min(c["gap_closed"] for r in results for c in r["curve"])
+    axes[0].set_ylim(max(-3.0, min(-0.1, lowest - 0.1)), 1.1)
     axes[0].set_title("gap closed to the exact reference (lambda_ref-weighted J)")
     axes[1].axhline(TARGET_PS, color="k", linestyle="--", linewidth=0.8)
     axes[1].set_yscale("log")
@@ -215,6 +216,7 @@ def main() -> int:
         ref, mg = r["references"]["schedule"], r["references"]["mgda"]
         rows.append([r["param_set"], r["seed"], " / ".join(f"{x:.3f}" for x in r["J0"]),
                      " / ".join(f"{x:.3f}" for x in ref["J"]) + f" ({ref['steps']} steps, ps {ref['ps']:.1e})",
+                     " / ".join(f"{x:.3f}" for x in mg["J"]),
                      " / ".join(f"{x:.3f}" for x in r["J_final"]),
                      " / ".join(f"{x:.3f}" for x in ref["lam"]),
                      f"**{r['gap_closed_vs_schedule']:.3f}**", f"{r['gap_closed_vs_mgda']:.3f}",
@@ -222,8 +224,8 @@ def main() -> int:
                      f"{r['ps0']:.1e}", f"**{r['ps_final']:.1e}**",
                      f"{r.get('ps_t_hat', float('nan')):.1e}",
                      "yes" if r["meets_targets"] else "no"])
-        del mg
-    table = md_table(["params", "seed", "J(θ_0)", "J(θ_ref), schedule reference", "J(θ_T) distributed",
+    table = md_table(["params", "seed", "J(θ_0)", "J(θ_ref), schedule reference", "J, MGDA reference",
+                      "J(θ_T) distributed",
                       "λ_ref", "gap closed (λ_ref)", "gap closed vs MGDA ref (its λ)",
                       "gap closed (own final λ)", "PS(θ_0)", "PS(θ_T)", "PS(θ_T̂)", "both targets met"], rows)
     srows = []
