@@ -49,6 +49,11 @@ from launch.run import train  # noqa: E402
 NAME = "bench_paper"
 ALGORITHMS = ("distributed", "centralized")
 COLOURS = {"distributed": "tab:blue", "centralized": "tab:orange"}
+DETERMINISTIC_SE = 1e-4  # Monte Carlo SE below this in every objective: the final policy is (near-)deterministic
+
+
+def n_deterministic(ses) -> int:
+    return int(sum(all(x < DETERMINISTIC_SE for x in se) for se in ses))
 
 
 def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, eval_episodes: int) -> dict:
@@ -57,8 +62,13 @@ def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, 
     if run_dir.exists():
         shutil.rmtree(run_dir)  # results are regenerated from scratch
     cfg = RunConfig(algorithm=algorithm, seed=seed, out=runs_dir, run_name=name, progress=False, params=params)
+    cpu_marks = [time.process_time()]  # process CPU time at the start and after every iteration
+
+    def on_iteration(_rec) -> None:
+        cpu_marks.append(time.process_time())
+
     start = time.perf_counter()
-    summary = train(cfg, eval_episodes=eval_episodes, log=lambda *a, **k: None)
+    summary = train(cfg, on_iteration=on_iteration, eval_episodes=eval_episodes, log=lambda *a, **k: None)
     total = time.perf_counter() - start
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     out = {
@@ -70,6 +80,9 @@ def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, 
         "j_mean": np.array([r["j_mean"] for r in records]),
         "g_norm": np.array([r["g_norm"] for r in records]),
         "wall_time": np.array([r["wall_time"] for r in records]),
+        # CPU time between consecutive iteration callbacks (iteration + writing its metrics line); unlike wall
+        # time it hardly depends on the other jobs sharing the cores.
+        "cpu_time": np.diff(np.array(cpu_marks)),
         "samples": np.array([r["samples"] for r in records]),
         "bytes_per_agent": np.array([r["bytes_per_agent"] for r in records]),
         "messages_per_agent": np.array([r["messages_per_agent"] for r in records]),
@@ -175,7 +188,7 @@ def central_sweep(n_seeds: int, iterations: int, eval_episodes: int, out_dir: Pa
         finals = np.array(finals)
         entry = {"overrides": overrides, "final_J_per_seed": finals.tolist(), "final_J_mc_se_per_seed": ses,
                  "final_J_mean_ci95": [mean_ci95(finals[:, m]) for m in range(finals.shape[1])],
-                 "deterministic_final_policy_seeds": int(sum(all(x == 0 for x in se) for se in ses))}
+                 "deterministic_final_policy_seeds": n_deterministic(ses)}
         if reference is not None:
             fd = np.array(reference["per_algorithm"]["distributed"]["final_J_per_seed"])
             entry["difference_distributed_default_minus_this"] = [
@@ -205,7 +218,8 @@ def sweep_markdown(sweep: dict, reference: dict | None, n_seeds: int) -> str:
         f"{n_seeds} seeds each; final J^m by Monte Carlo as above; the last column is distributed (`default`) "
         "minus this row, per objective, with its Welch 95% CI.",
         "",
-        md_table(["", "J^1", "J^2", "J^3", "seeds with a deterministic final policy (MC SE = 0)",
+        md_table(["", "J^1", "J^2", "J^3",
+                  f"seeds with a (near-)deterministic final policy (MC SE < {DETERMINISTIC_SE:g})",
                   "distributed − this (J^1, J^2, J^3)"], rows),
     ])
 
@@ -233,6 +247,7 @@ def run_setting(setting: str, overrides: dict, n_seeds: int, iterations: int, ev
         finals = np.array([r["summary"]["final_J"] for r in runs[alg]])  # (S, M)
         last20 = np.array([r["j_mean"][-20:].mean(axis=0) for r in runs[alg]])
         wall = np.array([r["wall_time"].mean() for r in runs[alg]])
+        cpu = np.array([r["cpu_time"].mean() for r in runs[alg]])
         d = {
             "final_J_per_seed": finals.tolist(),
             "final_J_mc_se_per_seed": [r["summary"]["final_J_se"] for r in runs[alg]],
@@ -241,6 +256,8 @@ def run_setting(setting: str, overrides: dict, n_seeds: int, iterations: int, ev
             "first_iteration_estimate_mean_ci95": [mean_ci95([r["j_mean"][0, m] for r in runs[alg]])
                                                    for m in range(n_obj)],
             "wall_time_per_iteration_s_mean_ci95": mean_ci95(wall),
+            "wall_time_per_iteration_s_median_over_seeds": float(np.median(wall)),
+            "cpu_time_per_iteration_s_mean_ci95": mean_ci95(cpu),
             "train_call_s_per_seed": [r["train_call_s"] for r in runs[alg]],
             "g_norm_first_iteration_mean": float(np.mean([r["g_norm"][0] for r in runs[alg]])),
             "g_norm_last20_mean_ci95": mean_ci95([r["g_norm"][-20:].mean() for r in runs[alg]]),
@@ -288,11 +305,14 @@ def setting_markdown(setting: str, title: str, stats: dict, pngs: list[Path], n_
         d = pa[alg]
         rows2.append([alg, ", ".join(str(s) for s in d["samples_per_iteration"]),
                       fmt_ci(*d["wall_time_per_iteration_s_mean_ci95"], digits=4),
+                      fmt(d["wall_time_per_iteration_s_median_over_seeds"], 4),
+                      fmt_ci(*d["cpu_time_per_iteration_s_mean_ci95"], digits=4),
                       fmt(float(np.mean(d["train_call_s_per_seed"])), 1),
                       f"{d['g_norm_first_iteration_mean']:.3g}",
                       f"{d['g_norm_last20_mean_ci95'][0]:.3g} ± {d['g_norm_last20_mean_ci95'][1]:.2g}",
                       fmt(d["messages_per_agent_per_iteration"], 0), fmt(d["bytes_per_agent_per_iteration"], 0)])
     table_cost = md_table(["algorithm", "joint env steps / it.", "wall time / it. [s] (95% CI)",
+                           "wall time / it. [s], median over seeds", "CPU time / it. [s] (95% CI)",
                            "train() incl. evaluation [s]", "‖g_1‖", "‖g_t‖, mean of last 20 it.",
                            "messages / agent / it.", "bytes / agent / it."], rows2)
     rows3 = []
@@ -311,9 +331,9 @@ def setting_markdown(setting: str, title: str, stats: dict, pngs: list[Path], n_
         table_j,
         "",
         f"Distributed higher than centralized in every objective (95% CI of the difference above 0): "
-        f"**{stats['distributed_higher_in_every_objective_95ci']}**. Seeds whose final policy is deterministic "
-        f"(Monte Carlo SE = 0 in every objective): "
-        + ", ".join(f"{alg} {sum(all(x == 0 for x in se) for se in pa[alg]['final_J_mc_se_per_seed'])}/{n_seeds}"
+        f"**{stats['distributed_higher_in_every_objective_95ci']}**. Seeds whose final policy is (near-)"
+        f"deterministic (Monte Carlo SE < {DETERMINISTIC_SE:g} in every objective): "
+        + ", ".join(f"{alg} {n_deterministic(pa[alg]['final_J_mc_se_per_seed'])}/{n_seeds}"
                     for alg in ALGORITHMS) + ".",
         "",
         table_cost,
@@ -375,7 +395,9 @@ def main() -> int:
         f"seeds {list(range(n_seeds))}, both algorithms with the same AlgorithmParams and the same sample budget. "
         f"J at t = 1 and the curves: the per-iteration estimate (metrics.jsonl j_mean, B actor episodes). Final "
         f"J^m: Monte Carlo with {eval_episodes} episodes of the final policy, run to absorption (train()'s "
-        f"evaluation). ± is the 95% Student-t CI across seeds; wall time is IterationRecord.wall_time.",
+        f"evaluation). ± is the 95% Student-t CI across seeds; wall time is IterationRecord.wall_time (it depends "
+        f"on the other jobs on the shared cores), CPU time the process CPU time per iteration (measured through "
+        f"train()'s on_iteration callback).",
         "",
         *[s + "\n" for s in sections],
     ])
