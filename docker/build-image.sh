@@ -10,6 +10,7 @@
 # Environment knobs:
 #   MOMARL_IMAGE_TAG=momarl:latest
 #   MOMARL_DEPS_TAG=momarl-build:deps   tag kept on the dependency stage (layer cache)
+#   MOMARL_WHEEL_TAG=momarl-build:wheel tag kept on the project-wheel stage (layer cache)
 #   MOMARL_WHEELHOUSE=1      0: skip the wheelhouse (and remove ./wheels) so the build uses PyPI
 #   MOMARL_SKIP_BASE=0       1: do not run build-base-image.sh
 #   PIP=...                  host pip command (default: python3 -m pip)
@@ -19,6 +20,7 @@ HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 ROOT="$(cd "$HERE/.." && pwd)"
 TAG="${MOMARL_IMAGE_TAG:-momarl:latest}"
 DEPS_TAG="${MOMARL_DEPS_TAG:-momarl-build:deps}"
+WHEEL_TAG="${MOMARL_WHEEL_TAG:-momarl-build:wheel}"
 WHEELHOUSE="${MOMARL_WHEELHOUSE:-1}"
 PIP="${PIP:-python3 -m pip}"
 
@@ -55,8 +57,11 @@ print("\n".join(d["build-system"]["requires"] + d["project"]["dependencies"]))')
   mkdir -p wheels
   printf '*\n' > wheels/.gitignore        # the wheelhouse ignores itself in git
   log "wheelhouse: $PIP wheel -w wheels ${REQS[*]}"
-  # only PyPI + ./wheels (a host-only PIP_FIND_LINKS dir is not consulted)
-  PIP_FIND_LINKS='' $PIP wheel --quiet --wheel-dir wheels --find-links wheels "${REQS[@]}"
+  # ./wheels alone first (no network, ~2 s when it is complete); else PyPI + ./wheels (a host-only
+  # PIP_FIND_LINKS dir is not consulted). `rm -rf wheels` picks up newer releases.
+  PIP_FIND_LINKS='' $PIP wheel --quiet --no-index --wheel-dir wheels --find-links wheels "${REQS[@]}" \
+      >/dev/null 2>&1 \
+    || PIP_FIND_LINKS='' $PIP wheel --quiet --wheel-dir wheels --find-links wheels "${REQS[@]}"
   log "wheelhouse ready in $((SECONDS - t0)) s: $(find wheels -name '*.whl' | wc -l) wheels, $(du -sh wheels | cut -f1)"
 else
   rm -rf wheels
@@ -70,6 +75,10 @@ export DOCKER_BUILDKIT="${DOCKER_BUILDKIT:-0}"
 # The dependency stage gets a tag so that its layers (the slow part) survive the prune below.
 log "docker build --target deps -t $DEPS_TAG $ROOT"
 docker build --force-rm -q --target deps -t "$DEPS_TAG" "$ROOT" >/dev/null
+# The wheel stage gets a tag too, so that an unchanged source tree is a cache hit next time (untagged, it
+# would be pruned below and the project's wheel rebuilt - and the last layers with it - on every run).
+log "docker build --target build -t $WHEEL_TAG $ROOT"
+docker build --force-rm -q --target build -t "$WHEEL_TAG" "$ROOT" >/dev/null
 log "docker build -t $TAG $ROOT"
 docker build --force-rm -t "$TAG" "$ROOT"
 NEW_ID="$(docker image inspect -f '{{.Id}}' "$TAG")"
