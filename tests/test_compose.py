@@ -252,19 +252,29 @@ class ComposeProject:
     def up_output(self) -> str:
         return (self.folder / "up.log").read_text(errors="replace")
 
+    def _ids(self, service: str | None = None) -> list[str]:
+        """The project's service containers (not `run` one-offs), by compose's labels: the docker CLI is much
+        faster than docker-compose ps."""
+        cmd = ["docker", "ps", "-aq", "--no-trunc", "--filter", f"label=com.docker.compose.project={self.project}",
+               "--filter", "label=com.docker.compose.oneoff=False"]
+        if service:
+            cmd += ["--filter", f"label=com.docker.compose.service={service}"]
+        return _run(cmd).stdout.split()
+
     def container(self, service: str) -> str:
-        cid = self.dc("ps", "-q", service).stdout.strip()
-        assert cid, f"no container for {service}"
-        return cid
+        ids = self._ids(service)
+        assert len(ids) == 1, f"containers of {service}: {ids}"
+        return ids[0]
 
     def exit_codes(self) -> dict[str, int | str]:
-        ids = self.dc("ps", "-a", "-q").stdout.split()
+        """service -> exit code, or its state while it has not exited."""
+        ids = self._ids()
+        if not ids:
+            return {}
+        fmt = '{{index .Config.Labels "com.docker.compose.service"}} {{.State.Status}} {{.State.ExitCode}}'
         out = {}
-        for cid in ids:
-            r = _run(["docker", "inspect", "-f",
-                      '{{index .Config.Labels "com.docker.compose.service"}} {{.State.Status}} {{.State.ExitCode}}',
-                      cid])
-            svc, status, code = r.stdout.split()
+        for line in _run(["docker", "inspect", "-f", fmt, *ids]).stdout.splitlines():
+            svc, status, code = line.split()
             out[svc] = int(code) if status == "exited" else status
         return out
 
@@ -288,8 +298,8 @@ class ComposeProject:
         """A throwaway container of the image on one of the project's networks runs python -c script."""
         name = f"{self.project}-probe-{uuid.uuid4().hex[:6]}"
         self.throwaway.append(name)
-        r = _run(["docker", "run", "--rm", "--name", name, "--network", network, "--entrypoint", "python", IMAGE,
-                  "-c", script], timeout)
+        r = _run(["docker", "run", "--rm", "--name", name, "--network", network, "-e", RES_OPTIONS,
+                  "--entrypoint", "python", IMAGE, "-c", script], timeout)
         return json.loads(r.stdout.strip().splitlines()[-1])
 
     def __enter__(self) -> ComposeProject:
@@ -357,6 +367,10 @@ print(json.dumps(out), flush=True)
 """
 
 
+# glibc's resolver: one try, 1 s (Docker's DNS forwards an unknown name and gets no answer on an internal network)
+RES_OPTIONS = "RES_OPTIONS=timeout:1 attempts:1"
+
+
 def _probe_script(targets: list[tuple[str, int]]) -> str:
     return f"import sys; sys.argv[1:] = [{json.dumps(json.dumps(targets))}]\n" + PROBE
 
@@ -411,7 +425,8 @@ def test_non_neighbour_cannot_reach_an_agent(image, tmp_path):
         assert len(a2_ips) == 3 and len(env_ips) == 4  # two edges + env link; four env links
         targets = [["agent-1", 7447], ["agent-3", 7447], ["env-server", 7447], ["agent-2", 7447]]
         targets += [[ip, 7447] for ip in a2_ips]
-        r = _run(["docker", "exec", p.container("agent-0"), "python", "-c", _probe_script(targets)])
+        r = _run(["docker", "exec", "-e", RES_OPTIONS, p.container("agent-0"), "python", "-c",
+                  _probe_script(targets)])
         seen = json.loads(r.stdout.strip().splitlines()[-1])
         for host in ("agent-1", "agent-3", "env-server"):
             assert seen[host]["connect"], (host, seen)
@@ -455,7 +470,7 @@ def test_shared_network_auth_refuses_a_non_neighbour(image, tmp_path):
         assert seen["agent-2"]["peers"] == 0, seen
         assert seen["agent-1"]["peers"] == 1, seen
         # every container reaches every other on the shared network: the refusal above is Zenoh's
-        seen = json.loads(_run(["docker", "exec", p.container("agent-0"), "python", "-c",
+        seen = json.loads(_run(["docker", "exec", "-e", RES_OPTIONS, p.container("agent-0"), "python", "-c",
                                 _probe_script([["agent-2", 7447]])]).stdout.strip().splitlines()[-1])
         assert seen["agent-2"]["connect"], seen
 
