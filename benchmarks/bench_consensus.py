@@ -49,7 +49,7 @@ METHODS = {
 def iteration_cost(env, l_rounds: int, method: str, iters: int) -> dict:
     params = AlgorithmParams(consensus_rounds=l_rounds, **METHODS[method])
     eng = DistributedEngine(env, params, 0)
-    walls, rec = [], None
+    walls, cpus, rec = [], [], None
     rounds = {"n": 0}
     real_exchange = eng.transport.exchange
 
@@ -59,11 +59,14 @@ def iteration_cost(env, l_rounds: int, method: str, iters: int) -> dict:
 
     eng.transport.exchange = counting_exchange
     for t in range(1, iters + 1):
+        c0 = time.process_time()
         rec = eng.run_iteration(t)
+        cpus.append(time.process_time() - c0)
         walls.append(rec.wall_time)
     return {"method": method, "L": l_rounds, "messages_per_agent": rec.messages_per_agent,
             "bytes_per_agent": rec.bytes_per_agent, "exchange_rounds_per_iteration": rounds["n"] / iters,
-            "wall_per_it_median": float(np.median(walls)), "iterations_timed": iters}
+            "wall_per_it_median": float(np.median(walls)), "cpu_per_it_median": float(np.median(cpus)),
+            "iterations_timed": iters}
 
 
 def capture_gradients(env, iterations: int, checkpoints: tuple[int, ...]) -> tuple[dict, dict]:
@@ -168,7 +171,7 @@ def main() -> int:
     iterations = 20 if quick else defaults.iterations
     checkpoints = (1, 10, 20) if quick else (1, 10, 100, 300)
     l_values = (0, 5, 40) if quick else L_VALUES
-    timed = 1 if quick else 5
+    timed = 1 if quick else 10
     start = time.perf_counter()
 
     costs = [iteration_cost(env, l_rounds, m, timed) for l_rounds in l_values for m in ("alg2", "gram_fw")]
@@ -190,9 +193,11 @@ def main() -> int:
         crow.append([l_rounds, f"{a['exchange_rounds_per_iteration']:.0f}", f"{g['exchange_rounds_per_iteration']:.0f}",
                      f"{a['messages_per_agent']:.0f}", f"{g['messages_per_agent']:.0f}",
                      f"{a['bytes_per_agent']:.0f}", f"{g['bytes_per_agent']:.0f}",
+                     f"{a['cpu_per_it_median']:.4f}", f"{g['cpu_per_it_median']:.4f}",
                      f"{a['wall_per_it_median']:.4f}", f"{g['wall_per_it_median']:.4f}"])
     cost_table = md_table(["L", "neighbour rounds / it, Alg. 2", "… Gram", "messages / agent / it, Alg. 2",
-                           "… Gram", "bytes / agent / it, Alg. 2", "… Gram", "wall s / it, Alg. 2", "… Gram"], crow)
+                           "… Gram", "bytes / agent / it, Alg. 2", "… Gram", "CPU s / it, Alg. 2", "… Gram",
+                           "wall s / it, Alg. 2", "… Gram"], crow)
     consensus_only = comparisons[checkpoints[0]]["rows"]
     orow = [[r["L"], f"{r['consensus_messages_per_agent']['alg2']:.0f}",
              f"{r['consensus_messages_per_agent']['gram_fw']:.0f}",
@@ -228,7 +233,7 @@ def main() -> int:
         "",
         f"Default setting (N = 10 ring, kappa = 1, M = 3, K_lambda = {defaults.k_lambda}), seed 0. "
         "**Per policy iteration** (IterationRecord of one engine iteration; includes the kappa relay round of "
-        f"trajectories; wall time median of {timed} iterations):",
+        f"trajectories; CPU and wall time: median of {timed} iterations):",
         "",
         cost_table,
         "",
