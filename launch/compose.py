@@ -226,6 +226,9 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
         raise ConfigError(f"--run-name must match {_RUN_ID.pattern} for a compose run, got {run_name!r}")
     mode, warnings = plan_networks(graph, opts.network_mode, opts.max_networks)
     auth = opts.auth if opts.auth is not None else mode == "shared"
+    if mode == "shared" and not auth:
+        warnings.append("--no-auth on a shared network: nothing restricts links to graph neighbours (every agent "
+                        "can open a session to every other)")
 
     # The run config the containers read: paths as the containers see them.
     extra_files = []

@@ -130,6 +130,8 @@ def test_above_the_network_limit_shared_network_with_auth(tmp_path, capsys):
     assert all(v == {"momarl"} for k, v in _services_networks(compose).items() if k not in ("prepare", "finalize"))
     assert cli_main(["compose", "--agents", "16", "--network-mode", "per-link", "--output", str(out)]) == 2
     assert "needs 32 networks" in capsys.readouterr().err
+    assert cli_main(["compose", "--agents", "4", "--network-mode", "shared", "--no-auth", "--output", str(out)]) == 0
+    assert "nothing restricts links to graph neighbours" in capsys.readouterr().err
     # an engine with bigger address pools: say so
     assert build_compose(ComposeOptions(run=cfg, max_networks=32))[3].network_mode == "per-link"
     assert build_compose(ComposeOptions(run=load_config(None, {"env": {"n_agents": 15}})))[3].networks == 30
