@@ -529,7 +529,7 @@ def test_docker_kill_and_start_an_agent_mid_run(image, tmp_path):
     The processes are brought up with `up -d` and finalize run afterwards with `run --no-deps`: compose v1's
     service_completed_successfully gate would see the killed container's exit code 137 and fail the `up`."""
     iterations = 200  # ~0.15 s each: the restarted agent rejoins 2 iterations after the one it sees (see xfail)
-    with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--env-step-timeout", "5"],
+    with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--env-step-timeout", "5", "--startup-timeout", "30"],
                         {**SMALL, "consensus_rounds": 20, "k_lambda": 5, "iterations": iterations},
                         {"n_agents": 4}) as p:
         procs = ["env-server"] + [f"agent-{i}" for i in range(4)]
