@@ -162,23 +162,21 @@ def plot(runs: dict[str, list[dict]], out_dir: Path, iterations: int, setting: s
 
 
 SETTINGS = {
-    "default": ({}, "AlgorithmParams defaults (critic eta_w_schedule = visit_harmonic)"),
+    "default": ({}, "AlgorithmParams defaults (eta_theta = 20, critic eta_w_schedule = visit_harmonic)"),
     "constant_eta_w": ({"eta_w_schedule": "constant"},
                        "defaults but eta_w_schedule = constant (the paper's constant TD rate), both algorithms"),
-    "stable_critic": ({"eta_w_schedule": "constant", "eta_w": 0.2 / 11, "eta_theta": 2.0},
-                      "both algorithms with eta_w_schedule = constant, eta_w = 0.2/(N+1) = 0.0182 (keeps linear TD "
-                      "stable with the centralized critic's N + 1 = 11 active features) and eta_theta = 2"),
+    "eta_theta_2": ({"eta_theta": 2.0}, "defaults but eta_theta = 2, both algorithms"),
 }
-# Centralized baseline alone with the stable critic rate, over eta_theta (cheap: ~3 s per run); compared with
-# the distributed runs of the "default" setting.
-CENTRAL_SWEEP = [{"eta_w_schedule": "constant", "eta_w": 0.2 / 11, "eta_theta": e} for e in (20.0, 2.0, 0.2)]
+# Centralized baseline alone over its policy step size (cheap: a few s per run), compared with the
+# distributed runs of the "default" setting: does the comparison hinge on eta_theta?
+CENTRAL_SWEEP = [{"eta_theta": e} for e in (5.0, 2.0, 0.5)] + [{"eta_w_schedule": "constant", "eta_theta": 2.0}]
 
 
 def central_sweep(n_seeds: int, iterations: int, eval_episodes: int, out_dir: Path, reference: dict | None) -> dict:
     out = {"configs": []}
     for overrides in CENTRAL_SWEEP:
         params = AlgorithmParams(**{"iterations": iterations, **overrides})
-        runs_dir = out_dir / "runs" / f"central_sweep_eta_theta_{overrides['eta_theta']:g}"
+        runs_dir = out_dir / "runs" / ("central_sweep_" + "_".join(f"{k}_{v}" for k, v in overrides.items()))
         runs_dir.mkdir(parents=True, exist_ok=True)
         finals, ses = [], []
         for seed in range(n_seeds):
@@ -208,12 +206,12 @@ def sweep_markdown(sweep: dict, reference: dict | None, n_seeds: int) -> str:
     for e in sweep["configs"]:
         o = e["overrides"]
         diff = e.get("difference_distributed_default_minus_this")
-        rows.append([f"centralized, eta_w = {o['eta_w']:.4f} constant, eta_theta = {o['eta_theta']:g}"] +
+        rows.append(["centralized, " + ", ".join(f"{k} = {v}" for k, v in o.items()) + " (else default)"] +
                      [fmt_ci(*x) for x in e["final_J_mean_ci95"]] +
                      [f"{e['deterministic_final_policy_seeds']}/{n_seeds}",
                       ", ".join(f"{x['diff']:+.3f} ± {x['ci95_half']:.3f}" for x in diff) if diff else "—"])
     return "\n".join([
-        "#### Centralized baseline alone, stable critic rate, over eta_theta",
+        "#### Centralized baseline alone, over its policy step size eta_theta",
         "",
         f"{n_seeds} seeds each; final J^m by Monte Carlo as above; the last column is distributed (`default`) "
         "minus this row, per objective, with its Welch 95% CI.",
