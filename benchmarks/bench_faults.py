@@ -60,12 +60,20 @@ def inprocess_job(job: dict) -> dict:
     if job["drop"] > 0 or job.get("delay_ms", 0) > 0:
         faults = FaultConfig(seed=job["seed"], links=LinkFaults(drop=job["drop"], delay_ms=job.get("delay_ms", 0)))
     eng = DistributedEngine(env, params, job["seed"], faults)
-    recs = [eng.run_iteration(t) for t in range(1, job["T"] + 1)]
+    calls: list = []
+    for a in eng.agents:
+        _capture_consensus(a, calls)
+    recs, errors = [], []
+    for t in range(1, job["T"] + 1):
+        recs.append(eng.run_iteration(t))
+        errors.append(_consensus_error(calls))
+        calls.clear()
     lam = np.stack([a.lam for a in eng.agents])
     theta = eng.theta()
     out = {**job,
            "lam_hat_disagreement": [r.lam_disagreement for r in recs],
            "consensus_disagreement": [r.consensus_disagreement for r in recs],
+           "consensus_error": errors,
            "lam_final_disagreement": float(np.abs(lam - lam.mean(axis=0)).sum(axis=1).max()),
            "messages_lost_per_agent": float(np.mean([r.messages_lost for r in recs]) / env.n_agents),
            "messages_per_agent": float(np.mean([r.messages_per_agent for r in recs])),
@@ -77,6 +85,32 @@ def inprocess_job(job: dict) -> dict:
     else:
         out["theta"] = theta
     return out
+
+
+def _capture_consensus(agent, calls: list) -> None:
+    """Record every consensus run's input and output (the bench's view; the algorithm is unchanged)."""
+    orig = agent._consensus
+
+    def wrapped(t, phase, rnd0, value, key, missing):
+        out = yield from orig(t, phase, rnd0, value, key, missing)
+        calls.append((rnd0, agent.id, np.array(value, dtype=np.float64), np.array(out, dtype=np.float64)))
+        return out
+
+    agent._consensus = wrapped
+
+
+def _consensus_error(calls: list) -> float:
+    """Median over this iteration's consensus runs of max_i |out_i - exact mean of the inputs|_inf / |mean|_inf."""
+    runs: dict = {}
+    for rnd0, _i, v_in, v_out in calls:
+        runs.setdefault(rnd0, []).append((v_in, v_out))
+    errs = []
+    for items in runs.values():
+        mean = np.mean([v for v, _ in items], axis=0)
+        scale = float(np.abs(mean).max())
+        if scale > 0:
+            errs.append(max(float(np.abs(o - mean).max()) for _, o in items) / scale)
+    return float(np.median(errs)) if errs else 0.0
 
 
 def summarize(results: list[dict], groups: list[tuple[str, str, int, tuple]], L: int) -> tuple[list[list], dict]:
@@ -94,14 +128,20 @@ def summarize(results: list[dict], groups: list[tuple[str, str, int, tuple]], L:
             js = np.array([r["final_J"] for r in rs])
             jm = [mean_ci95(js[:, m]) for m in range(js.shape[1])]
             rel = (js.mean(axis=0) - base) / np.abs(base)
+            jbar = js.mean(axis=1)  # mean over the M objectives, per seed (a scalar across Pareto points)
+            jbar_m, jbar_h = mean_ci95(jbar)
+            jbar_rel = (jbar_m - base.mean()) / abs(base.mean())
             dis = np.array([r["lam_hat_disagreement"] for r in rs])
             cdis = np.array([r["consensus_disagreement"] for r in rs])
+            cerr = np.array([r["consensus_error"] for r in rs]) if "consensus_error" in rs[0] else np.full(1, np.nan)
             d = {
                 "final_J_mean": js.mean(axis=0).tolist(), "final_J_ci95": [h for _, h in jm],
                 "rel_change_vs_fault_free": rel.tolist(),
+                "mean_J": jbar_m, "mean_J_ci95": jbar_h, "mean_J_rel_change_vs_fault_free": jbar_rel,
                 "lam_hat_dis_median": float(np.median(dis)), "lam_hat_dis_frac_above_1e-3": float((dis > 1e-3).mean()),
                 "lam_hat_dis_max": float(dis.max()), "lam_hat_dis_last50_max": float(dis[:, -50:].max()),
                 "consensus_dis_median": float(np.median(cdis)),
+                "consensus_error_median": float(np.median(cerr)),
                 "lam_final_dis_max": float(max(r["lam_final_disagreement"] for r in rs)),
                 "messages_lost_per_agent": float(np.mean([r["messages_lost_per_agent"] for r in rs])),
                 "messages_per_agent": float(np.mean([r["messages_per_agent"] for r in rs])),
@@ -109,10 +149,13 @@ def summarize(results: list[dict], groups: list[tuple[str, str, int, tuple]], L:
             }
             data[f"{label}/drop{drop}/L{L}"] = d
             j_cell = " / ".join(f"{m:.3f} ± {h:.3f}" if np.isfinite(h) else f"{m:.3f}" for m, h in jm)
-            rows.append([label, f"{drop:.0%}", j_cell, " / ".join(f"{x:+.1%}" for x in rel),
+            jbar_cell = f"{jbar_m:.3f} ± {jbar_h:.3f}" if np.isfinite(jbar_h) else f"{jbar_m:.3f}"
+            rows.append([label, f"{drop:.0%}", j_cell, " / ".join(f"{x:+.1%}" for x in rel), jbar_cell,
+                         f"{jbar_rel:+.1%}",
                          f"{d['lam_hat_dis_median']:.1e}", f"{d['lam_hat_dis_frac_above_1e-3']:.1%}",
                          f"{d['lam_hat_dis_max']:.2f}", f"{d['lam_final_dis_max']:.1e}",
-                         f"{d['consensus_dis_median']:.1e}", f"{d['messages_lost_per_agent']:.0f}",
+                         f"{d['consensus_dis_median']:.1e}", f"{d['consensus_error_median']:.1e}",
+                         f"{d['messages_lost_per_agent']:.0f}",
                          f"{d['wall_per_it']:.3f}"])
     return rows, data
 
@@ -161,7 +204,15 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=3, help="seeds per in-process configuration (default 3)")
     ap.add_argument("--workers", type=int, default=2, help="in-process runs in parallel (default 2)")
     ap.add_argument("--seeds-l150", type=int, default=1, help="seeds of the L = 150 block (default 1)")
+    ap.add_argument("--render-only", type=Path, metavar="JSON",
+                    help="re-render the tables from a results file of an earlier run (no measurement)")
     args = ap.parse_args()
+    if args.render_only:
+        import json
+
+        data = json.loads(args.render_only.read_text())
+        publish(NAME, data["quick"], data, render(data))
+        return 0
     quick = args.quick
     info = machine_info()
     cmd = command_line()
@@ -182,9 +233,6 @@ def main() -> int:
             print(f"[{k}/{len(jobs)}] {r['protocol']} drop {r['drop']} L {r['L']} seed {r['seed']}: "
                   f"J {np.round(r['final_J'], 3).tolist()} {r['wall_per_it']:.3f} s/it", flush=True)
     t_inproc = time.perf_counter() - start
-    groups = [(p, p, 2, drops) for p in PROTOCOLS] + [("ratio, relay_repeats = 4", "ratio", 4, (0.3,))]
-    rows40, data40 = summarize(results, groups, 40)
-    rows150, data150 = summarize(results, [(p, p, 2, (0.0, 0.3)) for p in PROTOCOLS], 150)
 
     # delays below the deadline change nothing in-process (bit for bit)
     delay_check = {}
@@ -207,10 +255,30 @@ def main() -> int:
                     print(f"launch {p} drop {d} delay {ms} ms: {r['wall_per_it_median']:.3f} s/it, "
                           f"{r['round_s_median'] * 1000:.1f} ms/round", flush=True)
     total = time.perf_counter() - start
+    data = {"machine": info, "command": cmd, "quick": quick, "T": T, "seeds": seeds, "seeds150": seeds150,
+            "drops": list(drops), "protocols_launched": list(protos), "inprocess": results,
+            "delay_check_identical": delay_check, "launched": launched, "inprocess_s": t_inproc, "total_s": total}
+    for r in data["inprocess"]:
+        r.pop("theta", None)
+    publish(NAME, quick, data, render(data))
+    return 0
 
+
+def render(data: dict) -> str:
+    info, cmd, quick, T = data["machine"], data["command"], data["quick"], data["T"]
+    seeds, seeds150, drops = data["seeds"], data["seeds150"], tuple(data["drops"])
+    results, launched, protos = data["inprocess"], data["launched"], tuple(data["protocols_launched"])
+    delay_check = {int(k): v for k, v in data["delay_check_identical"].items()}
+    total, t_inproc = data["total_s"], data["inprocess_s"]
+    groups = [(p, p, 2, drops) for p in PROTOCOLS] + [("ratio, relay_repeats = 4", "ratio", 4, (0.3,))]
+    rows40, data40 = summarize(results, groups, 40)
+    rows150, data150 = summarize(results, [(p, p, 2, (0.0, 0.3)) for p in PROTOCOLS], 150)
+    data["summary_L40"], data["summary_L150"] = data40, data150
     headers = ["protocol", "drop", "final J^1 / J^2 / J^3 (MC, ± 95% CI over seeds)", "vs fault-free (J^1/J^2/J^3)",
+               "mean_m J^m", "vs fault-free",
                "λ̂ disagr. median", "iterations with λ̂ disagr. > 1e-3", "λ̂ disagr. max", "λ_{i,T} disagr. (17)",
-               "consensus rel. spread median", "messages lost / agent / it", "wall s / it (in-process)"]
+               "consensus rel. spread median", "consensus error vs exact average, median",
+               "messages lost / agent / it", "wall s / it (in-process)"]
     lrows = []
     by = {(r["protocol"], r["drop"], r["delay_ms"]): r for r in launched}
     for ms in sorted({r["delay_ms"] for r in launched}):
@@ -238,8 +306,11 @@ def main() -> int:
         f"drop probability on every directed agent-agent link, seeds {seeds} (fault seed = run seed), final J^m "
         f"from {EVAL_EPISODES} Monte Carlo episodes of θ_T. λ̂ disagreement = max_i ‖λ̂_i − mean_j λ̂_j‖₁ "
         "(IterationRecord.lam_disagreement) over all T iterations and seeds; λ_{i,T} = the agents' λ of update "
-        "(17) at the end; consensus rel. spread = IterationRecord.consensus_disagreement (relative spread of the "
-        "averaged y of the last Frank-Wolfe step).",
+        "(17) at the end; consensus rel. spread = IterationRecord.consensus_disagreement (relative spread between "
+        "agents of the averaged y of the last Frank-Wolfe step); consensus error = max_i ‖y_i(L) − mean_j y_j(0)‖_∞ / "
+        "‖mean_j y_j(0)‖_∞ per consensus run (how far each agent's result is from the exact average of the inputs), "
+        "median over all runs; mean_m J^m = the average of the three objectives (per seed; the runs end at "
+        "different Pareto trade-offs between J^2 and J^3, so a single objective varies much more across seeds).",
         "",
         "L = 40 consensus rounds (the default):",
         "",
@@ -251,7 +322,8 @@ def main() -> int:
         "",
         f"Target check (ratio consensus, 30 % drop): λ̂ disagreement median {r30.get('lam_hat_dis_median', 0):.1e}, "
         f"max {r30.get('lam_hat_dis_max', 0):.2f}, λ_{{i,T}} disagreement {r30.get('lam_final_dis_max', 0):.1e}; "
-        f"J change vs fault-free {', '.join(f'{x:+.1%}' for x in r30.get('rel_change_vs_fault_free', []))}. "
+        f"J change vs fault-free {', '.join(f'{x:+.1%}' for x in r30.get('rel_change_vs_fault_free', []))} "
+        f"(mean over objectives {r30.get('mean_J_rel_change_vs_fault_free', 0):+.1%}). "
         f"With L = 150: λ̂ max {r30_150.get('lam_hat_dis_max', 0):.2e}, λ_{{i,T}} "
         f"{r30_150.get('lam_final_dis_max', 0):.1e}, J change "
         f"{', '.join(f'{x:+.1%}' for x in r30_150.get('rel_change_vs_fault_free', []))}.",
@@ -269,12 +341,7 @@ def main() -> int:
         "",
         md_table(lheaders, lrows),
     ])
-    data = {"machine": info, "command": cmd, "inprocess": results, "summary_L40": data40, "summary_L150": data150,
-            "delay_check_identical": delay_check, "launched": launched, "total_s": total}
-    for r in data["inprocess"]:
-        r.pop("theta", None)
-    publish(NAME, quick, data, md)
-    return 0
+    return md
 
 
 if __name__ == "__main__":
