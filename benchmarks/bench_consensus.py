@@ -232,8 +232,11 @@ def main() -> int:
         machine_line(info),
         "",
         f"Default setting (N = 10 ring, kappa = 1, M = 3, K_lambda = {defaults.k_lambda}), seed 0. "
-        "**Per policy iteration** (IterationRecord of one engine iteration; includes the kappa relay round of "
-        f"trajectories; CPU and wall time: median of {timed} iterations):",
+        f"Consensus protocol: the default `consensus_protocol = {defaults.consensus_protocol!r}` (on this "
+        "fault-free ring every agent has degree 2, so its averaging weights equal the Metropolis weights (16)). "
+        "**Per policy iteration** (IterationRecord of one engine iteration; includes the kappa x relay_repeats = "
+        f"{defaults.kappa * defaults.relay_repeats} relay rounds of trajectories; CPU and wall time: median of "
+        f"{timed} iterations):",
         "",
         cost_table,
         "",

@@ -53,7 +53,7 @@ PARAM_SETS: dict[str, tuple[dict, str]] = {
     "n3": (
         dict(iterations=600, actor_episodes=40, critic_episodes=40, consensus="gram", gram_solver="exact"),
         "chosen for N = 3: T = 600, 40 actor + 40 critic episodes per iteration, Gram mode with the exact "
-        "min-norm solver (L = 40; on a 3-ring one Metropolis round is already the exact average); "
+        "min-norm solver (L = 40; on a 3-ring one averaging round is already the exact average); "
         "everything else default (eta_theta = 20, eta_lambda,t = 1/(t+1)^2, H = 20)",
     ),
 }
