@@ -272,22 +272,24 @@ def test_kill_9_of_an_agent_mid_run_then_restart_completes(tmp_path):
 @pytest.mark.zenoh
 @pytest.mark.timeout(150)
 def test_crash_schedule_restart_and_an_agent_lost_for_good(tmp_path):
-    """faults.crashes: agent 1 is killed at iteration 4 and restarted 0.2 s later; agent 3 is killed at
-    iteration 6 and never restarted: the run completes without it, with its last checkpoint's theta."""
-    crashes = [{"agent": 1, "at_iteration": 4, "restart_after_s": 0.2},
-               {"agent": 3, "at_iteration": 6, "restart_after_s": "never"}]
-    T = 60
+    """faults.crashes: agent 3 is killed at iteration 4 and never restarted: the run completes without it, with
+    its last checkpoint's theta. Agent 2 (a neighbour of 3) is killed at iteration 6 and restarted 0.2 s later:
+    it waits in vain (3 s) for its dead neighbour's link while the env server's messages overflow its buffer,
+    and still rejoins at an iteration the run has not passed (3 ms link delays keep iterations >= 30 ms)."""
+    T = 150
+    crashes = [{"agent": 3, "at_iteration": 4, "restart_after_s": "never"},
+               {"agent": 2, "at_iteration": 6, "restart_after_s": 0.2}]
     args, run_dir = _args(tmp_path, "sched", 5, {**SMALL, "iterations": T},
-                          {"round_timeout_ms": 100, "crashes": crashes})
+                          {"round_timeout_ms": 100, "links": {"delay_ms": 3}, "crashes": crashes})
     with LaunchedRun(args, run_dir) as run:
-        rc = run.wait(timeout=120)
+        rc = run.wait(timeout=130)
         assert rc == 0, run.output()
         pids = run.pids()
     _assert_gone(pids)
     events = [r for r in _lines(run_dir / "faults.jsonl") if "event" in r]
-    assert sorted((e["event"], e["agent"]) for e in events) == [("crash", 1), ("crash", 3), ("restart", 1)]
+    assert sorted((e["event"], e["agent"]) for e in events) == [("crash", 2), ("crash", 3), ("restart", 2)]
     crash3 = next(e for e in events if e["event"] == "crash" and e["agent"] == 3)
-    assert crash3["t"] >= 6 and crash3["restart_after_s"] is None
+    assert crash3["t"] >= 4 and crash3["restart_after_s"] is None
     r3 = _lines(run_dir / "agents" / "agent_3.jsonl")
     last3 = max(r["t"] for r in r3)
     assert last3 < T
@@ -299,8 +301,10 @@ def test_crash_schedule_restart_and_an_agent_lost_for_good(tmp_path):
     ck = load_checkpoint(run_dir / "agents" / "ckpt_3.msgpack", run_id, 3)
     assert ck["t"] == last3
     assert np.array_equal(np.load(run_dir / "policy.npz")["theta"][3], ck["state"]["theta"])
-    s1 = json.loads((run_dir / "agents" / "agent_1.summary.json").read_text())
-    assert s1["restored_from"] >= 3
+    s2 = json.loads((run_dir / "agents" / "agent_2.summary.json").read_text())
+    assert s2["restored_from"] >= 5 and s2["rejoined_at"] is not None and s2["rejoined_at"] <= T, s2
+    assert s2["counters"].get("overflow", 0) > 0  # the path this test is for
+    assert net[-1]["agents_absent"] == [3]
 
 
 @pytest.mark.zenoh
