@@ -50,6 +50,7 @@ from .runtime import (
     Inbox,
     JsonlWriter,
     ProcessFailure,
+    RoundBuffer,
     atomic_save_npy,
     atomic_write,
     atomic_write_json,
@@ -107,11 +108,8 @@ class AgentHost:
         # receive state
         self.alive: set[str] = set()
         self.startup_s: float | None = None
-        self.nb_buf: dict[tuple, dict[int, dict]] = {}
-        self.nb_buffered = 0
-        self.nb_passed: tuple = (0, 0, -1)  # messages at or before this position are stale
-        self.obs_buf: dict[tuple[int, int], P.ObsMsg] = {}
-        self.obs_passed: tuple[int, int] = (0, 0)
+        self.nb_buf = RoundBuffer(MAX_FUTURE_NB, passed=(0, 0, -1))  # by (t, phase, round), then sender
+        self.obs_buf = RoundBuffer(MAX_FUTURE_OBS, passed=(0, 0))  # env messages by (t, h); one sender
         self._env_rtts: list[float] = []
         self._round_waits: list[float] = []
         self.part = P.Participation()
@@ -169,19 +167,9 @@ class AgentHost:
         msg = P.decode(data, "nb", self.ctx)
         if msg.src != key_src:
             raise P.Rejected("sender", f"envelope src {msg.src} on the link of {key_src}")
-        pos = (msg.t, P.PHASE_ORDER[msg.phase], msg.rnd)
-        if pos <= self.nb_passed:
-            self.counters.add("stale")
-            return
-        slot = self.nb_buf.setdefault(pos, {})
-        if msg.src in slot:
-            self.counters.add("duplicate")
-            return
-        if self.nb_buffered >= MAX_FUTURE_NB:
-            self.counters.add("overflow")
-            return
-        slot[msg.src] = msg.body
-        self.nb_buffered += 1
+        refused = self.nb_buf.offer((msg.t, P.PHASE_ORDER[msg.phase], msg.rnd), msg.src, msg.body)
+        if refused:
+            self.counters.add(refused)
 
     def _on_obs(self, key: str, data: bytes) -> None:
         if P.parse_env_key(key, self.rid, "obs") != self.i:
@@ -191,16 +179,9 @@ class AgentHost:
             raise P.Rejected("sender", f"obs from {msg.src}")
         pos = (msg.t, msg.h)
         self.obs_seen_max = max(self.obs_seen_max, pos)  # where the run is, even if the buffer is full (rejoin)
-        if pos <= self.obs_passed:
-            self.counters.add("stale")
-            return
-        if pos in self.obs_buf:
-            self.counters.add("duplicate")
-            return
-        if len(self.obs_buf) >= MAX_FUTURE_OBS:
-            self.counters.add("overflow")
-            return
-        self.obs_buf[pos] = msg
+        refused = self.obs_buf.offer(pos, P.ENV_SENDER, msg)
+        if refused:
+            self.counters.add(refused)
 
     def _pump(self, deadline: float) -> bool:
         """Handle one inbox item; False at the deadline."""
@@ -227,7 +208,7 @@ class AgentHost:
         self.counters.add("env_bytes_sent", len(data))
         deadline = start + (self.dl.startup_timeout_s + self.dl.env_reply_s if first else self.dl.env_reply_s)
         pos = (req.t, req.h)
-        while pos not in self.obs_buf:
+        while not self.obs_buf.get(pos):
             if "alive/env" not in self.alive:
                 raise ProcessFailure(f"agent {self.i}: the env server left during iteration {req.t} step {req.h}",
                                      EXIT_ENV)
@@ -238,10 +219,7 @@ class AgentHost:
         self._slot_base = time.monotonic()
         if req.h >= 0:
             self._env_rtts.append(self._slot_base - start)
-        msg = self.obs_buf.pop(pos)
-        self.obs_passed = pos
-        for k in [k for k in self.obs_buf if k <= pos]:
-            del self.obs_buf[k]
+        msg = self.obs_buf.take(pos)[P.ENV_SENDER]
         states = np.asarray(msg.s, dtype=np.int64)
         rewards = None if msg.r is None else np.asarray(msg.r)
         return EnvResponse(states, rewards)
@@ -288,16 +266,12 @@ class AgentHost:
             deadline = max(base + (self._round_k + 1) * slot_s, start + slot_s / 2)
         self._round_k += 1
         while True:
-            slot = self.nb_buf.get(pos, {})
+            slot = self.nb_buf.get(pos)
             waiting = [j for j in expected if j not in slot and self.part.takes_part(j, req.t)]
             if not waiting or not self._pump(deadline):
                 break
         self._round_waits.append(time.monotonic() - start)
-        slot = self.nb_buf.pop(pos, {})
-        self.nb_passed = pos
-        for k in [k for k in self.nb_buf if k <= pos]:
-            self.nb_buffered -= len(self.nb_buf.pop(k))
-        self.nb_buffered -= len(slot)
+        slot = self.nb_buf.take(pos)
         if len(slot) < len(expected):
             self.counters.add("round_deadline_misses")
             self.counters.add("missing_messages", len(expected) - len(slot))
@@ -424,11 +398,8 @@ class AgentHost:
             self._drain()
         if token is None:
             tokens.append(session.liveliness().declare_token(P.alive_from_key(self.rid, self.i, t_join)))
-        self.obs_passed = (t_join - 1, self.cfg.params.horizon)
-        self.obs_buf = {k: v for k, v in self.obs_buf.items() if k > self.obs_passed}
-        self.nb_passed = (t_join - 1, max(P.PHASE_ORDER.values()) + 1, 0)
-        self.nb_buf = {k: v for k, v in self.nb_buf.items() if k > self.nb_passed}
-        self.nb_buffered = sum(len(v) for v in self.nb_buf.values())
+        self.obs_buf.skip_to((t_join - 1, self.cfg.params.horizon))
+        self.nb_buf.skip_to((t_join - 1, max(P.PHASE_ORDER.values()) + 1, 0))
         self.agent.completed_iterations = t_join - 1
         self.rejoined_at = t_join
         self.log.warning("the run is at iteration %d; sitting out %d..%d, taking part again from %d", t_now,

@@ -115,6 +115,46 @@ class Inbox:
             return None
 
 
+class RoundBuffer:
+    """Messages that arrived for positions (rounds, steps) not yet taken, by position and then sender.
+
+    `offer` refuses, and names why, a message at or before the last taken position ("stale"), a second one from
+    the same sender ("duplicate") and any beyond `capacity` buffered messages ("overflow": a flooding peer must not
+    exhaust memory); `take(pos)` hands over the messages of pos and discards everything up to it."""
+
+    def __init__(self, capacity: int, passed: tuple):
+        self.capacity = capacity
+        self.passed = passed  # messages at or before this position are stale
+        self.slots: dict[tuple, dict[int, object]] = {}
+        self.size = 0
+
+    def offer(self, pos: tuple, src: int, value) -> str | None:
+        if pos <= self.passed:
+            return "stale"
+        slot = self.slots.get(pos)
+        if slot is not None and src in slot:
+            return "duplicate"
+        if self.size >= self.capacity:
+            return "overflow"
+        self.slots.setdefault(pos, {})[src] = value
+        self.size += 1
+        return None
+
+    def get(self, pos: tuple) -> dict[int, object]:
+        return self.slots.get(pos, {})
+
+    def take(self, pos: tuple) -> dict[int, object]:
+        slot = self.slots.get(pos, {})
+        self.skip_to(pos)
+        return slot
+
+    def skip_to(self, passed: tuple) -> None:
+        """Mark every position up to `passed` as passed (never moving back) and drop what was buffered for them."""
+        self.passed = max(self.passed, passed)
+        for k in [k for k in self.slots if k <= passed]:
+            self.size -= len(self.slots.pop(k))
+
+
 class Counters:
     """Monotone counters; `delta()` gives what changed since the last call."""
 

@@ -32,6 +32,7 @@ from agent_node.runtime import (
     Inbox,
     JsonlWriter,
     ProcessFailure,
+    RoundBuffer,
     atomic_write_json,
     callback_factory,
     configure_zenoh_runtime,
@@ -64,9 +65,7 @@ class EnvServerHost:
         self.agents_live = P.Participation()
         self.part: set[int] = set()  # agents taking part in the current iteration (their s_0 request came)
         self._last_missing: tuple = ()
-        self.acts: dict[tuple[int, int], dict[int, np.ndarray | None]] = {}
-        self.n_buffered = 0
-        self.passed: tuple[int, int] = (0, -2)  # (t, h) already stepped; older actions are stale
+        self.acts = RoundBuffer(MAX_FUTURE_ACTS, passed=(0, -2))  # actions by (t, h), then agent
         self.ready_written = False
         self.t0 = time.monotonic()
 
@@ -100,19 +99,9 @@ class EnvServerHost:
         msg = P.decode(data, "act", self.ctx)
         if msg.src != key_src:
             raise P.Rejected("sender", f"envelope src {msg.src} on the key of agent {key_src}")
-        pos = (msg.t, msg.h)
-        if pos <= self.passed:
-            self.counters.add("stale")
-            return
-        slot = self.acts.setdefault(pos, {})
-        if msg.src in slot:
-            self.counters.add("duplicate")
-            return
-        if self.n_buffered >= MAX_FUTURE_ACTS:
-            self.counters.add("overflow")
-            return
-        slot[msg.src] = msg.a
-        self.n_buffered += 1
+        refused = self.acts.offer((msg.t, msg.h), msg.src, msg.a)
+        if refused:
+            self.counters.add(refused)
 
     def _pump(self, deadline: float) -> bool:
         item = self.inbox.get(deadline)
@@ -154,7 +143,7 @@ class EnvServerHost:
         step_deadline = None
         while True:
             need = self._expected(t, h)
-            if need and need <= set(self.acts.get(pos, ())):
+            if need and need <= set(self.acts.get(pos)):
                 break
             if self.acts.get(pos) and step_deadline is None:
                 step_deadline = time.monotonic() + (self.dl.startup_timeout_s if first else
@@ -168,14 +157,10 @@ class EnvServerHost:
                     raise ProcessFailure(f"env server: no action at all for iteration {t} step {h} within "
                                          f"{idle_s} s", EXIT_ENV)
                 break
-        if first and not self.ready_written and len(self.acts.get(pos, ())) < self.n:
+        if first and not self.ready_written and len(self.acts.get(pos)) < self.n:
             absent = [i for i in range(self.n) if f"ready/agent/{i}" not in self.tokens]
             raise ProcessFailure(f"env server: agents {absent} not ready within {idle_s} s", EXIT_STARTUP)
-        slot = self.acts.pop(pos, {})
-        self.n_buffered -= len(slot)
-        self.passed = pos
-        for k in [k for k in self.acts if k <= pos]:
-            self.n_buffered -= len(self.acts.pop(k))
+        slot = self.acts.take(pos)
         if h < 0:
             self.part = set(slot)  # the participants of iteration t: an agent that missed s_0 sits t out
         else:

@@ -1,0 +1,36 @@
+"""RoundBuffer: the buffer of not-yet-taken messages shared by the agent and env-server processes."""
+
+from hypothesis import given
+from hypothesis import strategies as st
+
+from agent_node.runtime import RoundBuffer
+
+
+def test_stale_duplicate_overflow_and_take():
+    b = RoundBuffer(capacity=3, passed=(0, 0))
+    assert b.offer((0, 0), 1, "x") == "stale"
+    assert b.offer((1, 0), 1, "a") is None
+    assert b.offer((1, 0), 1, "again") == "duplicate"
+    assert b.offer((1, 0), 2, "b") is None
+    assert b.offer((2, 0), 1, "c") is None
+    assert b.offer((3, 0), 1, "d") == "overflow"  # capacity 3 reached
+    assert b.get((1, 0)) == {1: "a", 2: "b"} and b.get((9, 9)) == {}
+    assert b.take((1, 0)) == {1: "a", 2: "b"}
+    assert b.size == 1 and b.offer((1, 0), 3, "late") == "stale"
+    assert b.offer((3, 0), 1, "d") is None  # room again
+    b.skip_to((2, 5))
+    assert b.size == 1 and b.get((2, 0)) == {} and b.take((3, 0)) == {1: "d"} and b.size == 0
+
+
+@given(st.lists(st.tuples(st.booleans(), st.integers(0, 6), st.integers(0, 3)), max_size=60))
+def test_size_counts_exactly_what_is_buffered(ops):
+    """Against a plain model: size == number of buffered messages, never above capacity, nothing at or before
+    `passed` is kept."""
+    b = RoundBuffer(capacity=5, passed=(0,))
+    for is_take, t, src in ops:
+        if is_take:
+            b.take((t,))
+        else:
+            b.offer((t,), src, (t, src))
+        assert b.size == sum(len(v) for v in b.slots.values()) <= 5
+        assert all(k > b.passed for k, v in b.slots.items() if v)
