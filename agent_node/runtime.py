@@ -231,6 +231,24 @@ def read_jsonl(path: Path) -> list[dict]:
     return [json.loads(x) for x in lines[:-1] if x.strip()]
 
 
+class JsonlTail:
+    """Reads the complete JSON lines appended to a file since the last call (a torn last line waits)."""
+
+    def __init__(self, path: Path):
+        self.path, self.offset, self.partial = Path(path), 0, b""
+
+    def read(self) -> list[dict]:
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self.offset)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        self.offset += len(data)
+        *lines, self.partial = (self.partial + data).split(b"\n")
+        return [json.loads(x) for x in lines if x.strip()]
+
+
 def atomic_write(path: Path, data: bytes) -> None:
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")

@@ -365,23 +365,16 @@ def add_compose_flags(p: argparse.ArgumentParser) -> None:
 def options_from_args(args, argv: list[str] | None = None) -> ComposeOptions:
     from .cli import _train_overrides
     from .config import load_config
+    from .launch import deadlines_from_args
 
     if args.out is not None and args.runs_dir is not None and args.out != args.runs_dir:
         raise ConfigError("--out and --runs-dir name the same folder; give one")
     runs_dir = args.runs_dir or args.out or Path("runs")
     args.out = None  # the run config holds the containers' path
     cfg = load_config(args.config, _train_overrides(args))
-    dl = {}
-    for flag, key in (("env_step_timeout", "env_step_timeout_s"), ("neighbour_timeout", "neighbour_round_timeout_s"),
-                      ("startup_timeout", "startup_timeout_s")):
-        v = getattr(args, flag)
-        if v is not None:
-            if v <= 0:
-                raise ConfigError(f"--{flag.replace('_', '-')} must be > 0")
-            dl[key] = v
     opts = ComposeOptions(run=cfg, image=args.image, output=args.output, config_dir=args.config_dir,
                           runs_dir=runs_dir, network_mode=args.network_mode, max_networks=args.max_networks,
-                          auth=args.auth, deadlines=Deadlines(**dl), eval_episodes=args.eval_episodes,
+                          auth=args.auth, deadlines=deadlines_from_args(args), eval_episodes=args.eval_episodes,
                           restart=args.restart)
     return opts
 

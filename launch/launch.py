@@ -32,9 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from agent_node.netconfig import RUN_CONFIG_FILE, Deadlines, default_network, write_run_config
-from agent_node.runtime import PARENT_ENV
+from agent_node.runtime import PARENT_ENV, JsonlTail
 
-from .config import RunConfig, build_env
+from .config import ConfigError, RunConfig, build_env
 from .engine import IterationRecord, build_iteration_record
 from .run import MetricsWriter, atomic_write_json, final_evaluation, prepare_run_dir, save_policy
 from .supervise import Supervisor
@@ -90,27 +90,6 @@ def last_lines(path: Path, n: int) -> str:
     except OSError:
         return ""
     return "\n".join("    " + ln for ln in lines[-n:])
-
-
-class JsonlTail:
-    """Reads the complete lines appended to a file since the last call."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self.offset = 0
-        self.partial = b""
-
-    def read(self) -> list[dict]:
-        try:
-            with open(self.path, "rb") as f:
-                f.seek(self.offset)
-                data = f.read()
-        except FileNotFoundError:
-            return []
-        self.offset += len(data)
-        data = self.partial + data
-        *lines, self.partial = data.split(b"\n")
-        return [json.loads(ln) for ln in lines if ln.strip()]
 
 
 class MetricsMerger:
@@ -457,9 +436,22 @@ def add_launch_flags(p: argparse.ArgumentParser) -> None:
                    help="restart a crashed agent process (same command) up to K times instead of failing the run")
 
 
+def deadlines_from_args(args) -> Deadlines:
+    """--env-step-timeout / --neighbour-timeout / --startup-timeout (None: the default) -> Deadlines."""
+    dl = {}
+    for flag, key in (("env_step_timeout", "env_step_timeout_s"), ("neighbour_timeout", "neighbour_round_timeout_s"),
+                      ("startup_timeout", "startup_timeout_s")):
+        v = getattr(args, flag)
+        if v is not None:
+            if v <= 0:
+                raise ConfigError(f"--{flag.replace('_', '-')} must be > 0")
+            dl[key] = v
+    return Deadlines(**dl)
+
+
 def options_from_args(args) -> LaunchOptions:
     from .cli import _train_overrides
-    from .config import ConfigError, load_config
+    from .config import load_config
 
     # ConfigError, not cli.UserError: both print one line and exit 2, and ConfigError is the same class
     # whether the CLI runs as `momarl` or as `python -m launch.cli`.
@@ -471,16 +463,8 @@ def options_from_args(args) -> LaunchOptions:
         raise ConfigError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
     if args.restart_agents < 0:
         raise ConfigError("--restart-agents must be >= 0")
-    dl = {}
-    for flag, key in (("env_step_timeout", "env_step_timeout_s"), ("neighbour_timeout", "neighbour_round_timeout_s"),
-                      ("startup_timeout", "startup_timeout_s")):
-        v = getattr(args, flag)
-        if v is not None:
-            if v <= 0:
-                raise ConfigError(f"--{flag.replace('_', '-')} must be > 0")
-            dl[key] = v
     return LaunchOptions(run=cfg, eval_episodes=args.eval_episodes, auth=args.auth, host=args.host,
-                         deadlines=Deadlines(**dl), restart_agents=args.restart_agents)
+                         deadlines=deadlines_from_args(args), restart_agents=args.restart_agents)
 
 
 def _sigterm(signum, _frame):

@@ -25,27 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from agent_node.checkpoint import checkpoint_path, load_checkpoint
-from agent_node.runtime import atomic_save_npy, atomic_write_json, read_jsonl
+from agent_node.runtime import JsonlTail, atomic_save_npy, atomic_write_json, read_jsonl
 
 KINDS = ("dropped", "late", "duplicated", "partitioned")
-
-
-class _Tail:
-    """Complete JSON lines appended to a file since the last call."""
-
-    def __init__(self, path: Path):
-        self.path, self.offset, self.partial = Path(path), 0, b""
-
-    def read(self) -> list[dict]:
-        try:
-            with open(self.path, "rb") as f:
-                f.seek(self.offset)
-                data = f.read()
-        except FileNotFoundError:
-            return []
-        self.offset += len(data)
-        *lines, self.partial = (self.partial + data).split(b"\n")
-        return [json.loads(x) for x in lines if x.strip()]
 
 
 def merge_tallies(lines: list[dict]) -> dict:
@@ -61,7 +43,7 @@ class FaultHistory:
 
         self._writer_cls = MetricsWriter
         self.path = Path(run_dir) / "faults.jsonl"
-        self.tails = [_Tail(Path(run_dir) / "agents" / f"faults_{i}.jsonl") for i in range(n)]
+        self.tails = [JsonlTail(Path(run_dir) / "agents" / f"faults_{i}.jsonl") for i in range(n)]
         self.tallies: dict[int, dict[int, dict]] = {}
         self.overrides: dict[int, dict[int, dict]] = {}  # t -> version -> event
         self._writer = None
@@ -116,9 +98,9 @@ class Supervisor:
         self.log = log
         self.restart_agents = restart_agents
         self.by_name = {c.name: c for c in group.children}
-        self.env_tail = _Tail(self.run_dir / "env_metrics.jsonl")
+        self.env_tail = JsonlTail(self.run_dir / "env_metrics.jsonl")
         self.env_t = 0  # iterations the env server has finished
-        self.report_tails = [_Tail(self.run_dir / "agents" / f"agent_{i}.jsonl") for i in range(self.n)]
+        self.report_tails = [JsonlTail(self.run_dir / "agents" / f"agent_{i}.jsonl") for i in range(self.n)]
         self.reported = [0] * self.n  # last iteration each agent reported (or sat out)
         self.crashes = sorted(cfg.faults.crashes, key=lambda c: (c.at_iteration, c.agent))
         self.restart_due: dict[int, float] = {}  # agent -> time.monotonic() of its restart

@@ -514,12 +514,6 @@ def test_network_disconnect_and_connect_mid_run(image, tmp_path):
           f"{len([r for r in _agent_reports(p.run_dir, 1) if r['missing_messages']])} iterations")
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "agent_node/process.py AgentHost._rejoin: while it waits up to 3 s for its neighbours' links (a container's "
-    "neighbour re-dials it after `docker start`), its observation buffer (MAX_FUTURE_OBS = 64) fills with old "
-    "observations and drops the newer ones as overflow, so t_now = max(obs_buf) is stale and it can pick a join "
-    "iteration the env server has already passed; it then exits 3 (no env server reply). Fails ~1 run in 4 here; "
-    "reproduced without Docker by delaying that wait 3 s under momarl launch --restart-agents 1"))
 @pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
 @on_docker
 def test_docker_kill_and_start_an_agent_mid_run(image, tmp_path):
@@ -528,7 +522,7 @@ def test_docker_kill_and_start_an_agent_mid_run(image, tmp_path):
 
     The processes are brought up with `up -d` and finalize run afterwards with `run --no-deps`: compose v1's
     service_completed_successfully gate would see the killed container's exit code 137 and fail the `up`."""
-    iterations = 200  # ~0.15 s each: the restarted agent rejoins 2 iterations after the one it sees (see xfail)
+    iterations = 200  # ~0.15 s each; the restarted agent needs a few seconds to rejoin
     with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--env-step-timeout", "5", "--startup-timeout", "30"],
                         {**SMALL, "consensus_rounds": 20, "k_lambda": 5, "iterations": iterations},
                         {"n_agents": 4}) as p:
