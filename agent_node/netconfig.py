@@ -206,14 +206,9 @@ def write_run_config(path: Path, cfg, net: NetworkConfig) -> None:
     """cfg: launch.config.RunConfig. Written atomically, readable by the owner only (it may hold passwords)."""
     data = json.loads(cfg.model_dump_json())
     data["network"] = json.loads(net.model_dump_json())
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(json.dumps(data, indent=2) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    from .runtime import atomic_write
+
+    atomic_write(Path(path), (json.dumps(data, indent=2) + "\n").encode(), mode=0o600)
 
 
 def read_run_config(path: Path):

@@ -13,7 +13,6 @@ Run directory (named by what was run and its seed, see RunConfig.resolved_run_na
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from collections.abc import Callable
@@ -22,25 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from agent_node.faults import OverrideWatcher
+from agent_node.runtime import JsonlWriter, atomic_write, atomic_write_json
 
 from .config import ConfigError, RunConfig, build_env
 from .engine import CentralizedEngine, DistributedEngine, IterationRecord
 
 POLICY_FORMAT_VERSION = 1
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write via a temporary file and rename, so a crash never leaves a half-written file."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, default=str) + "\n").encode())
 
 
 def save_policy(path: Path, theta: np.ndarray, cfg: RunConfig, theta_t_hat: np.ndarray | None = None,
@@ -63,24 +49,10 @@ def save_policy(path: Path, theta: np.ndarray, cfg: RunConfig, theta_t_hat: np.n
         arrays["t_hat"] = np.asarray(t_hat)
     buf = io.BytesIO()
     np.savez(buf, **arrays, **{k: np.asarray(v) for k, v in meta.items()})
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write(path, buf.getvalue())
 
 
-class MetricsWriter:
-    """Append-only JSON lines; each line is written whole (one write call), flushed and fsynced, so a crash
-    never leaves half a line (a torn tail from a power loss is cut off when the file is opened again)."""
-
-    def __init__(self, path: Path, fsync: bool = True):
-        from agent_node.runtime import JsonlWriter
-
-        self.path = path
-        self._w = JsonlWriter(path, fsync=fsync)
-
-    def write(self, record: dict) -> None:
-        self._w.write(record)
-
-    def close(self) -> None:
-        self._w.close()
+MetricsWriter = JsonlWriter  # metrics.jsonl: append-only whole lines, fsynced (agent_node.runtime)
 
 
 def make_engine(cfg: RunConfig, env):
