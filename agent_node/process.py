@@ -40,7 +40,7 @@ from . import protocol as P
 from .checkpoint import Persister, checkpoint_path, encode_checkpoint, load_checkpoint
 from .faults import FaultConfig, FaultModel, OverrideWatcher
 from .linkfaults import DelayedSender
-from .netconfig import NetworkConfig, agent_session_config, open_session, read_run_config
+from .netconfig import NetworkConfig, agent_session_config, open_session
 from .runtime import (
     EXIT_CONFIG,
     EXIT_ENV,
@@ -55,13 +55,10 @@ from .runtime import (
     atomic_write,
     atomic_write_json,
     callback_factory,
-    configure_zenoh_runtime,
-    install_signal_handlers,
     percentiles,
     read_jsonl,
     rejected_view,
-    setup_logging,
-    start_parent_watchdog,
+    run_process,
 )
 
 MAX_FUTURE_NB = 4096  # buffered future-round neighbour messages (all senders); beyond: dropped as overflow
@@ -527,17 +524,7 @@ def add_agent_flags(p: argparse.ArgumentParser) -> None:
 
 
 def run_agent(run_config: Path, agent: int, run_dir: Path | None = None) -> int:
-    log = setup_logging(f"agent-{agent}")
-    install_signal_handlers()
-    start_parent_watchdog()
-    configure_zenoh_runtime()
-    try:
-        from launch.config import ConfigError
-
-        try:
-            cfg, net = read_run_config(run_config)
-        except ConfigError as e:
-            raise ProcessFailure(str(e), EXIT_CONFIG) from None
+    def body(cfg, net, log) -> None:
         if cfg.algorithm != "distributed":
             raise ProcessFailure("the multi-process runtime runs algorithm = distributed only", EXIT_CONFIG)
         host = AgentHost(cfg, net, agent, run_dir or Path(run_config).parent, log)
@@ -550,14 +537,8 @@ def run_agent(run_config: Path, agent: int, run_dir: Path | None = None) -> int:
             pr.dump_stats(f"{prof_dir}/agent_{agent}.prof")
         else:
             host.run()
-        return 0
-    except ProcessFailure as e:
-        log.error("%s", e)
-        print(f"momarl agent {agent}: error: {e}", file=sys.stderr)
-        return e.code
-    except Exception:
-        log.exception("agent %d failed", agent)
-        return EXIT_ERROR
+
+    return run_process(f"agent-{agent}", f"agent {agent}", run_config, body)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -271,6 +271,34 @@ def atomic_write_json(path: Path, obj) -> None:
     atomic_write(path, (json.dumps(obj, indent=2, default=str) + "\n").encode())
 
 
+def run_process(log_name: str, label: str, run_config: Path, body) -> int:
+    """The frame every runtime process shares: logging, signal handlers, parent watchdog, Zenoh runtime and the
+    run config; body(cfg, net, log) does the work. A ProcessFailure becomes one error line and its exit status,
+    anything else a logged traceback and EXIT_ERROR."""
+    log = setup_logging(log_name)
+    install_signal_handlers()
+    start_parent_watchdog()
+    configure_zenoh_runtime()
+    try:
+        from launch.config import ConfigError
+
+        from .netconfig import read_run_config
+
+        try:
+            cfg, net = read_run_config(run_config)
+        except ConfigError as e:
+            raise ProcessFailure(str(e), EXIT_CONFIG) from None
+        body(cfg, net, log)
+        return EXIT_OK
+    except ProcessFailure as e:
+        log.error("%s", e)
+        print(f"momarl {label}: error: {e}", file=sys.stderr)
+        return e.code
+    except Exception:
+        log.exception("%s failed", label)
+        return EXIT_ERROR
+
+
 def percentiles(xs: list[float]) -> dict[str, float]:
     if not xs:
         return {}

@@ -22,11 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from agent_node import protocol as P
-from agent_node.netconfig import NetworkConfig, env_session_config, open_session, read_run_config
+from agent_node.netconfig import NetworkConfig, env_session_config, open_session
 from agent_node.runtime import (
-    EXIT_CONFIG,
     EXIT_ENV,
-    EXIT_ERROR,
     EXIT_STARTUP,
     Counters,
     Inbox,
@@ -35,11 +33,8 @@ from agent_node.runtime import (
     RoundBuffer,
     atomic_write_json,
     callback_factory,
-    configure_zenoh_runtime,
-    install_signal_handlers,
     rejected_view,
-    setup_logging,
-    start_parent_watchdog,
+    run_process,
 )
 
 MAX_FUTURE_ACTS = 1 << 14
@@ -257,26 +252,8 @@ def add_env_server_flags(p: argparse.ArgumentParser) -> None:
 
 
 def run_env_server(run_config: Path, run_dir: Path | None = None) -> int:
-    log = setup_logging("env-server")
-    install_signal_handlers()
-    start_parent_watchdog()
-    configure_zenoh_runtime()
-    try:
-        from launch.config import ConfigError
-
-        try:
-            cfg, net = read_run_config(run_config)
-        except ConfigError as e:
-            raise ProcessFailure(str(e), EXIT_CONFIG) from None
-        EnvServerHost(cfg, net, run_dir or Path(run_config).parent, log).run()
-        return 0
-    except ProcessFailure as e:
-        log.error("%s", e)
-        print(f"momarl env-server: error: {e}", file=sys.stderr)
-        return e.code
-    except Exception:
-        log.exception("env server failed")
-        return EXIT_ERROR
+    return run_process("env-server", "env-server", run_config,
+                       lambda cfg, net, log: EnvServerHost(cfg, net, run_dir or Path(run_config).parent, log).run())
 
 
 def main(argv: list[str] | None = None) -> int:
