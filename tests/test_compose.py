@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dockerutil import docker_unusable_reason
 
 from agent_node.netconfig import NetworkConfig, agent_session_config, env_session_config
 from launch.cli import main as cli_main
@@ -172,20 +173,7 @@ RUN_TIMEOUT = 300  # s, a whole `docker-compose up`
 SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_rounds": 4, "k_lambda": 2}
 
 
-def _docker_unusable_reason() -> str | None:
-    for exe in ("docker", "docker-compose"):
-        if shutil.which(exe) is None:
-            return f"{exe} is not on PATH"
-    try:
-        r = subprocess.run(["docker", "info"], capture_output=True, text=True, timeout=60)
-    except subprocess.TimeoutExpired:
-        return "the Docker engine is not reachable (`docker info` timed out)"
-    if r.returncode != 0:
-        return f"the Docker engine is not reachable (`docker info` failed: {r.stderr.strip()[-300:]})"
-    return None
-
-
-_REASON = _docker_unusable_reason()
+_REASON = docker_unusable_reason(("docker", "docker-compose"))
 
 
 def on_docker(f):

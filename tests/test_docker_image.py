@@ -8,11 +8,11 @@ then runs the image. Skipped only when there is no usable Docker engine.
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
+from dockerutil import docker_unusable_reason
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE_SCRIPT = ROOT / "docker" / "build-base-image.sh"
@@ -24,19 +24,7 @@ BUILD_TIMEOUT = 1800  # s, per script: from scratch takes ~1-3 min here
 RUN_TIMEOUT = 120  # s, per `docker run`
 
 
-def _docker_unusable_reason() -> str | None:
-    if shutil.which("docker") is None:
-        return "docker is not on PATH"
-    try:
-        r = subprocess.run(["docker", "info"], capture_output=True, text=True, timeout=60)
-    except subprocess.TimeoutExpired:
-        return "the Docker engine is not reachable (`docker info` timed out)"
-    if r.returncode != 0:
-        return f"the Docker engine is not reachable (`docker info` failed: {r.stderr.strip()[-300:]})"
-    return None
-
-
-_REASON = _docker_unusable_reason()
+_REASON = docker_unusable_reason()
 
 pytestmark = [
     pytest.mark.docker,
