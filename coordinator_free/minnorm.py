@@ -84,8 +84,8 @@ def min_norm_weights(gram: np.ndarray) -> tuple[np.ndarray, float]:
 
 def frank_wolfe_weights(gram: np.ndarray, n_steps: int) -> np.ndarray:
     """Frank-Wolfe iterates of Algorithm 2 on the Gram matrix: lambda(0) = 1/M,
-    y = G lambda(k), u = argmin_m y_m (first index on ties), lambda(k+1) = (1-a_k) lambda(k) + a_k e_u with
-    a_k = 2/(k+2), for k = 0..n_steps-1. Returns lambda(n_steps).
+    y = G lambda(k), u = frank_wolfe_vertex(y) (argmin; near-ties to the first index),
+    lambda(k+1) = (1-a_k) lambda(k) + a_k e_u with a_k = 2/(k+2), for k = 0..n_steps-1. Returns lambda(n_steps).
 
     Note a_0 = 1, so lambda(1) is already a vertex of the simplex.
     """
@@ -99,13 +99,28 @@ def frank_wolfe_weights(gram: np.ndarray, n_steps: int) -> np.ndarray:
     return lam
 
 
+# Entries of y within FW_TIE_RTOL * max|y| of the minimum count as tied. Exact ties are common (at lambda = e_u,
+# G_uu and G_mu can coincide), and every agent holds its own consensus estimate of y: with a plain argmin,
+# rounding-level differences between the estimates split the agents between vertices, and through (17) with
+# eta_lambda,t = 1/(t+1)^2 an early split never decays (measured: docs/BENCHMARKS.md, "Faults").
+FW_TIE_RTOL = 1e-6
+
+
+def frank_wolfe_vertex(y: np.ndarray) -> int:
+    """u = argmin_m y^m; near-ties (within FW_TIE_RTOL * max|y|) go to the smallest index."""
+    y = np.asarray(y, dtype=np.float64)
+    if not np.isfinite(y).all():
+        return int(np.argmin(y))
+    return int(np.flatnonzero(y <= y.min() + FW_TIE_RTOL * float(np.abs(y).max()))[0])
+
+
 def frank_wolfe_update(lam: np.ndarray, y: np.ndarray, k: int) -> np.ndarray:
     """Algorithm 2 lines 12-13: u = argmin_m y^m, lambda <- (1 - a_k) lambda + a_k e_u, a_k = 2/(k+2).
 
-    y is (proportional to) the gradient G lambda of J^g; ties go to the smallest index (np.argmin),
-    the same on every agent.
+    y is (proportional to) the gradient G lambda of J^g; ties and near-ties go to the smallest index
+    (frank_wolfe_vertex), so agents whose estimates of y differ by less than the tie tolerance agree.
     """
     alpha = 2.0 / (k + 2.0)
     out = (1.0 - alpha) * lam
-    out[int(np.argmin(y))] += alpha
+    out[frank_wolfe_vertex(y)] += alpha
     return out

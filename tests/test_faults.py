@@ -144,6 +144,23 @@ def test_training_with_30pct_drops_keeps_lambda_agreement_with_ratio_consensus()
     assert max(r.lam_disagreement for r in recs_r) < 0.1 * max(r.lam_disagreement for r in recs_m) + 1e-12
 
 
+def test_a_tied_frank_wolfe_step_under_drops_gives_one_lambda_hat(monkeypatch):
+    """Measured in bench_faults (seed 2, 30 % drops, L = 150): at t = 1 two entries of y are exactly tied in
+    several Frank-Wolfe steps; with a plain argmin, consensus errors of ~1e-10 split the agents between the two
+    vertices (lambda-hat disagreement 0.2 at t = 1), and (17) keeps that split to the end."""
+    from coordinator_free import minnorm
+
+    env = PathNetworkEnv(n_agents=10)
+    faults = FaultConfig(seed=2, links=LinkFaults(drop=0.3))
+    params = AlgorithmParams(iterations=1, consensus_rounds=150)  # the defaults otherwise
+    _, recs = _train(env, params, 2, faults)
+    assert recs[0].messages_lost > 0
+    assert recs[0].lam_disagreement < 1e-9
+    monkeypatch.setattr(minnorm, "FW_TIE_RTOL", 0.0)  # the control: a plain argmin
+    _, recs = _train(env, params, 2, faults)
+    assert recs[0].lam_disagreement > 0.1
+
+
 def test_partition_then_heal_lambdas_agree_again():
     env = PathNetworkEnv(n_agents=10)
     faults = FaultConfig(partitions=[Partition(start=2, end=4, halves=True)])

@@ -187,3 +187,30 @@ def test_frank_wolfe_proposition_1_iii(k):
         gap = float(lam @ gram @ lam) - best
         assert gap >= -1e-9 * (1 + np.abs(gram).max())
         assert gap <= 4.0 * lip / (n_steps + 1) + 1e-12
+
+
+def test_frank_wolfe_vertex_ties_and_near_ties_go_to_the_smallest_index():
+    from coordinator_free.minnorm import FW_TIE_RTOL, frank_wolfe_vertex
+
+    assert frank_wolfe_vertex(np.array([3.0, 1.0, 2.0])) == 1
+    assert frank_wolfe_vertex(np.array([2.0, 1.0, 1.0])) == 1  # exact tie
+    y = np.array([5.0, 2.0, 2.0 - 0.1 * FW_TIE_RTOL * 5.0])
+    assert frank_wolfe_vertex(y) == 1  # within the tolerance of the minimum: a tie
+    y = np.array([5.0, 2.0, 2.0 - 10 * FW_TIE_RTOL * 5.0])
+    assert frank_wolfe_vertex(y) == 2  # a real gap wins
+    assert frank_wolfe_vertex(np.array([0.0, 0.0, 0.0])) == 0
+    assert frank_wolfe_vertex(np.array([1.0, np.nan, 0.5])) == 1  # non-finite: np.argmin's answer, no crash
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_frank_wolfe_vertex_agrees_across_noisy_estimates_of_a_tie(seed):
+    """Agents whose consensus estimates of a tied y differ by rounding-level noise pick the same vertex (a plain
+    argmin splits them about half and half)."""
+    from coordinator_free.minnorm import frank_wolfe_vertex
+
+    rng = np.random.default_rng(seed)
+    y = rng.normal(size=4)
+    y[3] = y[1] = y.min() - 1.0  # exact tie of entries 1 and 3 at the minimum
+    noisy = y + rng.normal(scale=1e-10, size=(50, 4))
+    assert {frank_wolfe_vertex(v) for v in noisy} == {1}
+    assert len({int(np.argmin(v)) for v in noisy}) == 2  # the control: argmin alone disagrees
