@@ -21,6 +21,8 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from .runtime import atomic_write
+
 RUN_CONFIG_FILE = "run_config.json"
 ENV_PRINCIPAL = "env"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -206,8 +208,6 @@ def write_run_config(path: Path, cfg, net: NetworkConfig) -> None:
     """cfg: launch.config.RunConfig. Written atomically, readable by the owner only (it may hold passwords)."""
     data = json.loads(cfg.model_dump_json())
     data["network"] = json.loads(net.model_dump_json())
-    from .runtime import atomic_write
-
     atomic_write(Path(path), (json.dumps(data, indent=2) + "\n").encode(), mode=0o600)
 
 

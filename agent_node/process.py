@@ -123,7 +123,6 @@ class AgentHost:
         self.rejoined_at: int | None = None
         self.skipped: list[int] = []
         self.env_done_seen = False
-        self.obs_seen_max: tuple[int, int] = (0, -2)  # the newest env message seen
 
     def _fault_model(self, faults: FaultConfig) -> FaultModel | None:
         return FaultModel(faults, self.cfg.env.n_agents, self.graph.edges) if faults.active else None
@@ -175,7 +174,6 @@ class AgentHost:
         if msg.src != P.ENV_SENDER:
             raise P.Rejected("sender", f"obs from {msg.src}")
         pos = (msg.t, msg.h)
-        self.obs_seen_max = max(self.obs_seen_max, pos)  # where the run is, even if the buffer is full (rejoin)
         refused = self.obs_buf.offer(pos, P.ENV_SENDER, msg)
         if refused:
             self.counters.add(refused)
@@ -363,7 +361,7 @@ class AgentHost:
                                      f"{self.dl.startup_timeout_s} s", EXIT_ENV)
         self._wait_for_peers(min(self.dl.startup_timeout_s, 3.0), need_env=False)  # links to live neighbours
         deadline = time.monotonic() + self.dl.startup_timeout_s + self.dl.env_reply_s
-        while self.obs_seen_max[0] == 0:  # the env server steps every iteration for every agent, dead or not
+        while self.obs_buf.newest is None:  # the env server steps every iteration for every agent, dead or not
             if run_over():
                 return finished()
             if "alive/env" not in self.alive:
@@ -375,7 +373,7 @@ class AgentHost:
         for _attempt in range(20):
             # the newest message seen, not max(obs_buf): during the waits above the buffer may have filled with
             # old observations and dropped the newer ones as overflow
-            t_now = self.obs_seen_max[0]
+            t_now = self.obs_buf.newest[0]
             if t_now < t_join:
                 break  # the run has not passed the s_0 step of t_join yet
             # The next-but-one iteration: its s_0 request normally reaches the env server long before that

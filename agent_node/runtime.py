@@ -120,15 +120,19 @@ class RoundBuffer:
 
     `offer` refuses, and names why, a message at or before the last taken position ("stale"), a second one from
     the same sender ("duplicate") and any beyond `capacity` buffered messages ("overflow": a flooding peer must not
-    exhaust memory); `take(pos)` hands over the messages of pos and discards everything up to it."""
+    exhaust memory); `take(pos)` hands over the messages of pos and discards everything up to it. `newest` is the
+    latest position offered, refused or not: where the sender is, even when the buffer is full."""
 
     def __init__(self, capacity: int, passed: tuple):
         self.capacity = capacity
         self.passed = passed  # messages at or before this position are stale
         self.slots: dict[tuple, dict[int, object]] = {}
         self.size = 0
+        self.newest: tuple | None = None
 
     def offer(self, pos: tuple, src: int, value) -> str | None:
+        if self.newest is None or pos > self.newest:
+            self.newest = pos
         if pos <= self.passed:
             return "stale"
         slot = self.slots.get(pos)

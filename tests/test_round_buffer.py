@@ -34,3 +34,12 @@ def test_size_counts_exactly_what_is_buffered(ops):
             b.offer((t,), src, (t, src))
         assert b.size == sum(len(v) for v in b.slots.values()) <= 5
         assert all(k > b.passed for k, v in b.slots.items() if v)
+
+
+def test_newest_is_the_latest_position_offered_even_when_refused():
+    b = RoundBuffer(capacity=1, passed=(0,))
+    assert b.newest is None
+    assert b.offer((2,), 0, "a") is None
+    assert b.offer((5,), 0, "b") == "overflow"  # refused, but it says where the sender is
+    assert b.offer((0,), 0, "c") == "stale"
+    assert b.newest == (5,)
