@@ -17,7 +17,7 @@
   Fronts (`momarl front`) add `eval/hypervolume` (step = number of finished runs).
   Read them with `tensorboard --logdir runs/` (tensorboard is not a dependency of this project).
 - progress.csv: one row per metrics line, flat columns (lists become name_1 .. name_M), header written once;
-  a re-opened run (restart) appends under the existing header.
+  a re-opened run appends under the existing header, and only iterations not logged yet (see RunLogs).
 """
 
 from __future__ import annotations
@@ -25,6 +25,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import uuid
 from pathlib import Path
 
 PROGRESS_CSV = "progress.csv"
@@ -98,7 +100,9 @@ class TensorBoardLog:
         from tensorboardX import SummaryWriter
 
         self.logdir = Path(logdir)
-        self._writer = SummaryWriter(logdir=str(self.logdir), flush_secs=flush_secs)
+        # tensorboardX names the file by the second and host only; two writers in one second would share it
+        suffix = f".{os.getpid()}.{uuid.uuid4().hex[:8]}"
+        self._writer = SummaryWriter(logdir=str(self.logdir), flush_secs=flush_secs, filename_suffix=suffix)
 
     def scalars(self, values: dict[str, float], step: int) -> None:
         for tag, v in values.items():
@@ -144,12 +148,20 @@ class ProgressCsv:
 
 
 class RunLogs:
-    """TensorBoard events + progress.csv in `run_dir`, fed one metrics.jsonl record at a time."""
+    """TensorBoard events + progress.csv in `run_dir`, fed one metrics.jsonl record at a time.
+
+    Each iteration is logged once: a record whose t is not above the last t already in progress.csv is skipped,
+    so re-writing metrics.jsonl (`momarl finalize` merging a multi-process run) adds only what is missing. The
+    hyper-parameter text is written with the first progress.csv of the folder.
+    """
 
     def __init__(self, run_dir: Path, config: dict | None = None):
         self.run_dir = Path(run_dir)
+        csv_path = self.run_dir / PROGRESS_CSV
+        fresh = not csv_path.exists() or csv_path.stat().st_size == 0
+        self.last_t = None if fresh else _last_t(csv_path)
         self.tb = TensorBoardLog(self.run_dir)
-        self.csv = ProgressCsv(self.run_dir / PROGRESS_CSV)
+        self.csv = ProgressCsv(csv_path)
         for name in ("config.json", "run_config.json"):  # train; launch / compose
             if config is not None:
                 break
@@ -157,15 +169,30 @@ class RunLogs:
                 config = json.loads((self.run_dir / name).read_text())
             except (OSError, ValueError):
                 config = None
-        if isinstance(config, dict):
+        if fresh and isinstance(config, dict):
             self.tb.text(HPARAMS_TAG, hparams_markdown(config))
 
     def write(self, rec: dict) -> None:
         step = rec.get("t")
         step = int(step) if isinstance(step, int) and not isinstance(step, bool) else None
+        if step is not None and self.last_t is not None and step <= self.last_t:
+            return
         self.tb.scalars(scalars_of_record(rec), step)
         self.csv.write(rec)
+        if step is not None:
+            self.last_t = step
 
     def close(self) -> None:
         self.tb.close()
         self.csv.close()
+
+
+def _last_t(path: Path) -> int | None:
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    for row in reversed(rows):
+        try:
+            return int(row.get("t") or "")
+        except ValueError:
+            continue
+    return None

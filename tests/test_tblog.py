@@ -113,16 +113,34 @@ def test_run_logs_event_file_and_progress_csv(tmp_path):
     assert "lam_mean_3" in rows[0] and "g_norm" in rows[0]
 
 
-def test_progress_csv_appends_under_existing_header(tmp_path):
-    logs = RunLogs(tmp_path, config={})
+def test_reopened_run_logs_only_new_iterations(tmp_path):
+    logs = RunLogs(tmp_path, config={"seed": 1})
     logs.write(record(1))
-    logs.close()
-    logs = RunLogs(tmp_path, config={})  # a restarted run
     logs.write(record(2))
     logs.close()
+    logs = RunLogs(tmp_path, config={"seed": 1})  # e.g. finalize re-writing all of metrics.jsonl
+    for t in (1, 2, 3):
+        logs.write(record(t))
+    logs.close()
     lines = (tmp_path / "progress.csv").read_text().splitlines()
-    assert len(lines) == 3 and lines[0].startswith("t,")
-    assert len(list(tmp_path.glob("events.out.tfevents.*"))) >= 1
+    assert len(lines) == 4 and lines[0].startswith("t,")
+    assert [line.split(",")[0] for line in lines[1:]] == ["1", "2", "3"]
+    events = [ev for f in sorted(tmp_path.glob("events.out.tfevents.*")) for ev in read_events(f)]
+    assert sorted(s for s, _ in scalars_in(events)["charts/J1"]) == [1, 2, 3]  # each step once, over 2 files
+    assert sum(v.tag.startswith("hyperparameters") for ev in events for v in ev.summary.value) == 1
+
+
+def test_metrics_writer_feeds_tensorboard_and_csv(tmp_path):
+    from launch.run import MetricsWriter
+
+    w = MetricsWriter(tmp_path / "metrics.jsonl")
+    for t in (1, 2):
+        w.write(record(t))
+    w.close()
+    assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == 2
+    assert len((tmp_path / "progress.csv").read_text().splitlines()) == 3
+    (f,) = tmp_path.glob("events.out.tfevents.*")
+    assert scalars_in(read_events(f))["charts/J2"] == [(1, -2.0), (2, -2.0)]
 
 
 def test_front_hypervolume_tag(tmp_path):
