@@ -1,0 +1,913 @@
+"""`momarl dashboard RUN_DIR... [--port P]`: a live web page of one or more runs.
+
+    momarl dashboard runs/distributed-N10-ring-k1-T300-s0 [--port 8765] [--host 127.0.0.1]
+    momarl dashboard runs/          # a folder of runs: every run in it (new ones appear as they start)
+
+Two parts, kept apart:
+
+- The data model (`RunReader`, `RunCollection`): reads a run directory incrementally (each file from where it
+  was left, whole lines only, starting over when a file is replaced) and turns what it has read into one JSON
+  snapshot (`RunReader.snapshot()`). It knows the three kinds of run directory:
+    train     (`momarl train`, in-process): config.json, metrics.jsonl, faults.jsonl, summary.json
+    launch    (`momarl launch`): run_config.json, env_metrics.jsonl, agents/agent_<i>.jsonl,
+              agents/faults_<i>.jsonl, agents/agent_<i>.summary.json, ready.json, pids.json, logs/, and
+              faults.jsonl (the launcher's crash and restart events), metrics.jsonl, summary.json
+    compose   (`momarl compose` containers): the launch files without the launcher's (no pids.json, logs/,
+              faults.jsonl or metrics.jsonl until `momarl finalize`)
+  For multi-process runs everything is derived from the processes' own files (env_metrics.jsonl and the
+  agents' reports), the same way `launch.launch.MetricsMerger` builds metrics.jsonl, so a compose run shows
+  the same page as a launched one.
+- The HTTP layer (`DashboardServer`): Python's http.server on 127.0.0.1 by default; `GET /` is one page (inline
+  JavaScript drawing SVG by hand: no build step, no CDN, works offline), `GET /api/state?run=K` the JSON the
+  page polls every second. Nothing from the run directories is served as a file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import json
+import math
+import os
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from urllib.parse import parse_qs, urlparse
+
+import numpy as np
+
+DEFAULT_PORT = 8765
+DEFAULT_HOST = "127.0.0.1"
+KINDS = ("dropped", "late", "duplicated", "partitioned")
+LOST_KINDS = ("dropped", "late", "partitioned")  # a copy that did not arrive in its round
+MIN_POLL_S = 0.2  # the files are read at most this often, however many pages poll
+
+
+class DashboardError(Exception):
+    """A user mistake (missing run directory, busy port): one line, exit status 2."""
+
+
+# ============================================================================ incremental reading
+class JsonLines:
+    """The JSON lines of one file, read incrementally: only whole lines (a line still being written waits for
+    its newline), from the offset reached last time. A file that was replaced (another inode) or truncated is
+    read again from the start; `read()` then says so with reset=True."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self._pos = 0
+        self._buf = b""
+        self._ino: int | None = None
+        self.bad_lines = 0
+
+    def read(self) -> tuple[list[dict], bool]:
+        """-> (new records, reset): reset means the records start the file over (drop what came before)."""
+        try:
+            st = os.stat(self.path)
+        except OSError:
+            return [], False
+        reset = False
+        if self._ino is not None and (st.st_ino != self._ino or st.st_size < self._pos):
+            self._pos, self._buf, reset = 0, b"", True
+        self._ino = st.st_ino
+        if st.st_size == self._pos:
+            return [], reset
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self._pos)
+                data = f.read()
+        except OSError:
+            return [], reset
+        self._pos += len(data)
+        data = self._buf + data
+        cut = data.rfind(b"\n")
+        if cut < 0:
+            self._buf = data
+            return [], reset
+        self._buf = data[cut + 1:]
+        out = []
+        for raw in data[:cut].split(b"\n"):
+            if not raw.strip():
+                continue
+            try:
+                rec = json.loads(raw)
+            except ValueError:
+                self.bad_lines += 1
+                continue
+            if isinstance(rec, dict):
+                out.append(rec)
+        return out, reset
+
+
+class JsonFile:
+    """A JSON file written atomically (summary.json, ready.json, ...): read again only when it changed."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self._key = None
+        self.value: dict | None = None
+
+    def read(self) -> dict | None:
+        try:
+            st = os.stat(self.path)
+        except OSError:
+            self._key, self.value = None, None
+            return None
+        key = (st.st_ino, st.st_size, st.st_mtime_ns)
+        if key != self._key:
+            try:
+                value = json.loads(self.path.read_text())
+            except (OSError, ValueError):
+                return self.value  # caught mid-write by a writer that is not atomic: keep the last value
+            self._key, self.value = key, value if isinstance(value, dict) else None
+        return self.value
+
+
+class TextScan:
+    """Whether a (log) file contains a marker, read incrementally."""
+
+    def __init__(self, path: Path, marker: bytes):
+        self.path, self.marker = Path(path), marker
+        self._pos = 0
+        self.found = False
+
+    def poll(self) -> bool:
+        if self.found:
+            return True
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(max(0, self._pos - len(self.marker)))
+                data = f.read()
+        except OSError:
+            return False
+        self._pos = max(0, self._pos - len(self.marker)) + len(data)
+        self.found = self.marker in data
+        return self.found
+
+
+# ============================================================================ graph and layout
+def graph_of(config: dict, run_dir: Path):
+    """The communication graph of a run's config dict (coordinator_free.graph), or None if it cannot be built."""
+    from coordinator_free.graph import build_graph, parse_edge_list
+
+    env = config.get("env") or {}
+    n, kind = int(env.get("n_agents", 0) or 0), env.get("graph", "ring")
+    if n < 1:
+        return None
+    edges = None
+    if kind == "edges":
+        src = env.get("edges_file")
+        for p in ([Path(src), run_dir / Path(src).name] if src else []):
+            try:
+                edges = parse_edge_list(p.read_text())
+                break
+            except (OSError, ValueError):
+                continue
+        if edges is None:
+            return None
+    try:
+        return build_graph(kind, n, radius=env.get("graph_radius"), seed=int(env.get("graph_seed") or 0),
+                           edges=edges)
+    except (ValueError, TypeError):
+        return None
+
+
+def layout(kind: str, n: int, edges, config_env: dict | None = None) -> list[tuple[float, float]]:
+    """Node positions in [0, 1]^2 for drawing: the grid's own cells, the random geometric graph's own points, a
+    circle for rings and complete graphs, a (snaking) row for lines, a spring layout for edge lists."""
+    if n == 1:
+        return [(0.5, 0.5)]
+    if kind == "grid":
+        cols = math.isqrt(n - 1) + 1
+        rows = (n + cols - 1) // cols
+        return [((c + 0.5) / cols, (r + 0.5) / rows) for r, c in (divmod(k, cols) for k in range(n))]
+    if kind == "line":
+        per_row = n if n <= 12 else math.isqrt(n - 1) + 1
+        rows = (n + per_row - 1) // per_row
+        pos = []
+        for k in range(n):
+            r, c = divmod(k, per_row)
+            if r % 2:
+                c = per_row - 1 - c  # snake, so that consecutive nodes stay next to each other
+            pos.append(((c + 0.5) / per_row, (r + 0.5) / rows))
+        return pos
+    if kind == "random_geometric":
+        seed = int((config_env or {}).get("graph_seed") or 0)
+        pts = np.random.default_rng(seed).random((n, 2))  # coordinator_free.graph.random_geometric's points
+        return [(float(x), float(1.0 - y)) for x, y in pts]
+    if kind == "edges" and n <= 300:
+        return _spring(n, edges)
+    return [(0.5 + 0.5 * math.sin(2 * math.pi * k / n), 0.5 - 0.5 * math.cos(2 * math.pi * k / n)) for k in range(n)]
+
+
+def _spring(n: int, edges, steps: int = 200) -> list[tuple[float, float]]:
+    """Fruchterman-Reingold from a circle (deterministic), scaled into [0, 1]^2."""
+    ang = 2 * np.pi * np.arange(n) / n
+    pos = np.stack([np.sin(ang), -np.cos(ang)], axis=1)
+    e = np.asarray(list(edges), dtype=np.int64).reshape(-1, 2)
+    k = 2.0 / math.sqrt(n)
+    temp = 0.2
+    for _ in range(steps):
+        d = pos[:, None, :] - pos[None, :, :]
+        dist = np.maximum(np.linalg.norm(d, axis=2), 1e-6)
+        disp = (d / dist[..., None] * (k * k / dist)[..., None]).sum(axis=1)
+        if len(e):
+            de = pos[e[:, 0]] - pos[e[:, 1]]
+            le = np.maximum(np.linalg.norm(de, axis=1), 1e-6)
+            f = de / le[:, None] * (le * le / k)[:, None]
+            np.add.at(disp, e[:, 0], -f)
+            np.add.at(disp, e[:, 1], f)
+        ln = np.maximum(np.linalg.norm(disp, axis=1), 1e-9)
+        pos += disp / ln[:, None] * np.minimum(ln, temp)[:, None]
+        temp *= 0.98
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    pos = (pos - lo) / np.maximum(hi - lo, 1e-9)
+    return [(float(x), float(y)) for x, y in pos]
+
+
+# ============================================================================ one run
+@dataclass
+class _Report:
+    """What the page needs of one agent report line (agents/agent_<i>.jsonl)."""
+
+    skipped: bool
+    lam: list | None = None
+    lambda_hat: list | None = None
+    g_sq: float = 0.0
+    messages: int = 0
+    missing: int = 0
+
+
+@dataclass
+class _Agg:
+    g_norm: float
+    lam_mean: list
+    lam_disagreement: float
+    absent: list
+
+
+def _num(x):
+    """JSON has no inf/nan: None instead."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _nums(xs):
+    return None if xs is None else [_num(x) for x in xs]
+
+
+class RunReader:
+    """One run directory, read incrementally; `poll()` reads what is new, `snapshot()` is the page's JSON."""
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = Path(run_dir)
+        self.name = self.run_dir.name
+        self.version = 0  # +1 whenever poll() read something new
+        self.config: dict | None = None
+        self.kind = "unknown"
+        self.graph = None
+        self.n = 0
+        self.positions: list = []
+        self._cfg_json = JsonFile(self.run_dir / "config.json")
+        self._run_cfg_json = JsonFile(self.run_dir / "run_config.json")
+        self._summary = JsonFile(self.run_dir / "summary.json")
+        self._env_summary = JsonFile(self.run_dir / "env_server.summary.json")
+        self._ready = JsonFile(self.run_dir / "ready.json")
+        self._metrics = JsonLines(self.run_dir / "metrics.jsonl")
+        self._faults = JsonLines(self.run_dir / "faults.jsonl")
+        self._env = JsonLines(self.run_dir / "env_metrics.jsonl")
+        self._reset_data()
+
+    def _reset_data(self) -> None:
+        self.metrics: dict[int, dict] = {}  # train: t -> metrics line
+        self.env_lines: dict[int, dict] = {}  # multi-process: t -> env server line
+        self.reports: list[dict[int, _Report]] = []  # agent -> t -> report
+        self.agent_faults: list[dict[int, dict]] = []  # agent -> t -> its tally line (multi-process)
+        self.agent_overrides: dict[int, dict] = {}  # version -> fault_override event (from the agents' files)
+        self.run_faults: list[dict] = []  # faults.jsonl lines, in order
+        self.agent_summaries: list[JsonFile] = []
+        self.agent_lines: list[JsonLines] = []
+        self.agent_fault_lines: list[JsonLines] = []
+        self.agent_ready_logs: list[TextScan] = []
+        self._agg: dict[int, _Agg] = {}
+
+    # ------------------------------------------------------------------ reading
+    def _load_config(self) -> bool:
+        rc = self._run_cfg_json.read()
+        cfg = rc if rc is not None else self._cfg_json.read()
+        if cfg is None:
+            return False
+        if self.config is not None:
+            return True
+        self.config = {k: v for k, v in cfg.items() if k != "network"}
+        multi = rc is not None
+        if multi:
+            launched = (self.run_dir / "pids.json").exists() or (self.run_dir / "logs").is_dir()
+            self.kind = "launch" if launched else "compose"
+        else:
+            self.kind = "train"
+        env = self.config.get("env") or {}
+        self.graph = graph_of(self.config, self.run_dir)
+        self.n = self.graph.n if self.graph is not None else int(env.get("n_agents", 0) or 0)
+        edges = self.graph.edges if self.graph is not None else ()
+        self.positions = layout(env.get("graph", "ring"), self.n, edges, env) if self.n else []
+        if multi:
+            a = self.run_dir / "agents"
+            self.reports = [{} for _ in range(self.n)]
+            self.agent_faults = [{} for _ in range(self.n)]
+            self.agent_lines = [JsonLines(a / f"agent_{i}.jsonl") for i in range(self.n)]
+            self.agent_fault_lines = [JsonLines(a / f"faults_{i}.jsonl") for i in range(self.n)]
+            self.agent_summaries = [JsonFile(a / f"agent_{i}.summary.json") for i in range(self.n)]
+            self.agent_ready_logs = [TextScan(self.run_dir / "logs" / f"agent_{i}.log", b"ready after")
+                                     for i in range(self.n)]
+        return True
+
+    def poll(self) -> bool:
+        """Read whatever is new in the run directory. True if anything changed."""
+        changed = False
+        had_config = self.config is not None
+        if not self._load_config():
+            return False
+        changed |= not had_config
+        if self.kind == "launch" or self.kind == "compose":
+            if self.kind == "compose" and ((self.run_dir / "pids.json").exists() or (self.run_dir / "logs").is_dir()):
+                self.kind = "launch"
+            changed |= self._poll_multi()
+        else:
+            recs, reset = self._metrics.read()
+            if reset:
+                self.metrics.clear()
+            for r in recs:
+                if "t" in r:
+                    self.metrics[int(r["t"])] = r
+            changed |= bool(recs) or reset
+        recs, reset = self._faults.read()
+        if reset:
+            self.run_faults.clear()
+        self.run_faults.extend(recs)
+        changed |= bool(recs) or reset
+        for jf in [self._summary, self._env_summary, self._ready, *self.agent_summaries]:
+            before = jf.value
+            changed |= jf.read() != before
+        if changed:
+            self.version += 1
+        return changed
+
+    def _poll_multi(self) -> bool:
+        changed = False
+        recs, reset = self._env.read()
+        if reset:
+            self.env_lines.clear()
+        for r in recs:
+            self.env_lines[int(r["t"])] = r
+        changed |= bool(recs) or reset
+        for i in range(self.n):
+            recs, reset = self.agent_lines[i].read()
+            if reset:
+                self.reports[i].clear()
+                self._agg.clear()
+            for r in recs:
+                t = int(r["t"])
+                if r.get("skipped"):
+                    rep = _Report(True)
+                else:
+                    rep = _Report(False, _nums(r.get("lam")), _nums(r.get("lambda_hat")),
+                                  float(r.get("g_sq_norm", 0.0)), int(r.get("messages_sent", 0)),
+                                  int(r.get("missing_messages", 0)))
+                self.reports[i][t] = rep
+                self._agg.pop(t, None)  # a late report changes that iteration's aggregate
+            changed |= bool(recs) or reset
+            recs, reset = self.agent_fault_lines[i].read()
+            if reset:
+                self.agent_faults[i].clear()
+            for r in recs:
+                t = int(r["t"])
+                if r.get("event") == "fault_override":
+                    ev = self.agent_overrides.setdefault(int(r["version"]), {
+                        "t": t, "event": "fault_override", "version": int(r["version"]),
+                        "faults": r.get("faults"), "agents": []})
+                    if i not in ev["agents"]:
+                        ev["agents"].append(i)
+                elif "event" not in r:
+                    self.agent_faults[i][t] = r
+            changed |= bool(recs) or reset
+            if not self.agent_ready_logs[i].found:
+                changed |= self.agent_ready_logs[i].poll()
+        return changed
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def iterations_total(self) -> int:
+        return int(((self.config or {}).get("params") or {}).get("iterations", 0) or 0)
+
+    def _degree(self, i: int) -> int:
+        return self.graph.degree(i) if self.graph is not None else 0
+
+    def _events(self) -> list[dict]:
+        """Crash, restart and fault-override events in order of t (the launcher's and the agents' files)."""
+        out, versions = [], set()
+        for r in self.run_faults:
+            if "event" in r:
+                out.append(dict(r))
+                if r["event"] == "fault_override":
+                    versions.add(r.get("version"))
+        for v, ev in sorted(self.agent_overrides.items()):
+            if v not in versions:
+                out.append({**ev, "agents": sorted(ev["agents"])})
+        out.sort(key=lambda e: (int(e.get("t", 0)), e.get("time") or 0.0))
+        return out
+
+    def _tallies(self) -> dict[int, list[dict]]:
+        """t -> the fault tally lines of that iteration (one per sender for multi-process runs, one for train)."""
+        out: dict[int, list[dict]] = {}
+        if self.kind == "train":
+            for r in self.run_faults:
+                if "event" not in r and "t" in r:
+                    out.setdefault(int(r["t"]), []).append(r)
+        else:
+            for per_t in self.agent_faults:
+                for t, r in per_t.items():
+                    out.setdefault(t, []).append(r)
+        return out
+
+    def _agent_states(self, events: list[dict], finished: bool) -> list[dict]:
+        n, env_t = self.n, self._env_t()
+        ready_all = self._ready.value is not None
+        crashes: dict[int, list[dict]] = {}
+        for e in events:
+            if e.get("event") in ("crash", "restart") and "agent" in e:
+                crashes.setdefault(int(e["agent"]), []).append(e)
+        out = []
+        for i in range(n):
+            reps = self.reports[i] if self.kind != "train" else {}
+            summ = self.agent_summaries[i].value if self.kind != "train" else None
+            evs = crashes.get(i, [])
+            n_restart = sum(1 for e in evs if e["event"] == "restart")
+            n_crash = sum(1 for e in evs if e["event"] == "crash")
+            done_ts = [t for t, r in reps.items() if not r.skipped]
+            skipped = sorted(t for t, r in reps.items() if r.skipped)
+            if self.kind != "train" and n_restart == 0 and skipped:  # a compose restart: no launcher events
+                n_restart = sum(1 for k, t in enumerate(skipped) if k == 0 or skipped[k - 1] != t - 1)
+            last_t = max(reps) if reps else 0
+            last = reps.get(last_t)
+            rec = {"id": i, "degree": self._degree(i), "crashes": n_crash, "restarts": n_restart,
+                   "t": max(done_ts, default=0), "sat_out": skipped, "lam": None, "lambda_hat": None,
+                   "missing_messages": sum(r.missing for r in reps.values() if not r.skipped)}
+            if done_ts:
+                lr = reps[max(done_ts)]
+                rec["lam"], rec["lambda_hat"] = lr.lam, lr.lambda_hat
+            if self.kind == "train":
+                t = max(self.metrics, default=0)
+                rec["t"] = t
+                state = "done" if finished else ("running" if t else "ready")
+            elif summ is not None:
+                state = "lost" if summ.get("lost") else "done"
+            elif evs and evs[-1]["event"] == "crash":
+                state = "crashed"
+            elif evs:  # restarted after its last crash
+                crash_t = max(int(e["t"]) for e in evs if e["event"] == "crash") if n_crash else 0
+                after = [t for t in reps if t >= crash_t]
+                if not after:
+                    state = "restarted"
+                elif reps[max(after)].skipped:
+                    state = "sitting_out"
+                else:
+                    state = "running"
+            elif last is None:
+                state = "ready" if (ready_all or self.agent_ready_logs[i].found) else "starting"
+            elif last.skipped:
+                state = "sitting_out"
+            elif env_t >= last_t + 2 and not finished:
+                state = "silent"  # the env server went on, this agent does not report: dead without a launcher
+            else:
+                state = "running"
+            rec["state"] = state
+            out.append(rec)
+        return out
+
+    def _env_t(self) -> int:
+        return max(self.env_lines, default=0)
+
+    def _aggregate(self, t: int, final: bool) -> _Agg | None:
+        """g_norm, lam_mean, lam_disagreement of iteration t from the reports of the agents that took part
+        (launch.engine.build_iteration_record's formulas)."""
+        if t in self._agg:
+            return self._agg[t]
+        got = [(i, self.reports[i][t]) for i in range(self.n) if t in self.reports[i]]
+        reps = [r for _, r in got if not r.skipped and r.lambda_hat is not None]
+        if not reps:
+            return None
+        lam_hat = np.array([r.lambda_hat for r in reps], dtype=np.float64)
+        agg = _Agg(
+            g_norm=float(np.sqrt(sum(r.g_sq for r in reps))),
+            lam_mean=np.mean([r.lam for r in reps], axis=0).tolist(),
+            lam_disagreement=float(np.abs(lam_hat - lam_hat.mean(axis=0)).sum(axis=1).max()),
+            absent=[i for i in range(self.n) if t not in self.reports[i] or self.reports[i][t].skipped],
+        )
+        if final:
+            self._agg[t] = agg
+        return agg
+
+    def _series_multi(self, agents: list[dict], finished: bool) -> dict:
+        env_t = self._env_t()
+        down = {a["id"] for a in agents if a["state"] in ("crashed", "lost", "silent", "restarted")}
+        js = {"t": [], "mean": [], "se": []}
+        for t in sorted(self.env_lines):
+            e = self.env_lines[t]
+            js["t"].append(t)
+            js["mean"].append(_nums(e.get("j_mean")))
+            js["se"].append(_nums(e.get("j_se")))
+        g = {"t": [], "g_norm": [], "lam_mean": [], "lam_disagreement": [], "absent": []}
+        for t in sorted(self.env_lines):
+            complete = all(t in self.reports[i] or i in down for i in range(self.n))
+            if not (complete or env_t >= t + 2 or finished):
+                break  # later iterations wait for this one, as in launch.launch.MetricsMerger
+            agg = self._aggregate(t, final=complete or env_t >= t + 3 or finished)
+            if agg is None:
+                continue
+            g["t"].append(t)
+            g["g_norm"].append(_num(agg.g_norm))
+            g["lam_mean"].append(_nums(agg.lam_mean))
+            g["lam_disagreement"].append(_num(agg.lam_disagreement))
+            g["absent"].append(agg.absent)
+        return {"j": js, "g": g}
+
+    def _series_train(self) -> dict:
+        js = {"t": [], "mean": [], "se": []}
+        g = {"t": [], "g_norm": [], "lam_mean": [], "lam_disagreement": [], "absent": []}
+        for t in sorted(self.metrics):
+            m = self.metrics[t]
+            js["t"].append(t)
+            js["mean"].append(_nums(m.get("j_mean")))
+            js["se"].append(_nums(m.get("j_se")))
+            g["t"].append(t)
+            g["g_norm"].append(_num(m.get("g_norm")))
+            g["lam_mean"].append(_nums(m.get("lam_mean")))
+            g["lam_disagreement"].append(_num(m.get("lam_disagreement")))
+            g["absent"].append([])
+        return {"j": js, "g": g}
+
+    def _links(self, tallies: dict[int, list[dict]]) -> tuple[list[dict], dict[int, int]]:
+        """Per directed link (i -> j, both directions of every graph edge): messages sent (estimated, see
+        DASHBOARD.md) and the fault history's counts, over the run and in the newest iteration with a tally."""
+        edges = list(self.graph.edges) if self.graph is not None else []
+        known = {(a, b) for a, b in edges} | {(b, a) for a, b in edges}
+        tot: dict[tuple[int, int], dict] = {}
+        last: dict[tuple[int, int], dict] = {}
+        lost_per_t: dict[int, int] = {}
+        t_last = max(tallies, default=0)
+        for t, lines in tallies.items():
+            for ln in lines:
+                for kind in KINDS:
+                    for a, b, c in ln.get(kind, ()):
+                        key = (int(a), int(b))
+                        known.add(key)
+                        d = tot.setdefault(key, dict.fromkeys(KINDS, 0))
+                        d[kind] += int(c)
+                        if t == t_last:
+                            dl = last.setdefault(key, dict.fromkeys(KINDS, 0))
+                            dl[kind] += int(c)
+                        if kind in LOST_KINDS:
+                            lost_per_t[t] = lost_per_t.get(t, 0) + int(c)
+        sent: dict[tuple[int, int], float] = {}
+        if self.kind == "train":
+            n_dir = max(1, 2 * len(edges))
+            total = sum(float(m.get("messages_per_agent", 0.0)) for m in self.metrics.values()) * self.n
+            for key in known:
+                sent[key] = total / n_dir
+        else:
+            for i in range(self.n):
+                deg = self._degree(i)
+                if deg:
+                    s = sum(r.messages for r in self.reports[i].values() if not r.skipped) / deg
+                    for j in self.graph.neighbours(i):
+                        sent[(i, j)] = s
+        out = []
+        for a, b in sorted(known):
+            d = tot.get((a, b), dict.fromkeys(KINDS, 0))
+            lost = sum(d[k] for k in LOST_KINDS)
+            dl = last.get((a, b), dict.fromkeys(KINDS, 0))
+            s = sent.get((a, b))
+            out.append({"src": a, "dst": b, "sent": None if s is None else round(s, 1), **d, "lost": lost,
+                        "lost_last": sum(dl[k] for k in LOST_KINDS), "t_last": t_last,
+                        "loss_share": None if not s else min(1.0, lost / s)})
+        return out, lost_per_t
+
+    def status(self) -> str:
+        if self.config is None:
+            return "empty"
+        if self._summary.value is not None:
+            return "finished"
+        if self.kind == "train":
+            return "running" if self.metrics else "starting"
+        if self._env_summary.value is not None and all(a.value is not None for a in self.agent_summaries):
+            return "finalizing"  # every process is done; `momarl finalize` (or the launcher) writes the results
+        return "running" if self.env_lines else "starting"
+
+    def brief(self) -> dict:
+        t = max(self.metrics, default=0) if self.kind == "train" else self._env_t()
+        return {"name": self.name, "path": str(self.run_dir), "kind": self.kind, "status": self.status(),
+                "t": t, "iterations": self.iterations_total, "n_agents": self.n, "version": self.version}
+
+    def snapshot(self) -> dict:
+        """Everything the page shows of this run, as JSON-able values."""
+        snap = self.brief()
+        if self.config is None:
+            return {**snap, "config": None}
+        finished = snap["status"] in ("finished", "finalizing")
+        events = self._events()
+        agents = self._agent_states(events, finished)
+        series = self._series_train() if self.kind == "train" else self._series_multi(agents, finished)
+        links, lost_per_t = self._links(self._tallies())
+        env = self.config.get("env") or {}
+        params = self.config.get("params") or {}
+        faults = self.config.get("faults") or {}
+        summ = self._summary.value or {}
+        # the time line: fault events, sat-out ranges, lost messages per iteration
+        timeline = []
+        for e in events:
+            item = {"t": int(e.get("t", 0)), "kind": e["event"], "time": e.get("time")}
+            if "agent" in e:
+                item["agent"] = int(e["agent"])
+            if e["event"] == "crash":
+                how = "scheduled SIGKILL" if e.get("scheduled") else f"exit {e.get('exit')}"
+                after = e.get("restart_after_s", None) if e.get("scheduled") else 0.0
+                again = "not restarted" if e.get("scheduled") and after is None else f"restart after {after} s"
+                item["text"] = f"agent {e['agent']} crashed ({how}; {again})"
+            elif e["event"] == "restart":
+                item["text"] = f"agent {e['agent']} restarted (attempt {e.get('attempt', '?')})"
+            elif e["event"] == "fault_override":
+                f = e.get("faults") or {}
+                item["text"] = (f"faults changed (version {e.get('version')}): "
+                                f"drop {((f.get('links') or {}).get('drop'))}")
+            else:
+                item["text"] = e["event"]
+            timeline.append(item)
+        for a in agents:
+            ts = a["sat_out"]
+            k = 0
+            while k < len(ts):
+                j = k
+                while j + 1 < len(ts) and ts[j + 1] == ts[j] + 1:
+                    j += 1
+                timeline.append({"t": ts[k], "t_end": ts[j], "kind": "sat_out", "agent": a["id"],
+                                 "text": f"agent {a['id']} sat out " + (f"{ts[k]}..{ts[j]}" if j > k else f"{ts[k]}")})
+                k = j + 1
+        timeline.sort(key=lambda x: (x["t"], x.get("time") or 0.0))
+        ready = self._ready.value
+        started = None
+        if self.env_lines:
+            started = self.env_lines[min(self.env_lines)].get("begin_epoch")
+        elif ready:
+            started = ready.get("time")
+        report_ts = []
+        if self.kind != "train" and self.n <= 64:
+            for i in range(self.n):
+                report_ts.append(sorted(t for t, r in self.reports[i].items() if not r.skipped))
+        return {
+            **snap,
+            "config": {
+                "algorithm": self.config.get("algorithm"), "seed": self.config.get("seed"),
+                "graph": env.get("graph"), "kappa": params.get("kappa"), "horizon": params.get("horizon"),
+                "actor_episodes": params.get("actor_episodes"), "consensus": params.get("consensus"),
+                "consensus_rounds": params.get("consensus_rounds"), "faults": faults,
+                "n_objectives": len(env.get("bonuses") or []) or None,
+            },
+            "graph": {"nodes": [{"id": i, "x": x, "y": y} for i, (x, y) in enumerate(self.positions)],
+                      "edges": [list(e) for e in (self.graph.edges if self.graph is not None else ())]},
+            "agents": agents,
+            "agent_report_ts": report_ts,
+            "links": links,
+            "lost_per_t": [[t, c] for t, c in sorted(lost_per_t.items())],
+            "series": series,
+            "timeline": timeline,
+            "started_epoch": started,
+            "ready": ready,
+            "summary": {k: summ.get(k) for k in ("final_J", "final_J_se", "wall_time_s", "final_eval")}
+            if summ else None,
+            "bad_lines": sum(t.bad_lines for t in [self._metrics, self._faults, self._env, *self.agent_lines,
+                                                   *self.agent_fault_lines]),
+        }
+
+
+def is_run_dir(p: Path) -> bool:
+    return (p / "config.json").is_file() or (p / "run_config.json").is_file()
+
+
+class RunCollection:
+    """The runs a dashboard follows: the given run directories, and every run inside a given folder of runs (a
+    RUN_DIR without a config of its own; looked at again on every poll, so runs started later appear)."""
+
+    def __init__(self, paths: list[Path]):
+        self.roots = [Path(p) for p in paths]
+        self.readers: list[RunReader] = []
+        self._by_path: dict[Path, RunReader] = {}
+        self._lock = threading.Lock()
+        self._last_poll = -math.inf
+        self._scan()
+
+    def add(self, path: Path) -> None:
+        with self._lock:
+            self.roots.append(Path(path))
+            self._scan()
+            self._last_poll = -math.inf
+
+    def _scan(self) -> None:
+        for root in self.roots:
+            if is_run_dir(root) or not root.is_dir():
+                cands = [root]
+            else:
+                subs = sorted(p for p in root.iterdir() if p.is_dir() and is_run_dir(p))
+                cands = subs if subs else [root]  # an empty folder may become a run (momarl launch writes it)
+            for p in cands:
+                key = p.resolve()
+                if key in self._by_path:
+                    continue
+                if p != root and root.resolve() in self._by_path and not is_run_dir(root):
+                    # the folder was followed as a (future) run before its runs appeared: follow the runs
+                    self.readers.remove(self._by_path.pop(root.resolve()))
+                r = RunReader(p)
+                self._by_path[key] = r
+                self.readers.append(r)
+
+    def poll(self, force: bool = False) -> None:
+        with self._lock:
+            now = time.monotonic()
+            if not force and now - self._last_poll < MIN_POLL_S:
+                return
+            self._last_poll = now
+            self._scan()
+            for r in self.readers:
+                r.poll()
+
+    def state(self, run: int = 0) -> dict:
+        self.poll()
+        with self._lock:
+            runs = [r.brief() for r in self.readers]
+            run = min(max(run, 0), len(self.readers) - 1) if self.readers else -1
+            snap = self.readers[run].snapshot() if run >= 0 else None
+        return {"now": time.time(), "runs": runs, "selected": run, "run": snap}
+
+
+# ============================================================================ HTTP
+def _page() -> bytes:
+    return (Path(__file__).with_name("dashboard_static") / "index.html").read_bytes()
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server_version = "momarl-dashboard"
+    collection: RunCollection  # set on the subclass made per server
+
+    def do_GET(self):  # noqa: N802 - http.server's name
+        url = urlparse(self.path)
+        if url.path in ("/", "/index.html"):
+            self._send(200, _page(), "text/html; charset=utf-8")
+        elif url.path == "/api/state":
+            q = parse_qs(url.query)
+            try:
+                run = int(q.get("run", ["0"])[0])
+            except ValueError:
+                run = 0
+            body = json.dumps(self.collection.state(run), allow_nan=False).encode()
+            self._send(200, body, "application/json")
+        elif url.path == "/favicon.ico":
+            self._send(204, b"", "image/x-icon")
+        else:
+            self._send(404, b"not found\n", "text/plain")
+
+    def _send(self, code: int, body: bytes, ctype: str) -> None:
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, format, *args):  # noqa: A002 - quiet: no line per poll
+        pass
+
+
+class DashboardServer:
+    """The HTTP layer around a RunCollection. Binds at construction (DashboardError if it cannot)."""
+
+    def __init__(self, collection: RunCollection, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT):
+        handler = type("Handler", (_Handler,), {"collection": collection})
+        try:
+            self.httpd = ThreadingHTTPServer((host, port), handler)
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise DashboardError(f"port {port} on {host} is in use; pass another --port (0: any free port)") \
+                    from None
+            raise DashboardError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
+        self.httpd.daemon_threads = True
+        self.collection = collection
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        host, port = self.httpd.server_address[:2]
+        return f"http://{host}:{port}/"
+
+    def add_run(self, path: Path) -> None:
+        self.collection.add(Path(path))
+
+    def serve_forever(self) -> None:
+        self.httpd.serve_forever(poll_interval=0.2)
+
+    def start(self) -> DashboardServer:
+        """Serve on a daemon thread (for `momarl launch --dashboard`); close() ends it."""
+        self._thread = threading.Thread(target=self.serve_forever, name="dashboard", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        if self._thread is not None:
+            self.httpd.shutdown()
+            self._thread.join(timeout=5)
+            self._thread = None
+        self.httpd.server_close()
+
+
+# ============================================================================ command line
+@dataclass
+class DashboardConfig:
+    run_dirs: list[Path] = field(default_factory=list)
+    port: int = DEFAULT_PORT
+    host: str = DEFAULT_HOST
+
+
+def add_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR",
+                   help="run directories to follow (or a folder of runs: every run in it)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0: any free one)")
+    p.add_argument("--host", default=DEFAULT_HOST,
+                   help=f"address to listen on (default {DEFAULT_HOST}: this machine only)")
+
+
+def config_from_args(args) -> DashboardConfig:
+    return DashboardConfig(run_dirs=list(args.run_dirs), port=args.port, host=args.host)
+
+
+def check_config(config: DashboardConfig) -> None:
+    if not config.run_dirs:
+        raise DashboardError("give at least one RUN_DIR")
+    for p in config.run_dirs:
+        if not Path(p).exists():
+            raise DashboardError(f"no run directory {p}")
+        if not Path(p).is_dir():
+            raise DashboardError(f"{p} is not a directory")
+    if not 0 <= config.port <= 65535:
+        raise DashboardError(f"--port {config.port} is not a port number (0..65535)")
+
+
+def start_in_thread(config: DashboardConfig) -> DashboardServer:
+    """Bind and serve in the background (for `momarl launch --dashboard`). config.run_dirs may be empty and the
+    run added later with `server.add_run(run_dir)`. Raises DashboardError (busy port, ...)."""
+    for p in config.run_dirs:
+        if not Path(p).is_dir():
+            raise DashboardError(f"no run directory {p}")
+    if not 0 <= config.port <= 65535:
+        raise DashboardError(f"--port {config.port} is not a port number (0..65535)")
+    return DashboardServer(RunCollection(config.run_dirs), config.host, config.port).start()
+
+
+def main(config: DashboardConfig) -> int:
+    try:
+        check_config(config)
+        server = DashboardServer(RunCollection(config.run_dirs), config.host, config.port)
+    except DashboardError as e:
+        print(f"momarl dashboard: error: {e}", file=sys.stderr)
+        return 2
+    names = ", ".join(str(p) for p in config.run_dirs)
+    print(f"dashboard of {names}: {server.url}  (Ctrl-C to stop)", flush=True)
+    if config.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"warning: listening on {config.host}: anyone who can reach it can read these runs", file=sys.stderr)
+    import signal
+
+    def _stop(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _stop)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        server.httpd.server_close()
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="momarl dashboard", description="a live web page of one or more runs")
+    add_flags(p)
+    return p
+
+
+if __name__ == "__main__":
+    sys.exit(main(config_from_args(build_parser().parse_args())))
