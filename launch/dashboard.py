@@ -658,7 +658,7 @@ class RunReader:
                 timeline.append({"t": ts[k], "t_end": ts[j], "kind": "sat_out", "agent": a["id"],
                                  "text": f"agent {a['id']} sat out " + (f"{ts[k]}..{ts[j]}" if j > k else f"{ts[k]}")})
                 k = j + 1
-        timeline.sort(key=lambda x: (x["t"], x.get("time") or 0.0))
+        timeline.sort(key=lambda x: (x["t"], x["kind"] == "sat_out", x.get("time") or 0.0))
         ready = self._ready.value
         started = None
         if self.env_lines:

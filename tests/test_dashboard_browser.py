@@ -1,0 +1,155 @@
+"""The dashboard page in a real browser (headless Chromium driven by selenium) while a run directory's files grow:
+what a person sees. Skipped where chromium, chromedriver or selenium is missing (Debian: `apt-get install chromium
+chromium-driver`; `pip install -e '.[test]'` brings selenium)."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+from dashboard_synth import LaunchRun, TrainRun
+
+from launch.dashboard import DashboardConfig, start_in_thread
+
+webdriver = pytest.importorskip("selenium.webdriver", reason="selenium not installed (the test extra)")
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver")
+pytestmark = pytest.mark.skipif(not (CHROMIUM and CHROMEDRIVER), reason="chromium / chromedriver not installed")
+
+WAIT_S = 20.0  # the page polls every second; every wait ends as soon as the condition holds
+
+
+def start_browser(width: int = 1400, height: int = 1000):
+    from selenium.webdriver.chrome.options import Options
+    from selenium.webdriver.chrome.service import Service
+
+    opts = Options()
+    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+              f"--window-size={width},{height}", "--disable-extensions", "--no-first-run"):
+        opts.add_argument(a)
+    opts.binary_location = CHROMIUM
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    driver.set_page_load_timeout(30)
+    driver.set_script_timeout(30)
+    return driver
+
+
+@pytest.fixture
+def browser():
+    driver = start_browser()
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def wait_for(driver, cond, what: str):
+    from selenium.common.exceptions import TimeoutException
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    try:
+        return WebDriverWait(driver, WAIT_S, poll_frequency=0.1).until(lambda d: cond(d))
+    except TimeoutException:
+        raise AssertionError(f"the page did not show {what} within {WAIT_S} s") from None
+
+
+def css(driver, sel):
+    return driver.find_elements("css selector", sel)
+
+
+def curve_points(driver, chart: str, series: str) -> int:
+    """Markers a person sees on one curve (and the polyline's own vertex count must agree)."""
+    pts = [e for e in css(driver, f"#{chart} circle.pt[data-series='{series}']") if e.is_displayed()]
+    line = css(driver, f"#{chart} polyline.curve[data-series='{series}']")
+    assert len(line) == 1
+    vertices = len((line[0].get_attribute("points") or "").split())
+    assert vertices == len(pts) == int(line[0].get_attribute("data-n"))
+    return len(pts)
+
+
+def node(driver, i: int):
+    found = css(driver, f"#graph g.node[data-agent='{i}']")
+    return found[0] if found else None
+
+
+def test_launched_run_grows_crash_and_lossy_link_as_seen_in_the_browser(tmp_path, browser):
+    run = LaunchRun(tmp_path / "launch-N4", n=4, iterations=8, drop=0.2,
+                    crashes=[{"agent": 2, "at_iteration": 3, "restart_after_s": 2.0}])
+    run.ready()
+    for t in (1, 2):
+        run.full_iteration(t, dropped={(0, 1): 40 + t, (1, 0): 30})  # only the link 0 - 1 loses messages
+    srv = start_in_thread(DashboardConfig(run_dirs=[run.dir], port=0))
+    try:
+        browser.get(srv.url)
+        wait_for(browser, lambda d: len(css(d, "#graph g.node")) == 4, "4 agent nodes")
+        assert all(n.is_displayed() for n in css(browser, "#graph g.node"))
+        assert len(css(browser, "#graph line.link")) == 4  # the ring's 4 edges
+        wait_for(browser, lambda d: curve_points(d, "chart-j", "J1") == 2, "2 points on the J1 curve")
+        for m in (1, 2, 3):
+            assert curve_points(browser, "chart-j", f"J{m}") == 2
+        assert curve_points(browser, "chart-g", "g") == 2
+        # the lossy link is marked, the others are not
+        lossy = [e.get_attribute("data-link") for e in css(browser, "#graph line.link.lossy")]
+        assert lossy == ["0-1"]
+        assert "lost" in " ".join(e.text for e in css(browser, "#graph text.linklabel"))
+        assert all(e.text.startswith("iteration 3") for e in css(browser, "#graph g.node text.state"))
+
+        # the run goes on: agent 2 is killed in iteration 3
+        run.crash(2, 3)
+        run.full_iteration(3, dropped={(0, 1): 50}, absent=(2,))
+        wait_for(browser, lambda d: node(d, 2).get_attribute("data-state") == "crashed", "agent 2 crashed")
+        label = node(browser, 2).find_element("css selector", "text.state")
+        assert label.is_displayed() and label.text == "crashed"
+        assert [node(browser, i).get_attribute("data-state") for i in (0, 1, 3)] == ["running"] * 3
+        wait_for(browser, lambda d: curve_points(d, "chart-j", "J1") == 3, "3 points on the J1 curve")
+        assert curve_points(browser, "chart-g", "g") == 3
+        assert len(css(browser, "#timeline .ev-crash")) == 1
+        assert "agent 2 crashed" in browser.find_element("css selector", "#events").text
+        row = css(browser, "#agents tr[data-agent='2'] td")
+        assert row[1].text == "crashed" and row[3].text == "1"
+
+        # restarted: it sits out 3..4 and takes part again from 5
+        run.restart(2, 4)
+        run.skipped(2, 3, restored_from=2)
+        run.env(4)
+        for i in (0, 1, 3):
+            run.report(i, 4)
+        run.skipped(2, 4, restored_from=2)
+        wait_for(browser, lambda d: node(d, 2).get_attribute("data-state") == "sitting_out", "agent 2 sitting out")
+        assert node(browser, 2).find_element("css selector", "text.state").text == "sitting out"
+        assert "↻1" in node(browser, 2).text
+        for t in (5, 6):
+            run.full_iteration(t)
+        wait_for(browser, lambda d: curve_points(d, "chart-j", "J2") == 6, "6 points on the J2 curve")
+        assert curve_points(browser, "chart-g", "g") == 6
+        assert node(browser, 2).get_attribute("data-state") == "running"
+        assert len(css(browser, "#timeline .satout")) == 2
+    finally:
+        srv.close()
+
+
+def test_finished_train_run_and_switching_runs(tmp_path, browser):
+    a = TrainRun(tmp_path / "runs" / "a", n=6, iterations=4, drop=0.1)
+    for t in range(1, 5):
+        a.iteration(t, dropped={(0, 1): 3, (1, 0): 1})
+    a.finish()
+    b = LaunchRun(tmp_path / "runs" / "b", n=3, iterations=5)
+    b.ready()
+    b.full_iteration(1)
+    srv = start_in_thread(DashboardConfig(run_dirs=[tmp_path / "runs"], port=0))
+    try:
+        browser.get(srv.url)
+        wait_for(browser, lambda d: len(css(d, "#graph g.node")) == 6, "6 agent nodes")
+        assert [n.get_attribute("data-state") for n in css(browser, "#graph g.node")] == ["done"] * 6
+        assert curve_points(browser, "chart-j", "J3") == 4
+        assert "Final J (Monte Carlo to absorption" in browser.find_element("css selector", "#j-note").text
+        buttons = css(browser, "#runs button")
+        assert len(buttons) == 2 and "finished" in buttons[0].text
+        buttons[1].click()
+        wait_for(browser, lambda d: len(css(d, "#graph g.node")) == 3, "3 agent nodes of run b")
+        assert curve_points(browser, "chart-j", "J1") == 1
+        b.full_iteration(2)
+        wait_for(browser, lambda d: curve_points(d, "chart-j", "J1") == 2, "run b's second point")
+    finally:
+        srv.close()
