@@ -19,13 +19,9 @@ import threading
 from pathlib import Path
 
 from . import wire
-from .runtime import JsonlWriter, atomic_write
+from .rundir import JsonlWriter, atomic_write
 
 CHECKPOINT_FORMAT = 1
-
-
-def checkpoint_path(out_dir: Path, i: int) -> Path:
-    return Path(out_dir) / f"ckpt_{i}.msgpack"
 
 
 def encode_checkpoint(run_id: str, agent_id: int, t: int, state: dict, report: dict | None,

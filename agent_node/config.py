@@ -1,5 +1,8 @@
 """The run configuration: one typed object per run, from defaults, a TOML file and CLI flags.
 
+It lives below every process that reads it (agent, env server, launcher); the environment itself is built
+from `EnvConfig` by env_server.factory.build_env, so an agent process never constructs one.
+
 Defaults reproduce the paper's setting (Section 5): N = 10 agents on a ring, kappa = 1, M = 3
 objectives, starts b1..b5, b1..b5. `RunConfig.model_dump()` is written to every run directory.
 """
@@ -17,8 +20,9 @@ from coordinator_free.graph import GRAPH_KINDS, Graph, build_graph, parse_edge_l
 from coordinator_free.params import AlgorithmParams
 
 
-class ConfigError(ValueError):
-    """A user mistake in the configuration; its message is one readable line per problem."""
+class UserError(ValueError):
+    """A user mistake (configuration, flags, files named by the user): every entry point prints its message as
+    one line and exits with status 2, never a traceback. The one user-error type of the project."""
 
 
 class EnvConfig(BaseModel):
@@ -100,7 +104,7 @@ class RunConfig(BaseModel):
         return self.out / self.resolved_run_name()
 
 
-def _format_validation_error(err: ValidationError) -> str:
+def format_validation_error(err: ValidationError) -> str:
     lines = []
     for e in err.errors():
         loc = ".".join(str(x) for x in e["loc"] if not str(x).startswith("function-"))
@@ -116,21 +120,21 @@ def load_config(path: Path | None = None, overrides: dict | None = None) -> RunC
         try:
             data = tomllib.loads(Path(path).read_text())
         except FileNotFoundError:
-            raise ConfigError(f"config file not found: {path}") from None
+            raise UserError(f"config file not found: {path}") from None
         except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{path}: invalid TOML: {e}") from None
+            raise UserError(f"{path}: invalid TOML: {e}") from None
     for key, value in (overrides or {}).items():
         if isinstance(value, dict):
             section = data.setdefault(key, {})
             if not isinstance(section, dict):
-                raise ConfigError(f"{key} must be a table")
+                raise UserError(f"{key} must be a table")
             section.update(value)
         else:
             data[key] = value
     try:
         return RunConfig.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(_format_validation_error(e)) from None
+        raise UserError(format_validation_error(e)) from None
 
 
 def build_graph_from_config(env: EnvConfig) -> Graph:
@@ -139,20 +143,9 @@ def build_graph_from_config(env: EnvConfig) -> Graph:
         try:
             text = Path(env.edges_file).read_text()
         except OSError as e:
-            raise ConfigError(f"cannot read edges_file {env.edges_file}: {e.strerror}") from None
+            raise UserError(f"cannot read edges_file {env.edges_file}: {e.strerror}") from None
         edges = parse_edge_list(text)
     try:
         return build_graph(env.graph, env.n_agents, radius=env.graph_radius, seed=env.graph_seed, edges=edges)
     except ValueError as e:
-        raise ConfigError(f"env.graph: {e}") from None
-
-
-def build_env(env: EnvConfig):
-    from env_server.path_network import PathNetworkEnv
-
-    graph = build_graph_from_config(env)
-    try:
-        return PathNetworkEnv(n_agents=env.n_agents, graph=graph, p_block=env.p_block,
-                              bonuses=env.bonuses, gamma=env.gamma)
-    except ValueError as e:
-        raise ConfigError(f"env: {e}") from None
+        raise UserError(f"env.graph: {e}") from None

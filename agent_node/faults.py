@@ -18,11 +18,17 @@ agent_node.linkfaults) both call `FaultModel.send_fate`. Live changes: `<run_dir
 
 from __future__ import annotations
 
+import fcntl
+import json
+import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-PHASE_CODES = {"relay": 0, "alg2": 1, "gram": 2}
+from coordinator_free.schedule import PHASE_CODE
+
+from .rundir import atomic_write_json
 
 
 class LinkFaults(BaseModel):
@@ -194,7 +200,7 @@ class FaultModel:
         lf = self.link_faults(src, dst)
         if not lf.active:
             return (0.0,)
-        u_drop, u_jit, u_dup, u_jit2 = _uniforms((self.config.seed, src, dst, t, PHASE_CODES.get(phase, 9), rnd))
+        u_drop, u_jit, u_dup, u_jit2 = _uniforms((self.config.seed, src, dst, t, PHASE_CODE[phase], rnd))
         if u_drop < lf.drop:
             self.tally.add("dropped", link)
             return ()
@@ -227,9 +233,6 @@ class FaultModel:
 
 
 # ----------------------------------------------------------------------------- live changes
-OVERRIDE_FILE = "faults_override.json"
-
-
 class FaultOverride(BaseModel):
     """`<run_dir>/faults_override.json`: the fault configuration that replaces the run's from the next
     iteration boundary on (written by `momarl fault`, read by the agents and by the in-process engine)."""
@@ -247,47 +250,33 @@ class FaultOverride(BaseModel):
     """The whole fault configuration in force from this version on (crashes are not re-read)."""
 
 
-def read_override(run_dir) -> FaultOverride | None:
-    """The current override of a run directory, or None. Raises ValueError on a malformed file."""
-    import json
-    from pathlib import Path
-
+def read_override(path: Path) -> FaultOverride | None:
+    """The current override (RunDir.faults_override), or None. Raises ValueError on a malformed file."""
     try:
-        text = (Path(run_dir) / OVERRIDE_FILE).read_text()
+        text = Path(path).read_text()
     except FileNotFoundError:
         return None
     try:
         return FaultOverride.model_validate(json.loads(text))
     except Exception as e:  # noqa: BLE001 - JSON or schema error: reported as one line
-        raise ValueError(f"{OVERRIDE_FILE}: {str(e).splitlines()[0]}") from None
+        raise ValueError(f"{Path(path).name}: {str(e).splitlines()[0]}") from None
 
 
-def write_override(run_dir, change, base: FaultConfig, from_iteration: int = 1) -> FaultOverride:
+def write_override(path: Path, change, base: FaultConfig, from_iteration: int = 1) -> FaultOverride:
     """Apply change(current FaultConfig) -> FaultConfig and write the next version atomically.
 
     current = the last override's faults, or `base` (the run's configured faults) if there is none. A lock
     file serialises concurrent writers, so versions never repeat.
     """
-    import fcntl
-    import json
-    import os
-    import time
-    from pathlib import Path
-
-    run_dir = Path(run_dir)
-    with open(run_dir / (OVERRIDE_FILE + ".lock"), "w") as lock:
+    path = Path(path)
+    with open(path.with_name(path.name + ".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        prev = read_override(run_dir)
+        prev = read_override(path)
         current = prev.faults if prev is not None else base
         new = FaultOverride(version=(prev.version if prev is not None else 0) + 1, written_at=time.time(),
                             from_iteration=from_iteration,
                             faults=FaultConfig.model_validate(change(current).model_dump()))
-        tmp = run_dir / (OVERRIDE_FILE + ".tmp")
-        with open(tmp, "w") as f:
-            f.write(json.dumps(json.loads(new.model_dump_json()), indent=2) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, run_dir / OVERRIDE_FILE)
+        atomic_write_json(path, json.loads(new.model_dump_json()))
     return new
 
 
@@ -320,12 +309,11 @@ def changed_faults(current: FaultConfig, *, drop: float | None = None, delay_ms:
 
 
 class OverrideWatcher:
-    """Polls a run directory for a newer override (one stat per call while nothing changed)."""
+    """Polls the override file (RunDir.faults_override) for a newer version (one stat per call while nothing
+    changed)."""
 
-    def __init__(self, run_dir, version: int = 0):
-        from pathlib import Path
-
-        self.path = Path(run_dir) / OVERRIDE_FILE
+    def __init__(self, path: Path, version: int = 0):
+        self.path = Path(path)
         self.version = version
         self.pending: FaultOverride | None = None  # read, waiting for its from_iteration
         self._stamp = None
@@ -341,7 +329,7 @@ class OverrideWatcher:
             return
         self._stamp = stamp
         try:
-            ov = read_override(self.path.parent)
+            ov = read_override(self.path)
         except (ValueError, OSError) as e:
             self.error = str(e)
             return

@@ -1,10 +1,10 @@
-"""The multi-process runtime's run-config file: the RunConfig plus a `network` section.
+"""The multi-process runtime's run-config file: the RunConfig plus `env_spec` and `network` sections.
 
-`<run_dir>/run_config.json` holds the fields of launch.config.RunConfig at the top level and one
-extra key, `network` (NetworkConfig below): the run id, every process's listen endpoint, the
-deadlines and the optional usrpwd authentication. Every process of a run (env server, agents)
-reads this one file, so agents may sit on different hosts: endpoints are plain Zenoh locators
-(tcp/<host>:<port>).
+`<run_dir>/run_config.json` holds the fields of agent_node.config.RunConfig at the top level and two
+extra keys: `env_spec` (the sizes an agent needs, EnvSpecModel below) and `network` (NetworkConfig below:
+the run id, every process's listen endpoint, the deadlines and the optional usrpwd authentication).
+Every process of a run (env server, agents) reads this one file, so agents may sit on different hosts:
+endpoints are plain Zenoh locators (tcp/<host>:<port>).
 
 This module also builds each process's Zenoh configuration (see docs/PROTOCOL.md, "Sessions").
 """
@@ -18,12 +18,15 @@ import secrets
 import socket
 import tempfile
 from pathlib import Path
+from typing import NamedTuple
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .runtime import atomic_write
+from coordinator_free.agent import EnvSpec
 
-RUN_CONFIG_FILE = "run_config.json"
+from .config import RunConfig, UserError, format_validation_error
+from .rundir import atomic_write
+
 ENV_PRINCIPAL = "env"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic)/.+:\d{1,5}$")
@@ -204,36 +207,65 @@ def default_network(n_agents: int, run_id: str | None = None, host: str = "127.0
     )
 
 
-def write_run_config(path: Path, cfg, net: NetworkConfig) -> None:
-    """cfg: launch.config.RunConfig. Written atomically, readable by the owner only (it may hold passwords)."""
+class EnvSpecModel(BaseModel):
+    """The sizes an agent needs of the environment (coordinator_free.agent.EnvSpec), written by the launcher so that
+    an agent process never builds the environment; the env server checks them against its own."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    n_agents: int = Field(gt=0)
+    n_local_states: int = Field(gt=0)
+    n_local_actions: int = Field(gt=0)
+    gamma: tuple[float, ...]
+
+    @classmethod
+    def of(cls, spec: EnvSpec) -> EnvSpecModel:
+        return cls(n_agents=spec.n_agents, n_local_states=spec.n_local_states,
+                   n_local_actions=spec.n_local_actions, gamma=tuple(spec.gamma))
+
+    def spec(self) -> EnvSpec:
+        return EnvSpec(self.n_agents, self.n_local_states, self.n_local_actions, tuple(self.gamma))
+
+
+class RunFile(NamedTuple):
+    """The contents of run_config.json."""
+
+    cfg: RunConfig
+    net: NetworkConfig
+    spec: EnvSpec
+
+
+def write_run_config(path: Path, cfg: RunConfig, net: NetworkConfig, spec: EnvSpec) -> None:
+    """Written atomically, readable by the owner only (it may hold passwords)."""
     data = json.loads(cfg.model_dump_json())
     data["network"] = json.loads(net.model_dump_json())
+    data["env_spec"] = EnvSpecModel.of(spec).model_dump(mode="json")
     atomic_write(Path(path), (json.dumps(data, indent=2) + "\n").encode(), mode=0o600)
 
 
-def read_run_config(path: Path):
-    """-> (RunConfig, NetworkConfig). Raises launch.config.ConfigError on a bad file."""
-    from pydantic import ValidationError
-
-    from launch.config import ConfigError, RunConfig, _format_validation_error
-
+def read_run_config(path: Path) -> RunFile:
+    """Raises UserError on a bad file."""
     try:
         data = json.loads(Path(path).read_text())
     except FileNotFoundError:
-        raise ConfigError(f"run config not found: {path}") from None
+        raise UserError(f"run config not found: {path}") from None
     except json.JSONDecodeError as e:
-        raise ConfigError(f"{path}: invalid JSON: {e}") from None
-    if not isinstance(data, dict) or "network" not in data:
-        raise ConfigError(f"{path}: no 'network' section (write it with `momarl launch`)")
+        raise UserError(f"{path}: invalid JSON: {e}") from None
+    if not isinstance(data, dict) or "network" not in data or "env_spec" not in data:
+        raise UserError(f"{path}: no 'network' or 'env_spec' section (write it with `momarl launch`)")
     net_data = data.pop("network")
+    spec_data = data.pop("env_spec")
     try:
         cfg = RunConfig.model_validate(data)
         net = NetworkConfig.model_validate(net_data)
+        spec = EnvSpecModel.model_validate(spec_data).spec()
     except ValidationError as e:
-        raise ConfigError(f"{path}: {_format_validation_error(e)}") from None
+        raise UserError(f"{path}: {format_validation_error(e)}") from None
     if len(net.agents) != cfg.env.n_agents:
-        raise ConfigError(f"{path}: network.agents lists {len(net.agents)} endpoints for {cfg.env.n_agents} agents")
-    return cfg, net
+        raise UserError(f"{path}: network.agents lists {len(net.agents)} endpoints for {cfg.env.n_agents} agents")
+    if spec.n_agents != cfg.env.n_agents:
+        raise UserError(f"{path}: env_spec.n_agents = {spec.n_agents} but env.n_agents = {cfg.env.n_agents}")
+    return RunFile(cfg, net, spec)
 
 
 # ----------------------------------------------------------------------------- Zenoh session configs

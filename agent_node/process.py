@@ -34,13 +34,15 @@ from pathlib import Path
 import numpy as np
 
 from coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, NeighbourRequest
-from coordinator_free.graph import hop_distances
+from coordinator_free.schedule import PHASE_AFTER_LAST, PHASE_POSITION
 
 from . import protocol as P
-from .checkpoint import Persister, checkpoint_path, encode_checkpoint, load_checkpoint
+from .checkpoint import Persister, encode_checkpoint, load_checkpoint
+from .config import UserError, build_graph_from_config
 from .faults import FaultConfig, FaultModel, OverrideWatcher
 from .linkfaults import DelayedSender
-from .netconfig import NetworkConfig, agent_session_config, open_session
+from .netconfig import RunFile, agent_session_config, open_session
+from .rundir import JsonlWriter, RunDir, atomic_save_npy, atomic_write, atomic_write_json, read_jsonl
 from .runtime import (
     EXIT_CONFIG,
     EXIT_ENV,
@@ -48,15 +50,10 @@ from .runtime import (
     EXIT_STARTUP,
     Counters,
     Inbox,
-    JsonlWriter,
     ProcessFailure,
     RoundBuffer,
-    atomic_save_npy,
-    atomic_write,
-    atomic_write_json,
     callback_factory,
     percentiles,
-    read_jsonl,
     rejected_view,
     run_process,
 )
@@ -65,41 +62,25 @@ MAX_FUTURE_NB = 4096  # buffered future-round neighbour messages (all senders); 
 MAX_FUTURE_OBS = 64
 
 
-def relay_expectations(graph, i: int, kappa: int) -> dict[tuple[int, int], frozenset[int]]:
-    """(n, r) -> agents whose trajectories neighbour n sends to i in relay round r.
-
-    The receiving side of DistributedAgent._plan_relay: n forwards j to i in round r = d(n, j) when
-    d(i, j) = d(n, j) + 1 <= kappa.
-    """
-    d_i = hop_distances(graph, i, kappa)
-    out: dict[tuple[int, int], set[int]] = {}
-    for n in graph.neighbours(i):
-        for j, dnj in hop_distances(graph, n, kappa).items():
-            if dnj < kappa and d_i.get(j) == dnj + 1:
-                out.setdefault((n, dnj), set()).add(j)
-    return {k: frozenset(v) for k, v in out.items()}
-
-
 class AgentHost:
-    def __init__(self, cfg, net: NetworkConfig, i: int, run_dir: Path, log):
-        from launch.config import build_env
-        from launch.engine import env_spec_of
-
+    def __init__(self, run_file: RunFile, i: int, run_dir: Path, log):
+        cfg, net, spec = run_file
         if not 0 <= i < cfg.env.n_agents:
             raise ProcessFailure(f"--agent {i} outside 0..{cfg.env.n_agents - 1}", EXIT_CONFIG)
-        env = build_env(cfg.env)  # only for the graph and the sizes; the agent never steps it
+        try:
+            graph = build_graph_from_config(cfg.env)  # the graph and the sizes: the agent never builds the env
+        except UserError as e:
+            raise ProcessFailure(str(e), EXIT_CONFIG) from None
         self.cfg, self.net, self.i, self.log = cfg, net, i, log
         self.rid = net.run_id
-        self.graph = env.graph
-        self.spec = env_spec_of(env)
-        self.agent = DistributedAgent(i, env.graph, self.spec, cfg.params, cfg.seed)
+        self.graph = graph
+        self.spec = spec
+        self.agent = DistributedAgent(i, graph, self.spec, cfg.params, cfg.seed)
         self.neighbours = self.agent.neighbours
-        self.relay_expect = relay_expectations(env.graph, i, cfg.params.kappa)
-        self.ctx = P.make_context(cfg, self.spec, self.rid, i, self.relay_expect, net.max_message_bytes, env.graph)
+        self.ctx = P.make_context(cfg, self.spec, self.rid, i, net.max_message_bytes, graph)
         self.dl = net.deadlines
-        self.run_dir = Path(run_dir)
-        self.out_dir = self.run_dir / "agents"
-        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.files = RunDir(run_dir)
+        self.files.agents.mkdir(parents=True, exist_ok=True)
         self.counters = Counters()
         self.inbox = Inbox()
         # receive state
@@ -112,13 +93,13 @@ class AgentHost:
         self.part = P.Participation()
         # faults
         self.fault_model = self._fault_model(cfg.faults)
-        self.overrides = OverrideWatcher(self.run_dir)
+        self.overrides = OverrideWatcher(self.files.faults_override)
         self.sender: DelayedSender | None = None
         self._slot_base: float | None = None  # when the last env reply of this iteration came
         self._round_k = 0  # neighbour rounds so far in this iteration
         # crash and restart
         self.persister: Persister | None = None
-        self.ckpt_path = checkpoint_path(self.out_dir, i)
+        self.ckpt_path = self.files.agent_checkpoint(i)
         self.restored_from: int | None = None
         self.rejoined_at: int | None = None
         self.skipped: list[int] = []
@@ -163,7 +144,7 @@ class AgentHost:
         msg = P.decode(data, "nb", self.ctx)
         if msg.src != key_src:
             raise P.Rejected("sender", f"envelope src {msg.src} on the link of {key_src}")
-        refused = self.nb_buf.offer((msg.t, P.PHASE_ORDER[msg.phase], msg.rnd), msg.src, msg.body)
+        refused = self.nb_buf.offer((msg.t, PHASE_POSITION[msg.phase], msg.rnd), msg.src, msg.body)
         if refused:
             self.counters.add(refused)
 
@@ -245,7 +226,7 @@ class AgentHost:
         if unknown:
             raise ProcessFailure(f"agent {self.i}: the state machine addressed non-neighbours {sorted(unknown)}",
                                  EXIT_ERROR)
-        pos = (req.t, P.PHASE_ORDER[req.phase], req.rnd)
+        pos = (req.t, PHASE_POSITION[req.phase], req.rnd)
         expected = self.neighbours
         if fm is None:
             deadline = start + self.dl.neighbour_round_timeout_s
@@ -344,7 +325,7 @@ class AgentHost:
         self.log.warning("restarted: restored the checkpoint of iteration %d", c)
 
         def run_over() -> bool:  # the env server has stepped its last iteration (then it declares done/env)
-            return self.env_done_seen or (self.run_dir / "env_server.summary.json").exists()
+            return self.env_done_seen or self.files.env_summary.exists()
 
         def finished() -> None:
             self.log.warning("the run is over: nothing left to take part in")
@@ -394,7 +375,7 @@ class AgentHost:
         if token is None:
             tokens.append(session.liveliness().declare_token(P.alive_from_key(self.rid, self.i, t_join)))
         self.obs_buf.skip_to((t_join - 1, self.cfg.params.horizon))
-        self.nb_buf.skip_to((t_join - 1, max(P.PHASE_ORDER.values()) + 1, 0))
+        self.nb_buf.skip_to((t_join - 1, PHASE_AFTER_LAST, 0))
         self.agent.completed_iterations = t_join - 1
         self.rejoined_at = t_join
         self.log.warning("the run is at iteration %d; sitting out %d..%d, taking part again from %d", t_now,
@@ -408,9 +389,9 @@ class AgentHost:
             ck = load_checkpoint(self.ckpt_path, self.rid, self.i)
         except (ValueError, OSError) as e:
             raise ProcessFailure(f"agent {self.i}: cannot use checkpoint {self.ckpt_path}: {e}", EXIT_CONFIG) from None
-        conf, dict_file = agent_session_config(self.net, self.i, self.neighbours, self.out_dir)
-        reports = JsonlWriter(self.out_dir / f"agent_{self.i}.jsonl")
-        fault_log = JsonlWriter(self.out_dir / f"faults_{self.i}.jsonl")
+        conf, dict_file = agent_session_config(self.net, self.i, self.neighbours, self.files.agents)
+        reports = JsonlWriter(self.files.agent_report(self.i))
+        fault_log = JsonlWriter(self.files.agent_faults(self.i))
         self.persister = Persister()
         self.sender = DelayedSender()
         t0 = time.monotonic()
@@ -454,9 +435,9 @@ class AgentHost:
                 self.persister.line(reports, rec)
                 self.persister.check()
             self.sender.close()  # delayed copies still due go out before this agent says it is done
-            atomic_save_npy(self.out_dir / f"theta_{self.i}.npy", self.agent.theta)
+            atomic_save_npy(self.files.agent_theta(self.i), self.agent.theta)
             if self.agent.theta_at_t_hat is not None:
-                atomic_save_npy(self.out_dir / f"theta_t_hat_{self.i}.npy", self.agent.theta_at_t_hat)
+                atomic_save_npy(self.files.agent_theta_t_hat(self.i), self.agent.theta_at_t_hat)
             self.persister.close()
             if tokens:
                 # Close only once no neighbour still waits for a message of ours (see PROTOCOL.md, "End of run").
@@ -464,7 +445,7 @@ class AgentHost:
                 self._wait_for_neighbours_done()
             self._drain()
             totals = self.counters.total()
-            atomic_write_json(self.out_dir / f"agent_{self.i}.summary.json", {
+            atomic_write_json(self.files.agent_summary(self.i), {
                 "agent": self.i, "t_hat": self.agent.t_hat, "counters": totals,
                 "rejected": rejected_view(totals), "startup_s": self.startup_s, "wall_time_s": time.monotonic() - t0,
                 "restored_from": self.restored_from, "rejoined_at": self.rejoined_at, "skipped": self.skipped,
@@ -522,10 +503,10 @@ def add_agent_flags(p: argparse.ArgumentParser) -> None:
 
 
 def run_agent(run_config: Path, agent: int, run_dir: Path | None = None) -> int:
-    def body(cfg, net, log) -> None:
-        if cfg.algorithm != "distributed":
+    def body(run_file: RunFile, log) -> None:
+        if run_file.cfg.algorithm != "distributed":
             raise ProcessFailure("the multi-process runtime runs algorithm = distributed only", EXIT_CONFIG)
-        host = AgentHost(cfg, net, agent, run_dir or Path(run_config).parent, log)
+        host = AgentHost(run_file, agent, run_dir or Path(run_config).parent, log)
         prof_dir = os.environ.get("MOMARL_PROFILE_DIR")
         if prof_dir:  # development aid: cProfile of this agent process
             import cProfile

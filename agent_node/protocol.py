@@ -17,20 +17,20 @@ on that key), `range` (t, h, round or array values out of range).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator, model_validator
 
-from coordinator_free.agent import PHASE_ALG2, PHASE_GRAM, PHASE_RELAY
+from coordinator_free.graph import khop
+from coordinator_free.schedule import PHASE_ALG2, PHASE_RELAY, MessageSchedule, action_dtype, state_dtype
 
 from . import wire
 
 PROTOCOL_VERSION = wire.PROTOCOL_VERSION
 ENV_SENDER = -1
-PHASE_ORDER = {PHASE_RELAY: 0, PHASE_ALG2: 1, PHASE_GRAM: 1}
 REJECT_REASONS = ("oversized", "not_msgpack", "version", "run_id", "schema", "sender", "range", "key")
 
 
@@ -158,53 +158,26 @@ class Context:
     n_objectives: int  # M
     n_states: int
     n_actions: int
-    state_dtype: np.dtype
-    relay_rounds: int  # kappa (hops)
-    relay_repeats: int  # rounds per hop
-    consensus_protocol: str  # metropolis or ratio
-    consensus_phase: str  # alg2 or gram
-    consensus_rounds_total: int  # K_lambda * L (alg2) or L (gram)
     me: int  # receiver id (ENV_SENDER for the env server)
-    # relay_expect[(src, hop)] = agents whose trajectories src may send me in relay hop `hop`
-    relay_expect: dict[tuple[int, int], frozenset[int]] = field(default_factory=dict)
+    schedule: MessageSchedule  # the core's message schedule (phases, rounds, relay plan, dtypes) as seen by `me`
     max_bytes: int = 1 << 20
 
 
-def action_dtype(n_actions: int) -> np.dtype:
-    return np.dtype(np.uint8) if n_actions <= 256 else np.dtype(np.int32)
-
-
-def state_dtype(n_states: int) -> np.dtype:
-    # the same rule as DistributedAgent._state_dtype
-    return np.dtype(np.uint8) if n_states <= 256 else np.dtype(np.int32)
-
-
-def make_context(cfg, spec, run_id: str, me: int, relay_expect=None, max_bytes: int | None = None,
-                 graph=None) -> Context:
-    """cfg: RunConfig; spec: EnvSpec; me: the receiver (ENV_SENDER for the env server)."""
+def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, graph=None) -> Context:
+    """cfg: RunConfig; spec: EnvSpec; me: the receiver (ENV_SENDER for the env server); graph: needed for an agent
+    (its relay expectations and the message-size bound of its neighbourhood)."""
     p = cfg.params
-    phase = PHASE_ALG2 if p.consensus == "algorithm2" else PHASE_GRAM
-    total = p.k_lambda * p.consensus_rounds if phase == PHASE_ALG2 else p.consensus_rounds
     e, h, m = p.episodes, p.horizon, spec.n_objectives
     if max_bytes is None:
-        n_traj = spec.n_agents if graph is None or me < 0 else len(_khop(graph, me, p.kappa))
+        n_traj = spec.n_agents if graph is None or me < 0 else len(khop(graph, me, p.kappa))
         traj = e * h * 4 + p.critic_episodes * h * m * 8 + 128
         max_bytes = 2 * (n_traj * traj + e * (8 + 8 * m) + (m * m * 8) + 4096)
+    schedule = MessageSchedule.of(p, spec.n_local_states, spec.n_local_actions, graph, me if me >= 0 else None)
     return Context(
         run=run_id, n_agents=spec.n_agents, iterations=p.iterations, episodes=e,
         critic_episodes=p.critic_episodes, horizon=h, n_objectives=m, n_states=spec.n_local_states,
-        n_actions=spec.n_local_actions, state_dtype=state_dtype(spec.n_local_states), relay_rounds=p.kappa,
-        relay_repeats=int(getattr(p, "relay_repeats", 1)),
-        consensus_protocol=str(getattr(p, "consensus_protocol", "metropolis")),
-        consensus_phase=phase, consensus_rounds_total=total, me=me, relay_expect=dict(relay_expect or {}),
-        max_bytes=max_bytes,
+        n_actions=spec.n_local_actions, me=me, schedule=schedule, max_bytes=max_bytes,
     )
-
-
-def _khop(graph, i, kappa):
-    from coordinator_free.graph import khop
-
-    return khop(graph, i, kappa)
 
 
 # ----------------------------------------------------------------------------- schemas
@@ -266,18 +239,19 @@ class NeighbourMsg(_Envelope):
     @model_validator(mode="after")
     def _body(self, info: ValidationInfo) -> NeighbourMsg:
         c = _ctx(info)
+        sch = c.schedule
         if self.dst != c.me:
             raise ValueError(f"dst {self.dst} is not this agent ({c.me})")
         if self.phase == PHASE_RELAY:
-            if not 0 <= self.rnd < c.relay_rounds * c.relay_repeats:
-                raise ValueError(f"relay round {self.rnd} outside 0..{c.relay_rounds * c.relay_repeats - 1}")
+            if not 0 <= self.rnd < sch.relay_rounds:
+                raise ValueError(f"relay round {self.rnd} outside 0..{sch.relay_rounds - 1}")
             if self.body is not None:
-                _relay_body(self.body, c, c.relay_expect.get((self.src, self.rnd // c.relay_repeats), frozenset()))
+                _relay_body(self.body, c, sch.relay_expect.get((self.src, self.rnd // sch.relay_repeats), frozenset()))
         else:
-            if self.phase != c.consensus_phase:
-                raise ValueError(f"phase {self.phase} is not this run's consensus ({c.consensus_phase})")
-            if not 0 <= self.rnd < c.consensus_rounds_total:
-                raise ValueError(f"round {self.rnd} outside 0..{c.consensus_rounds_total - 1}")
+            if self.phase != sch.consensus_phase:
+                raise ValueError(f"phase {self.phase} is not this run's consensus ({sch.consensus_phase})")
+            if not 0 <= self.rnd < sch.consensus_rounds:
+                raise ValueError(f"round {self.rnd} outside 0..{sch.consensus_rounds - 1}")
             if self.body is not None:
                 _consensus_body(self.body, c, self.phase)
         return self
@@ -291,7 +265,7 @@ def _relay_body(body: dict, c: Context, allowed: frozenset[int]) -> None:
             raise ValueError(f"trajectory of agent {j!r:.20} may not come over this link in this round")
         if not isinstance(tr, dict) or set(tr) != {"s", "r"}:
             raise ValueError(f"trajectory of {j} must be {{'s', 'r'}}")
-        _array(tr["s"], f"traj[{j}].s", c.state_dtype, (c.episodes, c.horizon), upper=c.n_states)
+        _array(tr["s"], f"traj[{j}].s", c.schedule.state_dtype, (c.episodes, c.horizon), upper=c.n_states)
         _array(tr["r"], f"traj[{j}].r", np.dtype(np.float64), (c.critic_episodes, c.horizon, c.n_objectives),
                finite=True)
     if "have" in body:
@@ -304,7 +278,7 @@ def _relay_body(body: dict, c: Context, allowed: frozenset[int]) -> None:
 def _consensus_body(body: dict, c: Context, phase: str) -> None:
     m = c.n_objectives
     key, shape = ("y", (m,)) if phase == PHASE_ALG2 else ("G", (m, m))
-    if c.consensus_protocol == "ratio":
+    if c.schedule.consensus_protocol == "ratio":
         if set(body) != {"sy", "sz"}:
             raise ValueError("ratio consensus body must be {'sy', 'sz'}")
         _array(body["sy"], "sy", np.dtype(np.float64), shape, finite=True)
@@ -333,7 +307,7 @@ class ActMsg(_Envelope):
             if self.a is not None:
                 raise ValueError("h = -1 carries no actions")
         else:
-            _array(self.a, "a", action_dtype(c.n_actions), (c.episodes,), upper=c.n_actions)
+            _array(self.a, "a", c.schedule.action_dtype, (c.episodes,), upper=c.n_actions)
         return self
 
 
@@ -353,7 +327,7 @@ class ObsMsg(_Envelope):
             raise ValueError(f"dst {self.dst} is not this agent ({c.me})")
         if not -1 <= self.h < c.horizon:
             raise ValueError(f"h = {self.h} outside -1..H-1")
-        _array(self.s, "s", c.state_dtype, (c.episodes,), upper=c.n_states)
+        _array(self.s, "s", c.schedule.state_dtype, (c.episodes,), upper=c.n_states)
         if self.h < 0:
             if self.r is not None:
                 raise ValueError("h = -1 carries no rewards")

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import io
-import json
 import logging
 import os
 import queue
@@ -15,6 +13,9 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+
+from .config import UserError
+from .netconfig import read_run_config
 
 PARENT_ENV = "MOMARL_PARENT_PID"
 
@@ -182,117 +183,20 @@ def rejected_view(counts: dict[str, int]) -> dict[str, int]:
     return {k.removeprefix("rejected."): v for k, v in counts.items() if k.startswith("rejected.")}
 
 
-class JsonlWriter:
-    """Append-only JSON lines. Each line goes to the file in one write() call (a killed process leaves whole
-    lines only) and is fsynced (fsync=True). Opening cuts a torn last line (no final newline, e.g. after a
-    power loss) so that appending continues on a line boundary."""
-
-    def __init__(self, path: Path, fsync: bool = True):
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.path = path
-        self.fsync = fsync
-        self._fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
-        _cut_torn_tail(self._fd)
-
-    def write(self, rec: dict) -> None:
-        data = (json.dumps(rec) + "\n").encode()
-        view = memoryview(data)
-        while view:
-            view = view[os.write(self._fd, view):]
-        if self.fsync:
-            os.fsync(self._fd)
-
-    def close(self) -> None:
-        if self._fd >= 0:
-            os.close(self._fd)
-            self._fd = -1
-
-
-def _cut_torn_tail(fd: int) -> None:
-    size = os.fstat(fd).st_size
-    if size == 0 or os.pread(fd, 1, size - 1) == b"\n":
-        return
-    pos = size
-    while pos > 0:
-        start = max(0, pos - 65536)
-        chunk = os.pread(fd, pos - start, start)
-        k = chunk.rfind(b"\n")
-        if k >= 0:
-            os.ftruncate(fd, start + k + 1)
-            return
-        pos = start
-    os.ftruncate(fd, 0)
-
-
-def read_jsonl(path: Path) -> list[dict]:
-    """The complete lines of a JSON-lines file ([] if absent); a torn last line is ignored."""
-    try:
-        data = Path(path).read_bytes()
-    except FileNotFoundError:
-        return []
-    lines = data.split(b"\n")
-    return [json.loads(x) for x in lines[:-1] if x.strip()]
-
-
-class JsonlTail:
-    """Reads the complete JSON lines appended to a file since the last call (a torn last line waits)."""
-
-    def __init__(self, path: Path):
-        self.path, self.offset, self.partial = Path(path), 0, b""
-
-    def read(self) -> list[dict]:
-        try:
-            with open(self.path, "rb") as f:
-                f.seek(self.offset)
-                data = f.read()
-        except FileNotFoundError:
-            return []
-        self.offset += len(data)
-        *lines, self.partial = (self.partial + data).split(b"\n")
-        return [json.loads(x) for x in lines if x.strip()]
-
-
-def atomic_write(path: Path, data: bytes, mode: int = 0o644) -> None:
-    """Write via a temporary file, fsync and rename, so a crash never leaves a half-written file."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_save_npy(path: Path, arr: np.ndarray) -> None:
-    buf = io.BytesIO()
-    np.save(buf, np.asarray(arr))
-    atomic_write(path, buf.getvalue())
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    atomic_write(path, (json.dumps(obj, indent=2, default=str) + "\n").encode())
-
-
 def run_process(log_name: str, label: str, run_config: Path, body) -> int:
     """The frame every runtime process shares: logging, signal handlers, parent watchdog, Zenoh runtime and the
-    run config; body(cfg, net, log) does the work. A ProcessFailure becomes one error line and its exit status,
+    run config; body(run_file, log) does the work. A ProcessFailure becomes one error line and its exit status,
     anything else a logged traceback and EXIT_ERROR."""
     log = setup_logging(log_name)
     install_signal_handlers()
     start_parent_watchdog()
     configure_zenoh_runtime()
     try:
-        from launch.config import ConfigError
-
-        from .netconfig import read_run_config
-
         try:
-            cfg, net = read_run_config(run_config)
-        except ConfigError as e:
+            run_file = read_run_config(run_config)
+        except UserError as e:
             raise ProcessFailure(str(e), EXIT_CONFIG) from None
-        body(cfg, net, log)
+        body(run_file, log)
         return EXIT_OK
     except ProcessFailure as e:
         log.error("%s", e)

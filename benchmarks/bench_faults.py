@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
+from _common import ROOT, command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
 
 NAME = "bench_faults"
 DROPS = (0.0, 0.1, 0.3, 0.5)
@@ -47,9 +47,10 @@ LAUNCH_PARAMS = {"k_lambda": 2, "consensus_rounds": 10}
 
 # ----------------------------------------------------------------------------- 1. in-process
 def inprocess_job(job: dict) -> dict:
+    from agent_node.config import EnvConfig
     from agent_node.faults import FaultConfig, LinkFaults
     from coordinator_free.params import AlgorithmParams
-    from launch.config import EnvConfig, build_env
+    from env_server.factory import build_env
     from launch.engine import DistributedEngine
     from launch.run import final_evaluation
 
@@ -164,7 +165,8 @@ def summarize(results: list[dict], groups: list[tuple[str, str, int, tuple]], L:
 def launched_run(tmp: Path, name: str, drop: float, delay_ms: float, protocol: str, T: int) -> dict:
     import json
 
-    from agent_node.testing import LaunchedRun
+    sys.path.insert(0, str(ROOT / "tests"))
+    from zenoh_tools import LaunchedRun
 
     cfg = tmp / f"{name}.toml"
     cfg.write_text("[params]\n" + "".join(f"{k} = {v}\n" for k, v in {**LAUNCH_PARAMS, "iterations": T}.items())

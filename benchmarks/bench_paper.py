@@ -41,9 +41,10 @@ from _common import (  # noqa: E402
     welch_ci95,
 )
 
+from agent_node.config import RunConfig  # noqa: E402
 from coordinator_free.params import AlgorithmParams  # noqa: E402
+from env_server.factory import build_env  # noqa: E402
 from env_server.rollout import monte_carlo_returns  # noqa: E402
-from launch.config import RunConfig, build_env  # noqa: E402
 from launch.run import train  # noqa: E402
 
 NAME = "bench_paper"

@@ -61,8 +61,9 @@ def worker(algorithm: str, n: int, kappa: int, warmup: int, min_iters: int, min_
     if gc_mode == "off":
         gc.disable()  # diagnostic only: how much of the cost is Python's cyclic garbage collector
 
+    from agent_node.config import EnvConfig
     from coordinator_free.params import AlgorithmParams
-    from launch.config import EnvConfig, build_env
+    from env_server.factory import build_env
     from launch.engine import CentralizedEngine, DistributedEngine
 
     rss_imports = rss_mb()

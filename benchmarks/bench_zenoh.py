@@ -27,10 +27,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the floor and ping-pong tools
 
+from zenoh_tools import TOOL, run_floor, run_tool  # noqa: E402
+
+from agent_node.config import load_config  # noqa: E402
 from agent_node.netconfig import free_ports  # noqa: E402
-from agent_node.testing import run_floor, run_tool  # noqa: E402
-from launch.config import load_config  # noqa: E402
 from launch.launch import LaunchOptions, launch  # noqa: E402
 from launch.run import train  # noqa: E402
 
@@ -56,7 +58,7 @@ def run_train(out: Path, name: str, n: int, iterations: int, extra: dict | None 
 def pingpong(count: int = 2000, size: int = 128) -> dict:
     a, b = free_ports(2)
     la, lb = f"tcp/127.0.0.1:{a}", f"tcp/127.0.0.1:{b}"
-    pong = subprocess.Popen([sys.executable, "-m", "agent_node.testing", "pingpong", "--role", "pong", "--listen", lb,
+    pong = subprocess.Popen([sys.executable, str(TOOL), "pingpong", "--role", "pong", "--listen", lb,
                              "--connect", la], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     try:

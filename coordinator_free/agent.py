@@ -33,10 +33,11 @@ from .actor import policy_gradient_estimate
 from .consensus import RatioConsensus, metropolis_step
 from .critic import SparseLinearQ
 from .features import OneHotFeatures
-from .graph import Graph, hop_distances, khop, metropolis_row
+from .graph import Graph, khop, metropolis_row
 from .minnorm import frank_wolfe_update, frank_wolfe_weights, min_norm_weights
 from .params import AlgorithmParams
 from .policy import exploration_policy, sample_actions, softmax_policy
+from .schedule import PHASE_ALG2, PHASE_GRAM, PHASE_RELAY, relay_plan, state_dtype
 
 # Seed-sequence spawn keys: one independent stream per purpose (and per agent).
 STREAM_ENV = 0
@@ -44,9 +45,6 @@ STREAM_AGENT_ACTIONS = 1
 STREAM_AGENT_INIT = 2
 STREAM_UNIFORM_ITERATE = 3
 
-PHASE_RELAY = "relay"
-PHASE_ALG2 = "alg2"
-PHASE_GRAM = "gram"
 
 
 def agent_rng(seed: int, stream: int, agent_id: int) -> np.random.Generator:
@@ -137,28 +135,8 @@ class DistributedAgent:
         self.last_member_states: np.ndarray | None = None
         self._last_consensus_value: np.ndarray | None = None
         self.completed_iterations = 0
-        self._relay_plan = self._plan_relay()
-        self._state_dtype = np.uint8 if env_spec.n_local_states <= 256 else np.int32
-
-    # ----- relay plan: which trajectories go to which neighbour in which round -----
-    def _plan_relay(self) -> list[dict[int, list[int]]]:
-        """plan[r-1][n] = agents j whose trajectory i sends to neighbour n in round r.
-
-        Flooding restricted to shortest paths: i forwards j to n in round r = d(i, j) + 1 when
-        d(n, j) = d(i, j) + 1 <= kappa, i.e. n needs j (for itself or to pass it on) and i is one
-        hop closer to j. After kappa rounds every agent holds N_i^kappa.
-        """
-        kappa = self.params.kappa
-        d_i = hop_distances(self.graph, self.id, kappa)
-        d_n = {n: hop_distances(self.graph, n, kappa) for n in self.neighbours}
-        plan: list[dict[int, list[int]]] = [dict() for _ in range(kappa)]
-        for j, dij in sorted(d_i.items()):
-            if dij >= kappa:
-                continue
-            for n in self.neighbours:
-                if d_n[n].get(j) == dij + 1:
-                    plan[dij].setdefault(n, []).append(j)
-        return plan
+        self._relay_plan = relay_plan(graph, agent_id, params.kappa)  # the schedule's, shared with the hosts
+        self._state_dtype = state_dtype(env_spec.n_local_states)
 
     # ----- helpers -----
     def _act(self, states: np.ndarray) -> np.ndarray:

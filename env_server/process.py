@@ -2,8 +2,8 @@
 
     momarl env-server --run-config RUN_DIR/run_config.json      (or python -m env_server.process ...)
 
-It owns the environment (launch.config.build_env) and the same EnvServerCore the in-process engine
-uses (launch.engine.make_env_server: same RNG stream, hence the same trajectories). For every step
+It owns the environment (env_server.factory.build_env) and the same EnvServerCore the in-process engine
+uses (env_server.factory.make_env_server: same RNG stream, hence the same trajectories). For every step
 it waits for every agent's action (deadline), steps the joint transition once for all E episodes
 and sends each agent one message with only its own local states and rewards. It never relays
 anything between agents. Protocol: docs/PROTOCOL.md.
@@ -22,38 +22,45 @@ from pathlib import Path
 import numpy as np
 
 from agent_node import protocol as P
-from agent_node.netconfig import NetworkConfig, env_session_config, open_session
+from agent_node.config import UserError
+from agent_node.netconfig import RunFile, env_session_config, open_session
+from agent_node.rundir import JsonlWriter, RunDir, atomic_write_json
 from agent_node.runtime import (
+    EXIT_CONFIG,
     EXIT_ENV,
     EXIT_STARTUP,
     Counters,
     Inbox,
-    JsonlWriter,
     ProcessFailure,
     RoundBuffer,
-    atomic_write_json,
     callback_factory,
     rejected_view,
     run_process,
 )
 
+from .factory import build_env, env_spec_of, make_env_server
+
 MAX_FUTURE_ACTS = 1 << 14
 
 
 class EnvServerHost:
-    def __init__(self, cfg, net: NetworkConfig, run_dir: Path, log):
-        from launch.config import build_env
-        from launch.engine import env_spec_of, make_env_server
-
+    def __init__(self, run_file: RunFile, run_dir: Path, log):
+        cfg, net, spec = run_file
         self.cfg, self.net, self.log = cfg, net, log
         self.rid = net.run_id
-        self.env = build_env(cfg.env)
+        try:
+            self.env = build_env(cfg.env)
+        except UserError as e:
+            raise ProcessFailure(str(e), EXIT_CONFIG) from None
         self.spec = env_spec_of(self.env)
+        if self.spec != spec:
+            raise ProcessFailure(f"the run config's env_spec {spec} is not this environment's {self.spec}",
+                                 EXIT_CONFIG)
         self.core = make_env_server(self.env, cfg.params, cfg.seed)
         self.n = cfg.env.n_agents
-        self.ctx = P.make_context(cfg, self.spec, self.rid, P.ENV_SENDER, None, net.max_message_bytes)
+        self.ctx = P.make_context(cfg, self.spec, self.rid, P.ENV_SENDER, net.max_message_bytes)
         self.dl = net.deadlines
-        self.run_dir = Path(run_dir)
+        self.files = RunDir(run_dir)
         self.counters = Counters()
         self.inbox = Inbox()
         self.tokens: set[str] = set()
@@ -112,7 +119,7 @@ class EnvServerHost:
         if all(f"ready/agent/{i}" in self.tokens for i in range(self.n)):
             self.ready_written = True
             startup = time.monotonic() - self.t0
-            atomic_write_json(self.run_dir / "ready.json", {"run_id": self.rid, "agents": self.n,
+            atomic_write_json(self.files.ready, {"run_id": self.rid, "agents": self.n,
                                                             "ready_after_s": startup, "time": time.time()})
             self.log.info("all %d agents ready after %.3f s", self.n, startup)
 
@@ -213,8 +220,8 @@ class EnvServerHost:
     def run(self) -> None:
         import zenoh
 
-        conf, dict_file = env_session_config(self.net, self.run_dir)
-        metrics = JsonlWriter(self.run_dir / "env_metrics.jsonl")
+        conf, dict_file = env_session_config(self.net, self.files.root)
+        metrics = JsonlWriter(self.files.env_metrics)
         session = open_session(conf, dict_file)
         try:
             cb = callback_factory(zenoh)
@@ -237,7 +244,7 @@ class EnvServerHost:
             while (item := self.inbox.get(0.0)) is not None:
                 self._handle(item)
             totals = self.counters.total()
-            atomic_write_json(self.run_dir / "env_server.summary.json", {
+            atomic_write_json(self.files.env_summary, {
                 "counters": totals, "rejected": rejected_view(totals), "wall_time_s": time.monotonic() - self.t0})
             self.log.info("done: %d iterations; rejected %s", self.cfg.params.iterations,
                           rejected_view(totals) or "none")
@@ -253,7 +260,7 @@ def add_env_server_flags(p: argparse.ArgumentParser) -> None:
 
 def run_env_server(run_config: Path, run_dir: Path | None = None) -> int:
     return run_process("env-server", "env-server", run_config,
-                       lambda cfg, net, log: EnvServerHost(cfg, net, run_dir or Path(run_config).parent, log).run())
+                       lambda run_file, log: EnvServerHost(run_file, run_dir or Path(run_config).parent, log).run())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -43,17 +43,19 @@ import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent_node.config import RunConfig, UserError, build_graph_from_config
 from agent_node.netconfig import (
     ENV_PRINCIPAL,
-    RUN_CONFIG_FILE,
     Deadlines,
     NetworkConfig,
     UsrPwdAuth,
     agent_principal,
     write_run_config,
 )
+from agent_node.rundir import RUN_CONFIG_FILE
+from env_server.factory import build_env, env_spec_of
 
-from .config import ConfigError, RunConfig, build_graph_from_config
+from .flags import add_deadline_flags, add_train_flags, deadlines_from_args, load_run_config
 
 DEFAULT_IMAGE = "momarl:latest"
 DEFAULT_MAX_NETWORKS = 30  # Docker's default address pools minus the default bridge (docs/DOCKER.md)
@@ -160,10 +162,10 @@ def to_yaml(obj, indent: int = 0) -> list[str]:
 
 # ----------------------------------------------------------------------------- the compose file
 def plan_networks(graph, mode: str, max_networks: int) -> tuple[str, list[str]]:
-    """-> (per-link or shared, warnings). Raises ConfigError for per-link above the limit."""
+    """-> (per-link or shared, warnings). Raises UserError for per-link above the limit."""
     need = len(graph.edges) + graph.n
     if mode == "per-link" and need > max_networks:
-        raise ConfigError(
+        raise UserError(
             f"--network-mode per-link needs {need} networks ({len(graph.edges)} edges + {graph.n} agent-env links) "
             f"but --max-networks is {max_networks} (Docker's default address pools allow {DEFAULT_MAX_NETWORKS}); use "
             "--network-mode shared "
@@ -203,27 +205,27 @@ def _prepare_script(run_name: str, extra_files: list[str]) -> str:
 
 
 def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig, ComposeResult, list[str]]:
-    """-> (compose dict, run config, network config, result, header comment lines). Raises ConfigError."""
+    """-> (compose dict, run config, network config, result, header comment lines). Raises UserError."""
     cfg = opts.run
     if cfg.algorithm != "distributed":
-        raise ConfigError("momarl compose runs algorithm = distributed only (use `momarl train` for centralized)")
+        raise UserError("momarl compose runs algorithm = distributed only (use `momarl train` for centralized)")
     if cfg.faults.crashes:
-        raise ConfigError("faults.crashes (scheduled SIGKILL + restart) needs `momarl launch`'s supervisor; with "
+        raise UserError("faults.crashes (scheduled SIGKILL + restart) needs `momarl launch`'s supervisor; with "
                           "compose, crash an agent with `docker kill` and restart it with `docker start` (it resumes "
                           "from its checkpoint), or let --restart on-failure restart crashed processes")
     if opts.network_mode not in NETWORK_MODES:
-        raise ConfigError(f"--network-mode must be one of {', '.join(NETWORK_MODES)}")
+        raise UserError(f"--network-mode must be one of {', '.join(NETWORK_MODES)}")
     if opts.restart not in RESTART_POLICIES and not re.fullmatch(r"on-failure:\d+", opts.restart):
-        raise ConfigError(f"--restart must be one of {', '.join(RESTART_POLICIES)} or on-failure:N")
+        raise UserError(f"--restart must be one of {', '.join(RESTART_POLICIES)} or on-failure:N")
     if opts.max_networks < 0:
-        raise ConfigError("--max-networks must be >= 0")
+        raise UserError("--max-networks must be >= 0")
     if opts.eval_episodes < 1:
-        raise ConfigError("--eval-episodes must be >= 1")
+        raise UserError("--eval-episodes must be >= 1")
     graph = build_graph_from_config(cfg.env)  # also reads an edges file
     n = graph.n
     run_name = cfg.run_name or default_run_name(cfg)
     if not _RUN_ID.match(run_name):
-        raise ConfigError(f"--run-name must match {_RUN_ID.pattern} for a compose run, got {run_name!r}")
+        raise UserError(f"--run-name must match {_RUN_ID.pattern} for a compose run, got {run_name!r}")
     mode, warnings = plan_networks(graph, opts.network_mode, opts.max_networks)
     auth = opts.auth if opts.auth is not None else mode == "shared"
     if mode == "shared" and not auth:
@@ -325,7 +327,7 @@ def write_compose(opts: ComposeOptions) -> ComposeResult:
     cdir.mkdir(parents=True, exist_ok=True)
     if opts.run.env.graph == "edges":
         (cdir / "edges.txt").write_text(Path(opts.run.env.edges_file).read_text())
-    write_run_config(cdir / RUN_CONFIG_FILE, run_cfg, net)
+    write_run_config(cdir / RUN_CONFIG_FILE, run_cfg, net, env_spec_of(build_env(opts.run.env)))
     if not net.auth_on:  # nothing secret in it; the checked-in copy is 0644 too (git keeps no modes)
         (cdir / RUN_CONFIG_FILE).chmod(0o644)
     tmp = out.with_name(out.name + ".tmp")
@@ -336,8 +338,6 @@ def write_compose(opts: ComposeOptions) -> ComposeResult:
 
 # ----------------------------------------------------------------------------- command line
 def add_compose_flags(p: argparse.ArgumentParser) -> None:
-    from .cli import add_train_flags
-
     add_train_flags(p)
     p.add_argument("--image", default=DEFAULT_IMAGE, help=f"image of every service (default {DEFAULT_IMAGE})")
     p.add_argument("--output", "-o", type=Path, default=Path("docker-compose.yml"),
@@ -354,24 +354,17 @@ def add_compose_flags(p: argparse.ArgumentParser) -> None:
                    help=f"networks the engine can create (default {DEFAULT_MAX_NETWORKS}: Docker's default pools)")
     p.add_argument("--auth", action=argparse.BooleanOptionalAction, default=None,
                    help="Zenoh usrpwd authentication (default: on with a shared network only)")
-    p.add_argument("--env-step-timeout", type=float,
-                   help="env server: wait (s) for late actions of a step (default 30); agents: 2x + 1 s for a reply")
-    p.add_argument("--neighbour-timeout", type=float, help="deadline (s) for one neighbour round (default 10)")
-    p.add_argument("--startup-timeout", type=float, help="deadline (s) for all processes to be up (default 60)")
+    add_deadline_flags(p)
     p.add_argument("--restart", default="no",
                    help="restart policy of the env-server and agent services: no (default), on-failure[:N], ...")
 
 
 def options_from_args(args, argv: list[str] | None = None) -> ComposeOptions:
-    from .cli import _train_overrides
-    from .config import load_config
-    from .launch import deadlines_from_args
-
-    if args.out is not None and args.runs_dir is not None and args.out != args.runs_dir:
-        raise ConfigError("--out and --runs-dir name the same folder; give one")
-    runs_dir = args.runs_dir or args.out or Path("runs")
-    args.out = None  # the run config holds the containers' path
-    cfg = load_config(args.config, _train_overrides(args))
+    if args.cfg__out is not None and args.runs_dir is not None and args.cfg__out != args.runs_dir:
+        raise UserError("--out and --runs-dir name the same folder; give one")
+    runs_dir = args.runs_dir or args.cfg__out or Path("runs")
+    args.cfg__out = None  # the run config holds the containers' path
+    cfg = load_run_config(args)
     opts = ComposeOptions(run=cfg, image=args.image, output=args.output, config_dir=args.config_dir,
                           runs_dir=runs_dir, network_mode=args.network_mode, max_networks=args.max_networks,
                           auth=args.auth, deadlines=deadlines_from_args(args), eval_episodes=args.eval_episodes,

@@ -14,18 +14,10 @@ import numpy as np
 
 from agent_node.faults import FaultConfig, FaultModel, FaultTally
 from agent_node.transport import InMemoryTransport
-from coordinator_free.agent import (
-    STREAM_ENV,
-    DistributedAgent,
-    EnvRequest,
-    EnvResponse,
-    EnvSpec,
-    NeighbourRequest,
-    agent_rng,
-)
+from coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, NeighbourRequest
 from coordinator_free.centralized import CentralizedMOAC
 from coordinator_free.params import AlgorithmParams
-from env_server.server import EnvServerCore
+from env_server.factory import env_spec_of, make_env_server
 
 
 @dataclass
@@ -84,15 +76,6 @@ def consensus_disagreement(values: list) -> float:
     mean = v.mean(axis=0)
     scale = float(np.abs(mean).max())
     return float(np.abs(v - mean).max() / scale) if scale > 0 else 0.0
-
-
-def env_spec_of(env) -> EnvSpec:
-    return EnvSpec(env.n_agents, env.n_local_states, env.n_local_actions, tuple(float(g) for g in env.gamma))
-
-
-def make_env_server(env, params: AlgorithmParams, seed: int) -> EnvServerCore:
-    return EnvServerCore(env, params.episodes, params.horizon, slice(params.critic_episodes, None),
-                         agent_rng(seed, STREAM_ENV, 0))
 
 
 class LockstepError(RuntimeError):

@@ -21,11 +21,13 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from .cli import UserError
-from .config import EnvConfig, RunConfig, _format_validation_error, build_env
+from agent_node.config import EnvConfig, RunConfig, UserError, format_validation_error
+from agent_node.rundir import RunDir
+from coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
+from env_server.factory import build_env
+from env_server.rollout import monte_carlo_returns
 
 EXACT_MAX_AGENTS = 4
-POLICY_FILE = "policy.npz"
 N_LOCAL_STATES = 18
 N_LOCAL_ACTIONS = 4
 
@@ -59,9 +61,9 @@ class LoadedPolicy:
 def resolve_policy_path(path: Path) -> Path:
     path = Path(path)
     if path.is_dir():
-        p = path / POLICY_FILE
+        p = RunDir(path).policy
         if not p.is_file():
-            raise UserError(f"{path} is a directory without {POLICY_FILE} (not a finished run directory?)")
+            raise UserError(f"{path} is a directory without {p.name} (not a finished run directory?)")
         return p
     if not path.exists():
         raise UserError(f"no such file or directory: {path}")
@@ -118,7 +120,7 @@ def load_policy(path: Path) -> LoadedPolicy:
         try:
             config = RunConfig.model_validate_json(text)
         except ValidationError as e:
-            raise UserError(f"{p}: invalid config_json: {_format_validation_error(e)}") from None
+            raise UserError(f"{p}: invalid config_json: {format_validation_error(e)}") from None
         if config.env.n_agents != theta.shape[0]:
             raise UserError(f"{p}: theta has N = {theta.shape[0]} agents but its config_json says "
                             f"n_agents = {config.env.n_agents}")
@@ -132,8 +134,6 @@ def env_config_of(policy: LoadedPolicy) -> EnvConfig:
 
 
 def monte_carlo(env, theta: np.ndarray, episodes: int, seed: int) -> dict:
-    from env_server.rollout import monte_carlo_returns
-
     res = monte_carlo_returns(env, theta, episodes=episodes, horizon=None, seed=seed)
     out: dict = {"episodes": episodes, "seed": seed}
     for k, v in res.items():
@@ -151,8 +151,6 @@ def monte_carlo(env, theta: np.ndarray, episodes: int, seed: int) -> dict:
 
 
 def exact_evaluation(env, theta: np.ndarray) -> dict:
-    from coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
-
     n = theta.shape[0]
     if n > EXACT_MAX_AGENTS:
         raise UserError(f"--exact needs N <= {EXACT_MAX_AGENTS} agents (the joint state space grows like "
@@ -174,7 +172,7 @@ def exact_evaluation(env, theta: np.ndarray) -> dict:
 
 
 def evaluate_policy(cfg: EvaluateConfig) -> dict:
-    """The whole evaluation as a JSON-ready dict (raises UserError / ConfigError on bad input)."""
+    """The whole evaluation as a JSON-ready dict (raises UserError / UserError on bad input)."""
     if cfg.episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {cfg.episodes}")
     if cfg.seed < 0:

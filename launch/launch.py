@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import signal
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -31,20 +30,18 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node.netconfig import RUN_CONFIG_FILE, Deadlines, default_network, write_run_config
-from agent_node.runtime import PARENT_ENV, JsonlTail
+from agent_node.config import RunConfig, UserError
+from agent_node.netconfig import Deadlines, default_network, read_run_config, write_run_config
+from agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_write_json
+from env_server.factory import build_env, env_spec_of
 
-from .config import ConfigError, RunConfig, build_env
 from .engine import IterationRecord, build_iteration_record
-from .run import MetricsWriter, atomic_write_json, final_evaluation, prepare_run_dir, save_policy
-from .supervise import Supervisor
+from .flags import add_deadline_flags, add_train_flags, check_eval_episodes, deadlines_from_args, load_run_config
+from .procs import Child, LaunchError, ProcessGroup
+from .run import MetricsWriter, final_evaluation, prepare_run_dir, save_policy
+from .supervise import Supervisor, write_fault_history
 
 POLL_S = 0.02
-TERM_GRACE_S = 3.0
-
-
-class LaunchError(RuntimeError):
-    """A process of the run failed (or the run did not get ready); the message names it."""
 
 
 @dataclass
@@ -60,45 +57,14 @@ class LaunchOptions:
     restart_agents: int = 0  # restarts of a crashed agent process before the run fails (launch.supervise)
 
 
-@dataclass
-class Child:
-    name: str
-    argv: list[str]
-    log_path: Path
-    proc: subprocess.Popen | None = None
-
-    @property
-    def pid(self) -> int | None:
-        return None if self.proc is None else self.proc.pid
-
-    def describe_exit(self, rc: int) -> str:
-        if rc < 0:
-            try:
-                sig = signal.Signals(-rc).name
-            except ValueError:
-                sig = str(-rc)
-            how = f"was killed by {sig}"
-        else:
-            how = f"exited with status {rc}"
-        tail = last_lines(self.log_path, 3)
-        return f"{self.name} (pid {self.pid}) {how}; log {self.log_path}" + (f":\n{tail}" if tail else "")
-
-
-def last_lines(path: Path, n: int) -> str:
-    try:
-        lines = Path(path).read_text(errors="replace").strip().splitlines()
-    except OSError:
-        return ""
-    return "\n".join("    " + ln for ln in lines[-n:])
-
-
 class MetricsMerger:
     """Joins the env server's line and the N agent reports of each iteration into one IterationRecord."""
 
     def __init__(self, run_dir: Path, n: int):
         self.n = n
-        self.env_tail = JsonlTail(run_dir / "env_metrics.jsonl")
-        self.agent_tails = [JsonlTail(run_dir / "agents" / f"agent_{i}.jsonl") for i in range(n)]
+        files = RunDir(run_dir)
+        self.env_tail = JsonlTail(files.env_metrics)
+        self.agent_tails = [JsonlTail(files.agent_report(i)) for i in range(n)]
         self.env: dict[int, dict] = {}
         self.agents: dict[int, dict[int, dict]] = {}
         self.next_t = 1
@@ -175,77 +141,13 @@ def _sum_dicts(ds: list[dict]) -> dict:
     return out
 
 
-class ProcessGroup:
-    """The run's child processes; each in its own process group, all ended together."""
-
-    def __init__(self, children: list[Child]):
-        self.children = children
-        self._logs = []
-
-    def start(self) -> None:
-        for c in self.children:
-            self.start_child(c)
-
-    def start_child(self, c: Child, append: bool = False) -> None:
-        """Start (or, append=True, restart with the same command, appending to its log) one child."""
-        env = dict(os.environ)
-        env[PARENT_ENV] = str(os.getpid())
-        env["PYTHONUNBUFFERED"] = "1"
-        c.log_path.parent.mkdir(parents=True, exist_ok=True)
-        log = open(c.log_path, "ab" if append else "wb")
-        self._logs.append(log)
-        c.proc = subprocess.Popen(c.argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                  start_new_session=True, env=env)
-
-    def write_pids(self) -> None:
-        if self.children:
-            atomic_write_json(self.children[0].log_path.parent.parent / "pids.json",
-                              {c.name: c.pid for c in self.children})
-
-    def failed(self) -> tuple[Child, int] | None:
-        for c in self.children:
-            rc = c.proc.poll() if c.proc is not None else None
-            if rc not in (None, 0):
-                return c, rc
-        return None
-
-    def all_done(self) -> bool:
-        return all(c.proc is not None and c.proc.poll() == 0 for c in self.children)
-
-    def kill_all(self) -> None:
-        live = [c for c in self.children if c.proc is not None]
-        for c in live:
-            _killpg(c.proc.pid, signal.SIGTERM)
-        deadline = time.monotonic() + TERM_GRACE_S
-        for c in live:
-            try:
-                c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
-        for c in live:
-            _killpg(c.proc.pid, signal.SIGKILL)  # also whatever is left of a group whose leader exited
-            try:
-                c.proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                pass
-        for log in self._logs:
-            log.close()
-        self._logs = []
-
-
-def _killpg(pgid: int, sig: int) -> None:
-    try:
-        os.killpg(pgid, sig)
-    except (ProcessLookupError, PermissionError):
-        pass
-
-
 def children_for(run_dir: Path, n: int, python: str) -> list[Child]:
-    rc = str(run_dir / RUN_CONFIG_FILE)
-    logs = run_dir / "logs"
-    out = [Child("env_server", [python, "-m", "env_server.process", "--run-config", rc], logs / "env_server.log")]
+    files = RunDir(run_dir)
+    rc = str(files.run_config)
+    out = [Child("env_server", [python, "-m", "env_server.process", "--run-config", rc],
+                 files.process_log("env_server"))]
     out += [Child(f"agent_{i}", [python, "-m", "agent_node", "--run-config", rc, "--agent", str(i)],
-                  logs / f"agent_{i}.log") for i in range(n)]
+                  files.process_log(f"agent_{i}")) for i in range(n)]
     return out
 
 
@@ -254,20 +156,21 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     cfg = opts.run
     if cfg.algorithm != "distributed":
         raise LaunchError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
-    build_env(cfg.env)  # fails early on a bad graph, before any process starts
+    spec = env_spec_of(build_env(cfg.env))  # also fails early on a bad graph, before any process starts
     n = cfg.env.n_agents
     run_dir = prepare_run_dir(cfg)
+    files = RunDir(run_dir)
     net = default_network(n, run_id=opts.run_id, host=opts.host, auth=opts.auth, deadlines=opts.deadlines,
                           express=opts.express)
-    write_run_config(run_dir / RUN_CONFIG_FILE, cfg, net)
+    write_run_config(files.run_config, cfg, net, spec)
     log(f"run directory: {run_dir}")
     log(f"config: {cfg.model_dump_json()}")
     group = ProcessGroup(children_for(run_dir, n, opts.python))
     merger = MetricsMerger(run_dir, n)
     sup = Supervisor(run_dir, cfg, group, opts.restart_agents, log)
     merger.gone = sup.gone
-    writer = MetricsWriter(run_dir / "metrics.jsonl")
-    net_writer = MetricsWriter(run_dir / "net_metrics.jsonl")
+    writer = MetricsWriter(files.metrics)
+    net_writer = JsonlWriter(files.net_metrics)
     bar = None
     if cfg.progress:
         from tqdm import tqdm
@@ -279,16 +182,16 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     spawned_epoch = time.time()
     try:
         group.start()
-        atomic_write_json(run_dir / "pids.json", {c.name: c.pid for c in group.children})
+        atomic_write_json(files.pids, {c.name: c.pid for c in group.children})
         while True:
             sup.check(ready_at is not None)  # failures (restart policy), the crash schedule
             if ready_at is None:
-                if (run_dir / "ready.json").exists():
+                if files.ready.exists():
                     ready_at = time.perf_counter() - start
                     log(f"all {n} agents and the env server ready after {ready_at:.2f} s")
                 elif time.monotonic() > ready_deadline:
                     raise LaunchError(f"the run was not ready within {opts.deadlines.startup_timeout_s:.0f} s; "
-                                      f"see {run_dir / 'logs'}")
+                                      f"see {files.logs}")
             new_env, records, nets = merger.poll()
             sup.iterations_done([rec.t for rec in records])
             for rec, netrec in zip(records, nets, strict=True):
@@ -335,15 +238,12 @@ def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | No
     (the last service of a `momarl compose` run). Timings not given are taken from the files (env server's
     wall time, ready.json). Raises LaunchError when the run is incomplete. Returns the summary."""
     run_dir = Path(run_dir)
+    files = RunDir(run_dir)
     if cfg is None:
-        from agent_node.netconfig import read_run_config
-
-        cfg, _ = read_run_config(run_dir / RUN_CONFIG_FILE)
+        cfg = read_run_config(files.run_config).cfg
     n, iterations = cfg.env.n_agents, cfg.params.iterations
-    agents_dir = run_dir / "agents"
-    absent = [p.name for p in [run_dir / "env_metrics.jsonl", run_dir / "env_server.summary.json"]
-              + [agents_dir / f"{stem}_{i}{ext}" for i in range(n)
-                 for stem, ext in (("agent", ".jsonl"), ("theta", ".npy"), ("agent", ".summary.json"))]
+    absent = [p.name for p in [files.env_metrics, files.env_summary]
+              + [p for i in range(n) for p in (files.agent_report(i), files.agent_theta(i), files.agent_summary(i))]
               if not p.exists()]
     if absent:
         raise LaunchError(f"{run_dir} is not a finished run: {', '.join(absent[:6])}"
@@ -354,31 +254,30 @@ def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | No
         if merger.next_t != iterations + 1:
             raise LaunchError(f"{run_dir}: only {merger.next_t - 1} of {iterations} iterations were reported "
                               "by the env server and every agent")
-        for name, lines in (("metrics.jsonl", [r.to_json() for r in records]), ("net_metrics.jsonl", nets)):
-            tmp = run_dir / (name + ".tmp")
-            tmp.unlink(missing_ok=True)  # MetricsWriter appends
-            writer = MetricsWriter(tmp)
+        for path, lines, cls in ((files.metrics, [r.to_json() for r in records], MetricsWriter),
+                                 (files.net_metrics, nets, JsonlWriter)):
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.unlink(missing_ok=True)  # the writer appends
+            writer = cls(tmp)
             for line in lines:
                 writer.write(line)
             writer.close()
-            os.replace(tmp, run_dir / name)
-        from .supervise import write_fault_history
-
+            os.replace(tmp, path)
         write_fault_history(run_dir, n)  # faults.jsonl from agents/faults_<i>.jsonl, if the run had faults
-    if not (run_dir / "config.json").exists():
-        atomic_write_json(run_dir / "config.json", json.loads(cfg.model_dump_json()))
+    if not files.config.exists():
+        atomic_write_json(files.config, json.loads(cfg.model_dump_json()))
     env = build_env(cfg.env)
-    theta = np.stack([np.load(agents_dir / f"theta_{i}.npy") for i in range(n)])
-    t_hat_files = [agents_dir / f"theta_t_hat_{i}.npy" for i in range(n)]
+    theta = np.stack([np.load(files.agent_theta(i)) for i in range(n)])
+    t_hat_files = [files.agent_theta_t_hat(i) for i in range(n)]
     theta_t_hat, t_hat = None, None
     if all(p.exists() for p in t_hat_files):
         theta_t_hat = np.stack([np.load(p) for p in t_hat_files])
-        t_hat = json.loads((agents_dir / "agent_0.summary.json").read_text())["t_hat"]
-    save_policy(run_dir / "policy.npz", theta, cfg, theta_t_hat, t_hat)
+        t_hat = json.loads(files.agent_summary(0).read_text())["t_hat"]
+    save_policy(files.policy, theta, cfg, theta_t_hat, t_hat)
     evaluation = final_evaluation(env, theta, eval_episodes, cfg.seed + 1_000_003)
-    ready = json.loads((run_dir / "ready.json").read_text()) if (run_dir / "ready.json").exists() else {}
+    ready = json.loads(files.ready.read_text()) if files.ready.exists() else {}
     if wall_time_s is None:
-        wall_time_s = float(json.loads((run_dir / "env_server.summary.json").read_text())["wall_time_s"])
+        wall_time_s = float(json.loads(files.env_summary.read_text())["wall_time_s"])
     if startup_s is None:
         startup_s = ready.get("ready_after_s")
     if spawned_epoch is None and ready:
@@ -398,18 +297,19 @@ def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | No
         "startup_to_first_step_s": None if spawned_epoch is None else _first_step(run_dir) - spawned_epoch,
         "network": network_totals(run_dir, n),
     }
-    atomic_write_json(run_dir / "summary.json", summary)
+    atomic_write_json(files.summary, summary)
     return summary
 
 
 def _first_step(run_dir: Path) -> float:
-    with open(run_dir / "env_metrics.jsonl") as f:
+    with open(RunDir(run_dir).env_metrics) as f:
         return float(json.loads(f.readline())["first_step_epoch"])
 
 
 def network_totals(run_dir: Path, n: int) -> dict:
-    agents = [json.loads((run_dir / "agents" / f"agent_{i}.summary.json").read_text()) for i in range(n)]
-    env = json.loads((run_dir / "env_server.summary.json").read_text())
+    files = RunDir(run_dir)
+    agents = [json.loads(files.agent_summary(i).read_text()) for i in range(n)]
+    env = json.loads(files.env_summary.read_text())
     return {
         "rejected_agents": [sum(a["rejected"].values()) for a in agents],
         "rejected_env_server": sum(env["rejected"].values()),
@@ -423,47 +323,22 @@ def network_totals(run_dir: Path, n: int) -> dict:
 
 # ----------------------------------------------------------------------------- command line
 def add_launch_flags(p: argparse.ArgumentParser) -> None:
-    from .cli import add_train_flags
-
     add_train_flags(p)
     p.add_argument("--auth", action="store_true", help="Zenoh usrpwd authentication: only neighbours may connect")
     p.add_argument("--host", default="127.0.0.1", help="address every process listens on (default 127.0.0.1)")
-    p.add_argument("--env-step-timeout", type=float,
-                   help="env server: wait (s) for late actions of a step (default 30); agents: 2x + 1 s for a reply")
-    p.add_argument("--neighbour-timeout", type=float, help="deadline (s) for one neighbour round (default 10)")
-    p.add_argument("--startup-timeout", type=float, help="deadline (s) for all processes to be ready (default 60)")
+    add_deadline_flags(p)
     p.add_argument("--restart-agents", type=int, default=0, metavar="K",
                    help="restart a crashed agent process (same command) up to K times instead of failing the run")
 
 
-def deadlines_from_args(args) -> Deadlines:
-    """--env-step-timeout / --neighbour-timeout / --startup-timeout (None: the default) -> Deadlines."""
-    dl = {}
-    for flag, key in (("env_step_timeout", "env_step_timeout_s"), ("neighbour_timeout", "neighbour_round_timeout_s"),
-                      ("startup_timeout", "startup_timeout_s")):
-        v = getattr(args, flag)
-        if v is not None:
-            if v <= 0:
-                raise ConfigError(f"--{flag.replace('_', '-')} must be > 0")
-            dl[key] = v
-    return Deadlines(**dl)
-
-
 def options_from_args(args) -> LaunchOptions:
-    from .cli import _train_overrides
-    from .config import load_config
-
-    # ConfigError, not cli.UserError: both print one line and exit 2, and ConfigError is the same class
-    # whether the CLI runs as `momarl` or as `python -m launch.cli`.
-
-    cfg = load_config(args.config, _train_overrides(args))
-    if args.eval_episodes < 1:
-        raise ConfigError("--eval-episodes must be >= 1")
+    cfg = load_run_config(args)
+    eval_episodes = check_eval_episodes(args)
     if cfg.algorithm != "distributed":
-        raise ConfigError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
+        raise UserError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
     if args.restart_agents < 0:
-        raise ConfigError("--restart-agents must be >= 0")
-    return LaunchOptions(run=cfg, eval_episodes=args.eval_episodes, auth=args.auth, host=args.host,
+        raise UserError("--restart-agents must be >= 0")
+    return LaunchOptions(run=cfg, eval_episodes=eval_episodes, auth=args.auth, host=args.host,
                          deadlines=deadlines_from_args(args), restart_agents=args.restart_agents)
 
 

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli import UserError
+from agent_node.config import UserError
+from agent_node.rundir import RunDir
 
-METRICS_FILE = "metrics.jsonl"
 REQUIRED_KEYS = ("t", "j_mean", "j_se", "g_norm")
 _FAMILIES = ("Blues", "Oranges", "Greens", "Reds", "Purples", "Greys")
 
@@ -65,11 +65,11 @@ def load_metrics(run_dir: Path) -> RunMetrics:
         raise UserError(f"no such run directory: {run_dir}")
     if not run_dir.is_dir():
         raise UserError(f"{run_dir} is not a directory (pass run directories, not files)")
-    path = run_dir / METRICS_FILE
+    path = RunDir(run_dir).metrics
     try:
         text = path.read_text()
     except FileNotFoundError:
-        raise UserError(f"{run_dir} has no {METRICS_FILE} (not a run directory?)") from None
+        raise UserError(f"{run_dir} has no {path.name} (not a run directory?)") from None
     except OSError as e:
         raise UserError(f"cannot read {path}: {e.strerror}") from None
     lines = [(k + 1, ln) for k, ln in enumerate(text.splitlines()) if ln.strip()]

@@ -12,6 +12,7 @@ Run directory (named by what was run and its seed, see RunConfig.resolved_run_na
 
 from __future__ import annotations
 
+import io
 import json
 import sys
 import time
@@ -20,19 +21,20 @@ from pathlib import Path
 
 import numpy as np
 
+from agent_node.config import RunConfig, UserError
 from agent_node.faults import OverrideWatcher
-from agent_node.runtime import JsonlWriter, atomic_write, atomic_write_json
+from agent_node.rundir import JsonlWriter, RunDir, atomic_write, atomic_write_json
+from env_server.factory import build_env
+from env_server.rollout import monte_carlo_returns
 
-from .config import ConfigError, RunConfig, build_env
 from .engine import CentralizedEngine, DistributedEngine, IterationRecord
+from .tblog import RunLogs
 
 POLICY_FORMAT_VERSION = 1
 
 
 def save_policy(path: Path, theta: np.ndarray, cfg: RunConfig, theta_t_hat: np.ndarray | None = None,
                 t_hat: int | None = None) -> None:
-    import io
-
     meta = {
         "format_version": POLICY_FORMAT_VERSION,
         "algorithm": cfg.algorithm,
@@ -52,29 +54,42 @@ def save_policy(path: Path, theta: np.ndarray, cfg: RunConfig, theta_t_hat: np.n
     atomic_write(path, buf.getvalue())
 
 
-MetricsWriter = JsonlWriter  # metrics.jsonl: append-only whole lines, fsynced (agent_node.runtime)
+class MetricsWriter(JsonlWriter):
+    """The metrics.jsonl of a run (train, launch, finalize): one IterationRecord per line, append-only whole lines,
+    fsynced. Every writer of a run's metrics goes through this class. Each line also goes to the TensorBoard event
+    file and progress.csv in the same folder (launch.tblog.RunLogs)."""
+
+    def __init__(self, path: Path, fsync: bool = True):
+        super().__init__(path, fsync)
+        self.logs = RunLogs(self.path.parent)
+
+    def write(self, rec: dict) -> None:
+        super().write(rec)
+        self.logs.write(rec)
+
+    def close(self) -> None:
+        super().close()
+        self.logs.close()
 
 
 def make_engine(cfg: RunConfig, env):
     if cfg.algorithm == "distributed":
         return DistributedEngine(env, cfg.params, cfg.seed, cfg.faults)
     if cfg.faults.active:
-        raise ConfigError("faults apply to the distributed algorithm's links; the centralized baseline has none")
+        raise UserError("faults apply to the distributed algorithm's links; the centralized baseline has none")
     return CentralizedEngine(env, cfg.params, cfg.seed)
 
 
 def prepare_run_dir(cfg: RunConfig) -> Path:
-    run_dir = cfg.run_dir()
-    if (run_dir / "metrics.jsonl").exists():
-        raise FileExistsError(f"run directory {run_dir} already holds a run; pass another --out or --run-name")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run_dir / "config.json", json.loads(cfg.model_dump_json()))
-    return run_dir
+    files = RunDir(cfg.run_dir())
+    if files.metrics.exists():
+        raise UserError(f"run directory {files.root} already holds a run; pass another --out or --run-name")
+    files.root.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(files.config, json.loads(cfg.model_dump_json()))
+    return files.root
 
 
 def final_evaluation(env, theta: np.ndarray, episodes: int, seed: int) -> dict:
-    from env_server.rollout import monte_carlo_returns
-
     res = monte_carlo_returns(env, theta, episodes=episodes, horizon=None, seed=seed)
     return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in res.items() if k != "returns"}
 
@@ -84,12 +99,13 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
     """Train per cfg; writes the run directory and returns the summary dict."""
     env = build_env(cfg.env)
     run_dir = prepare_run_dir(cfg)
+    files = RunDir(run_dir)
     log(f"run directory: {run_dir}")
     log(f"config: {cfg.model_dump_json()}")
     engine = make_engine(cfg, env)
-    writer = MetricsWriter(run_dir / "metrics.jsonl")
-    fault_log = MetricsWriter(run_dir / "faults.jsonl") if cfg.faults.active else None
-    overrides = OverrideWatcher(run_dir)
+    writer = MetricsWriter(files.metrics)
+    fault_log = JsonlWriter(files.faults) if cfg.faults.active else None
+    overrides = OverrideWatcher(files.faults_override)
     bar = None
     if cfg.progress:
         from tqdm import tqdm
@@ -101,7 +117,7 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
             ov = overrides.poll(t)  # `momarl fault RUN_DIR ...`: new faults from this iteration on
             if ov is not None and hasattr(engine, "set_faults"):
                 engine.set_faults(ov.faults)
-                fault_log = fault_log or MetricsWriter(run_dir / "faults.jsonl")
+                fault_log = fault_log or JsonlWriter(files.faults)
                 fault_log.write({"t": t, "event": "fault_override", "version": ov.version,
                                  "faults": json.loads(ov.faults.model_dump_json())})
                 log(f"iteration {t}: fault override version {ov.version} applied")
@@ -124,7 +140,7 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
     theta = engine.theta()
     t_hat_theta = engine.theta_at_t_hat()
     t_hat = engine.agents[0].t_hat if t_hat_theta is not None else None
-    save_policy(run_dir / "policy.npz", theta, cfg, t_hat_theta, t_hat)
+    save_policy(files.policy, theta, cfg, t_hat_theta, t_hat)
     evaluation = final_evaluation(env, theta, eval_episodes, cfg.seed + 1_000_003)
     summary = {
         "algorithm": cfg.algorithm,
@@ -137,5 +153,5 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
         "final_eval": evaluation,
         "run_dir": str(run_dir),
     }
-    atomic_write_json(run_dir / "summary.json", summary)
+    atomic_write_json(files.summary, summary)
     return summary

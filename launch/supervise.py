@@ -24,8 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node.checkpoint import checkpoint_path, load_checkpoint
-from agent_node.runtime import JsonlTail, atomic_save_npy, atomic_write_json, read_jsonl
+from agent_node.checkpoint import load_checkpoint
+from agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_save_npy, atomic_write_json, read_jsonl
+from coordinator_free.agent import uniform_iterate
+
+from .procs import LaunchError, killpg
 
 KINDS = ("dropped", "late", "duplicated", "partitioned")
 
@@ -39,18 +42,16 @@ class FaultHistory:
     """Builds <run_dir>/faults.jsonl from the agents' files (and the supervisor's own events)."""
 
     def __init__(self, run_dir: Path, n: int):
-        from .run import MetricsWriter
-
-        self._writer_cls = MetricsWriter
-        self.path = Path(run_dir) / "faults.jsonl"
-        self.tails = [JsonlTail(Path(run_dir) / "agents" / f"faults_{i}.jsonl") for i in range(n)]
+        files = RunDir(run_dir)
+        self.path = files.faults
+        self.tails = [JsonlTail(files.agent_faults(i)) for i in range(n)]
         self.tallies: dict[int, dict[int, dict]] = {}
         self.overrides: dict[int, dict[int, dict]] = {}  # t -> version -> event
         self._writer = None
 
     def _write(self, rec: dict) -> None:
         if self._writer is None:
-            self._writer = self._writer_cls(self.path)
+            self._writer = JsonlWriter(self.path)
         self._writer.write(rec)
 
     def _read(self) -> None:
@@ -92,22 +93,22 @@ class Supervisor:
     """Called from the launcher's poll loop: restarts, scheduled crashes, failures, completion."""
 
     def __init__(self, run_dir: Path, cfg, group, restart_agents: int = 0, log=print):
-        self.run_dir = Path(run_dir)
+        self.files = RunDir(run_dir)
         self.n = cfg.env.n_agents
         self.group = group
         self.log = log
         self.restart_agents = restart_agents
         self.by_name = {c.name: c for c in group.children}
-        self.env_tail = JsonlTail(self.run_dir / "env_metrics.jsonl")
+        self.env_tail = JsonlTail(self.files.env_metrics)
         self.env_t = 0  # iterations the env server has finished
-        self.report_tails = [JsonlTail(self.run_dir / "agents" / f"agent_{i}.jsonl") for i in range(self.n)]
+        self.report_tails = [JsonlTail(self.files.agent_report(i)) for i in range(self.n)]
         self.reported = [0] * self.n  # last iteration each agent reported (or sat out)
         self.crashes = sorted(cfg.faults.crashes, key=lambda c: (c.at_iteration, c.agent))
         self.restart_due: dict[int, float] = {}  # agent -> time.monotonic() of its restart
         self.restarts = [0] * self.n  # restarts after unplanned deaths (limited by restart_agents)
         self.starts = [1] * self.n
         self.gone: set[int] = set()  # agents dead for good (the run goes on without them)
-        self.history = FaultHistory(self.run_dir, self.n)
+        self.history = FaultHistory(self.files.root, self.n)
 
     def _agent(self, i: int):
         return self.by_name[f"agent_{i}"]
@@ -124,15 +125,11 @@ class Supervisor:
         self.log(f"fault history: {json.dumps(rec)}")
 
     def _kill(self, c) -> int:
-        from .launch import _killpg
-
-        _killpg(c.proc.pid, signal.SIGKILL)
+        killpg(c.proc.pid, signal.SIGKILL)
         return c.proc.wait(timeout=10)
 
     def check(self, ready: bool) -> None:
         """Raises LaunchError when the run cannot go on."""
-        from .launch import LaunchError
-
         self._progress()
         env = self.by_name["env_server"]
         rc = env.proc.poll() if env.proc is not None else None
@@ -196,23 +193,21 @@ class Supervisor:
 
     def finish_lost_agents(self, cfg, run_id: str) -> list[int]:
         """An agent gone for good leaves its last checkpoint's theta (and an agent summary saying so)."""
-        agents_dir = self.run_dir / "agents"
+        files = self.files
         lost = []
         for i in sorted(self.gone):
-            if (agents_dir / f"theta_{i}.npy").exists():
+            if files.agent_theta(i).exists():
                 continue
-            ck = load_checkpoint(checkpoint_path(agents_dir, i), run_id, i)
+            ck = load_checkpoint(files.agent_checkpoint(i), run_id, i)
             if ck is None:
                 continue
             state = ck["state"]
-            atomic_save_npy(agents_dir / f"theta_{i}.npy", np.asarray(state["theta"]))
+            atomic_save_npy(files.agent_theta(i), np.asarray(state["theta"]))
             if state.get("theta_at_t_hat") is not None:
-                atomic_save_npy(agents_dir / f"theta_t_hat_{i}.npy", np.asarray(state["theta_at_t_hat"]))
-            if not (agents_dir / f"agent_{i}.summary.json").exists():
-                from coordinator_free.agent import uniform_iterate
-
+                atomic_save_npy(files.agent_theta_t_hat(i), np.asarray(state["theta_at_t_hat"]))
+            if not files.agent_summary(i).exists():
                 p = cfg.params
-                atomic_write_json(agents_dir / f"agent_{i}.summary.json", {
+                atomic_write_json(files.agent_summary(i), {
                     "agent": i, "lost": True, "last_checkpoint": int(ck["t"]),
                     "t_hat": uniform_iterate(cfg.seed, p.iterations) if p.keep_uniform_iterate else None,
                     "counters": {}, "rejected": {}, "startup_s": None,
@@ -223,13 +218,13 @@ class Supervisor:
 
 def write_fault_history(run_dir: Path, n: int) -> bool:
     """faults.jsonl from the agents' files of a finished run (for `momarl finalize`); False if there are none."""
-    run_dir = Path(run_dir)
-    if not any(read_jsonl(run_dir / "agents" / f"faults_{i}.jsonl") for i in range(n)):
+    files = RunDir(run_dir)
+    if not any(read_jsonl(files.agent_faults(i)) for i in range(n)):
         return False
-    tmp = run_dir / "faults.jsonl.tmp"
+    tmp = files.faults.with_name(files.faults.name + ".tmp")
     tmp.unlink(missing_ok=True)
-    h = FaultHistory(run_dir, n)
+    h = FaultHistory(files.root, n)
     h.path = tmp
     h.close()
-    tmp.replace(run_dir / "faults.jsonl")
+    tmp.replace(files.faults)
     return True

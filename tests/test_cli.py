@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
+from agent_node.config import RunConfig, UserError, load_config
 from launch.cli import main
-from launch.config import ConfigError, RunConfig, load_config
 
 TINY = ["--iterations", "2", "--no-progress", "--eval-episodes", "20"]
 
@@ -66,8 +66,10 @@ def test_train_centralized_and_same_seed_same_policy(tmp_path):
         (["--graph", "star"], "unknown graph 'star'"),
         (["--kappa", "-1"], "kappa must be >= 0"),
         (["--iterations", "0"], "iterations must be >= 1"),
-        (["--algorithm", "magic"], "algorithm"),
-        (["--consensus", "vote"], "params.consensus: Input should be"),
+        (["--algorithm", "magic"], "--algorithm: invalid choice: 'magic'"),
+        (["--consensus", "vote"], "--consensus: invalid choice: 'vote'"),
+        (["--kappa", "two"], "--kappa: invalid int value: 'two'"),
+        (["--no-such-flag"], "unrecognized arguments: --no-such-flag"),
         (["--graph", "random_geometric"], "needs graph_radius"),
         (["--graph", "random_geometric", "--graph-radius", "0.01", "--agents", "30"], "not connected"),
         (["--graph", "edges"], "needs edges_file"),
@@ -93,7 +95,7 @@ def test_toml_errors(tmp_path, capsys):
     assert "invalid TOML" in capsys.readouterr().err
     typo = tmp_path / "typo.toml"
     typo.write_text("[params]\nkapa = 2\n")
-    with pytest.raises(ConfigError, match="kapa"):
+    with pytest.raises(UserError, match="kapa"):
         load_config(typo)
 
 
@@ -101,7 +103,23 @@ def test_edges_file_graph(tmp_path):
     edges = tmp_path / "e.txt"
     edges.write_text("# a path\n0 1\n1 2\n2 3\n")
     cfg = load_config(None, {"env": {"n_agents": 4, "graph": "edges", "edges_file": str(edges)}})
-    from launch.config import build_env
+    from env_server.factory import build_env
 
     env = build_env(cfg.env)
     assert env.graph.neighbours(0) == (1,) and env.graph.neighbours(1) == (0, 2)
+
+
+@pytest.mark.parametrize("how", [["-m", "launch.cli"],
+                                 ["-c", "import sys; from launch.cli import main; sys.exit(main())"]])
+@pytest.mark.parametrize("argv", [["evaluate", "/nonexistent/policy.npz"], ["plot", "/nonexistent/run"],
+                                  ["train", "--agents", "0"], ["train", "--kappa", "x"]])
+def test_user_errors_are_one_line_however_the_cli_starts(how, argv, tmp_path):
+    """`python -m launch.cli` runs cli.py as __main__: a user mistake raised in another module must still be
+    caught (one error type, agent_node.config.UserError), print one line and exit 2."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, *how, *argv], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    err = proc.stderr.strip()
+    assert err.startswith("momarl") and "\n" not in err and "Traceback" not in err, err

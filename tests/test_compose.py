@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from dockerutil import docker_unusable_reason
 
+from agent_node.config import load_config
 from agent_node.netconfig import NetworkConfig, agent_session_config, env_session_config
 from launch.cli import main as cli_main
 from launch.compose import ComposeOptions, build_compose
-from launch.config import load_config
 from launch.engine import IterationRecord
 from launch.launch import LaunchOptions, finalize_run, launch
 from launch.run import train
@@ -97,7 +97,7 @@ def _services_networks(compose: dict) -> dict[str, set[str]]:
 def test_per_link_networks_are_the_graph(graph, n, kappa):
     cfg = load_config(None, {"env": {"n_agents": n, "graph": graph}, "params": {"kappa": kappa}})
     compose, run_cfg, net, res, _ = build_compose(ComposeOptions(run=cfg))
-    from launch.config import build_graph_from_config
+    from agent_node.config import build_graph_from_config
 
     g = build_graph_from_config(cfg.env)
     nets = _services_networks(compose)
@@ -167,6 +167,7 @@ def test_edges_file_travels_with_the_run_config(tmp_path):
 IMAGE = "momarl:latest"
 BASE_SCRIPT = ROOT / "docker" / "build-base-image.sh"
 IMAGE_SCRIPT = ROOT / "docker" / "build-image.sh"
+ZENOH_TOOLS = ROOT / "tests" / "zenoh_tools.py"  # the intruder, mounted into a container of the image
 BUILD_TIMEOUT = 1800  # s, per build script (cold: ~3 min here)
 CMD_TIMEOUT = 120  # s, per docker / docker-compose command
 RUN_TIMEOUT = 300  # s, a whole `docker-compose up`
@@ -452,8 +453,8 @@ def test_shared_network_auth_refuses_a_non_neighbour(image, tmp_path):
             name = f"{p.project}-intruder-{user}"
             p.throwaway.append(name)
             cmd = ["docker", "run", "--rm", "--name", name, "--network", p.network("momarl"), "-v",
-                   f"{p.compose}:/tmp/rc.json:ro", "--user", "0", "--entrypoint", "python",
-                   IMAGE, "-m", "agent_node.testing", "intruder", "--run-config", "/tmp/rc.json",
+                   f"{p.compose}:/tmp/rc.json:ro", "-v", f"{ZENOH_TOOLS}:/tmp/zenoh_tools.py:ro", "--user", "0",
+                   "--entrypoint", "python", IMAGE, "/tmp/zenoh_tools.py", "intruder", "--run-config", "/tmp/rc.json",
                    "--connect", "tcp/agent-0:7447", "--user", user, "--password", pw[user],
                    "--duration", "0.5", "--link-wait", "3"]
             seen[user] = json.loads(_run(cmd, 90).stdout.strip().splitlines()[-1])

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agent_node.config import load_config
 from agent_node.faults import FaultConfig, FaultModel, LinkFaults, Partition
 from coordinator_free.consensus import RatioConsensus, metropolis_step
 from coordinator_free.graph import metropolis_row, ring
 from coordinator_free.params import AlgorithmParams
 from env_server.path_network import PathNetworkEnv
-from launch.config import load_config
 from launch.engine import DistributedEngine
 
 
@@ -174,11 +174,12 @@ def test_partition_then_heal_lambdas_agree_again():
 
 
 def test_fault_flags_reach_the_config():
-    from launch.cli import _parse_ms, _train_overrides, build_parser
+    from launch.cli import build_parser
+    from launch.flags import overrides, parse_duration_ms
 
     args = build_parser().parse_args(["train", "--drop", "0.2", "--delay", "20ms", "--jitter", "0.01s"])
-    cfg = load_config(None, _train_overrides(args))
+    cfg = load_config(None, overrides(args))
     assert cfg.faults.links == LinkFaults(drop=0.2, delay_ms=20.0, jitter_ms=10.0)
-    assert _parse_ms("5", "--delay") == 5.0
+    assert parse_duration_ms("5", "--delay") == 5.0
     with pytest.raises(Exception, match="cannot read a duration"):
-        _parse_ms("fast", "--delay")
+        parse_duration_ms("fast", "--delay")

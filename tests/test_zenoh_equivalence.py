@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 import pytest
+from zenoh_tools import LaunchedRun, pid_alive
 
-from agent_node.testing import LaunchedRun, pid_alive
-from launch.config import load_config
+from agent_node.config import load_config
 from launch.run import train
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(150)]

@@ -1,6 +1,6 @@
 """Faults in the multi-process runtime: injected on real Zenoh links, changed live, crash and restart.
 
-Every launched run is a `momarl launch` child process group (agent_node.testing.LaunchedRun, ended by process
+Every launched run is a `momarl launch` child process group (tests/zenoh_tools.LaunchedRun, ended by process
 group on exit); loopback only; waits poll files with deadlines, no fixed sleeps for readiness.
 """
 
@@ -15,14 +15,14 @@ import time
 
 import numpy as np
 import pytest
+from zenoh_tools import LaunchedRun, pid_alive, wait_for
 
 from agent_node.checkpoint import Persister, encode_checkpoint, load_checkpoint
+from agent_node.config import load_config
 from agent_node.faults import FaultConfig, LinkFaults, OverrideWatcher, changed_faults, write_override
 from agent_node.linkfaults import DelayedSender
 from agent_node.protocol import Participation, parse_alive_agent
-from agent_node.runtime import JsonlWriter, read_jsonl
-from agent_node.testing import LaunchedRun, pid_alive, wait_for
-from launch.config import load_config
+from agent_node.rundir import JsonlWriter, RunDir, read_jsonl
 from launch.run import train
 
 SMALL = {"horizon": 4, "actor_episodes": 2, "critic_episodes": 2, "consensus_rounds": 4, "k_lambda": 2}
@@ -142,14 +142,15 @@ def test_participation_tokens():
 
 def test_override_versions_and_from_iteration(tmp_path):
     base = FaultConfig(round_timeout_ms=50)
-    w = OverrideWatcher(tmp_path)
+    path = RunDir(tmp_path).faults_override
+    w = OverrideWatcher(path)
     assert w.poll(1) is None
-    ov = write_override(tmp_path, lambda c: changed_faults(c, drop=0.5), base, from_iteration=4)
+    ov = write_override(path, lambda c: changed_faults(c, drop=0.5), base, from_iteration=4)
     assert ov.version == 1 and ov.faults.links.drop == 0.5 and ov.faults.round_timeout_ms == 50
     assert w.poll(3) is None  # pending until iteration 4
     assert w.poll(4).version == 1
     assert w.poll(5) is None
-    ov2 = write_override(tmp_path, lambda c: changed_faults(c, clear=True, partition_halves=(6, 8)), base)
+    ov2 = write_override(path, lambda c: changed_faults(c, clear=True, partition_halves=(6, 8)), base)
     assert ov2.version == 2 and ov2.faults.links == LinkFaults() and len(ov2.faults.partitions) == 1
     assert w.poll(6).faults.partitions[0].halves
 
@@ -162,9 +163,9 @@ def test_train_picks_up_a_live_fault_change(tmp_path):
 
     def on_iteration(rec):
         if rec.t == 3:
-            write_override(run_dir, lambda c: changed_faults(c, drop=0.5), cfg.faults)
+            write_override(RunDir(run_dir).faults_override, lambda c: changed_faults(c, drop=0.5), cfg.faults)
         if rec.t == 5:
-            write_override(run_dir, lambda c: changed_faults(c, clear=True), cfg.faults)
+            write_override(RunDir(run_dir).faults_override, lambda c: changed_faults(c, clear=True), cfg.faults)
 
     train(cfg, on_iteration=on_iteration, eval_episodes=5, log=lambda *a: None)
     lines = _lines(run_dir / "faults.jsonl")
@@ -379,13 +380,14 @@ def test_agents_stop_with_a_clear_error_when_the_env_server_dies(tmp_path):
     """No launcher: the env server and two agents by hand; SIGKILL the env server; each agent exits by itself
     (status 3) naming the env server, well before any long deadline."""
     from agent_node.netconfig import default_network, write_run_config
+    from env_server.factory import build_env, env_spec_of
 
     cfg = load_config(None, {"env": {"n_agents": 2, "graph": "line"}, "params": {**SMALL, "iterations": 100000},
                              "out": tmp_path, "run_name": "envdeath", "progress": False})
     run_dir = tmp_path / "envdeath"
     run_dir.mkdir()
     rc_file = run_dir / "run_config.json"
-    write_run_config(rc_file, cfg, default_network(2))
+    write_run_config(rc_file, cfg, default_network(2), env_spec_of(build_env(cfg.env)))
     procs = {}
     try:
         for name, argv in [("env", ["env_server.process", "--run-config", str(rc_file)])] + [

@@ -12,12 +12,11 @@ import json
 
 import numpy as np
 import pytest
+from zenoh_tools import LaunchedRun, build_fuzz, run_tool
 
 from agent_node import protocol as P
+from agent_node.config import build_graph_from_config, load_config
 from agent_node.netconfig import read_run_config
-from agent_node.testing import LaunchedRun, build_fuzz, run_tool
-from launch.config import build_env, load_config
-from launch.engine import env_spec_of
 from launch.run import train
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(180)]
@@ -41,9 +40,8 @@ def test_fuzz_payloads_are_all_invalid_and_cover_every_key(tmp_path):
     items = build_fuzz(out / "cfgonly" / "run_config.json", 3000, seed=7)  # validates each one itself
     keys = {k for k, _ in items}
     assert len(keys) == 4 * (2 * 1 + 1 + 1 + 1) + 1  # per agent: 2 neighbour links, a non-neighbour link, obs, act
-    cfg, net = read_run_config(out / "cfgonly" / "run_config.json")
-    env = build_env(cfg.env)
-    limit = P.make_context(cfg, env_spec_of(env), net.run_id, 0, None, None, env.graph).max_bytes
+    cfg, net, spec = read_run_config(out / "cfgonly" / "run_config.json")
+    limit = P.make_context(cfg, spec, net.run_id, 0, None, build_graph_from_config(cfg.env)).max_bytes
     assert sum(len(d) > limit for k, d in items if k.endswith("/0/nb")) > 10  # oversized ones are in there
 
 

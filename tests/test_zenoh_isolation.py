@@ -16,10 +16,10 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+from zenoh_tools import LaunchedRun, run_tool
 
+from agent_node.config import load_config
 from agent_node.netconfig import read_run_config
-from agent_node.testing import LaunchedRun, run_tool
-from launch.config import load_config
 from launch.run import train
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(150)]
@@ -42,7 +42,7 @@ def _run(tmp_path, name, auth: bool, intruders):
     with LaunchedRun(args, out / name) as run:
         run.wait_ready(60)
         run_config = out / name / "run_config.json"
-        _cfg, net = read_run_config(run_config)
+        _cfg, net, _spec = read_run_config(run_config)
         with ThreadPoolExecutor(len(intruders)) as pool:
             results = list(pool.map(lambda spec: run_tool(["intruder", "--run-config", str(run_config),
                                                             *spec(net)], timeout=30), intruders))

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from agent_node import protocol as P
 from agent_node import wire
+from agent_node.config import UserError, load_config
 from agent_node.netconfig import (
     Deadlines,
     NetworkConfig,
@@ -21,11 +22,9 @@ from agent_node.netconfig import (
     read_run_config,
     write_run_config,
 )
-from agent_node.process import relay_expectations
-from coordinator_free.agent import DistributedAgent
-from coordinator_free.graph import build_graph
-from launch.config import ConfigError, build_env, load_config
-from launch.engine import env_spec_of
+from coordinator_free.graph import build_graph, khop
+from coordinator_free.schedule import relay_expectations, relay_plan
+from env_server.factory import build_env, env_spec_of
 
 pytestmark = pytest.mark.zenoh
 
@@ -58,8 +57,7 @@ def _ctx(cfg_over=None, me=1):
                                                                           "critic_episodes": 2, "iterations": 5}})
     env = build_env(cfg.env)
     spec = env_spec_of(env)
-    return cfg, env, P.make_context(cfg, spec, RUN, me, relay_expectations(env.graph, me, cfg.params.kappa),
-                                    None, env.graph)
+    return cfg, env, P.make_context(cfg, spec, RUN, me, None, env.graph)
 
 
 def _cons_body(cfg, m=3):
@@ -140,29 +138,53 @@ def test_encode_nb_many_decodes_like_encode_nb():
 
 @pytest.mark.parametrize("kind,n,kappa", [("ring", 10, 1), ("line", 6, 2), ("grid", 9, 2), ("complete", 5, 1),
                                           ("ring", 8, 3)])
-def test_relay_expectations_match_the_senders_plans(kind, n, kappa):
-    """What agent i accepts from neighbour k in hop r is exactly what k's plan routes to i."""
+def test_relay_schedule_against_shortest_paths(kind, n, kappa):
+    """The schedule's relay plan against an independent rule (breadth-first distances): neighbour k sends i the
+    trajectory of j in hop r exactly when d(k, j) = r and d(i, j) = r + 1 <= kappa; the receiver-side expectations
+    are the senders' plans; and flooding by the plan hands every agent exactly the trajectories of N_i^kappa."""
     graph = build_graph(kind, n)
-    cfg = load_config(None, {"env": {"n_agents": n}, "params": {"kappa": kappa}})
-    spec = env_spec_of(build_env(cfg.env))
-    agents = [DistributedAgent(i, graph, spec, cfg.params, 0) for i in range(n)]
+
+    def bfs(src):
+        dist, frontier = {src: 0}, [src]
+        while frontier:
+            nxt = []
+            for u in frontier:
+                for v in graph.neighbours(u):
+                    if v not in dist:
+                        dist[v] = dist[u] + 1
+                        nxt.append(v)
+            frontier = nxt
+        return dist
+
+    d = {i: bfs(i) for i in range(n)}
+    plans = {k: relay_plan(graph, k, kappa) for k in range(n)}
+    held = {i: {i} for i in range(n)}
+    for hop in range(kappa):
+        for k in range(n):
+            for i, js in plans[k][hop].items():
+                assert set(js) == {j for j in range(n) if d[k][j] == hop and d[i][j] == hop + 1 <= kappa}
+                assert set(js) <= held[k]  # k forwards only what it already holds
+        for k in range(n):  # deliver hop `hop` after every agent planned it
+            for i, js in plans[k][hop].items():
+                held[i] |= set(js)
     for i in range(n):
+        assert held[i] == set(khop(graph, i, kappa))
         exp = relay_expectations(graph, i, kappa)
-        for k in graph.neighbours(i):
-            for hop, sends in enumerate(agents[k]._plan_relay()):
-                assert set(sends.get(i, ())) == set(exp.get((k, hop), ())), (i, k, hop)
+        assert exp == {(k, hop): frozenset(plans[k][hop][i]) for k in graph.neighbours(i)
+                       for hop in range(kappa) if i in plans[k][hop]}
 
 
 def test_run_config_roundtrip_and_session_configs(tmp_path):
     cfg = load_config(None, {"env": {"n_agents": 4}})
     net = default_network(4, run_id="abc", auth=True, deadlines=Deadlines(env_step_timeout_s=3))
     path = tmp_path / "run_config.json"
-    write_run_config(path, cfg, net)
+    spec = env_spec_of(build_env(cfg.env))
+    write_run_config(path, cfg, net, spec)
     assert oct(path.stat().st_mode & 0o777) == "0o600"
-    cfg2, net2 = read_run_config(path)
-    assert cfg2 == cfg and net2 == net
+    cfg2, net2, spec2 = read_run_config(path)
+    assert cfg2 == cfg and net2 == net and spec2 == spec
     data = json.loads(path.read_text())
-    assert set(data) == set(json.loads(cfg.model_dump_json())) | {"network"}
+    assert set(data) == set(json.loads(cfg.model_dump_json())) | {"network", "env_spec"}
     graph = build_graph("ring", 4)
     conf, dict_file = agent_session_config(net, 2, graph.neighbours(2), tmp_path)
     assert conf["mode"] == "peer" and conf["gateway"] == {"south": []}
@@ -185,5 +207,5 @@ def test_network_config_rejects_bad_values(tmp_path):
         NetworkConfig(run_id="a", agents=["127.0.0.1:1"], env_server="tcp/127.0.0.1:2")
     path = tmp_path / "run_config.json"
     path.write_text(json.dumps(json.loads(load_config(None, {}).model_dump_json())))
-    with pytest.raises(ConfigError, match="network"):
+    with pytest.raises(UserError, match="network"):
         read_run_config(path)

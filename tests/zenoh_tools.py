@@ -1,6 +1,6 @@
 """Test and benchmark tools for the multi-process runtime: a launched run, an intruder, a fuzzer, ping-pong.
 
-`python -m agent_node.testing intruder|fuzz|pingpong ...` runs one of them as its own OS process (its
+`python tests/zenoh_tools.py intruder|fuzz|pingpong|floor ...` runs one of them as its own OS process (its
 own Zenoh session; a test process itself never opens one) and prints one JSON line with what it saw.
 `LaunchedRun` starts `momarl launch` as a child process group and always ends it (and every process
 it started, by pid) on exit.
@@ -20,9 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from . import protocol as P
-from . import wire
-from .netconfig import RUN_CONFIG_FILE, _base, open_session, read_run_config
+from agent_node import protocol as P
+from agent_node import wire
+from agent_node.config import build_graph_from_config
+from agent_node.netconfig import _base, free_ports, open_session, read_run_config
+from agent_node.rundir import RUN_CONFIG_FILE
+from agent_node.runtime import configure_zenoh_runtime
+from coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM
+
+TOOL = Path(__file__).resolve()  # run as a script in its own process: `python TOOL ...`
 
 
 # ----------------------------------------------------------------------------- process helpers
@@ -127,8 +133,8 @@ class LaunchedRun:
 
 
 def run_tool(args: list[str], timeout: float) -> dict:
-    """`python -m agent_node.testing ARGS` in its own process group; its JSON line. Killed on timeout."""
-    proc = subprocess.Popen([sys.executable, "-m", "agent_node.testing", *args], stdin=subprocess.DEVNULL,
+    """`python tests/zenoh_tools.py ARGS` in its own process group; its JSON line. Killed on timeout."""
+    proc = subprocess.Popen([sys.executable, str(TOOL), *args], stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
     try:
         out, err = proc.communicate(timeout=timeout)
@@ -137,7 +143,7 @@ def run_tool(args: list[str], timeout: float) -> dict:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout=5)
     if proc.returncode != 0:
-        raise RuntimeError(f"agent_node.testing {args[0]} exited with {proc.returncode}: {err[-2000:]}")
+        raise RuntimeError(f"zenoh_tools {args[0]} exited with {proc.returncode}: {err[-2000:]}")
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -158,7 +164,7 @@ def intruder(run_config: Path, connect: list[str], user: str | None, password: s
     `publish` for `duration` s; report whether a link came up and which keys were seen."""
     import zenoh
 
-    _cfg, net = read_run_config(run_config)
+    _cfg, net, _spec = read_run_config(run_config)
     session = open_session(_peer_conf(connect, user, password))
     seen: dict[str, int] = {}
     live: set[str] = set()
@@ -193,7 +199,6 @@ def intruder(run_config: Path, connect: list[str], user: str | None, password: s
 # ----------------------------------------------------------------------------- a fuzzer
 def _templates(cfg, spec, run: str, i: int, graph) -> dict[str, dict]:
     """One valid message of every kind towards agent i (and from it, for the env server)."""
-    from coordinator_free.agent import PHASE_ALG2, PHASE_GRAM
 
     p = cfg.params
     e, h, m = p.episodes, p.horizon, spec.n_objectives
@@ -313,24 +318,17 @@ def _break_array(msg: dict, rng: random.Random) -> None:
 def build_fuzz(run_config: Path, count: int, seed: int) -> list[tuple[str, bytes]]:
     """`count` (key, payload) pairs aimed at every key of every agent and the env server of the run.
     Every payload is checked here to be rejected by its receiver's validator."""
-    from launch.config import build_env
-    from launch.engine import env_spec_of
-
-    from .process import relay_expectations
-
-    cfg, net = read_run_config(run_config)
-    env = build_env(cfg.env)
-    spec = env_spec_of(env)
+    cfg, net, spec = read_run_config(run_config)
+    graph = build_graph_from_config(cfg.env)
     run, n = net.run_id, cfg.env.n_agents
     rng = random.Random(seed)
     targets = []  # (key, kind, template, receiver context, key check)
-    env_ctx = P.make_context(cfg, spec, run, P.ENV_SENDER, None, net.max_message_bytes)
+    env_ctx = P.make_context(cfg, spec, run, P.ENV_SENDER, net.max_message_bytes)
     for i in range(n):
-        ctx = P.make_context(cfg, spec, run, i, relay_expectations(env.graph, i, cfg.params.kappa),
-                             net.max_message_bytes, env.graph)
-        tpl = _templates(cfg, spec, run, i, env.graph)
-        non_nb = [k for k in range(n) if k != i and k not in env.graph.neighbours(i)]
-        for j in env.graph.neighbours(i):
+        ctx = P.make_context(cfg, spec, run, i, net.max_message_bytes, graph)
+        tpl = _templates(cfg, spec, run, i, graph)
+        non_nb = [k for k in range(n) if k != i and k not in graph.neighbours(i)]
+        for j in graph.neighbours(i):
             targets.append((P.link_key(run, j, i), "nb", {**tpl["nb"], "src": j}, ctx, False))
             targets.append((P.link_key(run, j, i), "nb", {**tpl["relay"], "src": j, "body": {
                 "traj": {j: next(iter(tpl["relay"]["body"]["traj"].values()))}, "have": [j]}}, ctx, False))
@@ -338,7 +336,7 @@ def build_fuzz(run_config: Path, count: int, seed: int) -> list[tuple[str, bytes
             targets.append((P.link_key(run, k, i), "nb", {**tpl["nb"], "src": k}, ctx, True))
         targets.append((P.obs_key(run, i), "obs", tpl["obs"], ctx, False))
         targets.append((P.act_key(run, i), "act", tpl["act"], env_ctx, False))
-    targets.append((P.act_key(run, n + 5), "act", {**_templates(cfg, spec, run, 0, env.graph)["act"], "src": n + 5},
+    targets.append((P.act_key(run, n + 5), "act", {**_templates(cfg, spec, run, 0, graph)["act"], "src": n + 5},
                     env_ctx, True))
     out = []
     for c in range(count):
@@ -365,7 +363,7 @@ def fuzz(run_config: Path, count: int, seed: int) -> dict:
     malformed payloads at all their keys."""
     import zenoh
 
-    _cfg, net = read_run_config(run_config)
+    _cfg, net, _spec = read_run_config(run_config)
     items = build_fuzz(run_config, count, seed)
     session = open_session(_peer_conf(list(net.agents) + [net.env_server], None, None))
     try:
@@ -392,8 +390,6 @@ def pingpong(role: str, listen: str, connect: str, count: int, size: int, expres
     import queue
 
     import zenoh
-
-    from .runtime import configure_zenoh_runtime
 
     configure_zenoh_runtime()  # the agents' runtime settings
     session = open_session(_base([listen], [connect] if role == "ping" else []))
@@ -443,8 +439,6 @@ def floor(kind: str, i: int, endpoints: list[str], count: int, size: int) -> dic
     import queue
 
     import zenoh
-
-    from .runtime import configure_zenoh_runtime
 
     configure_zenoh_runtime()
     n = len(endpoints)
@@ -505,10 +499,9 @@ def floor(kind: str, i: int, endpoints: list[str], count: int, size: int) -> dic
 
 def run_floor(kind: str, n: int, count: int = 1000, size: int = 128, timeout: float = 120.0) -> dict:
     """Spawn the n processes of `floor(kind, ...)`; the result of process 0."""
-    from .netconfig import free_ports
 
     eps = ",".join(f"tcp/127.0.0.1:{p}" for p in free_ports(n))
-    procs = [subprocess.Popen([sys.executable, "-m", "agent_node.testing", "floor", "--kind", kind, "--i", str(i),
+    procs = [subprocess.Popen([sys.executable, str(TOOL), "floor", "--kind", kind, "--i", str(i),
                                "--endpoints", eps, "--count", str(count), "--size", str(size)],
                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
                               start_new_session=True, text=True) for i in range(n)]
@@ -525,7 +518,7 @@ def run_floor(kind: str, n: int, count: int = 1000, size: int = 128, timeout: fl
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m agent_node.testing")
+    ap = argparse.ArgumentParser(prog="python tests/zenoh_tools.py")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("intruder")
     p.add_argument("--run-config", type=Path, required=True)

@@ -1,0 +1,222 @@
+"""The run directory: one type that names every file of a run, and the crash-safe ways they are written.
+
+Every process of a run (in-process trainer, launcher, env server, agents, finalize, dashboard) finds its files
+through `RunDir`, so a file name exists in one place. Writes are atomic (temporary file, fsync, rename) or
+append-only JSON lines of whole lines, so a killed process never leaves a half-written file.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RunDir:
+    """The files of one run directory. Written by:
+
+    train (in-process): config.json, metrics.jsonl, faults.jsonl, policy.npz, summary.json
+    launch / compose:   run_config.json (every process reads it), pids.json, logs/, ready.json (env server),
+                        env_metrics.jsonl and env_server.summary.json (env server), agents/ (agents),
+                        net_metrics.jsonl, and on completion the files of train (finalize)
+    momarl fault:       faults_override.json (read by every agent at iteration boundaries)
+    """
+
+    root: Path
+
+    def __post_init__(self):
+        object.__setattr__(self, "root", Path(self.root))
+
+    # ---- every run
+    @property
+    def config(self) -> Path:
+        return self.root / "config.json"
+
+    @property
+    def metrics(self) -> Path:
+        return self.root / "metrics.jsonl"
+
+    @property
+    def faults(self) -> Path:
+        return self.root / "faults.jsonl"
+
+    @property
+    def faults_override(self) -> Path:
+        return self.root / "faults_override.json"
+
+    @property
+    def policy(self) -> Path:
+        return self.root / "policy.npz"
+
+    @property
+    def summary(self) -> Path:
+        return self.root / "summary.json"
+
+    # ---- multi-process runs
+    @property
+    def run_config(self) -> Path:
+        return self.root / RUN_CONFIG_FILE
+
+    @property
+    def pids(self) -> Path:
+        return self.root / "pids.json"
+
+    @property
+    def ready(self) -> Path:
+        return self.root / "ready.json"
+
+    @property
+    def env_metrics(self) -> Path:
+        return self.root / "env_metrics.jsonl"
+
+    @property
+    def env_summary(self) -> Path:
+        return self.root / "env_server.summary.json"
+
+    @property
+    def net_metrics(self) -> Path:
+        return self.root / "net_metrics.jsonl"
+
+    @property
+    def launcher_log(self) -> Path:
+        return self.root / ".launcher.log"
+
+    @property
+    def logs(self) -> Path:
+        return self.root / "logs"
+
+    def process_log(self, name: str) -> Path:
+        """logs/<name>.log, name = "env_server" or "agent_<i>"."""
+        return self.logs / f"{name}.log"
+
+    @property
+    def agents(self) -> Path:
+        return self.root / "agents"
+
+    def agent_report(self, i: int) -> Path:
+        return self.agents / f"agent_{i}.jsonl"
+
+    def agent_faults(self, i: int) -> Path:
+        return self.agents / f"faults_{i}.jsonl"
+
+    def agent_checkpoint(self, i: int) -> Path:
+        return self.agents / f"ckpt_{i}.msgpack"
+
+    def agent_theta(self, i: int) -> Path:
+        return self.agents / f"theta_{i}.npy"
+
+    def agent_theta_t_hat(self, i: int) -> Path:
+        return self.agents / f"theta_t_hat_{i}.npy"
+
+    def agent_summary(self, i: int) -> Path:
+        return self.agents / f"agent_{i}.summary.json"
+
+    def progress(self) -> int:
+        """Iterations a run has finished: env_metrics.jsonl (multi-process) or metrics.jsonl (train)."""
+        for path in (self.env_metrics, self.metrics):
+            try:
+                return path.read_bytes().count(b"\n")
+            except FileNotFoundError:
+                continue
+        return 0
+
+
+RUN_CONFIG_FILE = "run_config.json"
+
+
+class JsonlWriter:
+    """Append-only JSON lines. Each line goes to the file in one write() call (a killed process leaves whole
+    lines only) and is fsynced (fsync=True). Opening cuts a torn last line (no final newline, e.g. after a
+    power loss) so that appending continues on a line boundary."""
+
+    def __init__(self, path: Path, fsync: bool = True):
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.fsync = fsync
+        self._fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
+        _cut_torn_tail(self._fd)
+
+    def write(self, rec: dict) -> None:
+        data = (json.dumps(rec) + "\n").encode()
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self._fd, view):]
+        if self.fsync:
+            os.fsync(self._fd)
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
+def _cut_torn_tail(fd: int) -> None:
+    size = os.fstat(fd).st_size
+    if size == 0 or os.pread(fd, 1, size - 1) == b"\n":
+        return
+    pos = size
+    while pos > 0:
+        start = max(0, pos - 65536)
+        chunk = os.pread(fd, pos - start, start)
+        k = chunk.rfind(b"\n")
+        if k >= 0:
+            os.ftruncate(fd, start + k + 1)
+            return
+        pos = start
+    os.ftruncate(fd, 0)
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    """The complete lines of a JSON-lines file ([] if absent); a torn last line is ignored."""
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        return []
+    lines = data.split(b"\n")
+    return [json.loads(x) for x in lines[:-1] if x.strip()]
+
+
+class JsonlTail:
+    """Reads the complete JSON lines appended to a file since the last call (a torn last line waits)."""
+
+    def __init__(self, path: Path):
+        self.path, self.offset, self.partial = Path(path), 0, b""
+
+    def read(self) -> list[dict]:
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self.offset)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        self.offset += len(data)
+        *lines, self.partial = (self.partial + data).split(b"\n")
+        return [json.loads(x) for x in lines if x.strip()]
+
+
+def atomic_write(path: Path, data: bytes, mode: int = 0o644) -> None:
+    """Write via a temporary file, fsync and rename, so a crash never leaves a half-written file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_save_npy(path: Path, arr: np.ndarray) -> None:
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(arr))
+    atomic_write(path, buf.getvalue())
+
+
+def atomic_write_json(path: Path, obj) -> None:
+    atomic_write(path, (json.dumps(obj, indent=2, default=str) + "\n").encode())

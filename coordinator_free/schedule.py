@@ -1,0 +1,124 @@
+"""The message schedule of one policy iteration: phases, rounds, the relay plan and the wire dtypes.
+
+The agent state machine (coordinator_free.agent) sends by this schedule, and every host and validator
+(agent_node.protocol, the Zenoh agent process, the fault model) reads it from here, so the schedule exists once.
+
+One iteration t of `DistributedAgent.iteration(t)`:
+
+| phase | rounds                      | payload to each neighbour                                         |
+|-------|-----------------------------|-------------------------------------------------------------------|
+| relay | kappa * relay_repeats       | trajectories of N^kappa, hop by hop (see `relay_plan`), acks      |
+| alg2  | K_lambda * L (Algorithm 2)  | ratio: running sums (sy (M,), sz); metropolis: y (M,)             |
+| gram  | L (Gram mode)               | ratio: running sums (sy (M, M), sz); metropolis: G (M, M)         |
+
+The consensus phase is alg2 or gram (params.consensus), never both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .graph import Graph, hop_distances
+from .params import AlgorithmParams
+
+PHASE_RELAY = "relay"
+PHASE_ALG2 = "alg2"
+PHASE_GRAM = "gram"
+PHASES = (PHASE_RELAY, PHASE_ALG2, PHASE_GRAM)
+# Where a phase falls in an iteration: (t, PHASE_POSITION[phase], round) orders every round of a run.
+PHASE_POSITION = {PHASE_RELAY: 0, PHASE_ALG2: 1, PHASE_GRAM: 1}
+PHASE_AFTER_LAST = max(PHASE_POSITION.values()) + 1  # a position after every round of an iteration
+# A phase's number in the fault model's hash of (seed, link, t, phase, round): fixed, part of replayable scenarios.
+PHASE_CODE = {PHASE_RELAY: 0, PHASE_ALG2: 1, PHASE_GRAM: 2}
+
+
+def consensus_phase(params: AlgorithmParams) -> str:
+    return PHASE_ALG2 if params.consensus == "algorithm2" else PHASE_GRAM
+
+
+def state_dtype(n_local_states: int) -> np.dtype:
+    """How local states travel (relay trajectories, env observations)."""
+    return np.dtype(np.uint8) if n_local_states <= 256 else np.dtype(np.int32)
+
+
+def action_dtype(n_local_actions: int) -> np.dtype:
+    """How local actions travel (agent -> env server)."""
+    return np.dtype(np.uint8) if n_local_actions <= 256 else np.dtype(np.int32)
+
+
+def relay_plan(graph: Graph, i: int, kappa: int) -> list[dict[int, list[int]]]:
+    """plan[hop][n] = agents j whose trajectory i sends to neighbour n in relay hop `hop` (0-based).
+
+    Flooding restricted to shortest paths: i forwards j to n in hop d(i, j) when d(n, j) = d(i, j) + 1 <= kappa,
+    i.e. n needs j (for itself or to pass it on) and i is one hop closer to j. After kappa hops every agent holds
+    the trajectories of N_i^kappa.
+    """
+    d_i = hop_distances(graph, i, kappa)
+    neighbours = graph.neighbours(i)
+    d_n = {n: hop_distances(graph, n, kappa) for n in neighbours}
+    plan: list[dict[int, list[int]]] = [dict() for _ in range(kappa)]
+    for j, dij in sorted(d_i.items()):
+        if dij >= kappa:
+            continue
+        for n in neighbours:
+            if d_n[n].get(j) == dij + 1:
+                plan[dij].setdefault(n, []).append(j)
+    return plan
+
+
+def relay_expectations(graph: Graph, i: int, kappa: int) -> dict[tuple[int, int], frozenset[int]]:
+    """(n, hop) -> agents whose trajectories neighbour n sends to i in relay hop `hop`: the receiving side of
+    `relay_plan`, i.e. relay_plan(graph, n, kappa)[hop][i] for every neighbour n."""
+    out: dict[tuple[int, int], frozenset[int]] = {}
+    for n in graph.neighbours(i):
+        for hop, sends in enumerate(relay_plan(graph, n, kappa)):
+            if i in sends:
+                out[(n, hop)] = frozenset(sends[i])
+    return out
+
+
+@dataclass(frozen=True)
+class MessageSchedule:
+    """What one agent (or the env server, agent = None) sends and may receive in every iteration."""
+
+    relay_hops: int  # kappa
+    relay_repeats: int  # rounds per hop
+    consensus_phase: str  # PHASE_ALG2 or PHASE_GRAM
+    consensus_rounds: int  # K_lambda * L (alg2) or L (gram)
+    consensus_protocol: str  # ratio or metropolis
+    state_dtype: np.dtype
+    action_dtype: np.dtype
+    # relay_expect[(n, hop)] = agents whose trajectories neighbour n may send in relay hop `hop` (receiver side)
+    relay_expect: dict[tuple[int, int], frozenset[int]]
+
+    @classmethod
+    def of(cls, params: AlgorithmParams, n_local_states: int, n_local_actions: int, graph: Graph | None = None,
+           agent: int | None = None) -> MessageSchedule:
+        phase = consensus_phase(params)
+        return cls(
+            relay_hops=params.kappa,
+            relay_repeats=params.relay_repeats,
+            consensus_phase=phase,
+            consensus_rounds=params.k_lambda * params.consensus_rounds if phase == PHASE_ALG2
+            else params.consensus_rounds,
+            consensus_protocol=params.consensus_protocol,
+            state_dtype=state_dtype(n_local_states),
+            action_dtype=action_dtype(n_local_actions),
+            relay_expect={} if graph is None or agent is None else relay_expectations(graph, agent, params.kappa),
+        )
+
+    @property
+    def relay_rounds(self) -> int:
+        return self.relay_hops * self.relay_repeats
+
+    def rounds(self, phase: str) -> int:
+        """Rounds of `phase` in one iteration (0 for the consensus phase this run does not use)."""
+        if phase == PHASE_RELAY:
+            return self.relay_rounds
+        return self.consensus_rounds if phase == self.consensus_phase else 0
+
+    @property
+    def rounds_per_iteration(self) -> int:
+        return self.relay_rounds + self.consensus_rounds

@@ -1,0 +1,252 @@
+"""Command-line flags generated from the config models: one documented field, one flag (as CleanRL's Args).
+
+Every field of `EnvConfig`, `AlgorithmParams` and the scalar fields of `RunConfig` becomes a flag named after
+it (`params.eta_theta` -> `--eta-theta`), typed from its annotation (bool fields get `--x/--no-x`, Literal fields
+`choices`) and documented by the field's docstring. A new config field therefore gets its flag and help text by
+being written down once. A few flags have short aliases kept for compatibility (`--agents` for `--n-agents`).
+The fault flags (`--drop`, `--delay`, ...) set `faults.links.*` and read durations such as 20ms.
+
+`overrides(args)` turns the parsed flags into the nested dict `agent_node.config.load_config` layers over the
+defaults and the TOML file; a flag not given leaves the field alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import textwrap
+import tomllib
+import types
+import typing
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from agent_node.config import EnvConfig, RunConfig, UserError, format_validation_error, load_config
+from agent_node.faults import FaultConfig, LinkFaults
+from agent_node.netconfig import Deadlines
+from coordinator_free.params import AlgorithmParams
+
+
+@cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The attribute docstrings of a class body (`x: int = 1` followed by `\"\"\"doc\"\"\"`), by field name."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if klass is object:
+            continue
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError):
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for stmt, nxt in zip(body, body[1:], strict=False):
+            if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name) and isinstance(nxt, ast.Expr)
+                    and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
+                docs[stmt.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def parse_duration_ms(text: str, flag: str) -> float:
+    """'20ms', '0.5s' or a bare number of milliseconds."""
+    t = text.strip().lower()
+    try:
+        if t.endswith("ms"):
+            return float(t[:-2])
+        if t.endswith("s"):
+            return 1000.0 * float(t[:-1])
+        return float(t)
+    except ValueError:
+        raise UserError(f"{flag}: cannot read a duration from {text!r} (use e.g. 20ms or 0.1s)") from None
+
+
+@dataclass(frozen=True)
+class Flag:
+    """One command-line flag that sets one config field."""
+
+    path: tuple[str, ...]  # where the value goes in the config dict, e.g. ("params", "eta_theta")
+    names: tuple[str, ...]  # "--eta-theta", aliases after it
+    kwargs: dict  # argparse keyword arguments (type, choices, nargs, action, help)
+    convert: Callable[[object, str], object] | None = None  # value, flag name -> config value
+
+    @property
+    def dest(self) -> str:
+        return "cfg__" + "__".join(self.path)
+
+
+# Short names kept from earlier versions of the CLI (and used throughout the docs).
+ALIASES = {("env", "n_agents"): ("--agents",)}
+# Fields without a flag: a one-value Literal (nothing to choose) and what only a TOML file can say well.
+NO_FLAG = {("env", "name")}
+
+
+def _strip_none(tp):
+    """X | None -> X."""
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) in (typing.Union, types.UnionType) and type(None) in args:
+        rest = [a for a in args if a is not type(None)]
+        return rest[0] if len(rest) == 1 else typing.Union[tuple(rest)]  # noqa: UP007 - built at run time
+    return tp
+
+
+def _kwargs_for(tp, default) -> dict:
+    tp = _strip_none(tp)
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        return {"action": argparse.BooleanOptionalAction}
+    if tp in (int, float):
+        return {"type": tp}
+    if tp is Path:
+        return {"type": Path}
+    if origin is typing.Literal:
+        return {"choices": [str(a) for a in typing.get_args(tp)]}
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if args and all(a is args[0] for a in args) and args[0] in (int, float):
+            return {"type": args[0], "nargs": len(args)}
+    return {"type": str}  # str, and unions such as Literal["inverse_square"] | float: pydantic validates
+
+
+def _model_fields(cls) -> dict[str, tuple[object, object]]:
+    """name -> (annotation, default) of a pydantic model or a stdlib dataclass."""
+    if dataclasses.is_dataclass(cls):
+        hints = typing.get_type_hints(cls)
+        return {f.name: (hints[f.name], f.default) for f in dataclasses.fields(cls)}
+    return {name: (f.annotation, f.default) for name, f in cls.model_fields.items()}
+
+
+def _help(doc: str, default) -> str:
+    doc = doc.replace("%", "%%")
+    if default is None or default is dataclasses.MISSING:
+        return doc
+    shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
+    return f"{doc} (default: {shown})"
+
+
+def _generated(section: tuple[str, ...], cls, skip: set[str] = frozenset()) -> list[Flag]:
+    docs = field_docs(cls)
+    out = []
+    for name, (tp, default) in _model_fields(cls).items():
+        path = (*section, name)
+        if name in skip or path in NO_FLAG:
+            continue
+        kw = _kwargs_for(tp, default)
+        if "choices" not in kw and "action" not in kw:
+            kw["metavar"] = name.upper() if "nargs" not in kw else (name.upper(),) * kw["nargs"]
+        kw["help"] = _help(docs.get(name, ""), default)
+        out.append(Flag(path, (f"--{name.replace('_', '-')}", *ALIASES.get(path, ())), kw))
+    return out
+
+
+def _duration(value, flag: str) -> float:
+    return parse_duration_ms(str(value), flag)
+
+
+def _fault_flags() -> list[Flag]:
+    docs = field_docs(LinkFaults)
+    return [
+        Flag(("faults", "links", "drop"), ("--drop",), {"type": float, "metavar": "P", "help": docs["drop"]}),
+        Flag(("faults", "links", "delay_ms"), ("--delay",),
+             {"metavar": "DURATION", "help": docs["delay_ms"] + " (e.g. 20ms, 0.1s)"}, _duration),
+        Flag(("faults", "links", "jitter_ms"), ("--jitter",),
+             {"metavar": "DURATION", "help": docs["jitter_ms"] + " (e.g. 10ms)"}, _duration),
+        Flag(("faults", "seed"), ("--fault-seed",), {"type": int, "metavar": "SEED",
+                                                     "help": field_docs(FaultConfig)["seed"] + " (default: 0)"}),
+    ]
+
+
+@cache
+def train_flags() -> tuple[Flag, ...]:
+    """The flags of every command that runs a training (train, launch, compose)."""
+    top = [f for f in _generated((), RunConfig) if f.path[0] not in ("env", "params", "faults")]
+    return tuple(top + _generated(("env",), EnvConfig) + _generated(("params",), AlgorithmParams) + _fault_flags())
+
+
+def add_train_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, help="TOML file with top-level fields and [env], [params], [faults] tables "
+                   "(flags override it)")
+    groups = {"": p.add_argument_group("run"), "env": p.add_argument_group("environment (EnvConfig)"),
+              "params": p.add_argument_group("algorithm (AlgorithmParams)"),
+              "faults": p.add_argument_group("injected faults (FaultConfig)")}
+    for f in train_flags():
+        group = groups[f.path[0] if len(f.path) > 1 else ""]
+        group.add_argument(*f.names, dest=f.dest, default=None, **f.kwargs)
+    groups["faults"].add_argument("--fault-schedule", type=Path,
+                                  help="TOML file with [links], [per_link], [[partitions]], [[crashes]] (see README)")
+    p.add_argument("--eval-episodes", type=int, default=500, help="Monte Carlo episodes for summary.json")
+
+
+def read_toml(path: Path, what: str) -> dict:
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise UserError(f"{what} not found: {path}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"{path}: invalid TOML: {e}") from None
+
+
+def overrides(args) -> dict:
+    """The given train flags as the nested override dict of load_config (the fault schedule file first)."""
+    o: dict = {}
+    if getattr(args, "fault_schedule", None) is not None:
+        o["faults"] = read_toml(args.fault_schedule, "fault schedule")
+    for f in train_flags():
+        value = getattr(args, f.dest, None)
+        if value is None:
+            continue
+        if f.convert is not None:
+            value = f.convert(value, f.names[0])
+        node = o
+        for key in f.path[:-1]:
+            node = node.setdefault(key, {})
+        node[f.path[-1]] = list(value) if isinstance(value, list) else value
+    return o
+
+
+def check_eval_episodes(args) -> int:
+    if args.eval_episodes < 1:
+        raise UserError("--eval-episodes must be >= 1")
+    return args.eval_episodes
+
+
+# ----------------------------------------------------------------------------- deadlines (launch, compose)
+DEADLINE_FLAGS = (
+    ("--env-step-timeout", "env_step_timeout_s"),
+    ("--env-reply-timeout", "env_reply_timeout_s"),
+    ("--neighbour-timeout", "neighbour_round_timeout_s"),
+    ("--startup-timeout", "startup_timeout_s"),
+    ("--idle-timeout", "idle_timeout_s"),
+)
+
+
+def add_deadline_flags(p: argparse.ArgumentParser) -> None:
+    docs = field_docs(Deadlines)
+    g = p.add_argument_group("deadlines (seconds)")
+    for flag, key in DEADLINE_FLAGS:
+        default = Deadlines.model_fields[key].default
+        g.add_argument(flag, type=float, dest="deadline__" + key, metavar="S", help=_help(docs[key], default))
+
+
+def deadlines_from_args(args) -> Deadlines:
+    """The deadline flags (None: the default) -> Deadlines."""
+    given = {}
+    for flag, key in DEADLINE_FLAGS:
+        v = getattr(args, "deadline__" + key, None)
+        if v is not None:
+            if v <= 0:
+                raise UserError(f"{flag} must be > 0")
+            given[key] = v
+    try:
+        return Deadlines(**given)
+    except ValidationError as e:
+        raise UserError(format_validation_error(e)) from None
+
+
+def load_run_config(args) -> RunConfig:
+    """--config FILE and the train flags -> the resolved RunConfig."""
+    return load_config(args.config, overrides(args))
