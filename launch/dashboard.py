@@ -246,6 +246,7 @@ class _Agg:
     g_norm: float
     lam_mean: list
     lam_disagreement: float
+    lam_spread: float  # max_i ||lambda_i - mean_j lambda_j||_1 of the agents' own weights (not in metrics.jsonl)
     absent: list
 
 
@@ -464,7 +465,7 @@ class RunReader:
             if self.kind == "train":
                 t = max(self.metrics, default=0)
                 rec["t"] = t
-                state = "done" if finished else ("running" if t else "ready")
+                state = "done" if finished else "running"  # the in-process engine starts right away
             elif summ is not None:
                 state = "lost" if summ.get("lost") else "done"
             elif evs and evs[-1]["event"] == "crash":
@@ -478,8 +479,10 @@ class RunReader:
                     state = "sitting_out"
                 else:
                     state = "running"
+            elif last is None and not ready_all:  # up and waiting at the start barrier, or not up yet
+                state = "ready" if self.agent_ready_logs[i].found else "starting"
             elif last is None:
-                state = "ready" if (ready_all or self.agent_ready_logs[i].found) else "starting"
+                state = "running"  # every agent is ready: the run is in iteration 1
             elif last.skipped:
                 state = "sitting_out"
             elif env_t >= last_t + 2 and not finished:
@@ -503,10 +506,12 @@ class RunReader:
         if not reps:
             return None
         lam_hat = np.array([r.lambda_hat for r in reps], dtype=np.float64)
+        lam = np.array([r.lam for r in reps], dtype=np.float64)
         agg = _Agg(
             g_norm=float(np.sqrt(sum(r.g_sq for r in reps))),
             lam_mean=np.mean([r.lam for r in reps], axis=0).tolist(),
             lam_disagreement=float(np.abs(lam_hat - lam_hat.mean(axis=0)).sum(axis=1).max()),
+            lam_spread=float(np.abs(lam - lam.mean(axis=0)).sum(axis=1).max()),
             absent=[i for i in range(self.n) if t not in self.reports[i] or self.reports[i][t].skipped],
         )
         if final:
@@ -522,7 +527,7 @@ class RunReader:
             js["t"].append(t)
             js["mean"].append(_nums(e.get("j_mean")))
             js["se"].append(_nums(e.get("j_se")))
-        g = {"t": [], "g_norm": [], "lam_mean": [], "lam_disagreement": [], "absent": []}
+        g = {"t": [], "g_norm": [], "lam_mean": [], "lam_disagreement": [], "lam_spread": [], "absent": []}
         for t in sorted(self.env_lines):
             complete = all(t in self.reports[i] or i in down for i in range(self.n))
             if not (complete or env_t >= t + 2 or finished):
@@ -534,12 +539,13 @@ class RunReader:
             g["g_norm"].append(_num(agg.g_norm))
             g["lam_mean"].append(_nums(agg.lam_mean))
             g["lam_disagreement"].append(_num(agg.lam_disagreement))
+            g["lam_spread"].append(_num(agg.lam_spread))
             g["absent"].append(agg.absent)
         return {"j": js, "g": g}
 
     def _series_train(self) -> dict:
         js = {"t": [], "mean": [], "se": []}
-        g = {"t": [], "g_norm": [], "lam_mean": [], "lam_disagreement": [], "absent": []}
+        g = {"t": [], "g_norm": [], "lam_mean": [], "lam_disagreement": [], "lam_spread": None, "absent": []}
         for t in sorted(self.metrics):
             m = self.metrics[t]
             js["t"].append(t)
@@ -610,7 +616,10 @@ class RunReader:
         return "running" if self.env_lines else "starting"
 
     def brief(self) -> dict:
-        t = max(self.metrics, default=0) if self.kind == "train" else self._env_t()
+        if self.kind == "train":
+            t = max(self.metrics, default=0)
+        else:  # the newest iteration an agent has reported (the env server's line comes before the reports)
+            t = max((t for reps in self.reports for t, r in reps.items() if not r.skipped), default=0)
         return {"name": self.name, "path": str(self.run_dir), "kind": self.kind, "status": self.status(),
                 "t": t, "iterations": self.iterations_total, "n_agents": self.n, "version": self.version}
 

@@ -4,6 +4,7 @@ its HTTP layer on a loopback port, and `main`'s user errors."""
 from __future__ import annotations
 
 import json
+import math
 import re
 import socket
 import urllib.error
@@ -45,7 +46,7 @@ def test_train_run_series_grow_with_metrics_and_link_losses_add_up(tmp_path):
     reader = RunReader(run.dir)
     s = snap(reader)
     assert s["kind"] == "train" and s["status"] == "starting"
-    assert [a["state"] for a in s["agents"]] == ["ready"] * 4
+    assert [a["state"] for a in s["agents"]] == ["running"] * 4 and s["agents"][0]["t"] == 0  # in iteration 1
     drops = {}
     for t in range(1, 4):
         d = {(a, b): int(10 * t + a + 3 * b) for a in range(4) for b in ((a + 1) % 4, (a - 1) % 4)}
@@ -109,6 +110,19 @@ def test_launch_aggregates_equal_the_launchers_merge(tmp_path):
     assert [a["lam"] for a in s["agents"]] == [run.reports[4][i]["lam"] for i in range(5)]
 
 
+def test_spread_of_the_agents_own_lambda(tmp_path):
+    """lam_spread = max_i ||lambda_i - mean_j lambda_j||_1, by hand: lambda = (1, 0, 0), (0, 1, 0), (0, 1, 0)
+    -> mean (1/3, 2/3, 0) -> distances 4/3, 2/3, 2/3."""
+    run = LaunchRun(tmp_path / "r", n=3, iterations=2, graph="line")
+    run.env(1)
+    for i, lam in enumerate([[1.0, 0, 0], [0, 1.0, 0], [0, 1.0, 0]]):
+        append(run.dir / "agents" / f"agent_{i}.jsonl", {"t": 1, "lam": lam, "lambda_hat": [0.2, 0.3, 0.5],
+                                                         "g_sq_norm": 1.0, "messages_sent": 0})
+    g = snap(RunReader(run.dir))["series"]["g"]
+    assert g["lam_spread"] == [pytest.approx(4 / 3)] and g["lam_disagreement"] == [pytest.approx(0.0, abs=1e-15)]
+    assert g["g_norm"] == [pytest.approx(math.sqrt(3))]
+
+
 def test_agent_states_through_a_crash_and_a_restart(tmp_path):
     run = LaunchRun(tmp_path / "r", n=4, iterations=6, drop=0.1,
                     crashes=[{"agent": 2, "at_iteration": 3, "restart_after_s": 2.0}])
@@ -120,8 +134,8 @@ def test_agent_states_through_a_crash_and_a_restart(tmp_path):
     assert states() == ["starting"] * 4
     (run.dir / "logs" / "agent_1.log").write_text("2026 agent-1 INFO ready after 0.04 s (neighbours [0, 2])\n")
     assert states() == ["starting", "ready", "starting", "starting"]
-    run.ready()
-    assert states() == ["ready"] * 4
+    run.ready()  # every agent is ready: the run is in iteration 1
+    assert states() == ["running"] * 4 and [a["t"] for a in snap(reader)["agents"]] == [0] * 4
     run.full_iteration(1, {(0, 1): 5, (1, 0): 7})
     run.full_iteration(2, {(0, 1): 4})
     s = snap(reader)

@@ -59,13 +59,22 @@ def css(driver, sel):
 
 
 def curve_points(driver, chart: str, series: str) -> int:
-    """Markers a person sees on one curve (and the polyline's own vertex count must agree)."""
-    pts = [e for e in css(driver, f"#{chart} circle.pt[data-series='{series}']") if e.is_displayed()]
-    line = css(driver, f"#{chart} polyline.curve[data-series='{series}']")
-    assert len(line) == 1
-    vertices = len((line[0].get_attribute("points") or "").split())
-    assert vertices == len(pts) == int(line[0].get_attribute("data-n"))
-    return len(pts)
+    """Markers a person sees on one curve: drawn with a size, inside the chart's box (read in one script, so that
+    a redraw of the page between queries cannot mix two states); the polyline's vertex count must agree."""
+    got = driver.execute_script("""
+        const svg = document.getElementById(arguments[0]), box = svg.getBoundingClientRect();
+        const pts = [...svg.querySelectorAll(`circle.pt[data-series='${arguments[1]}']`)].filter(c => {
+            const r = c.getBoundingClientRect();
+            return r.width > 0 && r.left >= box.left - 1 && r.right <= box.right + 1 && r.top >= box.top - 1
+                   && r.bottom <= box.bottom + 1 && getComputedStyle(c).visibility !== "hidden";
+        });
+        const lines = svg.querySelectorAll(`polyline.curve[data-series='${arguments[1]}']`);
+        return [pts.length, lines.length, lines.length ? lines[0].getAttribute("points").trim().split(/\\s+/)
+                .filter(x => x).length : -1, lines.length ? +lines[0].getAttribute("data-n") : -1];
+    """, chart, series)
+    n_pts, n_lines, vertices, data_n = got
+    assert n_lines == 1 and vertices == n_pts == data_n, got
+    return n_pts
 
 
 def node(driver, i: int):
@@ -92,7 +101,10 @@ def test_launched_run_grows_crash_and_lossy_link_as_seen_in_the_browser(tmp_path
         # the lossy link is marked, the others are not
         lossy = [e.get_attribute("data-link") for e in css(browser, "#graph line.link.lossy")]
         assert lossy == ["0-1"]
-        assert "lost" in " ".join(e.text for e in css(browser, "#graph text.linklabel"))
+        labels = {e.get_attribute("data-link"): e.text for e in css(browser, "#graph text.linklabel")}
+        assert set(labels) == {"0>1", "1>0"} and all(v.endswith("%") for v in labels.values())
+        # 0 -> 1: 41 + 42 of 2 * 804 / 2 messages lost
+        assert labels["0>1"] == f"{round(100 * 83 / 804)}%"
         assert all(e.text.startswith("iteration 3") for e in css(browser, "#graph g.node text.state"))
 
         # the run goes on: agent 2 is killed in iteration 3
