@@ -321,3 +321,19 @@ def test_add_flags_defaults_bind_loopback(tmp_path):
     add_flags(p)
     cfg = config_from_args(p.parse_args([str(tmp_path), str(tmp_path / "x"), "--port", "0"]))
     assert cfg.host == "127.0.0.1" and cfg.port == 0 and len(cfg.run_dirs) == 2
+
+
+def test_start_before_the_run_directory_exists_then_add_it(tmp_path):
+    """`momarl launch --dashboard`: bind first (a busy port fails before any file is written), add the run later."""
+    srv = start_in_thread(DashboardConfig(run_dirs=[], port=0))
+    try:
+        st = json.loads(_get(srv.url + "api/state")[1])
+        assert st["runs"] == [] and st["run"] is None
+        run = LaunchRun(tmp_path / "r", n=3, iterations=2)
+        srv.add_run(run.dir)
+        run.ready()
+        run.full_iteration(1)
+        st = json.loads(_get(srv.url + "api/state")[1])
+        assert [r["name"] for r in st["runs"]] == ["r"] and st["run"]["series"]["j"]["t"] == [1]
+    finally:
+        srv.close()
