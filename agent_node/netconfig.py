@@ -2,9 +2,9 @@
 
 `<run_dir>/run_config.json` holds the fields of agent_node.config.RunConfig at the top level and two
 extra keys: `env_spec` (the sizes an agent needs, EnvSpecModel below) and `network` (NetworkConfig below:
-the run id, every process's listen endpoint, the deadlines and the optional usrpwd authentication).
+the run id, every process's listen endpoint, the deadlines, usrpwd authentication and optional mutual TLS).
 Every process of a run (env server, agents) reads this one file, so agents may sit on different hosts:
-endpoints are plain Zenoh locators (tcp/<host>:<port>).
+endpoints are plain Zenoh locators (tcp/<host>:<port>, or tls/<host>:<port> with `tls`).
 
 This module also builds each process's Zenoh configuration (see docs/PROTOCOL.md, "Sessions").
 """
@@ -74,8 +74,9 @@ class UsrPwdAuth(BaseModel):
 
     enabled: bool = True
     """Turn authentication on."""
-    passwords: dict[str, str]
-    """Principal ("agent-<i>" or "env") -> password."""
+    passwords: dict[str, str] = {}
+    """Principal ("agent-<i>" or "env") -> password; empty: not provisioned yet (`python -m agent_node.tls
+    provision FILE` fills it in; a process refuses to start without its password)."""
 
     @field_validator("passwords")
     @classmethod
@@ -83,6 +84,29 @@ class UsrPwdAuth(BaseModel):
         for user, pw in v.items():
             if ":" in user or "\n" in user or "\n" in pw or not pw:
                 raise ValueError(f"bad credentials for {user!r} (no ':' or newlines, non-empty password)")
+        return v
+
+
+class TlsConfig(BaseModel):
+    """Zenoh mutual TLS: every link is tls/ (plain tcp/ refused), both ends show a certificate of the run CA, and
+    Zenoh access control admits, per certificate common name, only the messages that process may send."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
+
+    enabled: bool = True
+    """Turn TLS on."""
+    dir: str
+    """Absolute path of the folder holding ca.pem, <principal>.pem and <principal>.key (agent_node/tls.py), as
+    the processes see it; empty files: not provisioned yet (`python -m agent_node.tls provision FILE`)."""
+    access_control: bool = True
+    """Zenoh access control by certificate common name: each process accepts from, and sends to, a neighbour
+    or the env server only the keys of the protocol between the two (docs/PROTOCOL.md, "Security")."""
+
+    @field_validator("dir")
+    @classmethod
+    def _absolute(cls, v: str) -> str:
+        if not v.startswith("/"):
+            raise ValueError(f"tls.dir must be an absolute path, got {v!r}")
         return v
 
 
@@ -105,7 +129,9 @@ class NetworkConfig(BaseModel):
     deadlines: Deadlines = Deadlines()
     """Deadlines of every wait."""
     auth: UsrPwdAuth | None = None
-    """usrpwd authentication (None: off)."""
+    """usrpwd authentication (None: off, every process accepts a session from anyone who reaches it)."""
+    tls: TlsConfig | None = None
+    """Mutual TLS with access control (None: off, links are plain tcp/ in clear text)."""
     missing_action: int | None = Field(0, ge=0)
     """Action the env server uses for an agent whose action missed the deadline (0 = stay in the path
     network); null: the env server stops with an error instead."""
@@ -150,11 +176,16 @@ class NetworkConfig(BaseModel):
     def _auth_complete(self) -> NetworkConfig:
         if self.env_server in self.agents:
             raise ValueError("the env server endpoint must differ from every agent endpoint")
-        if self.auth is not None and self.auth.enabled:
-            need = [ENV_PRINCIPAL] + [agent_principal(i) for i in range(len(self.agents))]
-            absent = [p for p in need if p not in self.auth.passwords]
+        if self.auth is not None and self.auth.enabled and self.auth.passwords:  # {}: to be provisioned
+            absent = [p for p in self.principals() if p not in self.auth.passwords]
             if absent:
                 raise ValueError(f"auth.passwords lacks {', '.join(absent)}")
+        if self.tls_on:
+            plain = [e for e in [*self.agents, self.env_server, *(self.agents_listen or []),
+                                 *([self.env_server_listen] if self.env_server_listen else [])]
+                     if not e.startswith("tls/")]
+            if plain:
+                raise ValueError(f"with tls every endpoint must be tls/<host>:<port>, got {plain[0]!r}")
         if self.agents_listen is not None and len(self.agents_listen) != len(self.agents):
             raise ValueError(f"agents_listen lists {len(self.agents_listen)} endpoints for {len(self.agents)} agents")
         return self
@@ -171,6 +202,26 @@ class NetworkConfig(BaseModel):
     @property
     def auth_on(self) -> bool:
         return self.auth is not None and self.auth.enabled
+
+    @property
+    def tls_on(self) -> bool:
+        return self.tls is not None and self.tls.enabled
+
+    @property
+    def secured(self) -> bool:
+        """Strangers are refused (usrpwd, TLS or both)."""
+        return self.auth_on or self.tls_on
+
+    def principals(self) -> list[str]:
+        return [ENV_PRINCIPAL] + [agent_principal(i) for i in range(len(self.agents))]
+
+    def san_hosts(self) -> dict[str, list[str]]:
+        """Principal -> the host of its endpoint (the SAN of its certificate)."""
+        from .tls import endpoint_host
+
+        out = {ENV_PRINCIPAL: [endpoint_host(self.env_server)]}
+        out.update({agent_principal(i): [endpoint_host(e)] for i, e in enumerate(self.agents)})
+        return out
 
 
 # ----------------------------------------------------------------------------- the run-config file
@@ -189,22 +240,50 @@ def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
     return ports
 
 
+def random_passwords(principals: list[str]) -> UsrPwdAuth:
+    return UsrPwdAuth(passwords={p: secrets.token_hex(16) for p in principals})
+
+
 def default_network(n_agents: int, run_id: str | None = None, host: str = "127.0.0.1", auth: bool = False,
-                    deadlines: Deadlines | None = None, **kw) -> NetworkConfig:
-    """Loopback (or `host`) endpoints on free ports; random passwords when auth is on."""
+                    deadlines: Deadlines | None = None, tls_dir: Path | None = None, **kw) -> NetworkConfig:
+    """Loopback (or `host`) endpoints on free ports; random passwords when auth is on; with tls_dir, tls/
+    endpoints and a new run CA + one certificate per process written there (agent_node/tls.py)."""
     ports = free_ports(n_agents + 1, host)
-    passwords = None
-    if auth:
-        names = [ENV_PRINCIPAL] + [agent_principal(i) for i in range(n_agents)]
-        passwords = UsrPwdAuth(passwords={p: secrets.token_hex(16) for p in names})
-    return NetworkConfig(
+    proto = "tls" if tls_dir is not None else "tcp"
+    shown = f"[{host}]" if ":" in host else host
+    net = NetworkConfig(
         run_id=run_id or secrets.token_hex(6),
-        agents=[f"tcp/{host}:{p}" for p in ports[1:]],
-        env_server=f"tcp/{host}:{ports[0]}",
+        agents=[f"{proto}/{shown}:{p}" for p in ports[1:]],
+        env_server=f"{proto}/{shown}:{ports[0]}",
         deadlines=deadlines or Deadlines(),
-        auth=passwords,
+        auth=random_passwords([ENV_PRINCIPAL] + [agent_principal(i) for i in range(n_agents)]) if auth else None,
+        tls=TlsConfig(dir=str(Path(tls_dir).resolve())) if tls_dir is not None else None,
         **kw,
     )
+    if net.tls_on:
+        from .tls import generate_run_pki
+
+        generate_run_pki(Path(net.tls.dir), net.san_hosts())
+    return net
+
+
+def provision_run_config(path: Path) -> str:
+    """Fill in what the run config at `path` asks for and lacks: passwords (auth enabled, passwords {}) and the
+    run's certificates (tls enabled, its folder without ca.pem). Rewrites the file (0600) if anything changed.
+    -> a one-line account (no secret in it). Raises UserError."""
+    from .tls import CA_FILE, generate_run_pki
+
+    cfg, net, spec = read_run_config(path)
+    done = []
+    if net.auth_on and not net.auth.passwords:
+        net = net.model_copy(update={"auth": random_passwords(net.principals())})
+        done.append(f"{len(net.principals())} passwords")
+    if net.tls_on and not (Path(net.tls.dir) / CA_FILE).exists():
+        generate_run_pki(Path(net.tls.dir), net.san_hosts())
+        done.append(f"a run CA and {len(net.principals())} certificates in {net.tls.dir}")
+    if done:
+        write_run_config(path, cfg, net, spec)
+    return "generated " + " and ".join(done) if done else "nothing to do (already provisioned)"
 
 
 class EnvSpecModel(BaseModel):
@@ -284,10 +363,136 @@ def _base(listen: list[str], connect: list[str]) -> dict:
 def _auth_section(net: NetworkConfig, me: str, allowed: list[str], dictionary_dir: Path) -> dict:
     """usrpwd: my own credentials for the links I open, a dictionary of who may open links to me."""
     pw = net.auth.passwords
+    if me not in pw:
+        raise UserError(f"network.auth has no password for {me}: provision the run config first "
+                        "(python -m agent_node.tls provision RUN_CONFIG)")
     fd, name = tempfile.mkstemp(prefix=f"momarl-{me}-", suffix=".users", dir=dictionary_dir)
     with os.fdopen(fd, "w") as f:
         f.write("".join(f"{u}:{pw[u]}\n" for u in allowed))
     return {"usrpwd": {"user": me, "password": pw[me], "dictionary_file": name}}
+
+
+def tls_link_section(tls_dir: Path, me: str) -> dict:
+    """transport.link of a mutual-TLS session: tls/ links only, my certificate on both sides of a link, the run
+    CA as the only root, the server's certificate checked against the host of the endpoint connected to."""
+    from .tls import CA_FILE, cert_file, key_file
+
+    d = Path(tls_dir)
+    files = [d / CA_FILE, cert_file(d, me), key_file(d, me)]
+    absent = [f.name for f in files if not f.exists()]
+    if absent:
+        raise UserError(f"{d}: no {', '.join(absent)}: provision the run config first "
+                        "(python -m agent_node.tls provision RUN_CONFIG)")
+    cert, key = str(cert_file(d, me)), str(key_file(d, me))
+    return {"protocols": ["tls"],
+            "tls": {"root_ca_certificate": str(d / CA_FILE), "enable_mtls": True,
+                    "listen_certificate": cert, "listen_private_key": key,
+                    "connect_certificate": cert, "connect_private_key": key,
+                    "verify_name_on_connect": True}}
+
+
+# Message kinds an access-control rule names (Zenoh 1.x); every kind not allowed is denied.
+_PUT, _SUB, _TOKEN, _LIVE_SUB = "put", "declare_subscriber", "liveliness_token", "declare_liveliness_subscriber"
+
+
+def _tokens(run: str, who: str) -> list[str]:
+    """The liveliness keys of one process (`who` = agent/<i> or env): alive (with /from/<t>), ready, done."""
+    keys = [f"momarl/{run}/alive/{who}/**", f"momarl/{run}/done/{who}"]
+    return keys + ([f"momarl/{run}/ready/{who}"] if who != "env" else [])
+
+
+class _Acl:
+    """Builds one `access_control` section: default deny, per remote principal the (message, flow, keys) allowed."""
+
+    def __init__(self):
+        self.rules: list[dict] = []
+        self.subjects: list[dict] = []
+        self.policies: list[dict] = []
+
+    def peer(self, principal: str, allowed: list[tuple[str, str, list[str]]]) -> None:
+        ids = []
+        for k, (message, flow, keys) in enumerate(allowed):
+            rid = f"{principal}-{k}"
+            self.rules.append({"id": rid, "messages": [message], "flows": [flow], "permission": "allow",
+                               "key_exprs": keys})
+            ids.append(rid)
+        self.subjects.append({"id": principal, "cert_common_names": [principal]})
+        self.policies.append({"id": f"{principal}-policy", "rules": ids, "subjects": [principal]})
+
+    def section(self) -> dict:
+        return {"enabled": True, "default_permission": "deny", "rules": self.rules, "subjects": self.subjects,
+                "policies": self.policies}
+
+
+def agent_access_control(run: str, i: int, neighbours: tuple[int, ...]) -> dict:
+    """Agent i: with neighbour j only link/j/i/nb in and link/i/j/nb out; with the env server only env/i/obs in and
+    env/i/act out; subscriptions and liveliness tokens restricted the same way. Anything else from anyone: denied."""
+    acl = _Acl()
+    me = f"agent/{i}"
+    every = [f"momarl/{run}/**"]
+    for j in neighbours:
+        acl.peer(agent_principal(j), [
+            (_PUT, "ingress", [f"momarl/{run}/link/{j}/{i}/nb"]),
+            (_PUT, "egress", [f"momarl/{run}/link/{i}/{j}/nb"]),
+            (_SUB, "ingress", [f"momarl/{run}/link/*/{j}/nb"]),
+            (_SUB, "egress", [f"momarl/{run}/link/*/{i}/nb"]),
+            (_TOKEN, "ingress", _tokens(run, f"agent/{j}")),
+            (_TOKEN, "egress", _tokens(run, me)),
+            (_LIVE_SUB, "ingress", every),
+            (_LIVE_SUB, "egress", every),
+        ])
+    acl.peer(ENV_PRINCIPAL, [
+        (_PUT, "ingress", [f"momarl/{run}/env/{i}/obs"]),
+        (_PUT, "egress", [f"momarl/{run}/env/{i}/act"]),
+        (_SUB, "ingress", [f"momarl/{run}/env/*/act"]),
+        (_SUB, "egress", [f"momarl/{run}/env/{i}/obs"]),
+        (_TOKEN, "ingress", _tokens(run, "env")),
+        (_TOKEN, "egress", _tokens(run, me)),
+        (_LIVE_SUB, "ingress", every),
+        (_LIVE_SUB, "egress", every),
+    ])
+    return acl.section()
+
+
+def env_access_control(run: str, n: int) -> dict:
+    """The env server: with agent i only env/i/act in and env/i/obs out (and i's own liveliness tokens)."""
+    acl = _Acl()
+    every = [f"momarl/{run}/**"]
+    for i in range(n):
+        acl.peer(agent_principal(i), [
+            (_PUT, "ingress", [f"momarl/{run}/env/{i}/act"]),
+            (_PUT, "egress", [f"momarl/{run}/env/{i}/obs"]),
+            (_SUB, "ingress", [f"momarl/{run}/env/{i}/obs"]),
+            (_SUB, "egress", [f"momarl/{run}/env/*/act"]),
+            (_TOKEN, "ingress", _tokens(run, f"agent/{i}")),
+            (_TOKEN, "egress", _tokens(run, "env")),
+            (_LIVE_SUB, "ingress", every),
+            (_LIVE_SUB, "egress", every),
+        ])
+    return acl.section()
+
+
+def _secure(conf: dict, net: NetworkConfig, me: str, allowed: list[str], dictionary_dir: Path | None,
+            acl) -> Path | None:
+    """Adds usrpwd (auth), mutual TLS and access control (tls) to conf; -> the dictionary file or None."""
+    dict_file = None
+    transport: dict = {}
+    if net.auth_on:
+        sec = _auth_section(net, me, allowed, dictionary_dir or Path(tempfile.gettempdir()))
+        dict_file = Path(sec["usrpwd"]["dictionary_file"])
+        transport["auth"] = sec
+    if net.tls_on:
+        try:
+            transport["link"] = tls_link_section(Path(net.tls.dir), me)
+        except UserError:
+            if dict_file is not None:
+                dict_file.unlink(missing_ok=True)
+            raise
+        if net.tls.access_control:
+            conf["access_control"] = acl()
+    if transport:
+        conf["transport"] = transport
+    return dict_file
 
 
 def agent_session_config(net: NetworkConfig, i: int, neighbours: tuple[int, ...],
@@ -298,24 +503,17 @@ def agent_session_config(net: NetworkConfig, i: int, neighbours: tuple[int, ...]
     """
     connect = [net.agents[j] for j in neighbours if j < i] + [net.env_server]
     conf = _base([net.agent_listen(i)], connect)
-    dict_file = None
-    if net.auth_on:
-        sec = _auth_section(net, agent_principal(i), [agent_principal(j) for j in neighbours],
-                            dictionary_dir or Path(tempfile.gettempdir()))
-        dict_file = Path(sec["usrpwd"]["dictionary_file"])
-        conf["transport"] = {"auth": sec}
+    dict_file = _secure(conf, net, agent_principal(i), [agent_principal(j) for j in neighbours], dictionary_dir,
+                        lambda: agent_access_control(net.run_id, i, tuple(neighbours)))
     return conf, dict_file
 
 
 def env_session_config(net: NetworkConfig, dictionary_dir: Path | None = None) -> tuple[dict, Path | None]:
     """The env server only listens; every agent connects to it."""
     conf = _base([net.env_listen], [])
-    dict_file = None
-    if net.auth_on:
-        sec = _auth_section(net, ENV_PRINCIPAL, [agent_principal(i) for i in range(len(net.agents))],
-                            dictionary_dir or Path(tempfile.gettempdir()))
-        dict_file = Path(sec["usrpwd"]["dictionary_file"])
-        conf["transport"] = {"auth": sec}
+    n = len(net.agents)
+    dict_file = _secure(conf, net, ENV_PRINCIPAL, [agent_principal(i) for i in range(n)], dictionary_dir,
+                        lambda: env_access_control(net.run_id, n))
     return conf, dict_file
 
 

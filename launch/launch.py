@@ -42,13 +42,16 @@ from .run import MetricsWriter, final_evaluation, prepare_run_dir, save_policy
 from .supervise import Supervisor, write_fault_history
 
 POLL_S = 0.02
+INSECURE_WARNING = ("momarl {cmd}: warning: --insecure: no authentication; any process that reaches an endpoint "
+                    "can read every message of the run and send its own")
 
 
 @dataclass
 class LaunchOptions:
     run: RunConfig
     eval_episodes: int = 500
-    auth: bool = False
+    auth: bool = True  # usrpwd: a process accepts links from its graph neighbours only (False: anyone, --insecure)
+    tls: bool = False  # mutual TLS + access control, certificates in <run_dir>/tls (--tls)
     host: str = "127.0.0.1"
     deadlines: Deadlines = field(default_factory=Deadlines)
     run_id: str | None = None
@@ -161,7 +164,7 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     run_dir = prepare_run_dir(cfg)
     files = RunDir(run_dir)
     net = default_network(n, run_id=opts.run_id, host=opts.host, auth=opts.auth, deadlines=opts.deadlines,
-                          express=opts.express)
+                          express=opts.express, tls_dir=files.root / "tls" if opts.tls else None)
     write_run_config(files.run_config, cfg, net, spec)
     log(f"run directory: {run_dir}")
     log(f"config: {cfg.model_dump_json()}")
@@ -324,7 +327,15 @@ def network_totals(run_dir: Path, n: int) -> dict:
 # ----------------------------------------------------------------------------- command line
 def add_launch_flags(p: argparse.ArgumentParser) -> None:
     add_train_flags(p)
-    p.add_argument("--auth", action="store_true", help="Zenoh usrpwd authentication: only neighbours may connect")
+    sec = p.add_argument_group("security (docs/PROTOCOL.md, \"Security\")")
+    sec.add_argument("--tls", action="store_true",
+                     help="mutual TLS: a run CA and one certificate per process in <run_dir>/tls, tls/ links only, "
+                          "Zenoh access control per certificate (each process accepts only its neighbours' and the "
+                          "env server's messages, on their own keys); usrpwd stays on")
+    sec.add_argument("--insecure", action="store_true",
+                     help="no authentication at all: any process that reaches an endpoint may read and send "
+                          "everything (the default is usrpwd: only graph neighbours may connect)")
+    sec.add_argument("--auth", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for old scripts
     p.add_argument("--host", default="127.0.0.1", help="address every process listens on (default 127.0.0.1)")
     add_deadline_flags(p)
     p.add_argument("--restart-agents", type=int, default=0, metavar="K",
@@ -338,7 +349,11 @@ def options_from_args(args) -> LaunchOptions:
         raise UserError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
     if args.restart_agents < 0:
         raise UserError("--restart-agents must be >= 0")
-    return LaunchOptions(run=cfg, eval_episodes=eval_episodes, auth=args.auth, host=args.host,
+    if args.insecure and (args.tls or args.auth):
+        raise UserError("--insecure turns authentication off; it cannot be combined with --tls or --auth")
+    if args.insecure:
+        print(INSECURE_WARNING.format(cmd="launch"), file=sys.stderr)
+    return LaunchOptions(run=cfg, eval_episodes=eval_episodes, auth=not args.insecure, tls=args.tls, host=args.host,
                          deadlines=deadlines_from_args(args), restart_agents=args.restart_agents)
 
 
