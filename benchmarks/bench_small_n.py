@@ -38,7 +38,12 @@ from _common import RESULTS, ROOT, command_line, machine_info, machine_line, md_
 from coordinator_free.exact import JointMDP, evaluate, pareto_stationarity  # noqa: E402
 from coordinator_free.minnorm import min_norm_weights  # noqa: E402
 from coordinator_free.params import AlgorithmParams  # noqa: E402
-from launch.config import EnvConfig, build_env  # noqa: E402
+
+try:  # the config moved from launch/config.py to agent_node/config.py, the env factory to env_server/factory.py
+    from agent_node.config import EnvConfig  # noqa: E402
+    from env_server.factory import build_env  # noqa: E402
+except ImportError:  # before the move
+    from launch.config import EnvConfig, build_env  # noqa: E402
 from launch.engine import DistributedEngine  # noqa: E402
 
 NAME = "bench_small_n"

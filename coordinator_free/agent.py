@@ -36,7 +36,7 @@ from .features import OneHotFeatures
 from .graph import Graph, khop, metropolis_row
 from .minnorm import frank_wolfe_update, frank_wolfe_weights, min_norm_weights
 from .params import AlgorithmParams
-from .policy import exploration_policy, sample_actions, softmax_policy
+from .policy import exploration_policy, kl_trust_region_scale, sample_actions, softmax_policy
 from .schedule import PHASE_ALG2, PHASE_GRAM, PHASE_RELAY, relay_plan, state_dtype
 
 # Seed-sequence spawn keys: one independent stream per purpose (and per agent).
@@ -105,6 +105,7 @@ class IterationReport:
     critic_keys: int
     consensus_value: np.ndarray | None = None  # the last averaged quantity (y of Algorithm 2 or the Gram matrix)
     missing: dict[str, int] = field(default_factory=dict)
+    step_scale: float = 1.0  # the trust region's factor c on eta_theta g_{i,t} (1: not clipped)
 
 
 class DistributedAgent:
@@ -216,12 +217,17 @@ class DistributedAgent:
         direction = np.tensordot(self.lam, g, axes=1)  # g_{i,t} = sum_m lambda_t^m g_{i,t}^m
         if self.t_hat == t:
             self.theta_at_t_hat = self.theta.copy()  # theta_{T-hat}: the policy iteration T-hat ran with
-        self.theta = self.theta + p.eta_theta * direction
+        step = p.eta_theta * direction
+        step_scale = 1.0
+        if p.max_policy_kl is not None:  # trust region on agent i's own policy change (local information only)
+            step_scale = kl_trust_region_scale(self.theta, step, p.max_policy_kl)
+        self.theta = self.theta + step_scale * step
         self.completed_iterations = t
         self.last_report = IterationReport(
             t=t, agent_id=self.id, lambda_hat=lam_hat, lam=self.lam.copy(),
             g_sq_norm=float(np.sum(direction**2)), g_obj_sq_norms=np.sum(g_flat**2, axis=1),
             critic_keys=self.critic.n_keys, consensus_value=self._last_consensus_value, missing=missing,
+            step_scale=step_scale,
         )
 
     def _consensus(self, t: int, phase: str, rnd0: int, value: np.ndarray, key: str, missing: dict):

@@ -49,6 +49,12 @@ class AlgorithmParams:
     """Start Algorithm 1 from the previous iteration's w instead of w = 0 (the paper resets to 0)."""
     eta_theta: float = 20.0
     """eta_theta: policy step size of update (18), constant over t."""
+    max_policy_kl: float | None = 0.2
+    """Trust region of update (18): agent i scales its step eta_theta g_{i,t} by the largest c in (0, 1] with
+    max_s KL(pi_{theta_i}(.|s) || pi_{theta_i + c eta_theta g_{i,t}}(.|s)) <= max_policy_kl (a local rule on the
+    agent's own policy; the direction of each agent's block is kept). None: off, the plain update (18) as
+    printed. Without it one noisy early step (B = 10 episodes, the estimate's error larger than the gradient)
+    moves logits by ~5 and saturates a softmax in a poor stationary point (docs/BENCHMARKS.md, c)."""
     eta_lambda: Literal["inverse_square"] | float = "inverse_square"
     """eta_lambda,t of update (17): "inverse_square" = 1/(t+1)^2 as in Theorem 2, or a constant in (0, 1]."""
     k_lambda: int = 10
@@ -72,6 +78,9 @@ class AlgorithmParams:
     """Standard deviation of the Gaussian initial theta_{i,1} (Algorithm 3, line 2)."""
     keep_uniform_iterate: bool = True
     """Also keep theta at the iterate T-hat drawn uniformly from 1..T (Algorithm 3, line 17)."""
+    output_iterate: Literal["last", "uniform"] = "last"
+    """Which iterate is the run's policy (policy.npz `theta`, final evaluation): last = theta_{T+1} after the
+    last update; uniform = theta_{T-hat}, Algorithm 3's output (line 17; needs keep_uniform_iterate)."""
 
     def __post_init__(self) -> None:
         _check(self.kappa >= 0, f"kappa must be >= 0, got {self.kappa}")
@@ -84,6 +93,8 @@ class AlgorithmParams:
         _check(self.eta_w_schedule in ("constant", "visit_harmonic"),
                f"eta_w_schedule must be 'constant' or 'visit_harmonic', got {self.eta_w_schedule!r}")
         _check(self.eta_theta > 0.0, f"eta_theta must be > 0, got {self.eta_theta}")
+        _check(self.max_policy_kl is None or self.max_policy_kl > 0.0,
+               f"max_policy_kl must be > 0 or None (off), got {self.max_policy_kl}")
         if isinstance(self.eta_lambda, str):
             _check(self.eta_lambda == "inverse_square",
                    f"eta_lambda must be 'inverse_square' or a number in (0, 1], got {self.eta_lambda!r}")
@@ -97,6 +108,17 @@ class AlgorithmParams:
         _check(self.relay_repeats >= 1, f"relay_repeats must be >= 1, got {self.relay_repeats}")
         _check(self.gram_solver in GRAM_SOLVERS, f"gram_solver must be one of {GRAM_SOLVERS}, got {self.gram_solver!r}")
         _check(self.theta_init_std >= 0.0, f"theta_init_std must be >= 0, got {self.theta_init_std}")
+        _check(self.output_iterate in ("last", "uniform"),
+               f"output_iterate must be 'last' or 'uniform', got {self.output_iterate!r}")
+        _check(self.output_iterate == "last" or self.keep_uniform_iterate,
+               "output_iterate = 'uniform' needs keep_uniform_iterate = true")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> AlgorithmParams:
+        """The parameters of preset `name` (see PRESETS), with `overrides` on top (validated as usual)."""
+        if name not in PRESETS:
+            raise ValueError(f"preset must be one of {tuple(PRESETS)}, got {name!r}")
+        return cls(**{**PRESETS[name], **overrides})
 
     @property
     def episodes(self) -> int:
@@ -108,3 +130,26 @@ class AlgorithmParams:
         if isinstance(self.eta_lambda, str):
             return 1.0 / (t + 1) ** 2
         return float(self.eta_lambda)
+
+
+PRESETS: dict[str, dict] = {
+    # The embedded defaults (see the fields above and README, "Choices the paper leaves open").
+    "default": {},
+    # The algorithm as printed where the paper is specific: constant eta_w (Algorithm 1), the critic restarted
+    # from w = 0 in every iteration (Algorithm 1, line 2), plain averaging with the Metropolis weights (16) in
+    # Algorithm 2, update (18) without a trust region, and Algorithm 3's output theta_{T-hat} (line 17) as the
+    # policy. One correction stays: the TD update multiplies delta by phi at k, not at k + 1 as (11) prints
+    # (a misprint: phi_{k+1} is not the gradient of the prediction phi_k^T w being corrected; see critic.py).
+    # Values the paper leaves open (eta_w, eta_theta, B, H, K, L, K_lambda, epsilon) keep their defaults.
+    "paper": {
+        "eta_w_schedule": "constant",
+        "critic_warm_start": False,
+        "consensus": "algorithm2",
+        "consensus_protocol": "metropolis",
+        "max_policy_kl": None,
+        "eta_lambda": "inverse_square",
+        "keep_uniform_iterate": True,
+        "output_iterate": "uniform",
+    },
+}
+"""Named parameter sets: `AlgorithmParams.preset(name)`; `preset = "paper"` in a run config."""

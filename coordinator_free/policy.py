@@ -38,3 +38,32 @@ def score_function(theta_i: np.ndarray, state: int, action: int) -> np.ndarray:
     grad[state] = -softmax_policy(theta_i[state])
     grad[state, action] += 1.0
     return grad
+
+
+def max_state_kl(theta_i: np.ndarray, step: np.ndarray, scale: float = 1.0) -> float:
+    """max_s KL(pi_theta(. | s) || pi_{theta + scale * step}(. | s)) over the rows of theta_i (S, A)."""
+    z = theta_i - theta_i.max(axis=-1, keepdims=True)
+    log_p = z - np.log(np.exp(z).sum(axis=-1, keepdims=True))
+    z_new = theta_i + scale * step
+    z_new = z_new - z_new.max(axis=-1, keepdims=True)
+    log_q = z_new - np.log(np.exp(z_new).sum(axis=-1, keepdims=True))
+    return float(np.max(np.sum(np.exp(log_p) * (log_p - log_q), axis=-1)))
+
+
+def kl_trust_region_scale(theta_i: np.ndarray, step: np.ndarray, max_kl: float, bisections: int = 40) -> float:
+    """The largest c in (0, 1] with max_s KL(pi_theta(.|s) || pi_{theta + c step}(.|s)) <= max_kl.
+
+    Along a line the KL is log E_p[exp(c d)] - c E_p[d] per state (d = that state's row of step): convex in c,
+    0 with slope 0 at c = 0, so it grows monotonically and bisection finds the boundary. Deterministic (a fixed
+    number of halvings), so every host computes the same bits.
+    """
+    if max_state_kl(theta_i, step) <= max_kl:
+        return 1.0
+    lo, hi = 0.0, 1.0  # KL(lo) <= max_kl < KL(hi)
+    for _ in range(bisections):
+        mid = 0.5 * (lo + hi)
+        if max_state_kl(theta_i, step, mid) <= max_kl:
+            lo = mid
+        else:
+            hi = mid
+    return lo
