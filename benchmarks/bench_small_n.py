@@ -16,10 +16,11 @@ For every seed:
     lambda_ref . J(theta_0)), lambda_ref = the reference's final lambda. Targets: >= 0.9 and exact
     Pareto-stationarity of theta_T <= 1e-3.
 
-Two hyper-parameter sets of the distributed algorithm (PARAM_SETS below): the defaults, and a set chosen
-for N = 3 (documented there).
+Hyper-parameter sets of the distributed algorithm (PARAM_SETS below, `--param-sets`): the defaults (with the
+trust region), the defaults without it, the paper preset, and a set chosen for N = 3 before the trust region.
+A diagnosis (`diagnose`) measures the first iterations of the plain update (18) against the exact gradient.
 
-    python benchmarks/bench_small_n.py            # 10 seeds, both parameter sets
+    python benchmarks/bench_small_n.py --seeds 20  # default and no_trust_region, 20 seeds, + diagnosis
     python benchmarks/bench_small_n.py --quick    # 1 seed, few iterations (smoke test)
 """
 
@@ -37,7 +38,7 @@ from _common import RESULTS, ROOT, command_line, machine_info, machine_line, md_
 
 from coordinator_free.exact import JointMDP, evaluate, pareto_stationarity  # noqa: E402
 from coordinator_free.minnorm import min_norm_weights  # noqa: E402
-from coordinator_free.params import AlgorithmParams  # noqa: E402
+from coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
 
 try:  # the config moved from launch/config.py to agent_node/config.py, the env factory to env_server/factory.py
     from agent_node.config import EnvConfig  # noqa: E402
@@ -54,14 +55,76 @@ TARGET_GAP = 0.9
 TARGET_PS = 1e-3
 
 PARAM_SETS: dict[str, tuple[dict, str]] = {
-    "default": ({}, "AlgorithmParams defaults (T = 300, B = 10 actor + 10 critic episodes, Algorithm 2, L = 40)"),
+    "default": ({}, "AlgorithmParams defaults (T = 300, B = 10 actor + 10 critic episodes, Algorithm 2, L = 40, "
+                    "trust region max_policy_kl = 0.2)"),
+    "no_trust_region": (dict(max_policy_kl=None), "the defaults without the trust region (max_policy_kl = None: "
+                        "plain update (18), the defaults before the change)"),
+    "paper": (dict(PRESETS["paper"]), "the `paper` preset (constant eta_w, critic reset to w = 0, Metropolis "
+              "averaging, no trust region; its policy is theta_T-hat, so see the PS(θ_T̂) / T-hat columns too)"),
     "n3": (
-        dict(iterations=600, actor_episodes=40, critic_episodes=40, consensus="gram", gram_solver="exact"),
-        "chosen for N = 3: T = 600, 40 actor + 40 critic episodes per iteration, Gram mode with the exact "
-        "min-norm solver (L = 40; on a 3-ring one averaging round is already the exact average); "
-        "everything else default (eta_theta = 20, eta_lambda,t = 1/(t+1)^2, H = 20)",
+        dict(iterations=600, actor_episodes=40, critic_episodes=40, consensus="gram", gram_solver="exact",
+             max_policy_kl=None),
+        "chosen for N = 3 before the trust region: T = 600, 40 actor + 40 critic episodes per iteration, Gram mode "
+        "with the exact min-norm solver (L = 40; on a 3-ring one averaging round is already the exact average), no "
+        "trust region; everything else default (eta_theta = 20, eta_lambda,t = 1/(t+1)^2, H = 20)",
     ),
 }
+DIAG_ITERATIONS = 10
+DIAG_DRAWS = 200
+
+
+def diagnose(env, mdp, seed: int) -> dict:
+    """What the first iterations of the plain update (18) do (defaults without the trust region), by exact
+    evaluation: the estimated direction's error against the exact one, the largest logit change of one step,
+    and the saturation of the softmax at the agents' start nodes; plus the pure sampling noise of B actor
+    episodes at theta_0 (the estimate (13)-(14) with the exact Q-hat (7) in place of the critic)."""
+    from coordinator_free.actor import policy_gradient_estimate
+    from coordinator_free.exact import action_averaged_q
+    from coordinator_free.policy import sample_actions, softmax_policy
+
+    params = AlgorithmParams(max_policy_kl=None)
+    eng = DistributedEngine(env, params, seed)
+    s0 = env.initial_states()
+    n = env.n_agents
+    rows = []
+    for t in range(1, DIAG_ITERATIONS + 1):
+        theta = eng.theta()
+        ev = evaluate(mdp, theta)
+        eng.run_iteration(t)
+        lam = np.mean([a.lam for a in eng.agents], axis=0)
+        d_est = (eng.theta() - theta) / params.eta_theta  # the plain (18): step / eta_theta = g_t
+        d_ex = np.tensordot(lam, ev.grad, axes=1)
+        pi = softmax_policy(eng.theta())[np.arange(n), s0]
+        rows.append({"t": t, "grad_norm_exact": float(np.linalg.norm(d_ex)),
+                     "grad_err_rel": float(np.linalg.norm(d_est - d_ex) / np.linalg.norm(d_ex)),
+                     "cos": float((d_est * d_ex).sum() / (np.linalg.norm(d_est) * np.linalg.norm(d_ex))),
+                     "max_logit_step": float(np.abs(eng.theta() - theta).max()),
+                     "max_start_prob": pi.max(axis=1).tolist()})
+    # Sampling noise alone at theta_0: B episodes of pi_theta with the exact Q-hat, DIAG_DRAWS repetitions.
+    theta0 = DistributedEngine(env, params, seed).theta()
+    ev0 = evaluate(mdp, theta0)
+    lam0 = np.full(mdp.n_objectives, 1.0 / mdp.n_objectives)
+    d_ex0 = np.tensordot(lam0, ev0.grad, axes=1)
+    q_hat = [action_averaged_q(mdp, theta0, i, params.kappa) for i in range(n)]
+    gamma = np.asarray(env.gamma)
+    pi0 = softmax_policy(theta0)
+    rng = np.random.default_rng(seed + 12345)
+    errs = []
+    b, horizon = params.actor_episodes, params.horizon
+    for _ in range(DIAG_DRAWS):
+        states = np.empty((b, horizon, n), dtype=np.int64)
+        actions = np.empty_like(states)
+        cur = np.repeat(s0[None], b, axis=0)
+        for h in range(horizon):
+            states[:, h] = cur
+            actions[:, h] = sample_actions(pi0[np.arange(n), cur], rng)
+            cur, _ = env.step(cur, actions[:, h], rng)
+        idx = mdp.index(states.reshape(-1, n)).reshape(b, horizon)
+        g = np.stack([policy_gradient_estimate(theta0[i], states[:, :, i], actions[:, :, i],
+                                               q_hat[i][:, idx, actions[:, :, i]], gamma) for i in range(n)], axis=1)
+        errs.append(np.linalg.norm(np.tensordot(lam0, g, axes=1) - d_ex0) / np.linalg.norm(d_ex0))
+    return {"seed": seed, "rows": rows, "sampling_err_rel_exact_q": float(np.mean(errs)),
+            "grad_norm_exact_0": float(np.linalg.norm(d_ex0))}
 
 
 def exact_ascent(mdp: JointMDP, theta0: np.ndarray, params: AlgorithmParams, mode: str, max_steps: int,
@@ -91,6 +154,10 @@ def exact_ascent(mdp: JointMDP, theta0: np.ndarray, params: AlgorithmParams, mod
     ps, _ = pareto_stationarity(ev.grad)
     return {"mode": mode, "steps": step, "theta": theta, "lam": lam, "J": ev.J, "ps": float(ps),
             "converged": bool(ps <= tol), "wall_s": time.perf_counter() - start, "trace": trace}
+
+
+def t_hat_meets(r: dict) -> bool:
+    return r.get("gap_closed_t_hat_vs_schedule", -1.0) >= TARGET_GAP and r.get("ps_t_hat", 1.0) <= TARGET_PS
 
 
 def weighted(lam: np.ndarray, j: np.ndarray) -> float:
@@ -193,7 +260,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="1 seed, 20 iterations, reference capped at 200 steps")
     ap.add_argument("--seeds", type=int, default=None, help="number of seeds 0..n-1 (default 10, quick 1)")
-    ap.add_argument("--param-sets", default=",".join(PARAM_SETS), help=f"comma list of {', '.join(PARAM_SETS)}")
+    ap.add_argument("--param-sets", default="default,no_trust_region",
+                    help=f"comma list of {', '.join(PARAM_SETS)} (default: default,no_trust_region)")
+    ap.add_argument("--diagnose-seeds", type=int, default=None,
+                    help="seeds 0..n-1 of the first-iterations diagnosis of the plain update (default 10, quick 1)")
     args = ap.parse_args()
     quick = args.quick
     n_seeds = args.seeds or (1 if quick else 10)
@@ -214,7 +284,27 @@ def main() -> int:
                   f"{r['gap_closed_vs_mgda']:.3f}), ps {r['ps_final']:.2e}, J {np.round(r['J_final'], 3).tolist()}, "
                   f"ref J {np.round(r['references']['schedule']['J'], 3).tolist()} "
                   f"({r['references']['schedule']['steps']} steps), {r['wall_s']:.0f} s", flush=True)
+    n_diag = args.diagnose_seeds if args.diagnose_seeds is not None else (1 if quick else 10)
+    diags = [diagnose(env, mdp, seed) for seed in range(n_diag)]
     total = time.perf_counter() - start
+
+    plain = {r["seed"]: r for r in results if r["param_set"] == "no_trust_region"}
+    drows = []
+    for d in diags:
+        r1, r2, r10 = d["rows"][0], d["rows"][1], d["rows"][-1]
+        outcome = plain.get(d["seed"])
+        drows.append([d["seed"], f"{d['grad_norm_exact_0']:.3f}", f"{d['sampling_err_rel_exact_q']:.2f}",
+                      f"{r1['grad_err_rel']:.2f}", f"{r1['cos']:.2f}",
+                      f"{float(np.median([r['grad_err_rel'] for r in d['rows']])):.2f}",
+                      f"{r1['max_logit_step']:.2f}",
+                      " / ".join(f"{x:.2f}" for x in r2["max_start_prob"]),
+                      " / ".join(f"{x:.2f}" for x in r10["max_start_prob"]),
+                      "-" if outcome is None else f"{outcome['gap_closed_vs_schedule']:.3f}"])
+    diag_table = md_table(["seed", "‖∇J_λ(θ_0)‖ exact", "sampling error alone, B = 10, exact Q̂ (mean of "
+                           f"{DIAG_DRAWS})", "error of the run's g_1 (critic + sampling)", "cos(g_1, ∇J_λ)",
+                           f"median error t ≤ {DIAG_ITERATIONS}", "largest logit change at t = 1",
+                           "max π(a|s_0) per agent after t = 2", f"after t = {DIAG_ITERATIONS}",
+                           "final gap closed (no trust region)"], drows)
 
     rows = []
     for r in results:
@@ -228,11 +318,13 @@ def main() -> int:
                      f"{r['gap_closed_vs_schedule_own_lambda']:.3f}",
                      f"{r['ps0']:.1e}", f"**{r['ps_final']:.1e}**",
                      f"{r.get('ps_t_hat', float('nan')):.1e}",
+                     f"{r.get('gap_closed_t_hat_vs_schedule', float('nan')):.3f}",
                      "yes" if r["meets_targets"] else "no"])
     table = md_table(["params", "seed", "J(θ_0)", "J(θ_ref), schedule reference", "J, MGDA reference",
                       "J(θ_T) distributed",
                       "λ_ref", "gap closed (λ_ref)", "gap closed vs MGDA ref (its λ)",
-                      "gap closed (own final λ)", "PS(θ_0)", "PS(θ_T)", "PS(θ_T̂)", "both targets met"], rows)
+                      "gap closed (own final λ)", "PS(θ_0)", "PS(θ_T)", "PS(θ_T̂)", "gap closed (θ_T̂)",
+                      "both targets met"], rows)
     srows = []
     for pset in psets:
         rs = [r for r in results if r["param_set"] == pset]
@@ -245,10 +337,13 @@ def main() -> int:
                       f"{max(r['ps_final'] for r in rs):.1e}",
                       f"{sum(r['ps_final'] <= TARGET_PS for r in rs)}/{len(rs)}",
                       f"{sum(r['meets_targets'] for r in rs)}/{len(rs)}",
+                      f"{sum(r['gap_closed_vs_schedule'] < 0.5 for r in rs)}/{len(rs)}",
+                      f"{sum(t_hat_meets(r) for r in rs)}/{len(rs)}",
                       f"{float(np.mean([r['wall_s'] for r in rs])):.0f}"])
     summary = md_table(["params", "seeds", "T", "joint env steps / it.", "gap closed, mean (95% CI)",
                         "worst seed", f"seeds ≥ {TARGET_GAP}", "PS(θ_T) median", "PS(θ_T) worst",
-                        f"seeds PS ≤ {TARGET_PS:g}", "both targets", "training wall [s]"], srows)
+                        f"seeds PS ≤ {TARGET_PS:g}", "both targets", "collapsed (gap < 0.5)",
+                        "both targets with θ_T̂", "training wall [s]"], srows)
     pdesc = "\n".join(f"- `{k}`: {PARAM_SETS[k][1]}" for k in psets)
     out_dir = RESULTS / ("quick" if quick else "")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -273,6 +368,12 @@ def main() -> int:
         "",
         f"![N = 3 convergence](../{png.relative_to(ROOT).as_posix()})",
         "",
+        f"Diagnosis of the plain update (18) (defaults without the trust region), first {DIAG_ITERATIONS} "
+        "iterations, exact evaluation: error = ‖g − ∇J_λ‖ / ‖∇J_λ‖ of the λ-combined direction (g = the step / "
+        "η_θ); max π(a|s_0) = each agent's largest action probability at its start node.",
+        "",
+        diag_table,
+        "",
         "<details><summary>per seed</summary>",
         "",
         table,
@@ -282,7 +383,7 @@ def main() -> int:
     data = {"benchmark": NAME, "command": cmd, "machine": info, "quick": quick, "n_agents": N_AGENTS,
             "joint_states": mdp.n_states, "ref_tol": REF_TOL, "ref_max_steps": REF_MAX_STEPS,
             "param_sets": {k: {"overrides": PARAM_SETS[k][0], "description": PARAM_SETS[k][1]} for k in psets},
-            "results": results, "total_wall_s": total, "plot": str(png.relative_to(ROOT))}
+            "results": results, "diagnosis": diags, "total_wall_s": total, "plot": str(png.relative_to(ROOT))}
     publish(NAME, quick, data, md)
     return 0
 
