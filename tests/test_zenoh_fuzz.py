@@ -48,7 +48,7 @@ def test_fuzz_payloads_are_all_invalid_and_cover_every_key(tmp_path):
 def test_run_survives_fuzzing_and_counts_every_rejection(tmp_path):
     out = tmp_path / "runs"
     args = ["--config", str(_toml(tmp_path)), "--out", str(out), "--run-name", "fuzzed", "--no-progress",
-            "--eval-episodes", "5"]
+            "--eval-episodes", "5", "--insecure"]  # the fuzzer connects without credentials
     run_dir = out / "fuzzed"
     with LaunchedRun(args, run_dir) as run:
         run.wait_ready(60)

@@ -4,7 +4,7 @@ Ring of 4 agents: agent 0's neighbours are 1 and 3; agent 2 is not a neighbour o
 - auth on (usrpwd from run_config.json): a process without credentials, with a non-neighbour's credentials
   or with a wrong password cannot open a link to agent 0 (nor to its neighbour 1, nor to the env server),
   so it can neither get a message to agent 0 nor read one; a configured neighbour's credentials can.
-- auth off: a peer connected only to agent 2 sees agent 2's traffic but none of agent 0's, and what it
+- auth off (--insecure): a peer connected only to agent 2 sees agent 2's traffic but none of agent 0's, and what it
   publishes on agent 0's keys never reaches agent 0.
 In both cases the run is undisturbed: theta equals the in-process result and nothing was rejected.
 """
@@ -38,7 +38,7 @@ def _run(tmp_path, name, auth: bool, intruders):
     """Start a run, let the intruders act while it runs, let it finish; -> (run dir, intruder results)."""
     out = tmp_path / "runs"
     args = ["--config", str(_toml(tmp_path)), "--out", str(out), "--run-name", name, "--no-progress",
-            "--eval-episodes", "5"] + (["--auth"] if auth else [])
+            "--eval-episodes", "5"] + ([] if auth else ["--insecure"])  # usrpwd is the default
     with LaunchedRun(args, out / name) as run:
         run.wait_ready(60)
         run_config = out / name / "run_config.json"
