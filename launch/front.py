@@ -36,8 +36,10 @@ import math
 import multiprocessing as mp
 import os
 import queue
+import signal
 import sys
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -252,6 +254,9 @@ def run_all(cfg: FrontConfig, jobs: list[dict], on_result) -> None:
     ctx = mp.get_context("spawn")  # no inherited threads or locks of the parent (e.g. under pytest)
     q = ctx.Queue()
     done_runs = 0
+    old_sigterm = None
+    if threading.current_thread() is threading.main_thread():  # SIGTERM ends the workers too, as Ctrl-C does
+        old_sigterm = signal.signal(signal.SIGTERM, _sigterm)
     try:
         with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                                     initargs=(q,)) as pool:
@@ -265,16 +270,26 @@ def run_all(cfg: FrontConfig, jobs: list[dict], on_result) -> None:
                         done_runs += 1
                         if bar is not None:
                             bar.set_postfix_str(f"runs done {done_runs}/{len(jobs)}")
-            except BaseException:
-                for fut in pending:
-                    fut.cancel()
+            except BaseException:  # a failed run, Ctrl-C: do not wait for the other runs to finish
+                workers_alive = ctx.active_children()
+                pool.shutdown(wait=False, cancel_futures=True)
+                for proc in workers_alive:
+                    proc.terminate()
+                for proc in workers_alive:
+                    proc.join(timeout=10)
                 raise
         _drain(q, bar)
     finally:
+        if old_sigterm is not None:
+            signal.signal(signal.SIGTERM, old_sigterm)
         if bar is not None:
             bar.close()
         q.close()
         q.join_thread()
+
+
+def _sigterm(signum, _frame):
+    raise KeyboardInterrupt
 
 
 def _drain(q, bar) -> None:
