@@ -2,6 +2,9 @@
 # Distributed training: 10 agents, graph ring, kappa 1, 300 iterations, seed 0, as containers of momarl:latest.
 # Networks: one per graph edge and one per agent-env link (20), so an agent container can reach only its graph
 #   neighbours and the env server.
+# Security: Zenoh usrpwd authentication (a process accepts links from its graph neighbours only); the prepare
+#   service generates the passwords into the run directory. Messages travel in clear text: use --tls across
+#   hosts.
 # Run:     docker/build-image.sh && docker-compose up     (or `docker compose up`)
 # Results: ./runs/compose-N10-ring-k1-T300-s0/ (metrics.jsonl, policy.npz, summary.json); `docker-compose down`
 #   afterwards.
@@ -20,6 +23,7 @@ services:
         fi
         mkdir -p "$$d"
         cp /etc/momarl/run_config.json "$$d/run_config.json"
+        python -m agent_node.provision "$$d/run_config.json"
         chown -R 1000:1000 "$$d"
         chmod 0600 "$$d/run_config.json"
         # a runs folder the engine created for the bind mount is root's: give it to the image's user

@@ -28,6 +28,8 @@ from .config import RunConfig, UserError, format_validation_error
 from .rundir import atomic_write
 
 ENV_PRINCIPAL = "env"
+INSECURE_WARNING = ("momarl {cmd}: warning: --insecure: no authentication; any process that reaches an endpoint "
+                    "can read every message of the run and send its own")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic)/.+:\d{1,5}$")
 
@@ -75,8 +77,8 @@ class UsrPwdAuth(BaseModel):
     enabled: bool = True
     """Turn authentication on."""
     passwords: dict[str, str] = {}
-    """Principal ("agent-<i>" or "env") -> password; empty: not provisioned yet (`python -m agent_node.tls
-    provision FILE` fills it in; a process refuses to start without its password)."""
+    """Principal ("agent-<i>" or "env") -> password; empty: not provisioned yet (`python -m agent_node.provision
+    FILE` fills it in; a process refuses to start without its password)."""
 
     @field_validator("passwords")
     @classmethod
@@ -97,7 +99,7 @@ class TlsConfig(BaseModel):
     """Turn TLS on."""
     dir: str
     """Absolute path of the folder holding ca.pem, <principal>.pem and <principal>.key (agent_node/tls.py), as
-    the processes see it; empty files: not provisioned yet (`python -m agent_node.tls provision FILE`)."""
+    the processes see it; empty files: not provisioned yet (`python -m agent_node.provision FILE`)."""
     access_control: bool = True
     """Zenoh access control by certificate common name: each process accepts from, and sends to, a neighbour
     or the env server only the keys of the protocol between the two (docs/PROTOCOL.md, "Security")."""
@@ -267,25 +269,6 @@ def default_network(n_agents: int, run_id: str | None = None, host: str = "127.0
     return net
 
 
-def provision_run_config(path: Path) -> str:
-    """Fill in what the run config at `path` asks for and lacks: passwords (auth enabled, passwords {}) and the
-    run's certificates (tls enabled, its folder without ca.pem). Rewrites the file (0600) if anything changed.
-    -> a one-line account (no secret in it). Raises UserError."""
-    from .tls import CA_FILE, generate_run_pki
-
-    cfg, net, spec = read_run_config(path)
-    done = []
-    if net.auth_on and not net.auth.passwords:
-        net = net.model_copy(update={"auth": random_passwords(net.principals())})
-        done.append(f"{len(net.principals())} passwords")
-    if net.tls_on and not (Path(net.tls.dir) / CA_FILE).exists():
-        generate_run_pki(Path(net.tls.dir), net.san_hosts())
-        done.append(f"a run CA and {len(net.principals())} certificates in {net.tls.dir}")
-    if done:
-        write_run_config(path, cfg, net, spec)
-    return "generated " + " and ".join(done) if done else "nothing to do (already provisioned)"
-
-
 class EnvSpecModel(BaseModel):
     """The sizes an agent needs of the environment (coordinator_free.agent.EnvSpec), written by the launcher so that
     an agent process never builds the environment; the env server checks them against its own."""
@@ -365,7 +348,7 @@ def _auth_section(net: NetworkConfig, me: str, allowed: list[str], dictionary_di
     pw = net.auth.passwords
     if me not in pw:
         raise UserError(f"network.auth has no password for {me}: provision the run config first "
-                        "(python -m agent_node.tls provision RUN_CONFIG)")
+                        "(python -m agent_node.provision RUN_CONFIG)")
     fd, name = tempfile.mkstemp(prefix=f"momarl-{me}-", suffix=".users", dir=dictionary_dir)
     with os.fdopen(fd, "w") as f:
         f.write("".join(f"{u}:{pw[u]}\n" for u in allowed))
@@ -382,7 +365,7 @@ def tls_link_section(tls_dir: Path, me: str) -> dict:
     absent = [f.name for f in files if not f.exists()]
     if absent:
         raise UserError(f"{d}: no {', '.join(absent)}: provision the run config first "
-                        "(python -m agent_node.tls provision RUN_CONFIG)")
+                        "(python -m agent_node.provision RUN_CONFIG)")
     cert, key = str(cert_file(d, me)), str(key_file(d, me))
     return {"protocols": ["tls"],
             "tls": {"root_ca_certificate": str(d / CA_FILE), "enable_mtls": True,

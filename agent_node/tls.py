@@ -10,9 +10,8 @@ certificate for the run once the run's files exist). In the TLS folder:
     <principal>.key            its private key (PKCS#8 PEM, mode 0600; never logged)
 
 The folder is mode 0700. Keys are ECDSA P-256; certificates are valid from one hour ago (clock skew) for
-`days` days. `python -m agent_node.tls provision RUN_CONFIG` fills in what a run config asks for and does not
-have yet (certificates for `network.tls`, passwords for `network.auth`): the compose file's `prepare`
-service runs it, so that the checked-in run config carries no secret.
+`days` days. `python -m agent_node.provision RUN_CONFIG` (agent_node/provision.py) writes them for a run
+config that asks for TLS and has no certificates yet (the compose file's `prepare` service runs it).
 """
 
 from __future__ import annotations
@@ -139,30 +138,3 @@ def describe(tls_dir: Path, principal: str) -> dict:
             "san": [str(v) for v in san.get_values_for_type(x509.DNSName)]
             + [str(v) for v in san.get_values_for_type(x509.IPAddress)],
             "not_after": cert.not_valid_after_utc.isoformat()}
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-    import sys
-
-    from .config import UserError
-    from .netconfig import provision_run_config
-
-    ap = argparse.ArgumentParser(prog="python -m agent_node.tls",
-                                 description="fill in the certificates and passwords a run config asks for")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("provision", help="generate the run's certificates (network.tls) and passwords "
-                                         "(network.auth) that the run config does not have yet")
-    p.add_argument("run_config", type=Path)
-    a = ap.parse_args(argv)
-    try:
-        what = provision_run_config(a.run_config)
-    except UserError as e:
-        print(f"provision: error: {e}", file=sys.stderr)
-        return 2
-    print(f"provision: {a.run_config}: {what}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from agent_node.config import RunConfig, UserError
-from agent_node.netconfig import Deadlines, default_network, read_run_config, write_run_config
+from agent_node.netconfig import INSECURE_WARNING, Deadlines, default_network, read_run_config, write_run_config
 from agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_write_json
 from env_server.factory import build_env, env_spec_of
 
@@ -42,8 +42,6 @@ from .run import MetricsWriter, final_evaluation, prepare_run_dir, save_policy
 from .supervise import Supervisor, write_fault_history
 
 POLL_S = 0.02
-INSECURE_WARNING = ("momarl {cmd}: warning: --insecure: no authentication; any process that reaches an endpoint "
-                    "can read every message of the run and send its own")
 
 
 @dataclass

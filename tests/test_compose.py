@@ -110,7 +110,8 @@ def test_per_link_networks_are_the_graph(graph, n, kappa):
         assert nets[f"agent-{i}"] & nets["env-server"] == {f"env-{i}"}
     assert compose["services"]["finalize"]["network_mode"] == "none"
     assert set(compose["services"]["finalize"]["depends_on"]) == {"env-server"} | {f"agent-{i}" for i in range(n)}
-    assert net.agents[3] == "tcp/agent-3:7447" and net.agent_listen(3) == "tcp/0.0.0.0:7447" and not net.auth_on
+    assert net.agents[3] == "tcp/agent-3:7447" and net.agent_listen(3) == "tcp/0.0.0.0:7447"
+    assert net.auth_on and net.auth.passwords == {}  # secure by default; the prepare service generates them
     assert run_cfg.out == Path("/home/momarl/runs") and run_cfg.run_name == res.run_name
 
 
@@ -124,8 +125,10 @@ def test_above_the_network_limit_shared_network_with_auth(tmp_path, capsys):
     text = out.read_text()
     assert "# WARNING: 16 edges + 16 agent-env links need 32 networks" in text
     rc = json.loads((tmp_path / "big" / "run_config.json").read_text())
-    assert rc["network"]["auth"]["enabled"] and len(rc["network"]["auth"]["passwords"]) == 17
-    assert (tmp_path / "big" / "run_config.json").stat().st_mode & 0o777 == 0o600
+    # usrpwd on, the passwords generated at `up` by the prepare service: the written file holds no secret
+    assert rc["network"]["auth"] == {"enabled": True, "passwords": {}}
+    assert "python -m agent_node.provision" in text
+    assert (tmp_path / "big" / "run_config.json").stat().st_mode & 0o777 == 0o644
     cfg = load_config(None, {"env": {"n_agents": 16}})
     compose, *_ = build_compose(ComposeOptions(run=cfg))
     assert all(v == {"momarl"} for k, v in _services_networks(compose).items() if k not in ("prepare", "finalize"))
@@ -445,15 +448,16 @@ def test_shared_network_auth_refuses_a_non_neighbour(image, tmp_path):
                         {**SMALL, "iterations": 100_000}, {"n_agents": 4}) as p:
         text = p.file.read_text()
         assert "# WARNING:" in text and 'networks: ["momarl"]' in text
-        pw = json.loads(p.compose.read_text())["network"]["auth"]["passwords"]
         p.start_up()
         p.wait_iterations(1)
+        rc = p.run_dir / "run_config.json"  # the passwords the prepare service generated
+        pw = json.loads(rc.read_text())["network"]["auth"]["passwords"]
         seen = {}
         for user in ("agent-1", "agent-2"):  # agent-0 is alive for both: a long run, ended by `down`
             name = f"{p.project}-intruder-{user}"
             p.throwaway.append(name)
             cmd = ["docker", "run", "--rm", "--name", name, "--network", p.network("momarl"), "-v",
-                   f"{p.compose}:/tmp/rc.json:ro", "-v", f"{ZENOH_TOOLS}:/tmp/zenoh_tools.py:ro", "--user", "0",
+                   f"{rc}:/tmp/rc.json:ro", "-v", f"{ZENOH_TOOLS}:/tmp/zenoh_tools.py:ro", "--user", "0",
                    "--entrypoint", "python", IMAGE, "/tmp/zenoh_tools.py", "intruder", "--run-config", "/tmp/rc.json",
                    "--connect", "tcp/agent-0:7447", "--user", user, "--password", pw[user],
                    "--duration", "0.5", "--link-wait", "3"]

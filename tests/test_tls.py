@@ -33,10 +33,10 @@ from agent_node.netconfig import (
     agent_session_config,
     default_network,
     env_session_config,
-    provision_run_config,
     read_run_config,
     write_run_config,
 )
+from agent_node.provision import provision_run_config
 from agent_node.tls import CA_FILE, describe, endpoint_host, generate_run_pki, key_file
 from env_server.factory import build_env, env_spec_of
 from launch.cli import main as cli_main
