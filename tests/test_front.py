@@ -127,3 +127,20 @@ def test_run_configs_steering():
     assert [c.seed for c in cfg.run_configs()] == [0, 1, 2, 3]
     cfg = FrontConfig(base=base, runs=4, steer="init-spread", init_std_max=0.8)
     np.testing.assert_allclose([c.params.theta_init_std for c in cfg.run_configs()], [0.1, 0.2, 0.4, 0.8])
+
+
+def test_monte_carlo_evaluation_above_the_exact_limit():
+    """N = 5 > 4: Monte Carlo with standard errors; a policy that (almost surely) stays is worth the stay-forever
+    value, up to the evaluator's truncation (<= 1e-6)."""
+    from env_server.path_network import PathNetworkEnv
+    from launch.front import evaluate_theta
+
+    env = PathNetworkEnv(n_agents=5)
+    theta = np.zeros((5, 18, 4))
+    theta[:, :, 0] = 60.0  # P(move) ~ 3e-26 per step
+    ev = evaluate_theta(env, theta, episodes=20, seed=0)
+    assert ev["evaluation"] == "monte_carlo"
+    np.testing.assert_allclose(ev["J"], stay_forever_value(env), atol=1e-5)
+    np.testing.assert_allclose(ev["J_se"], 0.0, atol=1e-12)
+    ev = evaluate_theta(env, np.zeros((5, 18, 4)), episodes=50, seed=0)  # uniform policy: noisy, SE > 0
+    assert all(se > 0 for se in ev["J_se"])
