@@ -168,7 +168,8 @@ def gap_closed(lam: np.ndarray, j0, j_end, j_ref) -> float:
     return (weighted(lam, j_end) - weighted(lam, j0)) / (weighted(lam, j_ref) - weighted(lam, j0))
 
 
-def run_seed(env, mdp, pset: str, overrides: dict, seed: int, quick: bool, refs_cache: dict) -> dict:
+def run_seed(env, mdp, pset: str, overrides: dict, seed: int, quick: bool, refs_cache: dict,
+             ref_modes: tuple[str, ...] = ("schedule", "mgda")) -> dict:
     params = AlgorithmParams(**overrides)
     if quick:
         params = AlgorithmParams(**{**overrides, "iterations": 20})
@@ -178,7 +179,7 @@ def run_seed(env, mdp, pset: str, overrides: dict, seed: int, quick: bool, refs_
     if key not in refs_cache:  # the same start theta (the init stream depends on the seed only)
         max_steps = 200 if quick else REF_MAX_STEPS
         refs_cache[key] = {mode: exact_ascent(mdp, theta0, params, mode, max_steps, REF_TOL)
-                           for mode in ("schedule", "mgda")}
+                           for mode in ref_modes}
     refs = refs_cache[key]
     ev0 = evaluate(mdp, theta0)
     ps0, _ = pareto_stationarity(ev0.grad)
@@ -261,13 +262,19 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="1 seed, 20 iterations, reference capped at 200 steps")
     ap.add_argument("--seeds", type=int, default=None, help="number of seeds 0..n-1 (default 10, quick 1)")
     ap.add_argument("--param-sets", default="default,no_trust_region",
-                    help=f"comma list of {', '.join(PARAM_SETS)} (default: default,no_trust_region)")
+                    help=f"comma list of {', '.join(PARAM_SETS)}, each optionally with its own seed count "
+                         "(name:n); default: default,no_trust_region")
+    ap.add_argument("--no-mgda", action="store_true", help="skip the plain-MGDA reference (half the exact cost)")
     ap.add_argument("--diagnose-seeds", type=int, default=None,
                     help="seeds 0..n-1 of the first-iterations diagnosis of the plain update (default 10, quick 1)")
     args = ap.parse_args()
     quick = args.quick
     n_seeds = args.seeds or (1 if quick else 10)
-    psets = [p for p in args.param_sets.split(",") if p]
+    set_seeds = {}
+    for item in (x for x in args.param_sets.split(",") if x):
+        name, _, count = item.partition(":")
+        set_seeds[name] = int(count) if count else n_seeds
+    psets = list(set_seeds)
     if any(p not in PARAM_SETS for p in psets):
         ap.error(f"unknown parameter set; choose from {list(PARAM_SETS)}")
     info = machine_info()
@@ -276,12 +283,14 @@ def main() -> int:
     mdp = JointMDP(env)
     results, refs_cache = [], {}
     start = time.perf_counter()
+    ref_modes = ("schedule",) if args.no_mgda else ("schedule", "mgda")
     for pset in psets:
-        for seed in range(n_seeds):
-            r = run_seed(env, mdp, pset, PARAM_SETS[pset][0], seed, quick, refs_cache)
+        for seed in range(set_seeds[pset]):
+            r = run_seed(env, mdp, pset, PARAM_SETS[pset][0], seed, quick, refs_cache, ref_modes)
             results.append(r)
             print(f"[{pset}] seed {seed}: gap closed {r['gap_closed_vs_schedule']:.3f} (vs mgda "
-                  f"{r['gap_closed_vs_mgda']:.3f}), ps {r['ps_final']:.2e}, J {np.round(r['J_final'], 3).tolist()}, "
+                  f"{r.get('gap_closed_vs_mgda', float('nan')):.3f}), ps {r['ps_final']:.2e}, "
+                  f"J {np.round(r['J_final'], 3).tolist()}, "
                   f"ref J {np.round(r['references']['schedule']['J'], 3).tolist()} "
                   f"({r['references']['schedule']['steps']} steps), {r['wall_s']:.0f} s", flush=True)
     n_diag = args.diagnose_seeds if args.diagnose_seeds is not None else (1 if quick else 10)
@@ -308,13 +317,13 @@ def main() -> int:
 
     rows = []
     for r in results:
-        ref, mg = r["references"]["schedule"], r["references"]["mgda"]
+        ref, mg = r["references"]["schedule"], r["references"].get("mgda", {"J": [float("nan")] * 3})
         rows.append([r["param_set"], r["seed"], " / ".join(f"{x:.3f}" for x in r["J0"]),
                      " / ".join(f"{x:.3f}" for x in ref["J"]) + f" ({ref['steps']} steps, ps {ref['ps']:.1e})",
                      " / ".join(f"{x:.3f}" for x in mg["J"]),
                      " / ".join(f"{x:.3f}" for x in r["J_final"]),
                      " / ".join(f"{x:.3f}" for x in ref["lam"]),
-                     f"**{r['gap_closed_vs_schedule']:.3f}**", f"{r['gap_closed_vs_mgda']:.3f}",
+                     f"**{r['gap_closed_vs_schedule']:.3f}**", f"{r.get('gap_closed_vs_mgda', float('nan')):.3f}",
                      f"{r['gap_closed_vs_schedule_own_lambda']:.3f}",
                      f"{r['ps0']:.1e}", f"**{r['ps_final']:.1e}**",
                      f"{r.get('ps_t_hat', float('nan')):.1e}",
@@ -354,7 +363,8 @@ def main() -> int:
         "",
         machine_line(info),
         "",
-        f"N = {N_AGENTS} ring (kappa = 1 covers everyone), seeds 0..{n_seeds - 1}; the joint MDP has "
+        f"N = {N_AGENTS} ring (kappa = 1 covers everyone), seeds "
+        f"{', '.join(f'0..{n - 1} ({k})' for k, n in set_seeds.items())}; the joint MDP has "
         f"{mdp.n_states} reachable joint states. Reference: exact multi-gradient ascent from the distributed "
         f"run's θ_0 with update (17) and the same 1/(t+1)^2 schedule (\"schedule\"; plain MGDA in the "
         f"\"vs MGDA\" column), η_θ = 20, until PS ≤ {REF_TOL:g} (at most {REF_MAX_STEPS} steps). PS = exact "
