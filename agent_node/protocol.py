@@ -28,6 +28,7 @@ from coordinator_free.graph import khop
 from coordinator_free.schedule import PHASE_ALG2, PHASE_RELAY, MessageSchedule, action_dtype, state_dtype
 
 from . import wire
+from .links import Endpoint
 
 PROTOCOL_VERSION = wire.PROTOCOL_VERSION
 ENV_SENDER = -1
@@ -56,72 +57,75 @@ def obs_key(run: str, i: int) -> str:
     return f"momarl/{run}/env/{i}/obs"
 
 
-def alive_key(run: str, who: str) -> str:
-    """Liveliness token of a process: who = "agent/<i>" or "env"."""
-    return f"momarl/{run}/alive/{who}"
+@dataclass(frozen=True)
+class LiveToken:
+    """A liveliness token of the run (docs/PROTOCOL.md, "Liveliness"), built by `live_key`, read by `parse_live_key`:
+
+    alive/env, alive/agent/<i>      the process is up (an agent's first process: from iteration 1)
+    alive/agent/<i>/from/<t>        a restarted agent i, taking part again from iteration t
+    ready/agent/<i>                 agent i sees its neighbours and the env server (the start barrier)
+    done/env, done/agent/<i>        the process has sent everything it had to send (end of run)
+    """
+
+    state: Literal["alive", "ready", "done"]
+    agent: int | None  # None: the env server
+    t_from: int = 1
+
+    @property
+    def name(self) -> str:
+        return "env" if self.agent is None else f"agent/{self.agent}"
 
 
-def alive_from_key(run: str, i: int, t_join: int) -> str:
-    """Liveliness token of a restarted agent i that takes part again from iteration t_join on."""
-    return f"momarl/{run}/alive/agent/{i}/from/{t_join}"
+def live_key(run: str, state: str, agent: int | None = None, t_from: int = 1) -> str:
+    who = "env" if agent is None else f"agent/{agent}"
+    tail = f"/from/{t_from}" if t_from != 1 else ""
+    return f"momarl/{run}/{state}/{who}{tail}"
 
 
-def parse_alive_agent(who: str) -> tuple[int, int] | None:
-    """'alive/agent/<i>' -> (i, 1); 'alive/agent/<i>/from/<t>' -> (i, t); anything else -> None."""
-    parts = who.split("/")
+def parse_live_key(key: str, run: str) -> LiveToken | None:
+    """The inverse of live_key; None for any other key."""
+    parts = key.split("/")
+    if len(parts) < 4 or parts[0] != "momarl" or parts[1] != run or parts[2] not in ("alive", "ready", "done"):
+        return None
+    state, rest = parts[2], parts[3:]
+    if rest == ["env"]:
+        return LiveToken(state, None) if state != "ready" else None
     try:
-        if len(parts) == 3 and parts[:2] == ["alive", "agent"]:
-            return int(parts[2]), 1
-        if len(parts) == 5 and parts[:2] == ["alive", "agent"] and parts[3] == "from":
-            return int(parts[2]), int(parts[4])
+        if len(rest) == 2 and rest[0] == "agent":
+            return LiveToken(state, int(rest[1]))
+        if len(rest) == 4 and rest[0] == "agent" and rest[2] == "from" and state == "alive":
+            return LiveToken(state, int(rest[1]), int(rest[3]))
     except ValueError:
         return None
     return None
-
-
-class Participation:
-    """Which agents take part in which iteration, from their liveliness tokens.
-
-    An agent's first process declares alive/agent/<i> (from iteration 1); a restarted one
-    alive/agent/<i>/from/<t> (from t on). A token disappears when its process dies.
-    """
-
-    def __init__(self):
-        self._from: dict[int, set[int]] = {}
-
-    def update(self, who: str, present: bool) -> None:
-        parsed = parse_alive_agent(who)
-        if parsed is None:
-            return
-        i, t_from = parsed
-        if present:
-            self._from.setdefault(i, set()).add(t_from)
-        else:
-            self._from.get(i, set()).discard(t_from)
-
-    def alive(self, i: int) -> bool:
-        return bool(self._from.get(i))
-
-    def takes_part(self, i: int, t: int) -> bool:
-        return any(f <= t for f in self._from.get(i, ()))
-
-    def joining(self, i: int, t: int) -> bool:
-        """A restarted agent at the iteration it takes part from (t > 1): the env server does not wait for it."""
-        return t > 1 and min(self._from.get(i, ()), default=0) == t
-
-
-def done_key(run: str, who: str) -> str:
-    """Liveliness token of a process that has finished and sent everything it had to send."""
-    return f"momarl/{run}/done/{who}"
 
 
 def liveliness_sub_key(run: str) -> str:
     return f"momarl/{run}/**"
 
 
-def ready_key(run: str, i: int) -> str:
-    """Liveliness token agent i declares once it sees all its neighbours and the env server."""
-    return f"momarl/{run}/ready/agent/{i}"
+def key_kind(key: str, run: str) -> str | None:
+    """"nb", "act" or "obs" for a message key of this run (see the key builders above), None for anything else."""
+    parts = key.split("/")
+    if len(parts) == 6 and parts[0] == "momarl" and parts[1] == run and parts[2] == "link" and parts[5] == "nb":
+        return "nb"
+    if len(parts) == 5 and parts[0] == "momarl" and parts[1] == run and parts[2] == "env" and parts[4] in ("act",
+                                                                                                          "obs"):
+        return parts[4]
+    return None
+
+
+def agent_endpoint(run: str, i: int, neighbours) -> Endpoint:
+    """What agent i subscribes to (every link towards it, its observations, the run's liveliness) and publishes on
+    (its links to its neighbours, its actions)."""
+    return Endpoint(subscribe=(link_sub_key(run, i), obs_key(run, i)),
+                    publish=tuple(link_key(run, i, j) for j in neighbours) + (act_key(run, i),),
+                    liveliness=liveliness_sub_key(run))
+
+
+def env_endpoint(run: str, n_agents: int) -> Endpoint:
+    return Endpoint(subscribe=(act_sub_key(run),), publish=tuple(obs_key(run, i) for i in range(n_agents)),
+                    liveliness=liveliness_sub_key(run))
 
 
 def parse_link_key(key: str, run: str) -> tuple[int, int] | None:

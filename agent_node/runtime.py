@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import os
-import queue
 import signal
 import sys
 import threading
@@ -76,44 +75,6 @@ def start_parent_watchdog(period: float = 0.5) -> None:
                 os._exit(EXIT_ORPHAN)
 
     threading.Thread(target=_watch, name="parent-watchdog", daemon=True).start()
-
-
-class Inbox:
-    """Zenoh callbacks put (channel, key, payload) here; the main thread takes them with a deadline."""
-
-    def __init__(self):
-        self.q: queue.SimpleQueue = queue.SimpleQueue()
-
-    def data_callback(self, channel: str):
-        q = self.q
-
-        def _cb(sample):
-            q.put((channel, str(sample.key_expr), sample.payload.to_bytes()))
-
-        return _cb
-
-    def liveliness_callback(self):
-        import zenoh
-
-        q = self.q
-
-        def _cb(sample):
-            q.put(("live", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
-
-        return _cb
-
-    def get(self, deadline: float):
-        """Next item, or None at the deadline (time.monotonic())."""
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            try:
-                return self.q.get_nowait()
-            except queue.Empty:
-                return None
-        try:
-            return self.q.get(timeout=remaining)
-        except queue.Empty:
-            return None
 
 
 class RoundBuffer:
@@ -213,13 +174,3 @@ def percentiles(xs: list[float]) -> dict[str, float]:
     a = np.asarray(xs)
     return {"mean": float(a.mean()), "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
             "max": float(a.max()), "n": len(xs)}
-
-
-
-def callback_factory(zenoh):
-    """Callback-handler constructor for subscribers (Zenoh runs them on a Python thread of its own)."""
-
-    def make(fn):
-        return zenoh.handlers.Callback(fn)
-
-    return make

@@ -8,8 +8,10 @@ it waits for every agent's action (deadline), steps the joint transition once fo
 and sends each agent one message with only its own local states and rewards. It never relays
 anything between agents. Protocol: docs/PROTOCOL.md.
 
-Outputs in the run directory: env_metrics.jsonl (one line per iteration: EnvServerCore.finish()
-and the server's network counters), ready.json (when every agent is ready), env_server.summary.json.
+`EnvServerHost` runs on any Links (agent_node.links): ZenohLinks here, MemoryLinks in unit tests; its receive
+path is the agent's (agent_node.receive). Outputs in the run directory: env_metrics.jsonl (one line per
+iteration: EnvServerCore.finish() and the server's network counters), ready.json (when every agent is ready),
+env_server.summary.json.
 """
 
 from __future__ import annotations
@@ -23,17 +25,17 @@ import numpy as np
 
 from agent_node import protocol as P
 from agent_node.config import UserError
-from agent_node.netconfig import RunFile, env_session_config, open_session
+from agent_node.links import Links, Message, MonotonicClock, ZenohLinks
+from agent_node.netconfig import RunFile, env_session_config
+from agent_node.receive import Peers, Receiver
 from agent_node.rundir import JsonlWriter, RunDir, atomic_write_json
 from agent_node.runtime import (
     EXIT_CONFIG,
     EXIT_ENV,
     EXIT_STARTUP,
     Counters,
-    Inbox,
     ProcessFailure,
     RoundBuffer,
-    callback_factory,
     rejected_view,
     run_process,
 )
@@ -44,9 +46,10 @@ MAX_FUTURE_ACTS = 1 << 14
 
 
 class EnvServerHost:
-    def __init__(self, run_file: RunFile, run_dir: Path, log):
+    def __init__(self, run_file: RunFile, run_dir: Path, log, links: Links):
+        """links: the env server's endpoint (protocol.env_endpoint)."""
         cfg, net, spec = run_file
-        self.cfg, self.net, self.log = cfg, net, log
+        self.cfg, self.net, self.log, self.links = cfg, net, log, links
         self.rid = net.run_id
         try:
             self.env = build_env(cfg.env)
@@ -62,66 +65,41 @@ class EnvServerHost:
         self.dl = net.deadlines
         self.files = RunDir(run_dir)
         self.counters = Counters()
-        self.inbox = Inbox()
-        self.tokens: set[str] = set()
-        self.agents_live = P.Participation()
+        self.peers = Peers(self.rid, log)
+        self.receiver = Receiver(links, self.peers, self.counters, log, {"act": self._on_act})
+        self.receiver.on_item = self._check_ready
+        self.obs_keys = [P.obs_key(self.rid, i) for i in range(self.n)]
         self.part: set[int] = set()  # agents taking part in the current iteration (their s_0 request came)
         self._last_missing: tuple = ()
         self.acts = RoundBuffer(MAX_FUTURE_ACTS, passed=(0, -2))  # actions by (t, h), then agent
         self.ready_written = False
-        self.t0 = time.monotonic()
+        self.t0 = links.clock.now()
 
     # ------------------------------------------------------------------ receive path
-    def _handle(self, item) -> None:
-        channel, key, data = item
-        if channel == "live":
-            who = key.removeprefix(f"momarl/{self.rid}/")
-            self.agents_live.update(who, bool(data))
-            if data:
-                self.tokens.add(who)
-            else:
-                self.tokens.discard(who)
-                if who.startswith("alive/"):
-                    self.log.warning("%s left (liveliness token gone)", who.removeprefix("alive/"))
-            return
-        self.counters.add("received")
-        try:
-            self._on_act(key, data)
-        except P.Rejected as e:
-            self.counters.add(f"rejected.{e.reason}")
-            if self.counters.c[f"rejected.{e.reason}"] <= 3:
-                self.log.warning("rejected a message on %s: %s", key[:120], e)
-
-    def _on_act(self, key: str, data: bytes) -> None:
-        key_src = P.parse_env_key(key, self.rid, "act")
+    def _on_act(self, m: Message) -> None:
+        key_src = P.parse_env_key(m.key, self.rid, "act")
         if key_src is None:
-            raise P.Rejected("key", key[:80])
+            raise P.Rejected("key", m.key[:80])
         if not 0 <= key_src < self.n:
             raise P.Rejected("sender", f"agent {key_src} is not in this run")
-        msg = P.decode(data, "act", self.ctx)
+        msg = P.decode(m.data, "act", self.ctx)
         if msg.src != key_src:
             raise P.Rejected("sender", f"envelope src {msg.src} on the key of agent {key_src}")
         refused = self.acts.offer((msg.t, msg.h), msg.src, msg.a)
         if refused:
             self.counters.add(refused)
 
-    def _pump(self, deadline: float) -> bool:
-        item = self.inbox.get(deadline)
-        if item is None:
-            return False
-        self._handle(item)
-        self._check_ready()
-        return True
+    def _not_ready(self) -> list[int]:
+        return [i for i in range(self.n) if not self.peers.ready(i)]
 
     def _check_ready(self) -> None:
-        if self.ready_written:
+        if self.ready_written or self._not_ready():
             return
-        if all(f"ready/agent/{i}" in self.tokens for i in range(self.n)):
-            self.ready_written = True
-            startup = time.monotonic() - self.t0
-            atomic_write_json(self.files.ready, {"run_id": self.rid, "agents": self.n,
-                                                            "ready_after_s": startup, "time": time.time()})
-            self.log.info("all %d agents ready after %.3f s", self.n, startup)
+        self.ready_written = True
+        startup = self.links.clock.now() - self.t0
+        atomic_write_json(self.files.ready, {"run_id": self.rid, "agents": self.n, "ready_after_s": startup,
+                                             "time": time.time()})
+        self.log.info("all %d agents ready after %.3f s", self.n, startup)
 
     # ------------------------------------------------------------------ stepping
     def _expected(self, t: int, h: int) -> set[int]:
@@ -130,9 +108,9 @@ class EnvServerHost:
         agent is not waited for; a restarted one only after the iteration its token names)."""
         if not self.ready_written:
             return set(range(self.n))
-        live = {i for i in range(self.n) if self.agents_live.takes_part(i, t)}
+        live = {i for i in range(self.n) if self.peers.takes_part(i, t)}
         if h < 0:  # a restarted agent joins if its s_0 request is there in time; never waited for (it may lag)
-            return {i for i in live if not self.agents_live.joining(i, t)}
+            return {i for i in live if not self.peers.joining(i, t)}
         return live & self.part
 
     def _collect(self, t: int, h: int) -> dict[int, np.ndarray | None]:
@@ -141,27 +119,25 @@ class EnvServerHost:
         pos = (t, h)
         first = t == 1 and h < 0
         idle_s = self.dl.startup_timeout_s if first else self.dl.idle_timeout_s
-        idle_deadline = time.monotonic() + idle_s
+        clock = self.links.clock
+        idle_deadline = clock.now() + idle_s
         step_deadline = None
         while True:
             need = self._expected(t, h)
             if need and need <= set(self.acts.get(pos)):
                 break
             if self.acts.get(pos) and step_deadline is None:
-                step_deadline = time.monotonic() + (self.dl.startup_timeout_s if first else
-                                                    self.dl.env_step_timeout_s)
-            if not self._pump(idle_deadline if step_deadline is None else step_deadline):
+                step_deadline = clock.now() + (self.dl.startup_timeout_s if first else self.dl.env_step_timeout_s)
+            if not self.receiver.pump(idle_deadline if step_deadline is None else step_deadline):
                 if step_deadline is None:
                     if first:
-                        absent = [i for i in range(self.n) if f"ready/agent/{i}" not in self.tokens]
                         raise ProcessFailure(f"env server: no agent started within {idle_s} s (not ready: "
-                                             f"{absent})", EXIT_STARTUP)
+                                             f"{self._not_ready()})", EXIT_STARTUP)
                     raise ProcessFailure(f"env server: no action at all for iteration {t} step {h} within "
                                          f"{idle_s} s", EXIT_ENV)
                 break
         if first and not self.ready_written and len(self.acts.get(pos)) < self.n:
-            absent = [i for i in range(self.n) if f"ready/agent/{i}" not in self.tokens]
-            raise ProcessFailure(f"env server: agents {absent} not ready within {idle_s} s", EXIT_STARTUP)
+            raise ProcessFailure(f"env server: agents {self._not_ready()} not ready within {idle_s} s", EXIT_STARTUP)
         slot = self.acts.take(pos)
         if h < 0:
             self.part = set(slot)  # the participants of iteration t: an agent that missed s_0 sits t out
@@ -186,7 +162,7 @@ class EnvServerHost:
         for i in range(self.n):
             data = P.encode_obs(self.rid, i, t, h, states[:, i], None if rewards is None else rewards[:, i],
                                 self.spec.n_local_states)
-            self.obs_pubs[i].put(data)
+            self.links.send(self.obs_keys[i], data)
             self.counters.add("messages_sent")
             self.counters.add("bytes_sent", len(data))
 
@@ -218,39 +194,27 @@ class EnvServerHost:
         }
 
     def run(self) -> None:
-        import zenoh
-
-        conf, dict_file = env_session_config(self.net, self.files.root)
         metrics = JsonlWriter(self.files.env_metrics)
-        session = open_session(conf, dict_file)
         try:
-            cb = callback_factory(zenoh)
-            session.declare_subscriber(P.act_sub_key(self.rid), cb(self.inbox.data_callback("act")))
-            session.liveliness().declare_subscriber(P.liveliness_sub_key(self.rid),
-                                                    cb(self.inbox.liveliness_callback()), history=True)
-            qos = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": self.net.express}
-            self.obs_pubs = [session.declare_publisher(P.obs_key(self.rid, i), **qos) for i in range(self.n)]
-            tokens = [session.liveliness().declare_token(P.alive_key(self.rid, "env"))]
+            tokens = [self.links.declare_token(P.live_key(self.rid, "alive"))]
             self.log.info("listening on %s for %d agents", self.net.env_server, self.n)
             for t in range(1, self.cfg.params.iterations + 1):
                 metrics.write(self._iteration(t))
-            tokens.append(session.liveliness().declare_token(P.done_key(self.rid, "env")))
+            tokens.append(self.links.declare_token(P.live_key(self.rid, "done")))
             # Close only once every agent has its last reply (PROTOCOL.md, "End of run").
-            deadline = time.monotonic() + self.dl.startup_timeout_s
-            while any(f"done/agent/{i}" not in self.tokens and self.agents_live.alive(i) for i in range(self.n)):
-                if not self._pump(deadline):
-                    self.log.warning("agents not done within %.1f s; closing anyway", self.dl.startup_timeout_s)
-                    break
-            while (item := self.inbox.get(0.0)) is not None:
-                self._handle(item)
+            if not self.receiver.wait_until(
+                    lambda: all(self.peers.done(i) or not self.peers.alive(i) for i in range(self.n)),
+                    self.links.clock.now() + self.dl.startup_timeout_s):
+                self.log.warning("agents not done within %.1f s; closing anyway", self.dl.startup_timeout_s)
+            self.receiver.drain()
             totals = self.counters.total()
             atomic_write_json(self.files.env_summary, {
-                "counters": totals, "rejected": rejected_view(totals), "wall_time_s": time.monotonic() - self.t0})
+                "counters": totals, "rejected": rejected_view(totals),
+                "wall_time_s": self.links.clock.now() - self.t0})
             self.log.info("done: %d iterations; rejected %s", self.cfg.params.iterations,
                           rejected_view(totals) or "none")
         finally:
             metrics.close()
-            session.close()
 
 
 def add_env_server_flags(p: argparse.ArgumentParser) -> None:
@@ -259,8 +223,15 @@ def add_env_server_flags(p: argparse.ArgumentParser) -> None:
 
 
 def run_env_server(run_config: Path, run_dir: Path | None = None) -> int:
-    return run_process("env-server", "env-server", run_config,
-                       lambda run_file, log: EnvServerHost(run_file, run_dir or Path(run_config).parent, log).run())
+    def body(run_file: RunFile, log) -> None:
+        files = RunDir(run_dir or Path(run_config).parent)
+        net = run_file.net
+        conf, dict_file = env_session_config(net, files.root)
+        with ZenohLinks(conf, P.env_endpoint(net.run_id, run_file.cfg.env.n_agents), dict_file, net.express,
+                        MonotonicClock()) as links:
+            EnvServerHost(run_file, files.root, log, links).run()
+
+    return run_process("env-server", "env-server", run_config, body)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,7 +21,9 @@ from agent_node.checkpoint import Persister, encode_checkpoint, load_checkpoint
 from agent_node.config import load_config
 from agent_node.faults import FaultConfig, LinkFaults, OverrideWatcher, changed_faults, write_override
 from agent_node.linkfaults import DelayedSender
-from agent_node.protocol import Participation, parse_alive_agent
+from agent_node.links import LivelinessChange
+from agent_node.protocol import LiveToken, live_key, parse_live_key
+from agent_node.receive import Peers
 from agent_node.rundir import JsonlWriter, RunDir, read_jsonl
 from launch.run import train
 
@@ -127,17 +129,26 @@ def test_delayed_sender_order_and_no_blocking():
     assert time.monotonic() - t0 >= 0.06
 
 
-def test_participation_tokens():
-    assert parse_alive_agent("alive/agent/3") == (3, 1)
-    assert parse_alive_agent("alive/agent/3/from/17") == (3, 17)
-    assert parse_alive_agent("alive/env") is None and parse_alive_agent("ready/agent/3") is None
-    p = Participation()
-    p.update("alive/agent/2", True)
+def test_liveliness_tokens_and_participation():
+    run = "r1"
+    for tok in (LiveToken("alive", 3), LiveToken("alive", 3, 17), LiveToken("alive", None), LiveToken("ready", 3),
+                LiveToken("done", None), LiveToken("done", 0)):
+        assert parse_live_key(live_key(run, tok.state, tok.agent, tok.t_from), run) == tok
+    assert live_key(run, "alive", 3) == "momarl/r1/alive/agent/3"
+    assert live_key(run, "alive", 3, 17) == "momarl/r1/alive/agent/3/from/17"
+    for bad in ("momarl/r2/alive/agent/3", "momarl/r1/ready/env", "momarl/r1/alive/agent/x",
+                "momarl/r1/done/agent/3/from/2", "momarl/r1/link/0/1/nb", "other"):
+        assert parse_live_key(bad, run) is None, bad
+    p = Peers(run)
+    p.update(LivelinessChange(live_key(run, "alive", 2), True))
     assert p.takes_part(2, 1) and p.alive(2)
-    p.update("alive/agent/2", False)  # crashed
+    p.update(LivelinessChange(live_key(run, "alive", 2), False))  # crashed
     assert not p.alive(2)
-    p.update("alive/agent/2/from/9", True)  # restarted, takes part from iteration 9
-    assert p.alive(2) and not p.takes_part(2, 8) and p.takes_part(2, 9)
+    p.update(LivelinessChange(live_key(run, "alive", 2, 9), True))  # restarted, takes part from iteration 9
+    assert p.alive(2) and not p.takes_part(2, 8) and p.takes_part(2, 9) and p.joining(2, 9)
+    assert not p.env_alive and not p.env_done_seen
+    p.update(LivelinessChange(live_key(run, "done"), True))
+    assert p.env_done_seen and p.has("done", None)
 
 
 def test_override_versions_and_from_iteration(tmp_path):

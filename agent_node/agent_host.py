@@ -1,0 +1,472 @@
+"""The agent host: one DistributedAgent state machine driven over any Links (docs/PROTOCOL.md).
+
+Named parts, each testable on its own on in-memory Links with a manual clock (tests/test_agent_host.py):
+
+  EnvClient       EnvRequest -> act message to the env server -> its obs reply (deadline; the env server gone)
+  RoundScheduler  NeighbourRequest -> one message to every neighbour -> theirs, until the round's deadline
+  Rejoin          a restarted agent: restore the checkpoint, find the run's iteration, sit out, take part again
+  AgentHost       the run: start barrier, iterations, checkpoints, reports, fault overrides, the end of run
+
+The receive path (agent_node.receive.Receiver) validates every message before a part sees it. The host is
+the same for `momarl launch` (ZenohLinks, agent_node.process) and for in-memory runs (MemoryLinks).
+
+Outputs in the run directory (agent_node.rundir.RunDir): agents/agent_<i>.jsonl (one report per iteration;
+{"t", "agent", "skipped": true} for an iteration a restarted agent sat out), agents/faults_<i>.jsonl (the faults
+injected on its outgoing links per iteration, and fault-override events), agents/ckpt_<i>.msgpack (checkpoint
+after every iteration), agents/theta_<i>.npy and agents/theta_t_hat_<i>.npy (written atomically at the end),
+agents/agent_<i>.summary.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+
+import numpy as np
+
+from coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, NeighbourRequest
+from coordinator_free.schedule import PHASE_AFTER_LAST, PHASE_POSITION
+
+from . import protocol as P
+from .checkpoint import Persister, encode_checkpoint, load_checkpoint
+from .config import UserError, build_graph_from_config
+from .faults import FaultConfig, FaultModel, OverrideWatcher
+from .links import FaultyLinks, Links, Message, MonotonicClock, Route
+from .netconfig import Deadlines, RunFile
+from .receive import Peers, Receiver
+from .rundir import JsonlWriter, RunDir, atomic_save_npy, atomic_write, atomic_write_json, read_jsonl
+from .runtime import (
+    EXIT_CONFIG,
+    EXIT_ENV,
+    EXIT_ERROR,
+    EXIT_STARTUP,
+    Counters,
+    ProcessFailure,
+    RoundBuffer,
+    percentiles,
+    rejected_view,
+)
+
+MAX_FUTURE_NB = 4096  # buffered future-round neighbour messages (all senders); beyond: dropped as overflow
+MAX_FUTURE_OBS = 64
+
+
+class EnvClient:
+    """The agent's side of the env protocol: one act message per EnvRequest, the obs reply of the same (t, h)."""
+
+    def __init__(self, links: Links, receiver: Receiver, peers: Peers, run: str, i: int, ctx: P.Context,
+                 deadlines: Deadlines, counters: Counters):
+        self.links, self.receiver, self.peers, self.run, self.i = links, receiver, peers, run, i
+        self.ctx, self.dl, self.counters = ctx, deadlines, counters
+        self.act_key = P.act_key(run, i)
+        self.obs_buf = RoundBuffer(MAX_FUTURE_OBS, passed=(0, 0))  # env messages by (t, h); one sender
+        self.rtts: list[float] = []
+        self.last_reply_at: float | None = None  # when the last reply came (the slot base of the rounds after it)
+        receiver.handlers["obs"] = self.on_obs
+
+    def on_obs(self, m: Message) -> None:
+        if P.parse_env_key(m.key, self.run, "obs") != self.i:
+            raise P.Rejected("key", m.key[:80])
+        msg = P.decode(m.data, "obs", self.ctx)
+        if msg.src != P.ENV_SENDER:
+            raise P.Rejected("sender", f"obs from {msg.src}")
+        refused = self.obs_buf.offer((msg.t, msg.h), P.ENV_SENDER, msg)
+        if refused:
+            self.counters.add(refused)
+
+    def request(self, req: EnvRequest, first: bool) -> EnvResponse:
+        """first: the first request of the run (or of a rejoin), which may wait for the start-up as well."""
+        data = P.encode_act(self.run, self.i, req.t, req.h, req.actions, self.ctx.n_actions)
+        clock = self.links.clock
+        start = clock.now()
+        self.links.send(self.act_key, data)
+        self.counters.add("env_messages_sent")
+        self.counters.add("env_bytes_sent", len(data))
+        deadline = start + (self.dl.startup_timeout_s + self.dl.env_reply_s if first else self.dl.env_reply_s)
+        pos = (req.t, req.h)
+        while not self.obs_buf.get(pos):
+            if not self.peers.env_alive:
+                raise ProcessFailure(f"agent {self.i}: the env server left during iteration {req.t} step {req.h}",
+                                     EXIT_ENV)
+            if not self.receiver.pump(deadline):
+                raise ProcessFailure(f"agent {self.i}: no env server reply for iteration {req.t} step {req.h} "
+                                     f"within {deadline - start:.1f} s", EXIT_ENV)
+        self.last_reply_at = clock.now()
+        if req.h >= 0:
+            self.rtts.append(self.last_reply_at - start)
+        msg = self.obs_buf.take(pos)[P.ENV_SENDER]
+        return EnvResponse(np.asarray(msg.s, dtype=np.int64), None if msg.r is None else np.asarray(msg.r))
+
+
+class RoundScheduler:
+    """One neighbour round: a message to every neighbour (body None where the state machine has nothing for it, so
+    a receiver always knows whom to wait for), then the neighbours' messages of the same round until its deadline.
+
+    Deadlines. Fault-free: `neighbour_round_timeout_s` after the round started (a safety net; a live neighbour's
+    message normally comes long before). With faults: lockstep slots, as the in-process engine models rounds:
+    round k of an iteration closes at the end of slot k, slot_base + (k + 1) * round_timeout, counted from the
+    last env reply (which reaches every agent at about the same time). A neighbour that waited a whole slot for a
+    lost message is late by that much in the next round, but its message still arrives before the slot's end, so
+    a copy delayed by less than round_timeout (minus scheduling noise) is never missed. Overloaded (more than half
+    a slot behind), the agent waits at least half a slot."""
+
+    def __init__(self, links: Links, receiver: Receiver, peers: Peers, run: str, i: int, neighbours: tuple[int, ...],
+                 ctx: P.Context, deadlines: Deadlines, counters: Counters, fault_model):
+        self.links, self.receiver, self.peers, self.run, self.i = links, receiver, peers, run, i
+        self.neighbours, self.ctx, self.dl, self.counters = neighbours, ctx, deadlines, counters
+        self.fault_model = fault_model  # () -> FaultModel | None
+        self.keys = {j: P.link_key(run, i, j) for j in neighbours}
+        self.nb_buf = RoundBuffer(MAX_FUTURE_NB, passed=(0, 0, -1))  # by (t, phase position, round), then sender
+        self.waits: list[float] = []
+        self.slot_base: float | None = None
+        self.k = 0  # rounds so far in this iteration
+        receiver.handlers["nb"] = self.on_nb
+
+    def on_nb(self, m: Message) -> None:
+        parsed = P.parse_link_key(m.key, self.run)
+        if parsed is None or parsed[1] != self.i:
+            raise P.Rejected("key", m.key[:80])
+        key_src = parsed[0]
+        if key_src not in self.neighbours:
+            raise P.Rejected("sender", f"{key_src} is not a neighbour")
+        msg = P.decode(m.data, "nb", self.ctx)
+        if msg.src != key_src:
+            raise P.Rejected("sender", f"envelope src {msg.src} on the link of {key_src}")
+        refused = self.nb_buf.offer((msg.t, PHASE_POSITION[msg.phase], msg.rnd), msg.src, msg.body)
+        if refused:
+            self.counters.add(refused)
+
+    def begin_iteration(self) -> None:
+        self.slot_base, self.k = None, 0
+
+    def deadline(self, start: float) -> float:
+        fm = self.fault_model()
+        if fm is None:
+            return start + self.dl.neighbour_round_timeout_s
+        slot_s = fm.config.round_timeout_ms / 1000.0
+        base = self.slot_base if self.slot_base is not None else start
+        return max(base + (self.k + 1) * slot_s, start + slot_s / 2)
+
+    def round(self, req: NeighbourRequest) -> dict[int, dict]:
+        unknown = set(req.outgoing) - set(self.neighbours)
+        if unknown:
+            raise ProcessFailure(f"agent {self.i}: the state machine addressed non-neighbours {sorted(unknown)}",
+                                 EXIT_ERROR)
+        encoded = P.encode_nb_many(self.run, self.i, req.t, req.phase, req.rnd,
+                                   {j: req.outgoing.get(j) for j in self.neighbours})
+        start = self.links.clock.now()
+        for j, data in encoded.items():
+            self.links.send(self.keys[j], data, Route(self.i, j, req.t, req.phase, req.rnd))
+            if req.outgoing.get(j) is None:
+                self.counters.add("empty_messages_sent")
+                self.counters.add("empty_bytes_sent", len(data))
+            else:
+                self.counters.add("messages_sent")
+                self.counters.add("bytes_sent", len(data))
+        pos = (req.t, PHASE_POSITION[req.phase], req.rnd)
+        deadline = self.deadline(start)
+        self.k += 1
+
+        def complete() -> bool:
+            slot = self.nb_buf.get(pos)
+            return all(j in slot or not self.peers.takes_part(j, req.t) for j in self.neighbours)
+
+        self.receiver.wait_until(complete, deadline)
+        self.waits.append(self.links.clock.now() - start)
+        slot = self.nb_buf.take(pos)
+        if len(slot) < len(self.neighbours):
+            self.counters.add("round_deadline_misses")
+            self.counters.add("missing_messages", len(self.neighbours) - len(slot))
+        return {j: slot[j] for j in self.neighbours if slot.get(j) is not None}
+
+
+class AgentHost:
+    def __init__(self, run_file: RunFile, i: int, run_dir, log, links: Links):
+        """links: this agent's endpoint (protocol.agent_endpoint); the host wraps it with the fault model."""
+        cfg, net, spec = run_file
+        if not 0 <= i < cfg.env.n_agents:
+            raise ProcessFailure(f"--agent {i} outside 0..{cfg.env.n_agents - 1}", EXIT_CONFIG)
+        try:
+            graph = build_graph_from_config(cfg.env)  # the graph and the sizes: the agent never builds the env
+        except UserError as e:
+            raise ProcessFailure(str(e), EXIT_CONFIG) from None
+        self.cfg, self.net, self.i, self.log, self.spec = cfg, net, i, log, spec
+        self.rid = net.run_id
+        self.agent = DistributedAgent(i, graph, spec, cfg.params, cfg.seed)
+        self.neighbours = self.agent.neighbours
+        self.graph = graph
+        self.files = RunDir(run_dir)
+        self.files.agents.mkdir(parents=True, exist_ok=True)
+        self.dl = net.deadlines
+        self.counters = Counters()
+        self.fault_model = self._fault_model(cfg.faults)
+        self.links = FaultyLinks(links, lambda: self.fault_model)
+        self.peers = Peers(self.rid, log)
+        self.receiver = Receiver(self.links, self.peers, self.counters, log, {})
+        ctx = P.make_context(cfg, spec, self.rid, i, net.max_message_bytes, graph)
+        self.env = EnvClient(self.links, self.receiver, self.peers, self.rid, i, ctx, self.dl, self.counters)
+        self.rounds = RoundScheduler(self.links, self.receiver, self.peers, self.rid, i, self.neighbours, ctx, self.dl,
+                                     self.counters, lambda: self.fault_model)
+        self.overrides = OverrideWatcher(self.files.faults_override)
+        self.persister: Persister | None = None
+        self.ckpt_path = self.files.agent_checkpoint(i)
+        self.startup_s: float | None = None
+        self.restored_from: int | None = None
+        self.rejoined_at: int | None = None
+        self.skipped: list[int] = []
+        self.tokens: list = []
+
+    def _fault_model(self, faults: FaultConfig) -> FaultModel | None:
+        return FaultModel(faults, self.cfg.env.n_agents, self.graph.edges) if faults.active else None
+
+    # ------------------------------------------------------------------ one iteration
+    def _iteration(self, t: int) -> None:
+        self.rounds.begin_iteration()
+        gen = self.agent.iteration(t)
+        req = next(gen)
+        while True:
+            if isinstance(req, EnvRequest):
+                resp = self.env.request(req, first=req.h < 0 and req.t in (1, self.rejoined_at))
+                self.rounds.slot_base = self.env.last_reply_at
+            else:
+                resp = self.rounds.round(req)
+            try:
+                req = gen.send(resp)
+            except StopIteration:
+                return
+
+    # ------------------------------------------------------------------ start and end
+    def _now(self) -> float:
+        return self.links.clock.now()
+
+    def _declare(self, state: str, t_from: int = 1):
+        tok = self.links.declare_token(P.live_key(self.rid, state, self.i, t_from))
+        self.tokens.append(tok)
+        return tok
+
+    def wait_for_peers(self, timeout_s: float | None = None, need_env: bool = True) -> None:
+        timeout_s = self.dl.startup_timeout_s if timeout_s is None else timeout_s
+        up = self.receiver.wait_until(
+            lambda: self.peers.env_alive and all(self.peers.alive(j) for j in self.neighbours), self._now() + timeout_s)
+        if not up:
+            if not self.peers.env_alive and need_env:
+                raise ProcessFailure(f"agent {self.i}: env server not up within {timeout_s} s", EXIT_STARTUP)
+            absent = [f"agent/{j}" for j in self.neighbours if not self.peers.alive(j)]
+            self.log.warning("neighbours %s not up within %.1f s; going on without them", absent, timeout_s)
+
+    def _wait_for_neighbours_done(self) -> None:
+        if not self.receiver.wait_until(
+                lambda: all(self.peers.done(j) or not self.peers.alive(j) for j in self.neighbours),
+                self._now() + self.dl.startup_timeout_s):
+            self.log.warning("neighbours not done within %.1f s; closing anyway", self.dl.startup_timeout_s)
+
+    def _apply_override(self, t: int, fault_log: JsonlWriter) -> None:
+        """At an iteration boundary: a newer <run_dir>/faults_override.json replaces the fault configuration."""
+        ov = self.overrides.poll(t)
+        if ov is None:
+            if self.overrides.error:
+                self.log.warning("ignoring %s", self.overrides.error)
+                self.overrides.error = None
+            return
+        self.fault_model = self._fault_model(ov.faults)
+        self.persister.line(fault_log, {"t": t, "agent": self.i, "event": "fault_override", "version": ov.version,
+                                        "faults": json.loads(ov.faults.model_dump_json())})
+        self.log.info("iteration %d: fault override version %d applied", t, ov.version)
+
+    def _checkpoint_bytes(self, t: int, report: dict | None, fault_line: dict | None) -> bytes:
+        return encode_checkpoint(self.rid, self.i, t, self.agent.checkpoint(), report, fault_line,
+                                 self.overrides.version)
+
+    def skip(self, reports: JsonlWriter, ts) -> None:
+        for t in ts:
+            self.skipped.append(t)
+            self.persister.line(reports, {"t": t, "agent": self.i, "skipped": True,
+                                          "restored_from": self.restored_from})
+
+    def run(self) -> None:
+        try:
+            ck = load_checkpoint(self.ckpt_path, self.rid, self.i)
+        except (ValueError, OSError) as e:
+            raise ProcessFailure(f"agent {self.i}: cannot use checkpoint {self.ckpt_path}: {e}", EXIT_CONFIG) from None
+        reports = JsonlWriter(self.files.agent_report(self.i))
+        fault_log = JsonlWriter(self.files.agent_faults(self.i))
+        self.persister = Persister()
+        t0 = self._now()
+        try:
+            if ck is None:
+                self._declare("alive")
+                self.wait_for_peers()
+                atomic_write(self.ckpt_path, self._checkpoint_bytes(0, None, None))  # a restart always finds one
+                self._declare("ready")
+                first_t = 1
+            else:
+                first_t = Rejoin(self, reports, fault_log).run(ck)
+            self.startup_s = self._now() - t0
+            self.log.info("ready after %.3f s (neighbours %s)", self.startup_s, list(self.neighbours))
+            for t in range(first_t or self.cfg.params.iterations + 1, self.cfg.params.iterations + 1):
+                self._run_iteration(t, reports, fault_log)
+            self.links.flush()  # delayed copies still due go out before this agent says it is done
+            atomic_save_npy(self.files.agent_theta(self.i), self.agent.theta)
+            if self.agent.theta_at_t_hat is not None:
+                atomic_save_npy(self.files.agent_theta_t_hat(self.i), self.agent.theta_at_t_hat)
+            self.persister.close()
+            if self.tokens:
+                # Close only once no neighbour still waits for a message of ours (see PROTOCOL.md, "End of run").
+                self._declare("done")
+                self._wait_for_neighbours_done()
+            self.receiver.drain()
+            self._write_summary(t0)
+        finally:
+            self.links.flush(0.0)
+            self.persister.close()
+            reports.close()
+            fault_log.close()
+
+    def _run_iteration(self, t: int, reports: JsonlWriter, fault_log: JsonlWriter) -> None:
+        self._apply_override(t, fault_log)
+        start, cpu0, main0 = time.perf_counter(), time.process_time(), time.thread_time()
+        self._iteration(t)
+        self.receiver.drain()
+        rec = self._report(t, time.perf_counter() - start)
+        rec["cpu_s"] = time.process_time() - cpu0  # this process, all threads (Zenoh's included)
+        rec["main_thread_cpu_s"] = time.thread_time() - main0
+        fault_line = None
+        if self.fault_model is not None:
+            fault_line = {"t": t, "agent": self.i, **self.fault_model.take_tally().to_json()}
+        # checkpoint first: a report line on disk always has its checkpoint (a restart re-adds a lost line)
+        self.persister.checkpoint(self.ckpt_path, self._checkpoint_bytes(t, rec, fault_line))
+        if fault_line is not None:
+            self.persister.line(fault_log, fault_line)
+        self.persister.line(reports, rec)
+        self.persister.check()
+
+    def _write_summary(self, t0: float) -> None:
+        totals = self.counters.total()
+        timer = self.links.clock.timer if isinstance(self.links.clock, MonotonicClock) else None
+        atomic_write_json(self.files.agent_summary(self.i), {
+            "agent": self.i, "t_hat": self.agent.t_hat, "counters": totals,
+            "rejected": rejected_view(totals), "startup_s": self.startup_s, "wall_time_s": self._now() - t0,
+            "restored_from": self.restored_from, "rejoined_at": self.rejoined_at, "skipped": self.skipped,
+            "delayed_sends": self.links.delayed,
+            "delayed_send_max_lateness_s": timer.max_lateness_s if timer is not None else 0.0,
+        })
+        self.log.info("done: %d iterations in %.2f s; rejected %s", self.cfg.params.iterations, self._now() - t0,
+                      rejected_view(totals) or "none")
+
+    def _report(self, t: int, wall: float) -> dict:
+        d = self.counters.delta()
+        rec = {k: _jsonable(v) for k, v in dataclasses.asdict(self.agent.last_report).items()}  # every field
+        rejected = rejected_view(d)
+        rec.update({
+            "t": t, "agent": self.i,
+            "wall_time": wall,
+            "messages_sent": d.get("messages_sent", 0), "bytes_sent": d.get("bytes_sent", 0),
+            "env_messages_sent": d.get("env_messages_sent", 0), "env_bytes_sent": d.get("env_bytes_sent", 0),
+            "received": d.get("received", 0),
+            "rejected": rejected, "rejected_total": sum(rejected.values()),
+            "stale": d.get("stale", 0), "duplicate": d.get("duplicate", 0), "overflow": d.get("overflow", 0),
+            "round_deadline_misses": d.get("round_deadline_misses", 0),
+            "missing_messages": d.get("missing_messages", 0),
+            "env_rtt_s": percentiles(self.env.rtts), "round_wait_s": percentiles(self.rounds.waits),
+        })
+        self.env.rtts, self.rounds.waits = [], []
+        return rec
+
+
+class Rejoin:
+    """A restarted agent: restore the checkpoint, find the iteration the run is at, skip to the next-but-one.
+
+    run(ck) returns the iteration to take part from (its liveliness token declared), or None if the run has no
+    iteration left for this agent (docs/PROTOCOL.md, "Crash and restart")."""
+
+    def __init__(self, host: AgentHost, reports: JsonlWriter, fault_log: JsonlWriter):
+        self.host, self.reports, self.fault_log = host, reports, fault_log
+
+    def _restore(self, ck: dict) -> int:
+        """Restore the state; returns the last iteration with a report line (re-adding one lost by the kill)."""
+        h = self.host
+        c = int(ck["t"])
+        h.agent.restore(ck["state"])
+        h.restored_from = c
+        last = max((int(r["t"]) for r in read_jsonl(self.reports.path)), default=0)
+        if c > last and ck.get("report") is not None:  # killed between the checkpoint and its report line
+            if ck.get("fault_line") is not None:
+                h.persister.line(self.fault_log, ck["fault_line"])
+            h.persister.line(self.reports, ck["report"])
+            last = c
+        h.log.warning("restarted: restored the checkpoint of iteration %d", c)
+        return last
+
+    def _run_over(self) -> bool:  # the env server has stepped its last iteration (then it declares done/env)
+        return self.host.peers.env_done_seen or self.host.files.env_summary.exists()
+
+    def run(self, ck: dict) -> int | None:
+        h = self.host
+        iterations = h.cfg.params.iterations
+        last = self._restore(ck)
+
+        def finished() -> None:
+            h.log.warning("the run is over: nothing left to take part in")
+            h.skip(self.reports, range(last + 1, iterations + 1))
+
+        if int(ck["t"]) >= iterations or self._run_over():
+            return finished()
+        deadline = h._now() + h.dl.startup_timeout_s
+        if not h.receiver.wait_until(lambda: h.peers.env_alive or self._run_over(), deadline):
+            raise ProcessFailure(f"agent {h.i}: restarted, but no env server within {h.dl.startup_timeout_s} s",
+                                 EXIT_ENV)
+        if self._run_over():
+            return finished()
+        h.wait_for_peers(min(h.dl.startup_timeout_s, 3.0), need_env=False)  # links to live neighbours
+        obs = h.env.obs_buf
+        deadline = h._now() + h.dl.startup_timeout_s + h.dl.env_reply_s
+        # the env server steps every iteration for every agent, dead or not: its messages say where the run is
+        while obs.newest is None:
+            if self._run_over():
+                return finished()
+            if not h.peers.env_alive:
+                raise ProcessFailure(f"agent {h.i}: the env server left while this agent was rejoining", EXIT_ENV)
+            if not h.receiver.pump(deadline):
+                raise ProcessFailure(f"agent {h.i}: restarted, but no env server message within "
+                                     f"{deadline - h._now():.0f} s", EXIT_ENV)
+        t_join, token, t_now = last + 1, None, obs.newest[0]
+        for _attempt in range(20):
+            # the newest message seen, not max(obs_buf): during the waits above the buffer may have filled with
+            # old observations and dropped the newer ones as overflow
+            t_now = obs.newest[0]
+            if t_now < t_join:
+                break  # the run has not passed the s_0 step of t_join yet
+            # The next-but-one iteration: its s_0 request normally reaches the env server long before that
+            # iteration starts, so every peer agrees from which iteration on this agent takes part (its token
+            # says so). The env server does not wait for it at t_join: if the request comes too late (a loaded
+            # machine), the run went past t_join and this agent picks a later one.
+            h.skip(self.reports, range(t_join, min(t_now + 2, iterations + 1)))
+            t_join = t_now + 2
+            if token is not None:
+                token.undeclare()
+                h.tokens.remove(token)
+                token = None
+            if t_join > iterations:
+                return None
+            token = h._declare("alive", t_join)
+            h.receiver.drain()
+        if token is None:
+            h._declare("alive", t_join)
+        obs.skip_to((t_join - 1, h.cfg.params.horizon))
+        h.rounds.nb_buf.skip_to((t_join - 1, PHASE_AFTER_LAST, 0))
+        h.agent.completed_iterations = t_join - 1
+        h.rejoined_at = t_join
+        h.log.warning("the run is at iteration %d; sitting out %d..%d, taking part again from %d", t_now,
+                      last + 1, t_join - 1, t_join)
+        return t_join
+
+
+def _jsonable(v):
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    return v

@@ -1,0 +1,396 @@
+"""Links: what a runtime process (an agent host, the env-server host) needs of the network.
+
+    send(key, data, route=None)   put bytes on one of the keys this endpoint publishes on
+    recv(deadline)                the next inbound item (a Message or a LivelinessChange), or None at the deadline
+    declare_token(key)            a liveliness token; peers see it appear, and disappear when undeclared or when
+                                  this endpoint closes (its process died)
+    clock                         the time every deadline is measured in (injectable)
+
+Implementations: `ZenohLinks` (one Zenoh session, the multi-process runtime), `MemoryLinks` (endpoints of one
+in-process `MemoryNetwork`: unit tests, no processes, optionally on a `ManualClock` that jumps to the next due
+event instead of sleeping), and `FaultyLinks`, the one wrapper that applies the fault model to any Links: the
+fate of every agent-to-agent message (dropped, delayed, duplicated, partitioned) is decided there, by
+`FaultModel.send_fate`, the function the in-process engine's transport also calls. tests/test_links.py is the
+conformance suite every implementation passes.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import queue
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .linkfaults import DelayedSender
+from .netconfig import open_session
+
+
+# ----------------------------------------------------------------------------- what travels
+@dataclass(frozen=True)
+class Message:
+    key: str
+    data: bytes
+
+
+@dataclass(frozen=True)
+class LivelinessChange:
+    key: str
+    present: bool
+
+
+Inbound = Message | LivelinessChange
+
+
+@dataclass(frozen=True)
+class Route:
+    """Where an agent-to-agent message belongs in the schedule: what the fault model decides its fate by."""
+
+    src: int
+    dst: int
+    t: int
+    phase: str
+    rnd: int
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """What one endpoint subscribes to and publishes on (Zenoh key expressions; `*` one chunk, `**` any)."""
+
+    subscribe: tuple[str, ...]
+    publish: tuple[str, ...]
+    liveliness: str | None = None  # key expression of the liveliness tokens to watch (with history)
+
+
+def key_matches(expr: str, key: str) -> bool:
+    """Zenoh key-expression matching for the forms this project uses: chunks separated by '/', '*' = one chunk,
+    '**' = zero or more chunks."""
+    return _match(expr.split("/"), key.split("/"))
+
+
+def _match(pat: list[str], parts: list[str]) -> bool:
+    if not pat:
+        return not parts
+    if pat[0] == "**":
+        return any(_match(pat[1:], parts[k:]) for k in range(len(parts) + 1))
+    if not parts:
+        return False
+    return (pat[0] == "*" or pat[0] == parts[0]) and _match(pat[1:], parts[1:])
+
+
+# ----------------------------------------------------------------------------- time
+class Clock(ABC):
+    @abstractmethod
+    def now(self) -> float:
+        """Seconds, monotonic."""
+
+    @abstractmethod
+    def call_at(self, due: float, fn: Callable, *args) -> None:
+        """Run fn(*args) at `due`: on a timer thread (a real clock), or when the time is advanced (a manual one)."""
+
+    def close(self, flush_timeout_s: float = 5.0) -> None:  # noqa: B027 - optional: only a timer thread needs it
+        """Run what is due within flush_timeout_s, drop the rest."""
+
+
+class MonotonicClock(Clock):
+    def __init__(self):
+        self._timer: DelayedSender | None = None
+        self._lock = threading.Lock()
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def call_at(self, due: float, fn: Callable, *args) -> None:
+        with self._lock:
+            if self._timer is None:
+                self._timer = DelayedSender()
+        self._timer.schedule(due, fn, *args)
+
+    @property
+    def timer(self) -> DelayedSender | None:
+        return self._timer
+
+    def close(self, flush_timeout_s: float = 5.0) -> None:
+        if self._timer is not None:
+            self._timer.close(flush_timeout_s)
+
+
+class ManualClock(Clock):
+    """Virtual time for single-threaded tests: nothing sleeps; `advance_to` runs the callbacks due on the way."""
+
+    def __init__(self, start: float = 0.0):
+        self.t = start
+        self._heap: list = []
+        self._seq = itertools.count()
+
+    def now(self) -> float:
+        return self.t
+
+    def call_at(self, due: float, fn: Callable, *args) -> None:
+        heapq.heappush(self._heap, (due, next(self._seq), fn, args))
+
+    def next_due(self) -> float | None:
+        return self._heap[0][0] if self._heap else None
+
+    def advance_to(self, t: float) -> None:
+        while self._heap and self._heap[0][0] <= t:
+            due, _, fn, args = heapq.heappop(self._heap)
+            self.t = max(self.t, due)
+            fn(*args)
+        self.t = max(self.t, t)
+
+
+# ----------------------------------------------------------------------------- the interface
+class Token(ABC):
+    @abstractmethod
+    def undeclare(self) -> None: ...
+
+
+class Links(ABC):
+    clock: Clock
+
+    @abstractmethod
+    def send(self, key: str, data: bytes, route: Route | None = None) -> None:
+        """Publish on `key` (one of this endpoint's publish keys; ValueError otherwise)."""
+
+    @abstractmethod
+    def recv(self, deadline: float) -> Inbound | None:
+        """The next inbound item, or None once clock.now() >= deadline."""
+
+    @abstractmethod
+    def declare_token(self, key: str) -> Token: ...
+
+    @abstractmethod
+    def close(self) -> None:
+        """Leave the network: this endpoint's tokens disappear for everyone."""
+
+    def flush(self, timeout_s: float = 5.0) -> None:  # noqa: B027 - optional: only wrappers that delay need it
+        """Hand over what is still in flight (delayed copies) before closing."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _check_publish(endpoint: Endpoint, key: str) -> None:
+    if not any(key_matches(p, key) for p in endpoint.publish):
+        raise ValueError(f"this endpoint does not publish on {key}")
+
+
+class _QueueRecv:
+    """recv() from a thread-safe queue, waiting on the clock (a ManualClock jumps instead of sleeping)."""
+
+    clock: Clock
+    _q: queue.SimpleQueue
+
+    def recv(self, deadline: float) -> Inbound | None:
+        clock = self.clock
+        while True:
+            try:
+                return self._q.get_nowait()
+            except queue.Empty:
+                pass
+            now = clock.now()
+            if now >= deadline:
+                return None
+            if isinstance(clock, ManualClock):
+                due = clock.next_due()
+                clock.advance_to(deadline if due is None else min(due, deadline))
+                continue
+            try:
+                return self._q.get(timeout=deadline - now)
+            except queue.Empty:
+                return None
+
+
+# ----------------------------------------------------------------------------- in memory
+class MemoryNetwork:
+    """The endpoints of one in-process network; delivery is immediate and in order (faults: FaultyLinks)."""
+
+    def __init__(self, clock: Clock | None = None):
+        self.clock = clock or MonotonicClock()
+        self._lock = threading.Lock()
+        self._endpoints: list[MemoryLinks] = []
+        self._tokens: dict[int, tuple[MemoryLinks, str]] = {}
+        self._ids = itertools.count()
+
+    def endpoint(self, spec: Endpoint) -> MemoryLinks:
+        links = MemoryLinks(self, spec)
+        with self._lock:
+            self._endpoints.append(links)
+            history = [key for _, key in self._tokens.values()]
+        for key in history:  # like a Zenoh liveliness subscriber with history=True
+            links._deliver_liveliness(key, True)
+        return links
+
+    def _publish(self, sender: MemoryLinks, key: str, data: bytes) -> None:
+        with self._lock:
+            targets = [e for e in self._endpoints if e is not sender and e.wants(key)]
+        for e in targets:
+            e._q.put(Message(key, data))
+
+    def _token(self, owner: MemoryLinks, key: str, present: bool, token_id: int) -> None:
+        with self._lock:
+            if present:
+                self._tokens[token_id] = (owner, key)
+            elif self._tokens.pop(token_id, None) is None:
+                return
+            targets = list(self._endpoints)
+        for e in targets:
+            e._deliver_liveliness(key, present)
+
+    def _leave(self, links: MemoryLinks) -> None:
+        with self._lock:
+            if links in self._endpoints:
+                self._endpoints.remove(links)
+            mine = [tid for tid, (owner, _) in self._tokens.items() if owner is links]
+        for tid in mine:
+            key = self._tokens[tid][1]
+            self._token(links, key, False, tid)
+
+
+class _MemoryToken(Token):
+    def __init__(self, net: MemoryNetwork, owner: MemoryLinks, key: str):
+        self.net, self.owner, self.key, self.id = net, owner, key, next(net._ids)
+        net._token(owner, key, True, self.id)
+
+    def undeclare(self) -> None:
+        self.net._token(self.owner, self.key, False, self.id)
+
+
+class MemoryLinks(_QueueRecv, Links):
+    def __init__(self, net: MemoryNetwork, spec: Endpoint):
+        self.net, self.spec, self.clock = net, spec, net.clock
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self.closed = False
+
+    def wants(self, key: str) -> bool:
+        return any(key_matches(s, key) for s in self.spec.subscribe)
+
+    def _deliver_liveliness(self, key: str, present: bool) -> None:
+        if self.spec.liveliness is not None and key_matches(self.spec.liveliness, key):
+            self._q.put(LivelinessChange(key, present))
+
+    def send(self, key: str, data: bytes, route: Route | None = None) -> None:
+        _check_publish(self.spec, key)
+        if not self.closed:
+            self.net._publish(self, key, bytes(data))
+
+    def declare_token(self, key: str) -> Token:
+        return _MemoryToken(self.net, self, key)
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self.net._leave(self)
+
+
+# ----------------------------------------------------------------------------- Zenoh
+class _ZenohToken(Token):
+    def __init__(self, token):
+        self._token = token
+
+    def undeclare(self) -> None:
+        self._token.undeclare()
+
+
+class ZenohLinks(_QueueRecv, Links):
+    """One Zenoh session: subscribers put what arrives into a queue on Zenoh's callback thread; the process's
+    main thread takes it with a deadline. Publishers are declared once per key (congestion control BLOCK, so a
+    message is never dropped by the sender's own queue)."""
+
+    def __init__(self, conf: dict, spec: Endpoint, dict_file: Path | None = None, express: bool = True,
+                 clock: Clock | None = None):
+        import zenoh  # heavy: imported when a session is opened, not when the module is
+
+        self.spec, self.clock = spec, clock or MonotonicClock()
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._session = open_session(conf, dict_file)
+        try:
+            q = self._q
+
+            def on_data(sample):
+                q.put(Message(str(sample.key_expr), sample.payload.to_bytes()))
+
+            put_kind = zenoh.SampleKind.PUT
+
+            def on_liveliness(sample):
+                q.put(LivelinessChange(str(sample.key_expr), sample.kind == put_kind))
+
+            for expr in spec.subscribe:
+                self._session.declare_subscriber(expr, zenoh.handlers.Callback(on_data))
+            if spec.liveliness is not None:
+                self._session.liveliness().declare_subscriber(spec.liveliness,
+                                                              zenoh.handlers.Callback(on_liveliness), history=True)
+            qos = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": express}
+            self._pubs = {key: self._session.declare_publisher(key, **qos) for key in spec.publish}
+        except BaseException:
+            self._session.close()
+            raise
+
+    def send(self, key: str, data: bytes, route: Route | None = None) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            raise ValueError(f"this endpoint does not publish on {key}")
+        pub.put(data)
+
+    def declare_token(self, key: str) -> Token:
+        return _ZenohToken(self._session.liveliness().declare_token(key))
+
+    def close(self) -> None:
+        self.clock.close(0.0)
+        self._session.close()
+
+
+# ----------------------------------------------------------------------------- faults
+@dataclass
+class FaultyLinks(Links):
+    """Applies the fault model to the agent-to-agent messages (those sent with a Route) of any Links.
+
+    `model()` is read at every send, so a live change (`momarl fault`) takes effect at once; None = no faults.
+    Delayed copies are handed to the clock (`call_at`), so a delay never blocks the sender."""
+
+    inner: Links
+    model: Callable[[], object | None]  # -> agent_node.faults.FaultModel | None
+    delayed: int = 0
+    dropped: int = 0
+    _pending: set = field(default_factory=set)
+
+    @property
+    def clock(self) -> Clock:
+        return self.inner.clock
+
+    def send(self, key: str, data: bytes, route: Route | None = None) -> None:
+        fm = self.model()
+        if route is None or fm is None:
+            self.inner.send(key, data, route)
+            return
+        delays = fm.send_fate(route.src, route.dst, route.t, route.phase, route.rnd)
+        if not delays:
+            self.dropped += 1
+        now = self.clock.now()
+        for delay in delays:
+            if delay <= 0.0:
+                self.inner.send(key, data, route)
+            else:
+                self.delayed += 1
+                self.clock.call_at(now + delay, self.inner.send, key, data, route)
+
+    def recv(self, deadline: float) -> Inbound | None:
+        return self.inner.recv(deadline)
+
+    def declare_token(self, key: str) -> Token:
+        return self.inner.declare_token(key)
+
+    def flush(self, timeout_s: float = 5.0) -> None:
+        self.clock.close(timeout_s)
+        self.inner.flush(timeout_s)
+
+    def close(self) -> None:
+        self.inner.close()

@@ -1,0 +1,119 @@
+"""The receive path shared by the agent host and the env-server host.
+
+`Receiver.pump(deadline)` takes one inbound item from the Links: a liveliness change goes to `Peers`, a message is
+validated (agent_node.protocol.decode against the run's context, then the checks of its kind's handler) and handed
+to that handler; a rejection is counted by its reason (docs/PROTOCOL.md, "Validation") and the first three of each
+reason are logged. Nothing a peer sends raises out of `pump`.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+
+from . import protocol as P
+from .links import Links, LivelinessChange, Message
+from .runtime import Counters
+
+
+class Peers:
+    """Who is up, ready and done, from the liveliness tokens (parsed by protocol.parse_live_key only).
+
+    An agent takes part in iteration t if one of its alive tokens says so: its first process declares
+    alive/agent/<i> (from iteration 1), a restarted one alive/agent/<i>/from/<t>. A token disappears when its
+    process dies."""
+
+    def __init__(self, run: str, log=None):
+        self.run, self.log = run, log
+        self._present: Counter = Counter()  # LiveToken -> declarations present
+        self.env_done_seen = False  # sticky: the env server has stepped its last iteration
+
+    def update(self, change: LivelinessChange) -> P.LiveToken | None:
+        tok = P.parse_live_key(change.key, self.run)
+        if tok is None:
+            return None
+        if change.present:
+            self._present[tok] += 1
+            if tok.state == "done" and tok.agent is None:
+                self.env_done_seen = True
+        elif self._present[tok] > 0:
+            self._present[tok] -= 1
+            if tok.state == "alive" and self.log is not None:
+                self.log.warning("%s left (liveliness token gone)", tok.name)
+        return tok
+
+    def has(self, state: str, agent: int | None = None) -> bool:
+        return any(n > 0 and t.state == state and t.agent == agent for t, n in self._present.items())
+
+    @property
+    def env_alive(self) -> bool:
+        return self.has("alive", None)
+
+    def _froms(self, i: int) -> list[int]:
+        return [t.t_from for t, n in self._present.items() if n > 0 and t.state == "alive" and t.agent == i]
+
+    def alive(self, i: int) -> bool:
+        return bool(self._froms(i))
+
+    def takes_part(self, i: int, t: int) -> bool:
+        return any(f <= t for f in self._froms(i))
+
+    def joining(self, i: int, t: int) -> bool:
+        """A restarted agent at the iteration it takes part from (t > 1): the env server does not wait for it."""
+        return t > 1 and min(self._froms(i), default=0) == t
+
+    def ready(self, i: int) -> bool:
+        return self.has("ready", i)
+
+    def done(self, i: int) -> bool:
+        return self.has("done", i)
+
+
+Handler = Callable[[Message], None]  # raises protocol.Rejected for a message it refuses
+
+
+class Receiver:
+    """Dispatches what the Links deliver; `handlers` maps a message kind ("nb", "act", "obs") to its handler."""
+
+    def __init__(self, links: Links, peers: Peers, counters: Counters, log, handlers: dict[str, Handler]):
+        self.links, self.peers, self.counters, self.log, self.handlers = links, peers, counters, log, handlers
+        self.run = peers.run
+        self.on_item: Callable[[], None] | None = None  # called after every item (e.g. the env server's barrier)
+
+    def handle(self, item) -> None:
+        if isinstance(item, LivelinessChange):
+            self.peers.update(item)
+        else:
+            self.counters.add("received")
+            try:
+                kind = P.key_kind(item.key, self.run)
+                handler = self.handlers.get(kind)
+                if handler is None:
+                    raise P.Rejected("key", item.key[:80])
+                handler(item)
+            except P.Rejected as e:
+                self.counters.add(f"rejected.{e.reason}")
+                if self.counters.c[f"rejected.{e.reason}"] <= 3:
+                    self.log.warning("rejected a message on %s: %s", item.key[:120], e)
+        if self.on_item is not None:
+            self.on_item()
+
+    def pump(self, deadline: float) -> bool:
+        """Handle one inbound item; False once the deadline has passed with nothing."""
+        item = self.links.recv(deadline)
+        if item is None:
+            return False
+        self.handle(item)
+        return True
+
+    def drain(self) -> None:
+        """Handle everything already there."""
+        while self.pump(float("-inf")):
+            pass
+
+    def wait_until(self, cond: Callable[[], bool], deadline: float) -> bool:
+        """Pump until cond() holds (True) or the deadline passes (False)."""
+        while not cond():
+            if not self.pump(deadline):
+                return cond()
+        return True

@@ -1,0 +1,198 @@
+"""The Links conformance suite (agent_node.links): every implementation passes the same tests, as PettingZoo ships
+its API test. Implementations: MemoryLinks (real clock), MemoryLinks on a ManualClock, FaultyLinks without faults
+around MemoryLinks, and ZenohLinks (two sessions on loopback ports of this machine)."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from agent_node.faults import FaultConfig, FaultModel
+from agent_node.links import (
+    Endpoint,
+    FaultyLinks,
+    LivelinessChange,
+    ManualClock,
+    MemoryNetwork,
+    Message,
+    Route,
+    ZenohLinks,
+    key_matches,
+)
+from agent_node.netconfig import _base, free_ports
+
+A = Endpoint(subscribe=("t/b/**",), publish=("t/a/x", "t/a/y"), liveliness="t/live/**")
+B = Endpoint(subscribe=("t/a/*",), publish=("t/b/x",), liveliness="t/live/**")
+
+
+class MemoryPair:
+    def __init__(self, manual=False, faulty=False):
+        self.net = MemoryNetwork(ManualClock() if manual else None)
+        self.faulty = faulty
+
+    def open(self, spec):
+        links = self.net.endpoint(spec)
+        return FaultyLinks(links, lambda: None) if self.faulty else links
+
+    def close(self):
+        pass
+
+
+class ZenohPair:
+    def __init__(self):
+        self.ports = free_ports(2)
+        self.n = 0
+
+    def open(self, spec):
+        me, other = self.ports[self.n], self.ports[1 - self.n]
+        conf = _base([f"tcp/127.0.0.1:{me}"], [f"tcp/127.0.0.1:{other}"] if self.n else [])
+        self.n += 1
+        return ZenohLinks(conf, spec)
+
+    def close(self):
+        pass
+
+
+IMPLS = {"memory": lambda: MemoryPair(), "memory-manual-clock": lambda: MemoryPair(manual=True),
+         "faulty(memory)": lambda: MemoryPair(faulty=True), "zenoh": ZenohPair}
+
+
+@pytest.fixture(params=list(IMPLS))
+def pair(request):
+    p = IMPLS[request.param]()
+    opened = []
+
+    def open_(spec):
+        links = p.open(spec)
+        opened.append(links)
+        return links
+
+    yield open_
+    for links in opened:
+        links.close()
+
+
+def _until(links, pred, timeout=10.0):
+    """Receive until pred(item) holds for an item; returns the items received."""
+    got = []
+    deadline = links.clock.now() + timeout
+    while True:
+        item = links.recv(deadline)
+        if item is None:
+            raise AssertionError(f"timed out; got {[(type(x).__name__, x.key) for x in got]}")
+        got.append(item)
+        if pred(item):
+            return got
+
+
+def _connected(a, b):
+    """Wait until b's subscription is reachable from a (Zenoh needs the session link and the declarations)."""
+    tok = b.declare_token("t/live/b")
+    _until(a, lambda x: isinstance(x, LivelinessChange) and x.key == "t/live/b" and x.present)
+    return tok
+
+
+def test_send_reaches_matching_subscribers_in_order(pair):
+    a, b = pair(A), pair(B)
+    _connected(a, b)
+    for k in range(20):
+        a.send("t/a/x" if k % 2 else "t/a/y", bytes([k]))
+    got = [x for x in _until(b, lambda x: isinstance(x, Message) and x.data == bytes([19])) if isinstance(x, Message)]
+    assert [x.data for x in got] == [bytes([k]) for k in range(20)]
+    assert {x.key for x in got} == {"t/a/x", "t/a/y"}
+
+
+def test_no_delivery_to_a_non_subscriber_nor_to_oneself(pair):
+    a, b = pair(A), pair(B)
+    _connected(a, b)
+    b.send("t/b/x", b"to a")
+    a.send("t/a/x", b"to b")
+    assert [x.data for x in _until(b, lambda x: isinstance(x, Message)) if isinstance(x, Message)] == [b"to b"]
+    assert [x.data for x in _until(a, lambda x: isinstance(x, Message)) if isinstance(x, Message)] == [b"to a"]
+    deadline = a.clock.now() + 0.3
+    while (item := a.recv(deadline)) is not None:  # a never hears its own message
+        assert not isinstance(item, Message), item
+
+
+def test_publishing_on_a_foreign_key_is_refused(pair):
+    a = pair(A)
+    with pytest.raises(ValueError):
+        a.send("t/b/x", b"not mine")
+
+
+def test_recv_returns_none_at_the_deadline_not_before(pair):
+    a = pair(A)
+    start = a.clock.now()
+    assert a.recv(start + 0.2) is None
+    assert a.clock.now() >= start + 0.2
+    assert a.recv(a.clock.now() - 1.0) is None  # a passed deadline: at once
+
+
+def test_liveliness_history_undeclare_and_close(pair):
+    a = pair(A)
+    tok = a.declare_token("t/live/a")
+    b = pair(B)  # subscribes after the token exists: it is told (history)
+    _until(b, lambda x: isinstance(x, LivelinessChange) and x.key == "t/live/a" and x.present)
+    tok.undeclare()
+    _until(b, lambda x: isinstance(x, LivelinessChange) and x.key == "t/live/a" and not x.present)
+    a.declare_token("t/live/a2")
+    _until(b, lambda x: isinstance(x, LivelinessChange) and x.key == "t/live/a2" and x.present)
+    a.close()  # like a process that died: its tokens disappear
+    _until(b, lambda x: isinstance(x, LivelinessChange) and x.key == "t/live/a2" and not x.present)
+
+
+def test_key_expressions():
+    assert key_matches("momarl/r/link/*/3/nb", "momarl/r/link/12/3/nb")
+    assert not key_matches("momarl/r/link/*/3/nb", "momarl/r/link/1/2/3/nb")
+    assert key_matches("momarl/r/**", "momarl/r/alive/agent/3/from/9")
+    assert key_matches("momarl/r/**", "momarl/r")
+    assert not key_matches("momarl/r/**", "momarl/q/alive")
+
+
+# ----------------------------------------------------------------------------- the fault wrapper
+def test_faulty_links_decide_exactly_what_the_fault_model_decides():
+    """Every agent-to-agent message's fate is FaultModel.send_fate's: the copies that arrive, and when, are the
+    delays it returns (manual clock: exact), for drops, delays, jitter and duplicates together."""
+    cfg = FaultConfig.model_validate({"seed": 5, "links": {"drop": 0.3, "delay_ms": 20, "jitter_ms": 30,
+                                                            "duplicate": 0.2}})
+    clock = ManualClock()
+    net = MemoryNetwork(clock)
+    model = FaultModel(cfg, 2, [(0, 1)])
+    reference = FaultModel(cfg, 2, [(0, 1)])
+    a = FaultyLinks(net.endpoint(A), lambda: model)
+    b = net.endpoint(B)
+    expected, arrivals = [], []
+
+    def receive_until(deadline):  # the manual clock stops at each delivery, so clock.now() is its arrival time
+        while (item := b.recv(deadline)) is not None:
+            arrivals.append((clock.now(), int.from_bytes(item.data, "big")))
+
+    for k in range(200):
+        route = Route(0, 1, 1 + k // 50, "alg2", k % 50)
+        delays = reference.fate(route.src, route.dst, route.t, route.phase, route.rnd)
+        expected += [(clock.now() + d, k) for d in delays]
+        a.send("t/a/x", k.to_bytes(2, "big"), route)
+        receive_until(clock.now() + 0.001)
+    receive_until(clock.now() + 1.0)
+    assert sorted(k for _, k in arrivals) == sorted(k for _, k in expected)
+    for (t_got, k_got), (t_exp, k_exp) in zip(sorted(arrivals), sorted(expected), strict=True):
+        assert k_got == k_exp and abs(t_got - t_exp) < 1e-9
+    assert a.dropped == sum(1 for k in range(200) if k not in {k for _, k in expected})
+    assert 30 < a.dropped < 90 and len(expected) > 200 - a.dropped  # drops and duplicates both happened
+
+
+def test_faulty_links_pass_env_messages_and_follow_a_live_model_change():
+    net = MemoryNetwork()
+    current = {"m": FaultModel(FaultConfig.model_validate({"links": {"drop": 1.0}}), 2, [(0, 1)])}
+    a = FaultyLinks(net.endpoint(A), lambda: current["m"])
+    b = net.endpoint(B)
+    a.send("t/a/x", b"env", None)  # no route: not an agent-to-agent message, never faulted
+    a.send("t/a/x", b"lost", Route(0, 1, 1, "relay", 0))
+    current["m"] = None
+    a.send("t/a/x", b"kept", Route(0, 1, 1, "relay", 1))
+    got = []
+    deadline = time.monotonic() + 1.0
+    while len(got) < 2 and (item := b.recv(deadline)) is not None:
+        got.append(item.data)
+    assert got == [b"env", b"kept"]
