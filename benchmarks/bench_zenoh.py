@@ -7,7 +7,9 @@ Measures
   2. wall time per iteration, `launch` vs in-process `train`, N = 10,
   3. the env-step round trip an agent sees (action out -> own state/reward in) vs a raw Zenoh ping-pong
      between two processes with the same session settings, measured in the same benchmark run,
-  4. process start-up to the first env step for N = 10.
+  4. process start-up to the first env step for N = 10,
+  5. the cost of the security settings: --insecure, usrpwd (the default) and --tls (mutual TLS + access
+     control) side by side, small N, interleaved repeats (`--security-only` runs just this part).
 Everything runs on loopback; results depend on the load of the machine (other processes share the cores).
 """
 
@@ -41,11 +43,48 @@ def _lines(path: Path) -> list[dict]:
     return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
 
 
-def run_launch(out: Path, name: str, n: int, iterations: int, extra: dict | None = None) -> Path:
+def run_launch(out: Path, name: str, n: int, iterations: int, extra: dict | None = None, **opts) -> Path:
     cfg = load_config(None, {"env": {"n_agents": n}, "params": {"iterations": iterations, **(extra or {})},
                              "out": out, "run_name": name, "progress": False})
-    launch(LaunchOptions(run=cfg, eval_episodes=10), log=lambda *a: None)
+    launch(LaunchOptions(run=cfg, eval_episodes=10, **opts), log=lambda *a: None)
     return out / name
+
+
+SECURITY_MODES = {"--insecure": {"auth": False}, "usrpwd (default)": {}, "--tls": {"tls": True}}
+
+
+def security_section(tmp: Path, n: int, iterations: int, repeats: int) -> list[str]:
+    """Per-iteration wall time, env-step round trip and start-up for each security setting; the modes take
+    turns within each repeat so that a change of the machine's load hits all of them alike."""
+    res: dict[str, dict[str, list[float]]] = {m: {"it": [], "rtt": [], "start": [], "bytes": []}
+                                              for m in SECURITY_MODES}
+    thetas = {}
+    for k in range(repeats):
+        for mode, opts in SECURITY_MODES.items():
+            d = run_launch(tmp, f"sec-{n}-{k}-{len(res[mode]['it'])}-{mode.strip('-').split()[0]}", n, iterations,
+                           **opts)
+            m = _lines(d / "metrics.jsonl")
+            res[mode]["it"] += [r["wall_time"] for r in m[1:] or m]
+            reps = [r for i in range(n) for r in _lines(d / "agents" / f"agent_{i}.jsonl") if r["t"] > 1]
+            res[mode]["rtt"] += [r["env_rtt_s"]["p50"] for r in reps]
+            res[mode]["start"].append(json.loads((d / "summary.json").read_text())["startup_s"])
+            res[mode]["bytes"].append(m[-1]["bytes_per_agent"])
+            thetas.setdefault(mode, np.load(d / "policy.npz")["theta"])
+    same = all(np.array_equal(t, thetas["--insecure"]) for t in thetas.values())
+    base = statistics.median(res["--insecure"]["it"])
+    out = [f"### Security settings, N = {n} (issue 12)\n",
+           f"`momarl launch` with each setting, {iterations} iterations per run, {repeats} runs per setting taken "
+           "in turns; medians over iterations 2..T of all runs. Same theta in every run: "
+           f"{'yes' if same else 'NO'}.\n",
+           "| setting | wall / iteration | vs --insecure | env step p50 (agent) | spawn to ready | app bytes / agent |",
+           "|---|---|---|---|---|---|"]
+    for mode, r in res.items():
+        it = statistics.median(r["it"])
+        out.append(f"| {mode} | {it:.3f} s | {100 * (it / base - 1):+.1f} % | {ms(statistics.median(r['rtt']))} | "
+                   f"{statistics.median(r['start']):.2f} s | {statistics.median(r['bytes']):,.0f} |")
+    out.append("\nThe byte counts are the application's payloads (the same in every mode); TLS adds its record "
+               "overhead and the handshake on the wire, which these counters do not see.\n")
+    return out
 
 
 def run_train(out: Path, name: str, n: int, iterations: int, extra: dict | None = None) -> Path:
@@ -82,10 +121,24 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[4, 10, 20], help="N for messages/bytes (4 10 20)")
     ap.add_argument("--repeats", type=int, default=2, help="N = 10 launch/train timing repeats (default 2)")
     ap.add_argument("--output", type=Path, help="also write the markdown section to this file")
+    ap.add_argument("--security-n", type=int, default=4, help="N for the security settings part (default 4)")
+    ap.add_argument("--security-repeats", type=int, default=3, help="runs per security setting (default 3)")
+    ap.add_argument("--security-only", action="store_true", help="run only the security settings part")
     args = ap.parse_args(argv)
     T = args.iterations
     tmp = Path(tempfile.mkdtemp(prefix="bench_zenoh_"))
     lines: list[str] = []
+    if args.security_only:
+        lines.append(f"Measured {time.strftime('%Y-%m-%d %H:%M')} on {platform.machine()} with {os.cpu_count()} "
+                     f"cores, Python {platform.python_version()}, loopback, default parameters.\n")
+        lines.append(f"Command: `python benchmarks/bench_zenoh.py --security-only --iterations {T} --security-n "
+                     f"{args.security_n} --security-repeats {args.security_repeats}`\n")
+        lines += security_section(tmp, args.security_n, T, args.security_repeats)
+        text = "\n".join(lines)
+        print(text)
+        if args.output:
+            args.output.write_text(text + "\n")
+        return 0
 
     # 3a. the floor, first (idle machine state is the same as for the runs below)
     pp = pingpong()
@@ -178,6 +231,7 @@ def main(argv=None) -> int:
                  + ", ".join(f"{x:.2f}" for x in first_steps) + ")")
     lines.append("\nMostly Python start-up and imports (~0.4 s of CPU per process, 11 processes on "
                  f"{cores} cores); Zenoh session open and the liveliness handshake take milliseconds.\n")
+    lines += security_section(tmp, args.security_n, T, args.security_repeats)
     text = "\n".join(lines)
     print(text)
     if args.output:

@@ -406,6 +406,32 @@ def test_compose_up_equals_train(image, tmp_path, n):
 
 @pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
 @on_docker
+def test_compose_tls_up_equals_train(image, tmp_path):
+    """`momarl compose --tls`: the prepare service generates the passwords, the run CA and one certificate per
+    service (SAN = the service name) in the run directory; the run over tls/ links equals `momarl train`."""
+    from agent_node.tls import describe
+
+    n, iterations = 4, 2
+    with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--tls"], {**SMALL, "iterations": iterations},
+                        {"n_agents": n}) as p:
+        written = json.loads(p.compose.read_text())["network"]
+        assert written["auth"]["passwords"] == {} and written["agents"][2] == "tls/agent-2:7447"
+        r = p.up()
+        assert r.returncode == 0, f"{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+        assert set(p.exit_codes().values()) == {0}
+        _check_run_dir(p, n, iterations)
+        net = json.loads((p.run_dir / "run_config.json").read_text())["network"]
+        assert len(net["auth"]["passwords"]) == n + 1
+        tls = p.run_dir / "tls"
+        assert describe(tls, "agent-2")["san"] == ["agent-2"] and describe(tls, "env")["san"] == ["env-server"]
+        for key in tls.glob("*.key"):
+            st = key.stat()
+            assert st.st_uid == 1000 and st.st_mode & 0o777 == 0o600
+        assert np.array_equal(np.load(p.run_dir / "policy.npz")["theta"], _inproc_theta(p, tmp_path))
+
+
+@pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
+@on_docker
 def test_non_neighbour_cannot_reach_an_agent(image, tmp_path):
     """Ring of 4: agent 0's neighbours are 1 and 3. From agent 0's container, agent 2 neither resolves nor answers
     at any of its addresses, while 1, 3 and the env server do; a throwaway container on the edge network of
