@@ -1,0 +1,208 @@
+"""The agent host and the env-server host without processes: on in-memory Links (agent_node.links.MemoryNetwork).
+
+- A whole run of N agent hosts and the env-server host, each on its own thread, gives the theta of the in-process
+  engine bit for bit (fault-free, and under drops and delays in the lockstep slot model).
+- The parts on their own, on a ManualClock (virtual time, nothing sleeps): the round scheduler's deadlines, the
+  env client's failures, the receive path's validation.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+import pytest
+
+from agent_node import protocol as P
+from agent_node.agent_host import AgentHost, EnvClient, RoundScheduler
+from agent_node.config import load_config
+from agent_node.faults import FaultModel
+from agent_node.links import Endpoint, LivelinessChange, ManualClock, MemoryNetwork, Message
+from agent_node.netconfig import Deadlines, RunFile, default_network
+from agent_node.receive import Peers, Receiver
+from agent_node.runtime import Counters, ProcessFailure
+from coordinator_free.agent import EnvRequest, NeighbourRequest
+from coordinator_free.graph import build_graph
+from env_server.factory import build_env, env_spec_of
+from env_server.process import EnvServerHost
+from launch.engine import DistributedEngine
+
+LOG = logging.getLogger("test")
+SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "k_lambda": 2, "consensus_rounds": 4}
+
+
+def _run_file(cfg, deadlines=None) -> RunFile:
+    net = default_network(cfg.env.n_agents, run_id="mem", deadlines=deadlines or Deadlines(startup_timeout_s=20))
+    return RunFile(cfg, net, env_spec_of(build_env(cfg.env)))
+
+
+def run_in_memory(cfg, run_dir, deadlines=None) -> np.ndarray:
+    """The env-server host and every agent host on one MemoryNetwork, a thread each; returns theta."""
+    rf = _run_file(cfg, deadlines)
+    net = MemoryNetwork()
+    graph = build_graph(cfg.env.graph, cfg.env.n_agents)
+    rid = rf.net.run_id
+    hosts = [EnvServerHost(rf, run_dir, LOG, net.endpoint(P.env_endpoint(rid, cfg.env.n_agents)))]
+    hosts += [AgentHost(rf, i, run_dir, LOG, net.endpoint(P.agent_endpoint(rid, i, graph.neighbours(i))))
+              for i in range(cfg.env.n_agents)]
+    errors: list[BaseException] = []
+
+    def run(h):
+        try:
+            h.run()
+        except BaseException as e:  # noqa: BLE001 - reported by the test
+            errors.append(e)
+        finally:
+            h.links.close()
+
+    threads = [threading.Thread(target=run, args=(h,), daemon=True) for h in hosts]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=120)
+    assert not any(th.is_alive() for th in threads), "a host did not finish"
+    assert not errors, errors
+    return np.stack([h.agent.theta for h in hosts[1:]])
+
+
+def _engine_theta(cfg) -> np.ndarray:
+    eng = DistributedEngine(build_env(cfg.env), cfg.params, cfg.seed, cfg.faults)
+    for t in range(1, cfg.params.iterations + 1):
+        eng.run_iteration(t)
+    return eng.theta()
+
+
+@pytest.mark.parametrize("over", [
+    {"env": {"n_agents": 4}, "params": {**SMALL, "iterations": 3}},
+    {"env": {"n_agents": 5}, "params": {**SMALL, "iterations": 2, "kappa": 2, "consensus": "gram"}, "seed": 3},
+])
+def test_hosts_on_memory_links_equal_the_in_process_engine(over, tmp_path):
+    cfg = load_config(None, {**over, "out": tmp_path, "progress": False})
+    theta = run_in_memory(cfg, tmp_path)
+    assert np.array_equal(theta, _engine_theta(cfg))
+
+
+def test_hosts_under_faults_equal_the_engine_in_the_slot_model(tmp_path):
+    """Drops and delays below the round deadline: the lockstep slots give the engine's exchange exactly."""
+    cfg = load_config(None, {"env": {"n_agents": 4}, "params": {**SMALL, "iterations": 2}, "out": tmp_path,
+                             "progress": False,
+                             "faults": {"seed": 2, "round_timeout_ms": 60, "links": {"drop": 0.3, "delay_ms": 2,
+                                                                                       "jitter_ms": 8}}})
+    theta = run_in_memory(cfg, tmp_path)
+    assert np.array_equal(theta, _engine_theta(cfg))
+
+
+# ----------------------------------------------------------------------------- the parts, in virtual time
+class Part:
+    """Agent 1 of a 3-agent line (neighbours 0 and 2) on a ManualClock; `peer` publishes what 0, 2 and the env
+    server would."""
+
+    def __init__(self, faults=None, dl=None):
+        self.cfg = load_config(None, {"env": {"n_agents": 3, "graph": "line"}, "params": {**SMALL, "iterations": 5},
+                                      **({"faults": faults} if faults else {})})
+        self.spec = env_spec_of(build_env(self.cfg.env))
+        self.graph = build_graph("line", 3)
+        self.clock = ManualClock()
+        net = MemoryNetwork(self.clock)
+        self.links = net.endpoint(P.agent_endpoint("r", 1, (0, 2)))
+        self.peer = net.endpoint(Endpoint(subscribe=("momarl/r/**",), publish=("momarl/r/**",)))
+        self.peers = Peers("r")
+        self.counters = Counters()
+        self.receiver = Receiver(self.links, self.peers, self.counters, LOG, {})
+        self.ctx = P.make_context(self.cfg, self.spec, "r", 1, None, self.graph)
+        self.dl = dl or Deadlines()
+        fm = FaultModel(self.cfg.faults, 3, self.graph.edges) if self.cfg.faults.active else None
+        self.rounds = RoundScheduler(self.links, self.receiver, self.peers, "r", 1, (0, 2), self.ctx, self.dl,
+                                     self.counters, lambda: fm)
+        self.env = EnvClient(self.links, self.receiver, self.peers, "r", 1, self.ctx, self.dl, self.counters)
+        for who in (None, 0, 2):
+            self.peer.declare_token(P.live_key("r", "alive", who))
+        self.receiver.drain()
+
+    def nb(self, src, t, phase, rnd, body, at):
+        """Neighbour src's message, arriving at virtual time `at`."""
+        data = P.encode_nb("r", src, 1, t, phase, rnd, body)
+        self.clock.call_at(at, self.peer.send, P.link_key("r", src, 1), data)
+
+
+def test_round_scheduler_fault_free_waits_for_both_then_returns_at_once():
+    p = Part()
+    y = {"sy": np.ones(3), "sz": 1.0}
+    p.nb(0, 1, "alg2", 0, y, at=0.5)
+    p.nb(2, 1, "alg2", 0, None, at=1.5)  # "nothing for you": still a message, the round completes with it
+    got = p.rounds.round(NeighbourRequest(1, "alg2", 0, {0: y, 2: y}))
+    assert set(got) == {0} and p.clock.now() == pytest.approx(1.5)
+    assert p.counters.c["round_deadline_misses"] == 0 and p.counters.c["messages_sent"] == 2
+
+
+def test_round_scheduler_fault_free_deadline_and_a_late_copy_is_stale():
+    p = Part(dl=Deadlines(neighbour_round_timeout_s=2.0))
+    y = {"sy": np.ones(3), "sz": 1.0}
+    p.nb(0, 1, "alg2", 0, y, at=0.1)
+    p.nb(2, 1, "alg2", 0, y, at=3.0)  # after the deadline
+    got = p.rounds.round(NeighbourRequest(1, "alg2", 0, {0: y, 2: y}))
+    assert set(got) == {0} and p.clock.now() == pytest.approx(2.0)
+    assert p.counters.c["round_deadline_misses"] == 1 and p.counters.c["missing_messages"] == 1
+    p.clock.advance_to(3.5)
+    p.receiver.drain()
+    assert p.counters.c["stale"] == 1
+
+
+def test_round_scheduler_slots_with_faults():
+    """Lockstep slots: round k closes at slot_base + (k + 1) * round_timeout; a neighbour that is not taking part
+    is not waited for."""
+    p = Part(faults={"round_timeout_ms": 100, "links": {"delay_ms": 1}})
+    y = {"sy": np.ones(3), "sz": 1.0}
+    p.rounds.begin_iteration()
+    p.rounds.slot_base = 0.0
+    p.nb(0, 1, "alg2", 0, y, at=0.02)
+    got = p.rounds.round(NeighbourRequest(1, "alg2", 0, {0: y, 2: y}))  # 2 never sends: slot 0 ends at 0.1
+    assert set(got) == {0} and p.clock.now() == pytest.approx(0.1)
+    p.nb(0, 1, "alg2", 1, y, at=0.12)
+    p.nb(2, 1, "alg2", 1, y, at=0.19)
+    got = p.rounds.round(NeighbourRequest(1, "alg2", 1, {0: y, 2: y}))
+    assert set(got) == {0, 2} and p.clock.now() == pytest.approx(0.19)
+    p.peers.update(LivelinessChange(P.live_key("r", "alive", 2), False))  # agent 2 died
+    p.nb(0, 1, "alg2", 2, y, at=0.21)
+    got = p.rounds.round(NeighbourRequest(1, "alg2", 2, {0: y, 2: y}))
+    assert set(got) == {0} and p.clock.now() == pytest.approx(0.21)  # not waited for
+
+
+def test_env_client_reply_and_failures():
+    p = Part(dl=Deadlines(env_step_timeout_s=1.0, env_reply_timeout_s=3.0))
+    e = p.cfg.params.episodes
+    data = P.encode_obs("r", 1, 1, 0, np.zeros(e, int), np.zeros((e, 3)), p.spec.n_local_states)
+    p.clock.call_at(0.4, p.peer.send, P.obs_key("r", 1), data)
+    resp = p.env.request(EnvRequest(1, 0, np.zeros(e, int)), first=False)
+    assert resp.states.shape == (e,) and resp.rewards.shape == (e, 3) and p.clock.now() == pytest.approx(0.4)
+    with pytest.raises(ProcessFailure, match="no env server reply"):
+        p.env.request(EnvRequest(1, 1, np.zeros(e, int)), first=False)
+    assert p.clock.now() == pytest.approx(0.4 + 3.0)
+    p.peers.update(LivelinessChange(P.live_key("r", "alive"), False))
+    with pytest.raises(ProcessFailure, match="env server left"):
+        p.env.request(EnvRequest(1, 2, np.zeros(e, int)), first=False)
+
+
+def test_receive_path_rejects_and_counts():
+    p = Part()
+    y = {"sy": np.ones(3), "sz": 1.0}
+    bad = [
+        (P.link_key("r", 0, 1), b"\xc1 not msgpack"),  # not msgpack
+        (P.link_key("r", 0, 1), P.encode_nb("r", 2, 1, 1, "alg2", 0, y)),  # envelope src 2 on 0's link
+        (P.link_key("r", 0, 1), P.encode_nb("other-run", 0, 1, 1, "alg2", 0, y)),  # another run
+        (P.link_key("r", 0, 1), P.encode_nb("r", 0, 1, 99, "alg2", 0, y)),  # t out of range
+    ]
+    for key, data in bad:
+        p.receiver.handle(Message(key, data))
+    rejected = {k: v for k, v in p.counters.c.items() if k.startswith("rejected.")}
+    assert rejected == {"rejected.not_msgpack": 1, "rejected.sender": 1, "rejected.run_id": 1, "rejected.range": 1}
+    assert p.rounds.nb_buf.size == 0
+    p.receiver.handle(Message(P.link_key("r", 0, 1), P.encode_nb("r", 0, 1, 1, "alg2", 0, y)))
+    assert p.rounds.nb_buf.size == 1
+
+
+def test_agent_host_refuses_an_agent_id_outside_the_run(tmp_path):
+    cfg = load_config(None, {"env": {"n_agents": 3}, "params": SMALL})
+    with pytest.raises(ProcessFailure, match="outside"):
+        AgentHost(_run_file(cfg), 3, tmp_path, LOG, MemoryNetwork().endpoint(P.agent_endpoint("mem", 3, ())))
