@@ -18,7 +18,7 @@ from agent_node.faults import changed_faults, write_override
 from agent_node.rundir import RunDir
 from env_server import process as env_process
 
-from . import compose, evaluate, launch, plot
+from . import compose, dashboard, evaluate, front, launch, plot
 from .flags import add_train_flags, check_eval_episodes, load_run_config, parse_duration_ms
 from .procs import LaunchError
 from .run import train
@@ -48,7 +48,15 @@ def cmd_plot(args) -> int:
 
 
 def cmd_launch(args) -> int:
-    return launch.main(launch.options_from_args(args))
+    return launch.main(launch.options_from_args(args), args.dashboard_port if args.dashboard else None)
+
+
+def cmd_dashboard(args) -> int:
+    return dashboard.main(dashboard.config_from_args(args))
+
+
+def cmd_front(args) -> int:
+    return front.main(front.config_from_args(args))
 
 
 def cmd_compose(args) -> int:
@@ -148,6 +156,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compose", help="write a docker-compose file that runs `launch`'s processes as containers")
     compose.add_compose_flags(p)
     p.set_defaults(func=cmd_compose)
+    p = sub.add_parser("front", help="K trainings in parallel -> a measured Pareto front (front.json, front.png)")
+    front.add_flags(p)
+    p.set_defaults(func=cmd_front)
+    p = sub.add_parser("dashboard", help="a live web page of one or more runs (127.0.0.1)")
+    dashboard.add_flags(p)
+    p.set_defaults(func=cmd_dashboard)
     p = sub.add_parser("finalize", help="metrics.jsonl, policy.npz, summary.json of a finished multi-process run")
     p.add_argument("run_dir", type=Path, help="run directory (holds run_config.json and the processes' outputs)")
     p.add_argument("--eval-episodes", type=int, default=500, help="Monte Carlo episodes for summary.json")

@@ -35,6 +35,7 @@ from agent_node.netconfig import INSECURE_WARNING, Deadlines, default_network, r
 from agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_write_json
 from env_server.factory import build_env, env_spec_of
 
+from .dashboard import DashboardConfig, DashboardError, DashboardServer, start_in_thread
 from .engine import IterationRecord, build_iteration_record
 from .flags import add_deadline_flags, add_train_flags, check_eval_episodes, deadlines_from_args, load_run_config
 from .procs import Child, LaunchError, ProcessGroup
@@ -56,6 +57,7 @@ class LaunchOptions:
     express: bool = True
     python: str = sys.executable
     restart_agents: int = 0  # restarts of a crashed agent process before the run fails (launch.supervise)
+    dashboard: DashboardServer | None = None  # --dashboard: serves this run's live page (launch.dashboard)
 
 
 class MetricsMerger:
@@ -160,6 +162,9 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     spec = env_spec_of(build_env(cfg.env))  # also fails early on a bad graph, before any process starts
     n = cfg.env.n_agents
     run_dir = prepare_run_dir(cfg)
+    if opts.dashboard is not None:
+        opts.dashboard.add_run(run_dir)
+        log(f"dashboard: {opts.dashboard.url}")
     files = RunDir(run_dir)
     net = default_network(n, run_id=opts.run_id, host=opts.host, auth=opts.auth, deadlines=opts.deadlines,
                           express=opts.express, tls_dir=files.root / "tls" if opts.tls else None)
@@ -336,6 +341,10 @@ def add_launch_flags(p: argparse.ArgumentParser) -> None:
     sec.add_argument("--auth", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for old scripts
     p.add_argument("--host", default="127.0.0.1", help="address every process listens on (default 127.0.0.1)")
     add_deadline_flags(p)
+    p.add_argument("--dashboard", action="store_true",
+                   help="serve this run's live page (momarl dashboard) on 127.0.0.1 and print its address; it stays "
+                        "up after the run until Ctrl-C")
+    p.add_argument("--dashboard-port", type=int, default=8765, metavar="P", help="its port (default 8765)")
     p.add_argument("--restart-agents", type=int, default=0, metavar="K",
                    help="restart a crashed agent process (same command) up to K times instead of failing the run")
 
@@ -359,7 +368,21 @@ def _sigterm(signum, _frame):
     raise KeyboardInterrupt  # unwinds through launch()'s `finally`, which ends every process of the run
 
 
-def main(opts: LaunchOptions) -> int:
+def main(opts: LaunchOptions, dashboard_port: int | None = None) -> int:
+    """dashboard_port: start the live page first (a busy port fails before any file is written)."""
+    if dashboard_port is not None:
+        try:
+            opts.dashboard = start_in_thread(DashboardConfig(run_dirs=[], port=dashboard_port))
+        except DashboardError as e:
+            raise UserError(str(e)) from None
+    try:
+        return _launch_and_report(opts)
+    finally:
+        if opts.dashboard is not None:
+            opts.dashboard.close()
+
+
+def _launch_and_report(opts: LaunchOptions) -> int:
     previous = signal.signal(signal.SIGTERM, _sigterm)
     try:
         summary = launch(opts)
@@ -372,4 +395,10 @@ def main(opts: LaunchOptions) -> int:
     parts = [f"J{m + 1} = {a:.4f} +/- {b:.4f}" for m, (a, b) in enumerate(zip(j, se, strict=True))]
     print("final J: " + ", ".join(parts))
     print(f"wall time {summary['wall_time_s']:.1f} s; run directory {summary['run_dir']}")
+    if opts.dashboard is not None:
+        print(f"dashboard still at {opts.dashboard.url}; Ctrl-C to stop it", flush=True)
+        try:
+            signal.pause()  # until the user's Ctrl-C (or SIGTERM)
+        except KeyboardInterrupt:
+            pass
     return 0
