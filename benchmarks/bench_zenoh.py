@@ -53,35 +53,50 @@ def run_launch(out: Path, name: str, n: int, iterations: int, extra: dict | None
 SECURITY_MODES = {"--insecure": {"auth": False}, "usrpwd (default)": {}, "--tls": {"tls": True}}
 
 
+def _lockstep() -> dict:
+    """Rounds that wait for every neighbour (theta == train in every run), where the runtime has that choice."""
+    from agent_node.netconfig import Deadlines
+
+    return {"deadlines": Deadlines(round_schedule="lockstep")} if "round_schedule" in Deadlines.model_fields else {}
+
+
 def security_section(tmp: Path, n: int, iterations: int, repeats: int) -> list[str]:
     """Per-iteration wall time, env-step round trip and start-up for each security setting; the modes take
     turns within each repeat so that a change of the machine's load hits all of them alike."""
-    res: dict[str, dict[str, list[float]]] = {m: {"it": [], "rtt": [], "start": [], "bytes": []}
+    res: dict[str, dict[str, list[float]]] = {m: {"it": [], "runs": [], "rtt": [], "start": [], "bytes": []}
                                               for m in SECURITY_MODES}
     thetas = {}
     for k in range(repeats):
         for mode, opts in SECURITY_MODES.items():
             d = run_launch(tmp, f"sec-{n}-{k}-{len(res[mode]['it'])}-{mode.strip('-').split()[0]}", n, iterations,
-                           **opts)
+                           **opts, **_lockstep())
             m = _lines(d / "metrics.jsonl")
             res[mode]["it"] += [r["wall_time"] for r in m[1:] or m]
+            res[mode]["runs"].append(statistics.median(r["wall_time"] for r in m[1:] or m))
             reps = [r for i in range(n) for r in _lines(d / "agents" / f"agent_{i}.jsonl") if r["t"] > 1]
             res[mode]["rtt"] += [r["env_rtt_s"]["p50"] for r in reps]
             res[mode]["start"].append(json.loads((d / "summary.json").read_text())["startup_s"])
             res[mode]["bytes"].append(m[-1]["bytes_per_agent"])
-            thetas.setdefault(mode, np.load(d / "policy.npz")["theta"])
-    same = all(np.array_equal(t, thetas["--insecure"]) for t in thetas.values())
+            thetas[d.name] = np.load(d / "policy.npz")["theta"]
+            res[mode].setdefault("misses", []).append(
+                json.loads((d / "summary.json").read_text())["network"]["round_deadline_misses"])
+    first = next(iter(thetas.values()))
+    same = all(np.array_equal(t, first) for t in thetas.values())
     base = statistics.median(res["--insecure"]["it"])
     out = [f"### Security settings, N = {n} (issue 12)\n",
            f"`momarl launch` with each setting, {iterations} iterations per run, {repeats} runs per setting taken "
            "in turns; medians over iterations 2..T of all runs. Same theta in every run: "
            f"{'yes' if same else 'NO'}.\n",
-           "| setting | wall / iteration | vs --insecure | env step p50 (agent) | spawn to ready | app bytes / agent |",
-           "|---|---|---|---|---|---|"]
+           "| setting | wall / iteration | vs --insecure | per-run medians | env step p50 (agent) | spawn to ready "
+           "| app bytes / agent | round deadline misses |",
+           "|---|---|---|---|---|---|---|---|"]
     for mode, r in res.items():
         it = statistics.median(r["it"])
-        out.append(f"| {mode} | {it:.3f} s | {100 * (it / base - 1):+.1f} % | {ms(statistics.median(r['rtt']))} | "
-                   f"{statistics.median(r['start']):.2f} s | {statistics.median(r['bytes']):,.0f} |")
+        runs = " ".join(f"{x:.2f}" for x in r["runs"])
+        out.append(f"| {mode} | {it:.3f} s | {100 * (it / base - 1):+.1f} % | {runs} | "
+                   f"{ms(statistics.median(r['rtt']))} | "
+                   f"{statistics.median(r['start']):.2f} s | {statistics.median(r['bytes']):,.0f} | "
+                   f"{sum(r['misses'])} |")
     out.append("\nThe byte counts are the application's payloads (the same in every mode); TLS adds its record "
                "overhead and the handshake on the wire, which these counters do not see.\n")
     return out
