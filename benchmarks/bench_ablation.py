@@ -3,7 +3,7 @@
 Configurations (CONFIGS below), all with the same sample budget (T = 300 iterations of 10 critic + 10 actor
 episodes of H = 20 steps):
   default            AlgorithmParams defaults
-  no_trust_region    max_policy_kl = None (the plain update (18))
+  no_trust_region    max_policy_kl = "off" (the plain update (18))
   critic_reset       critic_warm_start = False (Algorithm 1 restarts from w = 0 every iteration)
   constant_eta_w     eta_w_schedule = "constant" (the paper's fixed TD rate)
   metropolis         consensus_protocol = "metropolis" (plain averaging with the weights (16))
@@ -54,7 +54,7 @@ STAY_PROB = 0.9
 
 CONFIGS: dict[str, tuple[dict, str]] = {
     "default": ({}, "AlgorithmParams defaults"),
-    "no_trust_region": (dict(max_policy_kl=None), "max_policy_kl = None: the plain update (18)"),
+    "no_trust_region": (dict(max_policy_kl="off"), "max_policy_kl = off: the plain update (18)"),
     "critic_reset": (dict(critic_warm_start=False), "critic_warm_start = False: w = 0 every iteration"),
     "constant_eta_w": (dict(eta_w_schedule="constant"), "eta_w_schedule = constant (eta_w = 0.2)"),
     "metropolis": (dict(consensus_protocol="metropolis"), "consensus_protocol = metropolis (weights (16))"),

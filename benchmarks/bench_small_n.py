@@ -57,13 +57,13 @@ TARGET_PS = 1e-3
 PARAM_SETS: dict[str, tuple[dict, str]] = {
     "default": ({}, "AlgorithmParams defaults (T = 300, B = 10 actor + 10 critic episodes, Algorithm 2, L = 40, "
                     "trust region max_policy_kl = 0.2)"),
-    "no_trust_region": (dict(max_policy_kl=None), "the defaults without the trust region (max_policy_kl = None: "
+    "no_trust_region": (dict(max_policy_kl="off"), "the defaults without the trust region (max_policy_kl = off: "
                         "plain update (18), the defaults before the change)"),
     "paper": (dict(PRESETS["paper"]), "the `paper` preset (constant eta_w, critic reset to w = 0, Metropolis "
               "averaging, no trust region; its policy is theta_T-hat, so see the PS(θ_T̂) / T-hat columns too)"),
     "n3": (
         dict(iterations=600, actor_episodes=40, critic_episodes=40, consensus="gram", gram_solver="exact",
-             max_policy_kl=None),
+             max_policy_kl="off"),
         "chosen for N = 3 before the trust region: T = 600, 40 actor + 40 critic episodes per iteration, Gram mode "
         "with the exact min-norm solver (L = 40; on a 3-ring one averaging round is already the exact average), no "
         "trust region; everything else default (eta_theta = 20, eta_lambda,t = 1/(t+1)^2, H = 20)",
@@ -82,7 +82,7 @@ def diagnose(env, mdp, seed: int) -> dict:
     from coordinator_free.exact import action_averaged_q
     from coordinator_free.policy import sample_actions, softmax_policy
 
-    params = AlgorithmParams(max_policy_kl=None)
+    params = AlgorithmParams(max_policy_kl="off")
     eng = DistributedEngine(env, params, seed)
     s0 = env.initial_states()
     n = env.n_agents

@@ -219,7 +219,7 @@ class DistributedAgent:
             self.theta_at_t_hat = self.theta.copy()  # theta_{T-hat}: the policy iteration T-hat ran with
         step = p.eta_theta * direction
         step_scale = 1.0
-        if p.max_policy_kl is not None:  # trust region on agent i's own policy change (local information only)
+        if p.max_policy_kl != "off":  # trust region on agent i's own policy change (local information only)
             step_scale = kl_trust_region_scale(self.theta, step, p.max_policy_kl)
         self.theta = self.theta + step_scale * step
         self.completed_iterations = t

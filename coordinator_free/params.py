@@ -49,10 +49,10 @@ class AlgorithmParams:
     """Start Algorithm 1 from the previous iteration's w instead of w = 0 (the paper resets to 0)."""
     eta_theta: float = 20.0
     """eta_theta: policy step size of update (18), constant over t."""
-    max_policy_kl: float | None = 0.2
+    max_policy_kl: Literal["off"] | float = 0.2
     """Trust region of update (18): agent i scales its step eta_theta g_{i,t} by the largest c in (0, 1] with
     max_s KL(pi_{theta_i}(.|s) || pi_{theta_i + c eta_theta g_{i,t}}(.|s)) <= max_policy_kl (a local rule on the
-    agent's own policy; the direction of each agent's block is kept). None: off, the plain update (18) as
+    agent's own policy; the direction of each agent's block is kept). "off": the plain update (18) as
     printed. Without it one noisy early step (B = 10 episodes, the estimate's error larger than the gradient)
     moves logits by ~5 and saturates a softmax in a poor stationary point (docs/BENCHMARKS.md, c).
     The distributed algorithm only: the centralized baseline keeps its plain update."""
@@ -94,8 +94,10 @@ class AlgorithmParams:
         _check(self.eta_w_schedule in ("constant", "visit_harmonic"),
                f"eta_w_schedule must be 'constant' or 'visit_harmonic', got {self.eta_w_schedule!r}")
         _check(self.eta_theta > 0.0, f"eta_theta must be > 0, got {self.eta_theta}")
-        _check(self.max_policy_kl is None or self.max_policy_kl > 0.0,
-               f"max_policy_kl must be > 0 or None (off), got {self.max_policy_kl}")
+        if isinstance(self.max_policy_kl, str):
+            _check(self.max_policy_kl == "off", f"max_policy_kl must be 'off' or > 0, got {self.max_policy_kl!r}")
+        else:
+            _check(float(self.max_policy_kl) > 0.0, f"max_policy_kl must be 'off' or > 0, got {self.max_policy_kl}")
         if isinstance(self.eta_lambda, str):
             _check(self.eta_lambda == "inverse_square",
                    f"eta_lambda must be 'inverse_square' or a number in (0, 1], got {self.eta_lambda!r}")
@@ -147,7 +149,7 @@ PRESETS: dict[str, dict] = {
         "critic_warm_start": False,
         "consensus": "algorithm2",
         "consensus_protocol": "metropolis",
-        "max_policy_kl": None,
+        "max_policy_kl": "off",
         "eta_lambda": "inverse_square",
         "keep_uniform_iterate": True,
         "output_iterate": "uniform",

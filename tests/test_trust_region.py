@@ -86,7 +86,7 @@ def test_trust_region_prevents_the_n3_collapse_of_seed_2():
     env = PathNetworkEnv(n_agents=3, graph=ring(3))
     mdp = JointMDP(env)
     finals = {}
-    for kl in (None, 0.2):
+    for kl in ("off", 0.2):
         params = AlgorithmParams(max_policy_kl=kl)
         eng = DistributedEngine(env, params, seed=2)
         theta0 = eng.theta()
@@ -99,7 +99,7 @@ def test_trust_region_prevents_the_n3_collapse_of_seed_2():
     def gap(j):
         return float(lam_ref @ (j - j0) / (lam_ref @ (j_ref - j0)))
 
-    assert gap(finals[None].J) < 0.0  # the control: without the trust region this seed collapses
+    assert gap(finals["off"].J) < 0.0  # the control: without the trust region this seed collapses
     assert gap(finals[0.2].J) >= 0.9
     assert pareto_stationarity(finals[0.2].grad)[0] <= 1e-3
 
@@ -107,7 +107,7 @@ def test_trust_region_prevents_the_n3_collapse_of_seed_2():
 def test_paper_preset_resolves_to_the_printed_algorithm():
     p = AlgorithmParams.preset("paper")
     assert (p.eta_w_schedule, p.critic_warm_start, p.consensus, p.consensus_protocol, p.max_policy_kl,
-            p.eta_lambda, p.output_iterate) == ("constant", False, "algorithm2", "metropolis", None,
+            p.eta_lambda, p.output_iterate) == ("constant", False, "algorithm2", "metropolis", "off",
                                                 "inverse_square", "uniform")
     assert p.keep_uniform_iterate
     assert AlgorithmParams.preset("paper", iterations=7).iterations == 7
@@ -117,7 +117,8 @@ def test_paper_preset_resolves_to_the_printed_algorithm():
         AlgorithmParams.preset("papr")
 
 
-@pytest.mark.parametrize("bad", [dict(max_policy_kl=0.0), dict(max_policy_kl=-1.0), dict(output_iterate="best"),
+@pytest.mark.parametrize("bad", [dict(max_policy_kl=0.0), dict(max_policy_kl=-1.0), dict(max_policy_kl="none"),
+                                 dict(output_iterate="best"),
                                  dict(output_iterate="uniform", keep_uniform_iterate=False)])
 def test_invalid_trust_region_and_output_settings_are_refused(bad):
     with pytest.raises(ValueError):
