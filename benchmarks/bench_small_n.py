@@ -169,7 +169,7 @@ def gap_closed(lam: np.ndarray, j0, j_end, j_ref) -> float:
 
 
 def run_seed(env, mdp, pset: str, overrides: dict, seed: int, quick: bool, refs_cache: dict,
-             ref_modes: tuple[str, ...] = ("schedule", "mgda")) -> dict:
+             ref_modes: tuple[str, ...] = ("schedule", "mgda"), ref_tol: float = REF_TOL) -> dict:
     params = AlgorithmParams(**overrides)
     if quick:
         params = AlgorithmParams(**{**overrides, "iterations": 20})
@@ -178,7 +178,7 @@ def run_seed(env, mdp, pset: str, overrides: dict, seed: int, quick: bool, refs_
     key = (seed, theta0.tobytes(), params.eta_theta, params.eta_lambda)
     if key not in refs_cache:  # the same start theta (the init stream depends on the seed only)
         max_steps = 200 if quick else REF_MAX_STEPS
-        refs_cache[key] = {mode: exact_ascent(mdp, theta0, params, mode, max_steps, REF_TOL)
+        refs_cache[key] = {mode: exact_ascent(mdp, theta0, params, mode, max_steps, ref_tol)
                            for mode in ref_modes}
     refs = refs_cache[key]
     ev0 = evaluate(mdp, theta0)
@@ -265,6 +265,9 @@ def main() -> int:
                     help=f"comma list of {', '.join(PARAM_SETS)}, each optionally with its own seed count "
                          "(name:n); default: default,no_trust_region")
     ap.add_argument("--no-mgda", action="store_true", help="skip the plain-MGDA reference (half the exact cost)")
+    ap.add_argument("--ref-tol", type=float, default=REF_TOL,
+                    help=f"stop the exact references at PS <= this (default {REF_TOL:g}; 1e-7 takes ~300 steps "
+                         "instead of ~2600 and moves the reference's lambda_ref-weighted J by ~0.002)")
     ap.add_argument("--diagnose-seeds", type=int, default=None,
                     help="seeds 0..n-1 of the first-iterations diagnosis of the plain update (default 10, quick 1)")
     args = ap.parse_args()
@@ -286,7 +289,7 @@ def main() -> int:
     ref_modes = ("schedule",) if args.no_mgda else ("schedule", "mgda")
     for pset in psets:
         for seed in range(set_seeds[pset]):
-            r = run_seed(env, mdp, pset, PARAM_SETS[pset][0], seed, quick, refs_cache, ref_modes)
+            r = run_seed(env, mdp, pset, PARAM_SETS[pset][0], seed, quick, refs_cache, ref_modes, args.ref_tol)
             results.append(r)
             print(f"[{pset}] seed {seed}: gap closed {r['gap_closed_vs_schedule']:.3f} (vs mgda "
                   f"{r.get('gap_closed_vs_mgda', float('nan')):.3f}), ps {r['ps_final']:.2e}, "
@@ -367,7 +370,7 @@ def main() -> int:
         f"{', '.join(f'0..{n - 1} ({k})' for k, n in set_seeds.items())}; the joint MDP has "
         f"{mdp.n_states} reachable joint states. Reference: exact multi-gradient ascent from the distributed "
         f"run's θ_0 with update (17) and the same 1/(t+1)^2 schedule (\"schedule\"; plain MGDA in the "
-        f"\"vs MGDA\" column), η_θ = 20, until PS ≤ {REF_TOL:g} (at most {REF_MAX_STEPS} steps). PS = exact "
+        f"\"vs MGDA\" column), η_θ = 20, until PS ≤ {args.ref_tol:g} (at most {REF_MAX_STEPS} steps). PS = exact "
         f"Pareto-stationarity min_λ ||Σ_m λ_m ∇J^m||². Gap closed weighted with the reference's final λ "
         f"(λ_ref), target ≥ {TARGET_GAP}; target PS(θ_T) ≤ {TARGET_PS:g}. J triples are J^1 / J^2 / J^3, exact.",
         "",
@@ -391,7 +394,7 @@ def main() -> int:
         "</details>",
     ])
     data = {"benchmark": NAME, "command": cmd, "machine": info, "quick": quick, "n_agents": N_AGENTS,
-            "joint_states": mdp.n_states, "ref_tol": REF_TOL, "ref_max_steps": REF_MAX_STEPS,
+            "joint_states": mdp.n_states, "ref_tol": args.ref_tol, "ref_max_steps": REF_MAX_STEPS,
             "param_sets": {k: {"overrides": PARAM_SETS[k][0], "description": PARAM_SETS[k][1]} for k in psets},
             "results": results, "diagnosis": diags, "total_wall_s": total, "plot": str(png.relative_to(ROOT))}
     publish(NAME, quick, data, md)
