@@ -27,6 +27,7 @@ from zenoh_tools import LaunchedRun
 
 from agent_node.config import load_config
 from agent_node.netconfig import (
+    Deadlines,
     NetworkConfig,
     TlsConfig,
     UsrPwdAuth,
@@ -43,6 +44,8 @@ from launch.cli import main as cli_main
 from launch.run import train
 
 TOOL = Path(__file__).resolve().parent / "tls_intruder.py"
+# rounds that wait for every neighbour (theta == train), where the runtime offers another schedule
+LOCKSTEP = ["--round-schedule", "lockstep"] if "round_schedule" in Deadlines.model_fields else []
 PARAMS = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_rounds": 4, "k_lambda": 2,
           "iterations": 250}
 
@@ -160,7 +163,7 @@ def test_tls_run_refuses_intruders_and_equals_train(tmp_path):
     other_ca = tmp_path / "other-ca"
     generate_run_pki(other_ca, {"agent-1": ["127.0.0.1"], "agent-2": ["127.0.0.1"]})
     args = ["--config", str(_toml(tmp_path)), "--out", str(out), "--run-name", "tls", "--no-progress",
-            "--eval-episodes", "5", "--tls"]
+            "--eval-episodes", "5", "--tls", *LOCKSTEP]
     run_dir = out / "tls"
     with LaunchedRun(args, run_dir) as run:
         run.wait_ready(90)
