@@ -346,6 +346,10 @@ def plot_front(front: dict, path: Path) -> None:
     D = np.array([p["J"] for p in front["dominated"]], dtype=np.float64).reshape(-1, P.shape[1])
     ref = np.asarray(front["reference_point"])
     m = P.shape[1]
+    everything = np.vstack([P, D])
+    lo, hi = everything.min(axis=0), everything.max(axis=0)
+    pad = np.maximum(0.08 * (hi - lo), 0.02)
+    lo, hi = lo - pad, hi + pad  # zoom on the policies; the reference point is marked only if it falls inside
     pairs = [(a, b) for a in range(m) for b in range(a + 1, m)]
     ncols = len(pairs) + (1 if m == 3 else 0)
     fig = plt.figure(figsize=(4.2 * ncols, 4.2))
@@ -354,7 +358,10 @@ def plot_front(front: dict, path: Path) -> None:
         if len(D):
             ax.scatter(D[:, a], D[:, b], c="0.65", s=22, label="dominated")
         ax.scatter(P[:, a], P[:, b], c="tab:red", s=40, edgecolors="k", zorder=3, label="non-dominated")
-        ax.scatter([ref[a]], [ref[b]], marker="x", c="k", s=50, label="reference point")
+        if lo[a] <= ref[a] <= hi[a] and lo[b] <= ref[b] <= hi[b]:
+            ax.scatter([ref[a]], [ref[b]], marker="x", c="k", s=50, label="reference point")
+        ax.set_xlim(lo[a], hi[a])
+        ax.set_ylim(lo[b], hi[b])
         ax.set_xlabel(f"J{a + 1}")
         ax.set_ylabel(f"J{b + 1}")
         ax.grid(alpha=0.3)
@@ -365,13 +372,16 @@ def plot_front(front: dict, path: Path) -> None:
         if len(D):
             ax.scatter(D[:, 0], D[:, 1], D[:, 2], c="0.65", s=18)
         ax.scatter(P[:, 0], P[:, 1], P[:, 2], c="tab:red", s=36, edgecolors="k", depthshade=False)
-        for p in P:  # drop lines to the J1-J2 plane at the reference level help read depth
-            ax.plot([p[0], p[0]], [p[1], p[1]], [ref[2], p[2]], c="tab:red", lw=0.6, alpha=0.5)
+        for p in P:  # drop lines to the floor of the view help read depth
+            ax.plot([p[0], p[0]], [p[1], p[1]], [lo[2], p[2]], c="tab:red", lw=0.6, alpha=0.5)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(lo[2], hi[2])
         ax.set_xlabel("J1")
         ax.set_ylabel("J2")
         ax.set_zlabel("J3")
-    fig.suptitle(f"{len(P)} non-dominated of {len(P) + len(D)} policies; hypervolume {front['hypervolume']:.4g}, "
-                 f"expected utility {front['expected_utility']:.4g}")
+    fig.suptitle(f"{len(P)} non-dominated of {len(P) + len(D)} policies; hypervolume {front['hypervolume']:.4g} "
+                 f"w.r.t. {np.round(ref, 3).tolist()}, expected utility {front['expected_utility']:.4g}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
