@@ -95,6 +95,7 @@ def run_one(env, config: str, seed: int, iterations: int | None) -> dict:
         "clipped_fraction": float(np.mean(scales < 1.0)),
         "clipped_fraction_first_20": float(np.mean(scales[:20] < 1.0)),
         "params": {k: v for k, v in vars(params).items()},
+        "command": command_line(),
     }
 
 
@@ -130,7 +131,11 @@ def render(results: list[dict], configs: list[str], seeds: list[int], cmd: str, 
     desc = "\n".join(f"- `{c}`: {CONFIGS[c][1]}" for c in configs)
     it = results[0]["iterations"] if results else "?"
     return "\n".join([
-        f"Command: `{cmd}` (this invocation {total / 60:.1f} min; runs are cached per config and seed)",
+        "Runs produced by: " + ", ".join(f"`{c}`" for c in dict.fromkeys(r.get("command", "?") for r in results))
+        + ".",
+        "",
+        f"Table: `{cmd}` (this invocation {total / 60:.1f} min; runs are cached per config and seed; training wall "
+        "times are under the load of the moment, other engineers' jobs included).",
         "",
         machine_line(info),
         "",
@@ -147,8 +152,8 @@ def render(results: list[dict], configs: list[str], seeds: list[int], cmd: str, 
         "",
         "<details><summary>per seed</summary>",
         "",
-        md_table(["config", "seed", "J(θ_0)", "J(θ_T)", "J(θ_T̂)", "T̂", "max π(stay | start)", "collapsed"],
-                 per_seed),
+        md_table(["config", "seed", "J(θ_0)", "J(θ_T)", "J(θ_T̂)", "T̂", "π(stay, start node), largest agent",
+                  "collapsed"], per_seed),
         "",
         "</details>",
     ])

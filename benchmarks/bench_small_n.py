@@ -315,7 +315,7 @@ def main() -> int:
     diag_table = md_table(["seed", "‖∇J_λ(θ_0)‖ exact", "sampling error alone, B = 10, exact Q̂ (mean of "
                            f"{DIAG_DRAWS})", "error of the run's g_1 (critic + sampling)", "cos(g_1, ∇J_λ)",
                            f"median error t ≤ {DIAG_ITERATIONS}", "largest logit change at t = 1",
-                           "max π(a|s_0) per agent after t = 2", f"after t = {DIAG_ITERATIONS}",
+                           "largest π(a, s_0) per agent after t = 2", f"after t = {DIAG_ITERATIONS}",
                            "final gap closed (no trust region)"], drows)
 
     rows = []
@@ -383,7 +383,7 @@ def main() -> int:
         "",
         f"Diagnosis of the plain update (18) (defaults without the trust region), first {DIAG_ITERATIONS} "
         "iterations, exact evaluation: error = ‖g − ∇J_λ‖ / ‖∇J_λ‖ of the λ-combined direction (g = the step / "
-        "η_θ); max π(a|s_0) = each agent's largest action probability at its start node.",
+        "η_θ); largest π(a, s_0) = each agent's largest action probability at its start node s_0.",
         "",
         diag_table,
         "",
