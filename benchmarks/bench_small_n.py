@@ -264,6 +264,8 @@ def main() -> int:
     ap.add_argument("--param-sets", default="default,no_trust_region",
                     help=f"comma list of {', '.join(PARAM_SETS)}, each optionally with its own seed count "
                          "(name:n); default: default,no_trust_region")
+    ap.add_argument("--agents", type=int, default=N_AGENTS,
+                    help=f"N (default {N_AGENTS}); other N publish to bench_small_n_n<N> (results and doc block)")
     ap.add_argument("--no-mgda", action="store_true", help="skip the plain-MGDA reference (half the exact cost)")
     ap.add_argument("--ref-tol", type=float, default=REF_TOL,
                     help=f"stop the exact references at PS <= this (default {REF_TOL:g}; 1e-7 takes ~300 steps "
@@ -282,8 +284,12 @@ def main() -> int:
         ap.error(f"unknown parameter set; choose from {list(PARAM_SETS)}")
     info = machine_info()
     cmd = command_line()
-    env = build_env(EnvConfig(n_agents=N_AGENTS))  # ring by default
+    n_agents = args.agents
+    name = NAME if n_agents == N_AGENTS else f"{NAME}_n{n_agents}"  # its own results files and doc block
+    env = build_env(EnvConfig(n_agents=n_agents))  # ring by default
+    mdp_start = time.perf_counter()
     mdp = JointMDP(env)
+    mdp_build_s = time.perf_counter() - mdp_start
     results, refs_cache = [], {}
     start = time.perf_counter()
     ref_modes = ("schedule",) if args.no_mgda else ("schedule", "mgda")
@@ -351,24 +357,26 @@ def main() -> int:
                       f"{sum(r['meets_targets'] for r in rs)}/{len(rs)}",
                       f"{sum(r['gap_closed_vs_schedule'] < 0.5 for r in rs)}/{len(rs)}",
                       f"{sum(t_hat_meets(r) for r in rs)}/{len(rs)}",
-                      f"{float(np.mean([r['wall_s'] for r in rs])):.0f}"])
+                      f"{float(np.mean([r['wall_s'] for r in rs])):.0f}",
+                      f"{float(np.mean([r['references']['schedule']['wall_s'] for r in rs])):.0f}"])
     summary = md_table(["params", "seeds", "T", "joint env steps / it.", "gap closed, mean (95% CI)",
                         "worst seed", f"seeds ≥ {TARGET_GAP}", "PS(θ_T) median", "PS(θ_T) worst",
                         f"seeds PS ≤ {TARGET_PS:g}", "both targets", "collapsed (gap < 0.5)",
-                        "both targets with θ_T̂", "training wall [s]"], srows)
+                        "both targets with θ_T̂", "training wall [s]", "exact reference wall [s]"], srows)
     pdesc = "\n".join(f"- `{k}`: {PARAM_SETS[k][1]}" for k in psets)
     out_dir = RESULTS / ("quick" if quick else "")
     out_dir.mkdir(parents=True, exist_ok=True)
-    png = out_dir / "small_n_convergence.png"
+    png = out_dir / ("small_n_convergence.png" if n_agents == N_AGENTS else f"small_n{n_agents}_convergence.png")
     plot(results, png)
     md = "\n".join([
         f"Command: `{cmd}` (total {total / 60:.1f} min)",
         "",
         machine_line(info),
         "",
-        f"N = {N_AGENTS} ring (kappa = 1 covers everyone), seeds "
+        f"N = {n_agents} ring (kappa = 1; for N = 3 that covers everyone), seeds "
         f"{', '.join(f'0..{n - 1} ({k})' for k, n in set_seeds.items())}; the joint MDP has "
-        f"{mdp.n_states} reachable joint states. Reference: exact multi-gradient ascent from the distributed "
+        f"{mdp.n_states} reachable joint states (built in {mdp_build_s:.1f} s). Reference: exact multi-gradient "
+        f"ascent from the distributed "
         f"run's θ_0 with update (17) and the same 1/(t+1)^2 schedule (\"schedule\"; plain MGDA in the "
         f"\"vs MGDA\" column), η_θ = 20, until PS ≤ {args.ref_tol:g} (at most {REF_MAX_STEPS} steps). PS = exact "
         f"Pareto-stationarity min_λ ||Σ_m λ_m ∇J^m||². Gap closed weighted with the reference's final λ "
@@ -393,11 +401,12 @@ def main() -> int:
         "",
         "</details>",
     ])
-    data = {"benchmark": NAME, "command": cmd, "machine": info, "quick": quick, "n_agents": N_AGENTS,
+    data = {"benchmark": name, "command": cmd, "machine": info, "quick": quick, "n_agents": n_agents,
+            "mdp_build_s": mdp_build_s,
             "joint_states": mdp.n_states, "ref_tol": args.ref_tol, "ref_max_steps": REF_MAX_STEPS,
             "param_sets": {k: {"overrides": PARAM_SETS[k][0], "description": PARAM_SETS[k][1]} for k in psets},
             "results": results, "diagnosis": diags, "total_wall_s": total, "plot": str(png.relative_to(ROOT))}
-    publish(NAME, quick, data, md)
+    publish(name, quick, data, md)
     return 0
 
 
