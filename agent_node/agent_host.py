@@ -29,6 +29,7 @@ from coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, Ne
 from coordinator_free.schedule import PHASE_AFTER_LAST, PHASE_POSITION
 
 from . import protocol as P
+from .adaptive import RetransmitTimer
 from .checkpoint import Persister, encode_checkpoint, load_checkpoint
 from .config import UserError, build_graph_from_config
 from .faults import FaultConfig, FaultModel, OverrideWatcher
@@ -103,25 +104,48 @@ class RoundScheduler:
     """One neighbour round: a message to every neighbour (body None where the state machine has nothing for it, so
     a receiver always knows whom to wait for), then the neighbours' messages of the same round until its deadline.
 
-    Deadlines. Fault-free: `neighbour_round_timeout_s` after the round started (a safety net; a live neighbour's
-    message normally comes long before). With faults: lockstep slots, as the in-process engine models rounds:
-    round k of an iteration closes at the end of slot k, slot_base + (k + 1) * round_timeout, counted from the
-    last env reply (which reaches every agent at about the same time). A neighbour that waited a whole slot for a
-    lost message is late by that much in the next round, but its message still arrives before the slot's end, so
-    a copy delayed by less than round_timeout (minus scheduling noise) is never missed. Overloaded (more than half
-    a slot behind), the agent waits at least half a slot."""
+    Deadlines (Deadlines.round_schedule; docs/PROTOCOL.md, "Deadlines"):
+
+    adaptive (the default): the round waits for each missing neighbour until a message of a later round from it
+    shows that its message of this round is lost (its link delivers in order), or until the neighbour's own
+    RetransmitTimer deadline (RFC 6298 from the measured arrival times, less the sender's own wait, `lag`;
+    doubled after a miss), never longer than neighbour_round_timeout_s. A message that arrives after its round
+    closed is kept, and used as that neighbour's contribution in a later round of the same absorb group
+    (MessageSchedule.absorb_group: the relay phase; one ratio-consensus run) if the neighbour's own message of
+    that round is missing.
+
+    lockstep: fault-free, the round waits for every live neighbour (neighbour_round_timeout_s is a safety net).
+    With injected faults, the in-process engine's model: round k of an iteration closes at the end of slot k,
+    slot_base + (k + 1) * round_timeout, counted from the last env reply (which reaches every agent at about the
+    same time). A neighbour that waited a whole slot for a lost message is late by that much in the next round,
+    but its message still arrives before the slot's end, so a copy delayed by less than round_timeout (minus
+    scheduling noise) is never missed. Overloaded (more than half a slot behind), the agent waits at least half a
+    slot. Late messages are stale. So a lockstep run equals `momarl train`, also under faults."""
 
     def __init__(self, links: Links, receiver: Receiver, peers: Peers, run: str, i: int, neighbours: tuple[int, ...],
                  ctx: P.Context, deadlines: Deadlines, counters: Counters, fault_model):
         self.links, self.receiver, self.peers, self.run, self.i = links, receiver, peers, run, i
         self.neighbours, self.ctx, self.dl, self.counters = neighbours, ctx, deadlines, counters
+        self.schedule = ctx.schedule
         self.fault_model = fault_model  # () -> FaultModel | None
+        self.adaptive = deadlines.round_schedule == "adaptive"
         self.keys = {j: P.link_key(run, i, j) for j in neighbours}
         self.nb_buf = RoundBuffer(MAX_FUTURE_NB, passed=(0, 0, -1))  # by (t, phase position, round), then sender
+        self.timers = {j: RetransmitTimer(deadlines.adaptive_min_ms / 1000.0, deadlines.neighbour_round_timeout_s,
+                                          deadlines.adaptive_initial_ms / 1000.0) for j in neighbours}
+        self.arrived: dict[tuple, tuple[float, float]] = {}  # (pos, src) -> (when it arrived, the sender's lag)
+        self.lag = 0.0  # how long this agent's last round waited for messages that did not come (sent along)
+        self.newest_from: dict[int, tuple] = {}  # src -> the latest position of a valid message from it
+        self.late: dict[int, tuple[tuple, tuple, dict]] = {}  # src -> (absorb group, pos, body) of its newest late one
+        self.used: dict[int, tuple] = {}  # src -> the position of its newest message handed to the state machine
         self.waits: list[float] = []
         self.slot_base: float | None = None
         self.k = 0  # rounds so far in this iteration
         receiver.handlers["nb"] = self.on_nb
+
+    def _group(self, t: int, phase: str, rnd: int) -> tuple | None:
+        g = self.schedule.absorb_group(phase, rnd)
+        return None if g is None else (t, *g)
 
     def on_nb(self, m: Message) -> None:
         parsed = P.parse_link_key(m.key, self.run)
@@ -133,14 +157,26 @@ class RoundScheduler:
         msg = P.decode(m.data, "nb", self.ctx)
         if msg.src != key_src:
             raise P.Rejected("sender", f"envelope src {msg.src} on the link of {key_src}")
-        refused = self.nb_buf.offer((msg.t, PHASE_POSITION[msg.phase], msg.rnd), msg.src, msg.body)
-        if refused:
-            self.counters.add(refused)
+        pos = (msg.t, PHASE_POSITION[msg.phase], msg.rnd)
+        if pos > self.newest_from.get(msg.src, ()):
+            self.newest_from[msg.src] = pos
+        refused = self.nb_buf.offer(pos, msg.src, msg.body)
+        if refused is None:
+            self.arrived[(pos, msg.src)] = (self.links.clock.now(), msg.lag)
+            return
+        if refused == "stale" and self.adaptive and msg.body is not None:
+            group = self._group(msg.t, msg.phase, msg.rnd)
+            prev = self.late.get(msg.src)
+            if group is not None and (prev is None or prev[1] < pos):
+                self.late[msg.src] = (group, pos, msg.body)
+                self.counters.add("late_received")
+                return
+        self.counters.add(refused)
 
     def begin_iteration(self) -> None:
         self.slot_base, self.k = None, 0
 
-    def deadline(self, start: float) -> float:
+    def lockstep_deadline(self, start: float) -> float:
         fm = self.fault_model()
         if fm is None:
             return start + self.dl.neighbour_round_timeout_s
@@ -148,14 +184,13 @@ class RoundScheduler:
         base = self.slot_base if self.slot_base is not None else start
         return max(base + (self.k + 1) * slot_s, start + slot_s / 2)
 
-    def round(self, req: NeighbourRequest) -> dict[int, dict]:
+    def _send(self, req: NeighbourRequest) -> None:
         unknown = set(req.outgoing) - set(self.neighbours)
         if unknown:
             raise ProcessFailure(f"agent {self.i}: the state machine addressed non-neighbours {sorted(unknown)}",
                                  EXIT_ERROR)
         encoded = P.encode_nb_many(self.run, self.i, req.t, req.phase, req.rnd,
-                                   {j: req.outgoing.get(j) for j in self.neighbours})
-        start = self.links.clock.now()
+                                   {j: req.outgoing.get(j) for j in self.neighbours}, self.lag)
         for j, data in encoded.items():
             self.links.send(self.keys[j], data, Route(self.i, j, req.t, req.phase, req.rnd))
             if req.outgoing.get(j) is None:
@@ -164,21 +199,57 @@ class RoundScheduler:
             else:
                 self.counters.add("messages_sent")
                 self.counters.add("bytes_sent", len(data))
+
+    def round(self, req: NeighbourRequest) -> dict[int, dict]:
+        start = self.links.clock.now()
+        self._send(req)
         pos = (req.t, PHASE_POSITION[req.phase], req.rnd)
-        deadline = self.deadline(start)
+        lockstep_deadline = None if self.adaptive else self.lockstep_deadline(start)  # slot k, then k + 1
         self.k += 1
 
-        def complete() -> bool:
+        def waiting() -> list[int]:
             slot = self.nb_buf.get(pos)
-            return all(j in slot or not self.peers.takes_part(j, req.t) for j in self.neighbours)
+            return [j for j in self.neighbours if j not in slot and self.peers.takes_part(j, req.t)
+                    and not (self.adaptive and self.newest_from.get(j, ()) > pos)]
 
-        self.receiver.wait_until(complete, deadline)
-        self.waits.append(self.links.clock.now() - start)
+        if self.adaptive:
+            while (missing := waiting()) and self.receiver.pump(start + max(self.timers[j].rto for j in missing)):
+                pass
+        else:
+            self.receiver.wait_until(lambda: not waiting(), lockstep_deadline)
+        closed = self.links.clock.now()
+        self.waits.append(closed - start)
         slot = self.nb_buf.take(pos)
+        out = {}
+        group = self._group(req.t, req.phase, req.rnd)
+        stamps = {j: self.arrived.pop((pos, j)) for j in self.neighbours if (pos, j) in self.arrived}
+        short = any(j not in slot and self.peers.takes_part(j, req.t) for j in self.neighbours)
+        self.lag = closed - max([start] + [at for at, _ in stamps.values()]) if short else 0.0
+        for j in self.neighbours:
+            if self.adaptive:
+                if j in stamps:
+                    at, their_lag = stamps[j]
+                    self.timers[j].sample(at - start - their_lag)
+                elif self.peers.takes_part(j, req.t):
+                    self.timers[j].miss()
+            body = slot.get(j)
+            if body is None and j not in slot and group is not None:
+                late = self.late.get(j)
+                if late is not None and late[0] == group and late[1] > self.used.get(j, ()):
+                    body, pos_j = late[2], late[1]
+                    del self.late[j]
+                    self.counters.add("late_used")
+                    self.used[j] = pos_j
+            elif j in slot:
+                self.used[j] = pos
+            if body is not None:
+                out[j] = body
         if len(slot) < len(self.neighbours):
             self.counters.add("round_deadline_misses")
             self.counters.add("missing_messages", len(self.neighbours) - len(slot))
-        return {j: slot[j] for j in self.neighbours if slot.get(j) is not None}
+        if len(self.arrived) > MAX_FUTURE_NB:  # arrival stamps of rounds that were skipped (a rejoin)
+            self.arrived = {k: v for k, v in self.arrived.items() if k[0] > pos}
+        return out
 
 
 class AgentHost:

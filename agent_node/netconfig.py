@@ -18,7 +18,7 @@ import secrets
 import socket
 import tempfile
 from pathlib import Path
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -57,11 +57,24 @@ class Deadlines(BaseModel):
     the launcher: longest wait for the whole run to be ready."""
     idle_timeout_s: float = Field(600.0, gt=0)
     """Env server: longest time without any valid action (e.g. all agents gone); then it exits with an error."""
+    round_schedule: Literal["adaptive", "lockstep"] = "adaptive"
+    """Agent: when a neighbour round closes (docs/PROTOCOL.md, "Deadlines"). adaptive: at a deadline per link that
+    follows the measured arrival times (RFC 6298: smoothed delay + 4 x its variation, doubled after a miss), and a
+    message that comes after its round closed is still used where the protocol allows (ratio consensus: its
+    running sums; relay: its trajectories); fast under loss, not bit-identical to `momarl train`. lockstep: every
+    round waits for every live neighbour (with injected faults: fixed slots of faults.round_timeout_ms), so a run
+    gives exactly the theta of `momarl train`, also under injected faults."""
+    adaptive_min_ms: float = Field(2.0, gt=0)
+    """adaptive: the floor of a link's round deadline (milliseconds after the round started)."""
+    adaptive_initial_ms: float = Field(50.0, gt=0)
+    """adaptive: a link's round deadline before its first measured arrival (milliseconds)."""
 
     @model_validator(mode="after")
     def _reply_after_step(self) -> Deadlines:
         if self.env_reply_timeout_s is not None and self.env_reply_timeout_s <= self.env_step_timeout_s:
             raise ValueError("env_reply_timeout_s must exceed env_step_timeout_s")
+        if self.adaptive_min_ms / 1000.0 > self.neighbour_round_timeout_s:
+            raise ValueError("adaptive_min_ms must not exceed neighbour_round_timeout_s")
         return self
 
     @property

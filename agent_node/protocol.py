@@ -239,6 +239,17 @@ class NeighbourMsg(_Envelope):
     phase: Literal["relay", "alg2", "gram"]
     rnd: int
     body: dict | None
+    lag: float = 0.0
+    """Seconds the sender's previous round stayed open waiting for messages that did not come: a receiver's
+    adaptive deadline subtracts it from the measured arrival time, so one agent's wait does not inflate its
+    neighbours' deadlines (agent_node.agent_host.RoundScheduler)."""
+
+    @field_validator("lag")
+    @classmethod
+    def _lag_range(cls, v: float) -> float:
+        if not (math.isfinite(v) and 0.0 <= v <= 3600.0):
+            raise ValueError(f"lag = {v!r:.20} outside 0..3600")
+        return v
 
     @model_validator(mode="after")
     def _body(self, info: ValidationInfo) -> NeighbourMsg:
@@ -376,27 +387,28 @@ def decode(data: bytes, kind: str, ctx: Context) -> _Envelope:
 
 
 # ----------------------------------------------------------------------------- encoders
-def encode_nb(run: str, src: int, dst: int, t: int, phase: str, rnd: int, body: dict | None) -> bytes:
-    return wire.pack({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src, "t": t, "dst": dst,
-                      "phase": phase, "rnd": rnd, "body": body})
+def encode_nb(run: str, src: int, dst: int, t: int, phase: str, rnd: int, body: dict | None,
+              lag: float = 0.0) -> bytes:
+    return wire.pack({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src, "t": t, "phase": phase,
+                      "rnd": rnd, "lag": float(lag), "dst": dst, "body": body})
 
 
 def encode_nb_many(run: str, src: int, t: int, phase: str, rnd: int,
-                   bodies: dict[int, dict | None]) -> dict[int, bytes]:
+                   bodies: dict[int, dict | None], lag: float = 0.0) -> dict[int, bytes]:
     """encode_nb for several destinations; a body object shared by several of them is packed once.
 
     A msgpack map is its entries one after the other, so the envelope is assembled from packed pieces;
     the bytes decode to exactly what encode_nb gives.
     """
     common = _packb({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src, "t": t, "phase": phase,
-                     "rnd": rnd})[1:]  # 7 entries without the map header
+                     "rnd": rnd, "lag": float(lag)})[1:]  # 8 entries without the map header
     packed: dict[int, bytes] = {}
     out = {}
     for dst, body in bodies.items():
         b = packed.get(id(body))
         if b is None:
             b = packed[id(body)] = wire.pack(body)
-        out[dst] = b"\x89" + common + _DST + wire.pack(dst) + _BODY + b
+        out[dst] = b"\x8a" + common + _DST + wire.pack(dst) + _BODY + b
     return out
 
 

@@ -87,6 +87,7 @@ class MessageSchedule:
     relay_repeats: int  # rounds per hop
     consensus_phase: str  # PHASE_ALG2 or PHASE_GRAM
     consensus_rounds: int  # K_lambda * L (alg2) or L (gram)
+    rounds_per_run: int  # L: the rounds of one consensus run (Algorithm 2 runs K_lambda of them, one after another)
     consensus_protocol: str  # ratio or metropolis
     state_dtype: np.dtype
     action_dtype: np.dtype
@@ -103,6 +104,7 @@ class MessageSchedule:
             consensus_phase=phase,
             consensus_rounds=params.k_lambda * params.consensus_rounds if phase == PHASE_ALG2
             else params.consensus_rounds,
+            rounds_per_run=params.consensus_rounds,
             consensus_protocol=params.consensus_protocol,
             state_dtype=state_dtype(n_local_states),
             action_dtype=action_dtype(n_local_actions),
@@ -122,3 +124,19 @@ class MessageSchedule:
     @property
     def rounds_per_iteration(self) -> int:
         return self.relay_rounds + self.consensus_rounds
+
+    def absorb_group(self, phase: str, rnd: int) -> tuple | None:
+        """The rounds among which a message that arrives after its own round closed can still be used, in a later
+        round of the same group, as the sender's contribution (None: it cannot; it is stale).
+
+        relay: the whole relay phase of an iteration: the state machine merges trajectories (first copy wins) and
+        acknowledgements (a union), so an older message adds what a missing newer one would have.
+        ratio consensus: one consensus run (L rounds): a message carries running sums, and the newest sums the
+        receiver has not seen yet subsume every older one (RatioConsensus.receive ignores out-of-date sums). A
+        run's RatioConsensus ends with its L-th round, so a message of an earlier run is of no use.
+        metropolis: never: a round averages the values of that round."""
+        if phase == PHASE_RELAY:
+            return (PHASE_RELAY,)
+        if self.consensus_protocol == "ratio" and phase == self.consensus_phase:
+            return (phase, rnd // max(self.rounds_per_run, 1))
+        return None

@@ -215,32 +215,39 @@ def check_eval_episodes(args) -> int:
 
 
 # ----------------------------------------------------------------------------- deadlines (launch, compose)
-DEADLINE_FLAGS = (
-    ("--env-step-timeout", "env_step_timeout_s"),
-    ("--env-reply-timeout", "env_reply_timeout_s"),
-    ("--neighbour-timeout", "neighbour_round_timeout_s"),
-    ("--startup-timeout", "startup_timeout_s"),
-    ("--idle-timeout", "idle_timeout_s"),
-)
+# Generated from agent_node.netconfig.Deadlines like the train flags; a field named x_s gets the flag --x.
+DEADLINE_ALIASES = {"neighbour_round_timeout_s": ("--neighbour-timeout",)}
+
+
+@cache
+def deadline_flags() -> tuple[Flag, ...]:
+    docs = field_docs(Deadlines)
+    out = []
+    for name, (tp, default) in _model_fields(Deadlines).items():
+        kw = _kwargs_for(tp, default)
+        if "choices" not in kw:
+            kw["metavar"] = "S" if name.endswith("_s") else "MS" if name.endswith("_ms") else name.upper()
+        kw["help"] = _help(docs.get(name, ""), default)
+        flag = "--" + name.removesuffix("_s").replace("_", "-")
+        out.append(Flag(("deadlines", name), (flag, *DEADLINE_ALIASES.get(name, ())), kw))
+    return tuple(out)
 
 
 def add_deadline_flags(p: argparse.ArgumentParser) -> None:
-    docs = field_docs(Deadlines)
-    g = p.add_argument_group("deadlines (seconds)")
-    for flag, key in DEADLINE_FLAGS:
-        default = Deadlines.model_fields[key].default
-        g.add_argument(flag, type=float, dest="deadline__" + key, metavar="S", help=_help(docs[key], default))
+    g = p.add_argument_group("deadlines (agent_node.netconfig.Deadlines)")
+    for f in deadline_flags():
+        g.add_argument(*f.names, dest="deadline__" + f.path[-1], default=None, **f.kwargs)
 
 
 def deadlines_from_args(args) -> Deadlines:
     """The deadline flags (None: the default) -> Deadlines."""
     given = {}
-    for flag, key in DEADLINE_FLAGS:
-        v = getattr(args, "deadline__" + key, None)
+    for f in deadline_flags():
+        v = getattr(args, "deadline__" + f.path[-1], None)
         if v is not None:
-            if v <= 0:
-                raise UserError(f"{flag} must be > 0")
-            given[key] = v
+            if isinstance(v, float) and v <= 0:
+                raise UserError(f"{f.names[0]} must be > 0")
+            given[f.path[-1]] = v
     try:
         return Deadlines(**given)
     except ValidationError as e:

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 
@@ -33,7 +34,8 @@ SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "k_lambda": 2,
 
 
 def _run_file(cfg, deadlines=None) -> RunFile:
-    net = default_network(cfg.env.n_agents, run_id="mem", deadlines=deadlines or Deadlines(startup_timeout_s=20))
+    net = default_network(cfg.env.n_agents, run_id="mem",
+                          deadlines=deadlines or Deadlines(startup_timeout_s=20, round_schedule="lockstep"))
     return RunFile(cfg, net, env_spec_of(build_env(cfg.env)))
 
 
@@ -83,6 +85,23 @@ def test_hosts_on_memory_links_equal_the_in_process_engine(over, tmp_path):
     assert np.array_equal(theta, _engine_theta(cfg))
 
 
+def test_adaptive_hosts_under_drops_complete_and_agree(tmp_path):
+    """The adaptive schedule under 30 % drops: not bit-identical to the engine, but the run completes, messages
+    were lost (and some absorbed late or missed), and every agent ends with the same lambda-hat."""
+    cfg = load_config(None, {"env": {"n_agents": 4}, "params": {**SMALL, "iterations": 3, "consensus_rounds": 30},
+                             "out": tmp_path, "progress": False,
+                             "faults": {"seed": 4, "links": {"drop": 0.3}}})
+    theta = run_in_memory(cfg, tmp_path, Deadlines(startup_timeout_s=20, round_schedule="adaptive"))
+    assert np.isfinite(theta).all()
+    reports = [json.loads(ln) for i in range(4) for ln in (tmp_path / "agents" / f"agent_{i}.jsonl").read_text()
+               .splitlines()]
+    assert sorted(r["t"] for r in reports) == [1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3]
+    assert sum(r["missing_messages"] for r in reports) > 0
+    last = [r for r in reports if r["t"] == 3]
+    lam_hat = np.array([r["lambda_hat"] for r in last])
+    assert np.abs(lam_hat - lam_hat.mean(axis=0)).max() < 1e-2
+
+
 def test_hosts_under_faults_equal_the_engine_in_the_slot_model(tmp_path):
     """Drops and delays below the round deadline: the lockstep slots give the engine's exchange exactly."""
     cfg = load_config(None, {"env": {"n_agents": 4}, "params": {**SMALL, "iterations": 2}, "out": tmp_path,
@@ -98,8 +117,9 @@ class Part:
     """Agent 1 of a 3-agent line (neighbours 0 and 2) on a ManualClock; `peer` publishes what 0, 2 and the env
     server would."""
 
-    def __init__(self, faults=None, dl=None):
-        self.cfg = load_config(None, {"env": {"n_agents": 3, "graph": "line"}, "params": {**SMALL, "iterations": 5},
+    def __init__(self, faults=None, dl=None, params=None):
+        self.cfg = load_config(None, {"env": {"n_agents": 3, "graph": "line"},
+                                      "params": {**SMALL, "iterations": 5, **(params or {})},
                                       **({"faults": faults} if faults else {})})
         self.spec = env_spec_of(build_env(self.cfg.env))
         self.graph = build_graph("line", 3)
@@ -111,7 +131,7 @@ class Part:
         self.counters = Counters()
         self.receiver = Receiver(self.links, self.peers, self.counters, LOG, {})
         self.ctx = P.make_context(self.cfg, self.spec, "r", 1, None, self.graph)
-        self.dl = dl or Deadlines()
+        self.dl = dl or Deadlines(round_schedule="lockstep")
         fm = FaultModel(self.cfg.faults, 3, self.graph.edges) if self.cfg.faults.active else None
         self.rounds = RoundScheduler(self.links, self.receiver, self.peers, "r", 1, (0, 2), self.ctx, self.dl,
                                      self.counters, lambda: fm)
@@ -137,7 +157,7 @@ def test_round_scheduler_fault_free_waits_for_both_then_returns_at_once():
 
 
 def test_round_scheduler_fault_free_deadline_and_a_late_copy_is_stale():
-    p = Part(dl=Deadlines(neighbour_round_timeout_s=2.0))
+    p = Part(dl=Deadlines(round_schedule="lockstep", neighbour_round_timeout_s=2.0))
     y = {"sy": np.ones(3), "sz": 1.0}
     p.nb(0, 1, "alg2", 0, y, at=0.1)
     p.nb(2, 1, "alg2", 0, y, at=3.0)  # after the deadline

@@ -16,7 +16,7 @@ import pytest
 from dockerutil import docker_unusable_reason
 
 from agent_node.config import load_config
-from agent_node.netconfig import NetworkConfig, agent_session_config, env_session_config
+from agent_node.netconfig import Deadlines, NetworkConfig, agent_session_config, env_session_config
 from launch.cli import main as cli_main
 from launch.compose import ComposeOptions, build_compose
 from launch.engine import IterationRecord
@@ -55,7 +55,8 @@ def test_finalize_rebuilds_what_launch_wrote(tmp_path, capsys):
     cfg = load_config(None, {"env": {"n_agents": 3}, "params": {"iterations": 2, "horizon": 3, "actor_episodes": 2,
                                                                   "critic_episodes": 2, "consensus_rounds": 3},
                              "out": tmp_path, "run_name": "L", "progress": False})
-    launch(LaunchOptions(run=cfg, eval_episodes=10), log=lambda *a: None)
+    launch(LaunchOptions(run=cfg, eval_episodes=10, deadlines=Deadlines(round_schedule="lockstep")),
+           log=lambda *a: None)
     run, copy = tmp_path / "L", tmp_path / "copy"
     shutil.copytree(run, copy)
     for name in ("metrics.jsonl", "net_metrics.jsonl", "summary.json", "policy.npz", "config.json"):
@@ -148,7 +149,7 @@ def test_compose_usage_errors(tmp_path, capsys):
     for argv, msg in [(["--algorithm", "centralized"], "distributed only"),
                       (["--fault-schedule", str(crash)], "faults.crashes (scheduled SIGKILL + restart) needs"),
                       (["--run-name", "a b"], "--run-name must match"), (["--restart", "sometimes"], "--restart"),
-                      (["--neighbour-timeout", "0"], "--neighbour-timeout must be > 0"),
+                      (["--neighbour-timeout", "0"], "--neighbour-round-timeout must be > 0"),
                       (["--out", "a", "--runs-dir", "b"], "--out and --runs-dir")]:
         assert cli_main(["compose", "--output", out, *argv]) == 2, argv
         assert msg in capsys.readouterr().err, argv
@@ -215,6 +216,8 @@ class ComposeProject:
         toml.write_text("\n".join(lines) + "\n")
         self.toml = toml
         self.file = self.folder / "docker-compose.yml"
+        if "--round-schedule" not in compose_args:  # the up == train tests need the lockstep rounds
+            compose_args = [*compose_args, "--round-schedule", "lockstep"]
         assert cli_main(["compose", "--config", str(toml), "--output", str(self.file), *compose_args]) == 0
         self.compose = (self.folder / "compose" / "run_config.json")
         rc = json.loads(self.compose.read_text())

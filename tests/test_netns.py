@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from agent_node.config import build_graph_from_config, load_config
-from agent_node.netconfig import NetworkConfig, TlsConfig, random_passwords, write_run_config
+from agent_node.netconfig import Deadlines, NetworkConfig, TlsConfig, random_passwords, write_run_config
 from agent_node.rundir import RunDir
 from agent_node.runtime import PARENT_ENV
 from agent_node.tls import generate_run_pki
@@ -164,6 +164,7 @@ def test_run_across_namespaces_equals_train(topology, tmp_path, security):
     net = NetworkConfig(run_id="netns", agents=[f"{proto}/{agent_host(i)}:{PORT}" for i in range(N)],
                         env_server=f"{proto}/{ENV_HOST}:{PORT}",
                         auth=random_passwords(["env"] + [f"agent-{i}" for i in range(N)]),
+                        deadlines=Deadlines(round_schedule="lockstep"),  # theta == train bit for bit
                         tls=TlsConfig(dir=str(files.root / "tls")) if proto == "tls" else None)
     if net.tls_on:
         generate_run_pki(Path(net.tls.dir), net.san_hosts())

@@ -1,0 +1,171 @@
+"""Benchmark: launched runs under link faults, the adaptive round schedule against lockstep (issue 10).
+
+Default setting (N = 10 ring, kappa = 1, Algorithm 2 with K_lambda = 10, L = 40: 402 neighbour rounds and 21 env
+steps per iteration), `momarl launch` on this machine (one process per agent + the env server over Zenoh, loopback),
+faults on every agent-agent link. Measured side by side in one run:
+
+1. s/iteration (metrics.jsonl wall_time, the slowest agent's; median over iterations 2..T, the first includes the
+   start-up) for drops 0 / 10 / 30 / 50 % and fixed delays 20 / 100 ms, with --round-schedule adaptive, and for
+   lockstep at drop 0, 30 % (slot = faults.round_timeout_ms = 200 ms, the default) and delay 20 ms. Also the
+   lambda-hat disagreement and the values the agents had to do without.
+2. --full SEEDS: full T = 300 launched runs at 30 % drop (adaptive) for SEEDS seeds, against fault-free in-process
+   runs of the same seeds (`momarl train`, which a fault-free lockstep launch equals bit for bit): final J^m
+   (Monte Carlo of theta_T), its change per objective, and lambda_{i,T} disagreement.
+
+    python benchmarks/bench_rounds.py                 # part 1 (about 10 min on 2 cores)
+    python benchmarks/bench_rounds.py --full 3        # and part 2 (about 35 min more)
+    python benchmarks/bench_rounds.py --quick         # smoke test: N = 4, short setting
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "tests"))
+from zenoh_tools import LaunchedRun  # noqa: E402
+
+NAME = "bench_rounds"
+
+
+def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, delay_ms: float = 0.0, seed: int = 0,
+             extra: list[str] | None = None) -> dict:
+    out = tmp / "runs"
+    args = ["--iterations", str(T), "--seed", str(seed), "--out", str(out), "--run-name", name, "--no-progress",
+            "--eval-episodes", "1000", "--round-schedule", schedule, *(extra or [])]
+    if drop:
+        args += ["--drop", str(drop)]
+    if delay_ms:
+        args += ["--delay", f"{delay_ms}ms"]
+    t0 = time.perf_counter()
+    with LaunchedRun(args, out / name) as run:
+        rc = run.wait(timeout=7200)
+        if rc != 0:
+            raise RuntimeError(f"launch {name} failed:\n{run.output()[-3000:]}")
+    run_dir = out / name
+    metrics = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    net = [json.loads(x) for x in (run_dir / "net_metrics.jsonl").read_text().splitlines()]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    n = json.loads((run_dir / "config.json").read_text())["env"]["n_agents"]
+    reports = [json.loads(x) for i in range(n) for x in (run_dir / "agents" / f"agent_{i}.jsonl").read_text()
+               .splitlines()]
+    last = [r for r in reports if r.get("t") == T and not r.get("skipped")]
+    lam = np.array([r["lam"] for r in last]) if last else np.zeros((1, 3))
+    walls = [m["wall_time"] for m in metrics]
+    steady = walls[1:] if len(walls) > 1 else walls
+    return {"name": name, "schedule": schedule, "drop": drop, "delay_ms": delay_ms, "seed": seed, "T": T,
+            "wall_per_it": walls, "wall_per_it_median": float(np.median(steady)),
+            "lam_hat_disagreement": [m["lam_disagreement"] for m in metrics],
+            "values_missing_per_it": float(np.mean([m["values_missing"] for m in metrics])),
+            "round_deadline_misses_per_it": float(np.mean([n["round_deadline_misses"] for n in net])),
+            "final_J": summary["final_J"], "final_J_se": summary["final_J_se"],
+            "lam_i_disagreement_end": float(np.abs(lam - lam.mean(axis=0)).sum(axis=1).max()),
+            "launch_total_s": time.perf_counter() - t0}
+
+
+def trained(tmp: Path, seed: int, T: int, extra: dict | None = None) -> dict:
+    from agent_node.config import load_config
+    from launch.run import train
+
+    cfg = load_config(None, {"seed": seed, "out": tmp / "train", "run_name": f"train-s{seed}", "progress": False,
+                             "params": {"iterations": T, **(extra or {})}})
+    s = train(cfg, eval_episodes=1000, log=lambda *a: None)
+    return {"seed": seed, "final_J": s["final_J"], "final_J_se": s["final_J_se"]}
+
+
+def render(data: dict) -> str:
+    out = [f"Command: `{data['command']}` (total {data['total_min']:.1f} min)", "",
+           machine_line(data["machine"]), ""]
+    p1 = data["part1"]
+    ff = {r["schedule"]: r["wall_per_it_median"] for r in p1 if r["drop"] == 0 and r["delay_ms"] == 0}
+    out += [f"Setting: {data['setting']}; T = {data['T1']} iterations per run, s/iteration = median of "
+            "iterations 2..T (wall_time of the slowest agent).", ""]
+    rows = []
+    for r in p1:
+        base = ff.get(r["schedule"])
+        ratio = r["wall_per_it_median"] / base if base else float("nan")
+        bound = ""
+        if r["delay_ms"]:
+            limit = 1.2 * (data["rounds_per_iteration"] * r["delay_ms"] / 1000.0 + ff["adaptive"])
+            bound = f"{limit:.2f} ({'met' if r['wall_per_it_median'] <= limit else 'missed'})"
+        rows.append([r["schedule"], f"{r['drop']:.0%}", f"{r['delay_ms']:g}", f"{r['wall_per_it_median']:.2f}",
+                     f"{ratio:.2f}", bound, f"{np.median(r['lam_hat_disagreement']):.1e}",
+                     f"{max(r['lam_hat_disagreement']):.1e}", f"{r['values_missing_per_it']:.0f}"])
+    out.append(md_table(["schedule", "drop", "delay [ms]", "s / iteration", "x fault-free (same schedule)",
+                         "delay bound 1.2 (rounds d + fault-free) [s]", "lambda-hat disagreement, median",
+                         "max", "values missing / iteration"], rows))
+    full = data.get("part2")
+    if full:
+        out += ["", f"Full runs: T = 300, 30 % drop, adaptive (launched) vs fault-free `momarl train` (in-process),"
+                f" seeds {[r['seed'] for r in full['launched']]}; final J^m = Monte Carlo of theta_T "
+                "(1000 episodes); ± = 95 % CI over seeds.", ""]
+        la = np.array([r["final_J"] for r in full["launched"]])
+        tr = np.array([r["final_J"] for r in full["train"]])
+        rows = []
+        for m in range(la.shape[1]):
+            a, ca = mean_ci95(la[:, m])
+            b, cb = mean_ci95(tr[:, m])
+            rows.append([f"J^{m + 1}", f"{a:.3f} ± {ca:.3f}", f"{b:.3f} ± {cb:.3f}", f"{(a - b) / abs(b):+.1%}",
+                         f"{tr[:, m].min():.3f} .. {tr[:, m].max():.3f}"])
+        out.append(md_table(["objective", "launched, 30 % drop, adaptive", "train, fault-free", "change",
+                             "fault-free seed range"], rows))
+        dis = [r["lam_i_disagreement_end"] for r in full["launched"]]
+        out += ["", "lambda_{i,T} disagreement at the end (max_i ||lambda_i - mean||_1), per seed: "
+                + ", ".join(f"{x:.1e}" for x in dis)
+                + "; s/iteration per seed: " + ", ".join(f"{r['wall_per_it_median']:.2f}" for r in full["launched"])]
+    return "\n".join(out)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--full", type=int, default=0, metavar="SEEDS", help="also full T = 300 runs at 30 %% drop")
+    ap.add_argument("--T", type=int, default=4, help="iterations per part-1 run (default 4)")
+    ap.add_argument("--render-only", type=Path, metavar="JSON")
+    args = ap.parse_args()
+    if args.render_only:
+        data = json.loads(args.render_only.read_text())
+        publish(NAME, data["quick"], data, render(data))
+        return 0
+    start = time.perf_counter()
+    quick, T = args.quick, (2 if args.quick else args.T)
+    extra = ["--agents", "4", "--k-lambda", "2", "--consensus-rounds", "10"] if quick else []
+    rounds = 2 + (2 * 10 if quick else 10 * 40)
+    with tempfile.TemporaryDirectory(prefix="bench_rounds-") as d:
+        tmp = Path(d)
+        cases = [("adaptive", 0.0, 0), ("lockstep", 0.0, 0), ("adaptive", 0.1, 0), ("adaptive", 0.3, 0),
+                 ("adaptive", 0.5, 0), ("adaptive", 0.0, 20), ("adaptive", 0.0, 100), ("lockstep", 0.0, 20),
+                 ("lockstep", 0.3, 0)]
+        if quick:
+            cases = [("adaptive", 0.0, 0), ("lockstep", 0.0, 0), ("adaptive", 0.3, 0)]
+        part1 = []
+        for schedule, drop, delay in cases:
+            t_run = 2 if (schedule == "lockstep" and drop) or delay >= 100 else T  # the slow ones: fewer
+            r = launched(tmp, f"{schedule}-d{drop}-l{delay}", schedule, t_run, drop, delay, extra=extra)
+            print(f"{schedule:9s} drop {drop:.0%} delay {delay} ms: {r['wall_per_it_median']:.2f} s/it", flush=True)
+            part1.append(r)
+        part2 = None
+        if args.full:
+            seeds = list(range(args.full))
+            part2 = {"launched": [launched(tmp, f"full-s{s}", "adaptive", 300, 0.3, seed=s) for s in seeds],
+                     "train": [trained(tmp, s, 300) for s in seeds]}
+    data = {"quick": quick, "command": command_line(), "machine": machine_info(), "T1": T,
+            "setting": ("N = 4 ring, K_lambda = 2, L = 10" if quick else
+                        "defaults: N = 10 ring, kappa = 1, Algorithm 2, K_lambda = 10, L = 40"),
+            "rounds_per_iteration": rounds, "part1": part1, "part2": part2,
+            "total_min": (time.perf_counter() - start) / 60}
+    publish(NAME, quick, data, render(data))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,191 @@
+"""The adaptive round schedule (Deadlines.round_schedule = "adaptive"), in virtual time (ManualClock):
+
+- RetransmitTimer against RFC 6298's arithmetic written out by hand, its floor, ceiling and back-off;
+- the round scheduler's deadline follows a shifting delay distribution and backs off under loss;
+- a message that comes after its round closed is handed to the state machine in a later round of the same group
+  (ratio consensus run, relay phase), never across groups, never older than what was already used;
+- ratio consensus whose messages arrive late by whole rounds (what the scheduler then delivers) keeps the mass
+  invariant and reaches the exact average.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_agent_host import Part
+
+from agent_node.adaptive import RetransmitTimer
+from agent_node.netconfig import Deadlines
+from coordinator_free.agent import NeighbourRequest
+from coordinator_free.consensus import RatioConsensus
+from coordinator_free.graph import build_graph
+
+
+def test_retransmit_timer_is_rfc_6298():
+    t = RetransmitTimer(floor_s=0.0, ceiling_s=100.0, initial_s=1.0, granularity_s=0.0)
+    assert t.rto == 1.0  # before the first sample
+    srtt = rttvar = None
+    for r in (0.1, 0.3, 0.2, 0.25, 0.9):
+        t.sample(r)
+        if srtt is None:
+            srtt, rttvar = r, r / 2
+        else:  # RFC 6298 2.3: RTTVAR first, with the old SRTT
+            rttvar = 0.75 * rttvar + 0.25 * abs(srtt - r)
+            srtt = 0.875 * srtt + 0.125 * r
+        assert t.srtt == pytest.approx(srtt) and t.rto == pytest.approx(srtt + 4 * rttvar)
+    t.miss()
+    assert t.rto == pytest.approx(2 * (srtt + 4 * rttvar))
+    clamped = RetransmitTimer(floor_s=0.002, ceiling_s=0.05, initial_s=1.0)
+    assert clamped.rto == 0.05
+    for _ in range(20):
+        clamped.sample(0.0)
+    assert clamped.rto == 0.002
+    for _ in range(20):
+        clamped.miss()
+    assert clamped.rto == pytest.approx(8 * 0.002)  # bounded back-off: MAX_BACKOFF x the measured RTO
+    slow = RetransmitTimer(floor_s=0.002, ceiling_s=0.05, initial_s=0.03)
+    for _ in range(5):
+        slow.miss()
+    assert slow.rto == 0.05  # and never past the ceiling
+
+
+def _adaptive_part(**dl):
+    return Part(dl=Deadlines(round_schedule="adaptive", adaptive_min_ms=1.0, adaptive_initial_ms=50.0, **dl),
+                params={"k_lambda": 10, "consensus_rounds": 40})
+
+
+Y = {"sy": np.ones(3), "sz": 1.0}
+
+
+def _round(p, rnd, delays, t=1, phase="alg2"):
+    """One round of agent 1; neighbour j's message comes delays[j] s after the round starts (None: lost)."""
+    start = p.clock.now()
+    for j, d in delays.items():
+        if d is not None:
+            p.nb(j, t, phase, rnd, {"sy": np.full(3, rnd + 1.0), "sz": rnd + 1.0}, at=start + d)
+    got = p.rounds.round(NeighbourRequest(t, phase, rnd, {0: Y, 2: Y}))
+    return got, p.clock.now() - start
+
+
+def test_deadline_follows_a_shifting_delay_distribution_and_backs_off_under_loss():
+    p = _adaptive_part()
+    rng = np.random.default_rng(0)
+    for rnd in range(30):  # about 5 ms
+        got, _ = _round(p, rnd, {0: 0.004 + 0.002 * rng.random(), 2: 0.005})
+        assert set(got) == {0, 2}
+    fast = p.rounds.timers[0].rto
+    assert 0.005 < fast < 0.012
+    for rnd in range(30, 70):  # the delays shift to about 20 ms: the deadline follows, nothing is missed
+        got, _ = _round(p, rnd, {0: 0.019 + 0.002 * rng.random(), 2: 0.005})
+    assert set(got) == {0, 2} and 0.02 < p.rounds.timers[0].rto < 0.035
+    assert p.counters.c["round_deadline_misses"] <= 3  # a few while it adapted upwards
+    misses0 = p.counters.c["round_deadline_misses"]
+    before = p.rounds.timers[0].rto
+    got, waited = _round(p, 70, {0: None, 2: 0.005})  # lost: the round closes at the deadline, no longer
+    assert set(got) == {2} and waited == pytest.approx(before)
+    assert p.rounds.timers[0].rto == pytest.approx(2 * before)  # backed off
+    got, waited = _round(p, 71, {0: None, 2: 0.005})
+    assert waited == pytest.approx(2 * before) and p.rounds.timers[0].rto == pytest.approx(4 * before)
+    assert p.counters.c["round_deadline_misses"] == misses0 + 2
+    got, _ = _round(p, 72, {0: 0.02, 2: 0.005})  # it comes again: recomputed from the measurements
+    assert set(got) == {0, 2} and p.rounds.timers[0].rto < 2 * before
+
+
+def test_a_late_message_is_used_in_a_later_round_of_its_run_only():
+    p = _adaptive_part()
+    p.rounds.late.clear()
+    for rnd in range(10):
+        _round(p, rnd, {0: 0.003, 2: 0.003})
+    rto = p.rounds.timers[0].rto
+    # round 10: neighbour 0's message comes after the round closed, during round 11, in which its own is lost
+    start = p.clock.now()
+    p.nb(0, 1, "alg2", 10, {"sy": np.full(3, 11.0), "sz": 11.0}, at=start + rto + 0.003)
+    p.nb(2, 1, "alg2", 10, Y, at=start + 0.001)
+    got = p.rounds.round(NeighbourRequest(1, "alg2", 10, {0: Y, 2: Y}))
+    assert set(got) == {2}
+    p.nb(2, 1, "alg2", 11, Y, at=p.clock.now() + 0.001)
+    got = p.rounds.round(NeighbourRequest(1, "alg2", 11, {0: Y, 2: Y}))
+    assert set(got) == {0, 2} and got[0]["sz"] == 11.0  # the late running sums stand in for the lost ones
+    assert p.counters.c["late_received"] == 1 and p.counters.c["late_used"] == 1
+    L = p.cfg.params.consensus_rounds  # a late message belongs to its consensus run of L rounds
+    assert p.rounds.schedule.absorb_group("alg2", 11) == ("alg2", 11 // L)
+    assert p.rounds.schedule.absorb_group("alg2", 0) != p.rounds.schedule.absorb_group("alg2", L)
+
+
+def test_late_messages_never_cross_a_consensus_run_and_metropolis_never_absorbs():
+    p = _adaptive_part()
+    L = p.cfg.params.consensus_rounds
+    for rnd in range(L - 1):
+        _round(p, rnd, {0: 0.002, 2: 0.002})
+    start = p.clock.now()
+    p.nb(0, 1, "alg2", L - 1, {"sy": np.full(3, 9.0), "sz": 9.0}, at=start + 1.0)  # far too late
+    p.nb(2, 1, "alg2", L - 1, Y, at=start + 0.001)
+    p.rounds.round(NeighbourRequest(1, "alg2", L - 1, {0: Y, 2: Y}))
+    p.clock.advance_to(p.clock.now() + 2.0)
+    p.receiver.drain()  # the late one is in, for run 0
+    p.nb(2, 1, "alg2", L, Y, at=p.clock.now() + 0.001)
+    got = p.rounds.round(NeighbourRequest(1, "alg2", L, {0: Y, 2: Y}))  # run 1: 0's message lost
+    assert set(got) == {2} and p.counters.c["late_used"] == 0
+    m = Part(faults=None, dl=Deadlines(round_schedule="adaptive"))
+    assert m.rounds.schedule.absorb_group("alg2", 3) is not None
+    metropolis = load_metropolis_schedule()
+    assert metropolis.absorb_group("alg2", 3) is None and metropolis.absorb_group("relay", 0) == ("relay",)
+
+
+def load_metropolis_schedule():
+    from agent_node.config import load_config
+    from coordinator_free.schedule import MessageSchedule
+
+    cfg = load_config(None, {"params": {"consensus_protocol": "metropolis"}})
+    return MessageSchedule.of(cfg.params, 18, 4)
+
+
+def test_lockstep_schedule_waits_for_every_live_neighbour_and_keeps_late_ones_stale():
+    p = Part(dl=Deadlines(round_schedule="lockstep", neighbour_round_timeout_s=5.0))
+    got, waited = _round(p, 0, {0: 3.0, 2: 0.001})
+    assert set(got) == {0, 2} and waited == pytest.approx(3.0)  # waits as long as it takes (up to the net)
+    got, waited = _round(p, 1, {0: 7.0, 2: 0.001})
+    assert set(got) == {2} and waited == pytest.approx(5.0)
+    p.clock.advance_to(p.clock.now() + 3.0)
+    p.receiver.drain()
+    assert p.counters.c["stale"] == 1 and p.counters.c["late_received"] == 0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ratio_consensus_with_late_deliveries_reaches_the_exact_average(seed):
+    """Every message is lost with probability 0.3 or delayed by 0-3 rounds; a receiver gets, per neighbour, the
+    newest message that has arrived (what the adaptive scheduler hands over). The mass invariant holds in every
+    round and y_i / z_i reaches the exact average."""
+    rng = np.random.default_rng(seed)
+    g = build_graph("ring", 8)
+    x0 = rng.normal(size=(8, 3))
+    agents = [RatioConsensus(i, g.neighbours(i), x0[i]) for i in range(8)]
+    in_flight: list[tuple[int, int, int, dict]] = []  # (due round, src, dst, message)
+    newest: dict[tuple[int, int], float] = {}
+    rounds = 400
+    for r in range(rounds):
+        for a in agents:
+            msg = a.message()
+            msg = {"sy": msg["sy"].copy(), "sz": msg["sz"]}
+            for j in a.neighbours:
+                if r < rounds - 40 and rng.random() < 0.3:
+                    continue  # lost (the last 40 rounds deliver, so every link delivers again)
+                in_flight.append((r + int(rng.integers(0, 4)), a.id, j, msg))
+        due = [m for m in in_flight if m[0] <= r]
+        in_flight = [m for m in in_flight if m[0] > r]
+        for a in agents:
+            per_src = {}
+            for _, src, dst, msg in due:
+                if dst == a.id and (src not in per_src or msg["sz"] > per_src[src]["sz"]):
+                    per_src[src] = msg
+            a.receive(per_src)
+            for src, msg in per_src.items():
+                newest[(src, a.id)] = max(newest.get((src, a.id), 0.0), msg["sz"])
+        # mass invariant: sum of masses + what is on the links (sent running sum - received running sum)
+        mass_y = sum(a.y for a in agents) + sum(a.sigma_y - b.rho_y[a.id] for a in agents for b in agents
+                                               if a.id in b.neighbours)
+        mass_z = sum(a.z for a in agents) + sum(a.sigma_z - b.rho_z[a.id] for a in agents for b in agents
+                                               if a.id in b.neighbours)
+        assert np.allclose(mass_y, x0.sum(axis=0), atol=1e-9) and mass_z == pytest.approx(8.0)
+    est = np.stack([a.estimate() for a in agents])
+    assert np.abs(est - x0.mean(axis=0)).max() < 1e-6
