@@ -387,14 +387,14 @@ def main() -> int:
         "",
         summary,
         "",
-        f"![N = 3 convergence](../{png.relative_to(ROOT).as_posix()})",
+        f"![N = {n_agents} convergence](../{png.relative_to(ROOT).as_posix()})",
         "",
-        f"Diagnosis of the plain update (18) (defaults without the trust region), first {DIAG_ITERATIONS} "
-        "iterations, exact evaluation: error = ‖g − ∇J_λ‖ / ‖∇J_λ‖ of the λ-combined direction (g = the step / "
-        "η_θ); largest π(a, s_0) = each agent's largest action probability at its start node s_0.",
-        "",
-        diag_table,
-        "",
+        *([f"Diagnosis of the plain update (18) (defaults without the trust region), first {DIAG_ITERATIONS} "
+           "iterations, exact evaluation: error = ‖g − ∇J_λ‖ / ‖∇J_λ‖ of the λ-combined direction (g = the step / "
+           "η_θ); largest π(a, s_0) = each agent's largest action probability at its start node s_0.",
+           "",
+           diag_table,
+           ""] if diags else []),
         "<details><summary>per seed</summary>",
         "",
         table,
