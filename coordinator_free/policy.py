@@ -50,14 +50,16 @@ def max_state_kl(theta_i: np.ndarray, step: np.ndarray, scale: float = 1.0) -> f
     return float(np.max(np.sum(np.exp(log_p) * (log_p - log_q), axis=-1)))
 
 
-def kl_trust_region_scale(theta_i: np.ndarray, step: np.ndarray, max_kl: float, bisections: int = 40) -> float:
+def kl_trust_region_scale(theta_i: np.ndarray, step: np.ndarray, max_kl: float, bisections: int = 30) -> float:
     """The largest c in (0, 1] with max_s KL(pi_theta(.|s) || pi_{theta + c step}(.|s)) <= max_kl.
 
     Along a line the KL is log E_p[exp(c d)] - c E_p[d] per state (d = that state's row of step): convex in c,
     0 with slope 0 at c = 0, so it grows monotonically and bisection finds the boundary. Deterministic (a fixed
     number of halvings), so every host computes the same bits.
     """
-    if max_state_kl(theta_i, step) <= max_kl:
+    rows = np.any(step != 0.0, axis=-1)  # states without gradient keep their policy: KL 0
+    theta_i, step = theta_i[rows], step[rows]
+    if not rows.any() or max_state_kl(theta_i, step) <= max_kl:
         return 1.0
     lo, hi = 0.0, 1.0  # KL(lo) <= max_kl < KL(hi)
     for _ in range(bisections):
