@@ -27,6 +27,7 @@ class Peers:
         self.run, self.log = run, log
         self._present: Counter = Counter()  # LiveToken -> declarations present
         self.env_done_seen = False  # sticky: the env server has stepped its last iteration
+        self._done_seen: set[int | None] = set()  # sticky: who declared done (agent id, None: the env server)
 
     def update(self, change: LivelinessChange) -> P.LiveToken | None:
         tok = P.parse_live_key(change.key, self.run)
@@ -34,12 +35,16 @@ class Peers:
             return None
         if change.present:
             self._present[tok] += 1
-            if tok.state == "done" and tok.agent is None:
-                self.env_done_seen = True
+            if tok.state == "done":
+                self._done_seen.add(tok.agent)
+                self.env_done_seen = self.env_done_seen or tok.agent is None
         elif self._present[tok] > 0:
             self._present[tok] -= 1
             if tok.state == "alive" and self.log is not None:
-                self.log.warning("%s left (liveliness token gone)", tok.name)
+                if tok.agent in self._done_seen:  # the normal end of a run: it had sent everything
+                    self.log.info("%s finished and left", tok.name)
+                else:
+                    self.log.warning("%s left (liveliness token gone)", tok.name)
         return tok
 
     def has(self, state: str, agent: int | None = None) -> bool:

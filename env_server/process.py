@@ -41,6 +41,7 @@ from agent_node.runtime import (
 )
 
 from .factory import build_env, env_spec_of, make_env_server
+from .progress import ProgressLog
 
 MAX_FUTURE_ACTS = 1 << 14
 
@@ -198,8 +199,11 @@ class EnvServerHost:
         try:
             tokens = [self.links.declare_token(P.live_key(self.rid, "alive"))]
             self.log.info("listening on %s for %d agents", self.net.env_server, self.n)
+            progress = ProgressLog(self.log, self.cfg.params.iterations, self.cfg.params.horizon, self.links.clock.now)
             for t in range(1, self.cfg.params.iterations + 1):
-                metrics.write(self._iteration(t))
+                rec = self._iteration(t)
+                metrics.write(rec)
+                progress.iteration(t, rec["j_mean"])  # one INFO line every few seconds (env_server.progress)
             tokens.append(self.links.declare_token(P.live_key(self.rid, "done")))
             # Close only once every agent has its last reply (PROTOCOL.md, "End of run").
             if not self.receiver.wait_until(

@@ -58,6 +58,11 @@ def test_finalize_rebuilds_what_launch_wrote(tmp_path, capsys):
     launch(LaunchOptions(run=cfg, eval_episodes=10, deadlines=Deadlines(round_schedule="lockstep")),
            log=lambda *a: None)
     run, copy = tmp_path / "L", tmp_path / "copy"
+    # a normal finish: progress lines from the env server, no WARNING from any process (a peer that declared done
+    # and then left is the normal end: tests/test_run_output.py)
+    logs = {p.name: p.read_text() for p in (run / "logs").glob("*.log")}
+    assert len(logs) == 4 and not [ln for text in logs.values() for ln in text.splitlines() if " WARNING " in ln]
+    assert "env-server INFO iteration 2/2: J estimate (horizon 3) " in logs["env_server.log"]
     shutil.copytree(run, copy)
     for name in ("metrics.jsonl", "net_metrics.jsonl", "summary.json", "policy.npz", "config.json"):
         (copy / name).unlink()
