@@ -5,9 +5,10 @@
 # Security: Zenoh usrpwd authentication (a process accepts links from its graph neighbours only); the prepare
 #   service generates the passwords into the run directory. Messages travel in clear text: use --tls across
 #   hosts.
-# Run:     docker/build-image.sh && docker-compose up     (or `docker compose up`)
-# Results: ./runs/compose-N10-ring-k1-T300-s0/ (metrics.jsonl, policy.npz, summary.json); `docker-compose down`
-#   afterwards.
+# Run:      docker/build-image.sh && docker-compose up     (or `docker compose up`)
+# Progress: docker-compose logs -f env-server     (a line every few seconds)
+# Results:  ./runs/compose-N10-ring-k1-T300-s0/ (metrics.jsonl, policy.npz, summary.json); `docker-compose down`
+#   afterwards. A second `up` starts nothing while that directory holds a run, and says so.
 services:
   prepare:
     image: "momarl:latest"
@@ -17,23 +18,31 @@ services:
       - |-
         set -eu
         d=/home/momarl/runs/compose-N10-ring-k1-T300-s0
+        m="$$d/up_refused.txt"
         if [ -d "$$d" ] && [ -n "$$(ls -A "$$d")" ]; then
-          echo "prepare: the run directory compose-N10-ring-k1-T300-s0 in the runs folder already holds a run: move it away (or generate the compose file with another --run-name)" >&2
-          exit 2
+          # refused: the other services print the reason and start nothing (v1 shows `up`'s output only if prepare exits 0)
+          echo "the run directory ./runs/compose-N10-ring-k1-T300-s0 already holds a run (this up at $$(date -u +%FT%TZ) started nothing): move it away, or generate the compose file with another --run-name" > "$$m"
+          chown 1000:1000 "$$m"
+          echo "prepare: $$(cat "$$m")" >&2
+          exit 0
         fi
         mkdir -p "$$d"
         cp /etc/momarl/run_config.json "$$d/run_config.json"
         python -m agent_node.provision "$$d/run_config.json"
         chown -R 1000:1000 "$$d"
         chmod 0600 "$$d/run_config.json"
-        # a runs folder the engine created for the bind mount is root's: give it to the image's user
-        if [ "$$(stat -c %u /home/momarl/runs)" = 0 ]; then chown 1000:1000 /home/momarl/runs; fi
+        # the runs folder keeps its owner; one the engine created for the bind mount (root's) gets the owner of the
+        # config folder (whoever cloned or generated these files)
+        if [ "$$(stat -c %u /home/momarl/runs)" = 0 ] && [ "$$(stat -c %u /etc/momarl)" != 0 ]; then
+          chown "$$(stat -c %u:%g /etc/momarl)" /home/momarl/runs
+        fi
         echo "prepare: $$d ready"
     network_mode: "none"
     volumes: ["./compose:/etc/momarl:ro", "./runs:/home/momarl/runs"]
   env-server:
     image: "momarl:latest"
     hostname: "env-server"
+    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
     command: ["env-server", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["env-0", "env-1", "env-2", "env-3", "env-4", "env-5", "env-6", "env-7", "env-8", "env-9"]
@@ -43,6 +52,7 @@ services:
   agent-0:
     image: "momarl:latest"
     hostname: "agent-0"
+    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "0"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-0-1", "edge-0-9", "env-0"]
@@ -52,6 +62,7 @@ services:
   agent-1:
     image: "momarl:latest"
     hostname: "agent-1"
+    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "1"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-0-1", "edge-1-2", "env-1"]
@@ -61,6 +72,7 @@ services:
   agent-2:
     image: "momarl:latest"
     hostname: "agent-2"
+    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "2"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-1-2", "edge-2-3", "env-2"]
@@ -70,6 +82,7 @@ services:
   agent-3:
     image: "momarl:latest"
     hostname: "agent-3"
+    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "3"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-2-3", "edge-3-4", "env-3"]
@@ -79,6 +92,7 @@ services:
   agent-4:
     image: "momarl:latest"
     hostname: "agent-4"
+    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "4"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-3-4", "edge-4-5", "env-4"]
@@ -88,6 +102,7 @@ services:
   agent-5:
     image: "momarl:latest"
     hostname: "agent-5"
+    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "5"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-4-5", "edge-5-6", "env-5"]
@@ -97,6 +112,7 @@ services:
   agent-6:
     image: "momarl:latest"
     hostname: "agent-6"
+    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "6"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-5-6", "edge-6-7", "env-6"]
@@ -106,6 +122,7 @@ services:
   agent-7:
     image: "momarl:latest"
     hostname: "agent-7"
+    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "7"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-6-7", "edge-7-8", "env-7"]
@@ -115,6 +132,7 @@ services:
   agent-8:
     image: "momarl:latest"
     hostname: "agent-8"
+    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "8"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-7-8", "edge-8-9", "env-8"]
@@ -124,6 +142,7 @@ services:
   agent-9:
     image: "momarl:latest"
     hostname: "agent-9"
+    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "9"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-0-9", "edge-8-9", "env-9"]
@@ -132,7 +151,8 @@ services:
         condition: "service_completed_successfully"
   finalize:
     image: "momarl:latest"
-    command: ["finalize", "/home/momarl/runs/compose-N10-ring-k1-T300-s0", "--eval-episodes", "500"]
+    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not finalized: $$(cat \"$$m\")\" >&2; exit 2; fi; exec momarl \"$$@\"", "momarl"]
+    command: ["finalize", "/home/momarl/runs/compose-N10-ring-k1-T300-s0", "--eval-episodes", "500", "--host-path", "./runs/compose-N10-ring-k1-T300-s0"]
     network_mode: "none"
     volumes: ["./runs:/home/momarl/runs"]
     depends_on:

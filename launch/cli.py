@@ -24,11 +24,17 @@ from .procs import LaunchError
 from .run import train
 
 
-def _print_final(summary: dict) -> None:
+def _print_final(summary: dict, host_path: str | None = None) -> None:
+    """host_path: the run directory as the host sees it (a compose run's finalize container knows it as
+    /home/momarl/runs/<name>; relative: to the compose file's folder)."""
     parts = [f"J{m + 1} = {a:.4f} +/- {b:.4f}"
              for m, (a, b) in enumerate(zip(summary["final_J"], summary["final_J_se"], strict=True))]
     print("final J: " + ", ".join(parts))
-    print(f"wall time {summary['wall_time_s']:.1f} s; run directory {summary['run_dir']}")
+    where = summary["run_dir"]
+    if host_path:
+        rel = "" if Path(host_path).is_absolute() else ", relative to the folder of the compose file"
+        where = f"{host_path} (on the host{rel}; {summary['run_dir']} in the containers)"
+    print(f"wall time {summary['wall_time_s']:.1f} s; run directory {where}")
 
 
 def cmd_train(args) -> int:
@@ -69,7 +75,7 @@ def cmd_finalize(args) -> int:
     except LaunchError as e:
         print(f"momarl finalize: error: {e}", file=sys.stderr)
         return 1
-    _print_final(summary)
+    _print_final(summary, args.host_path)
     return 0
 
 
@@ -165,6 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("finalize", help="metrics.jsonl, policy.npz, summary.json of a finished multi-process run")
     p.add_argument("run_dir", type=Path, help="run directory (holds run_config.json and the processes' outputs)")
     p.add_argument("--eval-episodes", type=int, default=500, help="Monte Carlo episodes for summary.json")
+    p.add_argument("--host-path", metavar="PATH", help="the run directory as the host names it, printed at the end "
+                   "(a compose run's finalize service passes ./runs/<name>, relative to the compose file's folder)")
     p.set_defaults(func=cmd_finalize)
     p = sub.add_parser("fault", help="change the injected faults of a running train/launch run (next iteration)")
     _add_fault_change_flags(p)

@@ -14,11 +14,14 @@ of this repository are exactly its output for the defaults (the paper's setting:
 Services (all from one image, momarl:latest by default; entry point `momarl`):
   prepare      one-shot, root: creates <runs>/<run name> owned by uid 1000 (the image's user), copies the
                run config (and an edges file) into it, generates passwords and certificates there;
-               refuses a run directory that already holds a run
+               a run directory that already holds a run is refused: prepare writes the reason to
+               <run name>/up_refused.txt and exits 0, every other service prints it and starts nothing
+               (docker-compose v1 shows the output of `up` only when every dependency succeeded)
   env-server   `momarl env-server`, hostname env-server
   agent-<i>    `momarl agent --agent i`, hostname agent-<i>, one per agent
   finalize     one-shot, after every other service exited 0 (depends_on: service_completed_successfully):
-               `momarl finalize` -> metrics.jsonl, net_metrics.jsonl, policy.npz, summary.json
+               `momarl finalize` -> metrics.jsonl, net_metrics.jsonl, policy.npz, summary.json; prints the
+               run directory as the host sees it (relative to the compose file's folder)
 Every process listens on tcp/0.0.0.0:7447 (tls/ with --tls) in its own container and is reached as
 tcp/<service>:7447 through Docker's DNS; with --tls the certificate of a service names it (SAN = the service
 name, CN = agent-<i> or env).
@@ -67,6 +70,7 @@ CONTAINER_RUNS = "/home/momarl/runs"  # the image's user's home (Dockerfile)
 CONTAINER_CONFIG = "/etc/momarl"
 IMAGE_UID = 1000
 NETWORK_MODES = ("auto", "per-link", "shared")
+REFUSED_FILE = "up_refused.txt"  # in the run directory: why this `up` started nothing (see _prepare_script)
 RESTART_POLICIES = ("no", "on-failure", "unless-stopped", "always")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
@@ -187,27 +191,46 @@ def plan_networks(graph, mode: str, max_networks: int) -> tuple[str, list[str]]:
     return mode, []
 
 
-def _prepare_script(run_name: str, extra_files: list[str], provision: bool = False) -> str:
+def _prepare_script(run_name: str, extra_files: list[str], provision: bool = False,
+                    host_dir: str | None = None) -> str:
+    """host_dir: the run directory as the host names it (in the refusal)."""
     d = f"{CONTAINER_RUNS}/{run_name}"
     copies = [f"cp {CONTAINER_CONFIG}/{RUN_CONFIG_FILE} \"$d/{RUN_CONFIG_FILE}\""]
     copies += [f"cp {CONTAINER_CONFIG}/{f} \"$d/{f}\"" for f in extra_files]
     return "\n".join([
         "set -eu",
         f"d={d}",
+        f"m=\"$d/{REFUSED_FILE}\"",
         "if [ -d \"$d\" ] && [ -n \"$(ls -A \"$d\")\" ]; then",
-        f"  echo \"prepare: the run directory {run_name} in the runs folder already holds a run: move it away "
-        "(or generate the compose file with another --run-name)\" >&2",
-        "  exit 2",
+        "  # refused: the other services print the reason and start nothing (v1 shows `up`'s output only if prepare"
+        " exits 0)",
+        f"  echo \"the run directory {host_dir or run_name} already holds a run (this up at $(date -u +%FT%TZ) started "
+        "nothing): move it away, or generate the compose file with another --run-name\" > \"$m\"",
+        f"  chown {IMAGE_UID}:{IMAGE_UID} \"$m\"",
+        "  echo \"prepare: $(cat \"$m\")\" >&2",
+        "  exit 0",
         "fi",
         "mkdir -p \"$d\"",
         *copies,
         *([f"python -m agent_node.provision \"$d/{RUN_CONFIG_FILE}\""] if provision else []),
         f"chown -R {IMAGE_UID}:{IMAGE_UID} \"$d\"",
         f"chmod 0600 \"$d/{RUN_CONFIG_FILE}\"",
-        "# a runs folder the engine created for the bind mount is root's: give it to the image's user",
-        f"if [ \"$(stat -c %u {CONTAINER_RUNS})\" = 0 ]; then chown {IMAGE_UID}:{IMAGE_UID} {CONTAINER_RUNS}; fi",
+        "# the runs folder keeps its owner; one the engine created for the bind mount (root's) gets the owner of the",
+        "# config folder (whoever cloned or generated these files)",
+        f"if [ \"$(stat -c %u {CONTAINER_RUNS})\" = 0 ] && [ \"$(stat -c %u {CONTAINER_CONFIG})\" != 0 ]; then",
+        f"  chown \"$(stat -c %u:%g {CONTAINER_CONFIG})\" {CONTAINER_RUNS}",
+        "fi",
         "echo \"prepare: $d ready\"",
     ])
+
+
+def _guard(run_name: str, finalize: bool = False) -> list[str]:
+    """The entrypoint of a service after prepare: `momarl <command>`, unless prepare refused this `up` (then print
+    its reason: a process exits 0 so that finalize, which exits 2, still runs and v1 shows the output)."""
+    say = ("echo \"not finalized: $(cat \"$m\")\" >&2; exit 2" if finalize
+           else "echo \"not started: $(cat \"$m\")\"; exit 0")
+    script = f"m={CONTAINER_RUNS}/{run_name}/{REFUSED_FILE}; if [ -e \"$m\" ]; then {say}; fi; exec momarl \"$@\""
+    return ["sh", "-c", script.replace("$", "$$"), "momarl"]
 
 
 def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig, ComposeResult, list[str]]:
@@ -261,13 +284,14 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
                         tls=TlsConfig(dir=f"{run_dir}/tls") if opts.tls else None)
 
     rc = f"{run_dir}/{RUN_CONFIG_FILE}"
+    host_dir = f"{_mount_path(opts.runs_dir)}/{run_name}"  # as the host sees it, relative to the compose file
     runs_mount = f"{_mount_path(opts.runs_dir)}:{CONTAINER_RUNS}"
     after_prepare = {"prepare": {"condition": "service_completed_successfully"}}
     edge_nets = {(a, b): f"edge-{a}-{b}" for a, b in graph.edges}
 
     def proc_service(host: str, command: list[str], networks: list[str]) -> dict:
-        s = {"image": opts.image, "hostname": host, "command": command, "volumes": [runs_mount],
-             "networks": networks, "depends_on": after_prepare}
+        s = {"image": opts.image, "hostname": host, "entrypoint": _guard(run_name), "command": command,
+             "volumes": [runs_mount], "networks": networks, "depends_on": after_prepare}
         if opts.restart != "no":
             s["restart"] = opts.restart
         return s
@@ -275,7 +299,7 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
     services: dict = {
         "prepare": {"image": opts.image, "user": "0:0", "entrypoint": ["sh", "-c"],
                     # compose interpolates $VAR: $$ is a literal $
-                    "command": [_prepare_script(run_name, extra_files, net.secured).replace("$", "$$")],
+                    "command": [_prepare_script(run_name, extra_files, net.secured, host_dir).replace("$", "$$")],
                     "network_mode": "none",
                     "volumes": [f"{_mount_path(opts.config_dir)}:{CONTAINER_CONFIG}:ro", runs_mount]},
     }
@@ -287,7 +311,8 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
                 if mode == "per-link" else shared)
         services[f"agent-{i}"] = proc_service(f"agent-{i}", ["agent", "--run-config", rc, "--agent", str(i)], nets)
     services["finalize"] = {
-        "image": opts.image, "command": ["finalize", run_dir, "--eval-episodes", str(opts.eval_episodes)],
+        "image": opts.image, "entrypoint": _guard(run_name, finalize=True),
+        "command": ["finalize", run_dir, "--eval-episodes", str(opts.eval_episodes), "--host-path", host_dir],
         "network_mode": "none", "volumes": [runs_mount],
         "depends_on": {s: {"condition": "service_completed_successfully"} for s in services if s != "prepare"},
     }
@@ -321,9 +346,10 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
     else:
         header += [f"WARNING: {w}." for w in warnings if "shared network" not in w]
     header += [
-        "Run:     docker/build-image.sh && docker-compose up     (or `docker compose up`)",
-        f"Results: {_mount_path(opts.runs_dir)}/{run_name}/ (metrics.jsonl, policy.npz, summary.json);"
-        " `docker-compose down` afterwards.",
+        "Run:      docker/build-image.sh && docker-compose up     (or `docker compose up`)",
+        "Progress: docker-compose logs -f env-server     (a line every few seconds)",
+        f"Results:  {host_dir}/ (metrics.jsonl, policy.npz, summary.json); `docker-compose down` afterwards. A "
+        "second `up` starts nothing while that directory holds a run, and says so.",
     ]
     result = ComposeResult(compose_file=opts.output, run_config=_config_dir(opts) / RUN_CONFIG_FILE,
                            network_mode=mode, networks=len(networks), services=len(services), run_name=run_name,

@@ -7,6 +7,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 import uuid
 from pathlib import Path
@@ -66,8 +67,10 @@ def test_finalize_rebuilds_what_launch_wrote(tmp_path, capsys):
     shutil.copytree(run, copy)
     for name in ("metrics.jsonl", "net_metrics.jsonl", "summary.json", "policy.npz", "config.json"):
         (copy / name).unlink()
-    assert cli_main(["finalize", str(copy), "--eval-episodes", "10"]) == 0
-    assert "final J: J1 = " in capsys.readouterr().out
+    assert cli_main(["finalize", str(copy), "--eval-episodes", "10", "--host-path", "./runs/L"]) == 0
+    out = capsys.readouterr().out
+    assert "final J: J1 = " in out
+    assert f"run directory ./runs/L (on the host, relative to the folder of the compose file; {copy} in the" in out
     for name in ("metrics.jsonl", "net_metrics.jsonl", "config.json"):
         assert (copy / name).read_text() == (run / name).read_text(), name
     a, b = np.load(run / "policy.npz"), np.load(copy / "policy.npz")
@@ -159,6 +162,71 @@ def test_compose_usage_errors(tmp_path, capsys):
         assert cli_main(["compose", "--output", out, *argv]) == 2, argv
         assert msg in capsys.readouterr().err, argv
     assert not Path(out).exists()
+
+
+def _local(script: str, tmp_path: Path) -> str:
+    """A service's shell script with the container paths moved under tmp_path (compose's $$ back to $)."""
+    from launch.compose import CONTAINER_CONFIG, CONTAINER_RUNS
+
+    return (script.replace("$$", "$").replace(CONTAINER_RUNS, str(tmp_path / "runs"))
+            .replace(CONTAINER_CONFIG, str(tmp_path / "compose")))
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="the prepare script chowns to uid 1000 (it runs as root)")
+def test_prepare_and_guards_refuse_a_second_up_and_say_why(tmp_path):
+    """The generated prepare script and service entrypoints, run by sh outside Docker (paths moved under tmp_path,
+    `momarl` a stub that records its arguments): a first `up` prepares the run directory and starts the processes;
+    a second one, with a run in the directory, starts nothing, and every service prints the reason (prepare and the
+    processes exit 0, finalize 2: docker-compose v1 shows the output of `up` only when every dependency succeeded).
+    The runs folder keeps its owner; one the engine created (root's) gets the config folder's."""
+    cfg = load_config(None, {"env": {"n_agents": 3}, "run_name": "r1"})
+    compose, *_ = build_compose(ComposeOptions(run=cfg))
+    svc = compose["services"]
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    (bindir / "momarl").write_text(f"#!/bin/sh\necho \"$@\" >> {tmp_path}/started\n")
+    (bindir / "momarl").chmod(0o755)
+    (bindir / "python").write_text(f"#!/bin/sh\nexec {sys.executable} \"$@\"\n")  # python -m agent_node.provision
+    (bindir / "python").chmod(0o755)
+    env = {**os.environ, "PATH": f"{bindir}:{os.environ['PATH']}"}
+    # the config folder as a checkout by uid 4321; the runs folder as the engine makes it for a bind mount (root's)
+    assert cli_main(["compose", "--agents", "3", "--run-name", "r1", "--output", str(tmp_path / "dc.yml")]) == 0
+    os.chown(tmp_path / "compose", 4321, 4321)
+    (tmp_path / "runs").mkdir()
+
+    def sh(argv: list[str]) -> subprocess.CompletedProcess:
+        return subprocess.run(argv, capture_output=True, text=True, timeout=60, env=env)
+
+    def prepare() -> subprocess.CompletedProcess:
+        return sh(["sh", "-c", _local(svc["prepare"]["command"][0], tmp_path)])
+
+    def service(name: str) -> subprocess.CompletedProcess:
+        entry = svc[name]["entrypoint"]
+        return sh([*entry[:2], _local(entry[2], tmp_path), *entry[3:], *svc[name]["command"]])
+
+    run = tmp_path / "runs" / "r1"
+    r = prepare()
+    assert r.returncode == 0 and f"prepare: {tmp_path}/runs/r1 ready" in r.stdout, r.stderr
+    assert (run / "run_config.json").stat().st_uid == 1000 and (tmp_path / "runs").stat().st_uid == 4321
+    assert [service(s).returncode for s in ("env-server", "agent-1", "finalize")] == [0, 0, 0]
+    started = (tmp_path / "started").read_text().splitlines()
+    assert [ln.split()[0] for ln in started] == ["env-server", "agent", "finalize"]
+    assert started[2].endswith("--host-path ./runs/r1")
+    # a second up: the directory holds a run now
+    (tmp_path / "started").unlink()
+    r = prepare()
+    assert r.returncode == 0 and "prepare: the run directory ./runs/r1 already holds a run" in r.stderr
+    assert "started nothing): move it away, or generate the compose file with another --run-name" in r.stderr
+    a, f = service("agent-1"), service("finalize")
+    assert a.returncode == 0 and a.stdout.startswith("not started: the run directory ./runs/r1 already holds a run")
+    assert f.returncode == 2 and f.stderr.startswith("not finalized: the run directory ./runs/r1 already holds")
+    assert not (tmp_path / "started").exists()
+    assert (run / "up_refused.txt").stat().st_uid == 1000
+    # a runs folder of the user's keeps its owner
+    shutil.rmtree(run)
+    os.chown(tmp_path / "runs", 1234, 1234)
+    assert prepare().returncode == 0 and (tmp_path / "runs").stat().st_uid == 1234
+    assert not (run / "up_refused.txt").exists()
 
 
 def test_edges_file_travels_with_the_run_config(tmp_path):
@@ -400,13 +468,22 @@ def test_compose_up_equals_train(image, tmp_path, n):
         summary = _check_run_dir(p, n, iterations)
         assert summary["network"]["round_deadline_misses"] == 0 and summary["network"]["rejected_by_reason"] == {}
         assert "final J: J1 = " in r.stdout
-        # the results belong to the image's user, who may write them; the run config is private
+        assert f"run directory ./runs/{p.run_dir.name} (on the host, relative to the folder of the compose" in r.stdout
+        assert "env-server INFO iteration 2/2: J estimate (horizon 4) " in r.stdout and " WARNING " not in r.stdout
+        # the results belong to the image's user, who may write them; the run config is private; ./runs, which the
+        # engine created for the bind mount, has the owner of the compose folder
         st = (p.run_dir / "policy.npz").stat()
         assert st.st_uid == 1000 and (p.run_dir / "run_config.json").stat().st_mode & 0o777 == 0o600
-        # a second `up` refuses to mix runs in one run directory
+        assert p.run_dir.parent.stat().st_uid == (p.folder / "compose").stat().st_uid
+        # a second `up` refuses to mix runs in one run directory, and its own output says why
+        before = (p.run_dir / "metrics.jsonl").read_bytes()
         again = p.up()
-        assert again.returncode != 0 and p.exit_codes()["prepare"] == 2
-        assert "already holds a run" in p.dc("logs", "--no-color", "prepare").stdout
+        codes = p.exit_codes()
+        assert codes.pop("finalize") == 2 and set(codes.values()) == {0}, codes
+        refusal = f"the run directory ./runs/{p.run_dir.name} already holds a run"
+        assert f"prepare: {refusal}" in again.stdout and "not finalized: " + refusal in again.stdout
+        assert sum(f"not started: {refusal}" in ln for ln in again.stdout.splitlines()) == n + 1
+        assert (p.run_dir / "metrics.jsonl").read_bytes() == before
     theta = np.load(p.run_dir / "policy.npz")["theta"]
     assert np.abs(theta - _inproc_theta(p, tmp_path)).max() <= 1e-9
     print(f"\ncompose up, N={n}, T={iterations}: {wall:.1f} s")
