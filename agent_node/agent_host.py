@@ -230,8 +230,8 @@ class RoundScheduler:
                 if j in stamps:
                     at, their_lag = stamps[j]
                     self.timers[j].sample(at - start - their_lag)
-                elif self.peers.takes_part(j, req.t):
-                    self.timers[j].miss()
+                elif self.peers.takes_part(j, req.t) and not self.newest_from.get(j, ()) > pos:
+                    self.timers[j].miss()  # silence, not a loss proven by a later message: back off
             body = slot.get(j)
             if body is None and j not in slot and group is not None:
                 late = self.late.get(j)
