@@ -85,6 +85,9 @@ def trained(tmp: Path, seed: int, T: int, extra: dict | None = None) -> dict:
 def render(data: dict) -> str:
     out = [f"Command: `{data['command']}` (total {data['total_min']:.1f} min)", "",
            machine_line(data["machine"]), ""]
+    if data.get("part1_from"):
+        src = data["part1_from"]
+        out += [f"Part 1 (the first table) was measured by `{src['command']}`: " + machine_line(src["machine"]), ""]
     p1 = data["part1"]
     ff = {r["schedule"]: r["wall_per_it_median"] for r in p1 if r["drop"] == 0 and r["delay_ms"] == 0}
     out += [f"Setting: {data['setting']}; T = {data['T1']} iterations per run, s/iteration = median of "
@@ -131,6 +134,8 @@ def main() -> int:
     ap.add_argument("--full", type=int, default=0, metavar="SEEDS", help="also full T = 300 runs at 30 %% drop")
     ap.add_argument("--T", type=int, default=4, help="iterations per part-1 run (default 4)")
     ap.add_argument("--render-only", type=Path, metavar="JSON")
+    ap.add_argument("--part1-from", type=Path, metavar="JSON",
+                    help="take part 1 from an earlier results file (measured then) and run part 2 only")
     args = ap.parse_args()
     if args.render_only:
         data = json.loads(args.render_only.read_text())
@@ -148,6 +153,10 @@ def main() -> int:
         if quick:
             cases = [("adaptive", 0.0, 0), ("lockstep", 0.0, 0), ("adaptive", 0.3, 0)]
         part1 = []
+        if args.part1_from:
+            earlier = json.loads(args.part1_from.read_text())
+            part1, T = earlier["part1"], earlier["T1"]
+            cases = []
         for schedule, drop, delay in cases:
             t_run = 2 if (schedule == "lockstep" and drop) or delay >= 100 else T  # the slow ones: fewer
             r = launched(tmp, f"{schedule}-d{drop}-l{delay}", schedule, t_run, drop, delay, extra=extra)
@@ -159,6 +168,8 @@ def main() -> int:
             part2 = {"launched": [launched(tmp, f"full-s{s}", "adaptive", 300, 0.3, seed=s) for s in seeds],
                      "train": [trained(tmp, s, 300) for s in seeds]}
     data = {"quick": quick, "command": command_line(), "machine": machine_info(), "T1": T,
+            "part1_from": None if not args.part1_from else {"command": earlier["command"],
+                                                            "machine": earlier["machine"]},
             "setting": ("N = 4 ring, K_lambda = 2, L = 10" if quick else
                         "defaults: N = 10 ring, kappa = 1, Algorithm 2, K_lambda = 10, L = 40"),
             "rounds_per_iteration": rounds, "part1": part1, "part2": part2,

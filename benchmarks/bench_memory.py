@@ -1,0 +1,106 @@
+"""Benchmark: resident memory per process of a launched run, and start-up to the first env step (issue 10).
+
+For N = 10, 30, 60 (ring, default parameters, T = 1 iteration): `momarl launch`, and while it runs the peak resident
+set (VmHWM of /proc/<pid>/status, sampled every 0.1 s; the last sample before a process exits is its peak) of every
+agent process and of the env server, from pids.json. Also the resident set of a bare interpreter that only imports
+what an agent process imports (the floor of any agent written in Python with these libraries).
+
+    python benchmarks/bench_memory.py [--sizes 10 30 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, command_line, machine_info, machine_line, md_table, publish  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "tests"))
+from zenoh_tools import LaunchedRun  # noqa: E402
+
+NAME = "bench_memory"
+
+
+def _hwm_kb(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
+        return None
+    return None
+
+
+def import_floor_mb() -> float:
+    code = ("import resource, zenoh, numpy, msgpack, pydantic; import agent_node.process; "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    return int(out.stdout.strip()) / 1024.0
+
+
+def measure(tmp: Path, n: int) -> dict:
+    out = tmp / "runs"
+    name = f"mem-N{n}"
+    args = ["--agents", str(n), "--iterations", "1", "--out", str(out), "--run-name", name, "--no-progress",
+            "--eval-episodes", "10", "--startup-timeout", "300", "--round-schedule", "adaptive"]
+    peak: dict[str, int] = {}
+    with LaunchedRun(args, out / name) as run:
+        deadline = time.monotonic() + 3600
+        while run.proc.poll() is None and time.monotonic() < deadline:
+            for proc, pid in run.pids().items():
+                kb = _hwm_kb(pid)
+                if kb is not None:
+                    peak[proc] = max(peak.get(proc, 0), kb)
+            time.sleep(0.1)  # a sampling period, not a wait for readiness
+        rc = run.wait(timeout=60)
+        if rc != 0:
+            raise RuntimeError(f"launch N = {n} failed:\n{run.output()[-3000:]}")
+    summary = json.loads((out / name / "summary.json").read_text())
+    agents = [kb / 1024.0 for p, kb in peak.items() if p.startswith("agent_")]
+    return {"n": n, "agents_sampled": len(agents), "agent_peak_mb_median": float(np.median(agents)),
+            "agent_peak_mb_max": float(max(agents)), "env_server_peak_mb": peak.get("env_server", 0) / 1024.0,
+            "total_peak_mb": float(sum(peak.values()) / 1024.0),
+            "startup_to_first_step_s": summary.get("startup_to_first_step_s"), "startup_s": summary.get("startup_s")}
+
+
+def render(data: dict) -> str:
+    rows = [[r["n"], f"{r['agent_peak_mb_median']:.1f}", f"{r['agent_peak_mb_max']:.1f}",
+             f"{r['env_server_peak_mb']:.1f}", f"{r['total_peak_mb']:.0f}",
+             "n/a" if r["startup_to_first_step_s"] is None else f"{r['startup_to_first_step_s']:.1f}"]
+            for r in data["runs"]]
+    return "\n".join([f"Command: `{data['command']}` (total {data['total_min']:.1f} min)", "",
+                      machine_line(data["machine"]), "",
+                      "An interpreter that only imports what an agent process imports: "
+                      f"{data['import_floor_mb']:.1f} MB resident.", "",
+                      md_table(["N", "agent process peak RSS, median [MB]", "max [MB]", "env server [MB]",
+                                "all processes [MB]", "spawn to first env step [s]"], rows)])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[10, 30, 60])
+    ap.add_argument("--quick", action="store_true", help="N = 4 only")
+    args = ap.parse_args()
+    start = time.perf_counter()
+    sizes = [4] if args.quick else args.sizes
+    with tempfile.TemporaryDirectory(prefix="bench_memory-") as d:
+        runs = []
+        for n in sizes:
+            runs.append(measure(Path(d), n))
+            print(json.dumps(runs[-1]), flush=True)
+    data = {"command": command_line(), "machine": machine_info(), "import_floor_mb": import_floor_mb(),
+            "runs": runs, "total_min": (time.perf_counter() - start) / 60}
+    publish(NAME, args.quick, data, render(data))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
