@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from agent_node.faults import FaultConfig
 from coordinator_free.graph import GRAPH_KINDS, Graph, build_graph, parse_edge_list
-from coordinator_free.params import AlgorithmParams
+from coordinator_free.params import PRESETS, AlgorithmParams
 
 
 class UserError(ValueError):
@@ -81,6 +81,10 @@ class RunConfig(BaseModel):
     """distributed: Algorithm 3 (one state machine per agent); centralized: the MOAC baseline."""
     seed: int = Field(0, ge=0)
     """Seed of every random stream (initial theta, actions, transitions, T-hat)."""
+    preset: Literal["default", "paper"] = "default"
+    """Named algorithm parameters (coordinator_free.params.PRESETS) under [params] and the flags: default = the
+    embedded defaults; paper = the algorithm as printed (constant eta_w, critic restarted from w = 0, Metropolis
+    averaging, no trust region, theta_T-hat as the policy). config.json shows the resolved values."""
     env: EnvConfig = EnvConfig()
     """The environment."""
     params: AlgorithmParams = AlgorithmParams()
@@ -131,6 +135,12 @@ def load_config(path: Path | None = None, overrides: dict | None = None) -> RunC
             section.update(value)
         else:
             data[key] = value
+    preset = data.get("preset", "default")
+    if preset not in PRESETS:
+        raise UserError(f"preset: must be one of {', '.join(PRESETS)}, got {preset!r}")
+    if not isinstance(data.get("params", {}), dict):
+        raise UserError("params must be a table")
+    data["params"] = {**PRESETS[preset], **data.get("params", {})}  # what is given explicitly wins over the preset
     try:
         return RunConfig.model_validate(data)
     except ValidationError as e:

@@ -279,8 +279,8 @@ def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | No
     if all(p.exists() for p in t_hat_files):
         theta_t_hat = np.stack([np.load(p) for p in t_hat_files])
         t_hat = json.loads(files.agent_summary(0).read_text())["t_hat"]
-    save_policy(files.policy, theta, cfg, theta_t_hat, t_hat)
-    evaluation = final_evaluation(env, theta, eval_episodes, cfg.seed + 1_000_003)
+    policy = save_policy(files.policy, theta, cfg, theta_t_hat, t_hat)
+    evaluation = final_evaluation(env, policy, eval_episodes, cfg.seed + 1_000_003)
     ready = json.loads(files.ready.read_text()) if files.ready.exists() else {}
     if wall_time_s is None:
         wall_time_s = float(json.loads(files.env_summary.read_text())["wall_time_s"])
@@ -297,6 +297,7 @@ def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | No
         "final_J": evaluation.get("mean"),
         "final_J_se": evaluation.get("stderr"),
         "final_eval": evaluation,
+        "final_policy": cfg.params.output_iterate,  # which iterate final_J scores (policy.npz theta)
         "run_dir": str(run_dir),
         "runtime": "zenoh",
         "startup_s": startup_s,

@@ -34,7 +34,13 @@ POLICY_FORMAT_VERSION = 1
 
 
 def save_policy(path: Path, theta: np.ndarray, cfg: RunConfig, theta_t_hat: np.ndarray | None = None,
-                t_hat: int | None = None) -> None:
+                t_hat: int | None = None) -> np.ndarray:
+    """policy.npz: `theta` is the run's policy, per params.output_iterate: the last iterate (default), or Algorithm 3's
+    output theta_T-hat (then the last iterate is kept as `theta_last`). Returns the policy that was saved as theta,
+    the one the final evaluation scores."""
+    uniform = cfg.params.output_iterate == "uniform"
+    if uniform and theta_t_hat is None:
+        raise ValueError("output_iterate = uniform but the run kept no uniform iterate")
     meta = {
         "format_version": POLICY_FORMAT_VERSION,
         "algorithm": cfg.algorithm,
@@ -44,14 +50,19 @@ def save_policy(path: Path, theta: np.ndarray, cfg: RunConfig, theta_t_hat: np.n
         "kappa": cfg.params.kappa,
         "iterations": cfg.params.iterations,
         "config_json": cfg.model_dump_json(),
+        "output_iterate": cfg.params.output_iterate,
     }
-    arrays = {"theta": np.asarray(theta, dtype=np.float64), "gamma": np.asarray(cfg.env.gamma, dtype=np.float64)}
+    policy = np.asarray(theta_t_hat if uniform else theta, dtype=np.float64)
+    arrays = {"theta": policy, "gamma": np.asarray(cfg.env.gamma, dtype=np.float64)}
+    if uniform:
+        arrays["theta_last"] = np.asarray(theta, dtype=np.float64)
     if theta_t_hat is not None:
         arrays["theta_t_hat"] = np.asarray(theta_t_hat, dtype=np.float64)
         arrays["t_hat"] = np.asarray(t_hat)
     buf = io.BytesIO()
     np.savez(buf, **arrays, **{k: np.asarray(v) for k, v in meta.items()})
     atomic_write(path, buf.getvalue())
+    return policy
 
 
 class MetricsWriter(JsonlWriter):
@@ -140,8 +151,8 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
     theta = engine.theta()
     t_hat_theta = engine.theta_at_t_hat()
     t_hat = engine.agents[0].t_hat if t_hat_theta is not None else None
-    save_policy(files.policy, theta, cfg, t_hat_theta, t_hat)
-    evaluation = final_evaluation(env, theta, eval_episodes, cfg.seed + 1_000_003)
+    policy = save_policy(files.policy, theta, cfg, t_hat_theta, t_hat)
+    evaluation = final_evaluation(env, policy, eval_episodes, cfg.seed + 1_000_003)
     summary = {
         "algorithm": cfg.algorithm,
         "seed": cfg.seed,
@@ -151,6 +162,7 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
         "final_J": evaluation.get("mean"),
         "final_J_se": evaluation.get("stderr"),
         "final_eval": evaluation,
+        "final_policy": cfg.params.output_iterate,  # which iterate final_J scores (policy.npz theta)
         "run_dir": str(run_dir),
     }
     atomic_write_json(files.summary, summary)

@@ -123,3 +123,21 @@ def test_user_errors_are_one_line_however_the_cli_starts(how, argv, tmp_path):
     assert proc.returncode == 2, proc.stderr
     err = proc.stderr.strip()
     assert err.startswith("momarl") and "\n" not in err and "Traceback" not in err, err
+
+
+def test_paper_preset_resolves_in_config_json_and_outputs_theta_t_hat(tmp_path):
+    """--preset paper: the resolved values in config.json, explicit flags win over the preset, and policy.npz's
+    theta is Algorithm 3's output theta_T-hat (the last iterate kept as theta_last), which final_J scores."""
+    assert main(["train", "--preset", "paper", "--eta-w-schedule", "visit_harmonic", "--agents", "3",
+                 "--iterations", "3", "--horizon", "3", "--actor-episodes", "2", "--critic-episodes", "2",
+                 "--out", str(tmp_path), "--run-name", "p", "--no-progress", "--eval-episodes", "5"]) == 0
+    cfg = json.loads((tmp_path / "p" / "config.json").read_text())
+    assert cfg["preset"] == "paper"
+    p = cfg["params"]
+    assert (p["critic_warm_start"], p["consensus_protocol"], p["max_policy_kl"], p["output_iterate"]) == \
+        (False, "metropolis", "off", "uniform")
+    assert p["eta_w_schedule"] == "visit_harmonic"  # the flag, not the preset's "constant"
+    z = np.load(tmp_path / "p" / "policy.npz")
+    assert np.array_equal(z["theta"], z["theta_t_hat"]) and "theta_last" in z.files
+    assert json.loads((tmp_path / "p" / "summary.json").read_text())["final_policy"] == "uniform"
+    assert load_config(None, {}).params.output_iterate == "last"  # the default preset keeps the last iterate
