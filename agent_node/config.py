@@ -98,6 +98,14 @@ class RunConfig(BaseModel):
     progress: bool = True
     """Show a progress bar."""
 
+    @model_validator(mode="after")
+    def _lambda_init_size(self) -> RunConfig:
+        m = len(self.env.bonuses)  # one objective per destination's bonus
+        if self.params.lambda_init is not None and len(self.params.lambda_init) != m:
+            raise ValueError(f"params.lambda_init has {len(self.params.lambda_init)} entries; the environment has "
+                             f"M = {m} objectives")
+        return self
+
     def resolved_run_name(self) -> str:
         if self.run_name:
             return self.run_name

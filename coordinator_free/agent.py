@@ -129,7 +129,7 @@ class DistributedAgent:
             (env_spec.n_local_states, env_spec.n_local_actions)
         )
         m = env_spec.n_objectives
-        self.lam = np.full(m, 1.0 / m)  # lambda_{i,0}
+        self.lam = params.initial_lambda(m)  # lambda_{i,0}
         self.t_hat = uniform_iterate(seed, params.iterations) if params.keep_uniform_iterate else None
         self.theta_at_t_hat: np.ndarray | None = None
         self.last_report: IterationReport | None = None

@@ -39,7 +39,7 @@ class CentralizedMOAC:
         init = agent_rng(seed, STREAM_AGENT_INIT, 2**31 + 1)
         self.theta = params.theta_init_std * init.standard_normal((n, s, a))
         self.critic = SparseLinearQ(env_spec.n_objectives)
-        self.lam = np.full(env_spec.n_objectives, 1.0 / env_spec.n_objectives)
+        self.lam = params.initial_lambda(env_spec.n_objectives)
         self._offsets = 1 + np.arange(n, dtype=np.int64) * (s * a)  # key 0 is the bias
         self.last_lambda_hat = self.lam.copy()
         self.last_g_sq_norm = 0.0

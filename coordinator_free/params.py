@@ -79,6 +79,11 @@ class AlgorithmParams:
     """Standard deviation of the Gaussian initial theta_{i,1} (Algorithm 3, line 2)."""
     keep_uniform_iterate: bool = True
     """Also keep theta at the iterate T-hat drawn uniformly from 1..T (Algorithm 3, line 17)."""
+    lambda_init: tuple[float, ...] | None = None
+    """lambda_{i,0}, the start of update (17) for every agent (and the centralized baseline): None = uniform 1/M;
+    a preference vector (M entries >= 0, summing to 1). With eta_lambda,t = 1/(t+1)^2 about half of it stays in
+    lambda_t for good (prod_t (1 - eta_lambda,t) = 1/2), so it steers a run toward a trade-off (momarl front
+    --steer preference)."""
     output_iterate: Literal["last", "uniform"] = "last"
     """Which iterate is the run's policy (policy.npz `theta`, final evaluation): last = theta_{T+1} after the
     last update; uniform = theta_{T-hat}, Algorithm 3's output (line 17; needs keep_uniform_iterate)."""
@@ -111,6 +116,10 @@ class AlgorithmParams:
         _check(self.relay_repeats >= 1, f"relay_repeats must be >= 1, got {self.relay_repeats}")
         _check(self.gram_solver in GRAM_SOLVERS, f"gram_solver must be one of {GRAM_SOLVERS}, got {self.gram_solver!r}")
         _check(self.theta_init_std >= 0.0, f"theta_init_std must be >= 0, got {self.theta_init_std}")
+        if self.lambda_init is not None:
+            lam = tuple(float(x) for x in self.lambda_init)
+            _check(len(lam) >= 1 and all(x >= 0.0 for x in lam) and abs(sum(lam) - 1.0) <= 1e-9,
+                   f"lambda_init must be non-negative and sum to 1, got {self.lambda_init}")
         _check(self.output_iterate in ("last", "uniform"),
                f"output_iterate must be 'last' or 'uniform', got {self.output_iterate!r}")
         _check(self.output_iterate == "last" or self.keep_uniform_iterate,
@@ -122,6 +131,15 @@ class AlgorithmParams:
         if name not in PRESETS:
             raise ValueError(f"preset must be one of {tuple(PRESETS)}, got {name!r}")
         return cls(**{**PRESETS[name], **overrides})
+
+    def initial_lambda(self, m: int):
+        """lambda_{i,0} as an (M,) array (uniform unless lambda_init is set)."""
+        import numpy as np
+
+        if self.lambda_init is None:
+            return np.full(m, 1.0 / m)
+        _check(len(self.lambda_init) == m, f"lambda_init has {len(self.lambda_init)} entries for M = {m} objectives")
+        return np.asarray(self.lambda_init, dtype=np.float64)
 
     @property
     def episodes(self) -> int:

@@ -107,6 +107,8 @@ def _kwargs_for(tp, default) -> dict:
         return {"choices": [str(a) for a in typing.get_args(tp)]}
     if origin is tuple:
         args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis and args[0] in (int, float):
+            return {"type": args[0], "nargs": "+"}
         if args and all(a is args[0] for a in args) and args[0] in (int, float):
             return {"type": args[0], "nargs": len(args)}
     return {"type": str}  # str, and unions such as Literal["inverse_square"] | float: pydantic validates
@@ -137,7 +139,8 @@ def _generated(section: tuple[str, ...], cls, skip: set[str] = frozenset()) -> l
             continue
         kw = _kwargs_for(tp, default)
         if "choices" not in kw and "action" not in kw:
-            kw["metavar"] = name.upper() if "nargs" not in kw else (name.upper(),) * kw["nargs"]
+            nargs = kw.get("nargs")
+            kw["metavar"] = (name.upper(),) * nargs if isinstance(nargs, int) else name.upper()
         kw["help"] = _help(docs.get(name, ""), default)
         out.append(Flag(path, (f"--{name.replace('_', '-')}", *ALIASES.get(path, ())), kw))
     return out

@@ -18,12 +18,13 @@ standard errors. The results go to DIR/NAME (DIR = --out, NAME = --run-name or f
 Reference point: each objective's "stay forever" value (launch.pareto.stay_forever_value), computed from the
 env of the run configuration; `--reference-point a,b,c` replaces it.
 
-Steering: the algorithm picks its own trade-off (lambda by the min-norm rule (15), starting from the uniform
-lambda_{i,0} inside coordinator_free), and nothing in the run configuration sets a preference. What the config
-does set are the seed and the initial policy theta_{i,1} ~ N(0, theta_init_std^2): `--steer init-spread` gives
-run k the spread theta_init_std * (init_std_max / theta_init_std)^(k / (K-1)) (geometric from the configured
-value up to --init-std-max), so runs start from near-uniform up to near-deterministic random policies and
-settle at different Pareto-stationary points; `--steer seeds` varies the seed only.
+Steering: the algorithm picks its own trade-off (lambda by the min-norm rule (15)), from lambda_{i,0} =
+params.lambda_init (uniform by default). `--steer preference` gives run k a preference vector lambda_init = w_k,
+the points of the simplex lattice with `--preference-divisions` D divisions taken in turn (K runs; with
+eta_lambda,t = 1/(t+1)^2 about half of lambda_{i,0} stays in lambda_t, so each run is pulled toward its w_k).
+`--steer init-spread` instead varies the initial policy theta_{i,1} ~ N(0, theta_init_std^2): run k gets the
+spread theta_init_std * (init_std_max / theta_init_std)^(k / (K-1)) (geometric from the configured value up to
+--init-std-max); `--steer seeds` varies the seed only. Every mode also gives run k the seed seed + k.
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ FRONT_JSON = "front.json"
 FRONT_PNG = "front.png"
 RUNS_SUBDIR = "runs"
 EXACT_MAX_AGENTS = 4
-STEER_MODES = ("init-spread", "seeds")
+STEER_MODES = ("preference", "init-spread", "seeds")
 REFERENCE_RULE = ("stay_forever: J^m of the policy that never moves, (1/N) sum_i r_i^m(s_0, stay) / (1 - gamma^m); "
                   "a run that collapses to standing still scores 0")
 
@@ -74,8 +75,11 @@ class FrontConfig:
     """K: number of trainings."""
     workers: int | None = None
     """W: worker processes (default min(K, CPU count))."""
-    steer: Literal["init-spread", "seeds"] = "init-spread"
-    """init-spread: seed + k and a geometric spread of theta_init_std; seeds: seed + k only."""
+    steer: Literal["preference", "init-spread", "seeds"] = "init-spread"
+    """preference: seed + k and lambda_init = the k-th simplex-lattice point; init-spread: seed + k and a geometric
+    spread of theta_init_std; seeds: seed + k only."""
+    preference_divisions: int = 4
+    """--steer preference: the lattice of preference vectors with entries j / D (D = this)."""
     init_std_max: float = 3.0
     """The largest theta_init_std of --steer init-spread (run K-1)."""
     eval_episodes: int = 500
@@ -100,17 +104,24 @@ class FrontConfig:
 
     def run_std(self, k: int) -> float:
         std0 = self.base.params.theta_init_std
-        if self.steer == "seeds" or self.runs == 1:
+        if self.steer != "init-spread" or self.runs == 1:
             return std0
         if std0 <= 0:
             return self.init_std_max * k / (self.runs - 1)
         return float(std0 * (self.init_std_max / std0) ** (k / (self.runs - 1)))
 
+    def run_preference(self, k: int) -> tuple[float, ...] | None:
+        if self.steer != "preference":
+            return self.base.params.lambda_init
+        lattice = simplex_lattice(len(self.base.env.bonuses), self.preference_divisions)
+        return tuple(float(x) for x in lattice[k % len(lattice)])
+
     def run_configs(self) -> list[RunConfig]:
         out = []
         for k in range(self.runs):
             seed = self.base.seed + k
-            params = dataclasses.replace(self.base.params, theta_init_std=self.run_std(k))
+            params = dataclasses.replace(self.base.params, theta_init_std=self.run_std(k),
+                                         lambda_init=self.run_preference(k))
             out.append(self.base.model_copy(update={
                 "seed": seed, "params": params, "out": self.front_dir() / RUNS_SUBDIR,
                 "run_name": f"run{k:02d}-s{seed}", "progress": False}))
@@ -129,9 +140,12 @@ def add_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--workers", type=int, default=None, metavar="W",
                    help="worker processes (default min(K, CPU count))")
     g.add_argument("--steer", choices=STEER_MODES, default="init-spread",
-                   help="init-spread: seed + k and theta_init_std spread geometrically up to --init-std-max; "
+                   help="preference: seed + k and a preference vector lambda_init per run (simplex lattice); "
+                        "init-spread: seed + k and theta_init_std spread geometrically up to --init-std-max; "
                         "seeds: seed + k only (default init-spread)")
     g.add_argument("--init-std-max", type=float, default=3.0, help="largest theta_init_std of init-spread (3.0)")
+    g.add_argument("--preference-divisions", type=int, default=4, metavar="D",
+                   help="--steer preference: preference vectors with entries j / D, taken in turn (default 4)")
     g.add_argument("--front-episodes", type=int, default=2000,
                    help="Monte Carlo episodes per policy when N > 4 (default 2000)")
     g.add_argument("--eu-divisions", type=int, default=10,
@@ -156,7 +170,8 @@ def config_from_args(args) -> FrontConfig:
     from .flags import check_eval_episodes, load_run_config
 
     return FrontConfig(base=load_run_config(args), runs=args.runs, workers=args.workers, steer=args.steer,
-                       init_std_max=args.init_std_max, eval_episodes=check_eval_episodes(args),
+                       init_std_max=args.init_std_max, preference_divisions=args.preference_divisions,
+                       eval_episodes=check_eval_episodes(args),
                        front_episodes=args.front_episodes, eu_divisions=args.eu_divisions,
                        reference_point=_parse_reference(args.reference_point))
 
@@ -172,6 +187,8 @@ def validate(cfg: FrontConfig) -> None:
         raise UserError(f"--steer must be one of {', '.join(STEER_MODES)}, got {cfg.steer!r}")
     if not (math.isfinite(cfg.init_std_max) and cfg.init_std_max >= 0):
         raise UserError(f"--init-std-max must be a finite number >= 0, got {cfg.init_std_max}")
+    if cfg.preference_divisions < 1:
+        raise UserError(f"--preference-divisions must be >= 1, got {cfg.preference_divisions}")
     if cfg.front_episodes < 2:
         raise UserError(f"--front-episodes must be >= 2 (standard errors), got {cfg.front_episodes}")
     if cfg.eu_divisions < 1:
@@ -426,7 +443,7 @@ def run_front(cfg: FrontConfig, log=print) -> dict:
         tb.close()
     front["reference_point_rule"] = rule
     front["steering"] = {"mode": cfg.steer, "theta_init_std": [c.params.theta_init_std for c in configs],
-                         "seeds": [c.seed for c in configs]}
+                         "lambda_init": [c.params.lambda_init for c in configs], "seeds": [c.seed for c in configs]}
     front["runs"] = cfg.runs
     front["config"] = json.loads(cfg.base.model_dump_json())
     from agent_node.rundir import atomic_write_json
