@@ -39,6 +39,9 @@ from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
+from agent_node.rundir import RunDir
+from coordinator_free.graph import build_graph, parse_edge_list
+
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
 KINDS = ("dropped", "late", "duplicated", "partitioned")
@@ -151,8 +154,6 @@ class TextScan:
 # ============================================================================ graph and layout
 def graph_of(config: dict, run_dir: Path):
     """The communication graph of a run's config dict (coordinator_free.graph), or None if it cannot be built."""
-    from coordinator_free.graph import build_graph, parse_edge_list
-
     env = config.get("env") or {}
     n, kind = int(env.get("n_agents", 0) or 0), env.get("graph", "ring")
     if n < 1:
@@ -274,14 +275,15 @@ class RunReader:
         self.graph = None
         self.n = 0
         self.positions: list = []
-        self._cfg_json = JsonFile(self.run_dir / "config.json")
-        self._run_cfg_json = JsonFile(self.run_dir / "run_config.json")
-        self._summary = JsonFile(self.run_dir / "summary.json")
-        self._env_summary = JsonFile(self.run_dir / "env_server.summary.json")
-        self._ready = JsonFile(self.run_dir / "ready.json")
-        self._metrics = JsonLines(self.run_dir / "metrics.jsonl")
-        self._faults = JsonLines(self.run_dir / "faults.jsonl")
-        self._env = JsonLines(self.run_dir / "env_metrics.jsonl")
+        f = self.files = RunDir(self.run_dir)
+        self._cfg_json = JsonFile(f.config)
+        self._run_cfg_json = JsonFile(f.run_config)
+        self._summary = JsonFile(f.summary)
+        self._env_summary = JsonFile(f.env_summary)
+        self._ready = JsonFile(f.ready)
+        self._metrics = JsonLines(f.metrics)
+        self._faults = JsonLines(f.faults)
+        self._env = JsonLines(f.env_metrics)
         self._reset_data()
 
     def _reset_data(self) -> None:
@@ -308,7 +310,7 @@ class RunReader:
         self.config = {k: v for k, v in cfg.items() if k != "network"}
         multi = rc is not None
         if multi:
-            launched = (self.run_dir / "pids.json").exists() or (self.run_dir / "logs").is_dir()
+            launched = self.files.pids.exists() or self.files.logs.is_dir()
             self.kind = "launch" if launched else "compose"
         else:
             self.kind = "train"
@@ -318,13 +320,13 @@ class RunReader:
         edges = self.graph.edges if self.graph is not None else ()
         self.positions = layout(env.get("graph", "ring"), self.n, edges, env) if self.n else []
         if multi:
-            a = self.run_dir / "agents"
+            f = self.files
             self.reports = [{} for _ in range(self.n)]
             self.agent_faults = [{} for _ in range(self.n)]
-            self.agent_lines = [JsonLines(a / f"agent_{i}.jsonl") for i in range(self.n)]
-            self.agent_fault_lines = [JsonLines(a / f"faults_{i}.jsonl") for i in range(self.n)]
-            self.agent_summaries = [JsonFile(a / f"agent_{i}.summary.json") for i in range(self.n)]
-            self.agent_ready_logs = [TextScan(self.run_dir / "logs" / f"agent_{i}.log", b"ready after")
+            self.agent_lines = [JsonLines(f.agent_report(i)) for i in range(self.n)]
+            self.agent_fault_lines = [JsonLines(f.agent_faults(i)) for i in range(self.n)]
+            self.agent_summaries = [JsonFile(f.agent_summary(i)) for i in range(self.n)]
+            self.agent_ready_logs = [TextScan(f.process_log(f"agent_{i}"), b"ready after")
                                      for i in range(self.n)]
         return True
 
@@ -336,7 +338,7 @@ class RunReader:
             return False
         changed |= not had_config
         if self.kind == "launch" or self.kind == "compose":
-            if self.kind == "compose" and ((self.run_dir / "pids.json").exists() or (self.run_dir / "logs").is_dir()):
+            if self.kind == "compose" and (self.files.pids.exists() or self.files.logs.is_dir()):
                 self.kind = "launch"
             changed |= self._poll_multi()
         else:

@@ -47,7 +47,7 @@ class RunMetrics:
 
 
 def _run_identity(run_dir: Path) -> tuple[str, int | str]:
-    cfg_path = run_dir / "config.json"
+    cfg_path = RunDir(run_dir).config
     try:
         cfg = json.loads(cfg_path.read_text())
         return str(cfg.get("algorithm", "?")), cfg.get("seed", "?")

@@ -29,6 +29,8 @@ import os
 import uuid
 from pathlib import Path
 
+from agent_node.rundir import RunDir
+
 PROGRESS_CSV = "progress.csv"
 HPARAMS_TAG = "hyperparameters"
 
@@ -162,11 +164,12 @@ class RunLogs:
         self.last_t = None if fresh else _last_t(csv_path)
         self.tb = TensorBoardLog(self.run_dir)
         self.csv = ProgressCsv(csv_path)
-        for name in ("config.json", "run_config.json"):  # train; launch / compose
+        files = RunDir(self.run_dir)
+        for path in (files.config, files.run_config):  # train; launch / compose
             if config is not None:
                 break
             try:
-                config = json.loads((self.run_dir / name).read_text())
+                config = json.loads(path.read_text())
             except (OSError, ValueError):
                 config = None
         if fresh and isinstance(config, dict):
