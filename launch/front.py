@@ -48,7 +48,11 @@ from typing import Literal
 import numpy as np
 
 from agent_node.config import RunConfig, UserError
+from agent_node.rundir import RunDir, atomic_write_json
+from env_server.factory import build_env
 
+from .evaluate import exact_evaluation, monte_carlo
+from .flags import add_train_flags, check_eval_episodes, load_run_config
 from .pareto import (
     ReferencePointError,
     expected_utility,
@@ -57,6 +61,8 @@ from .pareto import (
     simplex_lattice,
     stay_forever_value,
 )
+from .run import train
+from .tblog import TensorBoardLog
 
 FRONT_JSON = "front.json"
 FRONT_PNG = "front.png"
@@ -132,8 +138,6 @@ class FrontConfig:
 
 def add_flags(parser: argparse.ArgumentParser) -> None:
     """The train flags plus the front's own."""
-    from .flags import add_train_flags
-
     add_train_flags(parser)
     g = parser.add_argument_group("front")
     g.add_argument("--runs", type=int, default=8, metavar="K", help="number of trainings (default 8)")
@@ -167,8 +171,6 @@ def _parse_reference(text: str | None) -> tuple[float, ...] | None:
 
 
 def config_from_args(args) -> FrontConfig:
-    from .flags import check_eval_episodes, load_run_config
-
     return FrontConfig(base=load_run_config(args), runs=args.runs, workers=args.workers, steer=args.steer,
                        init_std_max=args.init_std_max, preference_divisions=args.preference_divisions,
                        eval_episodes=check_eval_episodes(args),
@@ -227,8 +229,6 @@ def _init_worker(q) -> None:
 
 def evaluate_theta(env, theta: np.ndarray, episodes: int, seed: int) -> dict:
     """Exact J^m for N <= 4, else Monte Carlo mean and standard error."""
-    from .evaluate import exact_evaluation, monte_carlo
-
     if theta.shape[0] <= EXACT_MAX_AGENTS:
         ex = exact_evaluation(env, theta)
         return {"evaluation": "exact", "J": ex["J"], "J_se": None,
@@ -238,9 +238,6 @@ def evaluate_theta(env, theta: np.ndarray, episodes: int, seed: int) -> dict:
 
 
 def _train_and_evaluate(job: dict) -> dict:
-    from env_server.factory import build_env
-
-    from .run import train
 
     cfg = RunConfig.model_validate_json(job["config"])
     q = _progress_queue
@@ -251,7 +248,7 @@ def _train_and_evaluate(job: dict) -> dict:
 
     summary = train(cfg, on_iteration=tick, eval_episodes=job["eval_episodes"], log=lambda *_a, **_k: None)
     run_dir = Path(summary["run_dir"])
-    with np.load(run_dir / "policy.npz", allow_pickle=False) as z:
+    with np.load(RunDir(run_dir).policy, allow_pickle=False) as z:
         theta = np.asarray(z["theta"], dtype=np.float64)
     ev = evaluate_theta(build_env(cfg.env), theta, job["front_episodes"], job["front_seed"])
     return {"k": job["k"], "run_dir": str(run_dir), "seed": cfg.seed,
@@ -333,7 +330,7 @@ def build_front(results: list[dict], reference_point, eu_divisions: int, front_d
 
     def entry(r: dict) -> dict:
         e = {"J": [float(x) for x in r["J"]],
-             "policy": os.path.relpath(Path(r["run_dir"]) / "policy.npz", front_dir),
+             "policy": os.path.relpath(RunDir(r["run_dir"]).policy, front_dir),
              "seed": r["seed"], "theta_init_std": r["theta_init_std"]}
         if r.get("J_se") is not None:
             e["J_se"] = [float(x) for x in r["J_se"]]
@@ -407,7 +404,6 @@ def plot_front(front: dict, path: Path) -> None:
 def _reference_point(cfg: FrontConfig) -> tuple[list[float], str]:
     if cfg.reference_point is not None:
         return [float(x) for x in cfg.reference_point], "given (--reference-point)"
-    from env_server.factory import build_env
 
     return stay_forever_value(build_env(cfg.base.env)).tolist(), REFERENCE_RULE
 
@@ -422,8 +418,6 @@ def run_front(cfg: FrontConfig, log=print) -> dict:
     jobs = [{"k": k, "config": c.model_dump_json(), "eval_episodes": cfg.eval_episodes,
              "front_episodes": cfg.front_episodes, "front_seed": cfg.front_seed} for k, c in enumerate(configs)]
     log(f"front directory: {front_dir} ({cfg.runs} runs, steering {cfg.steer})")
-    from .tblog import TensorBoardLog
-
     tb = TensorBoardLog(front_dir)
     results: list[dict] = []
 
@@ -446,8 +440,6 @@ def run_front(cfg: FrontConfig, log=print) -> dict:
                          "lambda_init": [c.params.lambda_init for c in configs], "seeds": [c.seed for c in configs]}
     front["runs"] = cfg.runs
     front["config"] = json.loads(cfg.base.model_dump_json())
-    from agent_node.rundir import atomic_write_json
-
     plot_front(front, front_dir / FRONT_PNG)
     atomic_write_json(front_dir / FRONT_JSON, front)
     return front
