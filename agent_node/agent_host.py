@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -36,6 +38,7 @@ from .faults import FaultConfig, FaultModel, OverrideWatcher
 from .links import FaultyLinks, Links, Message, MonotonicClock, Route
 from .netconfig import Deadlines, RunFile
 from .receive import Peers, Receiver
+from .resume import version_stamp
 from .rundir import JsonlWriter, RunDir, atomic_save_npy, atomic_write, atomic_write_json, read_jsonl
 from .runtime import (
     EXIT_CONFIG,
@@ -53,6 +56,14 @@ MAX_FUTURE_NB = 4096  # buffered future-round neighbour messages (all senders); 
 MAX_FUTURE_OBS = 64
 
 
+class EnvRestarted(Exception):
+    """A restarted env server's token names an iteration this agent must redo (AgentHost rolls back)."""
+
+
+def _never(t: int) -> bool:
+    return False
+
+
 class EnvClient:
     """The agent's side of the env protocol: one act message per EnvRequest, the obs reply of the same (t, h)."""
 
@@ -64,7 +75,12 @@ class EnvClient:
         self.obs_buf = RoundBuffer(MAX_FUTURE_OBS, passed=(0, 0))  # env messages by (t, h); one sender
         self.rtts: list[float] = []
         self.last_reply_at: float | None = None  # when the last reply came (the slot base of the rounds after it)
+        self.restart_due: Callable[[int], bool] = _never  # t -> a restarted env server redoes t or earlier
         receiver.handlers["obs"] = self.on_obs
+
+    def reset(self, passed: tuple) -> None:
+        """A roll back: forget every observation; those after `passed` come again."""
+        self.obs_buf = RoundBuffer(MAX_FUTURE_OBS, passed=passed)
 
     def on_obs(self, m: Message) -> None:
         if P.parse_env_key(m.key, self.run, "obs") != self.i:
@@ -87,9 +103,13 @@ class EnvClient:
         deadline = start + (self.dl.startup_timeout_s + self.dl.env_reply_s if first else self.dl.env_reply_s)
         pos = (req.t, req.h)
         while not self.obs_buf.get(pos):
-            if not self.peers.env_alive:
-                raise ProcessFailure(f"agent {self.i}: the env server left during iteration {req.t} step {req.h}",
-                                     EXIT_ENV)
+            if self.restart_due(req.t):
+                raise EnvRestarted
+            if not self.peers.env_alive:  # wait for a restarted env server (launcher --restarts, compose restart)
+                if self.receiver.wait_until(lambda: self.restart_due(req.t), clock.now() + self.dl.env_return_s):
+                    raise EnvRestarted
+                raise ProcessFailure(f"agent {self.i}: the env server left during iteration {req.t} step {req.h} "
+                                     f"and no restarted one came within {self.dl.env_return_s:.1f} s", EXIT_ENV)
             if not self.receiver.pump(deadline):
                 raise ProcessFailure(f"agent {self.i}: no env server reply for iteration {req.t} step {req.h} "
                                      f"within {deadline - start:.1f} s", EXIT_ENV)
@@ -141,7 +161,14 @@ class RoundScheduler:
         self.waits: list[float] = []
         self.slot_base: float | None = None
         self.k = 0  # rounds so far in this iteration
+        self.restart_due: Callable[[int], bool] = _never  # t -> a restarted env server redoes t or earlier
         receiver.handlers["nb"] = self.on_nb
+
+    def reset(self, passed: tuple) -> None:
+        """A roll back: forget every neighbour message; those after `passed` come again."""
+        self.nb_buf = RoundBuffer(MAX_FUTURE_NB, passed=passed)
+        self.arrived, self.newest_from, self.late, self.used = {}, {}, {}, {}
+        self.lag, self.slot_base, self.k = 0.0, None, 0
 
     def _group(self, t: int, phase: str, rnd: int) -> tuple | None:
         g = self.schedule.absorb_group(phase, rnd)
@@ -208,6 +235,8 @@ class RoundScheduler:
         self.k += 1
 
         def waiting() -> list[int]:
+            if self.restart_due(req.t):
+                return []  # a restarted env server redoes this iteration: stop waiting (raised below)
             slot = self.nb_buf.get(pos)
             return [j for j in self.neighbours if j not in slot and self.peers.takes_part(j, req.t)
                     and not (self.adaptive and self.newest_from.get(j, ()) > pos)]
@@ -217,6 +246,8 @@ class RoundScheduler:
                 pass
         else:
             self.receiver.wait_until(lambda: not waiting(), lockstep_deadline)
+        if self.restart_due(req.t):
+            raise EnvRestarted
         closed = self.links.clock.now()
         self.waits.append(closed - start)
         slot = self.nb_buf.take(pos)
@@ -287,6 +318,15 @@ class AgentHost:
         self.rejoined_at: int | None = None
         self.skipped: list[int] = []
         self.tokens: list = []
+        # Crash and restart of the env server (docs/PROTOCOL.md): the states after the last two completed
+        # iterations (t -> {"t", "state", "report", "fault_line"}), the restart number of the env server this agent
+        # works with, and the output lines of the last completed iteration, written once the env server has
+        # started the next one (then no restart can redo it).
+        self.snaps: dict[int, dict] = {}
+        self.env_k = 0
+        self.unconfirmed: tuple[int, list] | None = None
+        self.first_requests: set[int] = {1}  # iterations whose s_0 request may wait for a start-up
+        self.env.restart_due = self.rounds.restart_due = self._restart_due
 
     def _fault_model(self, faults: FaultConfig) -> FaultModel | None:
         return FaultModel(faults, self.cfg.env.n_agents, self.graph.edges) if faults.active else None
@@ -298,8 +338,10 @@ class AgentHost:
         req = next(gen)
         while True:
             if isinstance(req, EnvRequest):
-                resp = self.env.request(req, first=req.h < 0 and req.t in (1, self.rejoined_at))
+                resp = self.env.request(req, first=req.h < 0 and req.t in self.first_requests)
                 self.rounds.slot_base = self.env.last_reply_at
+                if req.h < 0:
+                    self._confirm()  # the env server has started t: no restart redoes t - 1 any more
             else:
                 resp = self.rounds.round(req)
             try:
@@ -346,8 +388,61 @@ class AgentHost:
         self.log.info("iteration %d: fault override version %d applied", t, ov.version)
 
     def _checkpoint_bytes(self, t: int, report: dict | None, fault_line: dict | None) -> bytes:
-        return encode_checkpoint(self.rid, self.i, t, self.agent.checkpoint(), report, fault_line,
-                                 self.overrides.version)
+        """The state after t (kept in memory too) and the one after t - 1 ("prev"): a restarted env server or a
+        resumed run may redo either iteration's successor."""
+        snap = {"t": t, "state": self.agent.checkpoint(), "report": report, "fault_line": fault_line}
+        self.snaps = {k: v for k, v in self.snaps.items() if k == t - 1}
+        self.snaps[t] = snap
+        return encode_checkpoint(self.rid, self.i, t, snap["state"], report, fault_line, self.overrides.version,
+                                 {"prev": self.snaps.get(t - 1), "env_restart": self.env_k, "version": version_stamp()})
+
+    # ------------------------------------------------------------------ the env server restarted
+    def _restart_due(self, t: int) -> bool:
+        tok = self.peers.env_newest()
+        return tok is not None and tok.restart > self.env_k and tok.t_from <= t
+
+    def _confirm(self) -> None:
+        """The output lines of the last completed iteration go to disk."""
+        if self.unconfirmed is not None:
+            for writer, rec in self.unconfirmed[1]:
+                self.persister.line(writer, rec)
+            self.unconfirmed = None
+
+    def _durable(self) -> None:
+        """Wait until everything queued for the writer thread (this iteration's checkpoint) is on disk."""
+        done = threading.Event()
+
+        class _Mark:
+            def write(self, _rec):
+                done.set()
+
+        self.persister.line(_Mark(), {})
+        if not done.wait(self.dl.startup_timeout_s):
+            raise ProcessFailure(f"agent {self.i}: the checkpoint was not written within {self.dl.startup_timeout_s} s",
+                                 EXIT_ERROR)
+        self.persister.check()
+
+    def _roll_back(self) -> int:
+        """A restarted env server redoes iteration r: back to the state after r - 1 (docs/PROTOCOL.md)."""
+        tok = self.peers.env_newest()
+        r = tok.t_from
+        snap = self.snaps.get(r - 1)
+        if snap is None:
+            raise ProcessFailure(f"agent {self.i}: the env server restarted from iteration {r}, but this agent holds "
+                                 f"its state after iterations {sorted(self.snaps)} only", EXIT_ENV)
+        self.agent.restore(snap["state"])
+        self.env_k = tok.restart
+        self.snaps = {k: v for k, v in self.snaps.items() if k <= r - 1}
+        if self.unconfirmed is not None and self.unconfirmed[0] >= r:
+            self.unconfirmed = None  # redone: its lines are written after the redo
+        self.env.reset((r - 1, self.cfg.params.horizon))
+        self.rounds.reset((r - 1, PHASE_AFTER_LAST, 0))
+        if self.fault_model is not None:
+            self.fault_model.take_tally()
+        self.first_requests.add(r)
+        self.log.warning("the env server restarted (restart %d): redoing iteration %d from the state after %d",
+                         tok.restart, r, r - 1)
+        return r
 
     def skip(self, reports: JsonlWriter, ts) -> None:
         for t in ts:
@@ -368,6 +463,8 @@ class AgentHost:
             if ck is None:
                 self._declare("alive")
                 self.wait_for_peers()
+                tok = self.peers.env_newest()
+                self.env_k = tok.restart if tok is not None else 0
                 atomic_write(self.ckpt_path, self._checkpoint_bytes(0, None, None))  # a restart always finds one
                 self._declare("ready")
                 first_t = 1
@@ -375,8 +472,14 @@ class AgentHost:
                 first_t = Rejoin(self, reports, fault_log).run(ck)
             self.startup_s = self._now() - t0
             self.log.info("ready after %.3f s (neighbours %s)", self.startup_s, list(self.neighbours))
-            for t in range(first_t or self.cfg.params.iterations + 1, self.cfg.params.iterations + 1):
-                self._run_iteration(t, reports, fault_log)
+            t = first_t or self.cfg.params.iterations + 1
+            while t <= self.cfg.params.iterations:
+                try:
+                    self._run_iteration(t, reports, fault_log)
+                    t += 1
+                except EnvRestarted:
+                    t = self._roll_back()
+            self._confirm()
             self.links.flush()  # delayed copies still due go out before this agent says it is done
             atomic_save_npy(self.files.agent_theta(self.i), self.agent.theta)
             if self.agent.theta_at_t_hat is not None:
@@ -405,12 +508,12 @@ class AgentHost:
         fault_line = None
         if self.fault_model is not None:
             fault_line = {"t": t, "agent": self.i, **self.fault_model.take_tally().to_json()}
-        # checkpoint first: a report line on disk always has its checkpoint (a restart re-adds a lost line)
+        # The checkpoint is on disk before the next iteration's first request (so the env server's checkpoint of
+        # that iteration names a state every agent holds); the lines follow once the env server has started the
+        # next iteration (a restarted one redoes at most the one it was in). A restart re-adds a lost line.
         self.persister.checkpoint(self.ckpt_path, self._checkpoint_bytes(t, rec, fault_line))
-        if fault_line is not None:
-            self.persister.line(fault_log, fault_line)
-        self.persister.line(reports, rec)
-        self.persister.check()
+        self._durable()
+        self.unconfirmed = (t, ([(fault_log, fault_line)] if fault_line is not None else []) + [(reports, rec)])
 
     def _write_summary(self, t0: float) -> None:
         totals = self.counters.total()
@@ -448,11 +551,30 @@ class AgentHost:
 class Rejoin:
     """A restarted agent: restore the checkpoint, find the iteration the run is at, skip to the next-but-one.
 
+    Or, when the env server was restarted since this checkpoint (its token's restart number is higher than the
+    one the checkpoint names) and redoes an iteration r whose predecessor's state the checkpoint holds (its own or
+    its "prev"): every process of the run was restarted (`momarl launch --resume`, compose restart policies), and
+    this agent takes part from r like a first process, from the state after r - 1 (`_redo`).
+
     run(ck) returns the iteration to take part from (its liveliness token declared), or None if the run has no
     iteration left for this agent (docs/PROTOCOL.md, "Crash and restart")."""
 
     def __init__(self, host: AgentHost, reports: JsonlWriter, fault_log: JsonlWriter):
         self.host, self.reports, self.fault_log = host, reports, fault_log
+
+    def _readd(self, ck: dict, upto: int) -> int:
+        """Re-add the report (and fault) lines of the checkpoint's iterations <= upto that the kill lost (they go to
+        disk after the checkpoint); returns the last iteration with a report line."""
+        h = self.host
+        last = max((int(r["t"]) for r in read_jsonl(self.reports.path)), default=0)
+        for snap in (ck.get("prev"), ck):
+            if snap is None or not last < int(snap["t"]) <= upto or snap.get("report") is None:
+                continue
+            if snap.get("fault_line") is not None:
+                h.persister.line(self.fault_log, snap["fault_line"])
+            h.persister.line(self.reports, snap["report"])
+            last = int(snap["t"])
+        return last
 
     def _restore(self, ck: dict) -> int:
         """Restore the state; returns the last iteration with a report line (re-adding one lost by the kill)."""
@@ -460,14 +582,31 @@ class Rejoin:
         c = int(ck["t"])
         h.agent.restore(ck["state"])
         h.restored_from = c
-        last = max((int(r["t"]) for r in read_jsonl(self.reports.path)), default=0)
-        if c > last and ck.get("report") is not None:  # killed between the checkpoint and its report line
-            if ck.get("fault_line") is not None:
-                h.persister.line(self.fault_log, ck["fault_line"])
-            h.persister.line(self.reports, ck["report"])
-            last = c
+        h.snaps = {k: v for k, v in ((int(x["t"]), x) for x in (ck.get("prev"), ck) if x is not None)}
+        last = self._readd(ck, c)
         h.log.warning("restarted: restored the checkpoint of iteration %d", c)
         return last
+
+    def _redo(self, ck: dict, tok: P.LiveToken) -> int | None:
+        """The env server was restarted too and redoes iteration r = tok.t_from: take part from r, from the state
+        after r - 1 (None if the checkpoint does not hold it)."""
+        h = self.host
+        r = tok.t_from
+        snap = next((x for x in (ck, ck.get("prev")) if x is not None and int(x["t"]) == r - 1), None)
+        if snap is None:
+            return None
+        h.agent.restore(snap["state"])
+        h.restored_from = r - 1
+        self._readd(ck, r - 1)
+        h.snaps = {r - 1: snap}
+        h.env_k = tok.restart
+        h.first_requests.add(r)
+        h._declare("alive")
+        h.wait_for_peers()
+        h._declare("ready")
+        h.log.warning("restarted with the env server (restart %d): redoing from iteration %d, the state after %d "
+                      "restored", tok.restart, r, r - 1)
+        return r
 
     def _run_over(self) -> bool:  # the env server has stepped its last iteration (then it declares done/env)
         return self.host.peers.env_done_seen or self.host.files.env_summary.exists()
@@ -475,6 +614,20 @@ class Rejoin:
     def run(self, ck: dict) -> int | None:
         h = self.host
         iterations = h.cfg.params.iterations
+        if ck.get("version", version_stamp()) != version_stamp():
+            raise ProcessFailure(f"agent {h.i}: checkpoint {h.ckpt_path} was written by {ck['version']}, this is "
+                                 f"{version_stamp()}", EXIT_CONFIG)
+        if not self._run_over():
+            # the env server (a restarted one names the iteration to redo); not long if this agent had finished
+            wait = h.dl.startup_timeout_s if int(ck["t"]) < iterations else min(h.dl.startup_timeout_s, 5.0)
+            h.receiver.wait_until(lambda: h.peers.env_alive or self._run_over(), h._now() + wait)
+            tok = h.peers.env_newest()
+            if tok is not None and not self._run_over():
+                if tok.restart > int(ck.get("env_restart", 0)):
+                    r = self._redo(ck, tok)
+                    if r is not None:
+                        return r
+                h.env_k = tok.restart
         last = self._restore(ck)
 
         def finished() -> None:

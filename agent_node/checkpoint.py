@@ -25,9 +25,11 @@ CHECKPOINT_FORMAT = 1
 
 
 def encode_checkpoint(run_id: str, agent_id: int, t: int, state: dict, report: dict | None,
-                      fault_line: dict | None, override_version: int) -> bytes:
+                      fault_line: dict | None, override_version: int, extra: dict | None = None) -> bytes:
+    """extra: further keys (the agent host's "prev" checkpoint and "env_restart", agent_node.agent_host)."""
     return wire.pack({"format": CHECKPOINT_FORMAT, "run_id": run_id, "agent": agent_id, "t": t, "state": state,
-                      "report": report, "fault_line": fault_line, "override_version": override_version})
+                      "report": report, "fault_line": fault_line, "override_version": override_version,
+                      **(extra or {})})
 
 
 def load_checkpoint(path: Path, run_id: str, agent_id: int) -> dict | None:

@@ -57,6 +57,10 @@ class Deadlines(BaseModel):
     the launcher: longest wait for the whole run to be ready."""
     idle_timeout_s: float = Field(600.0, gt=0)
     """Env server: longest time without any valid action (e.g. all agents gone); then it exits with an error."""
+    env_return_timeout_s: float | None = Field(None, gt=0)
+    """Agent: after the env server left, longest wait for a restarted one (`--restarts`, compose's restart policy;
+    its liveliness token names the iteration every agent redoes), then it exits with an error. None:
+    startup_timeout_s."""
     round_schedule: Literal["adaptive", "lockstep"] = "adaptive"
     """Agent: when a neighbour round closes (docs/PROTOCOL.md, "Deadlines"). adaptive: at a deadline per link that
     follows the measured arrival times (RFC 6298: smoothed delay + 4 x its variation, doubled after a miss), and a
@@ -76,6 +80,10 @@ class Deadlines(BaseModel):
         if self.adaptive_min_ms / 1000.0 > self.neighbour_round_timeout_s:
             raise ValueError("adaptive_min_ms must not exceed neighbour_round_timeout_s")
         return self
+
+    @property
+    def env_return_s(self) -> float:
+        return self.env_return_timeout_s if self.env_return_timeout_s is not None else self.startup_timeout_s
 
     @property
     def env_reply_s(self) -> float:

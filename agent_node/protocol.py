@@ -63,6 +63,8 @@ class LiveToken:
 
     alive/env, alive/agent/<i>      the process is up (an agent's first process: from iteration 1)
     alive/agent/<i>/from/<t>        a restarted agent i, taking part again from iteration t
+    alive/env/from/<t>/restart/<k>  the env server's k-th restart (k >= 1): every agent redoes iteration t from its
+                                    state after t - 1 (docs/PROTOCOL.md, "Crash and restart")
     ready/agent/<i>                 agent i sees its neighbours and the env server (the start barrier)
     done/env, done/agent/<i>        the process has sent everything it had to send (end of run)
     """
@@ -70,14 +72,19 @@ class LiveToken:
     state: Literal["alive", "ready", "done"]
     agent: int | None  # None: the env server
     t_from: int = 1
+    restart: int = 0  # the env server's restarts (0: its first process)
 
     @property
     def name(self) -> str:
         return "env" if self.agent is None else f"agent/{self.agent}"
 
 
-def live_key(run: str, state: str, agent: int | None = None, t_from: int = 1) -> str:
+def live_key(run: str, state: str, agent: int | None = None, t_from: int = 1, restart: int = 0) -> str:
     who = "env" if agent is None else f"agent/{agent}"
+    if restart:
+        if agent is not None or state != "alive":
+            raise ValueError("only the env server's alive token names a restart")
+        return f"momarl/{run}/alive/env/from/{t_from}/restart/{restart}"
     tail = f"/from/{t_from}" if t_from != 1 else ""
     return f"momarl/{run}/{state}/{who}{tail}"
 
@@ -91,6 +98,9 @@ def parse_live_key(key: str, run: str) -> LiveToken | None:
     if rest == ["env"]:
         return LiveToken(state, None) if state != "ready" else None
     try:
+        if len(rest) == 5 and rest[0] == "env" and rest[1] == "from" and rest[3] == "restart" and state == "alive":
+            t_from, restart = int(rest[2]), int(rest[4])
+            return LiveToken(state, None, t_from, restart) if t_from >= 1 and restart >= 1 else None
         if len(rest) == 2 and rest[0] == "agent":
             return LiveToken(state, int(rest[1]))
         if len(rest) == 4 and rest[0] == "agent" and rest[2] == "from" and state == "alive":

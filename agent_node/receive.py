@@ -21,7 +21,8 @@ class Peers:
 
     An agent takes part in iteration t if one of its alive tokens says so: its first process declares
     alive/agent/<i> (from iteration 1), a restarted one alive/agent/<i>/from/<t>. A token disappears when its
-    process dies."""
+    process dies. The env server's first process declares alive/env, its k-th restart
+    alive/env/from/<t>/restart/<k> (env_newest)."""
 
     def __init__(self, run: str, log=None):
         self.run, self.log = run, log
@@ -53,6 +54,13 @@ class Peers:
     @property
     def env_alive(self) -> bool:
         return self.has("alive", None)
+
+    def env_newest(self) -> P.LiveToken | None:
+        """The alive token of the newest env-server process present (the highest restart number), if any. A
+        restarted env server's token names the iteration every agent redoes (docs/PROTOCOL.md, "Crash and
+        restart"); the token of the process it replaced may still be present for a moment."""
+        toks = [t for t, n in self._present.items() if n > 0 and t.state == "alive" and t.agent is None]
+        return max(toks, key=lambda t: t.restart, default=None)
 
     def _froms(self, i: int) -> list[int]:
         return [t.t_from for t, n in self._present.items() if n > 0 and t.state == "alive" and t.agent == i]

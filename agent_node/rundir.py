@@ -75,6 +75,16 @@ class RunDir:
         return self.root / "env_metrics.jsonl"
 
     @property
+    def env_checkpoint(self) -> Path:
+        """The env server's checkpoint (agent_node.resume): written before each iteration starts."""
+        return self.root / "env_checkpoint.msgpack"
+
+    @property
+    def train_checkpoint(self) -> Path:
+        """`momarl train`'s checkpoint of the in-process engine after each iteration (launch.run)."""
+        return self.root / "checkpoint.msgpack"
+
+    @property
     def env_summary(self) -> Path:
         return self.root / "env_server.summary.json"
 

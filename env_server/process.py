@@ -28,7 +28,8 @@ from agent_node.config import UserError
 from agent_node.links import Links, Message, MonotonicClock, ZenohLinks
 from agent_node.netconfig import RunFile, env_session_config
 from agent_node.receive import Peers, Receiver
-from agent_node.rundir import JsonlWriter, RunDir, atomic_write_json
+from agent_node.resume import load_env_checkpoint, set_rng_state, write_env_checkpoint
+from agent_node.rundir import JsonlWriter, RunDir, atomic_write_json, read_jsonl
 from agent_node.runtime import (
     EXIT_CONFIG,
     EXIT_ENV,
@@ -75,6 +76,11 @@ class EnvServerHost:
         self.acts = RoundBuffer(MAX_FUTURE_ACTS, passed=(0, -2))  # actions by (t, h), then agent
         self.ready_written = False
         self.t0 = links.clock.now()
+        self.first_t = 1  # the first iteration this process steps (a restarted one: the checkpoint's)
+        self.restarts = 0  # how often the env server was restarted before this process (its checkpoint says)
+        self.pending: dict | None = None  # env_metrics line of the previous iteration, written once t has started
+        self.metrics: JsonlWriter | None = None
+        self.progress: ProgressLog | None = None
 
     # ------------------------------------------------------------------ receive path
     def _on_act(self, m: Message) -> None:
@@ -118,7 +124,7 @@ class EnvServerHost:
         """Wait for the requests (t, h) of the agents taking part. Deadline: env_step_timeout_s after the first one
         arrived (startup_timeout_s for the first step of the run), idle_timeout_s while none has arrived."""
         pos = (t, h)
-        first = t == 1 and h < 0
+        first = t == self.first_t and h < 0
         idle_s = self.dl.startup_timeout_s if first else self.dl.idle_timeout_s
         clock = self.links.clock
         idle_deadline = clock.now() + idle_s
@@ -170,6 +176,7 @@ class EnvServerHost:
     def _iteration(self, t: int) -> dict:
         start = time.perf_counter()
         self._collect(t, -1)
+        self._started(t)
         states = self.core.begin(t)
         begin_epoch = time.time()
         self._reply(t, -1, states, None)
@@ -194,22 +201,78 @@ class EnvServerHost:
             "missing_actions": d.get("missing_actions", 0),
         }
 
-    def run(self) -> None:
-        metrics = JsonlWriter(self.files.env_metrics)
+    # ------------------------------------------------------------------ checkpoint and restart
+    def _write_line(self, rec: dict) -> None:
+        self.metrics.write(rec)
+        self.progress.iteration(rec["t"], rec["j_mean"])  # one INFO line every few seconds (env_server.progress)
+
+    def _started(self, t: int) -> None:
+        """Every agent's s_0 request of t is here (each agent's checkpoint of t - 1 is on disk): checkpoint the RNG
+        before t, then the line of t - 1 (docs/PROTOCOL.md, "Crash and restart")."""
+        write_env_checkpoint(self.files.env_checkpoint, self.rid, t, self.core.rng, self.pending, self.restarts)
+        if self.pending is not None:
+            self._write_line(self.pending)
+            self.pending = None
+
+    def _restore(self) -> None:
+        """A checkpoint there: this process is a restart. Restore the RNG before the checkpoint's iteration (which
+        every agent redoes), re-add its pending line if the kill lost it, count the restart."""
         try:
-            tokens = [self.links.declare_token(P.live_key(self.rid, "alive"))]
+            ck = load_env_checkpoint(self.files.env_checkpoint, self.rid)
+        except (ValueError, OSError) as e:
+            raise ProcessFailure(f"env server: cannot use its checkpoint: {e}", EXIT_CONFIG) from None
+        if ck is None:  # the first process: a restart always finds a checkpoint
+            write_env_checkpoint(self.files.env_checkpoint, self.rid, 1, self.core.rng, None, 0)
+            return
+        self.first_t, self.restarts = int(ck["next_t"]), int(ck["restarts"]) + 1
+        set_rng_state(self.core.rng, ck["rng"])
+        have = [int(r["t"]) for r in read_jsonl(self.files.env_metrics)]
+        line = ck["line"]
+        if line is not None and int(line["t"]) not in have:
+            self._write_line(line)
+            have.append(int(line["t"]))
+        if have != list(range(1, self.first_t)):
+            raise ProcessFailure(f"env server: {self.files.env_metrics.name} holds iterations {have[:3]}.."
+                                 f"{have[-3:]}, not 1..{self.first_t - 1} of its checkpoint", EXIT_CONFIG)
+        write_env_checkpoint(self.files.env_checkpoint, self.rid, self.first_t, self.core.rng, line, self.restarts)
+        self.log.warning("restart %d: restored the checkpoint before iteration %d; every agent redoes it",
+                         self.restarts, self.first_t)
+
+    def _restart_barrier(self) -> None:
+        """A restarted env server waits for every agent (each rolls back when it sees the new token)."""
+        self.ready_written = True  # ready.json is there from the first process
+        def back() -> bool:  # ready and alive: the alive token decides whom _collect waits for
+            return all(self.peers.ready(i) and self.peers.alive(i) for i in range(self.n))
+
+        if not self.receiver.wait_until(back, self.links.clock.now() + self.dl.startup_timeout_s):
+            self.log.warning("agents %s not ready within %.1f s after the restart; going on without them",
+                             self._not_ready(), self.dl.startup_timeout_s)
+
+    def run(self) -> None:
+        self.metrics = metrics = JsonlWriter(self.files.env_metrics)
+        try:
+            iterations = self.cfg.params.iterations
+            self.progress = ProgressLog(self.log, iterations, self.cfg.params.horizon, self.links.clock.now)
+            self._restore()
+            restarted = self.restarts > 0
+            tokens = [self.links.declare_token(P.live_key(self.rid, "alive", None, self.first_t if restarted else 1,
+                                                          self.restarts))]
             self.log.info("listening on %s for %d agents", self.net.env_server, self.n)
-            progress = ProgressLog(self.log, self.cfg.params.iterations, self.cfg.params.horizon, self.links.clock.now)
-            for t in range(1, self.cfg.params.iterations + 1):
-                rec = self._iteration(t)
-                metrics.write(rec)
-                progress.iteration(t, rec["j_mean"])  # one INFO line every few seconds (env_server.progress)
+            if restarted and self.files.ready.exists():
+                self._restart_barrier()
+            for t in range(self.first_t, iterations + 1):
+                self.pending = self._iteration(t)
             tokens.append(self.links.declare_token(P.live_key(self.rid, "done")))
             # Close only once every agent has its last reply (PROTOCOL.md, "End of run").
             if not self.receiver.wait_until(
                     lambda: all(self.peers.done(i) or not self.peers.alive(i) for i in range(self.n)),
                     self.links.clock.now() + self.dl.startup_timeout_s):
                 self.log.warning("agents not done within %.1f s; closing anyway", self.dl.startup_timeout_s)
+            if self.pending is not None:  # every agent has its last reply: no restart redoes the last iteration
+                write_env_checkpoint(self.files.env_checkpoint, self.rid, iterations + 1, self.core.rng, self.pending,
+                                     self.restarts)
+                self._write_line(self.pending)
+                self.pending = None
             self.receiver.drain()
             totals = self.counters.total()
             atomic_write_json(self.files.env_summary, {

@@ -19,7 +19,7 @@ from agent_node.rundir import RunDir
 from env_server import process as env_process
 
 from . import compose, dashboard, evaluate, front, launch, plot
-from .flags import add_train_flags, check_eval_episodes, load_run_config, parse_duration_ms
+from .flags import add_train_flags, check_eval_episodes, load_run_config, parse_duration_ms, resume_conflicts
 from .procs import LaunchError
 from .run import train
 
@@ -38,8 +38,13 @@ def _print_final(summary: dict, host_path: str | None = None) -> None:
 
 
 def cmd_train(args) -> int:
-    cfg = load_run_config(args)
-    summary = train(cfg, eval_episodes=check_eval_episodes(args))
+    if args.resume is not None:
+        given = resume_conflicts(args)
+        if given:
+            raise UserError(f"--resume continues the run with its own config; drop {', '.join(given)}")
+        summary = train(None, eval_episodes=check_eval_episodes(args), resume=args.resume)
+    else:
+        summary = train(load_run_config(args), eval_episodes=check_eval_episodes(args))
     _print_final(summary)
     return 0
 
@@ -144,6 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("train", help="train in one process (deterministic in-memory transport)")
     add_train_flags(p)
+    p.add_argument("--resume", type=Path, metavar="RUN_DIR",
+                   help="continue RUN_DIR (killed mid-run) from its checkpoint.msgpack to the theta of an "
+                        "uninterrupted run (its own config; no training flags with it)")
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("evaluate", help="Monte Carlo (and exact, small N) J^m of a saved policy")
     p.add_argument("path", type=Path, help="policy.npz or a run directory")

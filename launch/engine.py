@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent_node.faults import FaultConfig, FaultModel, FaultTally
+from agent_node.resume import rng_state_text, set_rng_state
 from agent_node.transport import InMemoryTransport
 from coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, NeighbourRequest
 from coordinator_free.centralized import CentralizedMOAC
@@ -169,6 +170,20 @@ class DistributedEngine:
         if any(a.theta_at_t_hat is None for a in self.agents):
             return None
         return np.stack([a.theta_at_t_hat for a in self.agents])
+
+    def checkpoint(self) -> dict:
+        """Everything that evolves across iterations (between iterations): every agent's checkpoint, the env
+        server core's RNG state and the fault configuration in force; `restore` continues bit for bit."""
+        return {"agents": [a.checkpoint() for a in self.agents], "server_rng": rng_state_text(self.server.rng),
+                "faults": None if self.fault_model is None else self.fault_model.config.model_dump_json()}
+
+    def restore(self, ck: dict) -> None:
+        if len(ck["agents"]) != len(self.agents):
+            raise ValueError(f"checkpoint of {len(ck['agents'])} agents, this run has {len(self.agents)}")
+        for agent, state in zip(self.agents, ck["agents"], strict=True):
+            agent.restore(state)
+        set_rng_state(self.server.rng, ck["server_rng"])
+        self.set_faults(None if ck["faults"] is None else FaultConfig.model_validate_json(ck["faults"]))
 
 
 class CentralizedEngine:

@@ -260,3 +260,13 @@ def deadlines_from_args(args) -> Deadlines:
 def load_run_config(args) -> RunConfig:
     """--config FILE and the train flags -> the resolved RunConfig."""
     return load_config(args.config, overrides(args))
+
+
+def resume_conflicts(args) -> list[str]:
+    """The training and deadline flags given with --resume (a resumed run keeps the config it was started with)."""
+    given = [name for name, dest in (("--config", "config"), ("--fault-schedule", "fault_schedule"))
+             if getattr(args, dest, None) is not None]
+    given += [f.names[0] for f in train_flags() if getattr(args, f.dest, None) is not None and f.path != ("progress",)]
+    given += [f.names[0] for f in deadline_flags() if getattr(args, "deadline__" + f.path[-1], None) is not None]
+    given += [name for name, dest in (("--tls", "tls"), ("--insecure", "insecure")) if getattr(args, dest, False)]
+    return given

@@ -37,8 +37,17 @@ from env_server.factory import build_env, env_spec_of
 
 from .dashboard import DashboardConfig, DashboardError, DashboardServer, start_in_thread
 from .engine import IterationRecord, build_iteration_record
-from .flags import add_deadline_flags, add_train_flags, check_eval_episodes, deadlines_from_args, load_run_config
+from .flags import (
+    add_deadline_flags,
+    add_train_flags,
+    check_eval_episodes,
+    deadlines_from_args,
+    load_run_config,
+    resume_conflicts,
+)
 from .procs import Child, LaunchError, ProcessGroup
+from .resume import check_launch as check_launch_resume
+from .resume import trim_outputs
 from .run import MetricsWriter, final_evaluation, prepare_run_dir, save_policy
 from .supervise import Supervisor, write_fault_history
 
@@ -56,7 +65,8 @@ class LaunchOptions:
     run_id: str | None = None
     express: bool = True
     python: str = sys.executable
-    restart_agents: int = 0  # restarts of a crashed agent process before the run fails (launch.supervise)
+    restarts: int = 0  # restarts of a crashed process (agent or env server) before the run fails (launch.supervise)
+    resume: Path | None = None  # continue this run directory from its checkpoints (launch.resume)
     dashboard: DashboardServer | None = None  # --dashboard: serves this run's live page (launch.dashboard)
 
 
@@ -78,12 +88,13 @@ class MetricsMerger:
 
         An iteration is complete when every agent reported it, sat it out (a restarted agent's "skipped" line)
         or is gone for good; the record is built from the reports of the agents that took part."""
-        new_env = self.env_tail.read()
+        new_env = [e for e in self.env_tail.read() if e["t"] >= self.next_t]  # a resumed run: from next_t
         for e in new_env:
             self.env[e["t"]] = e
         for i, tail in enumerate(self.agent_tails):
             for r in tail.read():
-                self.agents.setdefault(r["t"], {})[i] = r
+                if r["t"] >= self.next_t:
+                    self.agents.setdefault(r["t"], {})[i] = r
         records, nets = [], []
         while self.next_t in self.env and all(i in self.agents.get(self.next_t, {}) or i in self.gone
                                               for i in range(self.n)):
@@ -156,24 +167,37 @@ def children_for(run_dir: Path, n: int, python: str) -> list[Child]:
 
 def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     """Run per opts; writes the run directory and returns the summary dict. Raises LaunchError."""
+    resumed = None
+    if opts.resume is not None:  # a UserError (one line, exit 2) leaves the directory as it is
+        resumed = check_launch_resume(opts.resume)
+        opts.run = resumed.run_file.cfg
+        opts.deadlines = resumed.run_file.net.deadlines
     cfg = opts.run
     if cfg.algorithm != "distributed":
         raise LaunchError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
     spec = env_spec_of(build_env(cfg.env))  # also fails early on a bad graph, before any process starts
     n = cfg.env.n_agents
-    run_dir = prepare_run_dir(cfg)
+    run_dir = prepare_run_dir(cfg) if resumed is None else Path(opts.resume)
     if opts.dashboard is not None:
         opts.dashboard.add_run(run_dir)
         log(f"dashboard: {opts.dashboard.url}")
     files = RunDir(run_dir)
-    net = default_network(n, run_id=opts.run_id, host=opts.host, auth=opts.auth, deadlines=opts.deadlines,
-                          express=opts.express, tls_dir=files.root / "tls" if opts.tls else None)
-    write_run_config(files.run_config, cfg, net, spec)
+    through = 0
+    if resumed is None:
+        net = default_network(n, run_id=opts.run_id, host=opts.host, auth=opts.auth, deadlines=opts.deadlines,
+                              express=opts.express, tls_dir=files.root / "tls" if opts.tls else None)
+        write_run_config(files.run_config, cfg, net, spec)
+    else:
+        net, through = resumed.run_file.net, resumed.metrics_through
+        trim_outputs(run_dir, through)
+        log(f"resuming: metrics.jsonl holds iterations 1..{through}; the env server redoes iteration "
+            f"{resumed.redo_from}")
     log(f"run directory: {run_dir}")
     log(f"config: {cfg.model_dump_json()}")
     group = ProcessGroup(children_for(run_dir, n, opts.python))
     merger = MetricsMerger(run_dir, n)
-    sup = Supervisor(run_dir, cfg, group, opts.restart_agents, log)
+    merger.next_t = through + 1
+    sup = Supervisor(run_dir, cfg, group, opts.restarts, log, resumed_through=through)
     merger.gone = sup.gone
     writer = MetricsWriter(files.metrics)
     net_writer = JsonlWriter(files.net_metrics)
@@ -181,13 +205,14 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     if cfg.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.params.iterations, desc="launch", unit="it", file=sys.stderr, dynamic_ncols=True)
+        bar = tqdm(total=cfg.params.iterations, initial=through, desc="launch", unit="it", file=sys.stderr,
+                   dynamic_ncols=True)
     start = time.perf_counter()
     ready_at = None
     ready_deadline = time.monotonic() + opts.deadlines.startup_timeout_s + 10.0
     spawned_epoch = time.time()
     try:
-        group.start()
+        group.start(append=resumed is not None)
         atomic_write_json(files.pids, {c.name: c.pid for c in group.children})
         while True:
             sup.check(ready_at is not None)  # failures (restart policy), the crash schedule
@@ -346,23 +371,32 @@ def add_launch_flags(p: argparse.ArgumentParser) -> None:
                    help="serve this run's live page (momarl dashboard) on 127.0.0.1 and print its address; it stays "
                         "up after the run until Ctrl-C")
     p.add_argument("--dashboard-port", type=int, default=8765, metavar="P", help="its port (default 8765)")
-    p.add_argument("--restart-agents", type=int, default=0, metavar="K",
-                   help="restart a crashed agent process (same command) up to K times instead of failing the run")
+    p.add_argument("--restarts", "--restart-agents", dest="restarts", type=int, default=0, metavar="K",
+                   help="restart a crashed process, agent or env server (same command), up to K times each instead "
+                        "of failing the run; after an env-server restart every agent redoes the interrupted "
+                        "iteration, so theta is that of an uninterrupted run (--restart-agents: the old name)")
+    p.add_argument("--resume", type=Path, metavar="RUN_DIR",
+                   help="continue RUN_DIR, whose processes were all killed, from its checkpoints (its own config; "
+                        "no training, security or deadline flags with it)")
 
 
 def options_from_args(args) -> LaunchOptions:
+    if args.resume is not None:
+        given = resume_conflicts(args)
+        if given:
+            raise UserError(f"--resume continues the run with its own config; drop {', '.join(given)}")
     cfg = load_run_config(args)
     eval_episodes = check_eval_episodes(args)
     if cfg.algorithm != "distributed":
         raise UserError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
-    if args.restart_agents < 0:
-        raise UserError("--restart-agents must be >= 0")
+    if args.restarts < 0:
+        raise UserError("--restarts must be >= 0")
     if args.insecure and (args.tls or args.auth):
         raise UserError("--insecure turns authentication off; it cannot be combined with --tls or --auth")
     if args.insecure:
         print(INSECURE_WARNING.format(cmd="launch"), file=sys.stderr)
     return LaunchOptions(run=cfg, eval_episodes=eval_episodes, auth=not args.insecure, tls=args.tls, host=args.host,
-                         deadlines=deadlines_from_args(args), restart_agents=args.restart_agents)
+                         deadlines=deadlines_from_args(args), restarts=args.restarts, resume=args.resume)
 
 
 def _sigterm(signum, _frame):

@@ -58,9 +58,10 @@ class ProcessGroup:
         self.children = children
         self._logs = []
 
-    def start(self) -> None:
+    def start(self, append: bool = False) -> None:
+        """append: keep the logs of an earlier attempt (a resumed run)."""
         for c in self.children:
-            self.start_child(c)
+            self.start_child(c, append)
 
     def start_child(self, c: Child, append: bool = False) -> None:
         """Start (or, append=True, restart with the same command, appending to its log) one child."""

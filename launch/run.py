@@ -21,13 +21,17 @@ from pathlib import Path
 
 import numpy as np
 
+from agent_node import wire
 from agent_node.config import RunConfig, UserError
 from agent_node.faults import OverrideWatcher
+from agent_node.resume import version_stamp
 from agent_node.rundir import JsonlWriter, RunDir, atomic_write, atomic_write_json
 from env_server.factory import build_env
 from env_server.rollout import monte_carlo_returns
 
 from .engine import CentralizedEngine, DistributedEngine, IterationRecord
+from .resume import check_train as check_train_resume
+from .resume import trim_outputs
 from .tblog import RunLogs
 
 POLICY_FORMAT_VERSION = 1
@@ -105,26 +109,73 @@ def final_evaluation(env, theta: np.ndarray, episodes: int, seed: int) -> dict:
     return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in res.items() if k != "returns"}
 
 
-def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None = None,
-          eval_episodes: int = 500, log=print) -> dict:
-    """Train per cfg; writes the run directory and returns the summary dict."""
+TRAIN_CHECKPOINT_FORMAT = 1
+
+
+def write_train_checkpoint(path: Path, t: int, engine, record: dict, fault_line: dict | None,
+                           override_version: int) -> None:
+    """checkpoint.msgpack after iteration t: the engine's state and the output lines of t (a kill before they are
+    written loses nothing)."""
+    atomic_write(path, wire.pack({"format": TRAIN_CHECKPOINT_FORMAT, "version": version_stamp(), "t": t,
+                                  "engine": engine.checkpoint(), "record": json.dumps(record),
+                                  "fault_line": None if fault_line is None else json.dumps(fault_line),
+                                  "override_version": override_version}))
+
+
+def load_train_checkpoint(path: Path) -> dict:
+    """Raises FileNotFoundError, or ValueError for a file that is no checkpoint of this version."""
+    data = Path(path).read_bytes()
+    try:
+        ck = wire.unpack(data)
+    except Exception as e:  # noqa: BLE001 - msgpack raises several types for garbage
+        raise ValueError(f"{path.name} is not a checkpoint ({type(e).__name__})") from None
+    if not isinstance(ck, dict) or ck.get("format") != TRAIN_CHECKPOINT_FORMAT or "engine" not in ck:
+        raise ValueError(f"{path.name} is not a train checkpoint of format {TRAIN_CHECKPOINT_FORMAT}")
+    if ck.get("version") != version_stamp():
+        raise ValueError(f"{path.name} was written by {ck.get('version')}, this is {version_stamp()}")
+    return ck
+
+
+def train(cfg: RunConfig | None, on_iteration: Callable[[IterationRecord], None] | None = None,
+          eval_episodes: int = 500, log=print, resume: Path | None = None) -> dict:
+    """Train per cfg; writes the run directory and returns the summary dict. resume: continue that run directory
+    from its checkpoint.msgpack instead (its own config; cfg is ignored) to the same theta as an uninterrupted run;
+    a complete, foreign or corrupt directory raises UserError and is left unchanged (launch.resume)."""
+    ck = None
+    if resume is not None:
+        cfg, ck, through = check_train_resume(Path(resume), load_train_checkpoint)
     env = build_env(cfg.env)
-    run_dir = prepare_run_dir(cfg)
+    run_dir = prepare_run_dir(cfg) if ck is None else Path(resume)
     files = RunDir(run_dir)
+    first_t = 1
+    if ck is not None:
+        first_t = int(ck["t"]) + 1
+        trim_outputs(run_dir, through)
+        log(f"resuming {run_dir} from its checkpoint after iteration {first_t - 1}")
     log(f"run directory: {run_dir}")
     log(f"config: {cfg.model_dump_json()}")
     engine = make_engine(cfg, env)
     writer = MetricsWriter(files.metrics)
-    fault_log = JsonlWriter(files.faults) if cfg.faults.active else None
+    fault_log = JsonlWriter(files.faults) if cfg.faults.active or files.faults.exists() else None
     overrides = OverrideWatcher(files.faults_override)
+    checkpoints = isinstance(engine, DistributedEngine)  # the centralized baseline has none
+    if ck is not None:
+        engine.restore(ck["engine"])
+        overrides.version = int(ck["override_version"])
+        if through < first_t - 1:  # killed between the checkpoint and its lines
+            if ck["fault_line"] is not None:
+                fault_log = fault_log or JsonlWriter(files.faults)
+                fault_log.write(json.loads(ck["fault_line"]))
+            writer.write(json.loads(ck["record"]))
     bar = None
     if cfg.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.params.iterations, desc=cfg.algorithm, unit="it", file=sys.stderr, dynamic_ncols=True)
+        bar = tqdm(total=cfg.params.iterations, initial=first_t - 1, desc=cfg.algorithm, unit="it", file=sys.stderr,
+                   dynamic_ncols=True)
     start = time.perf_counter()
     try:
-        for t in range(1, cfg.params.iterations + 1):
+        for t in range(first_t, cfg.params.iterations + 1):
             ov = overrides.poll(t)  # `momarl fault RUN_DIR ...`: new faults from this iteration on
             if ov is not None and hasattr(engine, "set_faults"):
                 engine.set_faults(ov.faults)
@@ -133,9 +184,13 @@ def train(cfg: RunConfig, on_iteration: Callable[[IterationRecord], None] | None
                                  "faults": json.loads(ov.faults.model_dump_json())})
                 log(f"iteration {t}: fault override version {ov.version} applied")
             rec = engine.run_iteration(t)
+            tally = getattr(engine, "last_fault_tally", None)
+            fault_line = None if tally is None else {"t": t, **tally.to_json()}
+            if checkpoints:  # `momarl train --resume` continues from here, bit for bit
+                write_train_checkpoint(files.train_checkpoint, t, engine, rec.to_json(), fault_line, overrides.version)
+            if fault_log is not None and fault_line is not None:
+                fault_log.write(fault_line)
             writer.write(rec.to_json())
-            if fault_log is not None and engine.last_fault_tally is not None:
-                fault_log.write({"t": t, **engine.last_fault_tally.to_json()})
             if on_iteration:
                 on_iteration(rec)
             if bar is not None:

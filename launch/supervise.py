@@ -1,8 +1,10 @@
 """Supervision of a `momarl launch` run: restart policy, the crash schedule and the fault history.
 
-- Restart policy (`--restart-agents K`): an agent process that dies (any non-zero exit, a signal) is started
-  again with the same command, up to K times per agent, instead of failing the run. The env server is never
-  restarted: its death fails the run (the agents stop by themselves with a clear error, see PROTOCOL.md).
+- Restart policy (`--restarts K`, alias `--restart-agents`): a process that dies (any non-zero exit, a signal) is
+  started again with the same command, up to K times per process, instead of failing the run. A restarted agent
+  rejoins (sits out, takes part again); a restarted env server restores its checkpoint and every agent redoes the
+  iteration it was in, so the run ends with the theta of an uninterrupted one (docs/PROTOCOL.md, "Crash and
+  restart").
 - Crash schedule (`faults.crashes` of the run config): agent i is killed with SIGKILL (its whole process
   group) as soon as it has finished iteration at_iteration - 1, i.e. early in iteration at_iteration, and
   started again with the same command restart_after_s later (never, if that is null: the run completes
@@ -12,7 +14,8 @@
   `{"t": t, "dropped": [[src, dst, n], ...], "late": ..., "duplicated": ..., "partitioned": ...}`, plus
   events: `{"t", "event": "fault_override", "version", "faults", "agents"}` (agents that applied a
   `momarl fault` change before iteration t), `{"t", "event": "crash", "agent", "scheduled", ...}` and
-  `{"t", "event": "restart", "agent", "attempt", ...}` (t = the iteration the run was in).
+  `{"t", "event": "restart", "agent", "attempt", ...}` (t = the iteration the run was in); for the env server
+  `"process": "env_server"` instead of `"agent"`.
 """
 
 from __future__ import annotations
@@ -41,13 +44,15 @@ def merge_tallies(lines: list[dict]) -> dict:
 class FaultHistory:
     """Builds <run_dir>/faults.jsonl from the agents' files (and the supervisor's own events)."""
 
-    def __init__(self, run_dir: Path, n: int):
+    def __init__(self, run_dir: Path, n: int, resumed_through: int = 0):
+        """resumed_through: a resumed run's faults.jsonl holds the lines of iterations up to this one already."""
         files = RunDir(run_dir)
         self.path = files.faults
         self.tails = [JsonlTail(files.agent_faults(i)) for i in range(n)]
         self.tallies: dict[int, dict[int, dict]] = {}
         self.overrides: dict[int, dict[int, dict]] = {}  # t -> version -> event
         self._writer = None
+        self.resumed_through = resumed_through
 
     def _write(self, rec: dict) -> None:
         if self._writer is None:
@@ -65,6 +70,9 @@ class FaultHistory:
                     ev["agents"].append(i)
                 else:
                     self.tallies.setdefault(t, {})[i] = ln
+        for t in [t for t in set(self.tallies) | set(self.overrides) if t <= self.resumed_through]:
+            self.tallies.pop(t, None)
+            self.overrides.pop(t, None)
 
     def event(self, rec: dict) -> None:
         self._write(rec)
@@ -92,12 +100,13 @@ class FaultHistory:
 class Supervisor:
     """Called from the launcher's poll loop: restarts, scheduled crashes, failures, completion."""
 
-    def __init__(self, run_dir: Path, cfg, group, restart_agents: int = 0, log=print):
+    def __init__(self, run_dir: Path, cfg, group, restarts: int = 0, log=print, resumed_through: int = 0):
         self.files = RunDir(run_dir)
         self.n = cfg.env.n_agents
         self.group = group
         self.log = log
-        self.restart_agents = restart_agents
+        self.restart_agents = restarts
+        self.env_restarts = 0
         self.by_name = {c.name: c for c in group.children}
         self.env_tail = JsonlTail(self.files.env_metrics)
         self.env_t = 0  # iterations the env server has finished
@@ -108,13 +117,13 @@ class Supervisor:
         self.restarts = [0] * self.n  # restarts after unplanned deaths (limited by restart_agents)
         self.starts = [1] * self.n
         self.gone: set[int] = set()  # agents dead for good (the run goes on without them)
-        self.history = FaultHistory(self.files.root, self.n)
+        self.history = FaultHistory(self.files.root, self.n, resumed_through)
 
     def _agent(self, i: int):
         return self.by_name[f"agent_{i}"]
 
     def _progress(self) -> None:
-        self.env_t += len(self.env_tail.read())
+        self.env_t = max([self.env_t] + [int(e["t"]) for e in self.env_tail.read()])
         for i, tail in enumerate(self.report_tails):
             for r in tail.read():
                 self.reported[i] = max(self.reported[i], int(r["t"]))
@@ -134,7 +143,14 @@ class Supervisor:
         env = self.by_name["env_server"]
         rc = env.proc.poll() if env.proc is not None else None
         if rc not in (None, 0):
-            raise LaunchError(env.describe_exit(rc))
+            if self.env_restarts >= self.restart_agents:
+                raise LaunchError(env.describe_exit(rc) + (f" (after {self.env_restarts} restarts)"
+                                                           if self.env_restarts else ""))
+            self._event(event="crash", process="env_server", scheduled=False, exit=rc, pid=env.pid)
+            self.env_restarts += 1
+            self.group.start_child(env, append=True)
+            self._event(event="restart", process="env_server", pid=env.pid, attempt=self.env_restarts)
+            self.group.write_pids()
         now = time.monotonic()
         # the crash schedule
         for crash in list(self.crashes) if ready else []:

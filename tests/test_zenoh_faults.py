@@ -132,11 +132,13 @@ def test_delayed_sender_order_and_no_blocking():
 def test_liveliness_tokens_and_participation():
     run = "r1"
     for tok in (LiveToken("alive", 3), LiveToken("alive", 3, 17), LiveToken("alive", None), LiveToken("ready", 3),
-                LiveToken("done", None), LiveToken("done", 0)):
-        assert parse_live_key(live_key(run, tok.state, tok.agent, tok.t_from), run) == tok
+                LiveToken("done", None), LiveToken("done", 0), LiveToken("alive", None, 12, 2)):
+        assert parse_live_key(live_key(run, tok.state, tok.agent, tok.t_from, tok.restart), run) == tok
+    assert live_key(run, "alive", None, 12, 2) == "momarl/r1/alive/env/from/12/restart/2"
     assert live_key(run, "alive", 3) == "momarl/r1/alive/agent/3"
     assert live_key(run, "alive", 3, 17) == "momarl/r1/alive/agent/3/from/17"
     for bad in ("momarl/r2/alive/agent/3", "momarl/r1/ready/env", "momarl/r1/alive/agent/x",
+                "momarl/r1/alive/env/from/3/restart/0", "momarl/r1/done/env/from/3/restart/1",
                 "momarl/r1/done/agent/3/from/2", "momarl/r1/link/0/1/nb", "other"):
         assert parse_live_key(bad, run) is None, bad
     p = Peers(run)
@@ -149,6 +151,12 @@ def test_liveliness_tokens_and_participation():
     assert not p.env_alive and not p.env_done_seen
     p.update(LivelinessChange(live_key(run, "done"), True))
     assert p.env_done_seen and p.has("done", None)
+    # the env server restarted: its new token names the iteration to redo; the old one may linger a moment
+    p.update(LivelinessChange(live_key(run, "alive"), True))
+    p.update(LivelinessChange(live_key(run, "alive", None, 7, 1), True))
+    assert p.env_alive and p.env_newest() == LiveToken("alive", None, 7, 1)
+    p.update(LivelinessChange(live_key(run, "alive"), False))
+    assert p.env_newest() == LiveToken("alive", None, 7, 1)
 
 
 def test_override_versions_and_from_iteration(tmp_path):
@@ -388,9 +396,10 @@ def test_live_fault_change_with_momarl_fault(tmp_path):
 @pytest.mark.zenoh
 @pytest.mark.timeout(90)
 def test_agents_stop_with_a_clear_error_when_the_env_server_dies(tmp_path):
-    """No launcher: the env server and two agents by hand; SIGKILL the env server; each agent exits by itself
-    (status 3) naming the env server, well before any long deadline."""
-    from agent_node.netconfig import default_network, write_run_config
+    """No launcher: the env server and two agents by hand; SIGKILL the env server; each agent waits
+    env_return_timeout_s (2 s here) for a restarted one, then exits by itself (status 3) naming the env server, well
+    before any long deadline."""
+    from agent_node.netconfig import Deadlines, default_network, write_run_config
     from env_server.factory import build_env, env_spec_of
 
     cfg = load_config(None, {"env": {"n_agents": 2, "graph": "line"}, "params": {**SMALL, "iterations": 100000},
@@ -398,7 +407,8 @@ def test_agents_stop_with_a_clear_error_when_the_env_server_dies(tmp_path):
     run_dir = tmp_path / "envdeath"
     run_dir.mkdir()
     rc_file = run_dir / "run_config.json"
-    write_run_config(rc_file, cfg, default_network(2), env_spec_of(build_env(cfg.env)))
+    write_run_config(rc_file, cfg, default_network(2, deadlines=Deadlines(env_return_timeout_s=2.0)),
+                     env_spec_of(build_env(cfg.env)))
     procs = {}
     try:
         for name, argv in [("env", ["env_server.process", "--run-config", str(rc_file)])] + [

@@ -63,7 +63,8 @@ class LaunchedRun:
     def __init__(self, args: list[str], run_dir: Path, log_path: Path | None = None):
         # Tests compare launched runs with `momarl train` bit for bit, which the lockstep round schedule
         # guarantees; a test of the adaptive schedule says so with --round-schedule adaptive.
-        self.args = list(args) if "--round-schedule" in args else [*args, "--round-schedule", "lockstep"]
+        self.args = (list(args) if "--round-schedule" in args or "--resume" in args  # a resumed run keeps its own
+                     else [*args, "--round-schedule", "lockstep"])
         self.run_dir = Path(run_dir)
         self.log_path = Path(log_path) if log_path else self.run_dir.parent / (self.run_dir.name + ".launcher.log")
         self.proc: subprocess.Popen | None = None

@@ -1,0 +1,71 @@
+"""Checkpoints for crash and restart of the env server and for resuming a whole run (docs/PROTOCOL.md,
+"Crash and restart").
+
+The env server's checkpoint, `<run_dir>/env_checkpoint.msgpack`, is written (temp file + fsync + rename) once
+every agent's s_0 request of iteration t has come and before the server steps t: the RNG state of its
+EnvServerCore before t, t itself, its env_metrics.jsonl line of t - 1 (so that a kill between the checkpoint and
+that line loses nothing) and how often it was restarted. Since an agent sends its s_0 request of t only after its
+own checkpoint of t - 1 is on disk, that checkpoint names an iteration every process can redo: each agent holds
+its state after t - 1 (as its newest checkpoint or the one before it).
+
+`version_stamp()` names the software a checkpoint was written by; a checkpoint of another version is refused.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from . import wire
+from .rundir import atomic_write
+
+ENV_CHECKPOINT_FORMAT = 1
+
+
+def version_stamp() -> str:
+    """The software version a checkpoint belongs to: the package version and the wire protocol version."""
+    try:
+        v = metadata.version("momarl")
+    except metadata.PackageNotFoundError:
+        v = "unknown"
+    return f"momarl {v}, protocol {wire.PROTOCOL_VERSION}"
+
+
+def rng_state_text(rng: np.random.Generator) -> str:
+    """A generator's state as JSON text (its 128-bit words do not fit msgpack integers)."""
+    return json.dumps(rng.bit_generator.state)
+
+
+def set_rng_state(rng: np.random.Generator, text: str) -> None:
+    rng.bit_generator.state = json.loads(text)
+
+
+def write_env_checkpoint(path: Path, run_id: str, next_t: int, rng: np.random.Generator, line: dict | None,
+                         restarts: int) -> None:
+    atomic_write(Path(path), wire.pack({
+        "format": ENV_CHECKPOINT_FORMAT, "version": version_stamp(), "run_id": run_id, "next_t": int(next_t),
+        "rng": rng_state_text(rng), "line": None if line is None else json.dumps(line), "restarts": int(restarts)}))
+
+
+def load_env_checkpoint(path: Path, run_id: str) -> dict | None:
+    """The env server's checkpoint, None if there is none. Raises ValueError if it is unreadable or belongs to
+    another run or version."""
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        return None
+    try:
+        ck = wire.unpack(data)
+    except Exception as e:  # noqa: BLE001 - msgpack raises several types for garbage
+        raise ValueError(f"{path}: not a checkpoint ({type(e).__name__})") from None
+    if not isinstance(ck, dict) or ck.get("format") != ENV_CHECKPOINT_FORMAT or "next_t" not in ck:
+        raise ValueError(f"{path}: not an env checkpoint of format {ENV_CHECKPOINT_FORMAT}")
+    if ck.get("version") != version_stamp():
+        raise ValueError(f"{path} was written by {ck.get('version')}, this is {version_stamp()}")
+    if ck.get("run_id") != run_id:
+        raise ValueError(f"{path} belongs to run {ck.get('run_id')}, not {run_id}")
+    ck["line"] = None if ck.get("line") is None else json.loads(ck["line"])
+    return ck
