@@ -1,0 +1,55 @@
+"""What the per-iteration checkpoints cost: `momarl train`'s checkpoint.msgpack (launch.run.write_train_checkpoint:
+every agent's state + the env server core's RNG, msgpack, temp file + fsync + rename) against the iteration it
+follows, on the default config (N = 10, ring, kappa = 1) unless flags say otherwise.
+
+    nice -n 10 python benchmarks/bench_checkpoint.py [--iterations 40] [--agents 10]
+
+Prints one JSON line: median iteration and checkpoint times (ms), the checkpoint's size at the first and the last
+iteration (the warm-started critic grows), and the checkpoint time as a share of the iteration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from agent_node.config import load_config
+from env_server.factory import build_env
+from launch.engine import DistributedEngine
+from launch.run import write_train_checkpoint
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--iterations", type=int, default=40)
+    p.add_argument("--agents", type=int, default=10)
+    args = p.parse_args()
+    cfg = load_config(None, {"env": {"n_agents": args.agents}, "params": {"iterations": args.iterations},
+                             "progress": False})
+    env = build_env(cfg.env)
+    engine = DistributedEngine(env, cfg.params, cfg.seed, cfg.faults)
+    its, cks, sizes = [], [], []
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "checkpoint.msgpack"
+        for t in range(1, args.iterations + 1):
+            t0 = time.perf_counter()
+            rec = engine.run_iteration(t)
+            t1 = time.perf_counter()
+            write_train_checkpoint(path, t, engine, rec.to_json(), None, 0)
+            t2 = time.perf_counter()
+            its.append(t1 - t0)
+            cks.append(t2 - t1)
+            sizes.append(path.stat().st_size)
+    it_ms, ck_ms = 1000 * statistics.median(its), 1000 * statistics.median(cks)
+    print(json.dumps({"agents": args.agents, "iterations": args.iterations, "iteration_ms_median": round(it_ms, 2),
+                      "checkpoint_ms_median": round(ck_ms, 3), "checkpoint_ms_max": round(1000 * max(cks), 3),
+                      "checkpoint_bytes_first": sizes[0], "checkpoint_bytes_last": sizes[-1],
+                      "share": round(ck_ms / it_ms, 4)}))
+
+
+if __name__ == "__main__":
+    main()
