@@ -8,8 +8,8 @@ N = 3 ring (exact evaluation on the joint MDP, 1188 reachable joint states):
     min-norm weights, update (17) with eta_lambda,t = 1/(t+1)^2). Each ascent runs REF_STEPS steps or until
     ||sum_m lambda_m grad J^m||^2 <= 1e-9. The front = the non-dominated final J of all of them.
   * Distributed fronts: `launch.front.run_front` with K runs of the N = 3 parameters of benchmark c (T = 600,
-    40 + 40 episodes, Gram mode with the exact solver), once with `--steer seeds` and once with
-    `--steer init-spread` (theta_init_std 0.1 .. 3.0), the same seeds.
+    40 + 40 episodes, Gram mode with the exact solver), with `--steer seeds`, `--steer init-spread` (theta_init_std
+    0.1 .. 3.0) and `--steer preference` (lambda_init = the simplex-lattice points, D = 4), the same seeds.
   * Measures: hypervolume w.r.t. the stay-forever point (-5, -5, -5), the ratio HV(distributed) / HV(reference),
     IGD(distributed -> reference front), expected utility over the simplex lattice (10 divisions, 66 weights).
 N = 10 default setting (optional, --n10): K runs with the defaults and init-spread, Monte Carlo evaluation.
@@ -131,6 +131,8 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=8, help="K of each N = 3 front")
     ap.add_argument("--n10-runs", type=int, default=10, help="K of the N = 10 front (0: skip)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--steers", nargs="+", default=["seeds", "init-spread", "preference"],
+                    choices=["seeds", "init-spread", "preference"], help="the N = 3 fronts to measure")
     ap.add_argument("--work", type=Path, default=None, help="folder for the run directories (default: a temp dir)")
     ap.add_argument("--only-reference", action="store_true", help="compute the reference front, cache it, stop")
     ap.add_argument("--reuse-reference", action="store_true", help=f"read the cached reference ({REF_CACHE.name})")
@@ -172,7 +174,7 @@ def main() -> int:
     rows, data_fronts = [], {}
     rows.append(["exact-gradient reference", ref["n_ascents"], len(ref_J), f"{hv_ref:.3f}", "1.000", "0.000",
                  f"{expected_utility(ref_J, weights):.4f}", f"{ref['wall_s']:.0f}"])
-    for steer in ("seeds", "init-spread"):
+    for steer in args.steers:
         name = f"n3-{steer}-K{runs}"
         front, wall = distributed_front(work, name, 3, params, runs, args.workers, steer, 2000, args.quick)
         J = np.array([p["J"] for p in front["points"]])

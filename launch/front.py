@@ -20,7 +20,8 @@ env of the run configuration; `--reference-point a,b,c` replaces it.
 
 Steering: the algorithm picks its own trade-off (lambda by the min-norm rule (15)), from lambda_{i,0} =
 params.lambda_init (uniform by default). `--steer preference` gives run k a preference vector lambda_init = w_k,
-the points of the simplex lattice with `--preference-divisions` D divisions taken in turn (K runs; with
+the points of the simplex lattice with `--preference-divisions` D divisions (K of them spread evenly over the
+lattice, or all in turn when K is larger; with
 eta_lambda,t = 1/(t+1)^2 about half of lambda_{i,0} stays in lambda_t, so each run is pulled toward its w_k).
 `--steer init-spread` instead varies the initial policy theta_{i,1} ~ N(0, theta_init_std^2): run k gets the
 spread theta_init_std * (init_std_max / theta_init_std)^(k / (K-1)) (geometric from the configured value up to
@@ -120,6 +121,8 @@ class FrontConfig:
         if self.steer != "preference":
             return self.base.params.lambda_init
         lattice = simplex_lattice(len(self.base.env.bonuses), self.preference_divisions)
+        if self.runs <= len(lattice):  # K points spread evenly over the lattice's order, else every point in turn
+            k = round(k * (len(lattice) - 1) / max(self.runs - 1, 1))
         return tuple(float(x) for x in lattice[k % len(lattice)])
 
     def run_configs(self) -> list[RunConfig]:

@@ -47,3 +47,6 @@ def test_front_preference_steering_gives_each_run_a_lattice_point():
     assert all(abs(sum(p) - 1) < 1e-12 and min(p) >= 0 for p in prefs)
     assert [c.seed for c in cfgs] == list(range(7))
     assert all(c.params.lambda_init is None for c in FrontConfig(base=base, runs=3, steer="seeds").run_configs())
+    three = [c.params.lambda_init for c in FrontConfig(base=base, runs=3, steer="preference",
+                                                         preference_divisions=2).run_configs()]
+    assert len(set(three)) == 3  # fewer runs than points: spread over the lattice, no repeats
