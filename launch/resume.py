@@ -12,7 +12,8 @@ version and a corrupt one each get a one-line UserError (exit 2) and are left un
            the metrics line of c) readable and of this version; metrics.jsonl holds 1..c or 1..c - 1.
 
 Then the files the launcher (or train) writes are cut to the iterations they completed (`trim_outputs`):
-metrics.jsonl, net_metrics.jsonl and faults.jsonl to the lines of t <= L (a torn last line dropped), progress.csv
+metrics.jsonl, net_metrics.jsonl and faults.jsonl to the lines of t <= L (L: the last iteration both
+metrics.jsonl and net_metrics.jsonl hold; a torn last line dropped), progress.csv
 and the TensorBoard event files rebuilt from metrics.jsonl, so that after the resume every iteration appears
 exactly once in each.
 """
@@ -121,7 +122,10 @@ def check_launch(run_dir: Path) -> LaunchResume:
     env_ts = _ts(run_dir, files.env_metrics)
     if env_ts not in (list(range(1, r)), list(range(1, r - 1))):
         _fail(run_dir, f"{files.env_metrics.name} holds iterations {_span(env_ts)}, not 1..{r - 1}")
-    return LaunchResume(run_file, r, _metrics_through(run_dir, files, r - 1))
+    through = _metrics_through(run_dir, files, r - 1)
+    net_ts = _ts(run_dir, files.net_metrics)  # written right after metrics.jsonl: may lack its last line
+    net_through = next((k for k, t in enumerate(net_ts) if t != k + 1), len(net_ts))
+    return LaunchResume(run_file, r, min(through, net_through))
 
 
 def check_train(run_dir: Path, load_engine_checkpoint):
