@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from agent_node import process as agent_process
-from agent_node.config import UserError, load_config
+from agent_node.config import RunConfig, UserError, load_config
 from agent_node.faults import changed_faults, write_override
 from agent_node.rundir import RunDir
 from env_server import process as env_process
@@ -21,15 +21,13 @@ from env_server import process as env_process
 from . import compose, dashboard, evaluate, front, launch, plot
 from .flags import add_train_flags, check_eval_episodes, load_run_config, parse_duration_ms, resume_conflicts
 from .procs import LaunchError
-from .run import train
+from .run import final_j_lines, train
 
 
-def _print_final(summary: dict, host_path: str | None = None) -> None:
+def _print_final(summary: dict, params, host_path: str | None = None) -> None:
     """host_path: the run directory as the host sees it (a compose run's finalize container knows it as
     /home/momarl/runs/<name>; relative: to the compose file's folder)."""
-    parts = [f"J{m + 1} = {a:.4f} +/- {b:.4f}"
-             for m, (a, b) in enumerate(zip(summary["final_J"], summary["final_J_se"], strict=True))]
-    print("final J: " + ", ".join(parts))
+    print("\n".join(final_j_lines(summary, params)))
     where = summary["run_dir"]
     if host_path:
         rel = "" if Path(host_path).is_absolute() else ", relative to the folder of the compose file"
@@ -43,9 +41,11 @@ def cmd_train(args) -> int:
         if given:
             raise UserError(f"--resume continues the run with its own config; drop {', '.join(given)}")
         summary = train(None, eval_episodes=check_eval_episodes(args), resume=args.resume)
+        cfg = load_config(None, json.loads((args.resume / "config.json").read_text()))
     else:
-        summary = train(load_run_config(args), eval_episodes=check_eval_episodes(args))
-    _print_final(summary)
+        cfg = load_run_config(args)
+        summary = train(cfg, eval_episodes=check_eval_episodes(args))
+    _print_final(summary, cfg.params)
     return 0
 
 
@@ -80,7 +80,8 @@ def cmd_finalize(args) -> int:
     except LaunchError as e:
         print(f"momarl finalize: error: {e}", file=sys.stderr)
         return 1
-    _print_final(summary, args.host_path)
+    params = RunConfig.model_validate_json(RunDir(args.run_dir).config.read_text()).params  # finalize wrote it
+    _print_final(summary, params, args.host_path)
     return 0
 
 

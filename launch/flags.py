@@ -16,6 +16,7 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import sys
 import textwrap
 import tomllib
 import types
@@ -27,9 +28,17 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from agent_node.config import EnvConfig, RunConfig, UserError, format_validation_error, load_config
+from agent_node.config import (
+    EnvConfig,
+    RunConfig,
+    UserError,
+    build_graph_from_config,
+    format_validation_error,
+    load_config,
+)
 from agent_node.faults import FaultConfig, LinkFaults
 from agent_node.netconfig import Deadlines
+from coordinator_free.graph import hop_distances
 from coordinator_free.params import AlgorithmParams
 
 
@@ -257,9 +266,32 @@ def deadlines_from_args(args) -> Deadlines:
         raise UserError(format_validation_error(e)) from None
 
 
+def kappa_notice(cfg: RunConfig) -> str | None:
+    """A one-line notice when kappa is beyond the graph's diameter: every agent's kappa-hop neighbourhood is then
+    the whole graph, as with kappa = diameter (fewer relay rounds). None otherwise, or when the diameter would be
+    costly to find (it takes a breadth-first search from every node)."""
+    k, n = cfg.params.kappa, cfg.env.n_agents
+    if k <= 1 or n == 1:
+        return None
+    graph = build_graph_from_config(cfg.env)
+    if k <= max(hop_distances(graph, 0, None).values()):  # the eccentricity of node 0 <= diameter: the common case
+        return None
+    if n * (n + len(graph.edges)) > 5_000_000:
+        return None
+    diameter = max(max(hop_distances(graph, i, None).values()) for i in range(n))
+    if k <= diameter:
+        return None
+    return (f"note: kappa = {k} is beyond the diameter ({diameter}) of this {cfg.env.graph} graph of {n} agents: "
+            f"every agent sees every other's state and reward, as with kappa = {diameter} (fewer relay rounds)")
+
+
 def load_run_config(args) -> RunConfig:
-    """--config FILE and the train flags -> the resolved RunConfig."""
-    return load_config(args.config, overrides(args))
+    """--config FILE and the train flags -> the resolved RunConfig (and the kappa notice on stderr)."""
+    cfg = load_config(args.config, overrides(args))
+    note = kappa_notice(cfg)
+    if note:
+        print(f"momarl: {note}", file=sys.stderr)
+    return cfg
 
 
 def resume_conflicts(args) -> list[str]:

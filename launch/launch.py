@@ -48,7 +48,7 @@ from .flags import (
 from .procs import Child, LaunchError, ProcessGroup
 from .resume import check_launch as check_launch_resume
 from .resume import trim_outputs
-from .run import MetricsWriter, final_evaluation, prepare_run_dir, save_policy
+from .run import MetricsWriter, describe_config, final_evaluation, final_j_lines, prepare_run_dir, save_policy
 from .supervise import Supervisor, write_fault_history
 
 POLL_S = 0.02
@@ -192,8 +192,9 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
         trim_outputs(run_dir, through)
         log(f"resuming: metrics.jsonl holds iterations 1..{through}; the env server redoes iteration "
             f"{resumed.redo_from}")
-    log(f"run directory: {run_dir}")
-    log(f"config: {cfg.model_dump_json()}")
+    log(f"run directory: {run_dir} (config.json there: the whole config)")
+    for line in describe_config(cfg, opts.deadlines.round_schedule):
+        log(line)
     group = ProcessGroup(children_for(run_dir, n, opts.python))
     merger = MetricsMerger(run_dir, n)
     merger.next_t = through + 1
@@ -426,9 +427,7 @@ def _launch_and_report(opts: LaunchOptions) -> int:
         return 1
     finally:
         signal.signal(signal.SIGTERM, previous)
-    j, se = summary["final_J"], summary["final_J_se"]
-    parts = [f"J{m + 1} = {a:.4f} +/- {b:.4f}" for m, (a, b) in enumerate(zip(j, se, strict=True))]
-    print("final J: " + ", ".join(parts))
+    print("\n".join(final_j_lines(summary, opts.run.params)))
     print(f"wall time {summary['wall_time_s']:.1f} s; run directory {summary['run_dir']}")
     if opts.dashboard is not None:
         print(f"dashboard still at {opts.dashboard.url}; Ctrl-C to stop it", flush=True)

@@ -109,6 +109,60 @@ def final_evaluation(env, theta: np.ndarray, episodes: int, seed: int) -> dict:
     return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in res.items() if k != "returns"}
 
 
+def _num(x) -> str:
+    return f"{x:g}" if isinstance(x, int | float) else str(x)
+
+
+def describe_faults(f) -> str:
+    """A FaultConfig in a few words ("none" without faults)."""
+    if not f.active:
+        return "none"
+    parts = []
+    link = f.links
+    every = [f"drop {_num(link.drop)}" if link.drop else "", f"delay {_num(link.delay_ms)} ms" if link.delay_ms else "",
+             f"jitter {_num(link.jitter_ms)} ms" if link.jitter_ms else "",
+             f"duplicate {_num(link.duplicate)}" if link.duplicate else ""]
+    if any(every):
+        parts.append(", ".join(x for x in every if x) + " on every link")
+    for what, items in (("per-link override", f.per_link), ("partition", f.partitions), ("crash", f.crashes)):
+        if items:
+            parts.append(f"{len(items)} {what}{'s' if len(items) != 1 else ''}")
+    return "; ".join(parts) + f" (fault seed {f.seed}, round timeout {_num(f.round_timeout_ms)} ms)"
+
+
+def describe_config(cfg: RunConfig, round_schedule: str | None = None) -> list[str]:
+    """The resolved config in four lines for the start of a run (the whole of it goes to config.json)."""
+    e, p = cfg.env, cfg.params
+    head = (f"config: {cfg.algorithm}, N = {e.n_agents} agents on a {e.graph} graph, kappa = {p.kappa}, "
+            f"T = {p.iterations} iteration{'s' if p.iterations != 1 else ''}, seed {cfg.seed}")
+    per_it = (f"  per iteration: H = {p.horizon} steps, {p.actor_episodes} actor + {p.critic_episodes} critic "
+              f"episodes; eta_theta = {_num(p.eta_theta)}")
+    if cfg.algorithm == "distributed":
+        per_it += f", max_policy_kl = {_num(p.max_policy_kl)}"
+        cons = (f"  consensus: {p.consensus} ({p.consensus_protocol}, L = {p.consensus_rounds} rounds, "
+                f"K_lambda = {p.k_lambda})")
+    else:
+        cons = "  consensus: none (the centralized baseline)"
+    net = f"rounds: {round_schedule}; " if round_schedule is not None else ""
+    return [head, per_it, cons, f"  {net}faults: {describe_faults(cfg.faults)}"]
+
+
+def final_j_lines(summary: dict, params) -> list[str]:
+    """The final-J lines of train, launch and finalize: the numbers, and what they measure next to the per-iteration
+    estimate of the progress bar (a different quantity: short runs often show the two apart)."""
+    parts = [f"J{m + 1} = {a:.4f} +/- {b:.4f}"
+             for m, (a, b) in enumerate(zip(summary["final_J"], summary["final_J_se"], strict=True))]
+    ev = summary.get("final_eval") or {}
+    if ev.get("all_absorbed", True):
+        run = f"run until every agent is absorbed ({ev['steps']} steps)" if "steps" in ev else "run to absorption"
+    else:
+        run = f"cut at {ev['steps']} steps (truncation bias <= {max(ev['truncation_bias_bound']):.1e})"
+    return ["final J: " + ", ".join(parts),
+            f"  = Monte Carlo of the final policy: {ev.get('episodes', '?')} episodes, {run};",
+            f"  the progress bar's J: one iteration's {params.actor_episodes} actor episodes under theta_t, cut at "
+            f"horizon H = {params.horizon}"]
+
+
 TRAIN_CHECKPOINT_FORMAT = 1
 
 
@@ -152,8 +206,9 @@ def train(cfg: RunConfig | None, on_iteration: Callable[[IterationRecord], None]
         first_t = int(ck["t"]) + 1
         trim_outputs(run_dir, through)
         log(f"resuming {run_dir} from its checkpoint after iteration {first_t - 1}")
-    log(f"run directory: {run_dir}")
-    log(f"config: {cfg.model_dump_json()}")
+    log(f"run directory: {run_dir} (config.json there: the whole config)")
+    for line in describe_config(cfg):
+        log(line)
     engine = make_engine(cfg, env)
     writer = MetricsWriter(files.metrics)
     fault_log = JsonlWriter(files.faults) if cfg.faults.active or files.faults.exists() else None

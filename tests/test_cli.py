@@ -141,3 +141,40 @@ def test_paper_preset_resolves_in_config_json_and_outputs_theta_t_hat(tmp_path):
     assert np.array_equal(z["theta"], z["theta_t_hat"]) and "theta_last" in z.files
     assert json.loads((tmp_path / "p" / "summary.json").read_text())["final_policy"] == "uniform"
     assert load_config(None, {}).params.output_iterate == "last"  # the default preset keeps the last iterate
+
+
+def test_train_prints_a_readable_config_and_what_final_j_measures(tmp_path, capsys):
+    """The start: a few short lines (the whole config goes to config.json), not one long JSON line; the end: the
+    final J and what it measures next to the progress bar's per-iteration estimate."""
+    assert main(["train", "--config", _tiny_toml(tmp_path), "--out", str(tmp_path), "--seed", "3", "--drop", "0.1",
+                 "--delay", "5ms", *TINY]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert all(len(ln.replace(str(tmp_path), "")) <= 100 and "{" not in ln for ln in out), out
+    assert out[0] == f"run directory: {tmp_path}/distributed-N4-ring-k1-T2-s3 (config.json there: the whole config)"
+    assert out[1] == "config: distributed, N = 4 agents on a ring graph, kappa = 1, T = 2 iterations, seed 3"
+    assert out[2].startswith("  per iteration: H = 5 steps, 2 actor + 2 critic episodes; eta_theta = 20")
+    assert out[3] == "  consensus: algorithm2 (ratio, L = 3 rounds, K_lambda = 2)"
+    assert out[4] == "  faults: drop 0.1, delay 5 ms on every link (fault seed 0, round timeout 200 ms)"
+    summary = json.loads((tmp_path / "distributed-N4-ring-k1-T2-s3" / "summary.json").read_text())
+    j = ", ".join(f"J{m + 1} = {a:.4f} +/- {b:.4f}"
+                  for m, (a, b) in enumerate(zip(summary["final_J"], summary["final_J_se"], strict=True)))
+    i = out.index(f"final J: {j}")
+    steps = summary["final_eval"]["steps"]
+    assert out[i + 1] == ("  = Monte Carlo of the final policy: 20 episodes, run until every agent is absorbed "
+                          f"({steps} steps);")
+    assert out[i + 2] == "  the progress bar's J: one iteration's 2 actor episodes under theta_t, cut at horizon H = 5"
+
+
+@pytest.mark.parametrize("argv,diameter", [(["--kappa", "9"], 2), (["--kappa", "5", "--graph", "line"], 3),
+                                           (["--kappa", "2"], None), (["--kappa", "3", "--graph", "line"], None)])
+def test_kappa_beyond_the_diameter_gets_a_one_line_notice(argv, diameter, tmp_path, capsys):
+    """Ring of 4: diameter 2; line of 4: diameter 3. kappa beyond it is accepted, with a notice; up to it, silence."""
+    assert main(["train", "--config", _tiny_toml(tmp_path), "--out", str(tmp_path), *TINY, *argv]) == 0
+    err = capsys.readouterr().err.strip()
+    if diameter is None:
+        assert "note" not in err
+    else:
+        kappa = argv[1]
+        assert err.startswith(f"momarl: note: kappa = {kappa} is beyond the diameter ({diameter}) of this ")
+        assert "\n" not in err
+        assert f"every agent sees every other's state and reward, as with kappa = {diameter}" in err
