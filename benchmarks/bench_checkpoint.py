@@ -5,7 +5,9 @@ follows, on the default config (N = 10, ring, kappa = 1) unless flags say otherw
     nice -n 10 python benchmarks/bench_checkpoint.py [--iterations 40] [--agents 10]
 
 Prints one JSON line: median iteration and checkpoint times (ms), the checkpoint's size at the first and the last
-iteration (the warm-started critic grows), and the checkpoint time as a share of the iteration.
+iteration (the warm-started critic grows), and the checkpoint time as a share of the iteration; and the same for
+what one agent process of `momarl launch` writes (and waits for) per iteration: agents/ckpt_<i>.msgpack with its
+state after t and t - 1 (agent_node.checkpoint.encode_checkpoint + atomic_write), for agent 0.
 """
 
 from __future__ import annotations
@@ -17,7 +19,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from agent_node.checkpoint import encode_checkpoint
 from agent_node.config import load_config
+from agent_node.rundir import atomic_write
 from env_server.factory import build_env
 from launch.engine import DistributedEngine
 from launch.run import write_train_checkpoint
@@ -32,7 +36,8 @@ def main() -> None:
                              "progress": False})
     env = build_env(cfg.env)
     engine = DistributedEngine(env, cfg.params, cfg.seed, cfg.faults)
-    its, cks, sizes = [], [], []
+    its, cks, sizes, agent_cks = [], [], [], []
+    prev = None
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "checkpoint.msgpack"
         for t in range(1, args.iterations + 1):
@@ -44,11 +49,20 @@ def main() -> None:
             its.append(t1 - t0)
             cks.append(t2 - t1)
             sizes.append(path.stat().st_size)
+            t3 = time.perf_counter()
+            state = engine.agents[0].checkpoint()
+            snap = {"t": t, "state": state, "report": {"t": t}, "fault_line": None}
+            data = encode_checkpoint("bench", 0, t, state, {"t": t}, None, 0, {"prev": prev, "env_restart": 0})
+            atomic_write(Path(d) / "ckpt_0.msgpack", data)
+            agent_cks.append(time.perf_counter() - t3)
+            prev = snap
     it_ms, ck_ms = 1000 * statistics.median(its), 1000 * statistics.median(cks)
     print(json.dumps({"agents": args.agents, "iterations": args.iterations, "iteration_ms_median": round(it_ms, 2),
                       "checkpoint_ms_median": round(ck_ms, 3), "checkpoint_ms_max": round(1000 * max(cks), 3),
                       "checkpoint_bytes_first": sizes[0], "checkpoint_bytes_last": sizes[-1],
-                      "share": round(ck_ms / it_ms, 4)}))
+                      "share": round(ck_ms / it_ms, 4),
+                      "agent_checkpoint_ms_median": round(1000 * statistics.median(agent_cks), 3),
+                      "agent_checkpoint_bytes_last": len(data)}))
 
 
 if __name__ == "__main__":
