@@ -13,17 +13,13 @@ control: garbage there reaches agent 0, which rejects it); the run equals `momar
 from __future__ import annotations
 
 import json
-import os
-import signal
 import stat
-import subprocess
-import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pytest
-from zenoh_tools import LaunchedRun
+from zenoh_tools import LaunchedRun, run_tool
 
 from agent_node.config import load_config
 from agent_node.netconfig import (
@@ -52,16 +48,7 @@ PARAMS = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_ro
 
 def run_intruder(args: list[str], timeout: float = 40) -> dict:
     """tests/tls_intruder.py ARGS in its own process group (always ended); its JSON line."""
-    proc = subprocess.Popen([sys.executable, str(TOOL), *args], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, start_new_session=True, text=True)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=5)
-    assert proc.returncode == 0, err[-2000:]
-    return json.loads(out.strip().splitlines()[-1])
+    return run_tool(args, timeout, tool=TOOL)
 
 
 # ----------------------------------------------------------------------------- certificates (no network)

@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import random
 import sys
-import time
 from pathlib import Path
 
-from zenoh_tools import INTRUDER_MARK  # run as a script: tests/ is on sys.path
+from zenoh_tools import probe  # run as a script: tests/ is on sys.path
 
-from agent_node.netconfig import _base, open_session, read_run_config, tls_link_section
+from agent_node.netconfig import _base, read_run_config, tls_link_section
 
 TOOL = Path(__file__).resolve()
 
@@ -26,8 +24,6 @@ TOOL = Path(__file__).resolve()
 def tls_intruder(run_config: Path, connect: str, cert_dir: Path | None, principal: str | None, user: str | None,
                  password: str | None, subscribe: list[str], publish: list[str], duration: float,
                  link_wait: float) -> dict:
-    import zenoh
-
     _cfg, net, _spec = read_run_config(run_config)
     conf = _base([], [connect])
     transport: dict = {}
@@ -38,35 +34,7 @@ def tls_intruder(run_config: Path, connect: str, cert_dir: Path | None, principa
         transport["auth"] = {"usrpwd": {"user": user, "password": password}}
     if transport:
         conf["transport"] = transport
-    session = open_session(conf)
-    seen: dict[str, int] = {}
-    live: set[str] = set()
-    try:
-        def on_sample(s):
-            if not s.payload.to_bytes().startswith(INTRUDER_MARK):  # not our own puts, delivered locally
-                seen[str(s.key_expr)] = seen.get(str(s.key_expr), 0) + 1
-
-        for key in [f"momarl/{net.run_id}/**", *subscribe]:
-            session.declare_subscriber(key, on_sample)
-        session.liveliness().declare_subscriber(f"momarl/{net.run_id}/**", lambda s: live.add(str(s.key_expr)),
-                                                history=True)
-        deadline = time.monotonic() + link_wait
-        while not session.info.peers_zid() and time.monotonic() < deadline:
-            time.sleep(0.02)  # polling for a link that may never come up
-        peers = len(session.info.peers_zid())
-        pubs = [session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in publish]
-        sent = 0
-        end = time.monotonic() + duration
-        rng = random.Random(1)
-        while time.monotonic() < end:
-            for p in pubs:
-                p.put(INTRUDER_MARK + rng.randbytes(rng.randint(1, 64)))
-                sent += 1
-            time.sleep(0.002)
-        peers_end = len(session.info.peers_zid())
-    finally:
-        session.close()
-    return {"peers": peers, "peers_end": peers_end, "sent": sent, "seen": dict(seen), "liveliness": sorted(live)}
+    return probe(conf, net.run_id, subscribe, publish, duration, link_wait)
 
 
 def main(argv: list[str] | None = None) -> int:

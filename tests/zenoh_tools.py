@@ -135,9 +135,9 @@ class LaunchedRun:
             self._log.close()
 
 
-def run_tool(args: list[str], timeout: float) -> dict:
-    """`python tests/zenoh_tools.py ARGS` in its own process group; its JSON line. Killed on timeout."""
-    proc = subprocess.Popen([sys.executable, str(TOOL), *args], stdin=subprocess.DEVNULL,
+def run_tool(args: list[str], timeout: float, tool: Path = TOOL) -> dict:
+    """`python TOOL ARGS` (this file by default) in its own process group; its JSON line. Killed on timeout."""
+    proc = subprocess.Popen([sys.executable, str(tool), *args], stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
     try:
         out, err = proc.communicate(timeout=timeout)
@@ -146,7 +146,7 @@ def run_tool(args: list[str], timeout: float) -> dict:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout=5)
     if proc.returncode != 0:
-        raise RuntimeError(f"zenoh_tools {args[0]} exited with {proc.returncode}: {err[-2000:]}")
+        raise RuntimeError(f"{Path(tool).name} {args[0]} exited with {proc.returncode}: {err[-2000:]}")
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -161,14 +161,14 @@ def _peer_conf(connect: list[str], user: str | None, password: str | None, liste
     return conf
 
 
-def intruder(run_config: Path, connect: list[str], user: str | None, password: str | None, publish: list[str],
-             duration: float, link_wait: float) -> dict:
-    """Connect to `connect`, subscribe to everything of the run (data and liveliness), publish garbage on
-    `publish` for `duration` s; report whether a link came up and which keys were seen."""
+def probe(conf: dict, run_id: str, subscribe: list[str], publish: list[str], duration: float,
+          link_wait: float) -> dict:
+    """Open a session with `conf`, subscribe to everything of the run (data and liveliness) and to `subscribe`,
+    publish garbage on `publish` for `duration` s; report whether a link came up and which keys were seen.
+    The body of every intruder (this file's and tests/tls_intruder.py's)."""
     import zenoh
 
-    _cfg, net, _spec = read_run_config(run_config)
-    session = open_session(_peer_conf(connect, user, password))
+    session = open_session(conf)
     seen: dict[str, int] = {}
     live: set[str] = set()
     try:
@@ -176,8 +176,9 @@ def intruder(run_config: Path, connect: list[str], user: str | None, password: s
             if not s.payload.to_bytes().startswith(INTRUDER_MARK):  # not our own puts, delivered locally
                 seen[str(s.key_expr)] = seen.get(str(s.key_expr), 0) + 1
 
-        session.declare_subscriber(f"momarl/{net.run_id}/**", on_sample)
-        session.liveliness().declare_subscriber(f"momarl/{net.run_id}/**", lambda s: live.add(str(s.key_expr)),
+        for key in [f"momarl/{run_id}/**", *subscribe]:
+            session.declare_subscriber(key, on_sample)
+        session.liveliness().declare_subscriber(f"momarl/{run_id}/**", lambda s: live.add(str(s.key_expr)),
                                                 history=True)
         deadline = time.monotonic() + link_wait
         while not session.info.peers_zid() and time.monotonic() < deadline:
@@ -197,6 +198,13 @@ def intruder(run_config: Path, connect: list[str], user: str | None, password: s
     finally:
         session.close()
     return {"peers": peers, "peers_end": peers_end, "sent": sent, "seen": dict(seen), "liveliness": sorted(live)}
+
+
+def intruder(run_config: Path, connect: list[str], user: str | None, password: str | None, publish: list[str],
+             duration: float, link_wait: float) -> dict:
+    """Connect to `connect` with optional usrpwd credentials and probe the run (see `probe`)."""
+    _cfg, net, _spec = read_run_config(run_config)
+    return probe(_peer_conf(connect, user, password), net.run_id, [], publish, duration, link_wait)
 
 
 # ----------------------------------------------------------------------------- a fuzzer
