@@ -120,7 +120,8 @@ def _n10_from_file(path: Path, command: str | None) -> dict:
     dest = RESULTS / "front" / path.parent.name
     dest.mkdir(parents=True, exist_ok=True)
     for f in ("front.json", "front.png"):
-        shutil.copy2(path.parent / f, dest / f)
+        if (path.parent / f).resolve() != (dest / f).resolve():  # already in place when given from results/
+            shutil.copy2(path.parent / f, dest / f)
     return {"name": path.parent.name, "front": json.loads(path.read_text()), "wall_s": None,
             "command": command or f"python -m launch.front ... (front.json {path})"}
 
