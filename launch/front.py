@@ -1,8 +1,8 @@
 """`momarl front [train flags] --runs K [--workers W] [--out DIR] [--run-name NAME]`: a measured Pareto front.
 
 K trainings (`launch.run.train`, in-process engine) run in W worker processes with one progress bar over all
-their iterations. Run k (k = 0..K-1) gets seed = seed + k and, with `--steer init-spread` (the default), its
-own initial policy spread theta_init_std (see below). Every final policy (policy.npz theta) is evaluated:
+their iterations. Run k (k = 0..K-1) gets seed = seed + k and, with `--steer preference` (the default), its own
+preference vector lambda_init (see below). Every final policy (policy.npz theta) is evaluated:
 exactly on the joint MDP for N <= 4 (coordinator_free.exact via launch.evaluate.exact_evaluation), otherwise by
 Monte Carlo with `--front-episodes` episodes and one common seed for all policies (common random numbers), with
 standard errors. The results go to DIR/NAME (DIR = --out, NAME = --run-name or front-<setting>-K<K>-s<seed>):
@@ -82,7 +82,7 @@ class FrontConfig:
     """K: number of trainings."""
     workers: int | None = None
     """W: worker processes (default min(K, CPU count))."""
-    steer: Literal["preference", "init-spread", "seeds"] = "init-spread"
+    steer: Literal["preference", "init-spread", "seeds"] = "preference"
     """preference: seed + k and lambda_init = the k-th simplex-lattice point; init-spread: seed + k and a geometric
     spread of theta_init_std; seeds: seed + k only."""
     preference_divisions: int = 4
@@ -146,10 +146,10 @@ def add_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--runs", type=int, default=8, metavar="K", help="number of trainings (default 8)")
     g.add_argument("--workers", type=int, default=None, metavar="W",
                    help="worker processes (default min(K, CPU count))")
-    g.add_argument("--steer", choices=STEER_MODES, default="init-spread",
+    g.add_argument("--steer", choices=STEER_MODES, default="preference",
                    help="preference: seed + k and a preference vector lambda_init per run (simplex lattice); "
                         "init-spread: seed + k and theta_init_std spread geometrically up to --init-std-max; "
-                        "seeds: seed + k only (default init-spread)")
+                        "seeds: seed + k only (default preference: the widest measured front)")
     g.add_argument("--init-std-max", type=float, default=3.0, help="largest theta_init_std of init-spread (3.0)")
     g.add_argument("--preference-divisions", type=int, default=4, metavar="D",
                    help="--steer preference: preference vectors with entries j / D, taken in turn (default 4)")

@@ -27,7 +27,7 @@ def tiny_config(tmp_path: Path, **kw) -> FrontConfig:
 
 
 def test_front_end_to_end(tmp_path):
-    cfg = tiny_config(tmp_path)
+    cfg = tiny_config(tmp_path, steer="init-spread")
     front = run_front(cfg, log=lambda *_: None)
     d = tmp_path / "f"
     on_disk = json.loads((d / "front.json").read_text())
