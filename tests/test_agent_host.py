@@ -39,15 +39,16 @@ def _run_file(cfg, deadlines=None) -> RunFile:
     return RunFile(cfg, net, env_spec_of(build_env(cfg.env)))
 
 
-def run_in_memory(cfg, run_dir, deadlines=None) -> np.ndarray:
-    """The env-server host and every agent host on one MemoryNetwork, a thread each; returns theta."""
+def run_in_memory(cfg, run_dir, deadlines=None, log_for=lambda name: LOG, timeout: float = 120) -> np.ndarray:
+    """The env-server host and every agent host on one MemoryNetwork, a thread each; returns theta.
+    log_for(name): the logger of host "env" or "agent<i>"."""
     rf = _run_file(cfg, deadlines)
     net = MemoryNetwork()
     graph = build_graph(cfg.env.graph, cfg.env.n_agents)
     rid = rf.net.run_id
-    hosts = [EnvServerHost(rf, run_dir, LOG, net.endpoint(P.env_endpoint(rid, cfg.env.n_agents)))]
-    hosts += [AgentHost(rf, i, run_dir, LOG, net.endpoint(P.agent_endpoint(rid, i, graph.neighbours(i))))
-              for i in range(cfg.env.n_agents)]
+    hosts = [EnvServerHost(rf, run_dir, log_for("env"), net.endpoint(P.env_endpoint(rid, cfg.env.n_agents)))]
+    hosts += [AgentHost(rf, i, run_dir, log_for(f"agent{i}"),
+                        net.endpoint(P.agent_endpoint(rid, i, graph.neighbours(i)))) for i in range(cfg.env.n_agents)]
     errors: list[BaseException] = []
 
     def run(h):
@@ -62,7 +63,7 @@ def run_in_memory(cfg, run_dir, deadlines=None) -> np.ndarray:
     for th in threads:
         th.start()
     for th in threads:
-        th.join(timeout=120)
+        th.join(timeout=timeout)
     assert not any(th.is_alive() for th in threads), "a host did not finish"
     assert not errors, errors
     return np.stack([h.agent.theta for h in hosts[1:]])

@@ -5,19 +5,14 @@ from __future__ import annotations
 
 import logging
 import re
-import threading
 
 import pytest
+from test_agent_host import run_in_memory
 
 from agent_node import protocol as P
-from agent_node.agent_host import AgentHost
 from agent_node.config import load_config
-from agent_node.links import LivelinessChange, MemoryNetwork
-from agent_node.netconfig import Deadlines, RunFile, default_network
+from agent_node.links import LivelinessChange
 from agent_node.receive import Peers
-from coordinator_free.graph import build_graph
-from env_server.factory import build_env, env_spec_of
-from env_server.process import EnvServerHost
 from env_server.progress import ProgressLog
 
 SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "k_lambda": 2, "consensus_rounds": 4}
@@ -78,30 +73,8 @@ def test_a_normal_in_memory_run_logs_progress_and_no_warning(tmp_path, caplog):
     its progress line for the first and the last iteration, and nobody logs a WARNING."""
     iterations = 3
     cfg = load_config(None, {"env": {"n_agents": 3}, "params": {**SMALL, "iterations": iterations}})
-    net_cfg = default_network(3, run_id="mem", deadlines=Deadlines(startup_timeout_s=20, round_schedule="lockstep"))
-    rf = RunFile(cfg, net_cfg, env_spec_of(build_env(cfg.env)))
-    net = MemoryNetwork()
-    graph = build_graph(cfg.env.graph, 3)
-    hosts = [EnvServerHost(rf, tmp_path, logging.getLogger("t.env"), net.endpoint(P.env_endpoint("mem", 3)))]
-    hosts += [AgentHost(rf, i, tmp_path, logging.getLogger(f"t.agent{i}"),
-                        net.endpoint(P.agent_endpoint("mem", i, graph.neighbours(i)))) for i in range(3)]
-    errors: list[BaseException] = []
-
-    def run(h):
-        try:
-            h.run()
-        except BaseException as e:  # noqa: BLE001 - reported by the test
-            errors.append(e)
-        finally:
-            h.links.close()
-
     with caplog.at_level(logging.INFO, logger="t"):
-        threads = [threading.Thread(target=run, args=(h,), daemon=True) for h in hosts]
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join(timeout=100)
-    assert not any(th.is_alive() for th in threads) and not errors, errors
+        run_in_memory(cfg, tmp_path, log_for=lambda name: logging.getLogger(f"t.{name}"), timeout=100)
     warnings = [f"{r.name}: {r.getMessage()}" for r in caplog.records if r.levelno >= logging.WARNING]
     assert warnings == []
     progress = [r.getMessage() for r in caplog.records if r.name == "t.env" and r.getMessage().startswith("iter")]
