@@ -77,6 +77,19 @@ def curve_points(driver, chart: str, series: str) -> int:
     return n_pts
 
 
+def stable(check, tries: int = 10):
+    """Run a block of reads and assertions again if the page redrew under it (the page redraws its SVG when new
+    data comes, and an element found before a redraw is stale after it); the last attempt's error stands."""
+    from selenium.common.exceptions import StaleElementReferenceException
+
+    for attempt in range(tries):
+        try:
+            return check()
+        except StaleElementReferenceException:
+            if attempt == tries - 1:
+                raise
+
+
 def node(driver, i: int):
     found = css(driver, f"#graph g.node[data-agent='{i}']")
     return found[0] if found else None
@@ -92,34 +105,42 @@ def test_launched_run_grows_crash_and_lossy_link_as_seen_in_the_browser(tmp_path
     try:
         browser.get(srv.url)
         wait_for(browser, lambda d: len(css(d, "#graph g.node")) == 4, "4 agent nodes")
-        assert all(n.is_displayed() for n in css(browser, "#graph g.node"))
-        assert len(css(browser, "#graph line.link")) == 4  # the ring's 4 edges
         wait_for(browser, lambda d: curve_points(d, "chart-j", "J1") == 2, "2 points on the J1 curve")
-        for m in (1, 2, 3):
-            assert curve_points(browser, "chart-j", f"J{m}") == 2
-        assert curve_points(browser, "chart-g", "g") == 2
-        # the lossy link is marked, the others are not
-        lossy = [e.get_attribute("data-link") for e in css(browser, "#graph line.link.lossy")]
-        assert lossy == ["0-1"]
-        labels = {e.get_attribute("data-link"): e.text for e in css(browser, "#graph text.linklabel")}
-        assert set(labels) == {"0>1", "1>0"} and all(v.endswith("%") for v in labels.values())
-        # 0 -> 1: 41 + 42 of 2 * 804 / 2 messages lost
-        assert labels["0>1"] == f"{round(100 * 83 / 804)}%"
-        assert all(e.text.startswith("iteration 3") for e in css(browser, "#graph g.node text.state"))
+
+        def first_two():
+            assert all(n.is_displayed() for n in css(browser, "#graph g.node"))
+            assert len(css(browser, "#graph line.link")) == 4  # the ring's 4 edges
+            for m in (1, 2, 3):
+                assert curve_points(browser, "chart-j", f"J{m}") == 2
+            assert curve_points(browser, "chart-g", "g") == 2
+            # the lossy link is marked, the others are not
+            lossy = [e.get_attribute("data-link") for e in css(browser, "#graph line.link.lossy")]
+            assert lossy == ["0-1"]
+            labels = {e.get_attribute("data-link"): e.text for e in css(browser, "#graph text.linklabel")}
+            assert set(labels) == {"0>1", "1>0"} and all(v.endswith("%") for v in labels.values())
+            # 0 -> 1: 41 + 42 of 2 * 804 / 2 messages lost
+            assert labels["0>1"] == f"{round(100 * 83 / 804)}%"
+            assert all(e.text.startswith("iteration 3") for e in css(browser, "#graph g.node text.state"))
+
+        stable(first_two)
 
         # the run goes on: agent 2 is killed in iteration 3
         run.crash(2, 3)
         run.full_iteration(3, dropped={(0, 1): 50}, absent=(2,))
         wait_for(browser, lambda d: node(d, 2).get_attribute("data-state") == "crashed", "agent 2 crashed")
-        label = node(browser, 2).find_element("css selector", "text.state")
-        assert label.is_displayed() and label.text == "crashed"
-        assert [node(browser, i).get_attribute("data-state") for i in (0, 1, 3)] == ["running"] * 3
         wait_for(browser, lambda d: curve_points(d, "chart-j", "J1") == 3, "3 points on the J1 curve")
-        assert curve_points(browser, "chart-g", "g") == 3
-        assert len(css(browser, "#timeline .ev-crash")) == 1
-        assert "agent 2 crashed" in browser.find_element("css selector", "#events").text
-        row = css(browser, "#agents tr[data-agent='2'] td")
-        assert row[1].text == "crashed" and row[3].text == "1"
+
+        def crashed():
+            label = node(browser, 2).find_element("css selector", "text.state")
+            assert label.is_displayed() and label.text == "crashed"
+            assert [node(browser, i).get_attribute("data-state") for i in (0, 1, 3)] == ["running"] * 3
+            assert curve_points(browser, "chart-g", "g") == 3
+            assert len(css(browser, "#timeline .ev-crash")) == 1
+            assert "agent 2 crashed" in browser.find_element("css selector", "#events").text
+            row = css(browser, "#agents tr[data-agent='2'] td")
+            assert row[1].text == "crashed" and row[3].text == "1"
+
+        stable(crashed)
 
         # restarted: it sits out 3..4 and takes part again from 5
         run.restart(2, 4)
@@ -129,14 +150,22 @@ def test_launched_run_grows_crash_and_lossy_link_as_seen_in_the_browser(tmp_path
             run.report(i, 4)
         run.skipped(2, 4, restored_from=2)
         wait_for(browser, lambda d: node(d, 2).get_attribute("data-state") == "sitting_out", "agent 2 sitting out")
-        assert node(browser, 2).find_element("css selector", "text.state").text == "sitting out"
-        assert "↻1" in node(browser, 2).text
+
+        def sitting_out():
+            assert node(browser, 2).find_element("css selector", "text.state").text == "sitting out"
+            assert "↻1" in node(browser, 2).text
+
+        stable(sitting_out)
         for t in (5, 6):
             run.full_iteration(t)
         wait_for(browser, lambda d: curve_points(d, "chart-j", "J2") == 6, "6 points on the J2 curve")
-        assert curve_points(browser, "chart-g", "g") == 6
-        assert node(browser, 2).get_attribute("data-state") == "running"
-        assert len(css(browser, "#timeline .satout")) == 2
+
+        def running_again():
+            assert curve_points(browser, "chart-g", "g") == 6
+            assert node(browser, 2).get_attribute("data-state") == "running"
+            assert len(css(browser, "#timeline .satout")) == 2
+
+        stable(running_again)
     finally:
         srv.close()
 
@@ -153,12 +182,16 @@ def test_finished_train_run_and_switching_runs(tmp_path, browser):
     try:
         browser.get(srv.url)
         wait_for(browser, lambda d: len(css(d, "#graph g.node")) == 6, "6 agent nodes")
-        assert [n.get_attribute("data-state") for n in css(browser, "#graph g.node")] == ["done"] * 6
-        assert curve_points(browser, "chart-j", "J3") == 4
-        assert "Final J (Monte Carlo to absorption" in browser.find_element("css selector", "#j-note").text
-        buttons = css(browser, "#runs button")
-        assert len(buttons) == 2 and "finished" in buttons[0].text
-        buttons[1].click()
+
+        def finished_run():
+            assert [n.get_attribute("data-state") for n in css(browser, "#graph g.node")] == ["done"] * 6
+            assert curve_points(browser, "chart-j", "J3") == 4
+            assert "Final J (Monte Carlo to absorption" in browser.find_element("css selector", "#j-note").text
+            buttons = css(browser, "#runs button")
+            assert len(buttons) == 2 and "finished" in buttons[0].text
+            buttons[1].click()
+
+        stable(finished_run)
         wait_for(browser, lambda d: len(css(d, "#graph g.node")) == 3, "3 agent nodes of run b")
         assert curve_points(browser, "chart-j", "J1") == 1
         b.full_iteration(2)

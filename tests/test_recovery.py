@@ -52,7 +52,8 @@ def _assert_same_as_train(ref, run, iterations):
     assert [r["t"] for r in mb] == list(range(1, iterations + 1))
     for ra, rb in zip(ma, mb, strict=True):
         for k in ra:
-            if k not in ("wall_time", "bytes_per_agent"):
+            # network counters: a redone iteration also counts what its interrupted first attempt sent
+            if k not in ("wall_time", "bytes_per_agent", "messages_per_agent"):
                 assert ra[k] == rb[k], (ra["t"], k)
     for name in ("net_metrics.jsonl", "env_metrics.jsonl"):
         assert [r["t"] for r in _lines(run / name)] == list(range(1, iterations + 1)), name
