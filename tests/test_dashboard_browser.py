@@ -45,11 +45,12 @@ def browser():
 
 
 def wait_for(driver, cond, what: str):
-    from selenium.common.exceptions import TimeoutException
+    from selenium.common.exceptions import StaleElementReferenceException, TimeoutException
     from selenium.webdriver.support.ui import WebDriverWait
 
-    try:
-        return WebDriverWait(driver, WAIT_S, poll_frequency=0.1).until(lambda d: cond(d))
+    try:  # an element found just before a redraw is stale after it: poll again
+        return WebDriverWait(driver, WAIT_S, poll_frequency=0.1,
+                             ignored_exceptions=(StaleElementReferenceException,)).until(lambda d: cond(d))
     except TimeoutException:
         raise AssertionError(f"the page did not show {what} within {WAIT_S} s") from None
 
