@@ -25,6 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agent_node.config import load_config  # noqa: E402
+from coordinator_free.graph import hop_distances  # noqa: E402
 from coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM  # noqa: E402
 from env_server.factory import build_env  # noqa: E402
 from launch.engine import DistributedEngine  # noqa: E402
@@ -119,16 +120,7 @@ def main(argv=None) -> int:
 
 
 def _hops(graph, src: int) -> list[int]:
-    dist = {src: 0}
-    frontier = [src]
-    while frontier:
-        nxt = []
-        for u in frontier:
-            for v in graph.neighbours(u):
-                if v not in dist:
-                    dist[v] = dist[u] + 1
-                    nxt.append(v)
-        frontier = nxt
+    dist = hop_distances(graph, src, None)  # the project's breadth-first distances
     return [dist.get(i, -1) for i in range(graph.n)]
 
 
