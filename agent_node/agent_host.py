@@ -100,7 +100,8 @@ class EnvClient:
         self.links.send(self.act_key, data)
         self.counters.add("env_messages_sent")
         self.counters.add("env_bytes_sent", len(data))
-        deadline = start + (self.dl.startup_timeout_s + self.dl.env_reply_s if first else self.dl.env_reply_s)
+        window = self.dl.startup_timeout_s + self.dl.env_reply_s if first else self.dl.env_reply_s
+        deadline = start + window
         pos = (req.t, req.h)
         while not self.obs_buf.get(pos):
             if self.restart_due(req.t):
@@ -110,9 +111,10 @@ class EnvClient:
                     raise EnvRestarted
                 raise ProcessFailure(f"agent {self.i}: the env server left during iteration {req.t} step {req.h} "
                                      f"and no restarted one came within {self.dl.env_return_s:.1f} s", EXIT_ENV)
-            if not self.receiver.pump(deadline):
+            deadline = self.receiver.pump_watched(deadline, self.dl.env_reply_s)
+            if deadline is None:
                 raise ProcessFailure(f"agent {self.i}: no env server reply for iteration {req.t} step {req.h} "
-                                     f"within {deadline - start:.1f} s", EXIT_ENV)
+                                     f"within {window:.1f} s", EXIT_ENV)
         self.last_reply_at = clock.now()
         if req.h >= 0:
             self.rtts.append(self.last_reply_at - start)

@@ -15,6 +15,10 @@ from . import protocol as P
 from .links import Links, LivelinessChange, Message
 from .runtime import Counters
 
+# Woken this long after a deadline, the process was not running when it passed (SIGSTOP, swap, a VM pause): the
+# silence it did not watch is no evidence that a peer is silent, so a watched wait starts its window again.
+OVERSLEPT_S = 0.25
+
 
 class Peers:
     """Who is up, ready and done, from the liveliness tokens (parsed by protocol.parse_live_key only).
@@ -118,6 +122,17 @@ class Receiver:
             return False
         self.handle(item)
         return True
+
+    def pump_watched(self, deadline: float, window_s: float) -> float | None:
+        """Handle one inbound item; return the deadline to wait on (moved to now + window_s if the process was
+        asleep when it passed), or None once it passed with nothing while the process was running."""
+        while True:
+            if self.pump(deadline):
+                return deadline
+            now = self.links.clock.now()
+            if now - deadline <= OVERSLEPT_S:
+                return None
+            deadline = now + window_s
 
     def drain(self) -> None:
         """Handle everything already there."""

@@ -205,6 +205,26 @@ def test_env_client_reply_and_failures():
         p.env.request(EnvRequest(1, 2, np.zeros(e, int)), first=False)
 
 
+def test_env_client_does_not_blame_the_env_server_for_a_deadline_it_slept_through():
+    """SIGSTOPped after sending (virtual time jumps from 0.1 to 10): the reply already on its way arrives just after
+    the process resumes, and is taken; a deadline missed while the process was not running proves no silence."""
+    p = Part(dl=Deadlines(env_step_timeout_s=1.0, env_reply_timeout_s=3.0))
+    e = p.cfg.params.episodes
+    data = P.encode_obs("r", 1, 1, 0, np.zeros(e, int), np.zeros((e, 3)), p.spec.n_local_states)
+
+    def stopped_until(t):
+        p.clock.t = t
+
+    p.clock.call_at(0.1, stopped_until, 10.0)
+    p.clock.call_at(10.05, p.peer.send, P.obs_key("r", 1), data)
+    resp = p.env.request(EnvRequest(1, 0, np.zeros(e, int)), first=False)
+    assert resp.states.shape == (e,) and p.clock.now() == pytest.approx(10.05)
+    # awake and watching, the window is the usual one
+    with pytest.raises(ProcessFailure, match="no env server reply .* within 3.0 s"):
+        p.env.request(EnvRequest(1, 1, np.zeros(e, int)), first=False)
+    assert p.clock.now() == pytest.approx(10.05 + 3.0)
+
+
 def test_receive_path_rejects_and_counts():
     p = Part()
     y = {"sy": np.ones(3), "sz": 1.0}
