@@ -12,6 +12,13 @@ benchmarks/results/paper/runs/ (git-ignored), then from the run directories:
 
     python benchmarks/bench_paper.py            # 10 seeds, T = 300, 2000 evaluation episodes
     python benchmarks/bench_paper.py --quick    # 2 seeds, T = 15, 200 episodes (smoke test)
+
+eta_theta grid mode (issue 11, item 4; its own block bench_paper_eta and result files): both algorithms over
+the same eta_theta grid on selection seeds, each one's best (mean over objectives of final J) reported on
+other seeds beside the same-eta rows, with the J^m and ||g_t|| curves of both at their best; 2 worker processes:
+
+    python benchmarks/bench_paper.py --eta-grid 0.5,2,5,20,50 --select-seeds 100,101,102 --report-seeds 0,1,2,3,4
+    python benchmarks/bench_paper.py --eta-grid 2,20 --quick --iterations 5 --select-seeds 100 --report-seeds 0
 """
 
 from __future__ import annotations
@@ -108,7 +115,9 @@ def band(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, t_quantile_975(n - 1) * curves.std(axis=0, ddof=1) / np.sqrt(n)
 
 
-def plot(runs: dict[str, list[dict]], out_dir: Path, iterations: int, setting: str, title: str) -> list[Path]:
+def plot(runs: dict[str, list[dict]], out_dir: Path, iterations: int, setting: str, title: str,
+         legend: dict[str, str] | None = None) -> list[Path]:
+    """J^m curves and ||g_t|| per iteration, mean over seeds with 95% bands; legend: the name of each algorithm."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -123,7 +132,8 @@ def plot(runs: dict[str, list[dict]], out_dir: Path, iterations: int, setting: s
             mean, half = band(curves)
             c = COLOURS[alg]
             ax.fill_between(t, mean - half, mean + half, color=c, alpha=0.25, linewidth=0)
-            ax.plot(t, mean, color=c, linewidth=1.4, label=f"{alg} (mean of {len(runs[alg])} seeds, 95% CI)")
+            name = (legend or {}).get(alg, alg)
+            ax.plot(t, mean, color=c, linewidth=1.4, label=f"{name} (mean of {len(runs[alg])} seeds, 95% CI)")
             finals = np.array([r["summary"]["final_J"][m] for r in runs[alg]])
             fm, fh = mean_ci95(finals)
             ax.errorbar([iterations + 4], [fm], yerr=[fh] if np.isfinite(fh) else None, fmt="o", color=c,
@@ -148,7 +158,8 @@ def plot(runs: dict[str, list[dict]], out_dir: Path, iterations: int, setting: s
         floor = 1e-8  # a zero norm (a saturated softmax) is drawn at this floor of the log axis
         ax.fill_between(t, np.maximum(mean - half, floor), np.maximum(mean + half, floor), color=c, alpha=0.25,
                         linewidth=0)
-        ax.plot(t, np.maximum(mean, floor), color=c, linewidth=1.4, label=f"{alg} (mean, 95% CI)")
+        name = (legend or {}).get(alg, alg)
+        ax.plot(t, np.maximum(mean, floor), color=c, linewidth=1.4, label=f"{name} (mean, 95% CI)")
     ax.set_yscale("log")
     ax.set_xlabel("iteration $t$")
     ax.set_ylabel(r"$\|g_t\|_2$")
@@ -349,6 +360,236 @@ def setting_markdown(setting: str, title: str, stats: dict, pngs: list[Path], n_
     ])
 
 
+# --- eta_theta grid (issue 11, item 4): each algorithm at its own best policy step size -----------------------
+# Both algorithms over the same eta_theta grid; each one's eta_theta is chosen on selection seeds by the mean
+# over objectives of final J (Monte Carlo of theta_T), then both are reported at their own choice on other seeds,
+# beside the same-eta comparison at each chosen value. Written to its own block / result files (ETA_NAME).
+ETA_NAME = "bench_paper_eta"
+ETA_GRID = (0.5, 2.0, 5.0, 20.0, 50.0)
+SELECT_SEEDS = (100, 101, 102)
+REPORT_SEEDS = (0, 1, 2, 3, 4)
+
+
+def _grid_job(job: tuple) -> dict:
+    """One training of the grid (a top-level function, so that a worker process can run it)."""
+    alg, seed, eta, iterations, eval_episodes, runs_dir = job
+    params = AlgorithmParams(iterations=iterations, eta_theta=eta)
+    r = run_one(alg, seed, params, Path(runs_dir), eval_episodes)
+    r["eta_theta"] = eta
+    return r
+
+
+def run_grid_jobs(keys: list[tuple[str, float, int]], iterations: int, eval_episodes: int, out_dir: Path,
+                  workers: int, phase: str) -> dict[tuple[str, float, int], dict]:
+    """Train every (algorithm, eta_theta, seed) of keys, `workers` at a time; longest (distributed) first."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    keys = sorted(keys, key=lambda k: (k[0] != "distributed", k[1], k[2]))
+    jobs = {}
+    for alg, eta, seed in keys:
+        runs_dir = out_dir / "runs" / "eta_grid" / f"eta_{eta:g}"
+        runs_dir.mkdir(parents=True, exist_ok=True)
+        jobs[(alg, eta, seed)] = (alg, seed, eta, iterations, eval_episodes, str(runs_dir))
+    out: dict[tuple[str, float, int], dict] = {}
+
+    def report(key, r) -> None:
+        out[key] = r
+        print(f"[eta grid, {phase} {len(out)}/{len(jobs)}] {key[0]:12s} eta_theta = {key[1]:g} seed {key[2]}: "
+              f"final J = {np.round(r['summary']['final_J'], 3).tolist()}, train() {r['train_call_s']:.1f} s",
+              flush=True)
+
+    if workers <= 1:
+        for key, job in jobs.items():
+            report(key, _grid_job(job))
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(_grid_job, job): key for key, job in jobs.items()}
+            for f in as_completed(futures):
+                report(futures[f], f.result())
+    return out
+
+
+def grid_cell(runs: list[dict]) -> dict:
+    """Statistics of one (algorithm, eta_theta) over its seeds."""
+    finals = np.array([r["summary"]["final_J"] for r in runs])  # (S, M)
+    ses = [r["summary"]["final_J_se"] for r in runs]
+    d = {
+        "seeds": [r["seed"] for r in runs],
+        "final_J_per_seed": finals.tolist(),
+        "final_J_mc_se_per_seed": ses,
+        "final_J_mean_ci95": [mean_ci95(finals[:, m]) for m in range(finals.shape[1])],
+        "mean_over_objectives_per_seed": finals.mean(axis=1).tolist(),
+        "mean_over_objectives_ci95": mean_ci95(finals.mean(axis=1)),
+        "deterministic_final_policy_seeds": n_deterministic(ses),
+        "g_norm_first_iteration_mean": float(np.mean([r["g_norm"][0] for r in runs])),
+        "g_norm_last20_mean": float(np.mean([r["g_norm"][-20:].mean() for r in runs])),
+        "cpu_time_per_iteration_s_mean_ci95": mean_ci95([r["cpu_time"].mean() for r in runs]),
+        "samples_per_iteration": sorted({int(s) for r in runs for s in r["samples"]}),
+        "run_dirs": [r["run_dir"] for r in runs],
+    }
+    if "t_hat_J" in runs[0]:
+        th = np.array([r["t_hat_J"] for r in runs])
+        d["t_hat_J_per_seed"] = th.tolist()
+        d["t_hat_J_mean_ci95"] = [mean_ci95(th[:, m]) for m in range(th.shape[1])]
+        d["t_hat_mean_over_objectives_ci95"] = mean_ci95(th.mean(axis=1))
+    return d
+
+
+def welch_rows(a: dict, b: dict) -> dict:
+    """a - b per objective and in the mean over objectives (Welch 95% CI, p), from two grid_cell dicts."""
+    fa, fb = np.array(a["final_J_per_seed"]), np.array(b["final_J_per_seed"])
+    keys = ("diff", "ci95_half", "welch_p")
+    return {"per_objective": [dict(zip(keys, welch_ci95(fa[:, m], fb[:, m]), strict=True))
+                              for m in range(fa.shape[1])],
+            "mean_over_objectives": dict(zip(keys, welch_ci95(fa.mean(axis=1), fb.mean(axis=1)), strict=True))}
+
+
+def eta_grid(grid: list[float], select_seeds: list[int], report_seeds: list[int], iterations: int,
+             eval_episodes: int, out_dir: Path, workers: int) -> tuple[dict, str]:
+    # 1. selection: every algorithm x eta_theta on the selection seeds
+    sel = run_grid_jobs([(a, e, s) for a in ALGORITHMS for e in grid for s in select_seeds], iterations,
+                        eval_episodes, out_dir, workers, "selection")
+    selection = {a: {f"{e:g}": grid_cell([sel[(a, e, s)] for s in select_seeds]) for e in grid} for a in ALGORITHMS}
+    best = {a: max(grid, key=lambda e, a=a: selection[a][f"{e:g}"]["mean_over_objectives_ci95"][0])
+            for a in ALGORITHMS}
+    # 2. report: both algorithms at both chosen values (own best and the same-eta comparison) on other seeds
+    report_etas = sorted(set(best.values()))
+    rep = run_grid_jobs([(a, e, s) for a in ALGORITHMS for e in report_etas for s in report_seeds], iterations,
+                        eval_episodes, out_dir, workers, "report")
+    report = {a: {f"{e:g}": grid_cell([rep[(a, e, s)] for s in report_seeds]) for e in report_etas}
+              for a in ALGORITHMS}
+    same = best["distributed"] == best["centralized"]
+    comparisons = [{"name": "each at its own best eta_theta" + (" (the same value)" if same else ""),
+                    "distributed_eta": best["distributed"], "centralized_eta": best["centralized"]}]
+    if not same:
+        comparisons += [{"name": f"same eta_theta = {e:g}", "distributed_eta": e, "centralized_eta": e}
+                        for e in report_etas]
+    for c in comparisons:
+        c.update(welch_rows(report["distributed"][f"{c['distributed_eta']:g}"],
+                            report["centralized"][f"{c['centralized_eta']:g}"]))
+    best_runs = {a: [rep[(a, best[a], s)] for s in report_seeds] for a in ALGORITHMS}
+    labels = {a: f"{a}, eta_theta = {best[a]:g}" for a in ALGORITHMS}
+    pngs = plot(best_runs, out_dir, iterations, "eta_grid_best",
+                f"each algorithm at its own best eta_theta, seeds {list(report_seeds)}", legend=labels)
+    data = {"grid": list(grid), "select_seeds": list(select_seeds), "report_seeds": list(report_seeds),
+            "selection_score": "mean over seeds of the mean over objectives of final J (Monte Carlo of theta_T)",
+            "selection": selection, "best_eta_theta": best, "report": report, "comparisons": comparisons,
+            "plots": [str(p.relative_to(ROOT)) for p in pngs]}
+    return data, eta_grid_markdown(data, pngs)
+
+
+def eta_grid_markdown(data: dict, pngs: list[Path]) -> str:
+    best, n_obj = data["best_eta_theta"], len(data["comparisons"][0]["per_objective"])
+    js = [f"J^{m + 1}" for m in range(n_obj)]
+
+    def cell_row(alg: str, eta: float, d: dict, mark: str = "") -> list:
+        return ([f"{alg}{mark}", f"{eta:g}"] + [fmt_ci(*x) for x in d["final_J_mean_ci95"]] +
+                [fmt_ci(*d["mean_over_objectives_ci95"]), f"{d['deterministic_final_policy_seeds']}/{len(d['seeds'])}",
+                 f"{d['g_norm_first_iteration_mean']:.3g}", f"{d['g_norm_last20_mean']:.3g}"])
+
+    head = ["algorithm", "eta_theta", *js, "mean over objectives",
+            f"seeds with a (near-)deterministic final policy (MC SE < {DETERMINISTIC_SE:g})", "‖g_1‖",
+            "‖g_t‖, mean of last 20 it."]
+    rows_sel = [cell_row(a, e, data["selection"][a][f"{e:g}"], " **(chosen)**" if e == best[a] else "")
+                for a in ALGORITHMS for e in data["grid"]]
+    rows_rep = []
+    for a in ALGORITHMS:
+        for key, d in data["report"][a].items():
+            e = float(key)
+            rows_rep.append(cell_row(f"**{a}**" if e == best[a] else a, e, d, " (own best)" if e == best[a] else ""))
+            if "t_hat_J_mean_ci95" in d:
+                rows_rep.append([f"{a}, uniform iterate θ_T̂", f"{e:g}"] +
+                                [fmt_ci(*x) for x in d["t_hat_J_mean_ci95"]] +
+                                [fmt_ci(*d["t_hat_mean_over_objectives_ci95"]), "", "", ""])
+    rows_cmp = []
+    for c in data["comparisons"]:
+        cells = [f"{x['diff']:+.3f} ± {x['ci95_half']:.3f} (p = {x['welch_p']:.2g})"
+                 for x in [*c["per_objective"], c["mean_over_objectives"]]]
+        rows_cmp.append([f"{c['name']}: distributed ({c['distributed_eta']:g}) − centralized "
+                         f"({c['centralized_eta']:g})", *cells])
+    rows_seed = []
+    for a in ALGORITHMS:
+        for key, d in data["report"][a].items():
+            for s, fj, se in zip(d["seeds"], d["final_J_per_seed"], d["final_J_mc_se_per_seed"], strict=True):
+                rows_seed.append([a, key, s] + [f"{fj[m]:.3f} ± {1.96 * se[m]:.3f}" for m in range(n_obj)])
+    rel = ["../" + p.relative_to(ROOT).as_posix() for p in pngs]
+    n_rep = len(data["report_seeds"])
+    return "\n".join([
+        f"#### eta_theta grid, selection on seeds {data['select_seeds']}",
+        "",
+        f"Both algorithms over eta_theta in {data['grid']}, else AlgorithmParams defaults (the distributed one "
+        f"with its trust region max_policy_kl = {AlgorithmParams().max_policy_kl}, the centralized one with its "
+        f"plain update). Selection score: {data['selection_score']}; ± is the 95% Student-t CI across the "
+        f"{len(data['select_seeds'])} selection seeds.",
+        "",
+        md_table(head, rows_sel),
+        "",
+        f"#### Reported on seeds {data['report_seeds']}: each at its own best, and the same-eta rows",
+        "",
+        f"Chosen: distributed eta_theta = **{best['distributed']:g}**, centralized eta_theta = "
+        f"**{best['centralized']:g}**. Both algorithms were rerun at each chosen value on the {n_rep} report seeds "
+        f"(none of them a selection seed). Samples per iteration: "
+        + ", ".join(f"{a} {sorted({x for d in data['report'][a].values() for x in d['samples_per_iteration']})}"
+                    for a in ALGORITHMS) + ".",
+        "",
+        md_table(head, rows_rep),
+        "",
+        md_table(["difference (Welch 95% CI, p)", *js, "mean over objectives"], rows_cmp),
+        "",
+        f"![J curves, each at its own best eta_theta]({rel[0]})",
+        "",
+        f"![grad norm, each at its own best eta_theta]({rel[1]})",
+        "",
+        "<details><summary>final J^m per report seed</summary>",
+        "",
+        md_table(["algorithm", "eta_theta", "seed", *[f"{j} (MC ± 1.96 SE)" for j in js]], rows_seed),
+        "",
+        "</details>",
+    ])
+
+
+def parse_floats(text: str) -> list[float]:
+    return [float(x) for x in text.split(",") if x.strip()]
+
+
+def parse_ints(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x.strip()]
+
+
+def main_eta_grid(args, quick: bool) -> int:
+    grid = parse_floats(args.eta_grid)
+    select_seeds = parse_ints(args.select_seeds)
+    report_seeds = parse_ints(args.report_seeds)
+    if set(select_seeds) & set(report_seeds):
+        raise SystemExit("--select-seeds and --report-seeds must not overlap")
+    eval_episodes = args.eval_episodes or (200 if quick else 2000)
+    iterations = args.iterations or (15 if quick else AlgorithmParams().iterations)
+    out_dir = (RESULTS / "quick" / "paper") if quick else (RESULTS / "paper")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    info, cmd = machine_info(), command_line()
+    start = time.perf_counter()
+    data, section = eta_grid(grid, select_seeds, report_seeds, iterations, eval_episodes, out_dir, args.workers)
+    data.update({"benchmark": ETA_NAME, "command": cmd, "machine": info, "quick": quick, "iterations": iterations,
+                 "eval_episodes": eval_episodes, "workers": args.workers,
+                 "total_wall_s": time.perf_counter() - start})
+    md = "\n".join([
+        f"Command: `{cmd}` (total {data['total_wall_s'] / 60:.1f} min, {args.workers} worker processes)",
+        "",
+        machine_line(info),
+        "",
+        f"Setting: RunConfig defaults (N = 10 ring, kappa = 1, M = 3), T = {iterations}, both algorithms with the "
+        f"same AlgorithmParams but eta_theta and the same sample budget. Final J^m: Monte Carlo with "
+        f"{eval_episodes} episodes of the final policy theta_T, run to absorption (train()'s evaluation); θ_T̂: "
+        f"the same for Algorithm 3's uniformly drawn iterate. The curves: the per-iteration estimate "
+        f"(metrics.jsonl j_mean, B actor episodes of pi_theta_t) and ‖g_t‖, mean over the report seeds with a 95% "
+        f"Student-t band.",
+        "",
+        section,
+    ])
+    publish(ETA_NAME, quick, data, md)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="2 seeds, T = 15, 200 evaluation episodes")
@@ -356,8 +597,18 @@ def main() -> int:
     ap.add_argument("--eval-episodes", type=int, default=None, help="Monte Carlo episodes (default 2000)")
     ap.add_argument("--settings", default=",".join(SETTINGS), help=f"comma list of {', '.join(SETTINGS)}")
     ap.add_argument("--no-sweep", action="store_true", help="skip the centralized eta_theta sweep")
+    ap.add_argument("--eta-grid", default=None, metavar="E1,E2,...",
+                    help="eta_theta grid mode (e.g. " + ",".join(f"{e:g}" for e in ETA_GRID) + "): both algorithms "
+                    "over the grid, each chosen on --select-seeds, reported on --report-seeds (block "
+                    f"{ETA_NAME}); the other options but --quick, --eval-episodes, --iterations are ignored")
+    ap.add_argument("--select-seeds", default=",".join(map(str, SELECT_SEEDS)), help="grid mode: selection seeds")
+    ap.add_argument("--report-seeds", default=",".join(map(str, REPORT_SEEDS)), help="grid mode: report seeds")
+    ap.add_argument("--iterations", type=int, default=None, help="grid mode: T (default 300; quick: 15)")
+    ap.add_argument("--workers", type=int, default=2, help="grid mode: worker processes")
     args = ap.parse_args()
     quick = args.quick
+    if args.eta_grid:
+        return main_eta_grid(args, quick)
     n_seeds = args.seeds or (2 if quick else 10)
     eval_episodes = args.eval_episodes or (200 if quick else 2000)
     iterations = 15 if quick else AlgorithmParams().iterations
