@@ -232,6 +232,7 @@ def _prepare_script(run_name: str, extra_files: list[str], provision: bool = Fal
     """host_dir: the run directory as the host names it (in the refusal). swarm: also the claims folder and, last,
     the marker the other services wait for (they have no depends_on)."""
     d = f"{CONTAINER_RUNS}/{run_name}"
+    this, kind = ("deployment", "stack") if swarm else ("up", "compose")
     copies = [f"cp {CONTAINER_CONFIG}/{RUN_CONFIG_FILE} \"$d/{RUN_CONFIG_FILE}\""]
     copies += [f"cp {CONTAINER_CONFIG}/{f} \"$d/{f}\"" for f in extra_files]
     return "\n".join([
@@ -241,8 +242,8 @@ def _prepare_script(run_name: str, extra_files: list[str], provision: bool = Fal
         "if [ -d \"$d\" ] && [ -n \"$(ls -A \"$d\")\" ]; then",
         "  # refused: the other services print the reason and start nothing (v1 shows `up`'s output only if prepare"
         " exits 0)",
-        f"  echo \"the run directory {host_dir or run_name} already holds a run (this up at $(date -u +%FT%TZ) started "
-        "nothing): move it away, or generate the compose file with another --run-name\" > \"$m\"",
+        f"  echo \"the run directory {host_dir or run_name} already holds a run (this {this} at $(date -u +%FT%TZ) "
+        f"started nothing): move it away, or generate the {kind} file with another --run-name\" > \"$m\"",
         f"  chown {IMAGE_UID}:{IMAGE_UID} \"$m\"",
         "  echo \"prepare: $(cat \"$m\")\" >&2",
         "  exit 0",
