@@ -662,6 +662,44 @@ def test_docker_kill_and_start_an_agent_mid_run(image, tmp_path):
           f"t={s2['rejoined_at']} ({restarts.strip()})")
 
 
+@pytest.mark.skipif(os.geteuid() != 0, reason="SIGKILLs a container's process from the host (needs root)")
+@pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
+@on_docker
+def test_restart_on_failure_restarts_a_crashed_env_server_and_theta_equals_train(image, tmp_path):
+    """`--restart on-failure:3`: SIGKILL the env server's process (from the host, a crash: Docker does not restart
+    a container stopped with `docker kill`, which it counts as a manual stop) at t >= 8 of 50; Docker restarts the
+    container, the env server restores its checkpoint, every agent redoes the interrupted iteration, and the run
+    ends with theta == in-process `momarl train`, bit for bit. Processes with `up -d`, finalize with `run --no-deps`
+    as in the kill test (v1's completion gate would see the exit code 137)."""
+    iterations = 50
+    with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--restart", "on-failure:3"],
+                        {**SMALL, "iterations": iterations}, {"n_agents": 4}) as p:
+        assert p.file.read_text().count('restart: "on-failure:3"') == 5
+        procs = ["env-server"] + [f"agent-{i}" for i in range(4)]
+        p.dc("up", "-d", "--no-color", *procs, timeout=RUN_TIMEOUT)
+        p.wait_iterations(8)
+        env = p.container("env-server")
+        pid = int(_run(["docker", "inspect", "-f", "{{.State.Pid}}", env]).stdout)
+        os.kill(pid, signal.SIGKILL)
+        t_kill = (p.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
+        deadline = time.monotonic() + RUN_TIMEOUT
+        while any(v == "running" or v == "restarting" for k, v in p.exit_codes().items() if k in procs) \
+                or _run(["docker", "inspect", "-f", "{{.RestartCount}}", env]).stdout.strip() == "0":
+            assert time.monotonic() < deadline, p.logs()
+            time.sleep(0.5)
+        codes = p.exit_codes()
+        assert all(codes[s] == 0 for s in procs + ["prepare"]), (codes, p.logs())
+        assert _run(["docker", "inspect", "-f", "{{.RestartCount}}", env]).stdout.strip() == "1"
+        env_log = _run(["docker", "logs", env], check=False)
+        assert "restart 1: restored the checkpoint before iteration" in env_log.stdout + env_log.stderr
+        assert t_kill < iterations - 20, "the run was nearly over at the kill; raise iterations"
+        fin = p.dc("run", "--rm", "--no-deps", "finalize", timeout=RUN_TIMEOUT)
+        assert "final J: J1 = " in fin.stdout
+        _check_run_dir(p, 4, iterations)
+    assert np.array_equal(np.load(p.run_dir / "policy.npz")["theta"], _inproc_theta(p, tmp_path))
+    print(f"\nenv server SIGKILLed at t={t_kill} of {iterations}; restarted by Docker (on-failure)")
+
+
 @pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
 @on_docker
 def test_compose_with_injected_faults_equals_train(image, tmp_path):

@@ -391,13 +391,13 @@ def test_stack_deploy_on_a_single_node_swarm_equals_train(image, tmp_path):
 @pytest.mark.docker
 @pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
 def test_swarm_restarts_a_killed_env_server_and_theta_equals_train(image, tmp_path):
-    """`docker kill` the env server's container at t >= 10 of 80: its restart policy (on-failure) starts a new
+    """`docker kill` the env server's container at t >= 8 of 50: its restart policy (on-failure) starts a new
     task, which restores the env server's checkpoint; every agent redoes the interrupted iteration, and theta ==
     `momarl train`, bit for bit."""
-    n, iterations = 4, 80
+    n, iterations = 4, 50
     with Stack(tmp_path / "s", {**SMALL, "iterations": iterations}, {"n_agents": n}, ["--eval-episodes", "5"]) as st:
         st.deploy()
-        st.wait_iterations(10)
+        st.wait_iterations(8)
         _run(["docker", "kill", st.container("env-server")])
         t_kill = (st.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
         states = st.wait_finalized()
