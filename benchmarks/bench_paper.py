@@ -64,20 +64,46 @@ def n_deterministic(ses) -> int:
     return int(sum(all(x < DETERMINISTIC_SE for x in se) for se in ses))
 
 
-def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, eval_episodes: int) -> dict:
+def finished_run(run_dir: Path, cfg: RunConfig, eval_episodes: int) -> dict | None:
+    """The summary of a complete earlier run in run_dir with exactly this config and evaluation, else None."""
+    try:
+        config = json.loads((run_dir / "config.json").read_text())
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    want = json.loads(cfg.model_dump_json())
+    same = all(config.get(k) == v for k, v in want.items() if k not in ("out", "progress"))
+    n_lines = sum(1 for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip())
+    if same and n_lines == cfg.params.iterations and summary["final_eval"].get("episodes") == eval_episodes:
+        return summary
+    return None
+
+
+def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, eval_episodes: int,
+            reuse: bool = False) -> dict:
+    """Train one run (or, with reuse, read a complete earlier run of the same config: its CPU time is then
+    unknown, NaN) and collect its curves and final J."""
     name = f"{algorithm}-s{seed}"
     run_dir = runs_dir / name
-    if run_dir.exists():
-        shutil.rmtree(run_dir)  # results are regenerated from scratch
     cfg = RunConfig(algorithm=algorithm, seed=seed, out=runs_dir, run_name=name, progress=False, params=params)
-    cpu_marks = [time.process_time()]  # process CPU time at the start and after every iteration
+    summary = finished_run(run_dir, cfg, eval_episodes) if reuse else None
+    if summary is not None:
+        total = float("nan")
+        cpu_time = np.full(params.iterations, np.nan)
+    else:
+        if run_dir.exists():
+            shutil.rmtree(run_dir)  # results are regenerated from scratch
+        cpu_marks = [time.process_time()]  # process CPU time at the start and after every iteration
 
-    def on_iteration(_rec) -> None:
-        cpu_marks.append(time.process_time())
+        def on_iteration(_rec) -> None:
+            cpu_marks.append(time.process_time())
 
-    start = time.perf_counter()
-    summary = train(cfg, on_iteration=on_iteration, eval_episodes=eval_episodes, log=lambda *a, **k: None)
-    total = time.perf_counter() - start
+        start = time.perf_counter()
+        summary = train(cfg, on_iteration=on_iteration, eval_episodes=eval_episodes, log=lambda *a, **k: None)
+        total = time.perf_counter() - start
+        # CPU time between consecutive iteration callbacks (iteration + writing its metrics line); unlike wall
+        # time it hardly depends on the other jobs sharing the cores.
+        cpu_time = np.diff(np.array(cpu_marks))
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     out = {
         "algorithm": algorithm,
@@ -88,9 +114,8 @@ def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, 
         "j_mean": np.array([r["j_mean"] for r in records]),
         "g_norm": np.array([r["g_norm"] for r in records]),
         "wall_time": np.array([r["wall_time"] for r in records]),
-        # CPU time between consecutive iteration callbacks (iteration + writing its metrics line); unlike wall
-        # time it hardly depends on the other jobs sharing the cores.
-        "cpu_time": np.diff(np.array(cpu_marks)),
+        "cpu_time": cpu_time,
+        "reused": bool(np.isnan(total)),
         "samples": np.array([r["samples"] for r in records]),
         "bytes_per_agent": np.array([r["bytes_per_agent"] for r in records]),
         "messages_per_agent": np.array([r["messages_per_agent"] for r in records]),
@@ -372,15 +397,15 @@ REPORT_SEEDS = (0, 1, 2, 3, 4)
 
 def _grid_job(job: tuple) -> dict:
     """One training of the grid (a top-level function, so that a worker process can run it)."""
-    alg, seed, eta, iterations, eval_episodes, runs_dir = job
+    alg, seed, eta, iterations, eval_episodes, runs_dir, reuse = job
     params = AlgorithmParams(iterations=iterations, eta_theta=eta)
-    r = run_one(alg, seed, params, Path(runs_dir), eval_episodes)
+    r = run_one(alg, seed, params, Path(runs_dir), eval_episodes, reuse=reuse)
     r["eta_theta"] = eta
     return r
 
 
 def run_grid_jobs(keys: list[tuple[str, float, int]], iterations: int, eval_episodes: int, out_dir: Path,
-                  workers: int, phase: str) -> dict[tuple[str, float, int], dict]:
+                  workers: int, phase: str, reuse: bool) -> dict[tuple[str, float, int], dict]:
     """Train every (algorithm, eta_theta, seed) of keys, `workers` at a time; longest (distributed) first."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -389,13 +414,14 @@ def run_grid_jobs(keys: list[tuple[str, float, int]], iterations: int, eval_epis
     for alg, eta, seed in keys:
         runs_dir = out_dir / "runs" / "eta_grid" / f"eta_{eta:g}"
         runs_dir.mkdir(parents=True, exist_ok=True)
-        jobs[(alg, eta, seed)] = (alg, seed, eta, iterations, eval_episodes, str(runs_dir))
+        jobs[(alg, eta, seed)] = (alg, seed, eta, iterations, eval_episodes, str(runs_dir), reuse)
     out: dict[tuple[str, float, int], dict] = {}
 
     def report(key, r) -> None:
         out[key] = r
         print(f"[eta grid, {phase} {len(out)}/{len(jobs)}] {key[0]:12s} eta_theta = {key[1]:g} seed {key[2]}: "
-              f"final J = {np.round(r['summary']['final_J'], 3).tolist()}, train() {r['train_call_s']:.1f} s",
+              f"final J = {np.round(r['summary']['final_J'], 3).tolist()}, "
+              + ("reused" if r["reused"] else f"train() {r['train_call_s']:.1f} s"),
               flush=True)
 
     if workers <= 1:
@@ -426,6 +452,7 @@ def grid_cell(runs: list[dict]) -> dict:
         "cpu_time_per_iteration_s_mean_ci95": mean_ci95([r["cpu_time"].mean() for r in runs]),
         "samples_per_iteration": sorted({int(s) for r in runs for s in r["samples"]}),
         "run_dirs": [r["run_dir"] for r in runs],
+        "reused_runs": int(sum(r["reused"] for r in runs)),
     }
     if "t_hat_J" in runs[0]:
         th = np.array([r["t_hat_J"] for r in runs])
@@ -445,17 +472,17 @@ def welch_rows(a: dict, b: dict) -> dict:
 
 
 def eta_grid(grid: list[float], select_seeds: list[int], report_seeds: list[int], iterations: int,
-             eval_episodes: int, out_dir: Path, workers: int) -> tuple[dict, str]:
+             eval_episodes: int, out_dir: Path, workers: int, reuse: bool) -> tuple[dict, str]:
     # 1. selection: every algorithm x eta_theta on the selection seeds
     sel = run_grid_jobs([(a, e, s) for a in ALGORITHMS for e in grid for s in select_seeds], iterations,
-                        eval_episodes, out_dir, workers, "selection")
+                        eval_episodes, out_dir, workers, "selection", reuse)
     selection = {a: {f"{e:g}": grid_cell([sel[(a, e, s)] for s in select_seeds]) for e in grid} for a in ALGORITHMS}
     best = {a: max(grid, key=lambda e, a=a: selection[a][f"{e:g}"]["mean_over_objectives_ci95"][0])
             for a in ALGORITHMS}
     # 2. report: both algorithms at both chosen values (own best and the same-eta comparison) on other seeds
     report_etas = sorted(set(best.values()))
     rep = run_grid_jobs([(a, e, s) for a in ALGORITHMS for e in report_etas for s in report_seeds], iterations,
-                        eval_episodes, out_dir, workers, "report")
+                        eval_episodes, out_dir, workers, "report", reuse)
     report = {a: {f"{e:g}": grid_cell([rep[(a, e, s)] for s in report_seeds]) for e in report_etas}
               for a in ALGORITHMS}
     same = best["distributed"] == best["centralized"]
@@ -568,10 +595,13 @@ def main_eta_grid(args, quick: bool) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     info, cmd = machine_info(), command_line()
     start = time.perf_counter()
-    data, section = eta_grid(grid, select_seeds, report_seeds, iterations, eval_episodes, out_dir, args.workers)
+    data, section = eta_grid(grid, select_seeds, report_seeds, iterations, eval_episodes, out_dir, args.workers,
+                             args.reuse)
     data.update({"benchmark": ETA_NAME, "command": cmd, "machine": info, "quick": quick, "iterations": iterations,
                  "eval_episodes": eval_episodes, "workers": args.workers,
                  "total_wall_s": time.perf_counter() - start})
+    cells = [d for part in ("selection", "report") for a in ALGORITHMS for d in data[part][a].values()]
+    n_reused, n_runs = sum(d["reused_runs"] for d in cells), sum(len(d["seeds"]) for d in cells)
     md = "\n".join([
         f"Command: `{cmd}` (total {data['total_wall_s'] / 60:.1f} min, {args.workers} worker processes)",
         "",
@@ -582,7 +612,9 @@ def main_eta_grid(args, quick: bool) -> int:
         f"{eval_episodes} episodes of the final policy theta_T, run to absorption (train()'s evaluation); θ_T̂: "
         f"the same for Algorithm 3's uniformly drawn iterate. The curves: the per-iteration estimate "
         f"(metrics.jsonl j_mean, B actor episodes of pi_theta_t) and ‖g_t‖, mean over the report seeds with a 95% "
-        f"Student-t band.",
+        f"Student-t band."
+        + (f" {n_reused} of the {n_runs} runs were read from the run directories of an earlier invocation with the "
+           f"same config (--reuse; see the command lines next to the table)." if n_reused else ""),
         "",
         section,
     ])
@@ -605,6 +637,9 @@ def main() -> int:
     ap.add_argument("--report-seeds", default=",".join(map(str, REPORT_SEEDS)), help="grid mode: report seeds")
     ap.add_argument("--iterations", type=int, default=None, help="grid mode: T (default 300; quick: 15)")
     ap.add_argument("--workers", type=int, default=2, help="grid mode: worker processes")
+    ap.add_argument("--reuse", action="store_true",
+                    help="grid mode: read a complete earlier run of the same config and evaluation from its run "
+                    "directory instead of training it again (e.g. after widening the grid)")
     args = ap.parse_args()
     quick = args.quick
     if args.eta_grid:
