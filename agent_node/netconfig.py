@@ -361,6 +361,12 @@ def _base(listen: list[str], connect: list[str]) -> dict:
         "gateway": {"south": []},
         "listen": {"endpoints": listen},
         "connect": {"endpoints": connect, "retry": {"period_init_ms": 50, "period_max_ms": 500}},
+        "transport": {
+            # No shared memory: Zenoh 1.x otherwise maps a 16 MiB pool per process, and one of every peer on the
+            # host that sent it a message above 3 KiB (a relay message), about 34 MB resident per agent process;
+            # the messages here are small and cross processes that need not share a host.
+            "shared_memory": {"enabled": False},
+        },
     }
 
 
@@ -480,7 +486,7 @@ def _secure(conf: dict, net: NetworkConfig, me: str, allowed: list[str], diction
             acl) -> Path | None:
     """Adds usrpwd (auth), mutual TLS and access control (tls) to conf; -> the dictionary file or None."""
     dict_file = None
-    transport: dict = {}
+    transport: dict = conf.setdefault("transport", {})
     if net.auth_on:
         sec = _auth_section(net, me, allowed, dictionary_dir or Path(tempfile.gettempdir()))
         dict_file = Path(sec["usrpwd"]["dictionary_file"])
@@ -494,8 +500,6 @@ def _secure(conf: dict, net: NetworkConfig, me: str, allowed: list[str], diction
             raise
         if net.tls.access_control:
             conf["access_control"] = acl()
-    if transport:
-        conf["transport"] = transport
     return dict_file
 
 
