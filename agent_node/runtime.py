@@ -168,9 +168,20 @@ def run_process(log_name: str, label: str, run_config: Path, body) -> int:
         return EXIT_ERROR
 
 
+def percentile_sorted(s: np.ndarray, q: float) -> float:
+    """np.percentile(s, q) of a sorted float array (method "linear", numpy's interpolation to the bit), without
+    np.percentile itself: that imports numpy.ma, 1 MB resident in every runtime process."""
+    v = (len(s) - 1) * (q / 100)
+    lo = int(v)
+    a, b = s[lo], s[min(lo + 1, len(s) - 1)]
+    g = v - lo
+    return float(b - (b - a) * (1 - g) if g >= 0.5 else a + (b - a) * g)
+
+
 def percentiles(xs: list[float]) -> dict[str, float]:
     if not xs:
         return {}
-    a = np.asarray(xs)
-    return {"mean": float(a.mean()), "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
-            "max": float(a.max()), "n": len(xs)}
+    a = np.asarray(xs, dtype=float)
+    s = np.sort(a)
+    return {"mean": float(a.mean()), "p50": percentile_sorted(s, 50), "p90": percentile_sorted(s, 90),
+            "max": float(s[-1]), "n": len(xs)}

@@ -1,0 +1,52 @@
+"""What keeps an agent process small (benchmarks/bench_memory.py measures it): no Zenoh shared memory in any
+session config the project generates, no OpenSSL libcrypto in the agent process, and its statistics without
+np.percentile (which imports numpy.ma) but with the same numbers."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from agent_node.netconfig import _base, agent_session_config, default_network, env_session_config
+from agent_node.runtime import percentile_sorted, percentiles
+
+
+@pytest.mark.parametrize("auth", [False, True])
+def test_no_shared_memory_in_any_session_config(tmp_path, auth):
+    net = default_network(4, run_id="mem", auth=auth)
+    confs = [_base(["tcp/127.0.0.1:1"], []), agent_session_config(net, 2, (1, 3), tmp_path)[0],
+             env_session_config(net, tmp_path)[0]]
+    for conf in confs:
+        assert conf["transport"]["shared_memory"] == {"enabled": False}
+    if auth:  # the security sections sit next to it, not instead of it
+        assert all("usrpwd" in c["transport"]["auth"] for c in confs[1:])
+
+
+def test_percentiles_equal_numpy():
+    rng = np.random.default_rng(0)
+    for k in range(2000):
+        x = rng.exponential(size=int(rng.integers(1, 50))) * 10.0 ** rng.uniform(-6, 2)
+        if k % 3 == 0:
+            x = np.round(x, 3)  # ties
+        s = np.sort(x)
+        for q in (0, 10, 50, 90, 99, 100):
+            assert percentile_sorted(s, q) == float(np.percentile(x, q))
+        p = percentiles(list(x))
+        assert (p["mean"], p["p50"], p["p90"], p["max"], p["n"]) == (
+            float(x.mean()), float(np.percentile(x, 50)), float(np.percentile(x, 90)), float(x.max()), len(x))
+    assert percentiles([]) == {}
+
+
+def test_agent_process_imports_no_libcrypto_nor_numpy_ma():
+    code = ("import agent_node.lean, agent_node.process, sys, hashlib, hmac, secrets\n"
+            "from agent_node.runtime import percentiles\n"
+            "percentiles([0.1, 0.3, 0.2])\n"
+            "assert hashlib.sha256(b'').hexdigest().startswith('e3b0c442') and len(secrets.token_hex(4)) == 8\n"
+            "assert hmac.new(b'k', b'm', 'sha256').hexdigest()\n"
+            "maps = open('/proc/self/maps').read()\n"
+            "print('libcrypto' in maps, 'numpy.ma' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.split() == ["False", "False"]
