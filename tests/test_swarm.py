@@ -373,10 +373,13 @@ def _assert_completed(stack: Stack, states: dict[str, list[str]], n: int, iterat
 @pytest.mark.docker
 @pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
 def test_stack_deploy_on_a_single_node_swarm_equals_train(image, tmp_path):
-    """`docker stack deploy` of `momarl compose --swarm` (ring of 4, 8 overlay networks): every service's task
-    ends Complete, finalize assembles the run, and theta == in-process `momarl train`, bit for bit."""
+    """`docker stack deploy` of `momarl compose --swarm --tls` (ring of 4, 8 overlay networks; mutual TLS, whose
+    certificates name the services, through swarm's service addresses): every service's task ends Complete,
+    finalize assembles the run, and theta == in-process `momarl train`, bit for bit. (The kill test below runs
+    with the default usrpwd.)"""
     n, iterations = 4, 3
-    with Stack(tmp_path / "s", {**SMALL, "iterations": iterations}, {"n_agents": n}, ["--eval-episodes", "5"]) as st:
+    with Stack(tmp_path / "s", {**SMALL, "iterations": iterations}, {"n_agents": n},
+               ["--eval-episodes", "5", "--tls"]) as st:
         t0 = time.perf_counter()
         st.deploy()
         states = st.wait_finalized()
@@ -384,6 +387,9 @@ def test_stack_deploy_on_a_single_node_swarm_equals_train(image, tmp_path):
         _assert_completed(st, states, n, iterations)
         assert " WARNING " not in st.logs("env-server", 200)
         assert (st.run_dir / "policy.npz").stat().st_uid == 1000
+        assert sorted(k.stem for k in (st.run_dir / "tls").glob("*.key")) == ["agent-0", "agent-1", "agent-2",
+                                                                              "agent-3", "env"]
+        assert json.loads((st.run_dir / "run_config.json").read_text())["network"]["agents"][1] == "tls/agent-1:7447"
     assert np.array_equal(np.load(st.run_dir / "policy.npz")["theta"], _train_theta(st, tmp_path))
     print(f"\nstack deploy, N={n}, T={iterations}: finalized {wall:.1f} s after deploy")
 
