@@ -7,6 +7,9 @@ agent process and of the env server, from pids.json; also the proportional set s
 code of the interpreter and of the libraries) among them: what one more process really costs. And the resident set
 of a bare interpreter that only imports what an agent process imports (the floor of any agent written in Python
 with these libraries), step by step in the order the agent's entry point (python -m agent_node) imports them.
+The first size is also run from a byte-compiled copy of the project's packages, as a wheel install has them (pip
+compiles at install, e.g. the Docker image): an editable checkout under PYTHONDONTWRITEBYTECODE=1 compiles the
+project's sources in every process at every start.
 
     python benchmarks/bench_memory.py [--sizes 10 30 60]
 """
@@ -14,7 +17,10 @@ with these libraries), step by step in the order the agent's entry point (python
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -71,14 +77,44 @@ def _pss_kb(pid: int) -> int | None:
     return None
 
 
-def measure(tmp: Path, n: int) -> dict:
+def compiled_copy(tmp: Path) -> Path:
+    """The project's packages copied to tmp/compiled and byte-compiled there (compileall writes the .pyc files
+    whatever PYTHONDONTWRITEBYTECODE says)."""
+    dst = tmp / "compiled"
+    for pkg in ("coordinator_free", "env_server", "agent_node", "launch"):
+        shutil.copytree(ROOT / pkg, dst / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(dst)], check=True, timeout=300)
+    return dst
+
+
+@contextlib.contextmanager
+def _running_from(tree: Path | None):
+    """Child processes import the project from `tree` (PYTHONPATH first, and the working directory, which
+    `python -m` puts first on sys.path)."""
+    if tree is None:
+        yield
+        return
+    saved_env, saved_cwd = os.environ.get("PYTHONPATH"), os.getcwd()
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(tree), *([saved_env] if saved_env else [])])
+    os.chdir(tree)
+    try:
+        yield
+    finally:
+        os.chdir(saved_cwd)
+        if saved_env is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = saved_env
+
+
+def measure(tmp: Path, n: int, tree: Path | None = None) -> dict:
     out = tmp / "runs"
-    name = f"mem-N{n}"
+    name = f"mem-N{n}" + ("-compiled" if tree is not None else "")
     args = ["--agents", str(n), "--iterations", "1", "--out", str(out), "--run-name", name, "--no-progress",
             "--eval-episodes", "10", "--startup-timeout", "300", "--round-schedule", "adaptive"]
     peak: dict[str, int] = {}
     pss: dict[str, int] = {}
-    with LaunchedRun(args, out / name) as run:
+    with _running_from(tree), LaunchedRun(args, out / name) as run:
         deadline = time.monotonic() + 3600
         next_pss = 0.0
         while run.proc.poll() is None and time.monotonic() < deadline:
@@ -98,7 +134,8 @@ def measure(tmp: Path, n: int) -> dict:
     summary = json.loads((out / name / "summary.json").read_text())
     agents = [kb / 1024.0 for p, kb in peak.items() if p.startswith("agent_")]
     agents_pss = [kb / 1024.0 for p, kb in pss.items() if p.startswith("agent_")]
-    return {"n": n, "agents_sampled": len(agents), "agent_peak_mb_median": float(np.median(agents)),
+    return {"n": n, "byte_compiled": tree is not None, "agents_sampled": len(agents),
+            "agent_peak_mb_median": float(np.median(agents)),
             "agent_peak_mb_max": float(max(agents)),
             "agent_pss_mb_median": float(np.median(agents_pss)) if agents_pss else None,
             "env_server_peak_mb": peak.get("env_server", 0) / 1024.0,
@@ -110,7 +147,8 @@ def render(data: dict) -> str:
     floor = data.get("import_floor") or []
     steps = ", ".join(f"{name} {mb:.1f}" if k == 0 else f"+{name} {mb - floor[k - 1][1]:.1f}"
                       for k, (name, mb) in enumerate(floor))
-    rows = [[r["n"], f"{r['agent_peak_mb_median']:.1f}", f"{r['agent_peak_mb_max']:.1f}",
+    rows = [[f"{r['n']}, byte-compiled copy" if r.get("byte_compiled") else r["n"],
+             f"{r['agent_peak_mb_median']:.1f}", f"{r['agent_peak_mb_max']:.1f}",
              "n/a" if r.get("agent_pss_mb_median") is None else f"{r['agent_pss_mb_median']:.1f}",
              f"{r['env_server_peak_mb']:.1f}", f"{r['total_peak_mb']:.0f}",
              "n/a" if r["startup_to_first_step_s"] is None else f"{r['startup_to_first_step_s']:.1f}"]
@@ -141,6 +179,8 @@ def main() -> int:
         for n in sizes:
             runs.append(measure(Path(d), n))
             print(json.dumps(runs[-1]), flush=True)
+        runs.insert(1, measure(Path(d), sizes[0], compiled_copy(Path(d))))
+        print(json.dumps(runs[1]), flush=True)
     floor = import_floor()
     data = {"command": command_line(), "machine": machine_info(), "import_floor_mb": floor[-1][1],
             "import_floor": floor, "zenoh_version": _zenoh_version(), "runs": runs,
