@@ -173,6 +173,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="N = 4 only")
     args = ap.parse_args()
     start = time.perf_counter()
+    machine = machine_info()  # its load average is the one at the start
     sizes = [4] if args.quick else args.sizes
     with tempfile.TemporaryDirectory(prefix="bench_memory-") as d:
         runs = []
@@ -182,7 +183,7 @@ def main() -> int:
         runs.insert(1, measure(Path(d), sizes[0], compiled_copy(Path(d))))
         print(json.dumps(runs[1]), flush=True)
     floor = import_floor()
-    data = {"command": command_line(), "machine": machine_info(), "import_floor_mb": floor[-1][1],
+    data = {"command": command_line(), "machine": machine, "import_floor_mb": floor[-1][1],
             "import_floor": floor, "zenoh_version": _zenoh_version(), "runs": runs,
             "total_min": (time.perf_counter() - start) / 60}
     publish(NAME, args.quick, data, render(data))
