@@ -152,6 +152,8 @@ class RoundScheduler:
         self.fault_model = fault_model  # () -> FaultModel | None
         self.adaptive = deadlines.round_schedule == "adaptive"
         self.keys = {j: P.link_key(run, i, j) for j in neighbours}
+        self.srcs = {P.link_key(run, j, i): j for j in neighbours}  # the keys of the links towards this agent
+        self._nset = frozenset(neighbours)
         self.nb_buf = RoundBuffer(MAX_FUTURE_NB, passed=(0, 0, -1))  # by (t, phase position, round), then sender
         self.timers = {j: RetransmitTimer(deadlines.adaptive_min_ms / 1000.0, deadlines.neighbour_round_timeout_s,
                                           deadlines.adaptive_initial_ms / 1000.0) for j in neighbours}
@@ -177,12 +179,14 @@ class RoundScheduler:
         return None if g is None else (t, *g)
 
     def on_nb(self, m: Message) -> None:
-        parsed = P.parse_link_key(m.key, self.run)
-        if parsed is None or parsed[1] != self.i:
-            raise P.Rejected("key", m.key[:80])
-        key_src = parsed[0]
-        if key_src not in self.neighbours:
-            raise P.Rejected("sender", f"{key_src} is not a neighbour")
+        key_src = self.srcs.get(m.key)  # a neighbour's link towards this agent: both checks below hold
+        if key_src is None:
+            parsed = P.parse_link_key(m.key, self.run)
+            if parsed is None or parsed[1] != self.i:
+                raise P.Rejected("key", m.key[:80])
+            key_src = parsed[0]
+            if key_src not in self.neighbours:
+                raise P.Rejected("sender", f"{key_src} is not a neighbour")
         msg = P.decode(m.data, "nb", self.ctx)
         if msg.src != key_src:
             raise P.Rejected("sender", f"envelope src {msg.src} on the link of {key_src}")
@@ -214,20 +218,22 @@ class RoundScheduler:
         return max(base + (self.k + 1) * slot_s, start + slot_s / 2)
 
     def _send(self, req: NeighbourRequest) -> None:
-        unknown = set(req.outgoing) - set(self.neighbours)
-        if unknown:
+        outgoing = req.outgoing
+        if not outgoing.keys() <= self._nset:
+            unknown = set(outgoing) - self._nset
             raise ProcessFailure(f"agent {self.i}: the state machine addressed non-neighbours {sorted(unknown)}",
                                  EXIT_ERROR)
         encoded = P.encode_nb_many(self.run, self.i, req.t, req.phase, req.rnd,
-                                   {j: req.outgoing.get(j) for j in self.neighbours}, self.lag)
+                                   {j: outgoing.get(j) for j in self.neighbours}, self.lag)
+        c = self.counters.c
         for j, data in encoded.items():
             self.links.send(self.keys[j], data, Route(self.i, j, req.t, req.phase, req.rnd))
-            if req.outgoing.get(j) is None:
-                self.counters.add("empty_messages_sent")
-                self.counters.add("empty_bytes_sent", len(data))
+            if outgoing.get(j) is None:
+                c["empty_messages_sent"] += 1
+                c["empty_bytes_sent"] += len(data)
             else:
-                self.counters.add("messages_sent")
-                self.counters.add("bytes_sent", len(data))
+                c["messages_sent"] += 1
+                c["bytes_sent"] += len(data)
 
     def round(self, req: NeighbourRequest) -> dict[int, dict]:
         start = self.links.clock.now()

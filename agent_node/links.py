@@ -303,7 +303,13 @@ class _ZenohToken(Token):
 class ZenohLinks(_QueueRecv, Links):
     """One Zenoh session: subscribers put what arrives into a queue on Zenoh's callback thread; the process's
     main thread takes it with a deadline. Publishers are declared once per key (congestion control BLOCK, so a
-    message is never dropped by the sender's own queue)."""
+    message is never dropped by the sender's own queue).
+
+    The callbacks run on the Python thread zenoh-python starts per subscriber (its default, `indirect`), fed by a
+    channel from Zenoh's network thread. Running them on the network thread itself (`Callback(indirect=False)`: one
+    hand-off less per message) was measured slower at N = 10 on 2 cores (CPU per agent and iteration 0.23 s against
+    0.19 s, env step 7-8 ms against 4.4 ms): the network thread, the only Zenoh worker (runtime.COMPACT_ZENOH_RUNTIME),
+    then waits for the GIL whenever the main thread runs Python, and stalls every link of the process meanwhile."""
 
     def __init__(self, conf: dict, spec: Endpoint, dict_file: Path | None = None, express: bool = True,
                  clock: Clock | None = None):

@@ -212,7 +212,8 @@ def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: b
         raise ValueError(f"{what} must have shape {shape}, got {x.shape}")
     if finite and not (all(map(math.isfinite, x.ravel().tolist())) if x.size <= 64 else np.isfinite(x).all()):
         raise ValueError(f"{what} has non-finite values")
-    if upper is not None and x.size and int(x.max()) >= upper:
+    if upper is not None and x.size and (max(x.tobytes()) if x.dtype.kind == "u" and x.dtype.itemsize == 1
+                                         else int(x.max())) >= upper:
         raise ValueError(f"{what} has values >= {upper}")
     if upper is not None and x.size and np.issubdtype(x.dtype, np.signedinteger) and int(x.min()) < 0:
         raise ValueError(f"{what} has negative values")
@@ -364,6 +365,93 @@ class ObsMsg(_Envelope):
 SCHEMAS: dict[str, type[_Envelope]] = {"nb": NeighbourMsg, "act": ActMsg, "obs": ObsMsg}
 
 
+# ----------------------------------------------------------------------------- the fast path of decode
+# The messages of a run's schedule, checked by the very rules of the schemas above but without pydantic's machinery
+# (a pydantic validation of a small message costs ~15 us, two thirds of its decode). Each `_fast_*` accepts a subset
+# of what its schema accepts: exactly the field set, exact types (strict), every range and body rule of the
+# validators; it returns the model the schema would give, or None for anything else (a relay body, a missing `lag`,
+# anything invalid), which then goes through the schema and gets its rejection reason there. tests/test_zenoh_wire.py
+# checks that both paths agree on valid and broken messages.
+_NB_FIELDS = frozenset(NeighbourMsg.model_fields)
+_ACT_FIELDS = frozenset(ActMsg.model_fields)
+_OBS_FIELDS = frozenset(ObsMsg.model_fields)
+_F64 = np.dtype(np.float64)
+
+
+def _model(cls: type[_Envelope], obj: dict) -> _Envelope:
+    """What cls.model_validate(obj) gives for an obj (just decoded, owned by nobody else) whose keys are the fields
+    of cls and that has been checked against every rule: cls.model_construct, less its overhead."""
+    m = object.__new__(cls)
+    object.__setattr__(m, "__dict__", obj)
+    object.__setattr__(m, "__pydantic_fields_set__", set(obj))
+    object.__setattr__(m, "__pydantic_extra__", None)
+    object.__setattr__(m, "__pydantic_private__", None)
+    return m
+
+
+def _envelope_ok(obj: dict, c: Context) -> bool:
+    """v, run, kind already compared by decode; the types (strict) and t's range."""
+    t = obj["t"]
+    return (type(obj["v"]) is int and type(obj["run"]) is str and type(obj["kind"]) is str
+            and type(obj["src"]) is int and type(t) is int and 1 <= t <= c.iterations)
+
+
+def _fast_nb(obj: dict, c: Context) -> NeighbourMsg | None:
+    if obj.keys() != _NB_FIELDS or not _envelope_ok(obj, c):
+        return None
+    sch = c.schedule
+    dst, phase, rnd, lag, body = obj["dst"], obj["phase"], obj["rnd"], obj["lag"], obj["body"]
+    if not (type(dst) is int and dst == c.me and type(phase) is str and phase == sch.consensus_phase
+            and type(rnd) is int and 0 <= rnd < sch.consensus_rounds
+            and type(lag) is float and math.isfinite(lag) and 0.0 <= lag <= 3600.0):
+        return None  # a relay round or anything else: the schema
+    if body is not None:
+        if type(body) is not dict:
+            return None
+        try:
+            _consensus_body(body, c, phase)
+        except ValueError:
+            return None
+    return _model(NeighbourMsg, obj)
+
+
+def _fast_act(obj: dict, c: Context) -> ActMsg | None:
+    if obj.keys() != _ACT_FIELDS or not _envelope_ok(obj, c):
+        return None
+    h, a = obj["h"], obj["a"]
+    if not (type(h) is int and -1 <= h < c.horizon):
+        return None
+    if h < 0:
+        if a is not None:
+            return None
+    else:
+        try:
+            _array(a, "a", c.schedule.action_dtype, (c.episodes,), upper=c.n_actions)
+        except ValueError:
+            return None
+    return _model(ActMsg, obj)
+
+
+def _fast_obs(obj: dict, c: Context) -> ObsMsg | None:
+    if obj.keys() != _OBS_FIELDS or not _envelope_ok(obj, c):
+        return None
+    dst, h, r = obj["dst"], obj["h"], obj["r"]
+    if not (type(dst) is int and dst == c.me and type(h) is int and -1 <= h < c.horizon):
+        return None
+    try:
+        _array(obj["s"], "s", c.schedule.state_dtype, (c.episodes,), upper=c.n_states)
+        if h >= 0:
+            _array(r, "r", _F64, (c.episodes, c.n_objectives), finite=True)
+        elif r is not None:
+            return None
+    except ValueError:
+        return None
+    return _model(ObsMsg, obj)
+
+
+_FAST = {"nb": _fast_nb, "act": _fast_act, "obs": _fast_obs}
+
+
 class Rejected(Exception):
     def __init__(self, reason: str, detail: str = ""):
         super().__init__(f"{reason}: {detail}" if detail else reason)
@@ -387,6 +475,12 @@ def decode(data: bytes, kind: str, ctx: Context) -> _Envelope:
     if obj.get("kind") != kind:
         raise Rejected("schema", f"kind {obj.get('kind')!r:.40} on a {kind} key")
     try:
+        msg = _FAST[kind](obj, ctx)
+    except Exception:  # noqa: BLE001 - an odd value the fast check did not foresee: the schema decides
+        msg = None
+    if msg is not None:
+        return msg
+    try:
         return SCHEMAS[kind].model_validate(obj, context=ctx)
     except ValidationError as e:
         first = e.errors()[0]
@@ -407,21 +501,33 @@ def encode_nb_many(run: str, src: int, t: int, phase: str, rnd: int,
                    bodies: dict[int, dict | None], lag: float = 0.0) -> dict[int, bytes]:
     """encode_nb for several destinations; a body object shared by several of them is packed once.
 
-    A msgpack map is its entries one after the other, so the envelope is assembled from packed pieces;
-    the bytes decode to exactly what encode_nb gives.
+    A msgpack map is its entries one after the other, so the envelope is assembled from packed pieces (the part
+    that names the run and the sender packed once per process); the bytes are exactly those of encode_nb.
     """
-    common = _packb({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src, "t": t, "phase": phase,
-                     "rnd": rnd, "lag": float(lag)})[1:]  # 8 entries without the map header
+    head = _NB_HEADS.get((run, src))
+    if head is None:
+        head = _packb({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src})[1:]
+        if len(_NB_HEADS) < 64:
+            _NB_HEADS[(run, src)] = head
+    # a fixarray of 8 is one header byte and then its elements: the 4 entries t, phase, rnd, lag
+    common = b"\x8a" + head + _packb(["t", t, "phase", phase, "rnd", rnd, "lag", float(lag)])[1:]
     packed: dict[int, bytes] = {}
     out = {}
     for dst, body in bodies.items():
         b = packed.get(id(body))
         if b is None:
             b = packed[id(body)] = wire.pack(body)
-        out[dst] = b"\x8a" + common + _DST + wire.pack(dst) + _BODY + b
+        d = _DSTS.get(dst)
+        if d is None:
+            d = _DST + wire.pack(dst) + _BODY
+            if len(_DSTS) < 4096:
+                _DSTS[dst] = d
+        out[dst] = common + d + b
     return out
 
 
+_NB_HEADS: dict[tuple[str, int], bytes] = {}
+_DSTS: dict[int, bytes] = {}
 _DST = wire.pack("dst")
 _BODY = wire.pack("body")
 

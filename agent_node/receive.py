@@ -18,6 +18,8 @@ from .runtime import Counters
 # Woken this long after a deadline, the process was not running when it passed (SIGSTOP, swap, a VM pause): the
 # silence it did not watch is no evidence that a peer is silent, so a watched wait starts its window again.
 OVERSLEPT_S = 0.25
+MAX_KEYS_MEMO = 1024
+_UNSEEN = object()
 
 
 class Peers:
@@ -33,11 +35,15 @@ class Peers:
         self._present: Counter = Counter()  # LiveToken -> declarations present
         self.env_done_seen = False  # sticky: the env server has stepped its last iteration
         self._done_seen: set[int | None] = set()  # sticky: who declared done (agent id, None: the env server)
+        # The views below are asked on every inbound message (whom a round or a step still waits for) but change
+        # only with a liveliness change: memoised, and forgotten at every update.
+        self._memo: dict = {}
 
     def update(self, change: LivelinessChange) -> P.LiveToken | None:
         tok = P.parse_live_key(change.key, self.run)
         if tok is None:
             return None
+        self._memo.clear()
         if change.present:
             self._present[tok] += 1
             if tok.state == "done":
@@ -53,7 +59,11 @@ class Peers:
         return tok
 
     def has(self, state: str, agent: int | None = None) -> bool:
-        return any(n > 0 and t.state == state and t.agent == agent for t, n in self._present.items())
+        k = ("has", state, agent)
+        v = self._memo.get(k)
+        if v is None:
+            v = self._memo[k] = any(n > 0 and t.state == state and t.agent == agent for t, n in self._present.items())
+        return v
 
     @property
     def env_alive(self) -> bool:
@@ -63,17 +73,29 @@ class Peers:
         """The alive token of the newest env-server process present (the highest restart number), if any. A
         restarted env server's token names the iteration every agent redoes (docs/PROTOCOL.md, "Crash and
         restart"); the token of the process it replaced may still be present for a moment."""
+        if "env_newest" in self._memo:
+            return self._memo["env_newest"]
         toks = [t for t, n in self._present.items() if n > 0 and t.state == "alive" and t.agent is None]
-        return max(toks, key=lambda t: t.restart, default=None)
+        v = self._memo["env_newest"] = max(toks, key=lambda t: t.restart, default=None)
+        return v
 
     def _froms(self, i: int) -> list[int]:
-        return [t.t_from for t, n in self._present.items() if n > 0 and t.state == "alive" and t.agent == i]
+        k = ("froms", i)
+        v = self._memo.get(k)
+        if v is None:
+            v = self._memo[k] = [t.t_from for t, n in self._present.items()
+                                 if n > 0 and t.state == "alive" and t.agent == i]
+        return v
 
     def alive(self, i: int) -> bool:
         return bool(self._froms(i))
 
     def takes_part(self, i: int, t: int) -> bool:
-        return any(f <= t for f in self._froms(i))
+        k = ("part", i, t)
+        v = self._memo.get(k)
+        if v is None:
+            v = self._memo[k] = any(f <= t for f in self._froms(i))
+        return v
 
     def joining(self, i: int, t: int) -> bool:
         """A restarted agent at the iteration it takes part from (t > 1): the env server does not wait for it."""
@@ -96,6 +118,15 @@ class Receiver:
         self.links, self.peers, self.counters, self.log, self.handlers = links, peers, counters, log, handlers
         self.run = peers.run
         self.on_item: Callable[[], None] | None = None  # called after every item (e.g. the env server's barrier)
+        self._kinds: dict[str, str | None] = {}  # key -> P.key_kind(key, run), for the keys seen (bounded)
+
+    def _kind(self, key: str) -> str | None:
+        kind = self._kinds.get(key, _UNSEEN)
+        if kind is _UNSEEN:
+            kind = P.key_kind(key, self.run)
+            if len(self._kinds) < MAX_KEYS_MEMO:  # a peer sending on ever new keys must not grow it
+                self._kinds[key] = kind
+        return kind
 
     def handle(self, item) -> None:
         if isinstance(item, LivelinessChange):
@@ -103,7 +134,7 @@ class Receiver:
         else:
             self.counters.add("received")
             try:
-                kind = P.key_kind(item.key, self.run)
+                kind = self._kind(item.key)
                 handler = self.handlers.get(kind)
                 if handler is None:
                     raise P.Rejected("key", item.key[:80])

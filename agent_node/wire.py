@@ -15,12 +15,32 @@ PROTOCOL_VERSION = 1
 _EXT_NDARRAY = 1
 
 
+_HEADS: dict[tuple, bytes] = {}  # (dtype.str, shape) -> the ext data's bytes before the raw array bytes
+_ARRAYS: dict[int, tuple] = {}  # len(ext data) -> (its bytes before the raw array bytes, dtype, shape): decoded before
+_MEMO_MAX = 256  # entries of each memo (a peer sending ever new shapes must not grow them)
+_PLAIN = frozenset({int, float, str, bytes, bool, type(None)})
+
+
+def _array_ext(arr: np.ndarray) -> msgpack.ExtType:
+    """ext 1 = packb([dtype.str, list(shape), raw bytes]); the part before the raw bytes depends on dtype and shape
+    only, so it is packed once per (dtype, shape)."""
+    key = (arr.dtype.str, arr.shape)
+    head = _HEADS.get(key)
+    raw = arr.tobytes()
+    if head is None:
+        data = msgpack.packb([arr.dtype.str, list(arr.shape), raw])
+        if len(_HEADS) < _MEMO_MAX:
+            _HEADS[key] = data[:len(data) - len(raw)]
+        return msgpack.ExtType(_EXT_NDARRAY, data)
+    return msgpack.ExtType(_EXT_NDARRAY, head + raw)
+
+
 def _default(obj):
     if isinstance(obj, np.ndarray):
-        arr = np.ascontiguousarray(obj)
+        arr = obj if obj.ndim and obj.flags.c_contiguous and type(obj) is np.ndarray else np.ascontiguousarray(obj)
         if arr.dtype.hasobject:
             raise TypeError("object arrays cannot be sent")
-        return msgpack.ExtType(_EXT_NDARRAY, msgpack.packb([arr.dtype.str, list(arr.shape), arr.tobytes()]))
+        return _array_ext(arr)
     if isinstance(obj, np.integer):
         return int(obj)
     if isinstance(obj, np.floating):
@@ -30,8 +50,18 @@ def _default(obj):
 
 def _ext_hook(code, data):
     if code == _EXT_NDARRAY:
-        dtype, shape, raw = msgpack.unpackb(data)
-        return np.frombuffer(raw, dtype=np.dtype(dtype)).reshape(shape).copy()
+        # An array of a length seen before whose bytes before the raw part are those of that one parses the same
+        # way (same dtype, shape and raw length), so it skips the inner msgpack parse.
+        seen = _ARRAYS.get(len(data))
+        if seen is not None and data.startswith(seen[0]):
+            return np.frombuffer(data, seen[1], offset=len(seen[0])).reshape(seen[2]).copy()
+        obj = msgpack.unpackb(data)
+        dtype, shape, raw = obj
+        arr = np.frombuffer(raw, dtype=np.dtype(dtype)).reshape(shape).copy()
+        if (seen is None and type(obj) is list and type(dtype) is str and type(shape) is list and type(raw) is bytes
+                and len(_ARRAYS) < _MEMO_MAX):  # [dtype, shape, raw]: the raw bytes are the tail of data
+            _ARRAYS[len(data)] = (data[:len(data) - len(raw)], arr.dtype, arr.shape)
+        return arr
     return msgpack.ExtType(code, data)
 
 
@@ -41,6 +71,11 @@ def _prepare(obj):
     msgpack calls `default` for a numpy array only after slow probing (~15 us per array); converting
     the tree first gives the same bytes about 4x faster.
     """
+    t = type(obj)
+    if t in _PLAIN:
+        return obj
+    if t is np.ndarray:
+        return _default(obj)
     if isinstance(obj, dict):
         return {(int(k) if isinstance(k, np.integer) else k): _prepare(v) for k, v in obj.items()}
     if isinstance(obj, np.ndarray):
