@@ -190,12 +190,10 @@ class _QueueRecv:
     _q: queue.SimpleQueue
 
     def recv(self, deadline: float) -> Inbound | None:
-        clock = self.clock
+        clock, q = self.clock, self._q
         while True:
-            try:
-                return self._q.get_nowait()
-            except queue.Empty:
-                pass
+            if not q.empty():  # one consumer (this thread): not empty stays not empty
+                return q.get_nowait()
             now = clock.now()
             if now >= deadline:
                 return None
@@ -204,7 +202,7 @@ class _QueueRecv:
                 clock.advance_to(deadline if due is None else min(due, deadline))
                 continue
             try:
-                return self._q.get(timeout=deadline - now)
+                return q.get(timeout=deadline - now)
             except queue.Empty:
                 return None
 

@@ -10,6 +10,12 @@ Measures
   4. process start-up to the first env step for N = 10,
   5. the cost of the security settings: --insecure, usrpwd (the default) and --tls (mutual TLS + access
      control) side by side, small N, interleaved repeats (`--security-only` runs just this part).
+  6. `--per-message [--before REF]` (issue 10, item 3): the fault-free per-message cost, side by side in one run:
+     launched N = 10 s/iteration with both round schedules (and, with --before, the same from a git worktree of REF,
+     the code before a change, the runs taking turns), the bare-transport floor (tests/zenoh_tools.py floor: a ring
+     round of 10 processes and an env step of 11) measured between them, in-process `momarl train`, the env step as
+     an agent sees it, CPU per agent process; writes benchmarks/results/bench_zenoh_permsg.{json,md} and its block
+     of docs/BENCHMARKS.md.
 Everything runs on loopback; results depend on the load of the machine (other processes share the cores).
 """
 
@@ -30,6 +36,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the floor and ping-pong tools
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # _common
 
 from zenoh_tools import TOOL, run_floor, run_tool  # noqa: E402
 
@@ -130,6 +137,122 @@ def ms(x: float) -> str:
     return f"{x * 1e3:.2f} ms"
 
 
+# ----------------------------------------------------------------------------- 6. the per-message cost
+PERMSG = "bench_zenoh_permsg"
+STEPS_PER_ITERATION = 21  # H + 1 env steps of the default setting
+
+
+def _cli_run(tree: Path, out: Path, name: str, command: str, iterations: int, *extra: str) -> Path:
+    """`python -m launch.cli COMMAND` with cwd = tree, so that tree's packages are the ones imported (they come
+    before the editable install on sys.path)."""
+    args = [sys.executable, "-m", "launch.cli", command, "--iterations", str(iterations), "--out", str(out),
+            "--run-name", name, "--no-progress", "--eval-episodes", "10", *extra]
+    r = subprocess.run(args, cwd=tree, capture_output=True, text=True, timeout=1800, stdin=subprocess.DEVNULL)
+    if r.returncode != 0:
+        raise RuntimeError(f"{' '.join(args[2:])} in {tree} failed ({r.returncode}):\n"
+                           f"{r.stdout[-2000:]}{r.stderr[-2000:]}")
+    return out / name
+
+
+def _launched_row(d: Path, n: int) -> dict:
+    m = _lines(d / "metrics.jsonl")
+    reps = [r for i in range(n) for r in _lines(d / "agents" / f"agent_{i}.jsonl") if r["t"] > 1]
+    return {"s_per_it": statistics.median(r["wall_time"] for r in m[1:] or m),
+            "cpu_per_agent_it": statistics.median(r["cpu_s"] for r in reps),
+            "main_cpu_per_agent_it": statistics.median(r["main_thread_cpu_s"] for r in reps),
+            "env_step_p50": statistics.median(r["env_rtt_s"]["p50"] for r in reps),
+            "rounds": m[-1]["messages_per_agent"] / 2}
+
+
+def per_message(tmp: Path, iterations: int, repeats: int, before: str | None, drop: float = 0.0) -> dict:
+    """Launched vs floor vs train, N = 10 default setting, fault-free; with `before`, also the code of that commit
+    (a temporary git worktree), the two trees taking turns in every repeat; with `drop`, also an adaptive run with
+    that drop rate on every agent-agent link (bench_rounds' row, side by side)."""
+    root = Path(__file__).resolve().parents[1]
+    trees = {"after": root}
+    wt = None
+    if before:
+        wt = tmp / "before"
+        subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", str(wt), before], check=True,
+                       capture_output=True)
+        trees = {"before": wt, "after": root}
+    runs: list[dict] = []
+    floors: list[dict] = []
+    trains: list[dict] = []
+    try:
+        for k in range(repeats):
+            for label, tree in trees.items():
+                cases = [("adaptive", 0.0), ("lockstep", 0.0)] + ([("adaptive", drop)] if drop else [])
+                for sched, p in cases:
+                    d = _cli_run(tree, tmp / "runs", f"{label}-{sched}-{p}-{k}", "launch", iterations,
+                                 "--round-schedule", sched, *(["--drop", str(p)] if p else []))
+                    runs.append({"code": label, "schedule": sched, "drop": p, "repeat": k,
+                                 "load": os.getloadavg()[0], **_launched_row(d, 10)})
+                    print(f"{label:6s} {sched:9s} drop {p:.0%} {runs[-1]['s_per_it']:.3f} s/it "
+                          f"(load {runs[-1]['load']:.1f})", flush=True)
+                d = _cli_run(tree, tmp / "runs", f"{label}-train-{k}", "train", iterations)
+                m = _lines(d / "metrics.jsonl")
+                trains.append({"code": label, "repeat": k,
+                               "s_per_it": statistics.median(r["wall_time"] for r in m[1:])})
+            ring = run_floor("ring", 10, 1000)["per_round_s"]
+            env = run_floor("env", 11, 1000)["per_round_s"]
+            floors.append({"repeat": k, "ring_round_s": ring, "env_step_s": env})
+            print(f"floor: ring round {ms(ring)}, env step {ms(env)}", flush=True)
+    finally:
+        if wt is not None:
+            subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(wt)], capture_output=True)
+    return {"iterations": iterations, "repeats": repeats, "before": before, "drop": drop, "runs": runs,
+            "floors": floors, "trains": trains}
+
+
+def render_per_message(data: dict) -> str:
+    from _common import machine_line, md_table
+
+    med = statistics.median
+    fl = data["floors"]
+    ring, env = med(f["ring_round_s"] for f in fl), med(f["env_step_s"] for f in fl)
+    rounds = data["runs"][0]["rounds"]
+    it_floor = rounds * ring + STEPS_PER_ITERATION * env
+    it_floor_of = {f["repeat"]: rounds * f["ring_round_s"] + STEPS_PER_ITERATION * f["env_step_s"] for f in fl}
+    env_of = {f["repeat"]: f["env_step_s"] for f in fl}
+    codes = [c for c in ("before", "after") if any(r["code"] == c for r in data["runs"])]
+    train = {c: med(t["s_per_it"] for t in data["trains"] if t["code"] == c) for c in codes}
+    out = [f"Command: `{data['command']}` (total {data['total_min']:.1f} min)", "", machine_line(data["machine"]), "",
+           f"N = 10 ring, default setting ({rounds:.0f} neighbour rounds + {STEPS_PER_ITERATION} env steps per "
+           f"iteration), fault-free, {data['iterations']} iterations per run, s/iteration = median of iterations "
+           f"2..T (metrics.jsonl wall_time); {data['repeats']} repeats"
+           + (f", the code before (commit {data['before']}) and after taking turns" if data["before"] else "")
+           + ", the floor measured in every repeat; medians over the repeats (per-run values in brackets); the x floor "
+           "columns are the medians of each run against the floor of its own repeat (the load changes between "
+           "repeats).", ""]
+    rows = []
+    cases = [("adaptive", 0.0), ("lockstep", 0.0)] + ([("adaptive", data["drop"])] if data.get("drop") else [])
+    for sched, p in cases:
+        for c in codes:
+            rs = [r for r in data["runs"] if r["code"] == c and r["schedule"] == sched and r.get("drop", 0.0) == p]
+            s = med(r["s_per_it"] for r in rs)
+            step = med(r["env_step_p50"] for r in rs)
+            what = f"launched, {sched}" + (f", {p:.0%} drop" if p else "") + (f" ({c})" if len(codes) > 1 else "")
+            x_floor = med(r["s_per_it"] / it_floor_of[r["repeat"]] for r in rs)  # against the same repeat's floor
+            x_step = med(r["env_step_p50"] / env_of[r["repeat"]] for r in rs)
+            rows.append([what,
+                         f"{s:.3f} [" + " ".join(f"{r['s_per_it']:.2f}" for r in rs) + "]",
+                         f"{x_floor:.2f}x", f"{s / train[c]:.1f}x", f"{step * 1e3:.2f}", f"{x_step:.1f}x",
+                         f"{med(r['cpu_per_agent_it'] for r in rs):.3f}",
+                         f"{med(r['main_cpu_per_agent_it'] for r in rs):.3f}"])
+    for c in codes:
+        rows.append(["in-process `momarl train`" + (f" ({c})" if len(codes) > 1 else ""),
+                     f"{train[c]:.3f} [" + " ".join(f"{t['s_per_it']:.2f}" for t in data["trains"] if t["code"] == c)
+                     + "]", f"{train[c] / it_floor:.2f}x", "1.0x", "", "", "", ""])
+    rows.append([f"floor: {rounds:.0f} bare ring rounds ({ring * 1e3:.2f} ms) + {STEPS_PER_ITERATION} bare env steps "
+                 f"({env * 1e3:.2f} ms)", f"{it_floor:.3f} [" + " ".join(f"{it_floor_of[f['repeat']]:.2f}" for f in fl)
+                 + "]", "1.00x", "", f"{env * 1e3:.2f} [" + " ".join(f"{f['env_step_s'] * 1e3:.2f}" for f in fl) + "]",
+                 "1.0x", "", ""])
+    out.append(md_table(["what", "s / iteration", "x floor", "x train", "env step p50 [ms]", "x bare env step",
+                         "CPU / agent / iteration [s]", "of it main thread [s]"], rows))
+    return "\n".join(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iterations", type=int, default=3, help="iterations per launch run (default 3)")
@@ -139,10 +262,22 @@ def main(argv=None) -> int:
     ap.add_argument("--security-n", type=int, default=4, help="N for the security settings part (default 4)")
     ap.add_argument("--security-repeats", type=int, default=3, help="runs per security setting (default 3)")
     ap.add_argument("--security-only", action="store_true", help="run only the security settings part")
+    ap.add_argument("--per-message", action="store_true", help="run only part 6, the fault-free per-message cost")
+    ap.add_argument("--before", metavar="REF", help="part 6: also the code of this commit, side by side")
+    ap.add_argument("--drop", type=float, default=0.0, help="part 6: also an adaptive run at this drop rate")
     args = ap.parse_args(argv)
     T = args.iterations
     tmp = Path(tempfile.mkdtemp(prefix="bench_zenoh_"))
     lines: list[str] = []
+    if args.per_message:
+        from _common import command_line, machine_info, publish
+
+        start = time.perf_counter()
+        data = {"command": command_line(), "machine": machine_info(),
+                **per_message(tmp, T, args.repeats, args.before, args.drop)}
+        data["total_min"] = (time.perf_counter() - start) / 60
+        publish(PERMSG, False, data, render_per_message(data))
+        return 0
     if args.security_only:
         lines.append(f"Measured {time.strftime('%Y-%m-%d %H:%M')} on {platform.machine()} with {os.cpu_count()} "
                      f"cores, Python {platform.python_version()}, loopback, default parameters.\n")

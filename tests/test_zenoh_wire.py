@@ -122,6 +122,89 @@ def test_decode_never_raises_anything_but_rejected(data):
             pass
 
 
+def _schema_decode(data: bytes, kind: str, ctx):
+    """decode as it was before its fast path: every message through the pydantic schema."""
+    fast = P._FAST[kind]
+    P._FAST[kind] = lambda obj, c: None
+    try:
+        return P.decode(data, kind, ctx)
+    finally:
+        P._FAST[kind] = fast
+
+
+@pytest.mark.parametrize("protocol,consensus", [("ratio", "algorithm2"), ("metropolis", "algorithm2"),
+                                                ("ratio", "gram")])
+def test_the_fast_path_of_decode_agrees_with_the_schemas(protocol, consensus):
+    """The same result (the model, or the rejection reason) with and without the fast path, on valid messages of
+    every kind and on thousands of broken ones (the fuzzer's mutations)."""
+    import random
+
+    from zenoh_tools import _mutations, _templates
+
+    cfg, env, ctx = _ctx({"env": {"n_agents": 4}, "params": {
+        "horizon": 3, "actor_episodes": 2, "critic_episodes": 2, "iterations": 5, "consensus_protocol": protocol,
+        "consensus": consensus}})
+    env_ctx = P.make_context(cfg, env_spec_of(env), RUN, P.ENV_SENDER, None)
+    tpl = _templates(cfg, env_spec_of(env), RUN, 1, env.graph)
+    tpl["relay"]["body"] = {"traj": {0: tpl["relay"]["body"]["traj"].pop(next(iter(tpl["relay"]["body"]["traj"])))},
+                            "have": [0]}
+    tpl["obs0"] = {**tpl["obs"], "h": -1, "r": None}
+    tpl["act0"] = {**tpl["act"], "h": -1, "a": None}
+    tpl["empty"] = {**tpl["nb"], "body": None, "lag": 0.25}
+    tpl["nb"]["lag"], tpl["relay"]["lag"] = 0.0, 0.0
+    nb, act, obs = {**tpl["nb"], "src": 0}, tpl["act"], tpl["obs"]
+    body = nb["body"]
+    key = next(iter(body))
+    edge = [  # borders of the rules, each a valid message with one thing changed (or not)
+        {**act, "h": -1}, {**tpl["act0"], "a": np.zeros(2, np.uint8)}, {**obs, "h": -1},
+        {**tpl["obs0"], "r": np.zeros((2, 3))}, {**obs, "h": 2}, {**obs, "h": 3}, {**act, "h": 2},
+        {**nb, "lag": 0}, {**nb, "lag": -0.0}, {**nb, "lag": 3600.0}, {**nb, "lag": 3600.5},
+        {**nb, "lag": float("inf")}, {**nb, "lag": float("nan")},
+        {k: v for k, v in nb.items() if k != "lag"}, {**nb, "v": True}, {**nb, "t": True}, {**nb, "dst": True},
+        {**nb, "src": True}, {**nb, "t": 5}, {**nb, "t": 6}, {**nb, "rnd": ctx.schedule.consensus_rounds - 1},
+        {**nb, "rnd": ctx.schedule.consensus_rounds}, {**nb, "phase": "relay"}, {**nb, "body": {**body, "x": 1}},
+        {**nb, "body": {key: body[key].astype(np.float32), **{k: v for k, v in body.items() if k != key}}},
+        {**nb, "body": {**body, key: np.full_like(body[key], np.inf)}}, {**nb, "body": []}, {**nb, "run": "other"},
+    ]
+    if protocol == "ratio":
+        edge += [{**nb, "body": {**body, "sz": 1}}, {**nb, "body": {**body, "sz": 0.0}},
+                 {**nb, "body": {**body, "sz": float("inf")}}, {**nb, "body": {**body, "sz": -0.5}}]
+    tpl.update({f"edge{k}": e for k, e in enumerate(edge)})
+    rng = random.Random(3)
+    took: list[str] = []
+    for name, t in tpl.items():
+        kind = t["kind"] if isinstance(t.get("kind"), str) else "nb"
+        c = env_ctx if kind == "act" else ctx
+        t = {**t, "src": 0} if kind == "nb" and not name.startswith("edge") else t
+        for k in range(1 if name.startswith("edge") else 400):
+            try:
+                data = wire.pack(t) if k == 0 else _mutations(t, c, rng)
+            except (AttributeError, TypeError, ValueError):  # a mutation made for h >= 0 on an h = -1 message
+                data = wire.pack({**t, "h": rng.choice([-2, -1, 0, c.horizon])})
+            try:
+                want = _schema_decode(data, kind, c)
+            except P.Rejected as e:
+                want = e.reason
+            fast = P._FAST[kind]
+            P._FAST[kind] = lambda obj, c, fast=fast, name=name, k=k: (
+                took.append(f"{name}/{k}") if (m := fast(obj, c)) is not None else None) or m
+            try:
+                got = P.decode(data, kind, c)
+            except P.Rejected as e:
+                got = e.reason
+            finally:
+                P._FAST[kind] = fast
+            if isinstance(want, str) or isinstance(got, str):
+                assert got == want, (name, k)
+                continue
+            assert type(got) is type(want) and got.model_fields_set == want.model_fields_set, (name, k)
+            for f in type(want).model_fields:
+                assert wire.pack(getattr(got, f)) == wire.pack(getattr(want, f)), (name, k, f)
+    # every valid message but the relay one takes the fast path, and so do some mutated ones that stay valid
+    assert {f"{n}/0" for n in ("nb", "obs", "act", "obs0", "act0", "empty")} <= set(took)
+    assert "relay/0" not in took
+
+
 def test_encode_nb_many_decodes_like_encode_nb():
     body = {"sy": np.arange(3.0), "sz": 0.5}
     many = P.encode_nb_many(RUN, 3, 2, "alg2", 7, {2: body, 4: body, 5: None})
