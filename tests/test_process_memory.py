@@ -50,3 +50,18 @@ def test_agent_process_imports_no_libcrypto_nor_numpy_ma():
             "print('libcrypto' in maps, 'numpy.ma' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
     assert out.stdout.split() == ["False", "False"]
+
+
+@pytest.mark.parametrize("argv", [["agent", "--agent", "0"], ["env-server"]])
+def test_momarl_process_commands_import_only_what_a_process_needs(argv):
+    """Compose's containers start `momarl agent` / `momarl env-server`: the CLI must not load the evaluator
+    (scipy), plotting, the other commands or OpenSSL for them; `momarl train` still gets the whole CLI."""
+    code = ("import sys\nfrom launch.cli import main\n"
+            f"rc = main({argv!r} + ['--run-config', '/nonexistent/run_config.json'])\n"
+            "heavy = [m for m in ('scipy', 'matplotlib', 'launch.commands', 'launch.evaluate') if m in sys.modules]\n"
+            "print(rc != 0, heavy, 'libcrypto' in open('/proc/self/maps').read())\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.split("\n")[-2] == "True [] False", out.stdout + out.stderr
+    full = subprocess.run([sys.executable, "-c", "import sys\nfrom launch.cli import build_parser\nbuild_parser()\n"
+                           "print('launch.commands' in sys.modules)"], capture_output=True, text=True, timeout=120)
+    assert full.stdout.strip() == "True"
