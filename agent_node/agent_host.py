@@ -652,16 +652,18 @@ class Rejoin:
             return finished()
         h.wait_for_peers(min(h.dl.startup_timeout_s, 3.0), need_env=False)  # links to live neighbours
         obs = h.env.obs_buf
-        deadline = h._now() + h.dl.startup_timeout_s + h.dl.env_reply_s
+        window = h.dl.startup_timeout_s + h.dl.env_reply_s
+        deadline = h._now() + window
         # the env server steps every iteration for every agent, dead or not: its messages say where the run is
         while obs.newest is None:
             if self._run_over():
                 return finished()
             if not h.peers.env_alive:
                 raise ProcessFailure(f"agent {h.i}: the env server left while this agent was rejoining", EXIT_ENV)
-            if not h.receiver.pump(deadline):
-                raise ProcessFailure(f"agent {h.i}: restarted, but no env server message within "
-                                     f"{deadline - h._now():.0f} s", EXIT_ENV)
+            deadline = h.receiver.pump_watched(deadline, window)
+            if deadline is None:
+                raise ProcessFailure(f"agent {h.i}: restarted, but no env server message within {window:.0f} s",
+                                     EXIT_ENV)
         t_join, token, t_now = last + 1, None, obs.newest[0]
         for _attempt in range(20):
             # the newest message seen, not max(obs_buf): during the waits above the buffer may have filled with

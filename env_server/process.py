@@ -135,14 +135,20 @@ class EnvServerHost:
                 break
             if self.acts.get(pos) and step_deadline is None:
                 step_deadline = clock.now() + (self.dl.startup_timeout_s if first else self.dl.env_step_timeout_s)
-            if not self.receiver.pump(idle_deadline if step_deadline is None else step_deadline):
-                if step_deadline is None:
+            # a deadline this process slept through (SIGSTOP) starts its window again: the actions may be on the way
+            if step_deadline is None:
+                idle_deadline = self.receiver.pump_watched(idle_deadline, idle_s)
+                if idle_deadline is None:
                     if first:
                         raise ProcessFailure(f"env server: no agent started within {idle_s} s (not ready: "
                                              f"{self._not_ready()})", EXIT_STARTUP)
                     raise ProcessFailure(f"env server: no action at all for iteration {t} step {h} within "
                                          f"{idle_s} s", EXIT_ENV)
-                break
+            else:
+                step_deadline = self.receiver.pump_watched(
+                    step_deadline, self.dl.startup_timeout_s if first else self.dl.env_step_timeout_s)
+                if step_deadline is None:
+                    break
         if first and not self.ready_written and len(self.acts.get(pos)) < self.n:
             raise ProcessFailure(f"env server: agents {self._not_ready()} not ready within {idle_s} s", EXIT_STARTUP)
         slot = self.acts.take(pos)

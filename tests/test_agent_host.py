@@ -225,6 +225,38 @@ def test_env_client_does_not_blame_the_env_server_for_a_deadline_it_slept_throug
     assert p.clock.now() == pytest.approx(10.05 + 3.0)
 
 
+def test_env_server_takes_the_actions_that_came_while_it_was_stopped(tmp_path):
+    """The env server is SIGSTOPped (virtual time jumps from 0.2 to 5) after agent 0's action came and before the
+    others' were taken: its step deadline (1 s) passed while it was not running, so it takes the actions that
+    arrive right after it resumes instead of replacing them with the default action."""
+    cfg = load_config(None, {"env": {"n_agents": 3, "graph": "line"}, "params": {**SMALL, "iterations": 5}})
+    clock = ManualClock()
+    net = MemoryNetwork(clock)
+    rf = _run_file(cfg, Deadlines(env_step_timeout_s=1.0, round_schedule="lockstep"))
+    rid = rf.net.run_id
+    host = EnvServerHost(rf, tmp_path, LOG, net.endpoint(P.env_endpoint(rid, 3)))
+    agents = net.endpoint(Endpoint(subscribe=(f"momarl/{rid}/**",), publish=(f"momarl/{rid}/**",)))
+    for i in range(3):
+        agents.declare_token(P.live_key(rid, "alive", i))
+    host.receiver.drain()
+    host.ready_written, host.part = True, {0, 1, 2}
+    e = cfg.params.episodes
+
+    def act(i):
+        return P.act_key(rid, i), P.encode_act(rid, i, 2, 0, np.full(e, 1 + i), host.ctx.n_actions)
+
+    def stopped_until(t):
+        clock.t = t
+
+    clock.call_at(0.1, agents.send, *act(0))
+    clock.call_at(0.2, stopped_until, 5.0)
+    for i in (1, 2):
+        clock.call_at(5.05, agents.send, *act(i))
+    slot = host._collect(2, 0)
+    assert {i: list(a) for i, a in slot.items()} == {i: [1 + i] * e for i in range(3)}
+    assert host.counters.c["missing_actions"] == 0 and clock.now() == pytest.approx(5.05)
+
+
 def test_receive_path_rejects_and_counts():
     p = Part()
     y = {"sy": np.ones(3), "sz": 1.0}
