@@ -26,14 +26,12 @@ def tls_intruder(run_config: Path, connect: str, cert_dir: Path | None, principa
                  link_wait: float) -> dict:
     _cfg, net, _spec = read_run_config(run_config)
     conf = _base([], [connect])
-    transport: dict = {}
+    transport: dict = conf["transport"]  # _base's settings (no shared memory) stay; the security sections join
     if cert_dir is not None:
         transport["link"] = tls_link_section(cert_dir, principal)
         del transport["link"]["protocols"]  # an intruder may try anything
     if user is not None:
         transport["auth"] = {"usrpwd": {"user": user, "password": password}}
-    if transport:
-        conf["transport"] = transport
     return probe(conf, net.run_id, subscribe, publish, duration, link_wait)
 
 

@@ -157,7 +157,7 @@ INTRUDER_MARK = b"\xc1INTRUDER"  # 0xc1 is never used by msgpack: the payload is
 def _peer_conf(connect: list[str], user: str | None, password: str | None, listen: list[str] | None = None) -> dict:
     conf = _base(listen or [], connect)
     if user is not None:
-        conf["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
+        conf["transport"]["auth"] = {"usrpwd": {"user": user, "password": password}}  # beside _base's settings
     return conf
 
 
