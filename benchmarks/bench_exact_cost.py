@@ -113,7 +113,8 @@ def main() -> None:
         f"DistributedEngine.run_iteration, median of {iterations}; T = {T} for a training. Peak RSS: the "
         "subprocess that measured that N (MDP and training).", "",
         md_table(["N", "joint states", "transitions", "MDP build [s]", "one exact evaluation [s]",
-                  f"exact reference, {args.ref_steps} evaluations [min]", "distributed iteration [s]",
+                  f"exact reference = build + {args.ref_steps} x one evaluation (projected) [min]",
+                  "distributed iteration [s]",
                   f"distributed training, T = {T} [min]", "peak RSS [MB]"], rows),
     ])
     publish(NAME, args.quick, {"command": cmd, "machine": info, "rows": rows_data}, md)

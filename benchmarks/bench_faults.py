@@ -11,15 +11,12 @@
    with L = 150 rounds.
    Delays do not change the in-process result as long as they are below faults.round_timeout_ms (200 ms
    default): checked bit for bit for 20 and 100 ms at 30 % drop.
-2. Launched runs (`momarl launch`, one process per agent + env server over Zenoh, loopback, 2 cores), N = 10
-   ring, a short setting (K_lambda = 2, L = 10: 22 neighbour rounds per iteration; default E = 20, H = 20),
-   T = LAUNCH_T iterations, drops 0 / 10 / 30 / 50 % x delays 0 / 20 / 100 ms on every agent-agent link, both
-   protocols; round_timeout_ms = delay + 50 ms. Reported: wall time per iteration (metrics.jsonl, max over
-   agents; median over iterations) and per neighbour round ((iteration - env phase) / rounds), from which the
-   default setting's 402 rounds per iteration can be extrapolated.
+2. Launched runs (`momarl launch` over Zenoh) under the same faults are measured at the default setting, both
+   round schedules side by side, by benchmarks/bench_rounds.py (this script's earlier launched part ran a short
+   setting and extrapolated to the default; it is gone).
 
     python benchmarks/bench_faults.py            # everything (about 40 min on 2 shared cores)
-    python benchmarks/bench_faults.py --quick    # T = 20, 1 seed, 2 launched runs (smoke test)
+    python benchmarks/bench_faults.py --quick    # T = 20, 1 seed (smoke test)
 """
 
 from __future__ import annotations
@@ -27,22 +24,18 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
+from _common import command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
 
 NAME = "bench_faults"
 DROPS = (0.0, 0.1, 0.3, 0.5)
-DELAYS_MS = (0, 20, 100)
 PROTOCOLS = ("metropolis", "ratio")
 EVAL_EPISODES = 1000
-LAUNCH_T = 3
-LAUNCH_PARAMS = {"k_lambda": 2, "consensus_rounds": 10}
 
 
 # ----------------------------------------------------------------------------- 1. in-process
@@ -161,48 +154,9 @@ def summarize(results: list[dict], groups: list[tuple[str, str, int, tuple]], L:
     return rows, data
 
 
-# ----------------------------------------------------------------------------- 2. launched
-def launched_run(tmp: Path, name: str, drop: float, delay_ms: float, protocol: str, T: int) -> dict:
-    import json
-
-    sys.path.insert(0, str(ROOT / "tests"))
-    from zenoh_tools import LaunchedRun
-
-    cfg = tmp / f"{name}.toml"
-    cfg.write_text("[params]\n" + "".join(f"{k} = {v}\n" for k, v in {**LAUNCH_PARAMS, "iterations": T}.items())
-                   + f'consensus_protocol = "{protocol}"\n')
-    sched = tmp / f"{name}.faults.toml"
-    sched.write_text(f"round_timeout_ms = {delay_ms + 50}\n[links]\ndrop = {drop}\ndelay_ms = {delay_ms}\n")
-    out = tmp / "runs"
-    args = ["--config", str(cfg), "--fault-schedule", str(sched), "--out", str(out), "--run-name", name,
-            "--no-progress", "--eval-episodes", "5", "--startup-timeout", "60"]
-    t0 = time.perf_counter()
-    with LaunchedRun(args, out / name) as run:
-        rc = run.wait(timeout=900)
-        if rc != 0:
-            raise RuntimeError(f"launch {name} failed:\n{run.output()[-3000:]}")
-    total = time.perf_counter() - t0
-    run_dir = out / name
-    metrics = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    rounds = 2 + LAUNCH_PARAMS["k_lambda"] * LAUNCH_PARAMS["consensus_rounds"]  # relay (kappa x repeats) + Alg. 2
-    walls = [m["wall_time"] for m in metrics]
-    env_phase, per_round = [], []  # per agent and iteration: its env round trips, the rest per neighbour round
-    for i in range(10):
-        for rep in (json.loads(x) for x in (run_dir / "agents" / f"agent_{i}.jsonl").read_text().splitlines()):
-            e = rep["env_rtt_s"]["mean"] * rep["env_rtt_s"]["n"]
-            env_phase.append(e)
-            per_round.append((rep["wall_time"] - e) / rounds)
-    net = [json.loads(x) for x in (run_dir / "net_metrics.jsonl").read_text().splitlines()]
-    return {"drop": drop, "delay_ms": delay_ms, "protocol": protocol, "T": T, "rounds_per_iteration": rounds,
-            "wall_per_it_median": float(np.median(walls)), "wall_per_it": walls,
-            "round_s_median": float(np.median(per_round)), "env_phase_s_median": float(np.median(env_phase)),
-            "missing_messages_per_it": float(np.mean([n["missing_messages"] for n in net])),
-            "launch_total_s": total, "lam_hat_disagreement": [m["lam_disagreement"] for m in metrics]}
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="T = 20, 1 seed, drops 0 / 30 %%, 2 launched runs")
+    ap.add_argument("--quick", action="store_true", help="T = 20, 1 seed, drops 0 / 30 %%")
     ap.add_argument("--seeds", type=int, default=3, help="seeds per in-process configuration (default 3)")
     ap.add_argument("--workers", type=int, default=2, help="in-process runs in parallel (default 2)")
     ap.add_argument("--seeds-l150", type=int, default=1, help="seeds of the L = 150 block (default 1)")
@@ -244,22 +198,10 @@ def main() -> int:
                            "delay_ms": d})
         delay_check[d] = bool(np.array_equal(r["theta"], base["theta"]))
 
-    # launched timing
-    grid = [(0.0, 0), (0.3, 20)] if quick else [(d, ms) for ms in DELAYS_MS for d in DROPS]
-    protos = ("ratio",) if quick else PROTOCOLS
-    launched = []
-    with tempfile.TemporaryDirectory(prefix="bench_faults_") as tmp:
-        for ms in sorted({ms for _, ms in grid}):
-            for d in [d for d, m in grid if m == ms]:
-                for p in protos:
-                    r = launched_run(Path(tmp), f"{p}-d{int(d * 100)}-ms{ms}", d, ms, p, 2 if quick else LAUNCH_T)
-                    launched.append(r)
-                    print(f"launch {p} drop {d} delay {ms} ms: {r['wall_per_it_median']:.3f} s/it, "
-                          f"{r['round_s_median'] * 1000:.1f} ms/round", flush=True)
     total = time.perf_counter() - start
     data = {"machine": info, "command": cmd, "quick": quick, "T": T, "seeds": seeds, "seeds150": seeds150,
-            "drops": list(drops), "protocols_launched": list(protos), "inprocess": results,
-            "delay_check_identical": delay_check, "launched": launched, "inprocess_s": t_inproc, "total_s": total}
+            "drops": list(drops), "inprocess": results, "delay_check_identical": delay_check,
+            "inprocess_s": t_inproc, "total_s": total}
     for r in data["inprocess"]:
         r.pop("theta", None)
     publish(NAME, quick, data, render(data))
@@ -267,9 +209,9 @@ def main() -> int:
 
 
 def render(data: dict) -> str:
-    info, cmd, quick, T = data["machine"], data["command"], data["quick"], data["T"]
+    info, cmd, T = data["machine"], data["command"], data["T"]
     seeds, seeds150, drops = data["seeds"], data["seeds150"], tuple(data["drops"])
-    results, launched, protos = data["inprocess"], data["launched"], tuple(data["protocols_launched"])
+    results = data["inprocess"]
     delay_check = {int(k): v for k, v in data["delay_check_identical"].items()}
     total, t_inproc = data["total_s"], data["inprocess_s"]
     groups = [(p, p, 2, drops) for p in PROTOCOLS] + [("ratio, relay_repeats = 4", "ratio", 4, (0.3,))]
@@ -281,26 +223,12 @@ def render(data: dict) -> str:
                "λ̂ disagr. median", "iterations with λ̂ disagr. > 1e-3", "λ̂ disagr. max", "λ_{i,T} disagr. (17)",
                "consensus rel. spread median", "consensus error vs exact average, median",
                "messages lost / agent / it", "wall s / it (in-process)"]
-    lrows = []
-    by = {(r["protocol"], r["drop"], r["delay_ms"]): r for r in launched}
-    for ms in sorted({r["delay_ms"] for r in launched}):
-        for d in sorted({r["drop"] for r in launched if r["delay_ms"] == ms}):
-            cells = [f"{ms} ms", f"{d:.0%}", str(ms + 50)]
-            for p in protos:
-                r = by.get((p, d, ms))
-                cells += ([f"{r['wall_per_it_median']:.2f}", f"{r['round_s_median'] * 1000:.1f}"] if r else ["", ""])
-            r0 = by.get((protos[-1], d, ms))
-            cells += [f"{r0['env_phase_s_median']:.2f}",
-                      f"{r0['env_phase_s_median'] + 402 * r0['round_s_median']:.1f}"]
-            lrows.append(cells)
-    lheaders = ["delay", "drop", "round_timeout_ms"]
-    for p in protos:
-        lheaders += [f"s / it, {p}", f"ms / round, {p}"]
-    lheaders += ["env phase s / it", "extrapolated s / it, default setting (402 rounds)"]
     r30 = data40.get("ratio/drop0.3/L40", {})
     r30_150 = data150.get("ratio/drop0.3/L150", {})
     md = "\n".join([
-        f"Command: `{cmd}` (total {total / 60:.1f} min; in-process part {t_inproc / 60:.1f} min)",
+        f"Command: `{cmd}` (total {total / 60:.1f} min; in-process part {t_inproc / 60:.1f} min)"
+        + (" (rendered without its launched rows: an extrapolation of a short setting, superseded by "
+           "benchmarks/bench_rounds.py at the default setting)" if "launched" in data else ""),
         "",
         machine_line(info),
         "",
@@ -333,15 +261,6 @@ def render(data: dict) -> str:
         "Delays in the in-process engine: with 30 % drop, ratio consensus, 10 iterations, θ with every message "
         f"delayed by 20 ms identical to no delay: **{delay_check[20]}**; by 100 ms: **{delay_check[100]}** "
         "(both below round_timeout_ms = 200; a copy later than that would be missing).",
-        "",
-        f"**Launched runs** (`momarl launch`, N = 10 ring over Zenoh on loopback, K_lambda = "
-        f"{LAUNCH_PARAMS['k_lambda']}, L = {LAUNCH_PARAMS['consensus_rounds']}: "
-        f"{2 + LAUNCH_PARAMS['k_lambda'] * LAUNCH_PARAMS['consensus_rounds']} neighbour rounds per iteration, "
-        f"E = 20 episodes, H = 20, T = {2 if quick else LAUNCH_T}): wall time per iteration (median; "
-        "metrics.jsonl wall_time = slowest agent) and per neighbour round; the extrapolation to the default "
-        "setting is env phase + 402 rounds x the measured round time.",
-        "",
-        md_table(lheaders, lrows),
     ])
     return md
 
