@@ -50,6 +50,20 @@ def write_env_checkpoint(path: Path, run_id: str, next_t: int, rng: np.random.Ge
         "rng": rng_state_text(rng), "line": None if line is None else json.dumps(line), "restarts": int(restarts)}))
 
 
+def unpack_checkpoint(data: bytes, name: str, kind: str, fmt: str, required: str) -> dict:
+    """A checkpoint of format `fmt` (a `kind` one, holding `required`) written by this version; ValueError naming
+    `name` otherwise."""
+    try:
+        ck = wire.unpack(data)
+    except Exception as e:  # noqa: BLE001 - msgpack raises several types for garbage
+        raise ValueError(f"{name} is not a checkpoint ({type(e).__name__})") from None
+    if not isinstance(ck, dict) or ck.get("format") != fmt or required not in ck:
+        raise ValueError(f"{name} is not a {kind} checkpoint of format {fmt}")
+    if ck.get("version") != version_stamp():
+        raise ValueError(f"{name} was written by {ck.get('version')}, this is {version_stamp()}")
+    return ck
+
+
 def load_env_checkpoint(path: Path, run_id: str) -> dict | None:
     """The env server's checkpoint, None if there is none. Raises ValueError if it is unreadable or belongs to
     another run or version."""
@@ -57,14 +71,7 @@ def load_env_checkpoint(path: Path, run_id: str) -> dict | None:
         data = Path(path).read_bytes()
     except FileNotFoundError:
         return None
-    try:
-        ck = wire.unpack(data)
-    except Exception as e:  # noqa: BLE001 - msgpack raises several types for garbage
-        raise ValueError(f"{path}: not a checkpoint ({type(e).__name__})") from None
-    if not isinstance(ck, dict) or ck.get("format") != ENV_CHECKPOINT_FORMAT or "next_t" not in ck:
-        raise ValueError(f"{path}: not an env checkpoint of format {ENV_CHECKPOINT_FORMAT}")
-    if ck.get("version") != version_stamp():
-        raise ValueError(f"{path} was written by {ck.get('version')}, this is {version_stamp()}")
+    ck = unpack_checkpoint(data, str(path), "env", ENV_CHECKPOINT_FORMAT, "next_t")
     if ck.get("run_id") != run_id:
         raise ValueError(f"{path} belongs to run {ck.get('run_id')}, not {run_id}")
     ck["line"] = None if ck.get("line") is None else json.loads(ck["line"])

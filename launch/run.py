@@ -24,7 +24,7 @@ import numpy as np
 from agent_node import wire
 from agent_node.config import RunConfig, UserError
 from agent_node.faults import OverrideWatcher
-from agent_node.resume import version_stamp
+from agent_node.resume import unpack_checkpoint, version_stamp
 from agent_node.rundir import JsonlWriter, RunDir, atomic_write, atomic_write_json
 from env_server.factory import build_env
 from env_server.rollout import monte_carlo_returns
@@ -178,16 +178,7 @@ def write_train_checkpoint(path: Path, t: int, engine, record: dict, fault_line:
 
 def load_train_checkpoint(path: Path) -> dict:
     """Raises FileNotFoundError, or ValueError for a file that is no checkpoint of this version."""
-    data = Path(path).read_bytes()
-    try:
-        ck = wire.unpack(data)
-    except Exception as e:  # noqa: BLE001 - msgpack raises several types for garbage
-        raise ValueError(f"{path.name} is not a checkpoint ({type(e).__name__})") from None
-    if not isinstance(ck, dict) or ck.get("format") != TRAIN_CHECKPOINT_FORMAT or "engine" not in ck:
-        raise ValueError(f"{path.name} is not a train checkpoint of format {TRAIN_CHECKPOINT_FORMAT}")
-    if ck.get("version") != version_stamp():
-        raise ValueError(f"{path.name} was written by {ck.get('version')}, this is {version_stamp()}")
-    return ck
+    return unpack_checkpoint(Path(path).read_bytes(), Path(path).name, "train", TRAIN_CHECKPOINT_FORMAT, "engine")
 
 
 def train(cfg: RunConfig | None, on_iteration: Callable[[IterationRecord], None] | None = None,

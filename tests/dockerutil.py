@@ -1,7 +1,11 @@
-"""Whether the docker tests can run here, and why not (shared by test_docker_image.py and test_compose.py)."""
+"""Whether the docker tests can run here (and why not), and the helpers they share (test_docker_image.py,
+test_compose.py, test_swarm.py)."""
 
+import os
 import shutil
 import subprocess
+import sys
+from pathlib import Path
 
 
 def docker_unusable_reason(executables: tuple[str, ...] = ("docker",)) -> str | None:
@@ -16,3 +20,27 @@ def docker_unusable_reason(executables: tuple[str, ...] = ("docker",)) -> str | 
     if r.returncode != 0:
         return f"the Docker engine is not reachable (`docker info` failed: {r.stderr.strip()[-300:]})"
     return None
+
+
+CMD_TIMEOUT = 120  # s, per docker / docker-compose command
+
+
+def run_cmd(cmd: list[str], timeout: float = CMD_TIMEOUT, check: bool = True, **kw) -> subprocess.CompletedProcess:
+    """Run a docker command; with check, a failure raises AssertionError with its output."""
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, **kw)
+    if check and r.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} exited {r.returncode}\n--- stdout ---\n{r.stdout[-3000:]}"
+                             f"\n--- stderr ---\n{r.stderr[-3000:]}")
+    return r
+
+
+def recording_bin(tmp_path: Path) -> dict:
+    """An environment whose `momarl` only appends its arguments to tmp_path/started, and whose `python` is this
+    interpreter (python -m agent_node.provision): for running the generated entrypoints with sh."""
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    (bindir / "momarl").write_text(f"#!/bin/sh\necho \"$@\" >> {tmp_path}/started\n")
+    (bindir / "momarl").chmod(0o755)
+    (bindir / "python").write_text(f"#!/bin/sh\nexec {sys.executable} \"$@\"\n")
+    (bindir / "python").chmod(0o755)
+    return {**os.environ, "PATH": f"{bindir}:{os.environ['PATH']}"}

@@ -7,14 +7,13 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
-from dockerutil import docker_unusable_reason
+from dockerutil import CMD_TIMEOUT, docker_unusable_reason, recording_bin, run_cmd
 
 from agent_node.config import load_config
 from agent_node.netconfig import Deadlines, NetworkConfig, agent_session_config, env_session_config
@@ -182,13 +181,7 @@ def test_prepare_and_guards_refuse_a_second_up_and_say_why(tmp_path):
     cfg = load_config(None, {"env": {"n_agents": 3}, "run_name": "r1"})
     compose, *_ = build_compose(ComposeOptions(run=cfg))
     svc = compose["services"]
-    bindir = tmp_path / "bin"
-    bindir.mkdir()
-    (bindir / "momarl").write_text(f"#!/bin/sh\necho \"$@\" >> {tmp_path}/started\n")
-    (bindir / "momarl").chmod(0o755)
-    (bindir / "python").write_text(f"#!/bin/sh\nexec {sys.executable} \"$@\"\n")  # python -m agent_node.provision
-    (bindir / "python").chmod(0o755)
-    env = {**os.environ, "PATH": f"{bindir}:{os.environ['PATH']}"}
+    env = recording_bin(tmp_path)
     # the config folder as a checkout by uid 4321; the runs folder as the engine makes it for a bind mount (root's)
     assert cli_main(["compose", "--agents", "3", "--run-name", "r1", "--output", str(tmp_path / "dc.yml")]) == 0
     os.chown(tmp_path / "compose", 4321, 4321)
@@ -246,7 +239,6 @@ BASE_SCRIPT = ROOT / "docker" / "build-base-image.sh"
 IMAGE_SCRIPT = ROOT / "docker" / "build-image.sh"
 ZENOH_TOOLS = ROOT / "tests" / "zenoh_tools.py"  # the intruder, mounted into a container of the image
 BUILD_TIMEOUT = 1800  # s, per build script (cold: ~3 min here)
-CMD_TIMEOUT = 120  # s, per docker / docker-compose command
 RUN_TIMEOUT = 300  # s, a whole `docker-compose up`
 SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_rounds": 4, "k_lambda": 2}
 
@@ -259,19 +251,13 @@ def on_docker(f):
     return pytest.mark.docker(pytest.mark.skipif(_REASON is not None, reason=_REASON or "")(f))
 
 
-def _run(cmd: list[str], timeout: float = CMD_TIMEOUT, check: bool = True, **kw) -> subprocess.CompletedProcess:
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, **kw)
-    if check and r.returncode != 0:
-        raise AssertionError(f"{' '.join(cmd)} exited {r.returncode}\n--- stdout ---\n{r.stdout[-3000:]}"
-                             f"\n--- stderr ---\n{r.stderr[-3000:]}")
-    return r
 
 
 @pytest.fixture(scope="module")
 def image() -> str:
     """python:3.11-slim (debootstrap, offline) and momarl:latest (host wheelhouse), both cached."""
-    _run(["bash", str(BASE_SCRIPT)], BUILD_TIMEOUT, cwd=ROOT)
-    _run(["bash", str(IMAGE_SCRIPT)], BUILD_TIMEOUT, cwd=ROOT, env={**os.environ, "MOMARL_SKIP_BASE": "1"})
+    run_cmd(["bash", str(BASE_SCRIPT)], BUILD_TIMEOUT, cwd=ROOT)
+    run_cmd(["bash", str(IMAGE_SCRIPT)], BUILD_TIMEOUT, cwd=ROOT, env={**os.environ, "MOMARL_SKIP_BASE": "1"})
     return IMAGE
 
 
@@ -299,7 +285,7 @@ class ComposeProject:
         self.up_proc: subprocess.Popen | None = None
 
     def dc(self, *args: str, timeout: float = CMD_TIMEOUT, check: bool = True) -> subprocess.CompletedProcess:
-        return _run(["docker-compose", "-p", self.project, "-f", str(self.file), *args], timeout, check,
+        return run_cmd(["docker-compose", "-p", self.project, "-f", str(self.file), *args], timeout, check,
                     cwd=self.folder)
 
     def up(self, timeout: float = RUN_TIMEOUT) -> subprocess.CompletedProcess:
@@ -329,7 +315,7 @@ class ComposeProject:
                "--filter", "label=com.docker.compose.oneoff=False"]
         if service:
             cmd += ["--filter", f"label=com.docker.compose.service={service}"]
-        return _run(cmd).stdout.split()
+        return run_cmd(cmd).stdout.split()
 
     def container(self, service: str) -> str:
         ids = self._ids(service)
@@ -343,7 +329,7 @@ class ComposeProject:
             return {}
         fmt = '{{index .Config.Labels "com.docker.compose.service"}} {{.State.Status}} {{.State.ExitCode}}'
         out = {}
-        for line in _run(["docker", "inspect", "-f", fmt, *ids]).stdout.splitlines():
+        for line in run_cmd(["docker", "inspect", "-f", fmt, *ids]).stdout.splitlines():
             svc, status, code = line.split()
             out[svc] = int(code) if status == "exited" else status
         return out
@@ -368,7 +354,7 @@ class ComposeProject:
         """A throwaway container of the image on one of the project's networks runs python -c script."""
         name = f"{self.project}-probe-{uuid.uuid4().hex[:6]}"
         self.throwaway.append(name)
-        r = _run(["docker", "run", "--rm", "--name", name, "--network", network, "-e", RES_OPTIONS,
+        r = run_cmd(["docker", "run", "--rm", "--name", name, "--network", network, "-e", RES_OPTIONS,
                   "--entrypoint", "python", IMAGE, "-c", script], timeout)
         return json.loads(r.stdout.strip().splitlines()[-1])
 
@@ -381,11 +367,11 @@ class ComposeProject:
                 os.killpg(self.up_proc.pid, signal.SIGKILL)
                 self.up_proc.wait(timeout=10)
             for name in self.throwaway:
-                _run(["docker", "rm", "-f", name], check=False)
+                run_cmd(["docker", "rm", "-f", name], check=False)
         finally:
             self.dc("down", "-v", "--remove-orphans", "-t", "2", timeout=180, check=False)
-        left = _run(["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={self.project}"]).stdout
-        nets = _run(["docker", "network", "ls", "-q", "--filter", f"name={self.project}"]).stdout
+        left = run_cmd(["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={self.project}"]).stdout
+        nets = run_cmd(["docker", "network", "ls", "-q", "--filter", f"name={self.project}"]).stdout
         assert not left.strip() and not nets.strip(), f"left behind: containers {left.split()}, networks {nets.split()}"
 
 
@@ -446,7 +432,7 @@ def _probe_script(targets: list[tuple[str, int]]) -> str:
 
 
 def _ips(cid: str) -> list[str]:
-    r = _run(["docker", "inspect", "-f", "{{range .NetworkSettings.Networks}}{{.IPAddress}} {{end}}", cid])
+    r = run_cmd(["docker", "inspect", "-f", "{{range .NetworkSettings.Networks}}{{.IPAddress}} {{end}}", cid])
     return r.stdout.split()
 
 
@@ -530,7 +516,7 @@ def test_non_neighbour_cannot_reach_an_agent(image, tmp_path):
         assert len(a2_ips) == 3 and len(env_ips) == 4  # two edges + env link; four env links
         targets = [["agent-1", 7447], ["agent-3", 7447], ["env-server", 7447], ["agent-2", 7447]]
         targets += [[ip, 7447] for ip in a2_ips]
-        r = _run(["docker", "exec", "-e", RES_OPTIONS, p.container("agent-0"), "python", "-c",
+        r = run_cmd(["docker", "exec", "-e", RES_OPTIONS, p.container("agent-0"), "python", "-c",
                   _probe_script(targets)])
         seen = json.loads(r.stdout.strip().splitlines()[-1])
         for host in ("agent-1", "agent-3", "env-server"):
@@ -572,11 +558,11 @@ def test_shared_network_auth_refuses_a_non_neighbour(image, tmp_path):
                    "--entrypoint", "python", IMAGE, "/tmp/zenoh_tools.py", "intruder", "--run-config", "/tmp/rc.json",
                    "--connect", "tcp/agent-0:7447", "--user", user, "--password", pw[user],
                    "--duration", "0.5", "--link-wait", "3"]
-            seen[user] = json.loads(_run(cmd, 90).stdout.strip().splitlines()[-1])
+            seen[user] = json.loads(run_cmd(cmd, 90).stdout.strip().splitlines()[-1])
         assert seen["agent-2"]["peers"] == 0, seen
         assert seen["agent-1"]["peers"] == 1, seen
         # every container reaches every other on the shared network: the refusal above is Zenoh's
-        seen = json.loads(_run(["docker", "exec", "-e", RES_OPTIONS, p.container("agent-0"), "python", "-c",
+        seen = json.loads(run_cmd(["docker", "exec", "-e", RES_OPTIONS, p.container("agent-0"), "python", "-c",
                                 _probe_script([["agent-2", 7447]])]).stdout.strip().splitlines()[-1])
         assert seen["agent-2"]["connect"], seen
 
@@ -597,11 +583,11 @@ def test_network_disconnect_and_connect_mid_run(image, tmp_path):
         p.start_up()
         p.wait_iterations(5)
         a1, net = p.container("agent-1"), p.network("edge-1-2")
-        _run(["docker", "network", "disconnect", net, a1])
+        run_cmd(["docker", "network", "disconnect", net, a1])
         t_cut = (p.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
         time.sleep(6)
         # compose gave the container its service name as an alias on each network; connect puts it back
-        _run(["docker", "network", "connect", "--alias", "agent-1", net, a1])
+        run_cmd(["docker", "network", "connect", "--alias", "agent-1", net, a1])
         t_back = (p.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
         assert t_back < iterations - 20, "the run was nearly over before the link came back; raise iterations"
         assert p.wait_up() == 0, p.up_output()[-3000:]
@@ -634,22 +620,22 @@ def test_docker_kill_and_start_an_agent_mid_run(image, tmp_path):
         p.dc("up", "-d", "--no-color", *procs, timeout=RUN_TIMEOUT)
         p.wait_iterations(5)
         victim = p.container("agent-2")
-        _run(["docker", "kill", victim])
+        run_cmd(["docker", "kill", victim])
         t_kill = (p.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
         time.sleep(1)
-        _run(["docker", "start", victim])
+        run_cmd(["docker", "start", victim])
         deadline = time.monotonic() + RUN_TIMEOUT
         while any(v == "running" for k, v in p.exit_codes().items() if k in procs):
             assert time.monotonic() < deadline, p.logs()
             time.sleep(0.5)
         codes = p.exit_codes()
-        victim_log = _run(["docker", "logs", "--tail", "8", victim], check=False)
+        victim_log = run_cmd(["docker", "logs", "--tail", "8", victim], check=False)
         assert all(codes[s] == 0 for s in procs + ["prepare"]), (codes, victim_log.stdout + victim_log.stderr)
         assert t_kill < iterations - 50, "the run was nearly over at the kill; raise iterations"
         fin = p.dc("run", "--rm", "--no-deps", "finalize", timeout=RUN_TIMEOUT)
         assert "final J: J1 = " in fin.stdout
         _check_run_dir(p, 4, iterations)
-        restarts = _run(["docker", "inspect", "-f", "{{.RestartCount}} {{.State.StartedAt}}", victim]).stdout
+        restarts = run_cmd(["docker", "inspect", "-f", "{{.RestartCount}} {{.State.StartedAt}}", victim]).stdout
     s2 = json.loads((p.run_dir / "agents" / "agent_2.summary.json").read_text())
     # (the checkpoint is written behind the iterations, on a thread of its own: it may be a few iterations old)
     assert 0 <= s2["restored_from"] <= t_kill < s2["rejoined_at"] <= iterations, s2
@@ -679,18 +665,18 @@ def test_restart_on_failure_restarts_a_crashed_env_server_and_theta_equals_train
         p.dc("up", "-d", "--no-color", *procs, timeout=RUN_TIMEOUT)
         p.wait_iterations(8)
         env = p.container("env-server")
-        pid = int(_run(["docker", "inspect", "-f", "{{.State.Pid}}", env]).stdout)
+        pid = int(run_cmd(["docker", "inspect", "-f", "{{.State.Pid}}", env]).stdout)
         os.kill(pid, signal.SIGKILL)
         t_kill = (p.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
         deadline = time.monotonic() + RUN_TIMEOUT
         while any(v == "running" or v == "restarting" for k, v in p.exit_codes().items() if k in procs) \
-                or _run(["docker", "inspect", "-f", "{{.RestartCount}}", env]).stdout.strip() == "0":
+                or run_cmd(["docker", "inspect", "-f", "{{.RestartCount}}", env]).stdout.strip() == "0":
             assert time.monotonic() < deadline, p.logs()
             time.sleep(0.5)
         codes = p.exit_codes()
         assert all(codes[s] == 0 for s in procs + ["prepare"]), (codes, p.logs())
-        assert _run(["docker", "inspect", "-f", "{{.RestartCount}}", env]).stdout.strip() == "1"
-        env_log = _run(["docker", "logs", env], check=False)
+        assert run_cmd(["docker", "inspect", "-f", "{{.RestartCount}}", env]).stdout.strip() == "1"
+        env_log = run_cmd(["docker", "logs", env], check=False)
         assert "restart 1: restored the checkpoint before iteration" in env_log.stdout + env_log.stderr
         assert t_kill < iterations - 20, "the run was nearly over at the kill; raise iterations"
         fin = p.dc("run", "--rm", "--no-deps", "finalize", timeout=RUN_TIMEOUT)

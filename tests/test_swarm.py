@@ -6,14 +6,13 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
-from dockerutil import docker_unusable_reason
+from dockerutil import docker_unusable_reason, recording_bin, run_cmd
 
 from agent_node.config import build_graph_from_config, load_config
 from launch.cli import main as cli_main
@@ -114,13 +113,7 @@ def test_swarm_entrypoints_wait_for_prepare_claim_and_refuse_another_deployment(
     svc = build_compose(ComposeOptions(run=cfg, swarm=True))[0]["services"]
     assert cli_main(["compose", "--swarm", "--agents", str(n), "--run-name", "s1", "--output",
                      str(tmp_path / "docker-stack.yml")]) == 0
-    bindir = tmp_path / "bin"
-    bindir.mkdir()
-    (bindir / "momarl").write_text(f"#!/bin/sh\necho \"$@\" >> {tmp_path}/started\n")
-    (bindir / "momarl").chmod(0o755)
-    (bindir / "python").write_text(f"#!/bin/sh\nexec {sys.executable} \"$@\"\n")  # python -m agent_node.provision
-    (bindir / "python").chmod(0o755)
-    env = {**os.environ, "PATH": f"{bindir}:{os.environ['PATH']}"}
+    env = recording_bin(tmp_path)
     started = tmp_path / "started"
 
     def service(name: str, service_id: str) -> subprocess.Popen:
@@ -196,26 +189,19 @@ def test_swarm_entrypoints_wait_for_prepare_claim_and_refuse_another_deployment(
 # ============================================================================= on a single-node Docker Swarm
 IMAGE = "momarl:latest"
 BUILD_TIMEOUT = 1800  # s, per build script
-CMD_TIMEOUT = 120  # s, per docker command
 RUN_TIMEOUT = 240  # s, a whole stack run
 _REASON = docker_unusable_reason(("docker",))
 TERMINAL = {"Complete", "Failed", "Rejected", "Shutdown", "Orphaned", "Remove"}  # swarm task states
 
 
-def _run(cmd: list[str], timeout: float = CMD_TIMEOUT, check: bool = True, **kw) -> subprocess.CompletedProcess:
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, **kw)
-    if check and r.returncode != 0:
-        raise AssertionError(f"{' '.join(cmd)} exited {r.returncode}\n--- stdout ---\n{r.stdout[-3000:]}"
-                             f"\n--- stderr ---\n{r.stderr[-3000:]}")
-    return r
 
 
 def _networks() -> set[str]:
-    return set(_run(["docker", "network", "ls", "--format", "{{.Name}}"]).stdout.split())
+    return set(run_cmd(["docker", "network", "ls", "--format", "{{.Name}}"]).stdout.split())
 
 
 def _swarm_state() -> tuple[str, bool]:
-    r = _run(["docker", "info", "-f", "{{.Swarm.LocalNodeState}} {{.Swarm.ControlAvailable}}"])
+    r = run_cmd(["docker", "info", "-f", "{{.Swarm.LocalNodeState}} {{.Swarm.ControlAvailable}}"])
     state, manager = r.stdout.split()
     return state, manager == "true"
 
@@ -235,7 +221,7 @@ def swarm():
     if state != "active":
         if state != "inactive":
             pytest.skip(f"swarm state {state!r} (neither inactive nor active)")
-        r = _run(["docker", "swarm", "init", "--advertise-addr", "127.0.0.1"], check=False)
+        r = run_cmd(["docker", "swarm", "init", "--advertise-addr", "127.0.0.1"], check=False)
         if r.returncode != 0:
             pytest.skip(f"docker swarm init failed: {r.stderr.strip()[-300:]}")
         created = True
@@ -243,16 +229,16 @@ def swarm():
         yield created
     finally:
         if created:
-            _run(["docker", "swarm", "leave", "--force"], check=False)
+            run_cmd(["docker", "swarm", "leave", "--force"], check=False)
             deadline = time.monotonic() + 60
             while _swarm_state()[0] != "inactive" and time.monotonic() < deadline:
                 time.sleep(0.2)
             if "docker_gwbridge" not in before:
-                _run(["docker", "network", "rm", "docker_gwbridge"], check=False)
+                run_cmd(["docker", "network", "rm", "docker_gwbridge"], check=False)
             assert _swarm_state()[0] == "inactive"
             # (other networks may come and go meanwhile: other tests on the same engine)
             left = {name for name in _networks() - before if name in ("ingress", "docker_gwbridge")}
-            swarm_scoped = _run(["docker", "network", "ls", "-q", "--filter", "scope=swarm"]).stdout.split()
+            swarm_scoped = run_cmd(["docker", "network", "ls", "-q", "--filter", "scope=swarm"]).stdout.split()
             assert not left and not swarm_scoped, f"networks left behind: {left} {swarm_scoped}"
 
 
@@ -260,8 +246,8 @@ def swarm():
 def image(swarm) -> str:
     """python:3.11-slim (debootstrap, offline) and momarl:latest (host wheelhouse), both cached; no registry: the
     stack uses the local image (--resolve-image never)."""
-    _run(["bash", str(ROOT / "docker" / "build-base-image.sh")], BUILD_TIMEOUT, cwd=ROOT)
-    _run(["bash", str(ROOT / "docker" / "build-image.sh")], BUILD_TIMEOUT, cwd=ROOT,
+    run_cmd(["bash", str(ROOT / "docker" / "build-base-image.sh")], BUILD_TIMEOUT, cwd=ROOT)
+    run_cmd(["bash", str(ROOT / "docker" / "build-image.sh")], BUILD_TIMEOUT, cwd=ROOT,
          env={**os.environ, "MOMARL_SKIP_BASE": "1"})
     return IMAGE
 
@@ -287,11 +273,11 @@ class Stack:
     def deploy(self) -> None:
         # from another folder: the stack file's relative bind mounts are resolved against its own folder
         self.deployed = True
-        _run(["docker", "stack", "deploy", "--resolve-image", "never", "-c", str(self.file), self.name],
+        run_cmd(["docker", "stack", "deploy", "--resolve-image", "never", "-c", str(self.file), self.name],
              cwd=self.folder.parent)
 
     def tasks(self) -> list[dict]:
-        r = _run(["docker", "stack", "ps", self.name, "--no-trunc", "--format", "{{json .}}"], check=False)
+        r = run_cmd(["docker", "stack", "ps", self.name, "--no-trunc", "--format", "{{json .}}"], check=False)
         return [json.loads(x) for x in r.stdout.splitlines() if x.strip()]
 
     def states(self) -> dict[str, list[str]]:
@@ -304,11 +290,11 @@ class Stack:
         return out
 
     def logs(self, service: str, tail: int = 30) -> str:
-        r = _run(["docker", "service", "logs", "--raw", "--tail", str(tail), f"{self.name}_{service}"], check=False)
+        r = run_cmd(["docker", "service", "logs", "--raw", "--tail", str(tail), f"{self.name}_{service}"], check=False)
         return r.stdout + r.stderr
 
     def container(self, service: str) -> str:
-        ids = _run(["docker", "ps", "-q", "--filter", f"label=com.docker.swarm.service.name={self.name}_{service}"]
+        ids = run_cmd(["docker", "ps", "-q", "--filter", f"label=com.docker.swarm.service.name={self.name}_{service}"]
                    ).stdout.split()
         assert len(ids) == 1, (service, ids)
         return ids[0]
@@ -335,7 +321,7 @@ class Stack:
 
     def _left(self) -> dict[str, list[str]]:
         label = f"label=com.docker.stack.namespace={self.name}"
-        return {what: _run(cmd + ["--filter", label]).stdout.split() for what, cmd in
+        return {what: run_cmd(cmd + ["--filter", label]).stdout.split() for what, cmd in
                 [("services", ["docker", "service", "ls", "-q"]), ("containers", ["docker", "ps", "-aq"]),
                  ("networks", ["docker", "network", "ls", "-q"])]}
 
@@ -345,7 +331,7 @@ class Stack:
     def __exit__(self, *exc) -> None:
         if not self.deployed:
             return
-        _run(["docker", "stack", "rm", self.name], check=False)
+        run_cmd(["docker", "stack", "rm", self.name], check=False)
         deadline = time.monotonic() + 120  # stack rm returns before the containers and networks are gone
         while any(self._left().values()) and time.monotonic() < deadline:
             time.sleep(0.5)
@@ -404,7 +390,7 @@ def test_swarm_restarts_a_killed_env_server_and_theta_equals_train(image, tmp_pa
     with Stack(tmp_path / "s", {**SMALL, "iterations": iterations}, {"n_agents": n}, ["--eval-episodes", "5"]) as st:
         st.deploy()
         st.wait_iterations(8)
-        _run(["docker", "kill", st.container("env-server")])
+        run_cmd(["docker", "kill", st.container("env-server")])
         t_kill = (st.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
         states = st.wait_finalized()
         env_tasks = states.pop("env-server")
