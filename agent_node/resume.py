@@ -14,12 +14,11 @@ its state after t - 1 (as its newest checkpoint or the one before it).
 from __future__ import annotations
 
 import json
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
-from . import wire
+from . import __version__, wire
 from .rundir import atomic_write
 
 ENV_CHECKPOINT_FORMAT = 1
@@ -27,11 +26,7 @@ ENV_CHECKPOINT_FORMAT = 1
 
 def version_stamp() -> str:
     """The software version a checkpoint belongs to: the package version and the wire protocol version."""
-    try:
-        v = metadata.version("momarl")
-    except metadata.PackageNotFoundError:
-        v = "unknown"
-    return f"momarl {v}, protocol {wire.PROTOCOL_VERSION}"
+    return f"momarl {__version__}, protocol {wire.PROTOCOL_VERSION}"
 
 
 def rng_state_text(rng: np.random.Generator) -> str:

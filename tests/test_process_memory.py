@@ -1,6 +1,6 @@
 """What keeps an agent process small (benchmarks/bench_memory.py measures it): no Zenoh shared memory in any
-session config the project generates, no OpenSSL libcrypto in the agent process, and its statistics without
-np.percentile (which imports numpy.ma) but with the same numbers."""
+session config the project generates, no OpenSSL libcrypto nor importlib.metadata in the agent process, and its
+statistics without np.percentile (which imports numpy.ma) but with the same numbers."""
 
 from __future__ import annotations
 
@@ -40,16 +40,22 @@ def test_percentiles_equal_numpy():
     assert percentiles([]) == {}
 
 
-def test_agent_process_imports_no_libcrypto_nor_numpy_ma():
+def test_agent_process_imports_no_libcrypto_numpy_ma_nor_importlib_metadata():
+    """agent_node.lean: no _hashlib, pydantic without its plugin scan (importlib.metadata); models still validate."""
     code = ("import agent_node.lean, agent_node.process, sys, hashlib, hmac, secrets\n"
             "from agent_node.runtime import percentiles\n"
             "percentiles([0.1, 0.3, 0.2])\n"
             "assert hashlib.sha256(b'').hexdigest().startswith('e3b0c442') and len(secrets.token_hex(4)) == 8\n"
             "assert hmac.new(b'k', b'm', 'sha256').hexdigest()\n"
+            "from agent_node.config import RunConfig\n"
+            "import pydantic\n"
+            "assert RunConfig.model_validate({'seed': 7}).seed == 7\n"
+            "try:\n    RunConfig.model_validate({'seed': 'x'})\nexcept pydantic.ValidationError:\n    pass\n"
+            "else:\n    raise AssertionError('pydantic stopped validating')\n"
             "maps = open('/proc/self/maps').read()\n"
-            "print('libcrypto' in maps, 'numpy.ma' in sys.modules)\n")
+            "print('libcrypto' in maps, 'numpy.ma' in sys.modules, 'importlib.metadata' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
-    assert out.stdout.split() == ["False", "False"]
+    assert out.stdout.split() == ["False", "False", "False"]
 
 
 @pytest.mark.parametrize("argv", [["agent", "--agent", "0"], ["env-server"]])
