@@ -205,6 +205,16 @@ def _pts(points, digits: int = 3) -> str:
     return "; ".join(" / ".join(f"{x:.{digits}f}" for x in p) for p in points)
 
 
+def _steered_by(front: dict, point: dict) -> str:
+    """What made the point's run differ besides its seed: its lambda_init (--steer preference) or its spread."""
+    lam = point.get("lambda_init")
+    if lam is None and front["steering"]["mode"] == "preference":  # front.json from before points carried it
+        lam = front["steering"]["lambda_init"][front["steering"]["seeds"].index(point["seed"])]
+    if lam is not None:
+        return "lambda_0 " + "/".join(f"{x:.2f}" for x in lam)
+    return f"std {point['theta_init_std']:.2f}"
+
+
 def render(data: dict) -> str:
     ref_pt = np.asarray(data["reference_point"])
     ref = data["reference"]
@@ -240,7 +250,7 @@ def render(data: dict) -> str:
                                               for k, c in sorted(distinct.items(), key=lambda kv: -kv[1]))]
     for name, f in data["fronts"].items():
         md += ["", f"`{name}` non-dominated: " + "; ".join(
-            " / ".join(f"{x:.3f}" for x in p["J"]) + f" (s{p['seed']}, std {p['theta_init_std']:.2f})"
+            " / ".join(f"{x:.3f}" for x in p["J"]) + f" (s{p['seed']}, {_steered_by(f['front'], p)})"
             for p in f["front"]["points"])]
     n10 = data.get("n10")
     if n10 is not None:

@@ -9,10 +9,12 @@ standard errors. The results go to DIR/NAME (DIR = --out, NAME = --run-name or f
 
   front.json   reference_point (and reference_point_rule), hypervolume, points (the non-dominated policies,
                each {"J", "J_se" (Monte Carlo only), "policy": path relative to front.json, "seed",
-               "theta_init_std"}), dominated (the others), expected_utility (mean over the simplex-lattice
-               weights w of max_p w . J_p) and expected_utility_weights, evaluation, steering, config
+               "theta_init_std", "lambda_init"}), dominated (the others), expected_utility (mean over the
+               simplex-lattice weights w of max_p w . J_p) and expected_utility_weights, evaluation, steering,
+               config
   front.png    the pairwise 2-D projections J^a vs J^b with the front highlighted, and a 3-D view
-  events.out.tfevents.*  eval/hypervolume (step = number of finished runs, in finishing order)
+  events.out.tfevents.*  eval/hypervolume (step = number of finished runs, in finishing order) and the front's
+               settings as the text "hyperparameters" (as a run's config.json in its run directory)
   runs/run<k>-s<seed>/   each training's run directory (config.json, metrics.jsonl, policy.npz, ...)
 
 Reference point: each objective's "stay forever" value (launch.pareto.stay_forever_value), computed from the
@@ -63,7 +65,7 @@ from .pareto import (
     stay_forever_value,
 )
 from .run import train
-from .tblog import TensorBoardLog
+from .tblog import HPARAMS_TAG, TensorBoardLog, hparams_markdown
 
 FRONT_JSON = "front.json"
 FRONT_PNG = "front.png"
@@ -254,8 +256,10 @@ def _train_and_evaluate(job: dict) -> dict:
     with np.load(RunDir(run_dir).policy, allow_pickle=False) as z:
         theta = np.asarray(z["theta"], dtype=np.float64)
     ev = evaluate_theta(build_env(cfg.env), theta, job["front_episodes"], job["front_seed"])
+    lam0 = cfg.params.lambda_init
     return {"k": job["k"], "run_dir": str(run_dir), "seed": cfg.seed,
-            "theta_init_std": cfg.params.theta_init_std, **ev}
+            "theta_init_std": cfg.params.theta_init_std,
+            "lambda_init": None if lam0 is None else [float(x) for x in lam0], **ev}
 
 
 def run_all(cfg: FrontConfig, jobs: list[dict], on_result) -> None:
@@ -334,7 +338,7 @@ def build_front(results: list[dict], reference_point, eu_divisions: int, front_d
     def entry(r: dict) -> dict:
         e = {"J": [float(x) for x in r["J"]],
              "policy": os.path.relpath(RunDir(r["run_dir"]).policy, front_dir),
-             "seed": r["seed"], "theta_init_std": r["theta_init_std"]}
+             "seed": r["seed"], "theta_init_std": r["theta_init_std"], "lambda_init": r.get("lambda_init")}
         if r.get("J_se") is not None:
             e["J_se"] = [float(x) for x in r["J_se"]]
         if r.get("pareto_stationarity") is not None:
@@ -422,6 +426,11 @@ def run_front(cfg: FrontConfig, log=print) -> dict:
              "front_episodes": cfg.front_episodes, "front_seed": cfg.front_seed} for k, c in enumerate(configs)]
     log(f"front directory: {front_dir} ({cfg.runs} runs, steering {cfg.steer})")
     tb = TensorBoardLog(front_dir)
+    tb.text(HPARAMS_TAG, hparams_markdown({
+        "front": {"runs": cfg.runs, "steer": cfg.steer, "preference_divisions": cfg.preference_divisions,
+                  "init_std_max": cfg.init_std_max, "front_episodes": cfg.front_episodes,
+                  "front_seed": cfg.front_seed, "eu_divisions": cfg.eu_divisions, "reference_point": ref},
+        **json.loads(cfg.base.model_dump_json())}))
     results: list[dict] = []
 
     def on_result(r: dict) -> None:
@@ -458,7 +467,7 @@ def main(config: FrontConfig) -> int:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    """Standalone entry (`python -m launch.front ...`) until `momarl front` is wired into launch/cli.py."""
+    """Standalone entry (`python -m launch.front ...`, the same flags as `momarl front`)."""
     parser = argparse.ArgumentParser(prog="momarl front", description="K trainings -> a measured Pareto front")
     add_flags(parser)
     args = parser.parse_args(argv)

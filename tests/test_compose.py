@@ -63,15 +63,25 @@ def test_finalize_rebuilds_what_launch_wrote(tmp_path, capsys):
     logs = {p.name: p.read_text() for p in (run / "logs").glob("*.log")}
     assert len(logs) == 4 and not [ln for text in logs.values() for ln in text.splitlines() if " WARNING " in ln]
     assert "env-server INFO iteration 2/2: J estimate (horizon 3) " in logs["env_server.log"]
+    launched_logs = _tensorboard_and_csv(run)  # launch's run directory: TensorBoard events + progress.csv
+    assert [s for s, _ in launched_logs["charts/J1"]] == [1, 2]
+    assert {"charts/J2", "charts/J3", "charts/grad_norm", "charts/lambda_disagreement"} <= set(launched_logs)
+    assert "|env.n_agents|3|" in launched_logs["hyperparameters"][0][1]
     shutil.copytree(run, copy)
-    for name in ("metrics.jsonl", "net_metrics.jsonl", "summary.json", "policy.npz", "config.json"):
+    for name in ("metrics.jsonl", "net_metrics.jsonl", "summary.json", "policy.npz", "config.json", "progress.csv"):
         (copy / name).unlink()
+    for events in copy.glob("events.out.tfevents.*"):
+        events.unlink()
     assert cli_main(["finalize", str(copy), "--eval-episodes", "10", "--host-path", "./runs/L"]) == 0
     out = capsys.readouterr().out
     assert "final J: J1 = " in out
     assert f"run directory ./runs/L (on the host, relative to the folder of the compose file; {copy} in the" in out
-    for name in ("metrics.jsonl", "net_metrics.jsonl", "config.json"):
+    for name in ("metrics.jsonl", "net_metrics.jsonl", "config.json", "progress.csv"):
         assert (copy / name).read_text() == (run / name).read_text(), name
+    # compose's finalize writes the same scalars; its hyper-parameter text is run_config.json's (no config.json yet)
+    finalized_logs = _tensorboard_and_csv(copy)
+    assert "|env.n_agents|3|" in finalized_logs.pop("hyperparameters")[0][1]
+    assert finalized_logs == {k: v for k, v in launched_logs.items() if k != "hyperparameters"}
     a, b = np.load(run / "policy.npz"), np.load(copy / "policy.npz")
     assert sorted(a.files) == sorted(b.files) and np.array_equal(a["theta"], b["theta"])
     sa, sb = json.loads((run / "summary.json").read_text()), json.loads((copy / "summary.json").read_text())
@@ -85,6 +95,30 @@ def test_finalize_rebuilds_what_launch_wrote(tmp_path, capsys):
     assert cli_main(["finalize", str(copy)]) == 1
     assert "is not a finished run: theta_1.npy missing" in capsys.readouterr().err
     assert cli_main(["finalize", str(tmp_path / "nothing")]) == 2
+
+
+def _tensorboard_and_csv(run_dir: Path) -> dict[str, list[tuple[int, object]]]:
+    """tag -> [(step, value)] over the event files of run_dir (text tags: their string), read back record by record;
+    progress.csv must be there too."""
+    from tensorboardX.proto import event_pb2
+
+    assert (run_dir / "progress.csv").exists() and (run_dir / "metrics.jsonl").exists()
+    files = sorted(run_dir.glob("events.out.tfevents.*"))
+    assert files, f"no TensorBoard event file in {run_dir}"
+    out: dict[str, list] = {}
+    for path in files:
+        data, pos = path.read_bytes(), 0
+        while pos + 12 <= len(data):
+            n = int.from_bytes(data[pos:pos + 8], "little")
+            ev = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
+            pos += 16 + n
+            for v in ev.summary.value:
+                if v.tag.startswith("hyperparameters"):
+                    out.setdefault("hyperparameters", []).append((ev.step, v.tensor.string_val[0].decode()))
+                elif v.HasField("simple_value"):
+                    out.setdefault(v.tag, []).append((ev.step, v.simple_value))
+        assert pos == len(data)
+    return out
 
 
 # ----------------------------------------------------------------------------- the generator (no Docker)

@@ -63,19 +63,46 @@ def test_front_end_to_end(tmp_path):
         run = d / "runs" / f"run{k:02d}-s{seed}"
         assert (run / "policy.npz").exists() and (run / "summary.json").exists()
         assert len((run / "metrics.jsonl").read_text().splitlines()) == 3
-    assert list(d.glob("events.out.tfevents.*"))
+    # the front's own event file, read back: eval/hypervolume per finished run (the last = front.json's) and the
+    # front's settings as the hyper-parameter text
+    (events,) = d.glob("events.out.tfevents.*")
+    hv_steps, texts = _read_events(events)
+    assert [s for s, _ in hv_steps] == [1, 2, 3]
+    assert hv_steps[-1][1] == pytest.approx(on_disk["hypervolume"], rel=1e-6)  # float32 in the file
+    assert len(texts) == 1 and "|front.runs|3|" in texts[0] and "|front.steer|init-spread|" in texts[0]
+    assert "|params.iterations|3|" in texts[0]
+    assert all(p["lambda_init"] is None for p in on_disk["points"] + on_disk["dominated"])  # not steered by it
+
+
+def _read_events(path: Path) -> tuple[list[tuple[int, float]], list[str]]:
+    """(step, value) of eval/hypervolume and the hyper-parameter texts of a TFRecord event file."""
+    from tensorboardX.proto import event_pb2
+
+    data, pos, hv, texts = path.read_bytes(), 0, [], []
+    while pos + 12 <= len(data):
+        n = int.from_bytes(data[pos:pos + 8], "little")
+        ev = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
+        pos += 16 + n
+        for v in ev.summary.value:
+            if v.tag == "eval/hypervolume":
+                hv.append((ev.step, v.simple_value))
+            elif v.tag.startswith("hyperparameters"):
+                texts.append(v.tensor.string_val[0].decode())
+    assert pos == len(data)
+    return hv, texts
 
 
 def test_build_front_split_and_expected_utility(tmp_path):
     def r(k, J):
         return {"k": k, "J": J, "J_se": None, "run_dir": str(tmp_path / f"runs/r{k}"), "seed": k,
-                "theta_init_std": 0.1, "evaluation": "exact"}
+                "theta_init_std": 0.1, "lambda_init": [0.5, 0.25, 0.25], "evaluation": "exact"}
 
     front = build_front([r(0, [-1, -3, -4]), r(1, [-3, -1, -4]), r(2, [-3, -3, -4.5]), r(3, [-2, -2, -2])],
                         [-5, -5, -5], 2, tmp_path)
     assert [p["J"] for p in front["points"]] == [[-1, -3, -4], [-3, -1, -4], [-2, -2, -2]]
     assert [p["J"] for p in front["dominated"]] == [[-3, -3, -4.5]]
     assert front["points"][0]["policy"] == os.path.join("runs", "r0", "policy.npz")
+    assert front["points"][0]["lambda_init"] == [0.5, 0.25, 0.25]  # each point names its preference vector
     # simplex lattice with 2 divisions: 3 vertices (best -1, -1, -2) and 3 mid-points (best -2 each)
     assert front["expected_utility"] == pytest.approx((-1 - 1 - 2 - 2 - 2 - 2) / 6)
     assert front["expected_utility_weights"]["count"] == 6
