@@ -25,6 +25,10 @@ class RunDir:
                         env_metrics.jsonl and env_server.summary.json (env server), agents/ (agents),
                         net_metrics.jsonl, and on completion the files of train (finalize)
     momarl fault:       faults_override.json (read by every agent at iteration boundaries)
+    launch --tls:       tls/ (the run CA and certificates, agent_node.tls)
+    train / finalize:   progress.csv and TensorBoard's events.out.tfevents.* (launch.tblog)
+    compose:            edges.txt (a copy of the edge list), up_refused.txt, and with --swarm .prepared and
+                        .services/ (the prepare service's marks, launch.compose)
     """
 
     root: Path
@@ -105,6 +109,39 @@ class RunDir:
         return self.logs / f"{name}.log"
 
     @property
+    def tls(self) -> Path:
+        """The run's certificates (`launch --tls`; agent_node.tls names the files in it)."""
+        return self.root / TLS_DIR
+
+    @property
+    def progress_csv(self) -> Path:
+        return self.root / PROGRESS_CSV
+
+    def tensorboard_events(self) -> list[Path]:
+        """TensorBoard's event files (TensorBoard's writer names them)."""
+        return sorted(self.root.glob(TB_EVENTS_GLOB))
+
+    @property
+    def edges(self) -> Path:
+        """compose: the run's copy of its edge list (graph = "edges")."""
+        return self.root / EDGES_FILE
+
+    @property
+    def refused(self) -> Path:
+        """compose: why this `up` started nothing (written by the prepare service)."""
+        return self.root / REFUSED_FILE
+
+    @property
+    def prepared(self) -> Path:
+        """compose --swarm: prepare finished (a swarm service waits for it)."""
+        return self.root / PREPARED_FILE
+
+    @property
+    def claims(self) -> Path:
+        """compose --swarm: <service> -> the swarm service ID that runs it."""
+        return self.root / CLAIMS_DIR
+
+    @property
     def agents(self) -> Path:
         return self.root / "agents"
 
@@ -137,6 +174,14 @@ class RunDir:
 
 
 RUN_CONFIG_FILE = "run_config.json"
+# Names the shell scripts of the compose file use too (container paths, launch.compose).
+TLS_DIR = "tls"
+PROGRESS_CSV = "progress.csv"
+TB_EVENTS_GLOB = "events.out.tfevents.*"
+EDGES_FILE = "edges.txt"
+REFUSED_FILE = "up_refused.txt"
+PREPARED_FILE = ".prepared"
+CLAIMS_DIR = ".services"
 
 
 class JsonlWriter:

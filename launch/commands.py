@@ -36,7 +36,7 @@ def cmd_train(args) -> int:
         if given:
             raise UserError(f"--resume continues the run with its own config; drop {', '.join(given)}")
         summary = train(None, eval_episodes=check_eval_episodes(args), resume=args.resume)
-        cfg = load_config(None, json.loads((args.resume / "config.json").read_text()))
+        cfg = load_config(None, json.loads(RunDir(args.resume).config.read_text()))
     else:
         cfg = load_run_config(args)
         summary = train(cfg, eval_episodes=check_eval_episodes(args))

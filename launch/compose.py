@@ -69,7 +69,7 @@ from agent_node.netconfig import (
     UsrPwdAuth,
     write_run_config,
 )
-from agent_node.rundir import RUN_CONFIG_FILE, RunDir
+from agent_node.rundir import CLAIMS_DIR, EDGES_FILE, PREPARED_FILE, REFUSED_FILE, RUN_CONFIG_FILE, TLS_DIR, RunDir
 from env_server.factory import build_env, env_spec_of
 
 from .flags import add_deadline_flags, add_train_flags, deadlines_from_args, load_run_config
@@ -81,7 +81,6 @@ CONTAINER_RUNS = "/home/momarl/runs"  # the image's user's home (Dockerfile)
 CONTAINER_CONFIG = "/etc/momarl"
 IMAGE_UID = 1000
 NETWORK_MODES = ("auto", "per-link", "shared")
-REFUSED_FILE = "up_refused.txt"  # in the run directory: why this `up` started nothing (see _prepare_script)
 RESTART_POLICIES = ("no", "on-failure", "unless-stopped", "always")
 # --swarm
 STACK_VERSION = "3.8"  # the compose-file v3 format `docker stack deploy` reads
@@ -89,8 +88,6 @@ DEFAULT_STACK_FILE = "docker-stack.yml"
 DEFAULT_STACK_NAME = "momarl"
 SWARM_DEFAULT_RESTART = "on-failure:3"
 SWARM_MAX_NETWORKS = 65535  # swarm's default address pool 10.0.0.0/8 in /24 subnets, less the ingress network's
-PREPARED_FILE = ".prepared"  # in the run directory: prepare finished (a swarm service waits for it)
-CLAIMS_DIR = ".services"  # in the run directory: <service> -> the swarm service ID that runs it
 ONESHOT_NETWORK = "oneshot"  # swarm: prepare's and finalize's network (no network_mode: none in swarm)
 SWARM_WAIT_S = 600  # a swarm service waits this long for prepare, then exits 3 (its restart policy decides)
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -368,8 +365,8 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
     extra_files = []
     env_over = {}
     if cfg.env.graph == "edges":
-        extra_files.append("edges.txt")
-        env_over["edges_file"] = Path(f"{CONTAINER_RUNS}/{run_name}/edges.txt")
+        extra_files.append(EDGES_FILE)
+        env_over["edges_file"] = Path(f"{CONTAINER_RUNS}/{run_name}/{EDGES_FILE}")
     run_cfg = cfg.model_copy(update={"out": Path(CONTAINER_RUNS), "run_name": run_name, "progress": False,
                                      "env": cfg.env.model_copy(update=env_over)})
     run_dir = f"{CONTAINER_RUNS}/{run_name}"
@@ -379,7 +376,7 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
                         env_server=f"{proto}/env-server:{PORT}", agents_listen=[f"{proto}/0.0.0.0:{PORT}"] * n,
                         env_server_listen=f"{proto}/0.0.0.0:{PORT}", deadlines=opts.deadlines,
                         auth=UsrPwdAuth() if auth else None,
-                        tls=TlsConfig(dir=f"{run_dir}/tls") if opts.tls else None)
+                        tls=TlsConfig(dir=f"{run_dir}/{TLS_DIR}") if opts.tls else None)
 
     rc = f"{run_dir}/{RUN_CONFIG_FILE}"
     host_dir = f"{_mount_path(opts.runs_dir)}/{run_name}"  # as the host sees it, relative to the compose file
@@ -507,7 +504,7 @@ def write_compose(opts: ComposeOptions) -> ComposeResult:
     cdir = _config_dir(opts)
     cdir.mkdir(parents=True, exist_ok=True)
     if opts.run.env.graph == "edges":
-        (cdir / "edges.txt").write_text(Path(opts.run.env.edges_file).read_text())
+        (cdir / EDGES_FILE).write_text(Path(opts.run.env.edges_file).read_text())
     write_run_config(cdir / RUN_CONFIG_FILE, run_cfg, net, env_spec_of(build_env(opts.run.env)))
     # nothing secret in it (the prepare service generates the secrets); the checked-in copy is 0644 too
     (cdir / RUN_CONFIG_FILE).chmod(0o644)

@@ -707,7 +707,8 @@ class RunReader:
 
 
 def is_run_dir(p: Path) -> bool:
-    return (p / "config.json").is_file() or (p / "run_config.json").is_file()
+    files = RunDir(p)
+    return files.config.is_file() or files.run_config.is_file()
 
 
 class RunCollection:

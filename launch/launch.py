@@ -185,7 +185,7 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     through = 0
     if resumed is None:
         net = default_network(n, run_id=opts.run_id, host=opts.host, auth=opts.auth, deadlines=opts.deadlines,
-                              express=opts.express, tls_dir=files.root / "tls" if opts.tls else None)
+                              express=opts.express, tls_dir=files.tls if opts.tls else None)
         write_run_config(files.run_config, cfg, net, spec)
     else:
         net, through = resumed.run_file.net, resumed.metrics_through
@@ -195,7 +195,7 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     log(f"run directory: {run_dir} (config.json there: the whole config)")
     for line in describe_config(cfg, opts.deadlines.round_schedule):
         log(line)
-    group = ProcessGroup(children_for(run_dir, n, opts.python))
+    group = ProcessGroup(children_for(run_dir, n, opts.python), files.pids)
     merger = MetricsMerger(run_dir, n)
     merger.next_t = through + 1
     sup = Supervisor(run_dir, cfg, group, opts.restarts, log, resumed_through=through)

@@ -54,8 +54,10 @@ def last_lines(path: Path, n: int) -> str:
 class ProcessGroup:
     """The run's child processes; each in its own process group, all ended together."""
 
-    def __init__(self, children: list[Child]):
+    def __init__(self, children: list[Child], pids_file: Path):
+        """pids_file: where write_pids() writes {name: pid} (RunDir.pids)."""
         self.children = children
+        self.pids_file = pids_file
         self._logs = []
 
     def start(self, append: bool = False) -> None:
@@ -79,8 +81,7 @@ class ProcessGroup:
 
     def write_pids(self) -> None:
         if self.children:
-            atomic_write_json(self.children[0].log_path.parent.parent / "pids.json",
-                              {c.name: c.pid for c in self.children})
+            atomic_write_json(self.pids_file, {c.name: c.pid for c in self.children})
 
     def failed(self) -> tuple[Child, int] | None:
         for c in self.children:

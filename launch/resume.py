@@ -26,12 +26,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agent_node.checkpoint import load_checkpoint
-from agent_node.config import UserError
+from agent_node.config import UserError, load_config
 from agent_node.netconfig import RunFile, read_run_config
 from agent_node.resume import load_env_checkpoint, version_stamp
 from agent_node.rundir import RunDir, atomic_write, read_jsonl
 
-from .tblog import PROGRESS_CSV, RunLogs
+from .tblog import RunLogs
 
 SUPERVISOR_EVENTS = ("crash", "restart")  # faults.jsonl events the launcher writes itself (kept on a resume)
 
@@ -131,8 +131,6 @@ def check_launch(run_dir: Path) -> LaunchResume:
 def check_train(run_dir: Path, load_engine_checkpoint):
     """-> (the run's RunConfig, the engine checkpoint, metrics lines present). load_engine_checkpoint(path) returns
     the checkpoint dict or raises ValueError."""
-    from agent_node.config import load_config
-
     files = _common(run_dir)
     try:
         raw = json.loads(files.config.read_text())
@@ -179,8 +177,8 @@ def trim_outputs(run_dir: Path, through: int) -> None:
     _rewrite_jsonl(files.net_metrics, net)
     _rewrite_jsonl(files.faults, [r for r in read_jsonl(files.faults)
                                   if r["t"] <= through or r.get("event") in SUPERVISOR_EVENTS])
-    (files.root / PROGRESS_CSV).unlink(missing_ok=True)
-    for p in files.root.glob("events.out.tfevents.*"):
+    files.progress_csv.unlink(missing_ok=True)
+    for p in files.tensorboard_events():
         os.unlink(p)
     logs = RunLogs(files.root)
     for rec in metrics:

@@ -31,7 +31,6 @@ from pathlib import Path
 
 from agent_node.rundir import RunDir
 
-PROGRESS_CSV = "progress.csv"
 HPARAMS_TAG = "hyperparameters"
 
 # metrics.jsonl field -> TensorBoard tag (lists: tag + "1" .. tag + "M", or the per-objective names below)
@@ -159,12 +158,12 @@ class RunLogs:
 
     def __init__(self, run_dir: Path, config: dict | None = None):
         self.run_dir = Path(run_dir)
-        csv_path = self.run_dir / PROGRESS_CSV
+        files = RunDir(self.run_dir)
+        csv_path = files.progress_csv
         fresh = not csv_path.exists() or csv_path.stat().st_size == 0
         self.last_t = None if fresh else _last_t(csv_path)
         self.tb = TensorBoardLog(self.run_dir)
         self.csv = ProgressCsv(csv_path)
-        files = RunDir(self.run_dir)
         for path in (files.config, files.run_config):  # train; launch / compose
             if config is not None:
                 break
