@@ -26,6 +26,7 @@ from coordinator_free.agent import EnvSpec
 
 from .config import RunConfig, UserError, format_validation_error
 from .rundir import atomic_write
+from .tls import CA_FILE, cert_file, endpoint_host, generate_run_pki, key_file
 
 ENV_PRINCIPAL = "env"
 INSECURE_WARNING = ("momarl {cmd}: warning: --insecure: no authentication; any process that reaches an endpoint "
@@ -240,8 +241,6 @@ class NetworkConfig(BaseModel):
 
     def san_hosts(self) -> dict[str, list[str]]:
         """Principal -> the host of its endpoint (the SAN of its certificate)."""
-        from .tls import endpoint_host
-
         out = {ENV_PRINCIPAL: [endpoint_host(self.env_server)]}
         out.update({agent_principal(i): [endpoint_host(e)] for i, e in enumerate(self.agents)})
         return out
@@ -284,8 +283,6 @@ def default_network(n_agents: int, run_id: str | None = None, host: str = "127.0
         **kw,
     )
     if net.tls_on:
-        from .tls import generate_run_pki
-
         generate_run_pki(Path(net.tls.dir), net.san_hosts())
     return net
 
@@ -385,8 +382,6 @@ def _auth_section(net: NetworkConfig, me: str, allowed: list[str], dictionary_di
 def tls_link_section(tls_dir: Path, me: str) -> dict:
     """transport.link of a mutual-TLS session: tls/ links only, my certificate on both sides of a link, the run
     CA as the only root, the server's certificate checked against the host of the endpoint connected to."""
-    from .tls import CA_FILE, cert_file, key_file
-
     d = Path(tls_dir)
     files = [d / CA_FILE, cert_file(d, me), key_file(d, me)]
     absent = [f.name for f in files if not f.exists()]

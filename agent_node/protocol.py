@@ -25,7 +25,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator, model_validator
 
 from coordinator_free.graph import khop
-from coordinator_free.schedule import PHASE_ALG2, PHASE_RELAY, MessageSchedule, action_dtype, state_dtype
+from coordinator_free.schedule import PHASE_ALG2, PHASE_RELAY, PHASES, MessageSchedule, action_dtype, state_dtype
 
 from . import wire
 from .links import Endpoint
@@ -247,7 +247,7 @@ class NeighbourMsg(_Envelope):
 
     kind: Literal["nb"]
     dst: int
-    phase: Literal["relay", "alg2", "gram"]
+    phase: Literal[PHASES]  # the schedule's phase names (coordinator_free.schedule)
     rnd: int
     body: dict | None
     lag: float = 0.0
