@@ -3,7 +3,7 @@
 - A whole run of N agent hosts and the env-server host, each on its own thread, gives the theta of the in-process
   engine bit for bit (fault-free, and under drops and delays in the lockstep slot model).
 - The parts on their own, on a ManualClock (virtual time, nothing sleeps): the round scheduler's deadlines, the
-  env client's failures, the receive path's validation.
+  env client's failures, the receive path's validation, a restarted agent's rejoin.
 """
 
 from __future__ import annotations
@@ -16,12 +16,14 @@ import numpy as np
 import pytest
 
 from agent_node import protocol as P
-from agent_node.agent_host import AgentHost, EnvClient, RoundScheduler
+from agent_node.agent_host import AgentHost, EnvClient, Rejoin, RoundScheduler
+from agent_node.checkpoint import Persister, load_checkpoint
 from agent_node.config import load_config
 from agent_node.faults import FaultModel
 from agent_node.links import Endpoint, LivelinessChange, ManualClock, MemoryNetwork, Message
 from agent_node.netconfig import Deadlines, RunFile, default_network
 from agent_node.receive import Peers, Receiver
+from agent_node.rundir import JsonlWriter, atomic_write, read_jsonl
 from agent_node.runtime import Counters, ProcessFailure
 from coordinator_free.agent import EnvRequest, NeighbourRequest
 from coordinator_free.graph import build_graph
@@ -279,3 +281,83 @@ def test_agent_host_refuses_an_agent_id_outside_the_run(tmp_path):
     cfg = load_config(None, {"env": {"n_agents": 3}, "params": SMALL})
     with pytest.raises(ProcessFailure, match="outside"):
         AgentHost(_run_file(cfg), 3, tmp_path, LOG, MemoryNetwork().endpoint(P.agent_endpoint("mem", 3, ())))
+
+
+# ----------------------------------------------------------------------------- Rejoin, in virtual time
+class Restarted:
+    """Agent 1 of a 3-agent line restarted from its checkpoint of iteration `c` (the state after c, a report line
+    that the kill lost), on a ManualClock; `peer` plays the env server and the neighbours."""
+
+    def __init__(self, tmp_path, c=2, iterations=10, startup_s=20.0):
+        self.cfg = load_config(None, {"env": {"n_agents": 3, "graph": "line"},
+                                      "params": {**SMALL, "iterations": iterations}})
+        self.clock = ManualClock()
+        net = MemoryNetwork(self.clock)
+        self.peer = net.endpoint(Endpoint(subscribe=("momarl/mem/**",), publish=("momarl/mem/**",),
+                                          liveliness=P.liveliness_sub_key("mem")))
+        links = net.endpoint(P.agent_endpoint("mem", 1, (0, 2)))
+        self.host = AgentHost(_run_file(self.cfg, Deadlines(startup_timeout_s=startup_s)), 1, tmp_path, LOG, links)
+        h = self.host
+        atomic_write(h.ckpt_path, h._checkpoint_bytes(c, {"t": c, "agent": 1}, None))
+        self.ck = load_checkpoint(h.ckpt_path, "mem", 1)
+        h.persister = Persister()
+        self.reports = JsonlWriter(h.files.agent_report(1))
+        self.rejoin = Rejoin(h, self.reports, JsonlWriter(h.files.agent_faults(1)))
+
+    def obs(self, t, at):
+        e = self.cfg.params.episodes
+        data = P.encode_obs("mem", 1, t, 0, np.zeros(e, int), np.zeros((e, 3)), self.host.spec.n_local_states)
+        self.clock.call_at(at, self.peer.send, P.obs_key("mem", 1), data)
+
+    def lines(self):
+        self.host.persister.close()
+        return read_jsonl(self.reports.path)
+
+    def tokens_seen(self):
+        out = []
+        while (item := self.peer.recv(self.clock.now())) is not None:
+            if isinstance(item, LivelinessChange) and item.present:
+                out.append(item.key)
+        return out
+
+
+def test_rejoin_sits_out_and_takes_part_from_the_next_but_one_iteration(tmp_path):
+    r = Restarted(tmp_path, c=2)
+    for who in (None, 0, 2):
+        r.peer.declare_token(P.live_key("mem", "alive", who))
+    r.obs(5, at=0.5)  # the env server's messages say the run is at iteration 5
+    assert r.rejoin.run(r.ck) == 7
+    h = r.host
+    assert (h.restored_from, h.rejoined_at, h.skipped) == (2, 7, [3, 4, 5, 6])
+    assert h.agent.completed_iterations == 6 and r.clock.now() == pytest.approx(0.5)
+    assert P.live_key("mem", "alive", 1, 7) in r.tokens_seen()
+    lines = r.lines()  # the report line of 2 the kill lost, re-added, then the iterations sat out
+    assert [(x["t"], x.get("skipped", False)) for x in lines] == [(2, False)] + [(t, True) for t in range(3, 7)]
+
+
+def test_rejoin_after_the_run_is_over_takes_part_in_nothing(tmp_path):
+    r = Restarted(tmp_path, c=2, iterations=5)
+    r.host.files.env_summary.write_text("{}")  # the env server has stepped its last iteration
+    assert r.rejoin.run(r.ck) is None
+    assert r.host.skipped == [3, 4, 5] and r.clock.now() == 0.0
+
+
+def test_rejoin_with_a_restarted_env_server_redoes_from_its_iteration(tmp_path):
+    """Every process restarted (launch --resume): the env server's token names restart 1 and iteration 3; the
+    checkpoint holds the state after 2, so the agent takes part from 3 like a first process."""
+    r = Restarted(tmp_path, c=2)
+    r.peer.declare_token(P.live_key("mem", "alive", None, 3, 1))
+    for who in (0, 2):
+        r.peer.declare_token(P.live_key("mem", "alive", who))
+    assert r.rejoin.run(r.ck) == 3
+    h = r.host
+    assert (h.restored_from, h.env_k, h.skipped, h.rejoined_at) == (2, 1, [], None) and 3 in h.first_requests
+    assert {P.live_key("mem", "alive", 1), P.live_key("mem", "ready", 1)} <= set(r.tokens_seen())
+
+
+def test_rejoin_without_an_env_server_fails_after_the_startup_window(tmp_path):
+    r = Restarted(tmp_path, c=2, startup_s=20.0)
+    with pytest.raises(ProcessFailure, match="no env server within 20.0 s"):
+        r.rejoin.run(r.ck)
+    assert r.clock.now() == pytest.approx(40.0)  # the wait for a restarted env server, then the startup window
+    r.lines()
