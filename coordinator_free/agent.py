@@ -186,7 +186,7 @@ class DistributedAgent:
         if absent:
             # A hop did not deliver before its deadline: without s_{N_i^kappa} there are no features, so
             # this agent skips its critic and actor step (g_i = 0) but still takes part in consensus.
-            missing["relay"] = len(absent)
+            missing[PHASE_RELAY] = len(absent)
             g = np.zeros((self.spec.n_objectives,) + self.theta.shape)
         else:
             member_states = np.stack([np.asarray(known[j]["s"], dtype=np.int64) for j in self.members], axis=-1)
