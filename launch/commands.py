@@ -14,7 +14,7 @@ from agent_node.faults import changed_faults, write_override
 from agent_node.rundir import RunDir
 
 from . import compose, dashboard, evaluate, front, launch, plot
-from .flags import add_train_flags, check_eval_episodes, load_run_config, parse_duration_ms, resume_conflicts
+from .flags import add_train_flags, check_eval_episodes, fault_flags, load_run_config, resume_conflicts
 from .procs import LaunchError
 from .run import final_j_lines, train
 
@@ -86,10 +86,10 @@ def cmd_fault(args) -> int:
     if not files.config.exists():
         raise UserError(f"{files.root} is not a run directory (no {files.config.name})")
     base = load_config(None, {k: v for k, v in json.loads(files.config.read_text()).items() if k == "faults"}).faults
-    flags = {"drop": args.drop, "delay_ms": None if args.delay is None else parse_duration_ms(args.delay, "--delay"),
-             "jitter_ms": None if args.jitter is None else parse_duration_ms(args.jitter, "--jitter"),
-             "duplicate": args.duplicate, "round_timeout_ms": None if args.round_timeout is None
-             else parse_duration_ms(args.round_timeout, "--round-timeout"), "seed": args.fault_seed}
+    flags = {}
+    for f in fault_flags():
+        v = getattr(args, f.dest)
+        flags[f.path[-1]] = f.convert(v, f.names[0]) if v is not None and f.convert is not None else v
     halves = tuple(args.partition_halves) if args.partition_halves else None
     if not args.clear and halves is None and all(v is None for v in flags.values()):
         raise UserError("nothing to change: give --drop, --delay, --jitter, --duplicate, --partition-halves, "
@@ -110,14 +110,10 @@ def cmd_fault(args) -> int:
 
 def _add_fault_change_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", type=Path, help="the run directory")
-    p.add_argument("--drop", type=float, help="drop probability of every agent-to-agent message")
-    p.add_argument("--delay", help="fixed delay of every agent-to-agent message (e.g. 20ms)")
-    p.add_argument("--jitter", help="extra uniform delay in [0, JITTER] (e.g. 10ms)")
-    p.add_argument("--duplicate", type=float, help="probability that a delivered message is delivered twice")
+    for f in fault_flags():  # generated from the fault config's documented fields (launch.flags)
+        p.add_argument(*f.names, dest=f.dest, default=None, **f.kwargs)
     p.add_argument("--partition-halves", type=int, nargs=2, metavar=("START", "END"),
                    help="cut the graph into halves for iterations START <= t < END")
-    p.add_argument("--round-timeout", help="round deadline (e.g. 200ms): a copy delayed beyond it misses its round")
-    p.add_argument("--fault-seed", type=int, help="seed of the fault decisions")
     p.add_argument("--clear", action="store_true", help="first remove every link fault and partition")
     p.add_argument("--at", type=int, metavar="T", help="apply from iteration T (default: the run's progress + 3, "
                    "so that every agent switches at the same iteration)")

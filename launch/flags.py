@@ -159,17 +159,32 @@ def _duration(value, flag: str) -> float:
     return parse_duration_ms(str(value), flag)
 
 
-def _fault_flags() -> list[Flag]:
-    docs = field_docs(LinkFaults)
-    return [
-        Flag(("faults", "links", "drop"), ("--drop",), {"type": float, "metavar": "P", "help": docs["drop"]}),
+@cache
+def fault_flags() -> tuple[Flag, ...]:
+    """The fault flags, documented by LinkFaults' and FaultConfig's fields: `momarl fault` takes them all, the
+    training commands the first four (the rest via --fault-schedule)."""
+    link, fault = field_docs(LinkFaults), field_docs(FaultConfig)
+    return (
+        Flag(("faults", "links", "drop"), ("--drop",), {"type": float, "metavar": "P", "help": link["drop"]}),
         Flag(("faults", "links", "delay_ms"), ("--delay",),
-             {"metavar": "DURATION", "help": docs["delay_ms"] + " (e.g. 20ms, 0.1s)"}, _duration),
+             {"metavar": "DURATION", "help": link["delay_ms"] + " (e.g. 20ms, 0.1s)"}, _duration),
         Flag(("faults", "links", "jitter_ms"), ("--jitter",),
-             {"metavar": "DURATION", "help": docs["jitter_ms"] + " (e.g. 10ms)"}, _duration),
-        Flag(("faults", "seed"), ("--fault-seed",), {"type": int, "metavar": "SEED",
-                                                     "help": field_docs(FaultConfig)["seed"] + " (default: 0)"}),
-    ]
+             {"metavar": "DURATION", "help": link["jitter_ms"] + " (e.g. 10ms)"}, _duration),
+        Flag(("faults", "seed"), ("--fault-seed",), {"type": int, "metavar": "SEED", "help": fault["seed"]}),
+        Flag(("faults", "links", "duplicate"), ("--duplicate",), {"type": float, "metavar": "P",
+                                                                  "help": link["duplicate"]}),
+        Flag(("faults", "round_timeout_ms"), ("--round-timeout",),
+             {"metavar": "DURATION", "help": fault["round_timeout_ms"] + " (e.g. 200ms)"}, _duration),
+    )
+
+
+def _fault_flags() -> list[Flag]:
+    """The training commands' fault flags (unlike `momarl fault`'s, a flag not given means the default)."""
+    out = list(fault_flags()[:4])
+    seed = out[3]
+    out[3] = dataclasses.replace(seed, kwargs={**seed.kwargs, "help": _help(seed.kwargs["help"],
+                                                                            FaultConfig.model_fields["seed"].default)})
+    return out
 
 
 @cache
