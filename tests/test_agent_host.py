@@ -14,6 +14,7 @@ import threading
 
 import numpy as np
 import pytest
+from conftest import SMALL
 
 from agent_node import protocol as P
 from agent_node.agent_host import AgentHost, EnvClient, Rejoin, RoundScheduler
@@ -32,7 +33,6 @@ from env_server.process import EnvServerHost
 from launch.engine import DistributedEngine
 
 LOG = logging.getLogger("test")
-SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "k_lambda": 2, "consensus_rounds": 4}
 
 
 def _run_file(cfg, deadlines=None) -> RunFile:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SMALL
 from dockerutil import CMD_TIMEOUT, docker_unusable_reason, recording_bin, run_cmd
 
 from agent_node.config import load_config
@@ -274,7 +275,6 @@ IMAGE_SCRIPT = ROOT / "docker" / "build-image.sh"
 ZENOH_TOOLS = ROOT / "tests" / "zenoh_tools.py"  # the intruder, mounted into a container of the image
 BUILD_TIMEOUT = 1800  # s, per build script (cold: ~3 min here)
 RUN_TIMEOUT = 300  # s, a whole `docker-compose up`
-SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_rounds": 4, "k_lambda": 2}
 
 
 _REASON = docker_unusable_reason(("docker", "docker-compose"))

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import SMALL
 
 from agent_node.config import UserError, load_config
 from env_server.factory import build_env
 from launch.engine import DistributedEngine
 from launch.front import FrontConfig
 
-SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "k_lambda": 2, "consensus_rounds": 4,
-         "iterations": 2}
+SMALL_T2 = {**SMALL, "iterations": 2}
 
 
 def test_lambda_init_is_validated():
@@ -26,7 +26,7 @@ def test_update_17_starts_from_lambda_init():
     """lambda_{i,1} = lambda_init, then lambda_{i,t+1} = (1 - eta_t) lambda_{i,t} + eta_t lambda-hat_{i,t} with
     eta_t = 1/(t+1)^2 (checked against the reports), and the uniform default is unchanged."""
     w = (0.7, 0.2, 0.1)
-    cfg = load_config(None, {"env": {"n_agents": 3}, "params": {**SMALL, "lambda_init": list(w)}})
+    cfg = load_config(None, {"env": {"n_agents": 3}, "params": {**SMALL_T2, "lambda_init": list(w)}})
     eng = DistributedEngine(build_env(cfg.env), cfg.params, cfg.seed)
     assert all(np.array_equal(a.lam, np.array(w)) for a in eng.agents)
     lam = np.tile(np.array(w), (3, 1))
@@ -35,12 +35,12 @@ def test_update_17_starts_from_lambda_init():
         eta = 1.0 / (t + 1) ** 2
         lam = np.array([(1 - eta) * lam[i] + eta * a.last_report.lambda_hat for i, a in enumerate(eng.agents)])
         assert np.allclose([a.lam for a in eng.agents], lam, atol=1e-15)
-    default = DistributedEngine(build_env(cfg.env), load_config(None, {"params": SMALL}).params, 0)
+    default = DistributedEngine(build_env(cfg.env), load_config(None, {"params": SMALL_T2}).params, 0)
     assert np.array_equal(default.agents[0].lam, np.full(3, 1 / 3))
 
 
 def test_front_preference_steering_gives_each_run_a_lattice_point():
-    base = load_config(None, {"env": {"n_agents": 3}, "params": SMALL})
+    base = load_config(None, {"env": {"n_agents": 3}, "params": SMALL_T2})
     cfgs = FrontConfig(base=base, runs=7, steer="preference", preference_divisions=2).run_configs()
     prefs = [c.params.lambda_init for c in cfgs]
     assert len(set(prefs[:6])) == 6 and prefs[6] == prefs[0]  # the 6 points of the D = 2 lattice, then again

@@ -13,13 +13,13 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import SMALL
 from zenoh_tools import LaunchedRun, pid_alive, wait_for
 
 from agent_node import wire
 from agent_node.config import load_config
 from launch.run import train
 
-SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_rounds": 4, "k_lambda": 2}
 SEED = 3
 
 

@@ -7,6 +7,7 @@ import logging
 import re
 
 import pytest
+from conftest import SMALL
 from test_agent_host import run_in_memory
 
 from agent_node import protocol as P
@@ -14,8 +15,6 @@ from agent_node.config import load_config
 from agent_node.links import LivelinessChange
 from agent_node.receive import Peers
 from env_server.progress import ProgressLog
-
-SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "k_lambda": 2, "consensus_rounds": 4}
 
 
 class FakeClock:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SMALL
 from dockerutil import docker_unusable_reason, recording_bin, run_cmd
 
 from agent_node.config import build_graph_from_config, load_config
@@ -24,7 +25,6 @@ ROOT = Path(__file__).resolve().parents[1]
 # and depends_on/restart: "ignored when deploying a stack in swarm mode")
 IGNORED_BY_SWARM = {"build", "cgroup_parent", "container_name", "devices", "tmpfs", "external_links", "links",
                     "network_mode", "restart", "security_opt", "userns_mode", "depends_on"}
-SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_rounds": 4, "k_lambda": 2}
 
 
 # ----------------------------------------------------------------------------- the stack file (no Docker)

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import SMALL
 from zenoh_tools import LaunchedRun, pid_alive
 
 from agent_node.config import load_config
@@ -13,7 +14,6 @@ from launch.run import train
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(150)]
 
-SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_rounds": 4, "k_lambda": 2}
 
 
 def write_toml(path, env: dict, params: dict) -> None:

@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import SMALL
 from zenoh_tools import LaunchedRun, pid_alive, wait_for
 
 from agent_node.checkpoint import Persister, encode_checkpoint, load_checkpoint
@@ -27,7 +28,7 @@ from agent_node.receive import Peers
 from agent_node.rundir import JsonlWriter, RunDir, read_jsonl
 from launch.run import train
 
-SMALL = {"horizon": 4, "actor_episodes": 2, "critic_episodes": 2, "consensus_rounds": 4, "k_lambda": 2}
+SMALL_2EP = {**SMALL, "actor_episodes": 2, "critic_episodes": 2}  # 2 + 2 episodes: the fault runs are long
 
 
 def _toml(path, tables: dict) -> str:
@@ -90,7 +91,7 @@ def test_checkpoint_file_restores_bit_for_bit(tmp_path):
     from env_server.path_network import PathNetworkEnv
     from launch.engine import DistributedEngine
 
-    params = AlgorithmParams(iterations=4, **SMALL)
+    params = AlgorithmParams(iterations=4, **SMALL_2EP)
     env = PathNetworkEnv(n_agents=3)
     ref = DistributedEngine(env, params, 5)
     for t in range(1, 5):
@@ -176,7 +177,7 @@ def test_override_versions_and_from_iteration(tmp_path):
 
 def test_train_picks_up_a_live_fault_change(tmp_path):
     """The in-process engine applies `momarl fault` at the next iteration boundary and logs it."""
-    cfg = load_config(None, {"env": {"n_agents": 4}, "params": {**SMALL, "iterations": 8}, "out": tmp_path,
+    cfg = load_config(None, {"env": {"n_agents": 4}, "params": {**SMALL_2EP, "iterations": 8}, "out": tmp_path,
                              "run_name": "live", "progress": False})
     run_dir = tmp_path / "live"
 
@@ -203,7 +204,7 @@ def test_train_picks_up_a_live_fault_change(tmp_path):
 @pytest.mark.timeout(120)
 def test_launched_n10_with_drops_and_delays_completes(tmp_path):
     """N = 10 ring, every agent-agent link: 20 % drops and 20 +/- 10 ms delays (10 ms + uniform [0, 20] ms)."""
-    args, run_dir = _args(tmp_path, "n10", 10, {**SMALL, "iterations": 3},
+    args, run_dir = _args(tmp_path, "n10", 10, {**SMALL_2EP, "iterations": 3},
                           {"round_timeout_ms": 100, "links": {"drop": 0.2, "delay_ms": 10, "jitter_ms": 20}})
     with LaunchedRun(args, run_dir) as run:
         rc = run.wait(timeout=100)
@@ -236,7 +237,7 @@ def test_launch_equals_train_under_the_same_faults(tmp_path):
     faults = {"seed": 5, "round_timeout_ms": 150, "links": {"drop": 0.3, "delay_ms": 2, "jitter_ms": 8,
                                                             "duplicate": 0.2},
               "partitions": [{"start": 2, "end": 3, "links": [[0, 1]]}]}
-    args, run_dir = _args(tmp_path, "zen", 4, {**SMALL, "iterations": 4}, faults, "--seed", "3")
+    args, run_dir = _args(tmp_path, "zen", 4, {**SMALL_2EP, "iterations": 4}, faults, "--seed", "3")
     cfg = load_config(tmp_path / "zen.toml", {"env": {"n_agents": 4}, "seed": 3, "out": tmp_path / "runs",
                                               "run_name": "inproc", "progress": False,
                                               "faults": FaultConfig.model_validate(faults).model_dump()})
@@ -263,7 +264,7 @@ def test_kill_9_of_an_agent_mid_run_then_restart_completes(tmp_path):
     checkpoint, sits out the iterations it missed and takes part again; the run completes. (A 3 ms link delay
     makes every iteration last >= 30 ms, so the run outlasts the restart of a Python process.)"""
     T = 150
-    args, run_dir = _args(tmp_path, "kill", 4, {**SMALL, "iterations": T},
+    args, run_dir = _args(tmp_path, "kill", 4, {**SMALL_2EP, "iterations": T},
                           {"round_timeout_ms": 100, "links": {"delay_ms": 3}}, "--restart-agents", "1")
     with LaunchedRun(args, run_dir) as run:
         run.wait_ready(60)
@@ -299,7 +300,7 @@ def test_crash_schedule_restart_and_an_agent_lost_for_good(tmp_path):
     T = 150
     crashes = [{"agent": 3, "at_iteration": 4, "restart_after_s": "never"},
                {"agent": 2, "at_iteration": 6, "restart_after_s": 0.2}]
-    args, run_dir = _args(tmp_path, "sched", 5, {**SMALL, "iterations": T},
+    args, run_dir = _args(tmp_path, "sched", 5, {**SMALL_2EP, "iterations": T},
                           {"round_timeout_ms": 100, "links": {"delay_ms": 3}, "crashes": crashes})
     with LaunchedRun(args, run_dir) as run:
         rc = run.wait(timeout=130)
@@ -357,7 +358,7 @@ def test_live_fault_change_with_momarl_fault(tmp_path):
     """`momarl fault RUN_DIR --drop 0.5` during a launched run: every agent switches at the same iteration and
     drops appear from there; `--clear` ends every fault again. (A 3 ms link delay from the start makes every
     iteration last >= 30 ms, so the run outlasts two `momarl fault` commands.)"""
-    args, run_dir = _args(tmp_path, "live", 4, {**SMALL, "iterations": 120},
+    args, run_dir = _args(tmp_path, "live", 4, {**SMALL_2EP, "iterations": 120},
                           {"round_timeout_ms": 100, "links": {"delay_ms": 3}})
 
     def fault(*flags):
@@ -402,7 +403,7 @@ def test_agents_stop_with_a_clear_error_when_the_env_server_dies(tmp_path):
     from agent_node.netconfig import Deadlines, default_network, write_run_config
     from env_server.factory import build_env, env_spec_of
 
-    cfg = load_config(None, {"env": {"n_agents": 2, "graph": "line"}, "params": {**SMALL, "iterations": 100000},
+    cfg = load_config(None, {"env": {"n_agents": 2, "graph": "line"}, "params": {**SMALL_2EP, "iterations": 100000},
                              "out": tmp_path, "run_name": "envdeath", "progress": False})
     run_dir = tmp_path / "envdeath"
     run_dir.mkdir()
