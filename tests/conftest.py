@@ -5,5 +5,6 @@ dashboard_synth.py, dashboard_screenshots.py)."""
 from __future__ import annotations
 
 # Algorithm parameters small enough for multi-process and Docker tests to finish in seconds: H = 4 steps, 3 + 3
-# episodes, K_lambda = 2 Frank-Wolfe steps of L = 4 consensus rounds (with kappa = 1: 2 relay + 2 x 4 consensus rounds and 5 env steps per iteration).
+# episodes, K_lambda = 2 Frank-Wolfe steps of L = 4 consensus rounds (with kappa = 1: 2 relay + 2 x 4 consensus
+# rounds and 5 env steps per iteration).
 SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "k_lambda": 2, "consensus_rounds": 4}
