@@ -242,7 +242,8 @@ class NeighbourMsg(_Envelope):
     body None: "nothing for you this round" (the state machine sent dst no payload). Every agent sends
     every neighbour one message per round, so a receiver always knows whom to wait for. Payloads:
       relay             {"traj": {j: {"s": states (E, H), "r": rewards (critic E, H, M)}}, ["have": [ids]]}
-      alg2 / gram       metropolis: {"y": (M,)} / {"G": (M, M)};  ratio: {"sy": same shape, "sz": float > 0}
+      alg2 / gram       metropolis: {"y": V} / {"G": V};  ratio: {"sy": V, "sz": float > 0}
+                        (V = schedule.consensus_shape(M): (M,) / (M, M), with lambda_consensus (2M,) / (M + 1, M))
     """
 
     kind: Literal["nb"]
@@ -302,8 +303,7 @@ def _relay_body(body: dict, c: Context, allowed: frozenset[int]) -> None:
 
 
 def _consensus_body(body: dict, c: Context, phase: str) -> None:
-    m = c.n_objectives
-    key, shape = ("y", (m,)) if phase == PHASE_ALG2 else ("G", (m, m))
+    key, shape = "y" if phase == PHASE_ALG2 else "G", c.schedule.consensus_shape(c.n_objectives)
     if c.schedule.consensus_protocol == "ratio":
         if set(body) != {"sy", "sz"}:
             raise ValueError("ratio consensus body must be {'sy', 'sz'}")

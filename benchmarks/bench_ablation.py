@@ -7,7 +7,8 @@ episodes of H = 20 steps):
   critic_reset       critic_warm_start = False (Algorithm 1 restarts from w = 0 every iteration)
   constant_eta_w     eta_w_schedule = "constant" (the paper's fixed TD rate)
   metropolis         consensus_protocol = "metropolis" (plain averaging with the weights (16))
-  paper              the `paper` preset: all four switched back (its policy is theta_T-hat)
+  own_lambda         lambda_consensus = False (update (17) on each agent's own lambda_{i,t-1})
+  paper              the `paper` preset: all five switched back (its policy is theta_T-hat)
 
 Per run: the in-process engine (DistributedEngine), then J^m of theta_0, theta_T (the last iterate) and
 theta_T-hat (Algorithm 3's output) by Monte Carlo (500 episodes, the evaluation seed of `momarl train`).
@@ -58,7 +59,8 @@ CONFIGS: dict[str, tuple[dict, str]] = {
     "critic_reset": (dict(critic_warm_start=False), "critic_warm_start = False: w = 0 every iteration"),
     "constant_eta_w": (dict(eta_w_schedule="constant"), "eta_w_schedule = constant (eta_w = 0.2)"),
     "metropolis": (dict(consensus_protocol="metropolis"), "consensus_protocol = metropolis (weights (16))"),
-    "paper": (dict(PRESETS["paper"]), "the paper preset: all four switched back, output theta_T-hat"),
+    "own_lambda": (dict(lambda_consensus=False), "lambda_consensus = False: (17) on each agent's own lambda"),
+    "paper": (dict(PRESETS["paper"]), "the paper preset: all five switched back, output theta_T-hat"),
 }
 
 

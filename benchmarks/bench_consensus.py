@@ -115,7 +115,7 @@ def lambda_hats(env, g_local: list[np.ndarray], params: AlgorithmParams) -> tupl
 
     method = "_algorithm2" if params.consensus == "algorithm2" else "_gram_mode"
     gens = [getattr(a, method)(1, g_local[i]) for i, a in enumerate(agents)]
-    return np.array(run_lockstep(gens, serve)), transport
+    return np.array([lam_hat for lam_hat, _ in run_lockstep(gens, serve)]), transport  # (lambda-hat, lambda_{t-1})
 
 
 def compare(env, g_local: list[np.ndarray], l_values, k_lambda: int) -> list[dict]:

@@ -49,7 +49,8 @@ def inprocess_job(job: dict) -> dict:
 
     env = build_env(EnvConfig())
     params = AlgorithmParams(iterations=job["T"], consensus_protocol=job["protocol"], consensus_rounds=job["L"],
-                             relay_repeats=job.get("relay_repeats", 2))
+                             relay_repeats=job.get("relay_repeats", 2),
+                             lambda_consensus=job.get("lambda_consensus", AlgorithmParams.lambda_consensus))
     faults = None
     if job["drop"] > 0 or job.get("delay_ms", 0) > 0:
         faults = FaultConfig(seed=job["seed"], links=LinkFaults(drop=job["drop"], delay_ms=job.get("delay_ms", 0)))
@@ -76,7 +77,7 @@ def inprocess_job(job: dict) -> dict:
     if job.get("evaluate", True):
         ev = final_evaluation(env, theta, EVAL_EPISODES, job["seed"] + 1_000_003)
         out["final_J"] = list(ev["mean"])
-    else:
+    if not job.get("evaluate", True) or job.get("keep_theta"):
         out["theta"] = theta
     return out
 

@@ -59,6 +59,8 @@ PARAM_SETS: dict[str, tuple[dict, str]] = {
                     "trust region max_policy_kl = 0.2)"),
     "no_trust_region": (dict(max_policy_kl="off"), "the defaults without the trust region (max_policy_kl = off: "
                         "plain update (18), the defaults before the change)"),
+    "own_lambda": (dict(lambda_consensus=False), "the defaults with update (17) on each agent's own lambda "
+                   "(lambda_consensus = False, the defaults before the change)"),
     "paper": (dict(PRESETS["paper"]), "the `paper` preset (constant eta_w, critic reset to w = 0, Metropolis "
               "averaging, no trust region; its policy is theta_T-hat, so see the PS(θ_T̂) / T-hat columns too)"),
     "n3": (

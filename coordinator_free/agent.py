@@ -186,7 +186,7 @@ class DistributedAgent:
         if absent:
             # A hop did not deliver before its deadline: without s_{N_i^kappa} there are no features, so
             # this agent skips its critic and actor step (g_i = 0) but still takes part in consensus.
-            missing["relay"] = len(absent)
+            missing[PHASE_RELAY] = len(absent)
             g = np.zeros((self.spec.n_objectives,) + self.theta.shape)
         else:
             member_states = np.stack([np.asarray(known[j]["s"], dtype=np.int64) for j in self.members], axis=-1)
@@ -205,15 +205,15 @@ class DistributedAgent:
             g = policy_gradient_estimate(self.theta, states[n_c:], actions[n_c:], q, self.gamma)
         g_flat = g.reshape(self.spec.n_objectives, -1)
 
-        # 5. lambda-hat
+        # 5. lambda-hat (and, with lambda_consensus, the network's estimate of lambda_{t-1})
         if p.consensus == "algorithm2":
-            lam_hat = yield from self._algorithm2(t, g_flat, missing)
+            lam_hat, lam_prev = yield from self._algorithm2(t, g_flat, missing)
         else:
-            lam_hat = yield from self._gram_mode(t, g_flat, missing)
+            lam_hat, lam_prev = yield from self._gram_mode(t, g_flat, missing)
 
         # 6. updates (17), (18)
         eta_l = p.eta_lambda_at(t)
-        self.lam = (1.0 - eta_l) * self.lam + eta_l * lam_hat
+        self.lam = (1.0 - eta_l) * lam_prev + eta_l * lam_hat
         direction = np.tensordot(self.lam, g, axes=1)  # g_{i,t} = sum_m lambda_t^m g_{i,t}^m
         if self.t_hat == t:
             self.theta_at_t_hat = self.theta.copy()  # theta_{T-hat}: the policy iteration T-hat ran with
@@ -266,26 +266,46 @@ class DistributedAgent:
             missing[phase] = missing.get(phase, 0) + absent
 
     def _algorithm2(self, t: int, g_flat: np.ndarray, missing: dict | None = None):
-        """Algorithm 2: Frank-Wolfe on (15) with consensus-averaged gradients of J^g."""
+        """Algorithm 2: Frank-Wolfe on (15) with consensus-averaged gradients of J^g.
+
+        Returns (lambda-hat_t, the lambda_{t-1} update (17) starts from). With lambda_consensus every run also
+        averages lambda_{t-1} (the last M of its 2M values; each run starts from the previous run's estimate)."""
         p = self.params
         m = self.spec.n_objectives
         missing = {} if missing is None else missing
         lam = np.full(m, 1.0 / m)
+        lam_prev = self.lam
         for k in range(p.k_lambda):
             x = lam @ g_flat  # x_{i,t}(k) = sum_m lambda_{i,m}(k) g_{i,t}^m
             y = g_flat @ x  # y_{i,t}^m(k, 0) = <x_{i,t}(k), g_{i,t}^m>, the M runs side by side
-            y = yield from self._consensus(t, PHASE_ALG2, k * p.consensus_rounds, y, "y", missing)
+            if p.lambda_consensus:
+                both = yield from self._consensus(t, PHASE_ALG2, k * p.consensus_rounds,
+                                                  np.concatenate([y, lam_prev]), "y", missing)
+                y, lam_prev = both[:m], both[m:]
+                self._last_consensus_value = y
+            else:
+                y = yield from self._consensus(t, PHASE_ALG2, k * p.consensus_rounds, y, "y", missing)
             lam = frank_wolfe_update(lam, y, k)
-        return lam
+        return lam, lam_prev
 
     def _gram_mode(self, t: int, g_flat: np.ndarray, missing: dict | None = None):
-        """Gram mode: average the local Gram matrices, then solve the M x M problem (15) locally."""
+        """Gram mode: average the local Gram matrices, then solve the M x M problem (15) locally.
+
+        Returns (lambda-hat_t, the lambda_{t-1} update (17) starts from); with lambda_consensus lambda_{t-1} is
+        averaged as an extra row of the Gram matrix."""
         missing = {} if missing is None else missing
+        m = self.spec.n_objectives
         gram = g_flat @ g_flat.T
-        gram = yield from self._consensus(t, PHASE_GRAM, 0, gram, "G", missing)
+        lam_prev = self.lam
+        if self.params.lambda_consensus:
+            both = yield from self._consensus(t, PHASE_GRAM, 0, np.vstack([gram, lam_prev[None, :]]), "G", missing)
+            gram, lam_prev = both[:m], both[m]
+            self._last_consensus_value = gram
+        else:
+            gram = yield from self._consensus(t, PHASE_GRAM, 0, gram, "G", missing)
         if self.params.gram_solver == "exact":
-            return min_norm_weights(gram)[0]
-        return frank_wolfe_weights(gram, self.params.k_lambda)
+            return min_norm_weights(gram)[0], lam_prev
+        return frank_wolfe_weights(gram, self.params.k_lambda), lam_prev
 
     def policy_probs(self) -> np.ndarray:
         return softmax_policy(self.theta)

@@ -84,6 +84,15 @@ class AlgorithmParams:
     a preference vector (M entries >= 0, summing to 1). With eta_lambda,t = 1/(t+1)^2 about half of it stays in
     lambda_t for good (prod_t (1 - eta_lambda,t) = 1/2), so it steers a run toward a trade-off (momarl front
     --steer preference)."""
+    lambda_consensus: bool = True
+    """Carry lambda_{i,t-1} along in this iteration's consensus runs (M more values per consensus message:
+    Algorithm 2 averages (2M,) instead of (M,), Gram mode (M + 1, M) instead of (M, M)) and start update (17)
+    from its consensus estimate instead of the agent's own lambda_{i,t-1}. The paper's lambda_t is one vector
+    shared by all agents; distributed, a Frank-Wolfe vertex that splits (agents' estimates of y on either side of
+    a near-tie: L = 40 rounds leave ~5e-3 consensus error fault-free, more under loss) would leave the agents'
+    lambda_{i,t} different for good (about half of every early lambda-hat stays, prod_t (1 - eta_lambda,t) =
+    1/2). Where the lambda_{i,t} agree, the estimate equals them up to rounding. False: update (17) on the
+    agent's own lambda_{i,t-1}, as printed (docs/BENCHMARKS.md, "lambda_consensus")."""
     output_iterate: Literal["last", "uniform"] = "last"
     """Which iterate is the run's policy (policy.npz `theta`, final evaluation): last = theta_{T+1} after the
     last update; uniform = theta_{T-hat}, Algorithm 3's output (line 17; needs keep_uniform_iterate)."""
@@ -158,9 +167,10 @@ PRESETS: dict[str, dict] = {
     "default": {},
     # The algorithm as printed where the paper is specific: constant eta_w (Algorithm 1), the critic restarted
     # from w = 0 in every iteration (Algorithm 1, line 2), plain averaging with the Metropolis weights (16) in
-    # Algorithm 2, update (18) without a trust region, and Algorithm 3's output theta_{T-hat} (line 17) as the
-    # policy. One correction stays: the TD update multiplies delta by phi at k, not at k + 1 as (11) prints
-    # (a misprint: phi_{k+1} is not the gradient of the prediction phi_k^T w being corrected; see critic.py).
+    # Algorithm 2, update (18) without a trust region, Algorithm 3's output theta_{T-hat} (line 17) as the
+    # policy, and update (17) on each agent's own lambda_{i,t-1}. One correction stays: the TD update multiplies
+    # delta by phi at k, not at k + 1 as (11) prints (a misprint: phi_{k+1} is not the gradient of the prediction
+    # phi_k^T w being corrected; see critic.py).
     # Values the paper leaves open (eta_w, eta_theta, B, H, K, L, K_lambda, epsilon) keep their defaults.
     "paper": {
         "eta_w_schedule": "constant",
@@ -171,6 +181,7 @@ PRESETS: dict[str, dict] = {
         "eta_lambda": "inverse_square",
         "keep_uniform_iterate": True,
         "output_iterate": "uniform",
+        "lambda_consensus": False,
     },
 }
 """Named parameter sets: `AlgorithmParams.preset(name)`; `preset = "paper"` in a run config."""

@@ -8,10 +8,12 @@ One iteration t of `DistributedAgent.iteration(t)`:
 | phase | rounds                      | payload to each neighbour                                         |
 |-------|-----------------------------|-------------------------------------------------------------------|
 | relay | kappa * relay_repeats       | trajectories of N^kappa, hop by hop (see `relay_plan`), acks      |
-| alg2  | K_lambda * L (Algorithm 2)  | ratio: running sums (sy (M,), sz); metropolis: y (M,)             |
-| gram  | L (Gram mode)               | ratio: running sums (sy (M, M), sz); metropolis: G (M, M)         |
+| alg2  | K_lambda * L (Algorithm 2)  | ratio: running sums (sy (V,), sz); metropolis: y (V,)             |
+| gram  | L (Gram mode)               | ratio: running sums (sy (V,), sz); metropolis: G (V,)             |
 
-The consensus phase is alg2 or gram (params.consensus), never both.
+The consensus phase is alg2 or gram (params.consensus), never both. V, the shape of the averaged value
+(`consensus_shape`): alg2 (M,), gram (M, M); with params.lambda_consensus lambda_{i,t-1} rides along: alg2 (2M,)
+(y then lambda), gram (M + 1, M) (the Gram matrix, then lambda as its last row).
 """
 
 from __future__ import annotations
@@ -89,6 +91,7 @@ class MessageSchedule:
     consensus_rounds: int  # K_lambda * L (alg2) or L (gram)
     rounds_per_run: int  # L: the rounds of one consensus run (Algorithm 2 runs K_lambda of them, one after another)
     consensus_protocol: str  # ratio or metropolis
+    lambda_consensus: bool  # lambda_{i,t-1} rides along in the consensus values (see consensus_shape)
     state_dtype: np.dtype
     action_dtype: np.dtype
     # relay_expect[(n, hop)] = agents whose trajectories neighbour n may send in relay hop `hop` (receiver side)
@@ -106,10 +109,16 @@ class MessageSchedule:
             else params.consensus_rounds,
             rounds_per_run=params.consensus_rounds,
             consensus_protocol=params.consensus_protocol,
+            lambda_consensus=params.lambda_consensus,
             state_dtype=state_dtype(n_local_states),
             action_dtype=action_dtype(n_local_actions),
             relay_expect={} if graph is None or agent is None else relay_expectations(graph, agent, params.kappa),
         )
+
+    def consensus_shape(self, n_objectives: int) -> tuple[int, ...]:
+        """The shape of the value a consensus message carries (y or G, or their running sums sy)."""
+        m, extra = n_objectives, int(self.lambda_consensus)
+        return ((1 + extra) * m,) if self.consensus_phase == PHASE_ALG2 else (m + extra, m)
 
     @property
     def relay_rounds(self) -> int:

@@ -19,6 +19,11 @@ from agent_node.netconfig import Deadlines
 from coordinator_free.agent import NeighbourRequest
 from coordinator_free.consensus import RatioConsensus
 from coordinator_free.graph import build_graph
+from coordinator_free.params import AlgorithmParams
+from coordinator_free.schedule import MessageSchedule
+
+# The shape of a consensus value with the default parameters ((2M,): y and lambda_{t-1}, lambda_consensus)
+V = MessageSchedule.of(AlgorithmParams(), 2, 2).consensus_shape(3)
 
 
 def test_retransmit_timer_is_rfc_6298():
@@ -54,7 +59,7 @@ def _adaptive_part(**dl):
                 params={"k_lambda": 10, "consensus_rounds": 40})
 
 
-Y = {"sy": np.ones(3), "sz": 1.0}
+Y = {"sy": np.ones(V), "sz": 1.0}
 
 
 def _round(p, rnd, delays, t=1, phase="alg2"):
@@ -62,7 +67,7 @@ def _round(p, rnd, delays, t=1, phase="alg2"):
     start = p.clock.now()
     for j, d in delays.items():
         if d is not None:
-            p.nb(j, t, phase, rnd, {"sy": np.full(3, rnd + 1.0), "sz": rnd + 1.0}, at=start + d)
+            p.nb(j, t, phase, rnd, {"sy": np.full(V, rnd + 1.0), "sz": rnd + 1.0}, at=start + d)
     got = p.rounds.round(NeighbourRequest(t, phase, rnd, {0: Y, 2: Y}))
     return got, p.clock.now() - start
 
@@ -99,7 +104,7 @@ def test_a_late_message_is_used_in_a_later_round_of_its_run_only():
     rto = p.rounds.timers[0].rto
     # round 10: neighbour 0's message comes after the round closed, during round 11, in which its own is lost
     start = p.clock.now()
-    p.nb(0, 1, "alg2", 10, {"sy": np.full(3, 11.0), "sz": 11.0}, at=start + rto + 0.003)
+    p.nb(0, 1, "alg2", 10, {"sy": np.full(V, 11.0), "sz": 11.0}, at=start + rto + 0.003)
     p.nb(2, 1, "alg2", 10, Y, at=start + 0.001)
     got = p.rounds.round(NeighbourRequest(1, "alg2", 10, {0: Y, 2: Y}))
     assert set(got) == {2}
@@ -118,7 +123,7 @@ def test_late_messages_never_cross_a_consensus_run_and_metropolis_never_absorbs(
     for rnd in range(L - 1):
         _round(p, rnd, {0: 0.002, 2: 0.002})
     start = p.clock.now()
-    p.nb(0, 1, "alg2", L - 1, {"sy": np.full(3, 9.0), "sz": 9.0}, at=start + 1.0)  # far too late
+    p.nb(0, 1, "alg2", L - 1, {"sy": np.full(V, 9.0), "sz": 9.0}, at=start + 1.0)  # far too late
     p.nb(2, 1, "alg2", L - 1, Y, at=start + 0.001)
     p.rounds.round(NeighbourRequest(1, "alg2", L - 1, {0: Y, 2: Y}))
     p.clock.advance_to(p.clock.now() + 2.0)

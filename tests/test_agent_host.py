@@ -25,12 +25,17 @@ from agent_node.receive import Peers, Receiver
 from agent_node.runtime import Counters, ProcessFailure
 from coordinator_free.agent import EnvRequest, NeighbourRequest
 from coordinator_free.graph import build_graph
+from coordinator_free.params import AlgorithmParams
+from coordinator_free.schedule import MessageSchedule
 from env_server.factory import build_env, env_spec_of
 from env_server.process import EnvServerHost
 from launch.engine import DistributedEngine
 
 LOG = logging.getLogger("test")
 SMALL = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "k_lambda": 2, "consensus_rounds": 4}
+
+# The shape of a consensus value with the default parameters ((2M,): y and lambda_{t-1}, lambda_consensus)
+V = MessageSchedule.of(AlgorithmParams(), 2, 2).consensus_shape(3)
 
 
 def _run_file(cfg, deadlines=None) -> RunFile:
@@ -149,7 +154,7 @@ class Part:
 
 def test_round_scheduler_fault_free_waits_for_both_then_returns_at_once():
     p = Part()
-    y = {"sy": np.ones(3), "sz": 1.0}
+    y = {"sy": np.ones(V), "sz": 1.0}
     p.nb(0, 1, "alg2", 0, y, at=0.5)
     p.nb(2, 1, "alg2", 0, None, at=1.5)  # "nothing for you": still a message, the round completes with it
     got = p.rounds.round(NeighbourRequest(1, "alg2", 0, {0: y, 2: y}))
@@ -159,7 +164,7 @@ def test_round_scheduler_fault_free_waits_for_both_then_returns_at_once():
 
 def test_round_scheduler_fault_free_deadline_and_a_late_copy_is_stale():
     p = Part(dl=Deadlines(round_schedule="lockstep", neighbour_round_timeout_s=2.0))
-    y = {"sy": np.ones(3), "sz": 1.0}
+    y = {"sy": np.ones(V), "sz": 1.0}
     p.nb(0, 1, "alg2", 0, y, at=0.1)
     p.nb(2, 1, "alg2", 0, y, at=3.0)  # after the deadline
     got = p.rounds.round(NeighbourRequest(1, "alg2", 0, {0: y, 2: y}))
@@ -174,7 +179,7 @@ def test_round_scheduler_slots_with_faults():
     """Lockstep slots: round k closes at slot_base + (k + 1) * round_timeout; a neighbour that is not taking part
     is not waited for."""
     p = Part(faults={"round_timeout_ms": 100, "links": {"delay_ms": 1}})
-    y = {"sy": np.ones(3), "sz": 1.0}
+    y = {"sy": np.ones(V), "sz": 1.0}
     p.rounds.begin_iteration()
     p.rounds.slot_base = 0.0
     p.nb(0, 1, "alg2", 0, y, at=0.02)
@@ -259,7 +264,7 @@ def test_env_server_takes_the_actions_that_came_while_it_was_stopped(tmp_path):
 
 def test_receive_path_rejects_and_counts():
     p = Part()
-    y = {"sy": np.ones(3), "sz": 1.0}
+    y = {"sy": np.ones(V), "sz": 1.0}
     bad = [
         (P.link_key("r", 0, 1), b"\xc1 not msgpack"),  # not msgpack
         (P.link_key("r", 0, 1), P.encode_nb("r", 2, 1, 1, "alg2", 0, y)),  # envelope src 2 on 0's link

@@ -17,6 +17,7 @@ from coordinator_free.graph import build_graph, grid, khop, line, metropolis_mat
 from coordinator_free.minnorm import min_norm_weights
 from coordinator_free.params import AlgorithmParams
 from coordinator_free.policy import score_function, softmax_policy
+from coordinator_free.schedule import MessageSchedule
 from env_server.path_network import PathNetworkEnv
 from launch.engine import DistributedEngine, run_lockstep
 
@@ -122,7 +123,7 @@ def _lambda_hats(graph, g_local, params):
 
     method = "_algorithm2" if params.consensus == "algorithm2" else "_gram_mode"
     gens = [getattr(ag, method)(1, g_local[i].reshape(m, -1)) for i, ag in enumerate(agents)]
-    return np.array(run_lockstep(gens, serve)), transport
+    return np.array([lam_hat for lam_hat, _ in run_lockstep(gens, serve)]), transport  # (lambda-hat, lambda_{t-1})
 
 
 def _random_local_gradients(n, m=3, seed=0):
@@ -230,3 +231,23 @@ def test_checkpoint_restore_continues_bit_for_bit():
     assert np.array_equal(fresh.theta(), ref.theta())
     with pytest.raises(ValueError, match="given to agent"):
         fresh.agents[1].restore(ckpts[0])
+
+
+@pytest.mark.parametrize("consensus", ["algorithm2", "gram"])
+@pytest.mark.parametrize("protocol", ["ratio", "metropolis"])
+@pytest.mark.parametrize("lambda_consensus", [True, False])
+def test_consensus_payload_has_the_schedules_shape(consensus, protocol, lambda_consensus):
+    """What the agent averages is what the schedule (and so the protocol's validation) says it is."""
+    params = AlgorithmParams(consensus=consensus, consensus_protocol=protocol, lambda_consensus=lambda_consensus)
+    graph = ring(4)
+    spec = EnvSpec(4, 5, 2, (0.9,) * 3)
+    agent = DistributedAgent(1, graph, spec, params, seed=0)
+    g_flat = np.random.default_rng(0).normal(size=(3, 10))
+    gen = agent._algorithm2(1, g_flat) if consensus == "algorithm2" else agent._gram_mode(1, g_flat)
+    req = next(gen)
+    body = req.outgoing[0]
+    value = body["sy"] if protocol == "ratio" else body["y" if consensus == "algorithm2" else "G"]
+    want = MessageSchedule.of(params, 5, 2).consensus_shape(3)
+    assert np.shape(value) == want
+    assert want == {("algorithm2", True): (6,), ("algorithm2", False): (3,), ("gram", True): (4, 3),
+                    ("gram", False): (3, 3)}[(consensus, lambda_consensus)]

@@ -183,3 +183,45 @@ def test_fault_flags_reach_the_config():
     assert parse_duration_ms("5", "--delay") == 5.0
     with pytest.raises(Exception, match="cannot read a duration"):
         parse_duration_ms("fast", "--delay")
+
+
+def _lambda_spread(eng) -> float:
+    lam = np.array([a.lam for a in eng.agents])
+    return float(np.abs(lam - lam.mean(axis=0)).sum(axis=1).max())
+
+
+@pytest.mark.parametrize("consensus", ["algorithm2", "gram"])
+def test_lambda_consensus_averages_lambdas_that_split_under_drops(consensus):
+    """params.lambda_consensus: lambda_{i,t-1} rides along in the iteration's consensus runs and update (17)
+    starts from its estimate. Lambdas set apart by hand (as a Frank-Wolfe split under loss leaves them) are
+    averaged under 30 % drops, their mean kept (ratio consensus preserves mass); without it (17) keeps
+    1 - eta_lambda,1 = 3/4 of the spread."""
+    env = PathNetworkEnv(n_agents=10)
+    faults = FaultConfig(seed=1, links=LinkFaults(drop=0.3))
+    start = np.random.default_rng(0).dirichlet(np.ones(3), size=10)
+    tol = 1e-4 if consensus == "algorithm2" else 2e-3  # K_lambda runs of L rounds vs Gram mode's one run
+    spread0 = float(np.abs(start - start.mean(axis=0)).sum(axis=1).max())
+    out = {}
+    for on in (True, False):
+        eng = DistributedEngine(env, _params(lambda_consensus=on, consensus=consensus, consensus_rounds=60), 0,
+                                faults)
+        for agent, lam in zip(eng.agents, start, strict=True):
+            agent.lam = lam.copy()
+        rec = eng.run_iteration(1)
+        assert rec.messages_lost > 0 and rec.lam_disagreement < 1e-6  # the lambda-hats agree in both
+        lam_hat = np.mean([a.last_report.lambda_hat for a in eng.agents], axis=0)
+        out[on] = _lambda_spread(eng)
+        if on:  # lambda_1 = 3/4 mean(lambda_0) + 1/4 lambda-hat_1 at every agent
+            for agent in eng.agents:
+                np.testing.assert_allclose(agent.lam, 0.75 * start.mean(axis=0) + 0.25 * lam_hat, atol=tol)
+    assert out[True] < tol and out[False] == pytest.approx(0.75 * spread0, rel=1e-9), (out, spread0)
+
+
+def test_lambda_consensus_changes_only_rounding_where_the_lambda_hats_agree():
+    env = PathNetworkEnv(n_agents=6)
+    on, recs_on = _train(env, _params(), 3, None)
+    off, recs_off = _train(env, _params(lambda_consensus=False), 3, None)
+    assert max(r.lam_disagreement for r in recs_on + recs_off) < 1e-12  # no Frank-Wolfe split in this run
+    assert _lambda_spread(on) < 1e-13 and _lambda_spread(off) == 0.0
+    np.testing.assert_allclose([a.lam for a in on.agents], [a.lam for a in off.agents], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(on.theta(), off.theta(), rtol=0, atol=1e-9)

@@ -23,7 +23,7 @@ from agent_node.netconfig import (
     write_run_config,
 )
 from coordinator_free.graph import build_graph, khop
-from coordinator_free.schedule import relay_expectations, relay_plan
+from coordinator_free.schedule import MessageSchedule, relay_expectations, relay_plan
 from env_server.factory import build_env, env_spec_of
 
 pytestmark = pytest.mark.zenoh
@@ -61,9 +61,10 @@ def _ctx(cfg_over=None, me=1):
 
 
 def _cons_body(cfg, m=3):
+    shape = MessageSchedule.of(cfg.params, 2, 2).consensus_shape(m)  # (2M,) with lambda_consensus
     if cfg.params.consensus_protocol == "ratio":
-        return {"sy": np.ones(m), "sz": 0.5}
-    return {"y": np.ones(m)}
+        return {"sy": np.ones(shape), "sz": 0.5}
+    return {"y": np.ones(shape)}
 
 
 def test_valid_messages_decode_and_broken_ones_are_rejected_by_reason():
@@ -89,7 +90,7 @@ def test_valid_messages_decode_and_broken_ones_are_rejected_by_reason():
     assert reason(wire.pack({**obj, "t": True})) == "schema"
     assert reason(wire.pack({**obj, "dst": 2})) == "schema"
     assert reason(wire.pack({**obj, "extra": 1})) == "schema"
-    assert reason(wire.pack({**obj, "body": {k: (np.full(3, np.nan) if isinstance(v, np.ndarray) else v)
+    assert reason(wire.pack({**obj, "body": {k: (np.full(v.shape, np.nan) if isinstance(v, np.ndarray) else v)
                                              for k, v in body.items()}})) == "schema"
     assert reason(wire.pack({**obj, "phase": "gram"})) == "schema"
     assert reason(wire.pack([1, 2])) == "schema"

@@ -26,7 +26,7 @@ from agent_node.config import build_graph_from_config
 from agent_node.netconfig import _base, free_ports, open_session, read_run_config
 from agent_node.rundir import RUN_CONFIG_FILE
 from agent_node.runtime import configure_zenoh_runtime
-from coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM
+from coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM, MessageSchedule
 
 TOOL = Path(__file__).resolve()  # run as a script in its own process: `python TOOL ...`
 
@@ -216,7 +216,7 @@ def _templates(cfg, spec, run: str, i: int, graph) -> dict[str, dict]:
     j = graph.neighbours(i)[0]
     sdt = P.state_dtype(spec.n_local_states)
     phase = PHASE_ALG2 if p.consensus == "algorithm2" else PHASE_GRAM
-    shape = (m,) if phase == PHASE_ALG2 else (m, m)
+    shape = MessageSchedule.of(p, spec.n_local_states, spec.n_local_actions).consensus_shape(m)
     if getattr(p, "consensus_protocol", "metropolis") == "ratio":
         cons = {"sy": np.ones(shape), "sz": 0.5}
     else:
