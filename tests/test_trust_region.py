@@ -82,12 +82,16 @@ def _exact_reference(mdp: JointMDP, theta0: np.ndarray, params: AlgorithmParams,
 def test_trust_region_prevents_the_n3_collapse_of_seed_2():
     """Seed 2 on the N = 3 ring: the plain update (18) ends in a saturated poor policy (exact J far below
     the exact-gradient reference although Pareto-stationary); with the trust region it closes >= 90 % of the
-    gap to the reference and is Pareto-stationary (<= 1e-3), both by exact evaluation."""
+    gap to the reference and is Pareto-stationary (<= 1e-3), both by exact evaluation.
+
+    With update (17) on each agent's own lambda (lambda_consensus = False), the setting this seed was found in:
+    the runs are chaotic after t ~ 40 (a rounding-level change of lambda, which is all lambda_consensus makes on
+    a 3-ring, gives another run; docs/BENCHMARKS.md, c), so a seed-level test pins the setting."""
     env = PathNetworkEnv(n_agents=3, graph=ring(3))
     mdp = JointMDP(env)
     finals = {}
     for kl in ("off", 0.2):
-        params = AlgorithmParams(max_policy_kl=kl)
+        params = AlgorithmParams(max_policy_kl=kl, lambda_consensus=False)
         eng = DistributedEngine(env, params, seed=2)
         theta0 = eng.theta()
         for t in range(1, params.iterations + 1):
