@@ -61,6 +61,12 @@ PARAM_SETS: dict[str, tuple[dict, str]] = {
                         "plain update (18), the defaults before the change)"),
     "own_lambda": (dict(lambda_consensus=False), "the defaults with update (17) on each agent's own lambda "
                    "(lambda_consensus = False, the defaults before the change)"),
+    # The same two with lambda_0 moved by 4e-16 (a rounding-level change): after t ~ 40 a run is chaotic in such
+    # changes, so these measure how much of a difference between two settings is one draw of that chaos.
+    "default_perturbed": (dict(lambda_init=(1 / 3 + 4e-16, 1 / 3 - 4e-16, 1 / 3)),
+                          "the defaults with lambda_0 = (1/3 + 4e-16, 1/3 - 4e-16, 1/3)"),
+    "own_lambda_perturbed": (dict(lambda_consensus=False, lambda_init=(1 / 3 + 4e-16, 1 / 3 - 4e-16, 1 / 3)),
+                             "own_lambda with lambda_0 = (1/3 + 4e-16, 1/3 - 4e-16, 1/3)"),
     "paper": (dict(PRESETS["paper"]), "the `paper` preset (constant eta_w, critic reset to w = 0, Metropolis "
               "averaging, no trust region; its policy is theta_T-hat, so see the PS(θ_T̂) / T-hat columns too)"),
     "n3": (
