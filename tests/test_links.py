@@ -1,6 +1,6 @@
 """The Links conformance suite (agent_node.links): every implementation passes the same tests, as PettingZoo ships
 its API test. Implementations: MemoryLinks (real clock), MemoryLinks on a ManualClock, FaultyLinks without faults
-around MemoryLinks, and ZenohLinks (two sessions on loopback ports of this machine)."""
+around MemoryLinks, ZenohLinks (two sessions on loopback ports of this machine) and FaultyLinks around it."""
 
 from __future__ import annotations
 
@@ -40,22 +40,25 @@ class MemoryPair:
 
 
 class ZenohPair:
-    def __init__(self):
+    def __init__(self, faulty=False):
         self.ports = free_ports(2)
         self.n = 0
+        self.faulty = faulty
 
     def open(self, spec):
         me, other = self.ports[self.n], self.ports[1 - self.n]
         conf = _base([f"tcp/127.0.0.1:{me}"], [f"tcp/127.0.0.1:{other}"] if self.n else [])
         self.n += 1
-        return ZenohLinks(conf, spec)
+        links = ZenohLinks(conf, spec)
+        return FaultyLinks(links, lambda: None) if self.faulty else links
 
     def close(self):
         pass
 
 
 IMPLS = {"memory": lambda: MemoryPair(), "memory-manual-clock": lambda: MemoryPair(manual=True),
-         "faulty(memory)": lambda: MemoryPair(faulty=True), "zenoh": ZenohPair}
+         "faulty(memory)": lambda: MemoryPair(faulty=True), "zenoh": ZenohPair,
+         "faulty(zenoh)": lambda: ZenohPair(faulty=True)}
 
 
 @pytest.fixture(params=list(IMPLS))
