@@ -278,6 +278,9 @@ def main() -> int:
     ap.add_argument("--ref-tol", type=float, default=REF_TOL,
                     help=f"stop the exact references at PS <= this (default {REF_TOL:g}; 1e-7 takes ~300 steps "
                          "instead of ~2600 and moves the reference's lambda_ref-weighted J by ~0.002)")
+    ap.add_argument("--publish-as", default=None, metavar="NAME",
+                    help="results files and doc block NAME instead of bench_small_n (a second table beside the main "
+                         "one, e.g. the *_perturbed sets)")
     ap.add_argument("--diagnose-seeds", type=int, default=None,
                     help="seeds 0..n-1 of the first-iterations diagnosis of the plain update (default 10, quick 1)")
     args = ap.parse_args()
@@ -294,6 +297,7 @@ def main() -> int:
     cmd = command_line()
     n_agents = args.agents
     name = NAME if n_agents == N_AGENTS else f"{NAME}_n{n_agents}"  # its own results files and doc block
+    name = args.publish_as or name
     env = build_env(EnvConfig(n_agents=n_agents))  # ring by default
     mdp_start = time.perf_counter()
     mdp = JointMDP(env)
