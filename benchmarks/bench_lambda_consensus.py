@@ -11,6 +11,7 @@ apart (rounding only: the lambdas agree, and their consensus estimate equals the
 
     python benchmarks/bench_lambda_consensus.py [--seeds 3] [--workers 2]    # about 20 min on 2 shared cores
     python benchmarks/bench_lambda_consensus.py --quick                      # T = 20, 1 seed
+    python benchmarks/bench_lambda_consensus.py --render-only benchmarks/results/bench_lambda_consensus.json
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ def render(data: dict) -> str:
             mu, half = mean_ci95(J.mean(axis=1))
             lam_end = [r["lam_final_disagreement"] for r in rs]
             hat = [x for r in rs for x in r["lam_hat_disagreement"]]
-            rows.append([f"{'on (default)' if on else 'off (paper)'}", f"{drop:.0%}", " / ".join(cells),
+            rows.append([f"{'on (default)' if on else 'off (as printed)'}", f"{drop:.0%}", " / ".join(cells),
                          f"{mu:.3f} ± {half:.3f}", ", ".join(f"{x:.1e}" for x in lam_end), f"{max(lam_end):.1e}",
                          f"{np.mean(np.array(hat) > 1e-3):.1%}", f"{max(hat):.2f}"])
     out = [f"Command: `{data['command']}` (total {data['total_s'] / 60:.1f} min)", "", machine_line(data["machine"]),
@@ -77,7 +78,14 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="T = 20, 1 seed")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--render-only", type=Path, metavar="JSON", help="re-render the block from a results file")
     args = ap.parse_args()
+    if args.render_only:
+        import json
+
+        data = json.loads(args.render_only.read_text())
+        publish(NAME, data["quick"], data, render(data))
+        return 0
     info, cmd, start = machine_info(), command_line(), time.perf_counter()
     T = 20 if args.quick else 300
     seeds = list(range(1 if args.quick else args.seeds))
