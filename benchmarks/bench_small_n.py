@@ -379,6 +379,8 @@ def main() -> int:
     out_dir = RESULTS / ("quick" if quick else "")
     out_dir.mkdir(parents=True, exist_ok=True)
     png = out_dir / ("small_n_convergence.png" if n_agents == N_AGENTS else f"small_n{n_agents}_convergence.png")
+    if args.publish_as:
+        png = out_dir / f"{args.publish_as}_convergence.png"  # the main table keeps its own figure
     plot(results, png)
     md = "\n".join([
         f"Command: `{cmd}` (total {total / 60:.1f} min)",
