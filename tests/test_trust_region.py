@@ -114,6 +114,7 @@ def test_paper_preset_resolves_to_the_printed_algorithm():
             p.eta_lambda, p.output_iterate) == ("constant", False, "algorithm2", "metropolis", "off",
                                                 "inverse_square", "uniform")
     assert p.keep_uniform_iterate
+    assert not p.lambda_consensus and AlgorithmParams().lambda_consensus  # (17) on each agent's own lambda
     assert AlgorithmParams.preset("paper", iterations=7).iterations == 7
     assert AlgorithmParams.preset("default") == AlgorithmParams()
     assert set(PRESETS) == {"default", "paper"}
