@@ -260,6 +260,19 @@ class DistributedAgent:
         self._last_consensus_value = value
         return value
 
+    def _consensus_with_lambda(self, t: int, phase: str, rnd0: int, value: np.ndarray, key: str,
+                               lam_prev: np.ndarray, missing: dict):
+        """One consensus run on `value`; with params.lambda_consensus lambda_prev rides along, appended as the last
+        M entries (a vector) or the last row (a matrix): schedule.consensus_shape. Returns (value, lambda_prev)."""
+        if not self.params.lambda_consensus:
+            value = yield from self._consensus(t, phase, rnd0, value, key, missing)
+            return value, lam_prev
+        n = len(value)
+        tail = lam_prev if value.ndim == 1 else lam_prev[None, :]
+        both = yield from self._consensus(t, phase, rnd0, np.concatenate([value, tail]), key, missing)
+        self._last_consensus_value = both[:n]
+        return both[:n], both[n:].reshape(lam_prev.shape)
+
     def _count_missing(self, missing: dict, phase: str, received: dict) -> None:
         absent = sum(1 for j in self.neighbours if j not in received)
         if absent:
@@ -278,13 +291,8 @@ class DistributedAgent:
         for k in range(p.k_lambda):
             x = lam @ g_flat  # x_{i,t}(k) = sum_m lambda_{i,m}(k) g_{i,t}^m
             y = g_flat @ x  # y_{i,t}^m(k, 0) = <x_{i,t}(k), g_{i,t}^m>, the M runs side by side
-            if p.lambda_consensus:
-                both = yield from self._consensus(t, PHASE_ALG2, k * p.consensus_rounds,
-                                                  np.concatenate([y, lam_prev]), "y", missing)
-                y, lam_prev = both[:m], both[m:]
-                self._last_consensus_value = y
-            else:
-                y = yield from self._consensus(t, PHASE_ALG2, k * p.consensus_rounds, y, "y", missing)
+            y, lam_prev = yield from self._consensus_with_lambda(t, PHASE_ALG2, k * p.consensus_rounds, y, "y",
+                                                                 lam_prev, missing)
             lam = frank_wolfe_update(lam, y, k)
         return lam, lam_prev
 
@@ -294,15 +302,8 @@ class DistributedAgent:
         Returns (lambda-hat_t, the lambda_{t-1} update (17) starts from); with lambda_consensus lambda_{t-1} is
         averaged as an extra row of the Gram matrix."""
         missing = {} if missing is None else missing
-        m = self.spec.n_objectives
-        gram = g_flat @ g_flat.T
-        lam_prev = self.lam
-        if self.params.lambda_consensus:
-            both = yield from self._consensus(t, PHASE_GRAM, 0, np.vstack([gram, lam_prev[None, :]]), "G", missing)
-            gram, lam_prev = both[:m], both[m]
-            self._last_consensus_value = gram
-        else:
-            gram = yield from self._consensus(t, PHASE_GRAM, 0, gram, "G", missing)
+        gram, lam_prev = yield from self._consensus_with_lambda(t, PHASE_GRAM, 0, g_flat @ g_flat.T, "G", self.lam,
+                                                                missing)
         if self.params.gram_solver == "exact":
             return min_norm_weights(gram)[0], lam_prev
         return frank_wolfe_weights(gram, self.params.k_lambda), lam_prev

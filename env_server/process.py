@@ -126,6 +126,7 @@ class EnvServerHost:
         pos = (t, h)
         first = t == self.first_t and h < 0
         idle_s = self.dl.startup_timeout_s if first else self.dl.idle_timeout_s
+        step_s = self.dl.startup_timeout_s if first else self.dl.env_step_timeout_s
         clock = self.links.clock
         idle_deadline = clock.now() + idle_s
         step_deadline = None
@@ -134,7 +135,7 @@ class EnvServerHost:
             if need and need <= set(self.acts.get(pos)):
                 break
             if self.acts.get(pos) and step_deadline is None:
-                step_deadline = clock.now() + (self.dl.startup_timeout_s if first else self.dl.env_step_timeout_s)
+                step_deadline = clock.now() + step_s
             # a deadline this process slept through (SIGSTOP) starts its window again: the actions may be on the way
             if step_deadline is None:
                 idle_deadline = self.receiver.pump_watched(idle_deadline, idle_s)
@@ -145,8 +146,7 @@ class EnvServerHost:
                     raise ProcessFailure(f"env server: no action at all for iteration {t} step {h} within "
                                          f"{idle_s} s", EXIT_ENV)
             else:
-                step_deadline = self.receiver.pump_watched(
-                    step_deadline, self.dl.startup_timeout_s if first else self.dl.env_step_timeout_s)
+                step_deadline = self.receiver.pump_watched(step_deadline, step_s)
                 if step_deadline is None:
                     break
         if first and not self.ready_written and len(self.acts.get(pos)) < self.n:
