@@ -298,45 +298,158 @@ class _ZenohToken(Token):
         self._token.undeclare()
 
 
-class ZenohLinks(_QueueRecv, Links):
-    """One Zenoh session: subscribers put what arrives into a queue on Zenoh's callback thread; the process's
-    main thread takes it with a deadline. Publishers are declared once per key (congestion control BLOCK, so a
-    message is never dropped by the sender's own queue).
+WAKE_CHUNK = "_links_wake_"  # the chunk in place of a wildcard in the key a ZenohLinks wakes its own receiver on
+HOT_CAPACITY = 4096  # inbound messages of the first subscription held for the receiving thread
 
-    The callbacks run on the Python thread zenoh-python starts per subscriber (its default, `indirect`), fed by a
-    channel from Zenoh's network thread. Running them on the network thread itself (`Callback(indirect=False)`: one
-    hand-off less per message) was measured slower at N = 10 on 2 cores (CPU per agent and iteration 0.23 s against
-    0.19 s, env step 7-8 ms against 4.4 ms): the network thread, the only Zenoh worker (runtime.COMPACT_ZENOH_RUNTIME),
-    then waits for the GIL whenever the main thread runs Python, and stalls every link of the process meanwhile."""
+
+def wake_key(expr: str) -> str:
+    """A key that `expr` matches: every wildcard chunk replaced by WAKE_CHUNK."""
+    return "/".join(WAKE_CHUNK if c in ("*", "**") else c for c in expr.split("/"))
+
+
+INF = float("inf")
+
+
+class _Alarm:
+    """Calls fire() once `due` has passed while armed, on one daemon thread. Re-arming for a later time does not
+    wake the thread (it wakes at the earlier time, sees the later one and sleeps on), so a receiver that arms a
+    deadline per message costs this thread a wake-up per deadline period, not per message."""
+
+    def __init__(self, fire: Callable[[], None]):
+        self._fire = fire
+        self._cv = threading.Condition()
+        self._due = INF
+        self._sleep_until = INF
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="links-alarm", daemon=True)
+        self._thread.start()
+
+    def arm(self, due: float) -> None:
+        self._due = due  # one attribute store: atomic under the GIL
+        if due < self._sleep_until:  # the thread sleeps past it: wake it (it re-reads _due under the lock)
+            with self._cv:
+                self._cv.notify()
+
+    def disarm(self) -> None:
+        self._due = INF  # no notify: the thread finds out when it next wakes
+
+    def _run(self) -> None:
+        fired = None  # the due fire() was called for: not again
+        with self._cv:
+            while not self._closed:
+                due = self._due
+                until = INF if due == fired else due
+                self._sleep_until = until
+                if self._due != due:  # armed again meanwhile: arm() may have seen the old _sleep_until
+                    continue
+                now = time.monotonic()
+                if until <= now:
+                    fired = due
+                    self._fire()
+                    continue
+                self._cv.wait(None if until == INF else until - now)
+                self._sleep_until = -INF  # awake: arm() need not notify, this loop re-reads _due
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify()
+        self._thread.join(timeout=5.0)
+
+
+class ZenohLinks(Links):
+    """One Zenoh session. Publishers are declared once per key (congestion control BLOCK, so a message is never
+    dropped by the sender's own queue).
+
+    The first key expression of `spec.subscribe` (the hot one: a neighbour round's messages, the env server's
+    actions) is read by the receiving thread straight from Zenoh's channel, one thread hand-off per message
+    (Zenoh's network thread -> the receiver). The other subscriptions and the liveliness changes arrive through
+    callbacks on zenoh-python's callback threads, which queue them and, if the receiver is blocked on the channel,
+    wake it with a session-local put on `wake_key(spec.subscribe[0])`; so does a deadline, from the `_Alarm`
+    thread. A sample on that key is never returned. The receiver takes the queued items first, so a flood on the
+    hot key cannot starve them. The channel is a ring of HOT_CAPACITY: a receiver that falls that far behind loses
+    the oldest (as on a lossy link) instead of stalling Zenoh's network thread and every other link with it.
+
+    Measured before this design (every message through a callback and a queue, two hand-offs): the bare ring round
+    of the floor tool 0.73-0.82 ms against 0.77-1.14 ms, CPU per process and round 141-158 us against 149-192 us
+    (N = 10, 2 cores). Running the callbacks on the network thread itself (`Callback(indirect=False)`) was measured
+    slower (CPU per agent and iteration 0.23 s against 0.19 s): the network thread, the only Zenoh worker
+    (runtime.COMPACT_ZENOH_RUNTIME), then waits for the GIL whenever the main thread runs Python.
+
+    Deadlines are real time (`clock` must be a real clock; it also runs FaultyLinks' delayed copies)."""
 
     def __init__(self, conf: dict, spec: Endpoint, dict_file: Path | None = None, express: bool = True,
                  clock: Clock | None = None):
         import zenoh  # heavy: imported when a session is opened, not when the module is
 
+        if not spec.subscribe:
+            raise ValueError("a ZenohLinks endpoint subscribes to at least one key expression")
         self.spec, self.clock = spec, clock or MonotonicClock()
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        if isinstance(self.clock, ManualClock):
+            raise ValueError("ZenohLinks waits in real time: a ManualClock cannot drive it")
+        self._side: queue.SimpleQueue = queue.SimpleQueue()
+        self._blocked = False  # the receiver is (about to be) blocked on the hot channel
+        self._wake_key = wake_key(spec.subscribe[0])
         self._session = open_session(conf, dict_file)
+        self._alarm: _Alarm | None = None
         try:
-            q = self._q
+            side, session, wake = self._side, self._session, self._wake_key
+            local = zenoh.Locality.SESSION_LOCAL
+
+            def wake_receiver() -> None:
+                if self._blocked:
+                    session.put(wake, b"", allowed_destination=local)
 
             def on_data(sample):
-                q.put(Message(str(sample.key_expr), sample.payload.to_bytes()))
+                side.put(Message(str(sample.key_expr), sample.payload.to_bytes()))
+                wake_receiver()
 
             put_kind = zenoh.SampleKind.PUT
 
             def on_liveliness(sample):
-                q.put(LivelinessChange(str(sample.key_expr), sample.kind == put_kind))
+                side.put(LivelinessChange(str(sample.key_expr), sample.kind == put_kind))
+                wake_receiver()
 
-            for expr in spec.subscribe:
-                self._session.declare_subscriber(expr, zenoh.handlers.Callback(on_data))
+            self._hot = session.declare_subscriber(spec.subscribe[0], zenoh.handlers.RingChannel(HOT_CAPACITY))
+            for expr in spec.subscribe[1:]:
+                session.declare_subscriber(expr, zenoh.handlers.Callback(on_data))
             if spec.liveliness is not None:
-                self._session.liveliness().declare_subscriber(spec.liveliness,
-                                                              zenoh.handlers.Callback(on_liveliness), history=True)
+                session.liveliness().declare_subscriber(spec.liveliness, zenoh.handlers.Callback(on_liveliness),
+                                                        history=True)
             qos = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": express}
-            self._pubs = {key: self._session.declare_publisher(key, **qos) for key in spec.publish}
+            self._pubs = {key: session.declare_publisher(key, **qos) for key in spec.publish}
+            self._alarm = _Alarm(wake_receiver)
         except BaseException:
             self._session.close()
             raise
+
+    def _message(self, sample) -> Message | None:
+        key = str(sample.key_expr)
+        return None if key == self._wake_key else Message(key, sample.payload.to_bytes())
+
+    def recv(self, deadline: float) -> Inbound | None:
+        side, hot, clock = self._side, self._hot, self.clock
+        while True:
+            if not side.empty():  # one consumer (this thread): not empty stays not empty
+                return side.get_nowait()
+            sample = hot.try_recv()
+            if sample is not None:
+                if (m := self._message(sample)) is not None:
+                    return m
+                continue
+            if clock.now() >= deadline:
+                return None
+            self._blocked = True  # before the last look at the queue: a callback that queues after it wakes us
+            try:
+                if not side.empty():
+                    continue
+                self._alarm.arm(deadline)
+                sample = hot.recv()
+            finally:
+                self._blocked = False
+                self._alarm.disarm()
+            if (m := self._message(sample)) is not None:
+                return m
 
     def send(self, key: str, data: bytes, route: Route | None = None) -> None:
         pub = self._pubs.get(key)
@@ -349,6 +462,8 @@ class ZenohLinks(_QueueRecv, Links):
 
     def close(self) -> None:
         self.clock.close(0.0)
+        if self._alarm is not None:
+            self._alarm.close()
         self._session.close()
 
 
