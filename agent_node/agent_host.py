@@ -187,7 +187,7 @@ class RoundScheduler:
             key_src = parsed[0]
             if key_src not in self.neighbours:
                 raise P.Rejected("sender", f"{key_src} is not a neighbour")
-        msg = P.decode(m.data, "nb", self.ctx)
+        msg = P.decode(m.data, "nb", self.ctx, key_src)
         if msg.src != key_src:
             raise P.Rejected("sender", f"envelope src {msg.src} on the link of {key_src}")
         pos = (msg.t, PHASE_POSITION[msg.phase], msg.rnd)

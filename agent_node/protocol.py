@@ -17,7 +17,8 @@ on that key), `range` (t, h, round or array values out of range).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import struct
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import msgpack
@@ -175,6 +176,7 @@ class Context:
     me: int  # receiver id (ENV_SENDER for the env server)
     schedule: MessageSchedule  # the core's message schedule (phases, rounds, relay plan, dtypes) as seen by `me`
     max_bytes: int = 1 << 20
+    nb_layouts: dict = field(default_factory=dict, repr=False, compare=False)  # src -> _NbLayout (decode's memo)
 
 
 def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, graph=None) -> Context:
@@ -451,6 +453,107 @@ def _fast_obs(obj: dict, c: Context) -> ObsMsg | None:
 
 _FAST = {"nb": _fast_nb, "act": _fast_act, "obs": _fast_obs}
 
+# ----------------------------------------------------------------------------- the consensus round's fixed layout
+# encode_nb_many writes every neighbour message in one layout of the msgpack map: the keys in schema order, t and
+# rnd as uint32, lag as float64 (and a ratio body as {"sy": its ext array, "sz": float64}). Any msgpack decoder reads
+# it as the same map, so every rule and the schema path stay as they are; a receiver that knows the layout of a
+# sender's consensus messages (run, sender, receiver, phase and body shape fixed) takes t, rnd, lag, the array and sz
+# at their offsets in one struct call, compares the constant bytes between them, and checks the rules on the values
+# (the same rules as _fast_nb). Anything else (another layout, a relay round, a value outside a rule) goes the
+# general way: msgpack, then _fast_nb or the schema, which gives the rejection reason. Measured hot (N = 10 default
+# setting, one 142-byte message): decode 13.6 -> see docs/BENCHMARKS.md.
+_TIME_FIELDS = struct.Struct(">I")
+
+
+@dataclass(frozen=True)
+class _NbLayout:
+    """The byte layout of src's consensus messages to me: constant parts and the struct that reads the values."""
+
+    body: struct.Struct  # (A, t, B, rnd, C, lag, D, [E, sz]) with a body; the array's bytes skipped (read in place)
+    empty: struct.Struct  # (A, t, B, rnd, C, lag, D0): body None
+    consts: tuple[bytes, ...]  # A, B, C, D[, E]
+    empty_d: bytes  # D0
+    array_at: int  # offset of the array's raw bytes in a message with a body
+    array: struct.Struct  # its values (little-endian float64, as the ext array's dtype "<f8" says)
+    count: int
+    shape: tuple[int, ...]
+    ratio: bool
+    body_key: str
+
+
+def _pk(x) -> bytes:
+    return msgpack.packb(x, use_bin_type=True)
+
+
+def _nb_layout(run: str, src: int, dst: int, phase: str, shape: tuple[int, ...], ratio: bool,
+               body_key: str) -> _NbLayout:
+    a = _nb_head(run, src)
+    b = _pk("phase") + _pk(phase) + _pk("rnd") + b"\xce"
+    c = _pk("lag") + b"\xcb"
+    n = int(np.prod(shape))
+    zeros = wire.pack(np.zeros(shape))
+    ext_head = zeros[:len(zeros) - 8 * n]
+    d_common = _pk("dst") + _pk(dst) + _pk("body")
+    if ratio:
+        d = d_common + b"\x82" + _pk("sy") + ext_head
+        e = _pk("sz") + b"\xcb"
+        fmt = f">{len(a)}sI{len(b)}sI{len(c)}sd{len(d)}s{8 * n}x{len(e)}sd"
+        consts = (a, b, c, d, e)
+    else:
+        d = d_common + b"\x81" + _pk(body_key) + ext_head
+        fmt = f">{len(a)}sI{len(b)}sI{len(c)}sd{len(d)}s{8 * n}x"
+        consts = (a, b, c, d)
+    d0 = d_common + b"\xc0"
+    empty = struct.Struct(f">{len(a)}sI{len(b)}sI{len(c)}sd{len(d0)}s")
+    array_at = len(a) + 4 + len(b) + 4 + len(c) + 8 + len(d)
+    return _NbLayout(struct.Struct(fmt), empty, consts, d0, array_at, struct.Struct(f"<{n}d"), n, shape, ratio,
+                     body_key)
+
+
+_LAYOUT_PATH = True  # tests switch it off to compare with the general path
+
+
+def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
+    """The model of a consensus message from src in the fixed layout that passes every rule, else None."""
+    sch = c.schedule
+    lay = c.nb_layouts.get(src)
+    if lay is None:
+        if not 0 <= src < c.n_agents:
+            return None
+        lay = c.nb_layouts[src] = _nb_layout(c.run, src, c.me, sch.consensus_phase,
+                                             sch.consensus_shape(c.n_objectives), sch.consensus_protocol == "ratio",
+                                             "y" if sch.consensus_phase == PHASE_ALG2 else "G")
+    n = len(data)
+    if n == lay.body.size:
+        v = lay.body.unpack_from(data)
+        body_parts = v[6:7] + v[7:8] if lay.ratio else v[6:7]
+        if (v[0], v[2], v[4]) + body_parts != lay.consts:
+            return None
+        if not all(map(math.isfinite, lay.array.unpack_from(data, lay.array_at))):
+            return None
+        arr = np.frombuffer(data, _F64, lay.count, lay.array_at).reshape(lay.shape).copy()
+        if lay.ratio:
+            sz = v[8]
+            if not 0.0 < sz < math.inf:
+                return None
+            body = {"sy": arr, "sz": sz}
+        else:
+            body = {lay.body_key: arr}
+    elif n == lay.empty.size:
+        v = lay.empty.unpack_from(data)
+        if (v[0], v[2], v[4], v[6]) != lay.consts[:3] + (lay.empty_d,):
+            return None
+        body = None
+    else:
+        return None
+    t, rnd, lag = v[1], v[3], v[5]
+    if not (1 <= t <= c.iterations and rnd < sch.consensus_rounds and 0.0 <= lag <= 3600.0):
+        return None  # (NaN fails the lag comparison)
+    return _model(NeighbourMsg, {"v": PROTOCOL_VERSION, "kind": "nb", "run": c.run, "src": src, "t": t,
+                                 "phase": sch.consensus_phase, "rnd": rnd, "lag": lag, "dst": c.me, "body": body})
+
+
+
 
 class Rejected(Exception):
     def __init__(self, reason: str, detail: str = ""):
@@ -458,10 +561,19 @@ class Rejected(Exception):
         self.reason = reason
 
 
-def decode(data: bytes, kind: str, ctx: Context) -> _Envelope:
-    """bytes -> validated message of `kind`, or raise Rejected(reason). Never raises anything else."""
+def decode(data: bytes, kind: str, ctx: Context, src: int | None = None) -> _Envelope:
+    """bytes -> validated message of `kind`, or raise Rejected(reason). Never raises anything else.
+
+    src: the sender the key names (an "nb" message in the fixed layout of that sender is read at its offsets)."""
     if len(data) > ctx.max_bytes:
         raise Rejected("oversized", f"{len(data)} bytes")
+    if src is not None and kind == "nb" and _LAYOUT_PATH:
+        try:
+            msg = _layout_nb(data, ctx, src)
+        except Exception:  # noqa: BLE001 - anything odd: the general path decides
+            msg = None
+        if msg is not None:
+            return msg
     try:
         obj = wire.unpack(data)
     except Exception as e:  # noqa: BLE001 - any decoding failure is a rejection
@@ -493,30 +605,30 @@ def decode(data: bytes, kind: str, ctx: Context) -> _Envelope:
 # ----------------------------------------------------------------------------- encoders
 def encode_nb(run: str, src: int, dst: int, t: int, phase: str, rnd: int, body: dict | None,
               lag: float = 0.0) -> bytes:
-    return wire.pack({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src, "t": t, "phase": phase,
-                      "rnd": rnd, "lag": float(lag), "dst": dst, "body": body})
+    return encode_nb_many(run, src, t, phase, rnd, {dst: body}, lag)[dst]
 
 
 def encode_nb_many(run: str, src: int, t: int, phase: str, rnd: int,
                    bodies: dict[int, dict | None], lag: float = 0.0) -> dict[int, bytes]:
-    """encode_nb for several destinations; a body object shared by several of them is packed once.
+    """One neighbour message per destination, in the fixed layout (see _NbLayout); a body object shared by several
+    destinations is packed once.
 
     A msgpack map is its entries one after the other, so the envelope is assembled from packed pieces (the part
-    that names the run and the sender packed once per process); the bytes are exactly those of encode_nb.
+    that names the run and the sender packed once per process).
     """
-    head = _NB_HEADS.get((run, src))
-    if head is None:
-        head = _packb({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src})[1:]
-        if len(_NB_HEADS) < 64:
-            _NB_HEADS[(run, src)] = head
-    # a fixarray of 8 is one header byte and then its elements: the 4 entries t, phase, rnd, lag
-    common = b"\x8a" + head + _packb(["t", t, "phase", phase, "rnd", rnd, "lag", float(lag)])[1:]
+    if not (0 <= t < 1 << 32 and 0 <= rnd < 1 << 32):
+        raise ValueError(f"t = {t}, rnd = {rnd}: outside the uint32 of the layout")
+    mid = _PHASE_PARTS.get(phase)
+    if mid is None:
+        mid = _PHASE_PARTS[phase] = (_pk("phase") + _pk(phase) + _pk("rnd") + b"\xce",
+                                    struct.Struct(f">I{len(_pk('phase') + _pk(phase) + _pk('rnd')) + 1}sI5sd"))
+    common = _nb_head(run, src) + mid[1].pack(t, mid[0], rnd, _LAG, float(lag))
     packed: dict[int, bytes] = {}
     out = {}
     for dst, body in bodies.items():
         b = packed.get(id(body))
         if b is None:
-            b = packed[id(body)] = wire.pack(body)
+            b = packed[id(body)] = _pack_body(body)
         d = _DSTS.get(dst)
         if d is None:
             d = _DST + wire.pack(dst) + _BODY
@@ -526,7 +638,36 @@ def encode_nb_many(run: str, src: int, t: int, phase: str, rnd: int,
     return out
 
 
+def _pack_body(body: dict | None) -> bytes:
+    """wire.pack(body), the same bytes; a ratio body {"sy": float64 array, "sz": float} without the general packer."""
+    if type(body) is dict and len(body) == 2:
+        sy, sz = body.get("sy"), body.get("sz")
+        if (type(sy) is np.ndarray and sy.dtype == _F64 and sy.ndim and sy.flags.c_contiguous
+                and isinstance(sz, float) and next(iter(body)) == "sy"):
+            return _RATIO_SY + wire.pack_array(sy) + _SZ.pack(_RATIO_SZ, sz)
+    return wire.pack(body)
+
+
+_RATIO_SY = b"\x82" + _pk("sy")
+_RATIO_SZ = _pk("sz") + b"\xcb"
+_SZ = struct.Struct(f">{len(_RATIO_SZ)}sd")
 _NB_HEADS: dict[tuple[str, int], bytes] = {}
+_PHASE_PARTS: dict[str, tuple[bytes, struct.Struct]] = {}
+_LAG = _pk("lag") + b"\xcb"
+
+
+def _nb_head(run: str, src: int) -> bytes:
+    """A neighbour message up to t's value: the map of 10 entries, v, kind, run, src, the key "t" and the uint32
+    marker (packed once per process and sender)."""
+    head = _NB_HEADS.get((run, src))
+    if head is None:
+        head = (b"\x8a" + _packb({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src})[1:] + _pk("t")
+                + b"\xce")
+        if len(_NB_HEADS) < 4096:
+            _NB_HEADS[(run, src)] = head
+    return head
+
+
 _DSTS: dict[int, bytes] = {}
 _DST = wire.pack("dst")
 _BODY = wire.pack("body")

@@ -35,6 +35,22 @@ def _array_ext(arr: np.ndarray) -> msgpack.ExtType:
     return msgpack.ExtType(_EXT_NDARRAY, head + raw)
 
 
+_PACKED_HEADS: dict[tuple, bytes] = {}  # (dtype.str, shape) -> the packed array's bytes before its raw bytes
+
+
+def pack_array(arr: np.ndarray) -> bytes:
+    """pack(arr) for a C-contiguous numeric array, the same bytes: the part before the raw bytes (ext header,
+    dtype, shape) packed once per (dtype, shape)."""
+    key = (arr.dtype.str, arr.shape)
+    head = _PACKED_HEADS.get(key)
+    if head is None:
+        full = pack(arr)
+        head = full[:len(full) - arr.nbytes]
+        if len(_PACKED_HEADS) < _MEMO_MAX:
+            _PACKED_HEADS[key] = head
+    return head + arr.tobytes()
+
+
 def _default(obj):
     if isinstance(obj, np.ndarray):
         arr = obj if obj.ndim and obj.flags.c_contiguous and type(obj) is np.ndarray else np.ascontiguousarray(obj)

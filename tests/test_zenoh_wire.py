@@ -206,6 +206,81 @@ def test_the_fast_path_of_decode_agrees_with_the_schemas(protocol, consensus):
     assert "relay/0" not in took
 
 
+@pytest.mark.parametrize("protocol,consensus", [("ratio", "algorithm2"), ("metropolis", "algorithm2"),
+                                                ("ratio", "gram")])
+def test_the_fixed_layout_path_agrees_with_the_general_path(protocol, consensus, monkeypatch):
+    """decode(..., src) reads a consensus message in encode_nb's fixed layout at its offsets: on valid messages, on
+    every border of the rules and on thousands of byte mutations it gives what msgpack + the dict checks or the
+    schema give (the same model, or the same rejection reason), and it takes every valid one."""
+    import random
+
+    cfg, env, ctx = _ctx({"env": {"n_agents": 4}, "params": {
+        "horizon": 3, "actor_episodes": 2, "critic_episodes": 2, "iterations": 5, "consensus_protocol": protocol,
+        "consensus": consensus}})
+    sch = ctx.schedule
+    phase, rounds = sch.consensus_phase, sch.consensus_rounds
+    good = _cons_body(cfg)
+    key = next(iter(good))
+
+    def with_value(v):
+        return {**good, key: np.full_like(good[key], v)}
+
+    msgs = {"valid": P.encode_nb(RUN, 0, 1, 2, phase, 3, good, 0.25),
+            "empty": P.encode_nb(RUN, 2, 1, 5, phase, 0, None)}
+    borders = [(t, r, lag) for t in (0, 1, 5, 6) for r in (0, rounds - 1, rounds) for lag in (0.0, 3600.0)]
+    borders += [(1, 0, lag) for lag in (-0.0, -1e-300, 3600.5, float("inf"), float("nan"))]
+    for k, (t, r, lag) in enumerate(borders):
+        msgs[f"border{k}"] = P.encode_nb(RUN, 0, 1, t, phase, r, good, lag)
+    for k, v in enumerate((float("inf"), -float("inf"), float("nan"), 1e308, -0.0)):
+        msgs[f"value{k}"] = P.encode_nb(RUN, 0, 1, 1, phase, 0, with_value(v))
+    if protocol == "ratio":
+        for k, sz in enumerate((0.0, -0.5, float("inf"), float("nan"), 5e-324, 1e308)):
+            msgs[f"sz{k}"] = P.encode_nb(RUN, 0, 1, 1, phase, 0, {**good, "sz": sz})
+    msgs["other_src"] = P.encode_nb(RUN, 2, 1, 1, phase, 0, good)  # on 0's key: the layout of 0 does not match
+    msgs["other_dst"] = P.encode_nb(RUN, 0, 3, 1, phase, 0, good)
+    msgs["other_run"] = P.encode_nb("another", 0, 1, 1, phase, 0, good)
+    msgs["relay_phase"] = P.encode_nb(RUN, 0, 1, 1, "relay", 0, None)
+    msgs["float32"] = P.encode_nb(RUN, 0, 1, 1, phase, 0, {**good, key: good[key].astype(np.float32)})
+    msgs["minimal_ints"] = wire.pack({**wire.unpack(msgs["valid"])})  # the same map, t and rnd packed shortest
+    rng = random.Random(5)
+    base = [msgs["valid"], msgs["empty"]]
+    for k in range(3000):
+        d = bytearray(rng.choice(base))
+        op = rng.random()
+        if op < 0.6:
+            for _ in range(rng.randint(1, 3)):
+                d[rng.randrange(len(d))] = rng.randrange(256)
+        elif op < 0.8:
+            del d[rng.randrange(len(d)):]
+        else:
+            d += bytes(rng.randrange(256) for _ in range(rng.randint(1, 9)))
+        msgs[f"mut{k}"] = bytes(d)
+    layout = P._layout_nb
+    took: list[str] = []
+    for name, data in msgs.items():
+        monkeypatch.setattr(P, "_LAYOUT_PATH", False)
+        try:
+            want = P.decode(data, "nb", ctx, 0 if name != "empty" else 2)
+        except P.Rejected as e:
+            want = e.reason
+        monkeypatch.setattr(P, "_LAYOUT_PATH", True)
+        monkeypatch.setattr(P, "_layout_nb", lambda d, c, s, name=name: (
+            took.append(name) if (m := layout(d, c, s)) is not None else None) or m)
+        try:
+            got = P.decode(data, "nb", ctx, 0 if name != "empty" else 2)
+        except P.Rejected as e:
+            got = e.reason
+        if isinstance(want, str) or isinstance(got, str):
+            assert got == want, name
+            continue
+        assert got.model_fields_set == want.model_fields_set, name
+        for f in type(want).model_fields:
+            assert wire.pack(getattr(got, f)) == wire.pack(getattr(want, f)), (name, f)
+    assert {"valid", "empty", "border9", "border13", "value3", "value4"} <= set(took)  # borders of t, rnd, lag; 1e308
+    assert not {"other_src", "other_dst", "other_run", "relay_phase", "float32", "minimal_ints"} & set(took)
+    assert len([n for n in took if n.startswith("mut")]) > 0  # mutations inside the array or a value stay valid
+
+
 def test_encode_nb_many_decodes_like_encode_nb():
     body = {"sy": np.arange(3.0), "sz": 0.5}
     many = P.encode_nb_many(RUN, 3, 2, "alg2", 7, {2: body, 4: body, 5: None})
