@@ -199,3 +199,71 @@ def test_faulty_links_pass_env_messages_and_follow_a_live_model_change():
     while len(got) < 2 and (item := b.recv(deadline)) is not None:
         got.append(item.data)
     assert got == [b"env", b"kept"]
+
+
+# ----------------------------------------------------------------------------- ZenohLinks' own receive path
+C = Endpoint(subscribe=("t/a/*", "t/b/*"), publish=(), liveliness="t/live/**")  # hot: t/a/*; t/b/* by callback
+
+
+def _zenoh_links(spec, me, other, first):
+    return ZenohLinks(_base([f"tcp/127.0.0.1:{me}"], [] if first else [f"tcp/127.0.0.1:{other}"]), spec)
+
+
+def test_zenoh_a_second_subscription_and_liveliness_wake_a_receiver_blocked_on_the_hot_channel():
+    """The receiver waits on Zenoh's channel of the first subscription; what the others (and liveliness) bring
+    arrives on callback threads, which must wake it long before its deadline."""
+    import threading
+
+    p, q = free_ports(2)
+    c = _zenoh_links(C, p, q, True)
+    senders = ZenohLinks(_base([f"tcp/127.0.0.1:{q}"], [f"tcp/127.0.0.1:{p}"]),
+                         Endpoint(subscribe=("t/none",), publish=("t/a/x", "t/b/x")))
+    try:
+        tok = senders.declare_token("t/live/s")
+        _until(c, lambda x: isinstance(x, LivelinessChange) and x.key == "t/live/s" and x.present)
+        for key, payload in (("t/b/x", b"side"), ("t/a/x", b"hot"), ("t/b/x", b"side2")):
+            timer = threading.Timer(0.2, senders.send, (key, payload))
+            start = time.monotonic()
+            timer.start()
+            item = c.recv(start + 20.0)
+            timer.join()
+            assert isinstance(item, Message) and item.data == payload
+            assert time.monotonic() - start < 10.0  # woken by the message, not by the deadline
+        timer = threading.Timer(0.2, tok.undeclare)
+        start = time.monotonic()
+        timer.start()
+        item = c.recv(start + 20.0)
+        timer.join()
+        assert isinstance(item, LivelinessChange) and item.key == "t/live/s" and not item.present
+        assert time.monotonic() - start < 10.0
+    finally:
+        senders.close()
+        c.close()
+
+
+def test_zenoh_every_deadline_is_kept_and_the_wake_key_never_surfaces():
+    """Many short deadlines in a row (as the adaptive rounds arm them), each kept by the alarm thread; a message
+    on the receiver's own wake key (here from a peer) is a wake-up, never an item."""
+    from agent_node.links import wake_key
+
+    p, q = free_ports(2)
+    c = _zenoh_links(C, p, q, True)
+    peer = ZenohLinks(_base([f"tcp/127.0.0.1:{q}"], [f"tcp/127.0.0.1:{p}"]),
+                      Endpoint(subscribe=("t/none",), publish=(wake_key("t/a/*"), "t/a/x")))
+    try:
+        tok = peer.declare_token("t/live/p")
+        _until(c, lambda x: isinstance(x, LivelinessChange) and x.key == "t/live/p" and x.present)
+        start = time.monotonic()
+        for k in range(40):
+            due = time.monotonic() + 0.005 * (1 + k % 3)
+            assert c.recv(due) is None
+            assert time.monotonic() >= due
+        assert time.monotonic() - start < 20.0  # each returned near its deadline (0.4 s of deadlines in all)
+        peer.send(wake_key("t/a/*"), b"")
+        peer.send("t/a/x", b"after")
+        got = _until(c, lambda x: isinstance(x, Message))
+        assert [x.data for x in got if isinstance(x, Message)] == [b"after"]
+        del tok
+    finally:
+        peer.close()
+        c.close()
