@@ -60,6 +60,9 @@ class EnvRestarted(Exception):
     """A restarted env server's token names an iteration this agent must redo (AgentHost rolls back)."""
 
 
+_EMPTY: dict = {}  # an empty slot (never written)
+
+
 def _never(t: int) -> bool:
     return False
 
@@ -236,40 +239,59 @@ class RoundScheduler:
                 c["bytes_sent"] += len(data)
 
     def round(self, req: NeighbourRequest) -> dict[int, dict]:
-        start = self.links.clock.now()
+        clock, t, nbs = self.links.clock, req.t, self.neighbours
+        start = clock.now()
         self._send(req)
-        pos = (req.t, PHASE_POSITION[req.phase], req.rnd)
+        pos = (t, PHASE_POSITION[req.phase], req.rnd)
         lockstep_deadline = None if self.adaptive else self.lockstep_deadline(start)  # slot k, then k + 1
         self.k += 1
-
-        def waiting() -> list[int]:
-            if self.restart_due(req.t):
-                return []  # a restarted env server redoes this iteration: stop waiting (raised below)
-            slot = self.nb_buf.get(pos)
-            return [j for j in self.neighbours if j not in slot and self.peers.takes_part(j, req.t)
-                    and not (self.adaptive and self.newest_from.get(j, ()) > pos)]
-
+        slots, newest, takes_part = self.nb_buf.slots, self.newest_from, self.peers.takes_part
         if self.adaptive:
-            while (missing := waiting()) and self.receiver.pump(start + max(self.timers[j].rto for j in missing)):
-                pass
+            # wait for every live neighbour whose message of pos is neither here nor known lost (a later one came),
+            # until the latest of their deadlines
+            timers, pump, restart_due = self.timers, self.receiver.pump, self.restart_due
+            while not restart_due(t):
+                slot = slots.get(pos, _EMPTY)
+                rto = -1.0
+                for j in nbs:
+                    if j not in slot and takes_part(j, t) and not newest.get(j, ()) > pos:
+                        r = timers[j].rto
+                        if r > rto:
+                            rto = r
+                if rto < 0.0 or not pump(start + rto):
+                    break
         else:
-            self.receiver.wait_until(lambda: not waiting(), lockstep_deadline)
-        if self.restart_due(req.t):
+            def complete() -> bool:
+                if self.restart_due(t):
+                    return True  # a restarted env server redoes this iteration: stop waiting (raised below)
+                slot = slots.get(pos, _EMPTY)
+                return all(j in slot or not takes_part(j, t) for j in nbs)
+
+            self.receiver.wait_until(complete, lockstep_deadline)
+        if self.restart_due(t):
             raise EnvRestarted
-        closed = self.links.clock.now()
+        closed = clock.now()
         self.waits.append(closed - start)
         slot = self.nb_buf.take(pos)
         out = {}
-        group = self._group(req.t, req.phase, req.rnd)
-        stamps = {j: self.arrived.pop((pos, j)) for j in self.neighbours if (pos, j) in self.arrived}
-        short = any(j not in slot and self.peers.takes_part(j, req.t) for j in self.neighbours)
-        self.lag = closed - max([start] + [at for at, _ in stamps.values()]) if short else 0.0
-        for j in self.neighbours:
+        group = self._group(t, req.phase, req.rnd)
+        arrived = self.arrived
+        stamps = {j: arrived.pop((pos, j)) for j in nbs if (pos, j) in arrived} if arrived else {}
+        short = False
+        last_at = start
+        for j in nbs:
+            if j not in slot and takes_part(j, t):
+                short = True
+            st = stamps.get(j)
+            if st is not None and st[0] > last_at:
+                last_at = st[0]
+        self.lag = closed - last_at if short else 0.0
+        for j in nbs:
             if self.adaptive:
-                if j in stamps:
-                    at, their_lag = stamps[j]
-                    self.timers[j].sample(at - start - their_lag)
-                elif self.peers.takes_part(j, req.t) and not self.newest_from.get(j, ()) > pos:
+                st = stamps.get(j)
+                if st is not None:
+                    self.timers[j].sample(st[0] - start - st[1])
+                elif takes_part(j, t) and not newest.get(j, ()) > pos:
                     self.timers[j].miss()  # silence, not a loss proven by a later message: back off
             body = slot.get(j)
             if body is None and j not in slot and group is not None:
@@ -283,11 +305,11 @@ class RoundScheduler:
                 self.used[j] = pos
             if body is not None:
                 out[j] = body
-        if len(slot) < len(self.neighbours):
+        if len(slot) < len(nbs):
             self.counters.add("round_deadline_misses")
-            self.counters.add("missing_messages", len(self.neighbours) - len(slot))
-        if len(self.arrived) > MAX_FUTURE_NB:  # arrival stamps of rounds that were skipped (a rejoin)
-            self.arrived = {k: v for k, v in self.arrived.items() if k[0] > pos}
+            self.counters.add("missing_messages", len(nbs) - len(slot))
+        if len(arrived) > MAX_FUTURE_NB:  # arrival stamps of rounds that were skipped (a rejoin)
+            self.arrived = {k: v for k, v in arrived.items() if k[0] > pos}
         return out
 
 

@@ -25,20 +25,19 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from .linkfaults import DelayedSender
 from .netconfig import open_session
 
 
 # ----------------------------------------------------------------------------- what travels
-@dataclass(frozen=True)
-class Message:
+class Message(NamedTuple):  # a tuple: made for every inbound message, ~2x cheaper than a frozen dataclass
     key: str
     data: bytes
 
 
-@dataclass(frozen=True)
-class LivelinessChange:
+class LivelinessChange(NamedTuple):
     key: str
     present: bool
 
@@ -423,33 +422,27 @@ class ZenohLinks(Links):
             self._session.close()
             raise
 
-    def _message(self, sample) -> Message | None:
-        key = str(sample.key_expr)
-        return None if key == self._wake_key else Message(key, sample.payload.to_bytes())
-
     def recv(self, deadline: float) -> Inbound | None:
-        side, hot, clock = self._side, self._hot, self.clock
+        side, hot, wake = self._side, self._hot, self._wake_key
         while True:
             if not side.empty():  # one consumer (this thread): not empty stays not empty
                 return side.get_nowait()
             sample = hot.try_recv()
-            if sample is not None:
-                if (m := self._message(sample)) is not None:
-                    return m
-                continue
-            if clock.now() >= deadline:
-                return None
-            self._blocked = True  # before the last look at the queue: a callback that queues after it wakes us
-            try:
-                if not side.empty():
-                    continue
-                self._alarm.arm(deadline)
-                sample = hot.recv()
-            finally:
-                self._blocked = False
-                self._alarm.disarm()
-            if (m := self._message(sample)) is not None:
-                return m
+            if sample is None:
+                if self.clock.now() >= deadline:
+                    return None
+                self._blocked = True  # before the last look at the queue: a callback that queues after it wakes us
+                try:
+                    if not side.empty():
+                        continue
+                    self._alarm.arm(deadline)
+                    sample = hot.recv()
+                finally:
+                    self._blocked = False
+                    self._alarm.disarm()
+            key = str(sample.key_expr)
+            if key != wake:
+                return Message(key, sample.payload.to_bytes())
 
     def send(self, key: str, data: bytes, route: Route | None = None) -> None:
         pub = self._pubs.get(key)
@@ -500,6 +493,9 @@ class FaultyLinks(Links):
             else:
                 self.delayed += 1
                 self.clock.call_at(now + delay, self.inner.send, key, data, route)
+
+    def __post_init__(self) -> None:
+        self.recv = self.inner.recv  # receiving is the inner one's: no wrapper call per message
 
     def recv(self, deadline: float) -> Inbound | None:
         return self.inner.recv(deadline)

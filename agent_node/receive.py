@@ -38,12 +38,14 @@ class Peers:
         # The views below are asked on every inbound message (whom a round or a step still waits for) but change
         # only with a liveliness change: memoised, and forgotten at every update.
         self._memo: dict = {}
+        self.version = 0  # counts the liveliness changes: a view computed at the same version still holds
 
     def update(self, change: LivelinessChange) -> P.LiveToken | None:
         tok = P.parse_live_key(change.key, self.run)
         if tok is None:
             return None
         self._memo.clear()
+        self.version += 1
         if change.present:
             self._present[tok] += 1
             if tok.state == "done":
@@ -132,9 +134,11 @@ class Receiver:
         if isinstance(item, LivelinessChange):
             self.peers.update(item)
         else:
-            self.counters.add("received")
+            self.counters.c["received"] += 1
             try:
-                kind = self._kind(item.key)
+                kind = self._kinds.get(item.key, _UNSEEN)
+                if kind is _UNSEEN:
+                    kind = self._kind(item.key)
                 handler = self.handlers.get(kind)
                 if handler is None:
                     raise P.Rejected("key", item.key[:80])

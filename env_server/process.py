@@ -130,11 +130,14 @@ class EnvServerHost:
         clock = self.links.clock
         idle_deadline = clock.now() + idle_s
         step_deadline = None
+        need, seen = set(), None  # _expected(t, h) at Peers.version `seen` (and the start barrier's state)
         while True:
-            need = self._expected(t, h)
-            if need and need <= set(self.acts.get(pos)):
+            if seen != (self.peers.version, self.ready_written):
+                need, seen = self._expected(t, h), (self.peers.version, self.ready_written)
+            slot = self.acts.get(pos)
+            if need and slot.keys() >= need:
                 break
-            if self.acts.get(pos) and step_deadline is None:
+            if slot and step_deadline is None:
                 step_deadline = clock.now() + step_s
             # a deadline this process slept through (SIGSTOP) starts its window again: the actions may be on the way
             if step_deadline is None:
