@@ -11,9 +11,7 @@ directed link to each graph neighbour. Protocol: docs/PROTOCOL.md; outputs: agen
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import time
 from pathlib import Path
 
 from . import protocol as P
@@ -22,7 +20,7 @@ from .config import UserError, build_graph_from_config
 from .links import MonotonicClock, ZenohLinks
 from .netconfig import RunFile, agent_session_config
 from .rundir import RunDir
-from .runtime import EXIT_CONFIG, ProcessFailure, run_process
+from .runtime import EXIT_CONFIG, ProcessFailure, run_process, run_profiled
 
 
 def add_agent_flags(p: argparse.ArgumentParser) -> None:
@@ -47,16 +45,7 @@ def run_agent(run_config: Path, agent: int, run_dir: Path | None = None) -> int:
         conf, dict_file = agent_session_config(net, agent, neighbours, files.agents)
         with ZenohLinks(conf, P.agent_endpoint(net.run_id, agent, neighbours), dict_file, net.express,
                         MonotonicClock()) as links:
-            host = AgentHost(run_file, agent, files.root, log, links)
-            prof_dir = os.environ.get("MOMARL_PROFILE_DIR")
-            if prof_dir:  # development aid: cProfile of this agent process
-                import cProfile
-
-                pr = cProfile.Profile(time.thread_time)
-                pr.runctx("host.run()", globals(), {"host": host})
-                pr.dump_stats(f"{prof_dir}/agent_{agent}.prof")
-            else:
-                host.run()
+            run_profiled(f"agent_{agent}", AgentHost(run_file, agent, files.root, log, links).run)
 
     return run_process(f"agent-{agent}", f"agent {agent}", run_config, body)
 

@@ -217,7 +217,7 @@ def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: b
     if upper is not None and x.size and (max(x.tobytes()) if x.dtype.kind == "u" and x.dtype.itemsize == 1
                                          else int(x.max())) >= upper:
         raise ValueError(f"{what} has values >= {upper}")
-    if upper is not None and x.size and np.issubdtype(x.dtype, np.signedinteger) and int(x.min()) < 0:
+    if upper is not None and x.size and x.dtype.kind == "i" and int(x.min()) < 0:
         raise ValueError(f"{what} has negative values")
     return x
 
@@ -673,24 +673,37 @@ _DST = wire.pack("dst")
 _BODY = wire.pack("body")
 
 
-def _ext(a: np.ndarray | None):
-    return None if a is None else wire._default(a)
-
-
 def _packb(flat: dict) -> bytes:
     """wire.pack for a map of plain values and ext-encoded arrays (no numpy left inside): the same bytes."""
     return msgpack.packb(flat, use_bin_type=True)
 
 
+# act and obs are assembled from packed pieces as encode_nb_many is (a map is its entries one after the other): the
+# bytes of wire.pack of the map {v, kind, run, src, t, h, a} / {v, kind, run, src, t, dst, h, s, r}
+_ENV_HEADS: dict[tuple[str, str, int], bytes] = {}
+_K_T, _K_H, _K_A, _K_DST, _K_S, _K_R = (_pk(k) for k in ("t", "h", "a", "dst", "s", "r"))
+
+
+def _env_head(kind: str, run: str, src: int, entries: int) -> bytes:
+    head = _ENV_HEADS.get((kind, run, src))
+    if head is None:
+        head = bytes([0x80 | entries]) + _packb({"v": PROTOCOL_VERSION, "kind": kind, "run": run, "src": src})[1:]
+        if len(_ENV_HEADS) < 4096:
+            _ENV_HEADS[(kind, run, src)] = head
+    return head
+
+
 def encode_act(run: str, src: int, t: int, h: int, actions: np.ndarray | None, n_actions: int) -> bytes:
-    a = None if actions is None else np.asarray(actions).astype(action_dtype(n_actions))
-    return _packb({"v": PROTOCOL_VERSION, "kind": "act", "run": run, "src": int(src), "t": int(t), "h": int(h),
-                   "a": _ext(a)})
+    a = _NIL if actions is None else wire.pack_array(np.asarray(actions).astype(action_dtype(n_actions)))
+    return _env_head("act", run, int(src), 7) + _K_T + _pk(int(t)) + _K_H + _pk(int(h)) + _K_A + a
 
 
 def encode_obs(run: str, dst: int, t: int, h: int, states: np.ndarray, rewards: np.ndarray | None,
                n_states: int) -> bytes:
-    s = np.asarray(states).astype(state_dtype(n_states))
-    r = None if rewards is None else np.asarray(rewards, dtype=np.float64)
-    return _packb({"v": PROTOCOL_VERSION, "kind": "obs", "run": run, "src": ENV_SENDER, "t": int(t),
-                   "dst": int(dst), "h": int(h), "s": _ext(s), "r": _ext(r)})
+    s = wire.pack_array(np.asarray(states).astype(state_dtype(n_states)))
+    r = _NIL if rewards is None else wire.pack_array(np.ascontiguousarray(rewards, dtype=np.float64))
+    return (_env_head("obs", run, ENV_SENDER, 9) + _K_T + _pk(int(t)) + _K_DST + _pk(int(dst)) + _K_H + _pk(int(h))
+            + _K_S + s + _K_R + r)
+
+
+_NIL = _pk(None)

@@ -9,6 +9,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -166,6 +167,22 @@ def run_process(log_name: str, label: str, run_config: Path, body) -> int:
     except Exception:
         log.exception("%s failed", label)
         return EXIT_ERROR
+
+
+def run_profiled(name: str, fn: Callable[[], None]) -> None:
+    """fn(); with MOMARL_PROFILE_DIR set (a development aid), under cProfile (CPU time of this thread), the stats
+    written to that folder as <name>.prof."""
+    prof_dir = os.environ.get("MOMARL_PROFILE_DIR")
+    if not prof_dir:
+        fn()
+        return
+    import cProfile
+
+    pr = cProfile.Profile(time.thread_time)
+    try:
+        pr.runcall(fn)
+    finally:
+        pr.dump_stats(f"{prof_dir}/{name}.prof")
 
 
 def percentile_sorted(s: np.ndarray, q: float) -> float:

@@ -39,7 +39,7 @@ _PACKED_HEADS: dict[tuple, bytes] = {}  # (dtype.str, shape) -> the packed array
 
 
 def pack_array(arr: np.ndarray) -> bytes:
-    """pack(arr) for a C-contiguous numeric array, the same bytes: the part before the raw bytes (ext header,
+    """pack(arr) for a numeric array, the same bytes (the raw bytes in C order): the part before them (ext header,
     dtype, shape) packed once per (dtype, shape)."""
     key = (arr.dtype.str, arr.shape)
     head = _PACKED_HEADS.get(key)

@@ -39,6 +39,7 @@ from agent_node.runtime import (
     RoundBuffer,
     rejected_view,
     run_process,
+    run_profiled,
 )
 
 from .factory import build_env, env_spec_of, make_env_server
@@ -305,7 +306,7 @@ def run_env_server(run_config: Path, run_dir: Path | None = None) -> int:
         conf, dict_file = env_session_config(net, files.root)
         with ZenohLinks(conf, P.env_endpoint(net.run_id, run_file.cfg.env.n_agents), dict_file, net.express,
                         MonotonicClock()) as links:
-            EnvServerHost(run_file, files.root, log, links).run()
+            run_profiled("env_server", EnvServerHost(run_file, files.root, log, links).run)
 
     return run_process("env-server", "env-server", run_config, body)
 

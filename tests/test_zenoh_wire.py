@@ -281,6 +281,25 @@ def test_the_fixed_layout_path_agrees_with_the_general_path(protocol, consensus,
     assert len([n for n in took if n.startswith("mut")]) > 0  # mutations inside the array or a value stay valid
 
 
+def test_act_and_obs_encoders_give_the_bytes_of_packing_the_map():
+    """encode_act / encode_obs assemble packed pieces; the bytes are those of wire.pack of the whole map."""
+    rng = np.random.default_rng(0)
+    for n_states, n_actions in ((5, 4), (300, 300)):
+        for t, h, src in ((1, -1, 0), (300, 19, 7), (70000, 5, 130)):
+            a = rng.integers(0, n_actions, 20)
+            s = rng.integers(0, n_states, (20, 3))[:, 1]  # a strided column, as the env server's reply slices it
+            r = rng.normal(size=(20, 3, 3))[:, 1]
+            for acts in (a, None):
+                want = wire.pack({"v": 1, "kind": "act", "run": RUN, "src": src, "t": t, "h": h,
+                                  "a": None if acts is None else acts.astype(P.action_dtype(n_actions))})
+                assert P.encode_act(RUN, src, t, h, acts, n_actions) == want
+            for rew in (r, None):
+                want = wire.pack({"v": 1, "kind": "obs", "run": RUN, "src": P.ENV_SENDER, "t": t, "dst": src, "h": h,
+                                  "s": s.astype(P.state_dtype(n_states)),
+                                  "r": None if rew is None else np.asarray(rew, dtype=np.float64)})
+                assert P.encode_obs(RUN, src, t, h, s, rew, n_states) == want
+
+
 def test_encode_nb_many_decodes_like_encode_nb():
     body = {"sy": np.arange(3.0), "sz": 0.5}
     many = P.encode_nb_many(RUN, 3, 2, "alg2", 7, {2: body, 4: body, 5: None})
