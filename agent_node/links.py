@@ -45,8 +45,7 @@ class LivelinessChange(NamedTuple):
 Inbound = Message | LivelinessChange
 
 
-@dataclass(frozen=True)
-class Route:
+class Route(NamedTuple):  # made for every agent-to-agent send
     """Where an agent-to-agent message belongs in the schedule: what the fault model decides its fate by."""
 
     src: int
