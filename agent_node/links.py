@@ -309,44 +309,50 @@ INF = float("inf")
 
 
 class _Alarm:
-    """Calls fire() once `due` has passed while armed, on one daemon thread. Re-arming for a later time does not
-    wake the thread (it wakes at the earlier time, sees the later one and sleeps on), so a receiver that arms a
-    deadline per message costs this thread a wake-up per deadline period, not per message."""
+    """Calls fire() once the armed time has passed, once per arming, on one daemon thread. Re-arming for a later time
+    does not wake the thread (it wakes at the earlier time, sees the later one and sleeps on), so a receiver that
+    arms a deadline per message costs this thread a wake-up per deadline period, not per message.
+
+    Every arm() is a new arming, even for the same time: fire() may have found the receiver not (yet) blocked, and
+    the receiver that then blocks for that same time must still be woken."""
 
     def __init__(self, fire: Callable[[], None]):
         self._fire = fire
         self._cv = threading.Condition()
-        self._due = INF
+        self._n = 0
+        self._armed = (INF, 0)  # (due, arming number): one attribute, so one store replaces both (atomic)
         self._sleep_until = INF
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="links-alarm", daemon=True)
         self._thread.start()
 
     def arm(self, due: float) -> None:
-        self._due = due  # one attribute store: atomic under the GIL
-        if due < self._sleep_until:  # the thread sleeps past it: wake it (it re-reads _due under the lock)
+        self._n += 1
+        self._armed = (due, self._n)
+        if due < self._sleep_until:  # the thread sleeps past it: wake it (it re-reads _armed under the lock)
             with self._cv:
                 self._cv.notify()
 
     def disarm(self) -> None:
-        self._due = INF  # no notify: the thread finds out when it next wakes
+        self._armed = (INF, self._n)  # no notify: the thread finds out when it next wakes
 
     def _run(self) -> None:
-        fired = None  # the due fire() was called for: not again
+        fired = None  # the arming fire() was called for: not again
         with self._cv:
             while not self._closed:
-                due = self._due
-                until = INF if due == fired else due
+                armed = self._armed
+                due, n = armed
+                until = INF if n == fired else due
                 self._sleep_until = until
-                if self._due != due:  # armed again meanwhile: arm() may have seen the old _sleep_until
+                if self._armed is not armed:  # armed again meanwhile: arm() may have seen the old _sleep_until
                     continue
                 now = time.monotonic()
                 if until <= now:
-                    fired = due
+                    fired = n
                     self._fire()
                     continue
                 self._cv.wait(None if until == INF else until - now)
-                self._sleep_until = -INF  # awake: arm() need not notify, this loop re-reads _due
+                self._sleep_until = -INF  # awake: arm() need not notify, this loop re-reads _armed
 
     def close(self) -> None:
         with self._cv:

@@ -267,3 +267,28 @@ def test_zenoh_every_deadline_is_kept_and_the_wake_key_never_surfaces():
     finally:
         peer.close()
         c.close()
+
+
+def test_alarm_fires_once_per_arming_also_for_the_same_time_again():
+    """A fire() that found the receiver not blocked yet is no wake-up: the receiver that then arms the same
+    deadline again and blocks must be woken too (a lost wake-up would leave it waiting for the next message)."""
+    from agent_node.links import _Alarm
+
+    fired: list[float] = []
+    alarm = _Alarm(lambda: fired.append(time.monotonic()))
+    try:
+        due = time.monotonic() + 0.05
+        for k in (1, 2, 3):
+            alarm.arm(due)  # the same time each arming: once in the past, still one fire per arming
+            limit = time.monotonic() + 5.0
+            while len(fired) < k and time.monotonic() < limit:
+                time.sleep(0.005)
+            assert len(fired) == k and fired[-1] >= due
+        alarm.arm(time.monotonic() + 0.05)
+        alarm.disarm()  # disarmed before its time: no fire
+        later = time.monotonic() + 10.0
+        alarm.arm(later)  # and a later arming does not fire early
+        time.sleep(0.2)
+        assert len(fired) == 3
+    finally:
+        alarm.close()
