@@ -449,6 +449,8 @@ class ZenohLinks(Links):
             key = str(sample.key_expr)
             if key != wake:
                 return Message(key, sample.payload.to_bytes())
+            if self.clock.now() >= deadline:  # a wake-up: the deadline holds even under a flood of them
+                return None
 
     def send(self, key: str, data: bytes, route: Route | None = None) -> None:
         pub = self._pubs.get(key)

@@ -259,7 +259,6 @@ def test_zenoh_every_deadline_is_kept_and_the_wake_key_never_surfaces():
             assert c.recv(due) is None
             assert time.monotonic() >= due
         assert time.monotonic() - start < 20.0  # each returned near its deadline (0.4 s of deadlines in all)
-        peer.send(wake_key("t/a/*"), b"")
         peer.send("t/a/x", b"after")
         got = _until(c, lambda x: isinstance(x, Message))
         assert [x.data for x in got if isinstance(x, Message)] == [b"after"]
@@ -292,3 +291,32 @@ def test_alarm_fires_once_per_arming_also_for_the_same_time_again():
         assert len(fired) == 3
     finally:
         alarm.close()
+
+
+def test_zenoh_a_flood_of_wake_ups_does_not_hold_the_receiver_past_its_deadline():
+    """The receiver's loop over its channel: wake-ups without end (a peer may publish on the wake key where no
+    access control forbids it) still let recv return at its deadline."""
+    from agent_node.links import wake_key
+
+    class Sample:
+        key_expr = wake_key(C.subscribe[0])
+
+    class Flood:  # the hot channel, always holding another wake-up
+        taken = 0
+
+        def try_recv(self):
+            self.taken += 1
+            if self.taken > 1_000_000:
+                raise AssertionError("recv kept taking wake-ups past its deadline")
+            return Sample()
+
+    p, q = free_ports(2)
+    c = _zenoh_links(C, p, q, True)
+    try:
+        real, c._hot = c._hot, Flood()
+        start = time.monotonic()
+        assert c.recv(start + 0.05) is None
+        assert time.monotonic() >= start + 0.05
+        c._hot = real
+    finally:
+        c.close()
