@@ -474,7 +474,7 @@ class _NbLayout:
     consts: tuple[bytes, ...]  # A, B, C, D[, E]
     empty_d: bytes  # D0
     array_at: int  # offset of the array's raw bytes in a message with a body
-    array: struct.Struct  # its values (little-endian float64, as the ext array's dtype "<f8" says)
+    array: struct.Struct  # its values, native float64 (the layout is that of a native float64 array, as decoded)
     count: int
     shape: tuple[int, ...]
     ratio: bool
@@ -506,7 +506,7 @@ def _nb_layout(run: str, src: int, dst: int, phase: str, shape: tuple[int, ...],
     d0 = d_common + b"\xc0"
     empty = struct.Struct(f">{len(a)}sI{len(b)}sI{len(c)}sd{len(d0)}s")
     array_at = len(a) + 4 + len(b) + 4 + len(c) + 8 + len(d)
-    return _NbLayout(struct.Struct(fmt), empty, consts, d0, array_at, struct.Struct(f"<{n}d"), n, shape, ratio,
+    return _NbLayout(struct.Struct(fmt), empty, consts, d0, array_at, struct.Struct(f"={n}d"), n, shape, ratio,
                      body_key)
 
 
