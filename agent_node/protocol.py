@@ -460,9 +460,9 @@ _FAST = {"nb": _fast_nb, "act": _fast_act, "obs": _fast_obs}
 # sender's consensus messages (run, sender, receiver, phase and body shape fixed) takes t, rnd, lag, the array and sz
 # at their offsets in one struct call, compares the constant bytes between them, and checks the rules on the values
 # (the same rules as _fast_nb). Anything else (another layout, a relay round, a value outside a rule) goes the
-# general way: msgpack, then _fast_nb or the schema, which gives the rejection reason. Measured hot (N = 10 default
-# setting, one 142-byte message): decode 13.6 -> see docs/BENCHMARKS.md.
-_TIME_FIELDS = struct.Struct(">I")
+# general way: msgpack, then _fast_nb or the schema, which gives the rejection reason. Measured hot, one consensus
+# message of the default setting (150 bytes): decode 13.6 -> 6.9 us (docs/BENCHMARKS.md, "Fault-free per-message
+# cost").
 
 
 @dataclass(frozen=True)
