@@ -184,7 +184,7 @@ class EnvServerHost:
             self.counters.add("bytes_sent", len(data))
 
     def _iteration(self, t: int) -> dict:
-        start = time.perf_counter()
+        start, cpu0, main0 = time.perf_counter(), time.process_time(), time.thread_time()
         self._collect(t, -1)
         self._started(t)
         states = self.core.begin(t)
@@ -203,6 +203,8 @@ class EnvServerHost:
         return {
             "t": t, "j_mean": ret.j_mean.tolist(), "j_se": ret.j_se.tolist(), "samples": int(ret.env_steps),
             "env_wall_time": time.perf_counter() - start,
+            "cpu_s": time.process_time() - cpu0,  # this process, all threads (Zenoh's included)
+            "main_thread_cpu_s": time.thread_time() - main0,
             "begin_epoch": begin_epoch, "first_step_epoch": first_step_epoch,
             "messages_sent": d.get("messages_sent", 0), "bytes_sent": d.get("bytes_sent", 0),
             "received": d.get("received", 0), "rejected": rejected_view(d),
