@@ -157,7 +157,9 @@ def _cli_run(tree: Path, out: Path, name: str, command: str, iterations: int, *e
 def _launched_row(d: Path, n: int) -> dict:
     m = _lines(d / "metrics.jsonl")
     reps = [r for i in range(n) for r in _lines(d / "agents" / f"agent_{i}.jsonl") if r["t"] > 1]
+    env = [r for r in _lines(d / "env_metrics.jsonl") if r["t"] > 1 and "cpu_s" in r]  # (not in older code)
     return {"s_per_it": statistics.median(r["wall_time"] for r in m[1:] or m),
+            "env_cpu_per_step": statistics.median(r["cpu_s"] for r in env) / STEPS_PER_ITERATION if env else None,
             "cpu_per_agent_it": statistics.median(r["cpu_s"] for r in reps),
             "main_cpu_per_agent_it": statistics.median(r["main_thread_cpu_s"] for r in reps),
             "env_step_p50": statistics.median(r["env_rtt_s"]["p50"] for r in reps),
@@ -235,21 +237,23 @@ def render_per_message(data: dict) -> str:
             what = f"launched, {sched}" + (f", {p:.0%} drop" if p else "") + (f" ({c})" if len(codes) > 1 else "")
             x_floor = med(r["s_per_it"] / it_floor_of[r["repeat"]] for r in rs)  # against the same repeat's floor
             x_step = med(r["env_step_p50"] / env_of[r["repeat"]] for r in rs)
+            env_cpu = [r["env_cpu_per_step"] for r in rs if r.get("env_cpu_per_step") is not None]
             rows.append([what,
                          f"{s:.3f} [" + " ".join(f"{r['s_per_it']:.2f}" for r in rs) + "]",
                          f"{x_floor:.2f}x", f"{s / train[c]:.1f}x", f"{step * 1e3:.2f}", f"{x_step:.1f}x",
+                         f"{med(env_cpu) * 1e3:.2f}" if env_cpu else "",
                          f"{med(r['cpu_per_agent_it'] for r in rs):.3f}",
                          f"{med(r['main_cpu_per_agent_it'] for r in rs):.3f}"])
     for c in codes:
         rows.append(["in-process `momarl train`" + (f" ({c})" if len(codes) > 1 else ""),
                      f"{train[c]:.3f} [" + " ".join(f"{t['s_per_it']:.2f}" for t in data["trains"] if t["code"] == c)
-                     + "]", f"{train[c] / it_floor:.2f}x", "1.0x", "", "", "", ""])
+                     + "]", f"{train[c] / it_floor:.2f}x", "1.0x", "", "", "", "", ""])
     rows.append([f"floor: {rounds:.0f} bare ring rounds ({ring * 1e3:.2f} ms) + {STEPS_PER_ITERATION} bare env steps "
                  f"({env * 1e3:.2f} ms)", f"{it_floor:.3f} [" + " ".join(f"{it_floor_of[f['repeat']]:.2f}" for f in fl)
                  + "]", "1.00x", "", f"{env * 1e3:.2f} [" + " ".join(f"{f['env_step_s'] * 1e3:.2f}" for f in fl) + "]",
-                 "1.0x", "", ""])
+                 "1.0x", "", "", ""])
     out.append(md_table(["what", "s / iteration", "x floor", "x train", "env step p50 [ms]", "x bare env step",
-                         "CPU / agent / iteration [s]", "of it main thread [s]"], rows))
+                         "env server CPU / step [ms]", "CPU / agent / iteration [s]", "of it main thread [s]"], rows))
     return "\n".join(out)
 
 
