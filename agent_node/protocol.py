@@ -481,26 +481,26 @@ class _NbLayout:
     body_key: str
 
 
-def _pk(x) -> bytes:
+def _packb(x) -> bytes:
+    """wire.pack for plain values and ext-encoded arrays (no numpy left inside): the same bytes."""
     return msgpack.packb(x, use_bin_type=True)
 
 
 def _nb_layout(run: str, src: int, dst: int, phase: str, shape: tuple[int, ...], ratio: bool,
                body_key: str) -> _NbLayout:
-    a = _nb_head(run, src)
-    b = _pk("phase") + _pk(phase) + _pk("rnd") + b"\xce"
-    c = _pk("lag") + b"\xcb"
+    # the encoder's own pieces (encode_nb_many, _pack_body), so the two cannot drift apart
+    a, b, c = _nb_head(run, src), _phase_part(phase)[0], _LAG
     n = int(np.prod(shape))
-    zeros = wire.pack(np.zeros(shape))
+    zeros = wire.pack_array(np.zeros(shape))
     ext_head = zeros[:len(zeros) - 8 * n]
-    d_common = _pk("dst") + _pk(dst) + _pk("body")
+    d_common = _dst_part(dst)
     if ratio:
-        d = d_common + b"\x82" + _pk("sy") + ext_head
-        e = _pk("sz") + b"\xcb"
+        d = d_common + _RATIO_SY + ext_head
+        e = _RATIO_SZ
         fmt = f">{len(a)}sI{len(b)}sI{len(c)}sd{len(d)}s{8 * n}x{len(e)}sd"
         consts = (a, b, c, d, e)
     else:
-        d = d_common + b"\x81" + _pk(body_key) + ext_head
+        d = d_common + b"\x81" + _packb(body_key) + ext_head
         fmt = f">{len(a)}sI{len(b)}sI{len(c)}sd{len(d)}s{8 * n}x"
         consts = (a, b, c, d)
     d0 = d_common + b"\xc0"
@@ -551,8 +551,6 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
         return None  # (NaN fails the lag comparison)
     return _model(NeighbourMsg, {"v": PROTOCOL_VERSION, "kind": "nb", "run": c.run, "src": src, "t": t,
                                  "phase": sch.consensus_phase, "rnd": rnd, "lag": lag, "dst": c.me, "body": body})
-
-
 
 
 class Rejected(Exception):
@@ -618,24 +616,36 @@ def encode_nb_many(run: str, src: int, t: int, phase: str, rnd: int,
     """
     if not (0 <= t < 1 << 32 and 0 <= rnd < 1 << 32):
         raise ValueError(f"t = {t}, rnd = {rnd}: outside the uint32 of the layout")
-    mid = _PHASE_PARTS.get(phase)
-    if mid is None:
-        mid = _PHASE_PARTS[phase] = (_pk("phase") + _pk(phase) + _pk("rnd") + b"\xce",
-                                    struct.Struct(f">I{len(_pk('phase') + _pk(phase) + _pk('rnd')) + 1}sI5sd"))
-    common = _nb_head(run, src) + mid[1].pack(t, mid[0], rnd, _LAG, float(lag))
+    mid, fields = _phase_part(phase)
+    common = _nb_head(run, src) + fields.pack(t, mid, rnd, _LAG, float(lag))
     packed: dict[int, bytes] = {}
     out = {}
     for dst, body in bodies.items():
         b = packed.get(id(body))
         if b is None:
             b = packed[id(body)] = _pack_body(body)
-        d = _DSTS.get(dst)
-        if d is None:
-            d = _DST + wire.pack(dst) + _BODY
-            if len(_DSTS) < 4096:
-                _DSTS[dst] = d
-        out[dst] = common + d + b
+        out[dst] = common + _dst_part(dst) + b
     return out
+
+
+def _phase_part(phase: str) -> tuple[bytes, struct.Struct]:
+    """The bytes between t's and rnd's values ("phase", its name, "rnd", the uint32 marker), and the struct that
+    packs t, them, rnd, the "lag" key with its float64 marker, and lag."""
+    part = _PHASE_PARTS.get(phase)
+    if part is None:
+        mid = _packb("phase") + _packb(phase) + _packb("rnd") + b"\xce"
+        part = _PHASE_PARTS[phase] = (mid, struct.Struct(f">I{len(mid)}sI{len(_LAG)}sd"))
+    return part
+
+
+def _dst_part(dst: int) -> bytes:
+    """The entry dst and the key "body" (once per destination)."""
+    d = _DSTS.get(dst)
+    if d is None:
+        d = _DST + wire.pack(dst) + _BODY
+        if len(_DSTS) < 4096:
+            _DSTS[dst] = d
+    return d
 
 
 def _pack_body(body: dict | None) -> bytes:
@@ -648,12 +658,12 @@ def _pack_body(body: dict | None) -> bytes:
     return wire.pack(body)
 
 
-_RATIO_SY = b"\x82" + _pk("sy")
-_RATIO_SZ = _pk("sz") + b"\xcb"
+_RATIO_SY = b"\x82" + _packb("sy")
+_RATIO_SZ = _packb("sz") + b"\xcb"
 _SZ = struct.Struct(f">{len(_RATIO_SZ)}sd")
 _NB_HEADS: dict[tuple[str, int], bytes] = {}
 _PHASE_PARTS: dict[str, tuple[bytes, struct.Struct]] = {}
-_LAG = _pk("lag") + b"\xcb"
+_LAG = _packb("lag") + b"\xcb"
 
 
 def _nb_head(run: str, src: int) -> bytes:
@@ -661,7 +671,7 @@ def _nb_head(run: str, src: int) -> bytes:
     marker (packed once per process and sender)."""
     head = _NB_HEADS.get((run, src))
     if head is None:
-        head = (b"\x8a" + _packb({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src})[1:] + _pk("t")
+        head = (b"\x8a" + _packb({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src})[1:] + _packb("t")
                 + b"\xce")
         if len(_NB_HEADS) < 4096:
             _NB_HEADS[(run, src)] = head
@@ -673,15 +683,10 @@ _DST = wire.pack("dst")
 _BODY = wire.pack("body")
 
 
-def _packb(flat: dict) -> bytes:
-    """wire.pack for a map of plain values and ext-encoded arrays (no numpy left inside): the same bytes."""
-    return msgpack.packb(flat, use_bin_type=True)
-
-
 # act and obs are assembled from packed pieces as encode_nb_many is (a map is its entries one after the other): the
 # bytes of wire.pack of the map {v, kind, run, src, t, h, a} / {v, kind, run, src, t, dst, h, s, r}
 _ENV_HEADS: dict[tuple[str, str, int], bytes] = {}
-_K_T, _K_H, _K_A, _K_DST, _K_S, _K_R = (_pk(k) for k in ("t", "h", "a", "dst", "s", "r"))
+_K_T, _K_H, _K_A, _K_DST, _K_S, _K_R = (_packb(k) for k in ("t", "h", "a", "dst", "s", "r"))
 
 
 def _env_head(kind: str, run: str, src: int, entries: int) -> bytes:
@@ -695,15 +700,15 @@ def _env_head(kind: str, run: str, src: int, entries: int) -> bytes:
 
 def encode_act(run: str, src: int, t: int, h: int, actions: np.ndarray | None, n_actions: int) -> bytes:
     a = _NIL if actions is None else wire.pack_array(np.asarray(actions).astype(action_dtype(n_actions)))
-    return _env_head("act", run, int(src), 7) + _K_T + _pk(int(t)) + _K_H + _pk(int(h)) + _K_A + a
+    return _env_head("act", run, int(src), 7) + _K_T + _packb(int(t)) + _K_H + _packb(int(h)) + _K_A + a
 
 
 def encode_obs(run: str, dst: int, t: int, h: int, states: np.ndarray, rewards: np.ndarray | None,
                n_states: int) -> bytes:
     s = wire.pack_array(np.asarray(states).astype(state_dtype(n_states)))
     r = _NIL if rewards is None else wire.pack_array(np.ascontiguousarray(rewards, dtype=np.float64))
-    return (_env_head("obs", run, ENV_SENDER, 9) + _K_T + _pk(int(t)) + _K_DST + _pk(int(dst)) + _K_H + _pk(int(h))
-            + _K_S + s + _K_R + r)
+    return (_env_head("obs", run, ENV_SENDER, 9) + _K_T + _packb(int(t)) + _K_DST + _packb(int(dst)) + _K_H
+            + _packb(int(h)) + _K_S + s + _K_R + r)
 
 
-_NIL = _pk(None)
+_NIL = _packb(None)
