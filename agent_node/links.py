@@ -374,12 +374,11 @@ class ZenohLinks(Links):
     hot key cannot starve them. The channel is a ring of HOT_CAPACITY: a receiver that falls that far behind loses
     the oldest (as on a lossy link) instead of stalling Zenoh's network thread and every other link with it.
 
-    Measured against the design before it (every message through a callback and a queue, two hand-offs): a variant
-    of the floor tool's bare ring round with this receive path took 0.73-0.82 ms against 0.77-1.14 ms, CPU per
-    process and round 141-158 us against 149-192 us (N = 10, 2 cores); launched runs: docs/BENCHMARKS.md, "Fault-free
-    per-message cost". Running the callbacks on the network thread itself (`Callback(indirect=False)`) was measured
-    slower (CPU per agent and iteration 0.23 s against 0.19 s): the network thread, the only Zenoh worker
-    (runtime.COMPACT_ZENOH_RUNTIME), then waits for the GIL whenever the main thread runs Python.
+    Measured against the design before it (every message through a callback and a queue, two hand-offs) in launched
+    runs: docs/BENCHMARKS.md, "Fault-free per-message cost". Running the callbacks on the network thread itself
+    (`Callback(indirect=False)`) was measured slower (CPU per agent and iteration 0.23 s against 0.19 s): the
+    network thread, the only Zenoh worker (runtime.COMPACT_ZENOH_RUNTIME), then waits for the GIL whenever the main
+    thread runs Python.
 
     Deadlines are real time (`clock` must be a real clock; it also runs FaultyLinks' delayed copies)."""
 

@@ -461,8 +461,7 @@ _FAST = {"nb": _fast_nb, "act": _fast_act, "obs": _fast_obs}
 # at their offsets in one struct call, compares the constant bytes between them, and checks the rules on the values
 # (the same rules as _fast_nb). Anything else (another layout, a relay round, a value outside a rule) goes the
 # general way: msgpack, then _fast_nb or the schema, which gives the rejection reason. Measured hot, one consensus
-# message of the default setting (150 bytes): decode 13.6 -> 6.9 us (docs/BENCHMARKS.md, "Fault-free per-message
-# cost").
+# message of the default setting (150 bytes): 6.0 us against 11.9 us on the general path (benchmarks/bench_codec.py).
 
 
 @dataclass(frozen=True)
