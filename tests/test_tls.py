@@ -43,7 +43,7 @@ TOOL = Path(__file__).resolve().parent / "tls_intruder.py"
 # rounds that wait for every neighbour (theta == train), where the runtime offers another schedule
 LOCKSTEP = ["--round-schedule", "lockstep"] if "round_schedule" in Deadlines.model_fields else []
 PARAMS = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_rounds": 4, "k_lambda": 2,
-          "iterations": 250}
+          "iterations": 600}
 
 
 def run_intruder(args: list[str], timeout: float = 40) -> dict:
