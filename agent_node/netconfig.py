@@ -24,8 +24,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from coordinator_free.agent import EnvSpec
 
-from .config import RunConfig, UserError, format_validation_error
+from .config import RunConfig, UserError, build_graph_from_config, format_validation_error
 from .rundir import atomic_write
+from .sizes import largest_message_bound
 from .tls import CA_FILE, cert_file, endpoint_host, generate_run_pki, key_file
 
 ENV_PRINCIPAL = "env"
@@ -163,6 +164,11 @@ class NetworkConfig(BaseModel):
     """Receivers drop larger messages before decoding; None: a bound derived from the run's sizes."""
     express: bool = True
     """Send every message at once (Zenoh express) instead of batching; lowers latency."""
+    lowlatency: bool | None = None
+    """Zenoh's low-latency transport (QoS off): less CPU and latency per message (docs/BENCHMARKS.md). It does not
+    fragment, and a message too large for one batch closes its link, so it is refused for a run whose largest
+    message can exceed LOWLATENCY_MAX_BYTES. None: on exactly when the run's messages fit (read_run_config
+    decides; a session built from an undecided config does not use it)."""
 
     @field_validator("run_id")
     @classmethod
@@ -345,12 +351,25 @@ def read_run_config(path: Path) -> RunFile:
         raise UserError(f"{path}: network.agents lists {len(net.agents)} endpoints for {cfg.env.n_agents} agents")
     if spec.n_agents != cfg.env.n_agents:
         raise UserError(f"{path}: env_spec.n_agents = {spec.n_agents} but env.n_agents = {cfg.env.n_agents}")
+    largest = largest_message_bound(cfg.params, spec, build_graph_from_config(cfg.env))
+    if net.lowlatency is None:
+        net = net.model_copy(update={"lowlatency": largest <= LOWLATENCY_MAX_BYTES})
+    elif net.lowlatency and largest > LOWLATENCY_MAX_BYTES:
+        raise UserError(f"{path}: network.lowlatency is true, but this run's messages can reach {largest} bytes and "
+                        f"Zenoh's low-latency transport (no fragmentation) is used only up to {LOWLATENCY_MAX_BYTES}; "
+                        "set it to null or false")
     return RunFile(cfg, net, spec)
 
 
 # ----------------------------------------------------------------------------- Zenoh session configs
-def _base(listen: list[str], connect: list[str]) -> dict:
-    return {
+# Zenoh's low-latency transport does not fragment. Measured with eclipse-zenoh 1.10.2 on tcp/: messages up to 45 KB
+# arrive, one of 49.5 KB or more closes the link (the peers then lose each other). The margin below that is
+# deliberate; tests/test_zenoh_wire.py sends a message of this size over such a link.
+LOWLATENCY_MAX_BYTES = 32 * 1024
+
+
+def _base(listen: list[str], connect: list[str], lowlatency: bool = False) -> dict:
+    conf = {
         "mode": "peer",
         # No discovery at all: a process talks only to the endpoints it is told to connect to.
         "scouting": {"delay": 0, "multicast": {"enabled": False}, "gossip": {"enabled": False}},
@@ -365,6 +384,9 @@ def _base(listen: list[str], connect: list[str]) -> dict:
             "shared_memory": {"enabled": False},
         },
     }
+    if lowlatency:  # both ends of a link must ask for it; a link to a session without it uses the usual transport
+        conf["transport"]["unicast"] = {"lowlatency": True, "qos": {"enabled": False}}
+    return conf
 
 
 def _auth_section(net: NetworkConfig, me: str, allowed: list[str], dictionary_dir: Path) -> dict:
@@ -505,7 +527,7 @@ def agent_session_config(net: NetworkConfig, i: int, neighbours: tuple[int, ...]
     Returns (config dict, dictionary file to delete once the session is open, or None).
     """
     connect = [net.agents[j] for j in neighbours if j < i] + [net.env_server]
-    conf = _base([net.agent_listen(i)], connect)
+    conf = _base([net.agent_listen(i)], connect, bool(net.lowlatency))
     dict_file = _secure(conf, net, agent_principal(i), [agent_principal(j) for j in neighbours], dictionary_dir,
                         lambda: agent_access_control(net.run_id, i, tuple(neighbours)))
     return conf, dict_file
@@ -513,7 +535,7 @@ def agent_session_config(net: NetworkConfig, i: int, neighbours: tuple[int, ...]
 
 def env_session_config(net: NetworkConfig, dictionary_dir: Path | None = None) -> tuple[dict, Path | None]:
     """The env server only listens; every agent connects to it."""
-    conf = _base([net.env_listen], [])
+    conf = _base([net.env_listen], [], bool(net.lowlatency))
     n = len(net.agents)
     dict_file = _secure(conf, net, ENV_PRINCIPAL, [agent_principal(i) for i in range(n)], dictionary_dir,
                         lambda: env_access_control(net.run_id, n))

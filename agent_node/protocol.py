@@ -29,6 +29,7 @@ from coordinator_free.graph import khop
 from coordinator_free.schedule import PHASE_ALG2, PHASE_RELAY, PHASES, MessageSchedule, action_dtype, state_dtype
 
 from . import wire
+from .sizes import message_bound
 from .links import Endpoint
 
 PROTOCOL_VERSION = wire.PROTOCOL_VERSION
@@ -184,10 +185,9 @@ def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, 
     (its relay expectations and the message-size bound of its neighbourhood)."""
     p = cfg.params
     e, h, m = p.episodes, p.horizon, spec.n_objectives
-    if max_bytes is None:
+    if max_bytes is None:  # twice the bound: an honest message is never near it
         n_traj = spec.n_agents if graph is None or me < 0 else len(khop(graph, me, p.kappa))
-        traj = e * h * 4 + p.critic_episodes * h * m * 8 + 128
-        max_bytes = 2 * (n_traj * traj + e * (8 + 8 * m) + (m * m * 8) + 4096)
+        max_bytes = 2 * message_bound(p, spec, n_traj)
     schedule = MessageSchedule.of(p, spec.n_local_states, spec.n_local_actions, graph, me if me >= 0 else None)
     return Context(
         run=run_id, n_agents=spec.n_agents, iterations=p.iterations, episodes=e,

@@ -269,7 +269,8 @@ class EnvServerHost:
             restarted = self.restarts > 0
             tokens = [self.links.declare_token(P.live_key(self.rid, "alive", None, self.first_t if restarted else 1,
                                                           self.restarts))]
-            self.log.info("listening on %s for %d agents", self.net.env_server, self.n)
+            self.log.info("listening on %s for %d agents (Zenoh transport: %s)", self.net.env_server, self.n,
+                          "low-latency" if self.net.lowlatency else "usual")
             if restarted and self.files.ready.exists():
                 self._restart_barrier()
             for t in range(self.first_t, iterations + 1):

@@ -20,7 +20,7 @@ from agent_node.links import (
     ZenohLinks,
     key_matches,
 )
-from agent_node.netconfig import _base, free_ports
+from agent_node.netconfig import LOWLATENCY_MAX_BYTES, _base, free_ports
 
 A = Endpoint(subscribe=("t/b/**",), publish=("t/a/x", "t/a/y"), liveliness="t/live/**")
 B = Endpoint(subscribe=("t/a/*",), publish=("t/b/x",), liveliness="t/live/**")
@@ -40,14 +40,14 @@ class MemoryPair:
 
 
 class ZenohPair:
-    def __init__(self, faulty=False):
+    def __init__(self, faulty=False, lowlatency=False):
         self.ports = free_ports(2)
         self.n = 0
-        self.faulty = faulty
+        self.faulty, self.lowlatency = faulty, lowlatency
 
     def open(self, spec):
         me, other = self.ports[self.n], self.ports[1 - self.n]
-        conf = _base([f"tcp/127.0.0.1:{me}"], [f"tcp/127.0.0.1:{other}"] if self.n else [])
+        conf = _base([f"tcp/127.0.0.1:{me}"], [f"tcp/127.0.0.1:{other}"] if self.n else [], self.lowlatency)
         self.n += 1
         links = ZenohLinks(conf, spec)
         return FaultyLinks(links, lambda: None) if self.faulty else links
@@ -58,7 +58,7 @@ class ZenohPair:
 
 IMPLS = {"memory": lambda: MemoryPair(), "memory-manual-clock": lambda: MemoryPair(manual=True),
          "faulty(memory)": lambda: MemoryPair(faulty=True), "zenoh": ZenohPair,
-         "faulty(zenoh)": lambda: ZenohPair(faulty=True)}
+         "faulty(zenoh)": lambda: ZenohPair(faulty=True), "zenoh-lowlatency": lambda: ZenohPair(lowlatency=True)}
 
 
 @pytest.fixture(params=list(IMPLS))
@@ -116,6 +116,26 @@ def test_no_delivery_to_a_non_subscriber_nor_to_oneself(pair):
     deadline = a.clock.now() + 0.3
     while (item := a.recv(deadline)) is not None:  # a never hears its own message
         assert not isinstance(item, Message), item
+
+
+def test_a_message_of_the_lowlatency_limit_crosses_a_lowlatency_link_and_the_link_stays():
+    """Zenoh's low-latency transport does not fragment (a too large message closes the link), so the runtime uses
+    it only for runs whose messages stay within LOWLATENCY_MAX_BYTES (netconfig.read_run_config): a message of
+    that size, and one after it, must arrive."""
+    p = ZenohPair(lowlatency=True)
+    a, b = p.open(A), p.open(B)
+    try:
+        _connected(a, b)
+        big = bytes(range(256)) * (LOWLATENCY_MAX_BYTES // 256)
+        assert len(big) == LOWLATENCY_MAX_BYTES
+        a.send("t/a/x", big)
+        a.send("t/a/x", b"after")
+        got = [x.data for x in _until(b, lambda x: isinstance(x, Message) and x.data == b"after")
+               if isinstance(x, Message)]
+        assert got == [big, b"after"]
+    finally:
+        a.close()
+        b.close()
 
 
 def test_publishing_on_a_foreign_key_is_refused(pair):

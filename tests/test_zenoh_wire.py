@@ -12,8 +12,9 @@ from hypothesis import strategies as st
 
 from agent_node import protocol as P
 from agent_node import wire
-from agent_node.config import UserError, load_config
+from agent_node.config import UserError, build_graph_from_config, load_config
 from agent_node.netconfig import (
+    LOWLATENCY_MAX_BYTES,
     Deadlines,
     NetworkConfig,
     agent_session_config,
@@ -22,6 +23,7 @@ from agent_node.netconfig import (
     read_run_config,
     write_run_config,
 )
+from agent_node.sizes import largest_message_bound
 from coordinator_free.graph import build_graph, khop
 from coordinator_free.schedule import MessageSchedule, relay_expectations, relay_plan
 from env_server.factory import build_env, env_spec_of
@@ -360,7 +362,8 @@ def test_run_config_roundtrip_and_session_configs(tmp_path):
     write_run_config(path, cfg, net, spec)
     assert oct(path.stat().st_mode & 0o777) == "0o600"
     cfg2, net2, spec2 = read_run_config(path)
-    assert cfg2 == cfg and net2 == net and spec2 == spec
+    assert net.lowlatency is None  # decided when read: the default run's messages fit the low-latency transport
+    assert cfg2 == cfg and net2 == net.model_copy(update={"lowlatency": True}) and spec2 == spec
     data = json.loads(path.read_text())
     assert set(data) == set(json.loads(cfg.model_dump_json())) | {"network", "env_spec"}
     graph = build_graph("ring", 4)
@@ -374,6 +377,51 @@ def test_run_config_roundtrip_and_session_configs(tmp_path):
     conf, dict_file = env_session_config(net, tmp_path)
     assert conf["connect"]["endpoints"] == []
     assert len(dict_file.read_text().splitlines()) == 4
+
+
+def _largest_relay_message(cfg, spec, graph) -> int:
+    """The bytes of the largest relay message the run can send: a sender passes on every trajectory of its kappa-hop
+    neighbourhood, each at its full size, with the largest agent ids and round number."""
+    p = cfg.params
+    n = spec.n_agents
+    dtype = np.dtype(P.state_dtype(spec.n_local_states))
+    traj = {"s": np.full((p.episodes, p.horizon), spec.n_local_states - 1, dtype),
+            "r": np.full((p.critic_episodes, p.horizon, spec.n_objectives), -1.2345678)}
+    biggest = 0
+    for i in range(n):
+        members = sorted(khop(graph, i, p.kappa))
+        body = {"traj": {j: traj for j in members}, "have": members}
+        for j in graph.neighbours(i):
+            biggest = max(biggest, len(P.encode_nb(RUN, i, j, p.iterations, "relay", 10**6, body)))
+    return biggest
+
+
+@pytest.mark.parametrize("over, lowlatency", [
+    ({}, True),  # the default run
+    ({"env": {"graph": "complete"}}, False),  # every agent relays all 10 trajectories
+    ({"params": {"actor_episodes": 100, "critic_episodes": 100}}, False),
+])
+def test_lowlatency_is_decided_by_the_runs_largest_message(tmp_path, over, lowlatency):
+    cfg = load_config(None, over)
+    spec = env_spec_of(build_env(cfg.env))
+    graph = build_graph_from_config(cfg.env)
+    largest = largest_message_bound(cfg.params, spec, graph)
+    assert _largest_relay_message(cfg, spec, graph) <= largest  # the bound bounds what is sent
+    assert (largest <= LOWLATENCY_MAX_BYTES) == lowlatency
+    path = tmp_path / "run_config.json"
+    n = cfg.env.n_agents
+    write_run_config(path, cfg, default_network(n, run_id="abc"), spec)
+    net = read_run_config(path).net
+    assert net.lowlatency is lowlatency
+    unicast = agent_session_config(net, 0, tuple(graph.neighbours(0)))[0]["transport"].get("unicast")
+    assert unicast == ({"lowlatency": True, "qos": {"enabled": False}} if lowlatency else None)
+    for asked in (True, False):
+        write_run_config(path, cfg, default_network(n, run_id="abc").model_copy(update={"lowlatency": asked}), spec)
+        if asked and not lowlatency:  # it would close the link of its first large relay message
+            with pytest.raises(UserError, match=f"lowlatency is true, but this run's messages can reach {largest}"):
+                read_run_config(path)
+        else:
+            assert read_run_config(path).net.lowlatency is asked
 
 
 def test_network_config_rejects_bad_values(tmp_path):

@@ -439,13 +439,15 @@ def pingpong(role: str, listen: str, connect: str, count: int, size: int, expres
         session.close()
 
 
-def floor(kind: str, i: int, endpoints: list[str], count: int, size: int) -> dict:
+def floor(kind: str, i: int, endpoints: list[str], count: int, size: int, lowlatency: bool = True) -> dict:
     """The transport floor of the runtime's two exchange patterns, with minimal Python around Zenoh.
 
     kind "ring": processes 0..n-1 on a ring do `count` sequential rounds, each sending `size` bytes to both
     neighbours and waiting for both (a consensus round without the algorithm). kind "env": process 0 is a
     server that waits for one message from each of processes 1..n-1 and answers each (an env step without the
-    env); `count` steps. Same session settings as the runtime. -> per-round (per-step) seconds, measured by 0.
+    env); `count` steps. Same session settings as the runtime (with Zenoh's low-latency transport, as a default run
+    has it: netconfig.read_run_config; lowlatency=False for the usual one). -> per-round (per-step) seconds,
+    measured by 0.
     """
     import queue
 
@@ -459,7 +461,7 @@ def floor(kind: str, i: int, endpoints: list[str], count: int, size: int) -> dic
     else:
         peers = list(range(1, n)) if i == 0 else [0]
         connect = [] if i == 0 else [endpoints[0]]
-    session = open_session(_base([endpoints[i]], connect))
+    session = open_session(_base([endpoints[i]], connect, lowlatency))
     q: queue.SimpleQueue = queue.SimpleQueue()
     live: queue.SimpleQueue = queue.SimpleQueue()
     try:
@@ -508,12 +510,14 @@ def floor(kind: str, i: int, endpoints: list[str], count: int, size: int) -> dic
     return {"kind": kind, "n": n, "i": i, "count": count, "per_round_s": per}
 
 
-def run_floor(kind: str, n: int, count: int = 1000, size: int = 128, timeout: float = 120.0) -> dict:
+def run_floor(kind: str, n: int, count: int = 1000, size: int = 128, timeout: float = 120.0,
+              lowlatency: bool = True) -> dict:
     """Spawn the n processes of `floor(kind, ...)`; the result of process 0."""
 
     eps = ",".join(f"tcp/127.0.0.1:{p}" for p in free_ports(n))
     procs = [subprocess.Popen([sys.executable, str(TOOL), "floor", "--kind", kind, "--i", str(i),
-                               "--endpoints", eps, "--count", str(count), "--size", str(size)],
+                               "--endpoints", eps, "--count", str(count), "--size", str(size)]
+                              + ([] if lowlatency else ["--usual-transport"]),
                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
                               start_new_session=True, text=True) for i in range(n)]
     try:
@@ -556,9 +560,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--endpoints", required=True, help="comma-separated, one per process")
     p.add_argument("--count", type=int, default=1000)
     p.add_argument("--size", type=int, default=128)
+    p.add_argument("--usual-transport", action="store_true", help="without Zenoh's low-latency transport")
     a = ap.parse_args(argv)
     if a.cmd == "floor":
-        res = floor(a.kind, a.i, a.endpoints.split(","), a.count, a.size)
+        res = floor(a.kind, a.i, a.endpoints.split(","), a.count, a.size, not a.usual_transport)
     elif a.cmd == "intruder":
         res = intruder(a.run_config, a.connect, a.user, a.password, a.publish, a.duration, a.link_wait)
     elif a.cmd == "fuzz":

@@ -1,0 +1,20 @@
+"""Upper bounds on the sizes of a run's messages, from its sizes alone (no I/O): the receive limit of
+protocol.make_context and the transport choice of netconfig (Zenoh's low-latency transport does not fragment)."""
+
+from __future__ import annotations
+
+from coordinator_free.graph import khop
+
+
+def message_bound(params, spec, n_traj: int) -> int:
+    """An upper bound on the size of any message of a run that carries at most n_traj trajectories (a relay
+    message; the others are far smaller): every state as 4 bytes, every reward as 8, generous envelope slack."""
+    e, h, m = params.episodes, params.horizon, spec.n_objectives
+    traj = e * h * 4 + params.critic_episodes * h * m * 8 + 128
+    return n_traj * traj + e * (8 + 8 * m) + (m * m * 8) + 4096
+
+
+def largest_message_bound(params, spec, graph) -> int:
+    """message_bound of the largest message any process of the run sends: an agent relays at most the
+    trajectories of its kappa-hop neighbourhood."""
+    return message_bound(params, spec, max(len(khop(graph, i, params.kappa)) for i in range(spec.n_agents)))
