@@ -29,8 +29,8 @@ from coordinator_free.graph import khop
 from coordinator_free.schedule import PHASE_ALG2, PHASE_RELAY, PHASES, MessageSchedule, action_dtype, state_dtype
 
 from . import wire
-from .sizes import message_bound
 from .links import Endpoint
+from .sizes import message_bound
 
 PROTOCOL_VERSION = wire.PROTOCOL_VERSION
 ENV_SENDER = -1
