@@ -15,6 +15,8 @@ faults on every agent-agent link. Measured side by side in one run:
     python benchmarks/bench_rounds.py                 # part 1 (about 10 min on 2 cores)
     python benchmarks/bench_rounds.py --full 3        # and part 2 (about 35 min more)
     python benchmarks/bench_rounds.py --quick         # smoke test: N = 4, short setting
+
+--part1-from / --part2-from JSON take that part from an earlier results file (its command and machine are shown).
 """
 
 from __future__ import annotations
@@ -88,6 +90,9 @@ def render(data: dict) -> str:
     if data.get("part1_from"):
         src = data["part1_from"]
         out += [f"Part 1 (the first table) was measured by `{src['command']}`: " + machine_line(src["machine"]), ""]
+    if data.get("part2_from"):
+        src = data["part2_from"]
+        out += [f"Part 2 (the full runs) was measured by `{src['command']}`: " + machine_line(src["machine"]), ""]
     p1 = data["part1"]
     ff = {r["schedule"]: r["wall_per_it_median"] for r in p1 if r["drop"] == 0 and r["delay_ms"] == 0}
     out += [f"Setting: {data['setting']}; T = {data['T1']} iterations per run, s/iteration = median of "
@@ -136,6 +141,8 @@ def main() -> int:
     ap.add_argument("--render-only", type=Path, metavar="JSON")
     ap.add_argument("--part1-from", type=Path, metavar="JSON",
                     help="take part 1 from an earlier results file (measured then) and run part 2 only")
+    ap.add_argument("--part2-from", type=Path, metavar="JSON",
+                    help="take part 2 (the full runs) from an earlier results file (measured then) and run part 1")
     args = ap.parse_args()
     if args.render_only:
         data = json.loads(args.render_only.read_text())
@@ -163,13 +170,17 @@ def main() -> int:
             print(f"{schedule:9s} drop {drop:.0%} delay {delay} ms: {r['wall_per_it_median']:.2f} s/it", flush=True)
             part1.append(r)
         part2 = None
-        if args.full:
+        if args.part2_from:
+            later = json.loads(args.part2_from.read_text())
+            part2 = later["part2"]
+        elif args.full:
             seeds = list(range(args.full))
             part2 = {"launched": [launched(tmp, f"full-s{s}", "adaptive", 300, 0.3, seed=s) for s in seeds],
                      "train": [trained(tmp, s, 300) for s in seeds]}
     data = {"quick": quick, "command": command_line(), "machine": machine_info(), "T1": T,
             "part1_from": None if not args.part1_from else {"command": earlier["command"],
                                                             "machine": earlier["machine"]},
+            "part2_from": None if not args.part2_from else {"command": later["command"], "machine": later["machine"]},
             "setting": ("N = 4 ring, K_lambda = 2, L = 10" if quick else
                         "defaults: N = 10 ring, kappa = 1, Algorithm 2, K_lambda = 10, L = 40"),
             "rounds_per_iteration": rounds, "part1": part1, "part2": part2,
