@@ -1,6 +1,6 @@
 """Test and benchmark tools for the multi-process runtime: a launched run, an intruder, a fuzzer, ping-pong.
 
-`python tests/zenoh_tools.py intruder|fuzz|pingpong|floor ...` runs one of them as its own OS process (its
+`python tests/zenoh_tools.py intruder|fuzz|pingpong|floor|sizes ...` runs one of them as its own OS process (its
 own Zenoh session; a test process itself never opens one) and prints one JSON line with what it saw.
 `LaunchedRun` starts `momarl launch` as a child process group and always ends it (and every process
 it started, by pid) on exit.
@@ -395,6 +395,44 @@ def fuzz(run_config: Path, count: int, seed: int) -> dict:
     return {"sent": len(items), "seconds": elapsed, "keys": len(by_key), "by_key": by_key}
 
 
+# ----------------------------------------------------------------------------- message sizes over a transport
+def sizes(sizes_: list[int], lowlatency: bool, settle_s: float = 1.0) -> dict:
+    """For each size: a fresh pair of sessions on loopback (with Zenoh's low-latency transport or the usual one),
+    a message of that size and a small one after it. -> per size: whether each arrived (a link that the large
+    message closed loses the small one too). Why netconfig.LOWLATENCY_MAX_BYTES is what it is."""
+    import zenoh
+
+    configure_zenoh_runtime()
+    out = {}
+    for n in sizes_:
+        p, q = free_ports(2)
+        a = open_session(_base([f"tcp/127.0.0.1:{p}"], [], lowlatency))
+        b = open_session(_base([f"tcp/127.0.0.1:{q}"], [f"tcp/127.0.0.1:{p}"], lowlatency))
+        try:
+            got: list[int] = []
+            a.declare_subscriber("sizes/x", zenoh.handlers.Callback(
+                lambda s, got=got: got.append(len(s.payload.to_bytes()))))
+            token = a.liveliness().declare_token("sizes/a")  # noqa: F841 (kept alive while linking)
+            linked = b.liveliness().declare_subscriber("sizes/a", zenoh.handlers.FifoChannel(4), history=True)
+            deadline = time.monotonic() + 10.0
+            while linked.try_recv() is None:
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the two sessions did not link")
+                time.sleep(0.02)
+            pub = b.declare_publisher("sizes/x", congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            time.sleep(settle_s)  # the subscription's declaration reaches b
+            pub.put(bytes(n))
+            pub.put(b"after")
+            deadline = time.monotonic() + 5.0
+            while len(got) < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            out[str(n)] = {"arrived": n in got, "small_after_arrived": len(b"after") in got}
+        finally:
+            b.close()
+            a.close()
+    return {"lowlatency": lowlatency, "sizes": out}
+
+
 # ----------------------------------------------------------------------------- ping-pong (the floor)
 def pingpong(role: str, listen: str, connect: str, count: int, size: int, express: bool) -> dict:
     """Raw Zenoh round trips between two processes, with the runtime's session settings."""
@@ -554,6 +592,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--count", type=int, default=2000)
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--no-express", action="store_true")
+    p = sub.add_parser("sizes")
+    p.add_argument("sizes", type=int, nargs="+")
+    p.add_argument("--usual-transport", action="store_true", help="without Zenoh's low-latency transport")
     p = sub.add_parser("floor")
     p.add_argument("--kind", choices=["ring", "env"], required=True)
     p.add_argument("--i", type=int, required=True)
@@ -564,6 +605,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.cmd == "floor":
         res = floor(a.kind, a.i, a.endpoints.split(","), a.count, a.size, not a.usual_transport)
+    elif a.cmd == "sizes":
+        res = sizes(a.sizes, not a.usual_transport)
     elif a.cmd == "intruder":
         res = intruder(a.run_config, a.connect, a.user, a.password, a.publish, a.duration, a.link_wait)
     elif a.cmd == "fuzz":
