@@ -64,9 +64,24 @@ def assert_same_run(a, b, iterations):
         assert (b / name).exists(), name
 
 
+def _transport(run_dir) -> str:
+    line = next(x for x in (run_dir / "logs" / "env_server.log").read_text().splitlines() if "listening on" in x)
+    return line.rsplit("Zenoh transport: ", 1)[1].rstrip(")")
+
+
 def test_launch_equals_train_n4(tmp_path):
     a, b = run_both(tmp_path, {"n_agents": 4}, {**SMALL, "iterations": 4})
     assert_same_run(a, b, 4)
+    assert _transport(b) == "low-latency"
+
+
+def test_launch_equals_train_over_the_usual_transport_when_messages_exceed_the_lowlatency_limit(tmp_path):
+    """Relay messages of this run can exceed netconfig.LOWLATENCY_MAX_BYTES (4 agents on a complete graph, 40
+    episodes of 12 steps), so its sessions keep Zenoh's usual transport; still == train."""
+    a, b = run_both(tmp_path, {"n_agents": 4, "graph": "complete"},
+                    {**SMALL, "iterations": 2, "horizon": 12, "actor_episodes": 20, "critic_episodes": 20})
+    assert_same_run(a, b, 2)
+    assert _transport(b) == "usual"
 
 
 def test_launch_equals_train_line_kappa2_gram(tmp_path):
