@@ -7,16 +7,26 @@ round that neighbour's message arrives (0 if it was there before the round start
 
 (RFC 6298 section 2: SRTT <- (1 - 1/8) SRTT + 1/8 R, RTTVAR <- (1 - 1/4) RTTVAR + 1/4 |SRTT - R|, the first sample
 sets SRTT = R, RTTVAR = R / 2). A round that closes without the neighbour's message doubles its RTO (section 5.5,
-"back off the timer"), up to MAX_BACKOFF times the last measured RTO and the ceiling; the next measured arrival
-recomputes it from SRTT and RTTVAR. So the deadline follows a delay distribution that shifts, and a neighbour that
-stops sending costs a growing but bounded wait instead of a fixed long one.
+"back off the timer"), up to MAX_BACKOFF times the last measured RTO (before the first measurement: up to the
+ceiling); the next measured arrival recomputes it from SRTT and RTTVAR. A neighbour that stops sending costs a
+bounded wait instead of a fixed long one.
 
-Two departures from TCP, both because rounds are chained: (1) the sample is the arrival time minus the sender's
+Three departures from TCP, all because rounds are chained: (1) the sample is the arrival time minus the sender's
 own `lag` (how long its previous round waited for messages that did not come, carried in the message), so a
 neighbour that waited for a lost message does not teach its neighbours to wait as long, which would make the
-deadlines grow around the graph without bound; (2) the back-off is bounded (MAX_BACKOFF): with running-sum
-consensus a message that misses its round is not lost (it is absorbed later), so waiting on has little value, and
-an unbounded doubling would make the expected wait per round infinite at loss rates of 50 % and more.
+deadlines grow around the graph without bound; (2) the back-off is bounded, at 2x: with running-sum consensus a
+message that misses its round is not lost (it is absorbed later), so waiting on has little value, and waiting
+longer for a message that is lost is the cost of a lossy link (an unbounded doubling makes the expected wait per
+round infinite at loss rates of 50 % and more); (3) so that the deadline still follows delays that grow by more
+than the back-off covers, a message that comes after its round closed is evidence too, read from its one-way
+delay: arrival time minus the sender's clock `ts` at sending (an unknown but constant offset between the two
+clocks cancels in its changes, as in LEDBAT, RFC 6817). Its smoothed value and variation (the same arithmetic as
+SRTT and RTTVAR) are kept over every arrival; a late message whose one-way delay exceeds the smoothed one by more
+than K variations (and the clock granularity) shows that the link got slower, by that much, so SRTT is moved by
+it (`late`). A late message whose one-way delay is the usual one came late because its sender sent late (it
+waited, or was not scheduled): no evidence about the link, and no change, which is what keeps loss from raising
+the deadlines (the timing of a late message's arrival does not enter: sampled as an arrival, it fed back into the
+deadlines and ran away at 50 % drop, docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -26,7 +36,7 @@ from dataclasses import dataclass
 ALPHA = 1.0 / 8.0
 BETA = 1.0 / 4.0
 K = 4.0
-MAX_BACKOFF = 8.0
+MAX_BACKOFF = 2.0
 
 
 @dataclass
@@ -41,6 +51,9 @@ class RetransmitTimer:
     base_rto: float = 0.0  # the RTO of the last measurement (before any back-off)
     samples: int = 0
     backoffs: int = 0
+    owd: float | None = None  # smoothed one-way delay (arrival minus the sender's `ts`: any constant offset)
+    owdvar: float = 0.0
+    shifts: int = 0  # late messages that showed a slower link
 
     def __post_init__(self) -> None:
         self.rto = self.base_rto = self._clamp(self.initial_s)
@@ -59,7 +72,26 @@ class RetransmitTimer:
         self.rto = self.base_rto = self._clamp(self.srtt + max(self.granularity_s, K * self.rttvar))
         self.samples += 1
 
+    def one_way(self, d: float) -> None:
+        """A message's one-way delay (arrival minus its `ts`), on time or late: RFC 6298's smoothing of it."""
+        if self.owd is None:
+            self.owd = d  # the first one is an offset as much as a delay: no variation from it
+        else:
+            self.owdvar = (1.0 - BETA) * self.owdvar + BETA * abs(self.owd - d)
+            self.owd = (1.0 - ALPHA) * self.owd + ALPHA * d
+
+    def late(self, d: float) -> None:
+        """A message of this link came after its round closed, with one-way delay d: if d is beyond the usual one
+        (by more than K variations), the link got slower by the excess, and SRTT moves by it."""
+        if self.owd is not None and self.srtt is not None:
+            excess = d - self.owd
+            if excess > max(self.granularity_s, K * self.owdvar):
+                self.sample(self.srtt + excess)
+                self.shifts += 1
+        self.one_way(d)
+
     def miss(self) -> None:
         """The round closed without this link's message: back off."""
-        self.rto = self._clamp(min(2.0 * self.rto, MAX_BACKOFF * self.base_rto))
+        bound = MAX_BACKOFF * self.base_rto if self.samples else self.ceiling_s
+        self.rto = self._clamp(min(2.0 * self.rto, bound))
         self.backoffs += 1

@@ -134,7 +134,8 @@ class RoundScheduler:
     adaptive (the default): the round waits for each missing neighbour until a message of a later round from it
     shows that its message of this round is lost (its link delivers in order), or until the neighbour's own
     RetransmitTimer deadline (RFC 6298 from the measured arrival times, less the sender's own wait, `lag`;
-    doubled after a miss), never longer than neighbour_round_timeout_s. A message that arrives after its round
+    doubled once after a miss; moved up by a late message whose one-way delay shows a slower link), never longer
+    than neighbour_round_timeout_s. A message that arrives after its round
     closed is kept, and used as that neighbour's contribution in a later round of the same absorb group
     (MessageSchedule.absorb_group: the relay phase; one ratio-consensus run) if the neighbour's own message of
     that round is missing.
@@ -160,7 +161,8 @@ class RoundScheduler:
         self.nb_buf = RoundBuffer(MAX_FUTURE_NB, passed=(0, 0, -1))  # by (t, phase position, round), then sender
         self.timers = {j: RetransmitTimer(deadlines.adaptive_min_ms / 1000.0, deadlines.neighbour_round_timeout_s,
                                           deadlines.adaptive_initial_ms / 1000.0) for j in neighbours}
-        self.arrived: dict[tuple, tuple[float, float]] = {}  # (pos, src) -> (when it arrived, the sender's lag)
+        # (pos, src) -> (when it arrived, the sender's lag, its one-way delay: arrival minus the sender's ts)
+        self.arrived: dict[tuple, tuple[float, float, float]] = {}
         self.lag = 0.0  # how long this agent's last round waited for messages that did not come (sent along)
         self.newest_from: dict[int, tuple] = {}  # src -> the latest position of a valid message from it
         self.late: dict[int, tuple[tuple, tuple, dict]] = {}  # src -> (absorb group, pos, body) of its newest late one
@@ -198,8 +200,12 @@ class RoundScheduler:
             self.newest_from[msg.src] = pos
         refused = self.nb_buf.offer(pos, msg.src, msg.body)
         if refused is None:
-            self.arrived[(pos, msg.src)] = (self.links.clock.now(), msg.lag)
+            now = self.links.clock.now()
+            self.arrived[(pos, msg.src)] = (now, msg.lag, now - msg.ts)
             return
+        if refused == "stale" and self.adaptive and pos > self.used.get(msg.src, ()):
+            # its round closed without it (not a second copy of one that was used): evidence about the link
+            self.timers[msg.src].late(self.links.clock.now() - msg.ts)
         if refused == "stale" and self.adaptive and msg.body is not None:
             group = self._group(msg.t, msg.phase, msg.rnd)
             prev = self.late.get(msg.src)
@@ -227,7 +233,7 @@ class RoundScheduler:
             raise ProcessFailure(f"agent {self.i}: the state machine addressed non-neighbours {sorted(unknown)}",
                                  EXIT_ERROR)
         encoded = P.encode_nb_many(self.run, self.i, req.t, req.phase, req.rnd,
-                                   {j: outgoing.get(j) for j in self.neighbours}, self.lag)
+                                   {j: outgoing.get(j) for j in self.neighbours}, self.lag, self.links.clock.now())
         c = self.counters.c
         for j, data in encoded.items():
             self.links.send(self.keys[j], data, Route(self.i, j, req.t, req.phase, req.rnd))
@@ -291,6 +297,7 @@ class RoundScheduler:
                 st = stamps.get(j)
                 if st is not None:
                     self.timers[j].sample(st[0] - start - st[1])
+                    self.timers[j].one_way(st[2])
                 elif takes_part(j, t) and not newest.get(j, ()) > pos:
                     self.timers[j].miss()  # silence, not a loss proven by a later message: back off
             body = slot.get(j)

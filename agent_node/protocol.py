@@ -34,6 +34,7 @@ from .sizes import message_bound
 
 PROTOCOL_VERSION = wire.PROTOCOL_VERSION
 ENV_SENDER = -1
+TS_MAX = 1e10  # an nb message's `ts`: a monotonic clock's seconds (Linux: since boot)
 REJECT_REASONS = ("oversized", "not_msgpack", "version", "run_id", "schema", "sender", "range", "key")
 
 
@@ -225,7 +226,7 @@ def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: b
 class _Envelope(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, arbitrary_types_allowed=True, frozen=True)
 
-    v: Literal[1]
+    v: Literal[2]  # wire.PROTOCOL_VERSION
     run: str
     src: int
     t: int
@@ -257,12 +258,23 @@ class NeighbourMsg(_Envelope):
     """Seconds the sender's previous round stayed open waiting for messages that did not come: a receiver's
     adaptive deadline subtracts it from the measured arrival time, so one agent's wait does not inflate its
     neighbours' deadlines (agent_node.agent_host.RoundScheduler)."""
+    ts: float = 0.0
+    """The sender's clock when it sent the message (seconds, any origin): the receiver's arrival time minus it is the
+    link's one-way delay up to a constant offset, whose changes tell a link that got slower from a sender that
+    waited (agent_node.adaptive.RetransmitTimer.late)."""
 
     @field_validator("lag")
     @classmethod
     def _lag_range(cls, v: float) -> float:
         if not (math.isfinite(v) and 0.0 <= v <= 3600.0):
             raise ValueError(f"lag = {v!r:.20} outside 0..3600")
+        return v
+
+    @field_validator("ts")
+    @classmethod
+    def _ts_range(cls, v: float) -> float:
+        if not (math.isfinite(v) and 0.0 <= v <= TS_MAX):
+            raise ValueError(f"ts = {v!r:.20} outside 0..{TS_MAX:g}")
         return v
 
     @model_validator(mode="after")
@@ -402,10 +414,11 @@ def _fast_nb(obj: dict, c: Context) -> NeighbourMsg | None:
     if obj.keys() != _NB_FIELDS or not _envelope_ok(obj, c):
         return None
     sch = c.schedule
-    dst, phase, rnd, lag, body = obj["dst"], obj["phase"], obj["rnd"], obj["lag"], obj["body"]
+    dst, phase, rnd, lag, ts, body = obj["dst"], obj["phase"], obj["rnd"], obj["lag"], obj["ts"], obj["body"]
     if not (type(dst) is int and dst == c.me and type(phase) is str and phase == sch.consensus_phase
             and type(rnd) is int and 0 <= rnd < sch.consensus_rounds
-            and type(lag) is float and math.isfinite(lag) and 0.0 <= lag <= 3600.0):
+            and type(lag) is float and math.isfinite(lag) and 0.0 <= lag <= 3600.0
+            and type(ts) is float and math.isfinite(ts) and 0.0 <= ts <= TS_MAX):
         return None  # a relay round or anything else: the schema
     if body is not None:
         if type(body) is not dict:
@@ -455,22 +468,24 @@ _FAST = {"nb": _fast_nb, "act": _fast_act, "obs": _fast_obs}
 
 # ----------------------------------------------------------------------------- the consensus round's fixed layout
 # encode_nb_many writes every neighbour message in one layout of the msgpack map: the keys in schema order, t and
-# rnd as uint32, lag as float64 (and a ratio body as {"sy": its ext array, "sz": float64}). Any msgpack decoder reads
-# it as the same map, so every rule and the schema path stay as they are; a receiver that knows the layout of a
-# sender's consensus messages (run, sender, receiver, phase and body shape fixed) takes t, rnd, lag, the array and sz
-# at their offsets in one struct call, compares the constant bytes between them, and checks the rules on the values
-# (the same rules as _fast_nb). Anything else (another layout, a relay round, a value outside a rule) goes the
-# general way: msgpack, then _fast_nb or the schema, which gives the rejection reason. Measured hot, one consensus
-# message of the default setting (150 bytes): 6.0 us against 11.9 us on the general path (benchmarks/bench_codec.py).
+# rnd as uint32, lag and ts as float64 (and a ratio body as {"sy": its ext array, "sz": float64}). Any msgpack
+# decoder reads it as the same map, so every rule and the schema path stay as they are; a receiver that knows the
+# layout of a sender's consensus messages (run, sender, receiver, phase and body shape fixed) takes t, rnd, lag, ts,
+# the array and sz at their offsets in one struct call, compares the constant bytes between them, and checks the
+# rules on the values (the same rules as _fast_nb). Anything else (another layout, a relay round, a value outside a
+# rule) goes the general way: msgpack, then _fast_nb or the schema, which gives the rejection reason. Measured hot,
+# one consensus message of the default setting (150 bytes before `ts`): 6.0 us against 11.9 us on the general path
+# (benchmarks/bench_codec.py).
 
 
 @dataclass(frozen=True)
 class _NbLayout:
     """The byte layout of src's consensus messages to me: constant parts and the struct that reads the values."""
 
-    body: struct.Struct  # (A, t, B, rnd, C, lag, D, [E, sz]) with a body; the array's bytes skipped (read in place)
-    empty: struct.Struct  # (A, t, B, rnd, C, lag, D0): body None
-    consts: tuple[bytes, ...]  # A, B, C, D[, E]
+    body: struct.Struct  # (A, t, B, rnd, C, lag, C2, ts, D, [E, sz]) with a body; the array's bytes skipped (read in
+    # place)
+    empty: struct.Struct  # (A, t, B, rnd, C, lag, C2, ts, D0): body None
+    consts: tuple[bytes, ...]  # A, B, C, C2, D[, E]
     empty_d: bytes  # D0
     array_at: int  # offset of the array's raw bytes in a message with a body
     array: struct.Struct  # its values, native float64 (the layout is that of a native float64 array, as decoded)
@@ -488,7 +503,7 @@ def _packb(x) -> bytes:
 def _nb_layout(run: str, src: int, dst: int, phase: str, shape: tuple[int, ...], ratio: bool,
                body_key: str) -> _NbLayout:
     # the encoder's own pieces (encode_nb_many, _pack_body), so the two cannot drift apart
-    a, b, c = _nb_head(run, src), _phase_part(phase)[0], _LAG
+    a, b, c, c2 = _nb_head(run, src), _phase_part(phase)[0], _LAG, _TS
     n = int(np.prod(shape))
     zeros = wire.pack_array(np.zeros(shape))
     ext_head = zeros[:len(zeros) - 8 * n]
@@ -496,15 +511,15 @@ def _nb_layout(run: str, src: int, dst: int, phase: str, shape: tuple[int, ...],
     if ratio:
         d = d_common + _RATIO_SY + ext_head
         e = _RATIO_SZ
-        fmt = f">{len(a)}sI{len(b)}sI{len(c)}sd{len(d)}s{8 * n}x{len(e)}sd"
-        consts = (a, b, c, d, e)
+        fmt = f">{len(a)}sI{len(b)}sI{len(c)}sd{len(c2)}sd{len(d)}s{8 * n}x{len(e)}sd"
+        consts = (a, b, c, c2, d, e)
     else:
         d = d_common + b"\x81" + _packb(body_key) + ext_head
-        fmt = f">{len(a)}sI{len(b)}sI{len(c)}sd{len(d)}s{8 * n}x"
-        consts = (a, b, c, d)
+        fmt = f">{len(a)}sI{len(b)}sI{len(c)}sd{len(c2)}sd{len(d)}s{8 * n}x"
+        consts = (a, b, c, c2, d)
     d0 = d_common + b"\xc0"
-    empty = struct.Struct(f">{len(a)}sI{len(b)}sI{len(c)}sd{len(d0)}s")
-    array_at = len(a) + 4 + len(b) + 4 + len(c) + 8 + len(d)
+    empty = struct.Struct(f">{len(a)}sI{len(b)}sI{len(c)}sd{len(c2)}sd{len(d0)}s")
+    array_at = len(a) + 4 + len(b) + 4 + len(c) + 8 + len(c2) + 8 + len(d)
     return _NbLayout(struct.Struct(fmt), empty, consts, d0, array_at, struct.Struct(f"={n}d"), n, shape, ratio,
                      body_key)
 
@@ -525,14 +540,14 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
     n = len(data)
     if n == lay.body.size:
         v = lay.body.unpack_from(data)
-        body_parts = v[6:7] + v[7:8] if lay.ratio else v[6:7]
-        if (v[0], v[2], v[4]) + body_parts != lay.consts:
+        body_parts = v[8:9] + v[9:10] if lay.ratio else v[8:9]
+        if (v[0], v[2], v[4], v[6]) + body_parts != lay.consts:
             return None
         if not all(map(math.isfinite, lay.array.unpack_from(data, lay.array_at))):
             return None
         arr = np.frombuffer(data, _F64, lay.count, lay.array_at).reshape(lay.shape).copy()
         if lay.ratio:
-            sz = v[8]
+            sz = v[10]
             if not 0.0 < sz < math.inf:
                 return None
             body = {"sy": arr, "sz": sz}
@@ -540,16 +555,17 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
             body = {lay.body_key: arr}
     elif n == lay.empty.size:
         v = lay.empty.unpack_from(data)
-        if (v[0], v[2], v[4], v[6]) != lay.consts[:3] + (lay.empty_d,):
+        if (v[0], v[2], v[4], v[6], v[8]) != lay.consts[:4] + (lay.empty_d,):
             return None
         body = None
     else:
         return None
-    t, rnd, lag = v[1], v[3], v[5]
-    if not (1 <= t <= c.iterations and rnd < sch.consensus_rounds and 0.0 <= lag <= 3600.0):
-        return None  # (NaN fails the lag comparison)
+    t, rnd, lag, ts = v[1], v[3], v[5], v[7]
+    if not (1 <= t <= c.iterations and rnd < sch.consensus_rounds and 0.0 <= lag <= 3600.0 and 0.0 <= ts <= TS_MAX):
+        return None  # (NaN fails the comparisons)
     return _model(NeighbourMsg, {"v": PROTOCOL_VERSION, "kind": "nb", "run": c.run, "src": src, "t": t,
-                                 "phase": sch.consensus_phase, "rnd": rnd, "lag": lag, "dst": c.me, "body": body})
+                                 "phase": sch.consensus_phase, "rnd": rnd, "lag": lag, "ts": ts, "dst": c.me,
+                                 "body": body})
 
 
 class Rejected(Exception):
@@ -601,12 +617,12 @@ def decode(data: bytes, kind: str, ctx: Context, src: int | None = None) -> _Env
 
 # ----------------------------------------------------------------------------- encoders
 def encode_nb(run: str, src: int, dst: int, t: int, phase: str, rnd: int, body: dict | None,
-              lag: float = 0.0) -> bytes:
-    return encode_nb_many(run, src, t, phase, rnd, {dst: body}, lag)[dst]
+              lag: float = 0.0, ts: float = 0.0) -> bytes:
+    return encode_nb_many(run, src, t, phase, rnd, {dst: body}, lag, ts)[dst]
 
 
 def encode_nb_many(run: str, src: int, t: int, phase: str, rnd: int,
-                   bodies: dict[int, dict | None], lag: float = 0.0) -> dict[int, bytes]:
+                   bodies: dict[int, dict | None], lag: float = 0.0, ts: float = 0.0) -> dict[int, bytes]:
     """One neighbour message per destination, in the fixed layout (see _NbLayout); a body object shared by several
     destinations is packed once.
 
@@ -616,7 +632,7 @@ def encode_nb_many(run: str, src: int, t: int, phase: str, rnd: int,
     if not (0 <= t < 1 << 32 and 0 <= rnd < 1 << 32):
         raise ValueError(f"t = {t}, rnd = {rnd}: outside the uint32 of the layout")
     mid, fields = _phase_part(phase)
-    common = _nb_head(run, src) + fields.pack(t, mid, rnd, _LAG, float(lag))
+    common = _nb_head(run, src) + fields.pack(t, mid, rnd, _LAG, float(lag), _TS, float(ts))
     packed: dict[int, bytes] = {}
     out = {}
     for dst, body in bodies.items():
@@ -629,11 +645,11 @@ def encode_nb_many(run: str, src: int, t: int, phase: str, rnd: int,
 
 def _phase_part(phase: str) -> tuple[bytes, struct.Struct]:
     """The bytes between t's and rnd's values ("phase", its name, "rnd", the uint32 marker), and the struct that
-    packs t, them, rnd, the "lag" key with its float64 marker, and lag."""
+    packs t, them, rnd, the "lag" key with its float64 marker, lag, the "ts" key with its marker, and ts."""
     part = _PHASE_PARTS.get(phase)
     if part is None:
         mid = _packb("phase") + _packb(phase) + _packb("rnd") + b"\xce"
-        part = _PHASE_PARTS[phase] = (mid, struct.Struct(f">I{len(mid)}sI{len(_LAG)}sd"))
+        part = _PHASE_PARTS[phase] = (mid, struct.Struct(f">I{len(mid)}sI{len(_LAG)}sd{len(_TS)}sd"))
     return part
 
 
@@ -663,14 +679,15 @@ _SZ = struct.Struct(f">{len(_RATIO_SZ)}sd")
 _NB_HEADS: dict[tuple[str, int], bytes] = {}
 _PHASE_PARTS: dict[str, tuple[bytes, struct.Struct]] = {}
 _LAG = _packb("lag") + b"\xcb"
+_TS = _packb("ts") + b"\xcb"
 
 
 def _nb_head(run: str, src: int) -> bytes:
-    """A neighbour message up to t's value: the map of 10 entries, v, kind, run, src, the key "t" and the uint32
+    """A neighbour message up to t's value: the map of 11 entries, v, kind, run, src, the key "t" and the uint32
     marker (packed once per process and sender)."""
     head = _NB_HEADS.get((run, src))
     if head is None:
-        head = (b"\x8a" + _packb({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src})[1:] + _packb("t")
+        head = (b"\x8b" + _packb({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src})[1:] + _packb("t")
                 + b"\xce")
         if len(_NB_HEADS) < 4096:
             _NB_HEADS[(run, src)] = head

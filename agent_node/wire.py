@@ -11,7 +11,7 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 _EXT_NDARRAY = 1
 
 

@@ -6,8 +6,11 @@ faults on every agent-agent link. Measured side by side in one run:
 
 1. s/iteration (metrics.jsonl wall_time, the slowest agent's; median over iterations 2..T, the first includes the
    start-up) for drops 0 / 10 / 30 / 50 % and fixed delays 20 / 100 ms, with --round-schedule adaptive, and for
-   lockstep at drop 0, 30 % (slot = faults.round_timeout_ms = 200 ms, the default) and delay 20 ms. Also the
-   lambda-hat disagreement and the values the agents had to do without.
+   lockstep at drop 0, 30 % (slot = faults.round_timeout_ms = 200 ms, the default) and delay 20 ms; and a delay
+   that appears in mid-run (0, then 20 ms from iteration SHIFT_AT on, set by `momarl fault --delay 20ms --at
+   SHIFT_AT` while the run goes on; s/iteration = median over iterations SHIFT_AT..T), where the deadlines must
+   follow a growing delay. Also the lambda-hat disagreement and the values the agents had to do without. With
+   --before REF, every case also runs the code of commit REF (a temporary git worktree), the two taking turns.
 2. --full SEEDS: full T = 300 launched runs at 30 % drop (adaptive) for SEEDS seeds, against fault-free in-process
    runs of the same seeds (`momarl train`, which a fault-free lockstep launch equals bit for bit): final J^m
    (Monte Carlo of theta_T), its change per objective, and lambda_{i,T} disagreement.
@@ -15,6 +18,7 @@ faults on every agent-agent link. Measured side by side in one run:
     python benchmarks/bench_rounds.py                 # part 1 (about 10 min on 2 cores)
     python benchmarks/bench_rounds.py --full 3        # and part 2 (about 35 min more)
     python benchmarks/bench_rounds.py --quick         # smoke test: N = 4, short setting
+    python benchmarks/bench_rounds.py --before REF    # part 1, side by side with the code of commit REF
 
 --part1-from / --part2-from JSON take that part from an earlier results file (its command and machine are shown).
 """
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -37,10 +42,15 @@ sys.path.insert(0, str(ROOT / "tests"))
 from zenoh_tools import LaunchedRun  # noqa: E402
 
 NAME = "bench_rounds"
+SHIFT_AT = 4  # the mid-run delay applies from this iteration (set once the agents are ready; --quick: QUICK_SHIFT_AT)
+QUICK_SHIFT_AT = 12  # its iterations take 0.1 s: time for `momarl fault` to start
 
 
 def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, delay_ms: float = 0.0, seed: int = 0,
-             extra: list[str] | None = None) -> dict:
+             extra: list[str] | None = None, shift_ms: float = 0.0, shift_at: int = SHIFT_AT,
+             tree: Path | None = None) -> dict:
+    """One `momarl launch` run (from `tree`'s code if given); shift_ms: a delay set by `momarl fault` from iteration
+    shift_at (the iteration it took effect in is read from the run's fault history)."""
     out = tmp / "runs"
     args = ["--iterations", str(T), "--seed", str(seed), "--out", str(out), "--run-name", name, "--no-progress",
             "--eval-episodes", "1000", "--round-schedule", schedule, *(extra or [])]
@@ -49,7 +59,11 @@ def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, del
     if delay_ms:
         args += ["--delay", f"{delay_ms}ms"]
     t0 = time.perf_counter()
-    with LaunchedRun(args, out / name) as run:
+    with LaunchedRun(args, out / name, cwd=tree) as run:
+        if shift_ms:
+            run.wait_ready(timeout=600)
+            subprocess.run([sys.executable, "-m", "launch.cli", "fault", str(out / name), "--delay", f"{shift_ms}ms",
+                            "--at", str(shift_at)], cwd=tree, check=True, capture_output=True, timeout=120)
         rc = run.wait(timeout=7200)
         if rc != 0:
             raise RuntimeError(f"launch {name} failed:\n{run.output()[-3000:]}")
@@ -63,11 +77,18 @@ def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, del
     last = [r for r in reports if r.get("t") == T and not r.get("skipped")]
     lam = np.array([r["lam"] for r in last]) if last else np.zeros((1, 3))
     walls = [m["wall_time"] for m in metrics]
-    steady = walls[1:] if len(walls) > 1 else walls
-    return {"name": name, "schedule": schedule, "drop": drop, "delay_ms": delay_ms, "seed": seed, "T": T,
-            "wall_per_it": walls, "wall_per_it_median": float(np.median(steady)),
-            "lam_hat_disagreement": [m["lam_disagreement"] for m in metrics],
-            "values_missing_per_it": float(np.mean([m["values_missing"] for m in metrics])),
+    applied = None
+    if shift_ms:  # the iteration the agents applied it from (faults.jsonl: one event per override)
+        events = [json.loads(x) for x in (run_dir / "faults.jsonl").read_text().splitlines()]
+        applied = min(e["t"] for e in events if e.get("event") == "fault_override")
+    first = applied - 1 if shift_ms else 1  # the iterations measured: 2..T, or those from the change on
+    steady = walls[first:] if len(walls) > first else walls
+    kept = metrics[first:] if shift_ms else metrics
+    return {"name": name, "schedule": schedule, "drop": drop, "delay_ms": delay_ms, "shift_ms": shift_ms,
+            "shift_applied_at": applied,
+            "seed": seed, "T": T, "wall_per_it": walls, "wall_per_it_median": float(np.median(steady)),
+            "lam_hat_disagreement": [m["lam_disagreement"] for m in kept],
+            "values_missing_per_it": float(np.mean([m["values_missing"] for m in kept])),
             "round_deadline_misses_per_it": float(np.mean([n["round_deadline_misses"] for n in net])),
             "final_J": summary["final_J"], "final_J_se": summary["final_J_se"],
             "lam_i_disagreement_end": float(np.abs(lam - lam.mean(axis=0)).sum(axis=1).max()),
@@ -94,23 +115,43 @@ def render(data: dict) -> str:
         src = data["part2_from"]
         out += [f"Part 2 (the full runs) was measured by `{src['command']}`: " + machine_line(src["machine"]), ""]
     p1 = data["part1"]
-    ff = {r["schedule"]: r["wall_per_it_median"] for r in p1 if r["drop"] == 0 and r["delay_ms"] == 0}
+    side = data.get("before") is not None
+    ff = {(r.get("code"), r["schedule"]): r["wall_per_it_median"] for r in p1
+          if r["drop"] == 0 and r["delay_ms"] == 0 and not r.get("shift_ms")}
+    same = {(r.get("code"), r["schedule"], r["drop"], r["delay_ms"], r.get("shift_ms", 0.0)): r["wall_per_it_median"]
+            for r in p1}
     out += [f"Setting: {data['setting']}; T = {data['T1']} iterations per run, s/iteration = median of "
-            "iterations 2..T (wall_time of the slowest agent).", ""]
+            "iterations 2..T (wall_time of the slowest agent)"
+            + (f"; a mid-run delay: 0 ms, then from iteration {data.get('shift_at', SHIFT_AT)} on (`momarl fault "
+               "--at`, set once the agents were ready; applied from iteration "
+               + "/".join(str(r["shift_applied_at"]) for r in p1 if r.get("shift_ms"))
+               + " in the runs below), the median of those iterations" if any(r.get("shift_ms") for r in p1) else "")
+            + (f". Code: `before` = commit {data['before']}, `after` = {data['machine'].get('git_commit', 'this tree')}"
+               ", taking turns" if side else "") + ".", ""]
     rows = []
     for r in p1:
-        base = ff.get(r["schedule"])
+        code = r.get("code")
+        base = ff.get((code, r["schedule"]))
         ratio = r["wall_per_it_median"] / base if base else float("nan")
         bound = ""
-        if r["delay_ms"]:
-            limit = 1.2 * (data["rounds_per_iteration"] * r["delay_ms"] / 1000.0 + ff["adaptive"])
+        d = r["delay_ms"] or r.get("shift_ms", 0.0)
+        if d:
+            limit = 1.2 * (data["rounds_per_iteration"] * d / 1000.0 + ff[(code, "adaptive")])
             bound = f"{limit:.2f} ({'met' if r['wall_per_it_median'] <= limit else 'missed'})"
-        rows.append([r["schedule"], f"{r['drop']:.0%}", f"{r['delay_ms']:g}", f"{r['wall_per_it_median']:.2f}",
-                     f"{ratio:.2f}", bound, f"{np.median(r['lam_hat_disagreement']):.1e}",
-                     f"{max(r['lam_hat_disagreement']):.1e}", f"{r['values_missing_per_it']:.0f}"])
-    out.append(md_table(["schedule", "drop", "delay [ms]", "s / iteration", "x fault-free (same schedule)",
-                         "delay bound 1.2 (rounds d + fault-free) [s]", "lambda-hat disagreement, median",
-                         "max", "values missing / iteration"], rows))
+        delay = f"0 -> {r['shift_ms']:g}" if r.get("shift_ms") else f"{r['delay_ms']:g}"
+        row = [r["schedule"], f"{r['drop']:.0%}", delay, f"{r['wall_per_it_median']:.2f}", f"{ratio:.2f}", bound,
+               f"{np.median(r['lam_hat_disagreement']):.1e}", f"{max(r['lam_hat_disagreement']):.1e}",
+               f"{r['values_missing_per_it']:.0f}"]
+        if side:
+            key = (r["schedule"], r["drop"], r["delay_ms"], r.get("shift_ms", 0.0))
+            other = same.get(("before", *key))
+            change = (f"{r['wall_per_it_median'] / other - 1:+.0%}" if code == "after" and other else "")
+            row = [code, *row, change]
+        rows.append(row)
+    head = ["schedule", "drop", "delay [ms]", "s / iteration", "x fault-free (same schedule)",
+            "delay bound 1.2 (rounds d + fault-free) [s]", "lambda-hat disagreement, median", "max",
+            "values missing / iteration"]
+    out.append(md_table(["code", *head, "s / iteration, after against before"] if side else head, rows))
     full = data.get("part2")
     if full:
         out += ["", f"Full runs: T = 300, 30 % drop, adaptive (launched) vs fault-free `momarl train` (in-process),"
@@ -138,6 +179,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--full", type=int, default=0, metavar="SEEDS", help="also full T = 300 runs at 30 %% drop")
     ap.add_argument("--T", type=int, default=4, help="iterations per part-1 run (default 4)")
+    ap.add_argument("--before", metavar="REF", help="part 1 also with the code of commit REF, side by side")
     ap.add_argument("--render-only", type=Path, metavar="JSON")
     ap.add_argument("--part1-from", type=Path, metavar="JSON",
                     help="take part 1 from an earlier results file (measured then) and run part 2 only")
@@ -154,21 +196,44 @@ def main() -> int:
     rounds = 2 + (2 * 10 if quick else 10 * 40)
     with tempfile.TemporaryDirectory(prefix="bench_rounds-") as d:
         tmp = Path(d)
-        cases = [("adaptive", 0.0, 0), ("lockstep", 0.0, 0), ("adaptive", 0.1, 0), ("adaptive", 0.3, 0),
-                 ("adaptive", 0.5, 0), ("adaptive", 0.0, 20), ("adaptive", 0.0, 100), ("lockstep", 0.0, 20),
-                 ("lockstep", 0.3, 0)]
+        cases = [("adaptive", 0.0, 0, 0), ("lockstep", 0.0, 0, 0), ("adaptive", 0.1, 0, 0), ("adaptive", 0.3, 0, 0),
+                 ("adaptive", 0.5, 0, 0), ("adaptive", 0.0, 20, 0), ("adaptive", 0.0, 100, 0),
+                 ("adaptive", 0.0, 0, 20), ("lockstep", 0.0, 20, 0), ("lockstep", 0.3, 0, 0)]
         if quick:
-            cases = [("adaptive", 0.0, 0), ("lockstep", 0.0, 0), ("adaptive", 0.3, 0)]
+            cases = [("adaptive", 0.0, 0, 0), ("lockstep", 0.0, 0, 0), ("adaptive", 0.3, 0, 0),
+                     ("adaptive", 0.0, 0, 20)]
         part1 = []
         if args.part1_from:
             earlier = json.loads(args.part1_from.read_text())
             part1, T = earlier["part1"], earlier["T1"]
             cases = []
-        for schedule, drop, delay in cases:
-            t_run = 2 if (schedule == "lockstep" and drop) or delay >= 100 else T  # the slow ones: fewer
-            r = launched(tmp, f"{schedule}-d{drop}-l{delay}", schedule, t_run, drop, delay, extra=extra)
-            print(f"{schedule:9s} drop {drop:.0%} delay {delay} ms: {r['wall_per_it_median']:.2f} s/it", flush=True)
-            part1.append(r)
+        trees: list[tuple[str | None, Path | None]] = [(None, None)]
+        before = earlier.get("before") if args.part1_from else None
+        if args.before and cases:
+            before = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", args.before], check=True,
+                                    capture_output=True, text=True).stdout.strip()
+        if args.before and cases:
+            wt = tmp / "before"
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(wt), args.before], check=True,
+                           capture_output=True)
+            trees = [("before", wt), ("after", None)]
+        try:
+            for k, (schedule, drop, delay, shift) in enumerate(cases):
+                t_run = 2 if (schedule == "lockstep" and drop) or delay >= 100 else T  # the slow ones: fewer
+                shift_at = QUICK_SHIFT_AT if quick else SHIFT_AT
+                if shift:
+                    t_run = shift_at + 3
+                for code, tree in (trees if k % 2 == 0 else trees[::-1]):
+                    r = launched(tmp, f"{code or 'run'}-{schedule}-d{drop}-l{delay}-s{shift}", schedule, t_run, drop,
+                                 delay, extra=extra, shift_ms=shift, shift_at=shift_at, tree=tree)
+                    r["code"] = code
+                    print(f"{code or '':6s} {schedule:9s} drop {drop:.0%} delay {delay} ms shift {shift} ms: "
+                          f"{r['wall_per_it_median']:.2f} s/it", flush=True)
+                    part1.append(r)
+        finally:
+            if len(trees) > 1:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(trees[0][1])],
+                               capture_output=True)
         part2 = None
         if args.part2_from:
             later = json.loads(args.part2_from.read_text())
@@ -184,6 +249,7 @@ def main() -> int:
             "setting": ("N = 4 ring, K_lambda = 2, L = 10" if quick else
                         "defaults: N = 10 ring, kappa = 1, Algorithm 2, K_lambda = 10, L = 40"),
             "rounds_per_iteration": rounds, "part1": part1, "part2": part2,
+            "shift_at": QUICK_SHIFT_AT if quick else SHIFT_AT, "before": before,
             "total_min": (time.perf_counter() - start) / 60}
     publish(NAME, quick, data, render(data))
     return 0

@@ -47,11 +47,39 @@ def test_retransmit_timer_is_rfc_6298():
     assert clamped.rto == 0.002
     for _ in range(20):
         clamped.miss()
-    assert clamped.rto == pytest.approx(8 * 0.002)  # bounded back-off: MAX_BACKOFF x the measured RTO
-    slow = RetransmitTimer(floor_s=0.002, ceiling_s=0.05, initial_s=0.03)
+    assert clamped.rto == pytest.approx(2 * 0.002)  # bounded back-off: MAX_BACKOFF (2) x the measured RTO
+    slow = RetransmitTimer(floor_s=0.002, ceiling_s=0.05, initial_s=0.003)
     for _ in range(5):
         slow.miss()
-    assert slow.rto == 0.05  # and never past the ceiling
+    assert slow.rto == 0.05  # before any measurement it doubles up to the ceiling, and never past it
+
+
+def test_a_late_message_moves_the_deadline_only_if_its_one_way_delay_grew():
+    t = RetransmitTimer(floor_s=0.0, ceiling_s=100.0, initial_s=1.0, granularity_s=0.0)
+    offset = 1234.5  # the two clocks' offset: only changes of the one-way delay count
+    owd, owdvar = None, 0.0
+    for r, d in ((0.010, 0.004), (0.012, 0.005), (0.011, 0.004), (0.010, 0.005)):
+        t.sample(r)
+        t.one_way(offset + d)
+        if owd is None:
+            owd = offset + d
+        else:  # the RFC 6298 arithmetic, on the one-way delay
+            owdvar = 0.75 * owdvar + 0.25 * abs(owd - (offset + d))
+            owd = 0.875 * owd + 0.125 * (offset + d)
+        assert t.owd == pytest.approx(owd) and t.owdvar == pytest.approx(owdvar)
+    rto, srtt = t.rto, t.srtt
+    t.late(owd + 0.5 * 4 * owdvar)  # late, but its link as fast as ever (its sender sent late): no change
+    assert (t.rto, t.srtt, t.shifts) == (rto, srtt, 0)
+    t2 = RetransmitTimer(floor_s=0.0, ceiling_s=100.0, initial_s=1.0, granularity_s=0.0)
+    for r, d in ((0.010, 0.004), (0.012, 0.005), (0.011, 0.004), (0.010, 0.005)):
+        t2.sample(r)
+        t2.one_way(offset + d)
+    t2.late(t2.owd + 0.040)  # the link got 40 ms slower: SRTT moves by that much, as one RFC 6298 sample
+    ref = RetransmitTimer(floor_s=0.0, ceiling_s=100.0, initial_s=1.0, granularity_s=0.0)
+    for r in (0.010, 0.012, 0.011, 0.010):
+        ref.sample(r)
+    ref.sample(ref.srtt + 0.040)
+    assert t2.shifts == 1 and t2.rto == pytest.approx(ref.rto) and t2.rto > rto + 0.040
 
 
 def _adaptive_part(**dl):
@@ -80,7 +108,8 @@ def test_deadline_follows_a_shifting_delay_distribution_and_backs_off_under_loss
         assert set(got) == {0, 2}
     fast = p.rounds.timers[0].rto
     assert 0.005 < fast < 0.012
-    for rnd in range(30, 70):  # the delays shift to about 20 ms: the deadline follows, nothing is missed
+    for rnd in range(30, 70):  # the delays shift to about 20 ms, more than one back-off covers: the late messages'
+        # one-way delays show it, the deadline follows, nothing more is missed
         got, _ = _round(p, rnd, {0: 0.019 + 0.002 * rng.random(), 2: 0.005})
     assert set(got) == {0, 2} and 0.02 < p.rounds.timers[0].rto < 0.035
     assert p.counters.c["round_deadline_misses"] <= 3  # a few while it adapted upwards
@@ -89,8 +118,8 @@ def test_deadline_follows_a_shifting_delay_distribution_and_backs_off_under_loss
     got, waited = _round(p, 70, {0: None, 2: 0.005})  # lost: the round closes at the deadline, no longer
     assert set(got) == {2} and waited == pytest.approx(before)
     assert p.rounds.timers[0].rto == pytest.approx(2 * before)  # backed off
-    got, waited = _round(p, 71, {0: None, 2: 0.005})
-    assert waited == pytest.approx(2 * before) and p.rounds.timers[0].rto == pytest.approx(4 * before)
+    got, waited = _round(p, 71, {0: None, 2: 0.005})  # and again: the back-off is bounded at 2x the measured RTO
+    assert waited == pytest.approx(2 * before) and p.rounds.timers[0].rto == pytest.approx(2 * before)
     assert p.counters.c["round_deadline_misses"] == misses0 + 2
     got, _ = _round(p, 72, {0: 0.02, 2: 0.005})  # it comes again: recomputed from the measurements
     assert set(got) == {0, 2} and p.rounds.timers[0].rto < 2 * before

@@ -149,8 +149,8 @@ class Part:
         self.receiver.drain()
 
     def nb(self, src, t, phase, rnd, body, at):
-        """Neighbour src's message, arriving at virtual time `at`."""
-        data = P.encode_nb("r", src, 1, t, phase, rnd, body)
+        """Neighbour src's message, sent now (its `ts`), arriving at virtual time `at`."""
+        data = P.encode_nb("r", src, 1, t, phase, rnd, body, ts=self.clock.now())
         self.clock.call_at(at, self.peer.send, P.link_key("r", src, 1), data)
 
 

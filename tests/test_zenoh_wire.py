@@ -85,7 +85,7 @@ def test_valid_messages_decode_and_broken_ones_are_rejected_by_reason():
     obj = wire.unpack(ok)
     assert reason(b"\xc1garbage") == "not_msgpack"
     assert reason(b"\x00" * (ctx.max_bytes + 1)) == "oversized"
-    assert reason(wire.pack({**obj, "v": 2})) == "version"
+    assert reason(wire.pack({**obj, "v": P.PROTOCOL_VERSION + 1})) == "version"
     assert reason(wire.pack({**obj, "run": "other"})) == "run_id"
     assert reason(wire.pack({**obj, "kind": "obs"})) == "schema"
     assert reason(wire.pack({**obj, "t": 0})) == "range"
@@ -153,8 +153,9 @@ def test_the_fast_path_of_decode_agrees_with_the_schemas(protocol, consensus):
                             "have": [0]}
     tpl["obs0"] = {**tpl["obs"], "h": -1, "r": None}
     tpl["act0"] = {**tpl["act"], "h": -1, "a": None}
-    tpl["empty"] = {**tpl["nb"], "body": None, "lag": 0.25}
+    tpl["empty"] = {**tpl["nb"], "body": None, "lag": 0.25, "ts": 12.5}
     tpl["nb"]["lag"], tpl["relay"]["lag"] = 0.0, 0.0
+    tpl["nb"]["ts"], tpl["relay"]["ts"] = 3.0, 3.0
     nb, act, obs = {**tpl["nb"], "src": 0}, tpl["act"], tpl["obs"]
     body = nb["body"]
     key = next(iter(body))
@@ -163,7 +164,9 @@ def test_the_fast_path_of_decode_agrees_with_the_schemas(protocol, consensus):
         {**tpl["obs0"], "r": np.zeros((2, 3))}, {**obs, "h": 2}, {**obs, "h": 3}, {**act, "h": 2},
         {**nb, "lag": 0}, {**nb, "lag": -0.0}, {**nb, "lag": 3600.0}, {**nb, "lag": 3600.5},
         {**nb, "lag": float("inf")}, {**nb, "lag": float("nan")},
-        {k: v for k, v in nb.items() if k != "lag"}, {**nb, "v": True}, {**nb, "t": True}, {**nb, "dst": True},
+        {k: v for k, v in nb.items() if k != "lag"}, {**nb, "ts": 0}, {**nb, "ts": 0.0}, {**nb, "ts": 1e10},
+        {**nb, "ts": 1.5e10}, {**nb, "ts": -1e-300}, {**nb, "ts": float("inf")}, {**nb, "ts": float("nan")},
+        {k: v for k, v in nb.items() if k != "ts"}, {**nb, "v": True}, {**nb, "t": True}, {**nb, "dst": True},
         {**nb, "src": True}, {**nb, "t": 5}, {**nb, "t": 6}, {**nb, "rnd": ctx.schedule.consensus_rounds - 1},
         {**nb, "rnd": ctx.schedule.consensus_rounds}, {**nb, "phase": "relay"}, {**nb, "body": {**body, "x": 1}},
         {**nb, "body": {key: body[key].astype(np.float32), **{k: v for k, v in body.items() if k != key}}},
@@ -233,6 +236,8 @@ def test_the_fixed_layout_path_agrees_with_the_general_path(protocol, consensus,
     borders += [(1, 0, lag) for lag in (-0.0, -1e-300, 3600.5, float("inf"), float("nan"))]
     for k, (t, r, lag) in enumerate(borders):
         msgs[f"border{k}"] = P.encode_nb(RUN, 0, 1, t, phase, r, good, lag)
+    for k, ts in enumerate((0.0, 1e10, -0.0, -1e-300, 1.5e10, float("inf"), float("nan"))):
+        msgs[f"ts{k}"] = P.encode_nb(RUN, 0, 1, 1, phase, 0, good, 0.0, ts)
     for k, v in enumerate((float("inf"), -float("inf"), float("nan"), 1e308, -0.0)):
         msgs[f"value{k}"] = P.encode_nb(RUN, 0, 1, 1, phase, 0, with_value(v))
     if protocol == "ratio":
@@ -279,6 +284,7 @@ def test_the_fixed_layout_path_agrees_with_the_general_path(protocol, consensus,
         for f in type(want).model_fields:
             assert wire.pack(getattr(got, f)) == wire.pack(getattr(want, f)), (name, f)
     assert {"valid", "empty", "border9", "border13", "value3", "value4"} <= set(took)  # borders of t, rnd, lag; 1e308
+    assert {"ts0", "ts1", "ts2"} <= set(took) and not {"ts3", "ts4", "ts5", "ts6"} & set(took)  # ts in 0..1e10
     assert not {"other_src", "other_dst", "other_run", "relay_phase", "float32", "minimal_ints"} & set(took)
     assert len([n for n in took if n.startswith("mut")]) > 0  # mutations inside the array or a value stay valid
 
@@ -292,11 +298,12 @@ def test_act_and_obs_encoders_give_the_bytes_of_packing_the_map():
             s = rng.integers(0, n_states, (20, 3))[:, 1]  # a strided column, as the env server's reply slices it
             r = rng.normal(size=(20, 3, 3))[:, 1]
             for acts in (a, None):
-                want = wire.pack({"v": 1, "kind": "act", "run": RUN, "src": src, "t": t, "h": h,
+                want = wire.pack({"v": P.PROTOCOL_VERSION, "kind": "act", "run": RUN, "src": src, "t": t, "h": h,
                                   "a": None if acts is None else acts.astype(P.action_dtype(n_actions))})
                 assert P.encode_act(RUN, src, t, h, acts, n_actions) == want
             for rew in (r, None):
-                want = wire.pack({"v": 1, "kind": "obs", "run": RUN, "src": P.ENV_SENDER, "t": t, "dst": src, "h": h,
+                want = wire.pack({"v": P.PROTOCOL_VERSION, "kind": "obs", "run": RUN, "src": P.ENV_SENDER, "t": t,
+                                  "dst": src, "h": h,
                                   "s": s.astype(P.state_dtype(n_states)),
                                   "r": None if rew is None else np.asarray(rew, dtype=np.float64)})
                 assert P.encode_obs(RUN, src, t, h, s, rew, n_states) == want

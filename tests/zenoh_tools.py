@@ -60,7 +60,8 @@ def wait_for(pred, timeout: float, what: str, poll: float = 0.02, check=None):
 class LaunchedRun:
     """`momarl launch ARGS` in its own process group; ended (with every pid it started) on exit."""
 
-    def __init__(self, args: list[str], run_dir: Path, log_path: Path | None = None):
+    def __init__(self, args: list[str], run_dir: Path, log_path: Path | None = None, cwd: Path | None = None):
+        """cwd: where to run it (a git worktree's root: its packages are then the ones imported)."""
         # Tests compare launched runs with `momarl train` bit for bit, which the lockstep round schedule
         # guarantees; a test of the adaptive schedule says so with --round-schedule adaptive.
         self.args = (list(args) if "--round-schedule" in args or "--resume" in args  # a resumed run keeps its own
@@ -69,13 +70,14 @@ class LaunchedRun:
         self.log_path = Path(log_path) if log_path else self.run_dir.parent / (self.run_dir.name + ".launcher.log")
         self.proc: subprocess.Popen | None = None
         self._log = None
+        self.cwd = cwd
 
     def __enter__(self) -> LaunchedRun:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen([sys.executable, "-m", "launch.cli", "launch", *self.args],
                                      stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
+                                     start_new_session=True, cwd=self.cwd)
         return self
 
     def _check_running(self) -> None:
@@ -242,7 +244,7 @@ def _mutations(tpl: dict, ctx, rng: random.Random) -> bytes:
     if k == 1:
         return wire.pack(rng.choice([[1, 2, 3], 7, "x", None, b"raw", 1.5]))
     if k == 2:
-        msg["v"] = rng.choice([0, 2, 99, "1", None])
+        msg["v"] = rng.choice([0, P.PROTOCOL_VERSION - 1, P.PROTOCOL_VERSION + 1, str(P.PROTOCOL_VERSION), None])
     elif k == 3:
         msg["run"] = rng.choice(["", "other", msg["run"] + "x", 5])
     elif k == 4:
