@@ -125,6 +125,28 @@ def test_deadline_follows_a_shifting_delay_distribution_and_backs_off_under_loss
     assert set(got) == {0, 2} and p.rounds.timers[0].rto < 2 * before
 
 
+def test_late_senders_do_not_raise_the_deadline_a_slower_link_does():
+    """Messages that miss their rounds because their sender sent them late (it waited for a lost message) look like
+    messages on a slower link to arrival times alone; their one-way delay tells the two apart."""
+    p = _adaptive_part()
+    for rnd in range(20):
+        _round(p, rnd, {0: 0.003, 2: 0.003})
+    timer = p.rounds.timers[0]
+    base = timer.base_rto
+    assert timer.shifts == 0 and base < 0.008
+    for rnd in range(20, 50):  # neighbour 0 sends each message 20 ms into the round: every one comes late
+        start = p.clock.now()
+        p.nb(0, 1, "alg2", rnd, Y, at=start + 0.023, sent=start + 0.020)
+        p.nb(2, 1, "alg2", rnd, Y, at=start + 0.003)
+        got = p.rounds.round(NeighbourRequest(1, "alg2", rnd, {0: Y, 2: Y}))
+        assert 0 not in got or p.counters.c["late_used"] > 0
+        assert timer.rto <= 2 * base + 1e-12  # the bounded back-off, no more
+    assert p.counters.c["late_received"] >= 20 and timer.shifts == 0
+    for rnd in range(50, 80):  # now the link is 30 ms slower, its sender on time: the deadline follows
+        got, _ = _round(p, rnd, {0: 0.033, 2: 0.003})
+    assert timer.shifts >= 1 and timer.rto > 0.033 and set(got) == {0, 2}
+
+
 def test_a_late_message_is_used_in_a_later_round_of_its_run_only():
     p = _adaptive_part()
     p.rounds.late.clear()
