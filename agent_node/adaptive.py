@@ -80,15 +80,18 @@ class RetransmitTimer:
             self.owdvar = (1.0 - BETA) * self.owdvar + BETA * abs(self.owd - d)
             self.owd = (1.0 - ALPHA) * self.owd + ALPHA * d
 
-    def late(self, d: float) -> None:
+    def late(self, d: float) -> bool:
         """A message of this link came after its round closed, with one-way delay d: if d is beyond the usual one
-        (by more than K variations), the link got slower by the excess, and SRTT moves by it."""
+        (by more than K variations), the link got slower by the excess, and SRTT moves by it (True)."""
+        shifted = False
         if self.owd is not None and self.srtt is not None:
             excess = d - self.owd
             if excess > max(self.granularity_s, K * self.owdvar):
                 self.sample(self.srtt + excess)
                 self.shifts += 1
+                shifted = True
         self.one_way(d)
+        return shifted
 
     def miss(self) -> None:
         """The round closed without this link's message: back off."""

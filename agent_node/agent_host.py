@@ -205,7 +205,8 @@ class RoundScheduler:
             return
         if refused == "stale" and self.adaptive and pos > self.used.get(msg.src, ()):
             # its round closed without it (not a second copy of one that was used): evidence about the link
-            self.timers[msg.src].late(self.links.clock.now() - msg.ts)
+            if self.timers[msg.src].late(self.links.clock.now() - msg.ts):
+                self.counters.add("deadline_shifts")
         if refused == "stale" and self.adaptive and msg.body is not None:
             group = self._group(msg.t, msg.phase, msg.rnd)
             prev = self.late.get(msg.src)

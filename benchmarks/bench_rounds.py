@@ -6,11 +6,12 @@ faults on every agent-agent link. Measured side by side in one run:
 
 1. s/iteration (metrics.jsonl wall_time, the slowest agent's; median over iterations 2..T, the first includes the
    start-up) for drops 0 / 10 / 30 / 50 % and fixed delays 20 / 100 ms, with --round-schedule adaptive, and for
-   lockstep at drop 0, 30 % (slot = faults.round_timeout_ms = 200 ms, the default) and delay 20 ms; and a delay
-   that appears in mid-run (0, then 20 ms from iteration SHIFT_AT on, set by `momarl fault --delay 20ms --at
-   SHIFT_AT` while the run goes on; s/iteration = median over iterations SHIFT_AT..T), where the deadlines must
-   follow a growing delay. Also the lambda-hat disagreement and the values the agents had to do without. With
-   --before REF, every case also runs the code of commit REF (a temporary git worktree), the two taking turns.
+   lockstep at drop 0, 30 % (slot = faults.round_timeout_ms = 200 ms, the default) and delay 20 ms; a delay that
+   appears in mid-run (0, then 20 ms from iteration SHIFT_AT on, set by `momarl fault --delay 20ms --at SHIFT_AT`
+   while the run goes on; s/iteration = median over the iterations from the one it took effect in), where the
+   deadlines must follow a growing delay; and a jitter of U(0, 10 ms) per message, where they must not chase it.
+   Also the lambda-hat disagreement and the values the agents had to do without. With --before REF, every case
+   also runs the code of commit REF (a temporary git worktree), the two taking turns.
 2. --full SEEDS: full T = 300 launched runs at 30 % drop (adaptive) for SEEDS seeds, against fault-free in-process
    runs of the same seeds (`momarl train`, which a fault-free lockstep launch equals bit for bit): final J^m
    (Monte Carlo of theta_T), its change per objective, and lambda_{i,T} disagreement.
@@ -43,12 +44,12 @@ from zenoh_tools import LaunchedRun  # noqa: E402
 
 NAME = "bench_rounds"
 SHIFT_AT = 4  # the mid-run delay applies from this iteration (set once the agents are ready; --quick: QUICK_SHIFT_AT)
-QUICK_SHIFT_AT = 12  # its iterations take 0.1 s: time for `momarl fault` to start
+QUICK_SHIFT_AT = 12  # its iterations take 0.1 s: time for the first import of launch.cli
 
 
 def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, delay_ms: float = 0.0, seed: int = 0,
              extra: list[str] | None = None, shift_ms: float = 0.0, shift_at: int = SHIFT_AT,
-             tree: Path | None = None) -> dict:
+             tree: Path | None = None, jitter_ms: float = 0.0) -> dict:
     """One `momarl launch` run (from `tree`'s code if given); shift_ms: a delay set by `momarl fault` from iteration
     shift_at (the iteration it took effect in is read from the run's fault history)."""
     out = tmp / "runs"
@@ -58,12 +59,16 @@ def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, del
         args += ["--drop", str(drop)]
     if delay_ms:
         args += ["--delay", f"{delay_ms}ms"]
+    if jitter_ms:
+        args += ["--jitter", f"{jitter_ms}ms"]
     t0 = time.perf_counter()
     with LaunchedRun(args, out / name, cwd=tree) as run:
         if shift_ms:
+            from launch.cli import main as momarl  # in this process: a new one starts slowly beside 11 busy ones
+
             run.wait_ready(timeout=600)
-            subprocess.run([sys.executable, "-m", "launch.cli", "fault", str(out / name), "--delay", f"{shift_ms}ms",
-                            "--at", str(shift_at)], cwd=tree, check=True, capture_output=True, timeout=120)
+            if momarl(["fault", str(out / name), "--delay", f"{shift_ms}ms", "--at", str(shift_at)]) != 0:
+                raise RuntimeError(f"momarl fault {out / name} failed")
         rc = run.wait(timeout=7200)
         if rc != 0:
             raise RuntimeError(f"launch {name} failed:\n{run.output()[-3000:]}")
@@ -75,6 +80,7 @@ def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, del
     reports = [json.loads(x) for i in range(n) for x in (run_dir / "agents" / f"agent_{i}.jsonl").read_text()
                .splitlines()]
     last = [r for r in reports if r.get("t") == T and not r.get("skipped")]
+    totals = [json.loads((run_dir / "agents" / f"agent_{i}.summary.json").read_text())["counters"] for i in range(n)]
     lam = np.array([r["lam"] for r in last]) if last else np.zeros((1, 3))
     walls = [m["wall_time"] for m in metrics]
     applied = None
@@ -85,11 +91,15 @@ def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, del
     steady = walls[first:] if len(walls) > first else walls
     kept = metrics[first:] if shift_ms else metrics
     return {"name": name, "schedule": schedule, "drop": drop, "delay_ms": delay_ms, "shift_ms": shift_ms,
+            "jitter_ms": jitter_ms,
             "shift_applied_at": applied,
             "seed": seed, "T": T, "wall_per_it": walls, "wall_per_it_median": float(np.median(steady)),
             "lam_hat_disagreement": [m["lam_disagreement"] for m in kept],
             "values_missing_per_it": float(np.mean([m["values_missing"] for m in kept])),
             "round_deadline_misses_per_it": float(np.mean([n["round_deadline_misses"] for n in net])),
+            # over the whole run, all agents: late messages kept, and those whose one-way delay moved a deadline
+            "late_received": sum(c.get("late_received", 0) for c in totals),
+            "deadline_shifts": sum(c.get("deadline_shifts", 0) for c in totals),
             "final_J": summary["final_J"], "final_J_se": summary["final_J_se"],
             "lam_i_disagreement_end": float(np.abs(lam - lam.mean(axis=0)).sum(axis=1).max()),
             "launch_total_s": time.perf_counter() - t0}
@@ -117,9 +127,11 @@ def render(data: dict) -> str:
     p1 = data["part1"]
     side = data.get("before") is not None
     ff = {(r.get("code"), r["schedule"]): r["wall_per_it_median"] for r in p1
-          if r["drop"] == 0 and r["delay_ms"] == 0 and not r.get("shift_ms")}
-    same = {(r.get("code"), r["schedule"], r["drop"], r["delay_ms"], r.get("shift_ms", 0.0)): r["wall_per_it_median"]
-            for r in p1}
+          if r["drop"] == 0 and r["delay_ms"] == 0 and not r.get("shift_ms") and not r.get("jitter_ms")}
+    def case(r):
+        return r["schedule"], r["drop"], r["delay_ms"], r.get("shift_ms", 0.0), r.get("jitter_ms", 0.0)
+
+    same = {(r.get("code"), *case(r)): r["wall_per_it_median"] for r in p1}
     out += [f"Setting: {data['setting']}; T = {data['T1']} iterations per run, s/iteration = median of "
             "iterations 2..T (wall_time of the slowest agent)"
             + (f"; a mid-run delay: 0 ms, then from iteration {data.get('shift_at', SHIFT_AT)} on (`momarl fault "
@@ -139,18 +151,21 @@ def render(data: dict) -> str:
             limit = 1.2 * (data["rounds_per_iteration"] * d / 1000.0 + ff[(code, "adaptive")])
             bound = f"{limit:.2f} ({'met' if r['wall_per_it_median'] <= limit else 'missed'})"
         delay = f"0 -> {r['shift_ms']:g}" if r.get("shift_ms") else f"{r['delay_ms']:g}"
+        if r.get("jitter_ms"):
+            delay += f" + U(0, {r['jitter_ms']:g})"
         row = [r["schedule"], f"{r['drop']:.0%}", delay, f"{r['wall_per_it_median']:.2f}", f"{ratio:.2f}", bound,
                f"{np.median(r['lam_hat_disagreement']):.1e}", f"{max(r['lam_hat_disagreement']):.1e}",
-               f"{r['values_missing_per_it']:.0f}"]
+               f"{r['values_missing_per_it']:.0f}",
+               f"{r['late_received']}, {r['deadline_shifts']}" if "late_received" in r else ""]
         if side:
-            key = (r["schedule"], r["drop"], r["delay_ms"], r.get("shift_ms", 0.0))
-            other = same.get(("before", *key))
+            other = same.get(("before", *case(r)))
             change = (f"{r['wall_per_it_median'] / other - 1:+.0%}" if code == "after" and other else "")
             row = [code, *row, change]
         rows.append(row)
     head = ["schedule", "drop", "delay [ms]", "s / iteration", "x fault-free (same schedule)",
             "delay bound 1.2 (rounds d + fault-free) [s]", "lambda-hat disagreement, median", "max",
-            "values missing / iteration"]
+            "values missing / iteration",
+            "late messages kept, deadlines moved by a one-way delay (whole run, all agents; 0 in code without it)"]
     out.append(md_table(["code", *head, "s / iteration, after against before"] if side else head, rows))
     full = data.get("part2")
     if full:
@@ -196,12 +211,14 @@ def main() -> int:
     rounds = 2 + (2 * 10 if quick else 10 * 40)
     with tempfile.TemporaryDirectory(prefix="bench_rounds-") as d:
         tmp = Path(d)
-        cases = [("adaptive", 0.0, 0, 0), ("lockstep", 0.0, 0, 0), ("adaptive", 0.1, 0, 0), ("adaptive", 0.3, 0, 0),
-                 ("adaptive", 0.5, 0, 0), ("adaptive", 0.0, 20, 0), ("adaptive", 0.0, 100, 0),
-                 ("adaptive", 0.0, 0, 20), ("lockstep", 0.0, 20, 0), ("lockstep", 0.3, 0, 0)]
+        # (schedule, drop, fixed delay ms, mid-run delay ms, jitter ms)
+        cases = [("adaptive", 0.0, 0, 0, 0), ("lockstep", 0.0, 0, 0, 0), ("adaptive", 0.1, 0, 0, 0),
+                 ("adaptive", 0.3, 0, 0, 0), ("adaptive", 0.5, 0, 0, 0), ("adaptive", 0.0, 20, 0, 0),
+                 ("adaptive", 0.0, 100, 0, 0), ("adaptive", 0.0, 0, 20, 0), ("adaptive", 0.0, 0, 0, 10),
+                 ("lockstep", 0.0, 20, 0, 0), ("lockstep", 0.3, 0, 0, 0)]
         if quick:
-            cases = [("adaptive", 0.0, 0, 0), ("lockstep", 0.0, 0, 0), ("adaptive", 0.3, 0, 0),
-                     ("adaptive", 0.0, 0, 20)]
+            cases = [("adaptive", 0.0, 0, 0, 0), ("lockstep", 0.0, 0, 0, 0), ("adaptive", 0.3, 0, 0, 0),
+                     ("adaptive", 0.0, 0, 20, 0), ("adaptive", 0.0, 0, 0, 10)]
         part1 = []
         if args.part1_from:
             earlier = json.loads(args.part1_from.read_text())
@@ -218,17 +235,18 @@ def main() -> int:
                            capture_output=True)
             trees = [("before", wt), ("after", None)]
         try:
-            for k, (schedule, drop, delay, shift) in enumerate(cases):
+            for k, (schedule, drop, delay, shift, jitter) in enumerate(cases):
                 t_run = 2 if (schedule == "lockstep" and drop) or delay >= 100 else T  # the slow ones: fewer
                 shift_at = QUICK_SHIFT_AT if quick else SHIFT_AT
                 if shift:
                     t_run = shift_at + 3
                 for code, tree in (trees if k % 2 == 0 else trees[::-1]):
-                    r = launched(tmp, f"{code or 'run'}-{schedule}-d{drop}-l{delay}-s{shift}", schedule, t_run, drop,
-                                 delay, extra=extra, shift_ms=shift, shift_at=shift_at, tree=tree)
+                    r = launched(tmp, f"{code or 'run'}-{schedule}-d{drop}-l{delay}-s{shift}-j{jitter}", schedule,
+                                 t_run, drop, delay, extra=extra, shift_ms=shift, shift_at=shift_at, tree=tree,
+                                 jitter_ms=jitter)
                     r["code"] = code
-                    print(f"{code or '':6s} {schedule:9s} drop {drop:.0%} delay {delay} ms shift {shift} ms: "
-                          f"{r['wall_per_it_median']:.2f} s/it", flush=True)
+                    print(f"{code or '':6s} {schedule:9s} drop {drop:.0%} delay {delay} ms shift {shift} ms jitter "
+                          f"{jitter} ms: {r['wall_per_it_median']:.2f} s/it", flush=True)
                     part1.append(r)
         finally:
             if len(trees) > 1:

@@ -141,10 +141,11 @@ def test_late_senders_do_not_raise_the_deadline_a_slower_link_does():
         got = p.rounds.round(NeighbourRequest(1, "alg2", rnd, {0: Y, 2: Y}))
         assert 0 not in got or p.counters.c["late_used"] > 0
         assert timer.rto <= 2 * base + 1e-12  # the bounded back-off, no more
-    assert p.counters.c["late_received"] >= 20 and timer.shifts == 0
+    assert p.counters.c["late_received"] >= 20 and timer.shifts == 0 == p.counters.c["deadline_shifts"]
     for rnd in range(50, 80):  # now the link is 30 ms slower, its sender on time: the deadline follows
         got, _ = _round(p, rnd, {0: 0.033, 2: 0.003})
     assert timer.shifts >= 1 and timer.rto > 0.033 and set(got) == {0, 2}
+    assert p.counters.c["deadline_shifts"] == timer.shifts  # counted (the agent summary's counters)
 
 
 def test_a_late_message_is_used_in_a_later_round_of_its_run_only():
