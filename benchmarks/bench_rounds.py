@@ -44,7 +44,7 @@ from zenoh_tools import LaunchedRun  # noqa: E402
 
 NAME = "bench_rounds"
 SHIFT_AT = 4  # the mid-run delay applies from this iteration (set once the agents are ready; --quick: QUICK_SHIFT_AT)
-QUICK_SHIFT_AT = 12  # its iterations take 0.1 s: time for the first import of launch.cli
+QUICK_SHIFT_AT = 6  # its iterations take 0.1 s
 
 
 def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, delay_ms: float = 0.0, seed: int = 0,
@@ -61,11 +61,16 @@ def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, del
         args += ["--delay", f"{delay_ms}ms"]
     if jitter_ms:
         args += ["--jitter", f"{jitter_ms}ms"]
+    if shift_ms:  # `momarl fault` in this process, warmed up: a new one starts too slowly beside 11 busy ones
+        from agent_node.config import load_config
+        from launch.cli import build_parser
+        from launch.cli import main as momarl
+
+        build_parser()
+        load_config(None, {})
     t0 = time.perf_counter()
     with LaunchedRun(args, out / name, cwd=tree) as run:
         if shift_ms:
-            from launch.cli import main as momarl  # in this process: a new one starts slowly beside 11 busy ones
-
             run.wait_ready(timeout=600)
             if momarl(["fault", str(out / name), "--delay", f"{shift_ms}ms", "--at", str(shift_at)]) != 0:
                 raise RuntimeError(f"momarl fault {out / name} failed")
