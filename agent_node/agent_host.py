@@ -135,10 +135,9 @@ class RoundScheduler:
     shows that its message of this round is lost (its link delivers in order), or until the neighbour's own
     RetransmitTimer deadline (RFC 6298 from the measured arrival times, less the sender's own wait, `lag`;
     doubled once after a miss; moved up by a late message whose one-way delay shows a slower link), never longer
-    than neighbour_round_timeout_s. A message that arrives after its round
-    closed is kept, and used as that neighbour's contribution in a later round of the same absorb group
-    (MessageSchedule.absorb_group: the relay phase; one ratio-consensus run) if the neighbour's own message of
-    that round is missing.
+    than neighbour_round_timeout_s. A message that arrives after its round closed is kept, and used as that
+    neighbour's contribution in a later round of the same absorb group (MessageSchedule.absorb_group: the relay
+    phase; one ratio-consensus run) if the neighbour's own message of that round is missing.
 
     lockstep: fault-free, the round waits for every live neighbour (neighbour_round_timeout_s is a safety net).
     With injected faults, the in-process engine's model: round k of an iteration closes at the end of slot k,
