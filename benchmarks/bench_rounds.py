@@ -27,6 +27,7 @@ faults on every agent-agent link. Measured side by side in one run:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import subprocess
 import sys
@@ -37,7 +38,16 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
+from _common import (  # noqa: E402
+    ROOT,
+    command_line,
+    machine_info,
+    machine_line,
+    md_table,
+    mean_ci95,
+    publish,
+    worktree_of,
+)
 
 sys.path.insert(0, str(ROOT / "tests"))
 from zenoh_tools import LaunchedRun  # noqa: E402
@@ -231,15 +241,11 @@ def main() -> int:
             cases = []
         trees: list[tuple[str | None, Path | None]] = [(None, None)]
         before = earlier.get("before") if args.part1_from else None
-        if args.before and cases:
-            before = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", args.before], check=True,
-                                    capture_output=True, text=True).stdout.strip()
-        if args.before and cases:
-            wt = tmp / "before"
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(wt), args.before], check=True,
-                           capture_output=True)
-            trees = [("before", wt), ("after", None)]
-        try:
+        with contextlib.ExitStack() as stack:
+            if args.before and cases:
+                before = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", args.before], check=True,
+                                        capture_output=True, text=True).stdout.strip()
+                trees = [("before", stack.enter_context(worktree_of(args.before, tmp / "before"))), ("after", None)]
             for k, (schedule, drop, delay, shift, jitter) in enumerate(cases):
                 t_run = 2 if (schedule == "lockstep" and drop) or delay >= 100 else T  # the slow ones: fewer
                 shift_at = QUICK_SHIFT_AT if quick else SHIFT_AT
@@ -253,10 +259,6 @@ def main() -> int:
                     print(f"{code or '':6s} {schedule:9s} drop {drop:.0%} delay {delay} ms shift {shift} ms jitter "
                           f"{jitter} ms: {r['wall_per_it_median']:.2f} s/it", flush=True)
                     part1.append(r)
-        finally:
-            if len(trees) > 1:
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(trees[0][1])],
-                               capture_output=True)
         part2 = None
         if args.part2_from:
             later = json.loads(args.part2_from.read_text())

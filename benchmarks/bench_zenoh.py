@@ -22,6 +22,7 @@ Everything runs on loopback; results depend on the load of the machine (other pr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -170,18 +171,15 @@ def per_message(tmp: Path, iterations: int, repeats: int, before: str | None, dr
     """Launched vs floor vs train, N = 10 default setting, fault-free; with `before`, also the code of that commit
     (a temporary git worktree), the two trees taking turns in every repeat; with `drop`, also an adaptive run with
     that drop rate on every agent-agent link (bench_rounds' row, side by side)."""
-    root = Path(__file__).resolve().parents[1]
-    trees = {"after": root}
-    wt = None
-    if before:
-        wt = tmp / "before"
-        subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", str(wt), before], check=True,
-                       capture_output=True)
-        trees = {"before": wt, "after": root}
+    from _common import ROOT, worktree_of
+
+    trees = {"after": ROOT}
     runs: list[dict] = []
     floors: list[dict] = []
     trains: list[dict] = []
-    try:
+    with contextlib.ExitStack() as stack:
+        if before:
+            trees = {"before": stack.enter_context(worktree_of(before, tmp / "before")), "after": ROOT}
         for k in range(repeats):
             for label, tree in trees.items():
                 cases = [("adaptive", 0.0), ("lockstep", 0.0)] + ([("adaptive", drop)] if drop else [])
@@ -200,9 +198,6 @@ def per_message(tmp: Path, iterations: int, repeats: int, before: str | None, dr
             env = run_floor("env", 11, 1000)["per_round_s"]
             floors.append({"repeat": k, "ring_round_s": ring, "env_step_s": env})
             print(f"floor: ring round {ms(ring)}, env step {ms(env)}", flush=True)
-    finally:
-        if wt is not None:
-            subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(wt)], capture_output=True)
     return {"iterations": iterations, "repeats": repeats, "before": before, "drop": drop, "runs": runs,
             "floors": floors, "trains": trains}
 
