@@ -482,7 +482,7 @@ def test_compose_up_equals_train(image, tmp_path, n):
         t0 = time.perf_counter()
         r = p.up()
         wall = time.perf_counter() - t0
-        assert r.returncode == 0, f"{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+        assert r.returncode == 0, f"{r.stdout[-3000:]}\n{r.stderr[-3000:]}\nservice logs:\n{p.logs()}"
         codes = p.exit_codes()
         assert codes == {s: 0 for s in ["prepare", "env-server", "finalize"] + [f"agent-{i}" for i in range(n)]}
         summary = _check_run_dir(p, n, iterations)
@@ -522,7 +522,7 @@ def test_compose_tls_up_equals_train(image, tmp_path):
         written = json.loads(p.compose.read_text())["network"]
         assert written["auth"]["passwords"] == {} and written["agents"][2] == "tls/agent-2:7447"
         r = p.up()
-        assert r.returncode == 0, f"{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+        assert r.returncode == 0, f"{r.stdout[-3000:]}\n{r.stderr[-3000:]}\nservice logs:\n{p.logs()}"
         assert set(p.exit_codes().values()) == {0}
         _check_run_dir(p, n, iterations)
         net = json.loads((p.run_dir / "run_config.json").read_text())["network"]
