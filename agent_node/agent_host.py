@@ -151,6 +151,7 @@ class RoundScheduler:
                  ctx: P.Context, deadlines: Deadlines, counters: Counters, fault_model):
         self.links, self.receiver, self.peers, self.run, self.i = links, receiver, peers, run, i
         self.neighbours, self.ctx, self.dl, self.counters = neighbours, ctx, deadlines, counters
+        self.now = links.clock.now
         self.schedule = ctx.schedule
         self.fault_model = fault_model  # () -> FaultModel | None
         self.adaptive = deadlines.round_schedule == "adaptive"
@@ -170,7 +171,12 @@ class RoundScheduler:
         self.slot_base: float | None = None
         self.k = 0  # rounds so far in this iteration
         self.restart_due: Callable[[int], bool] = _never  # t -> a restarted env server redoes t or earlier
+        self._consensus_phase = self.schedule.consensus_phase
+        self._consensus_position = PHASE_POSITION[self._consensus_phase]
+        self.direct = {j: links.sender(k) for j, k in self.keys.items()}  # the sends of a round without faults
         receiver.handlers["nb"] = self.on_nb
+        for key in self.srcs:
+            receiver.fast[key] = self.on_nb_fast
 
     def reset(self, passed: tuple) -> None:
         """A roll back: forget every neighbour message; those after `passed` come again."""
@@ -194,23 +200,37 @@ class RoundScheduler:
         msg = P.decode(m.data, "nb", self.ctx, key_src)
         if msg.src != key_src:
             raise P.Rejected("sender", f"envelope src {msg.src} on the link of {key_src}")
-        pos = (msg.t, PHASE_POSITION[msg.phase], msg.rnd)
-        if pos > self.newest_from.get(msg.src, ()):
-            self.newest_from[msg.src] = pos
-        refused = self.nb_buf.offer(pos, msg.src, msg.body)
+        self._accept(msg.src, (msg.t, PHASE_POSITION[msg.phase], msg.rnd), msg.phase, msg.lag, msg.ts, msg.body)
+
+    def on_nb_fast(self, m: Message) -> bool:
+        """Receiver.fast for a neighbour's link: a consensus message in its sender's fixed layout that passes every
+        rule (protocol.read_nb_layout) is taken here; False leaves anything else to on_nb (decode's general way)."""
+        src = self.srcs[m.key]
+        v = P.read_nb_layout(m.data, self.ctx, src)
+        if v is None:
+            return False
+        t, rnd, lag, ts, body = v
+        self._accept(src, (t, self._consensus_position, rnd), self._consensus_phase, lag, ts, body)
+        return True
+
+    def _accept(self, src: int, pos: tuple, phase: str, lag: float, ts: float, body: dict | None) -> None:
+        """A valid message of neighbour src for round pos = (t, phase position, round)."""
+        if pos > self.newest_from.get(src, ()):
+            self.newest_from[src] = pos
+        refused = self.nb_buf.offer(pos, src, body)
         if refused is None:
-            now = self.links.clock.now()
-            self.arrived[(pos, msg.src)] = (now, msg.lag, now - msg.ts)
+            now = self.now()
+            self.arrived[(pos, src)] = (now, lag, now - ts)
             return
-        if refused == "stale" and self.adaptive and pos > self.used.get(msg.src, ()):
+        if refused == "stale" and self.adaptive and pos > self.used.get(src, ()):
             # its round closed without it (not a second copy of one that was used): evidence about the link
-            if self.timers[msg.src].late(self.links.clock.now() - msg.ts):
+            if self.timers[src].late(self.now() - ts):
                 self.counters.add("deadline_shifts")
-        if refused == "stale" and self.adaptive and msg.body is not None:
-            group = self._group(msg.t, msg.phase, msg.rnd)
-            prev = self.late.get(msg.src)
+        if refused == "stale" and self.adaptive and body is not None:
+            group = self._group(pos[0], phase, pos[2])
+            prev = self.late.get(src)
             if group is not None and (prev is None or prev[1] < pos):
-                self.late[msg.src] = (group, pos, msg.body)
+                self.late[src] = (group, pos, body)
                 self.counters.add("late_received")
                 return
         self.counters.add(refused)
@@ -233,10 +253,16 @@ class RoundScheduler:
             raise ProcessFailure(f"agent {self.i}: the state machine addressed non-neighbours {sorted(unknown)}",
                                  EXIT_ERROR)
         encoded = P.encode_nb_many(self.run, self.i, req.t, req.phase, req.rnd,
-                                   {j: outgoing.get(j) for j in self.neighbours}, self.lag, self.links.clock.now())
+                                   {j: outgoing.get(j) for j in self.neighbours}, self.lag, self.now())
+        if self.fault_model() is None:  # FaultyLinks would pass every send through: straight to the publishers
+            direct = self.direct
+            for j, data in encoded.items():
+                direct[j](data)
+        else:
+            for j, data in encoded.items():
+                self.links.send(self.keys[j], data, Route(self.i, j, req.t, req.phase, req.rnd))
         c = self.counters.c
         for j, data in encoded.items():
-            self.links.send(self.keys[j], data, Route(self.i, j, req.t, req.phase, req.rnd))
             if outgoing.get(j) is None:
                 c["empty_messages_sent"] += 1
                 c["empty_bytes_sent"] += len(data)
@@ -245,8 +271,8 @@ class RoundScheduler:
                 c["bytes_sent"] += len(data)
 
     def round(self, req: NeighbourRequest) -> dict[int, dict]:
-        clock, t, nbs = self.links.clock, req.t, self.neighbours
-        start = clock.now()
+        now, t, nbs = self.now, req.t, self.neighbours
+        start = now()
         self._send(req)
         pos = (t, PHASE_POSITION[req.phase], req.rnd)
         lockstep_deadline = None if self.adaptive else self.lockstep_deadline(start)  # slot k, then k + 1
@@ -254,13 +280,20 @@ class RoundScheduler:
         slots, newest, takes_part = self.nb_buf.slots, self.newest_from, self.peers.takes_part
         if self.adaptive:
             # wait for every live neighbour whose message of pos is neither here nor known lost (a later one came),
-            # until the latest of their deadlines
-            timers, pump, restart_due = self.timers, self.receiver.pump, self.restart_due
-            while not restart_due(t):
+            # until the latest of their deadlines; who takes part and a restart change only with the liveliness
+            # (Peers.version)
+            timers, pump, restart_due, peers = self.timers, self.receiver.pump, self.restart_due, self.peers
+            seen, live = -1, nbs
+            while True:
+                if peers.version != seen:
+                    seen = peers.version
+                    if restart_due(t):
+                        break
+                    live = [j for j in nbs if takes_part(j, t)]
                 slot = slots.get(pos, _EMPTY)
                 rto = -1.0
-                for j in nbs:
-                    if j not in slot and takes_part(j, t) and not newest.get(j, ()) > pos:
+                for j in live:
+                    if j not in slot and not newest.get(j, ()) > pos:
                         r = timers[j].rto
                         if r > rto:
                             rto = r
@@ -276,45 +309,49 @@ class RoundScheduler:
             self.receiver.wait_until(complete, lockstep_deadline)
         if self.restart_due(t):
             raise EnvRestarted
-        closed = clock.now()
+        closed = now()
         self.waits.append(closed - start)
         slot = self.nb_buf.take(pos)
-        out = {}
-        group = self._group(t, req.phase, req.rnd)
         arrived = self.arrived
-        stamps = {j: arrived.pop((pos, j)) for j in nbs if (pos, j) in arrived} if arrived else {}
-        short = False
+        stamps = {}
         last_at = start
-        for j in nbs:
-            if j not in slot and takes_part(j, t):
-                short = True
-            st = stamps.get(j)
-            if st is not None and st[0] > last_at:
-                last_at = st[0]
-        self.lag = closed - last_at if short else 0.0
-        for j in nbs:
-            if self.adaptive:
-                st = stamps.get(j)
+        if arrived:
+            for j in nbs:
+                st = arrived.pop((pos, j), None)
                 if st is not None:
-                    self.timers[j].sample(st[0] - start - st[1])
-                    self.timers[j].one_way(st[2])
-                elif takes_part(j, t) and not newest.get(j, ()) > pos:
-                    self.timers[j].miss()  # silence, not a loss proven by a later message: back off
-            body = slot.get(j)
-            if body is None and j not in slot and group is not None:
+                    stamps[j] = st
+                    if st[0] > last_at:
+                        last_at = st[0]
+        absent = [j for j in nbs if j not in slot] if len(slot) < len(nbs) else ()
+        self.lag = closed - last_at if any(takes_part(j, t) for j in absent) else 0.0
+        if self.adaptive:
+            timers = self.timers
+            for j, st in stamps.items():
+                timer = timers[j]
+                timer.sample(st[0] - start - st[1])
+                timer.one_way(st[2])
+            for j in absent:
+                if j not in stamps and takes_part(j, t) and not newest.get(j, ()) > pos:
+                    timers[j].miss()  # silence, not a loss proven by a later message: back off
+        used, out = self.used, {}
+        for j in nbs:
+            if j in slot:
+                used[j] = pos
+                body = slot[j]
+            else:
+                body = None
+                group = self._group(t, req.phase, req.rnd)
                 late = self.late.get(j)
-                if late is not None and late[0] == group and late[1] > self.used.get(j, ()):
-                    body, pos_j = late[2], late[1]
+                if group is not None and late is not None and late[0] == group and late[1] > used.get(j, ()):
+                    body = late[2]
                     del self.late[j]
                     self.counters.add("late_used")
-                    self.used[j] = pos_j
-            elif j in slot:
-                self.used[j] = pos
+                    used[j] = late[1]
             if body is not None:
                 out[j] = body
-        if len(slot) < len(nbs):
+        if absent:
             self.counters.add("round_deadline_misses")
-            self.counters.add("missing_messages", len(nbs) - len(slot))
+            self.counters.add("missing_messages", len(absent))
         if len(arrived) > MAX_FUTURE_NB:  # arrival stamps of rounds that were skipped (a rejoin)
             self.arrived = {k: v for k, v in arrived.items() if k[0] > pos}
         return out

@@ -16,6 +16,7 @@ conformance suite every implementation passes.
 
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 import queue
@@ -35,6 +36,9 @@ from .netconfig import open_session
 class Message(NamedTuple):  # a tuple: made for every inbound message, ~2x cheaper than a frozen dataclass
     key: str
     data: bytes
+
+
+_message = Message._make  # Message from a (key, data) tuple without the Python frame of Message.__new__
 
 
 class LivelinessChange(NamedTuple):
@@ -99,8 +103,7 @@ class MonotonicClock(Clock):
         self._timer: DelayedSender | None = None
         self._lock = threading.Lock()
 
-    def now(self) -> float:
-        return time.monotonic()
+    now = staticmethod(time.monotonic)  # called for every message: no Python frame around it
 
     def call_at(self, due: float, fn: Callable, *args) -> None:
         with self._lock:
@@ -158,6 +161,11 @@ class Links(ABC):
     @abstractmethod
     def recv(self, deadline: float) -> Inbound | None:
         """The next inbound item, or None once clock.now() >= deadline."""
+
+    def sender(self, key: str) -> Callable[[bytes], None]:
+        """data -> send(key, data) without a Route (so without faults: FaultyLinks passes such a send through),
+        the key checked here once instead of at every message (ValueError)."""
+        return functools.partial(self.send, key)
 
     @abstractmethod
     def declare_token(self, key: str) -> Token: ...
@@ -272,6 +280,10 @@ class MemoryLinks(_QueueRecv, Links):
     def _deliver_liveliness(self, key: str, present: bool) -> None:
         if self.spec.liveliness is not None and key_matches(self.spec.liveliness, key):
             self._q.put(LivelinessChange(key, present))
+
+    def sender(self, key: str) -> Callable[[bytes], None]:
+        _check_publish(self.spec, key)
+        return functools.partial(self.send, key)
 
     def send(self, key: str, data: bytes, route: Route | None = None) -> None:
         _check_publish(self.spec, key)
@@ -437,17 +449,18 @@ class ZenohLinks(Links):
                 if self.clock.now() >= deadline:
                     return None
                 self._blocked = True  # before the last look at the queue: a callback that queues after it wakes us
+                alarm = self._alarm
                 try:
                     if not side.empty():
                         continue
-                    self._alarm.arm(deadline)
+                    alarm.arm(deadline)
                     sample = hot.recv()
                 finally:
                     self._blocked = False
-                    self._alarm.disarm()
+                    alarm.disarm()
             key = str(sample.key_expr)
             if key != wake:
-                return Message(key, sample.payload.to_bytes())
+                return _message((key, sample.payload.to_bytes()))
             if self.clock.now() >= deadline:  # a wake-up: the deadline holds even under a flood of them
                 return None
 
@@ -456,6 +469,12 @@ class ZenohLinks(Links):
         if pub is None:
             raise ValueError(f"this endpoint does not publish on {key}")
         pub.put(data)
+
+    def sender(self, key: str) -> Callable[[bytes], None]:
+        pub = self._pubs.get(key)
+        if pub is None:
+            raise ValueError(f"this endpoint does not publish on {key}")
+        return pub.put  # Zenoh's own put: no Python call between the caller and the publisher
 
     def declare_token(self, key: str) -> Token:
         return _ZenohToken(self._session.liveliness().declare_token(key))
@@ -503,6 +522,9 @@ class FaultyLinks(Links):
 
     def __post_init__(self) -> None:
         self.recv = self.inner.recv  # receiving is the inner one's: no wrapper call per message
+
+    def sender(self, key: str) -> Callable[[bytes], None]:
+        return self.inner.sender(key)  # no Route, no faults (as send(key, data) without one)
 
     def recv(self, deadline: float) -> Inbound | None:
         return self.inner.recv(deadline)

@@ -527,8 +527,10 @@ def _nb_layout(run: str, src: int, dst: int, phase: str, shape: tuple[int, ...],
 _LAYOUT_PATH = True  # tests switch it off to compare with the general path
 
 
-def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
-    """The model of a consensus message from src in the fixed layout that passes every rule, else None."""
+def read_nb_layout(data: bytes, c: Context, src: int) -> tuple | None:
+    """(t, rnd, lag, ts, body) of a consensus message from src in the fixed layout that passes every rule (no
+    larger than the run's max_message_bytes), else None: then `decode` decides, and names the rejection. The
+    receive path's fast way (RoundScheduler): what decode gives on this path, without the model around it."""
     sch = c.schedule
     lay = c.nb_layouts.get(src)
     if lay is None:
@@ -538,6 +540,8 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
                                              sch.consensus_shape(c.n_objectives), sch.consensus_protocol == "ratio",
                                              "y" if sch.consensus_phase == PHASE_ALG2 else "G")
     n = len(data)
+    if n > c.max_bytes:
+        return None
     if n == lay.body.size:
         v = lay.body.unpack_from(data)
         body_parts = v[8:9] + v[9:10] if lay.ratio else v[8:9]
@@ -563,8 +567,17 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
     t, rnd, lag, ts = v[1], v[3], v[5], v[7]
     if not (1 <= t <= c.iterations and rnd < sch.consensus_rounds and 0.0 <= lag <= 3600.0 and 0.0 <= ts <= TS_MAX):
         return None  # (NaN fails the comparisons)
+    return t, rnd, lag, ts, body
+
+
+def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
+    """The model of a consensus message from src in the fixed layout that passes every rule, else None."""
+    v = read_nb_layout(data, c, src)
+    if v is None:
+        return None
+    t, rnd, lag, ts, body = v
     return _model(NeighbourMsg, {"v": PROTOCOL_VERSION, "kind": "nb", "run": c.run, "src": src, "t": t,
-                                 "phase": sch.consensus_phase, "rnd": rnd, "lag": lag, "ts": ts, "dst": c.me,
+                                 "phase": c.schedule.consensus_phase, "rnd": rnd, "lag": lag, "ts": ts, "dst": c.me,
                                  "body": body})
 
 

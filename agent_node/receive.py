@@ -120,6 +120,9 @@ class Receiver:
         self.links, self.peers, self.counters, self.log, self.handlers = links, peers, counters, log, handlers
         self.run = peers.run
         self.on_item: Callable[[], None] | None = None  # called after every item (e.g. the env server's barrier)
+        # key -> a handler that takes a message on that key in one step, or returns False and leaves it to the
+        # general way (handlers[kind], which names the rejection): the hot keys' messages skip the kind lookup
+        self.fast: dict[str, Callable[[Message], bool]] = {}
         self._kinds: dict[str, str | None] = {}  # key -> P.key_kind(key, run), for the keys seen (bounded)
 
     def _kind(self, key: str) -> str | None:
@@ -155,6 +158,13 @@ class Receiver:
         item = self.links.recv(deadline)
         if item is None:
             return False
+        if type(item) is Message:
+            fast = self.fast.get(item.key)
+            if fast is not None and fast(item):
+                self.counters.c["received"] += 1
+                if self.on_item is not None:
+                    self.on_item()
+                return True
         self.handle(item)
         return True
 

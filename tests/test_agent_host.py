@@ -17,6 +17,7 @@ import pytest
 from conftest import SMALL
 
 from agent_node import protocol as P
+from agent_node import wire
 from agent_node.agent_host import AgentHost, EnvClient, Rejoin, RoundScheduler
 from agent_node.checkpoint import Persister, load_checkpoint
 from agent_node.config import load_config
@@ -280,6 +281,41 @@ def test_receive_path_rejects_and_counts():
     assert p.rounds.nb_buf.size == 0
     p.receiver.handle(Message(P.link_key("r", 0, 1), P.encode_nb("r", 0, 1, 1, "alg2", 0, y)))
     assert p.rounds.nb_buf.size == 1
+
+
+def test_the_fast_receive_path_takes_what_decode_takes_and_leaves_the_rest_to_it(monkeypatch):
+    """Receiver.fast: a consensus message in its sender's fixed layout is buffered by RoundScheduler.on_nb_fast
+    (protocol.read_nb_layout), counted as received once; anything else on a link key goes the general way and
+    gets decode's rejection reason. The same messages handled through the general path only end the same."""
+    y = {"sy": np.arange(float(np.prod(V))).reshape(V), "sz": 0.5}
+    msgs = [P.encode_nb("r", 0, 1, 1, "alg2", 0, y), P.encode_nb("r", 2, 1, 1, "alg2", 0, None),
+            P.encode_nb("r", 0, 1, 1, "alg2", 0, y),  # a second copy: a duplicate
+            P.encode_nb("r", 0, 1, 99, "alg2", 1, y),  # t out of range: the layout refuses, the schema names it
+            P.encode_nb("r", 0, 1, 1, "relay", 0, None),  # not the layout: taken by the general path
+            P.encode_nb("r", 2, 1, 1, "alg2", 3, {**y, "sz": float("nan")})]
+    keys = [P.link_key("r", src, 1) for src in (0, 2, 0, 0, 0, 2)]
+
+    def run(fast: bool):
+        p = Part()
+        if not fast:
+            p.receiver.fast.clear()
+        took, general = [], []
+        monkeypatch.setattr(p.rounds, "_accept", lambda *a, f=p.rounds._accept: (took.append(a[1]), f(*a))[1])
+        on_nb = p.receiver.handlers["nb"]
+        p.receiver.handlers["nb"] = lambda m: (general.append(m.data), on_nb(m))[1]
+        for key, data in zip(keys, msgs, strict=True):
+            p.peer.send(key, data)
+        p.receiver.drain()
+        buf = {pos: {j: wire.pack(b) for j, b in slot.items()} for pos, slot in p.rounds.nb_buf.slots.items()}
+        return p.counters.c, took, buf, general
+
+    fast_c, fast_took, fast_buf, fast_general = run(True)
+    slow_c, slow_took, slow_buf, slow_general = run(False)
+    assert fast_buf == slow_buf and fast_took == slow_took == [(1, 1, 0), (1, 1, 0), (1, 1, 0), (1, 0, 0)]
+    assert fast_general == msgs[3:] and slow_general == msgs  # the three in the layout never reached on_nb
+    assert fast_c == slow_c
+    assert fast_c["received"] == 6 and fast_c["duplicate"] == 1
+    assert fast_c["rejected.range"] == 1 and fast_c["rejected.schema"] == 1
 
 
 def test_agent_host_refuses_an_agent_id_outside_the_run(tmp_path):

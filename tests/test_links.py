@@ -144,6 +144,19 @@ def test_publishing_on_a_foreign_key_is_refused(pair):
         a.send("t/b/x", b"not mine")
 
 
+def test_a_sender_publishes_like_send_and_refuses_a_foreign_key_at_once(pair):
+    """Links.sender(key): the per-message send of a round without faults; the key is checked when it is made."""
+    a, b = pair(A), pair(B)
+    with pytest.raises(ValueError):
+        a.sender("t/b/x")
+    _connected(a, b)
+    put = a.sender("t/a/x")
+    for k in range(3):
+        put(bytes([k]))
+    got = [x for x in _until(b, lambda x: isinstance(x, Message) and x.data == bytes([2])) if isinstance(x, Message)]
+    assert [(x.key, x.data) for x in got] == [("t/a/x", bytes([k])) for k in range(3)]
+
+
 def test_recv_returns_none_at_the_deadline_not_before(pair):
     a = pair(A)
     start = a.clock.now()
@@ -219,6 +232,17 @@ def test_faulty_links_pass_env_messages_and_follow_a_live_model_change():
     while len(got) < 2 and (item := b.recv(deadline)) is not None:
         got.append(item.data)
     assert got == [b"env", b"kept"]
+
+
+def test_a_faulty_links_sender_is_a_send_without_a_route_so_never_faulted():
+    net = MemoryNetwork()
+    a = FaultyLinks(net.endpoint(A), lambda: FaultModel(FaultConfig.model_validate({"links": {"drop": 1.0}}), 2,
+                                                      [(0, 1)]))
+    b = net.endpoint(B)
+    a.sender("t/a/x")(b"through")
+    a.send("t/a/x", b"lost", Route(0, 1, 1, "relay", 0))
+    assert b.recv(time.monotonic() + 1.0).data == b"through"
+    assert b.recv(time.monotonic() + 0.05) is None and a.dropped == 1
 
 
 # ----------------------------------------------------------------------------- ZenohLinks' own receive path
