@@ -140,12 +140,13 @@ class DistributedAgent:
         self._state_dtype = state_dtype(env_spec.n_local_states)
 
     # ----- helpers -----
-    def _act(self, states: np.ndarray) -> np.ndarray:
-        """Actions for all E episodes: pi^eps for critic episodes, pi_theta for actor episodes."""
+    def _act(self, states: np.ndarray, pi_eps: np.ndarray, pi: np.ndarray) -> np.ndarray:
+        """Actions for all E episodes: pi^eps for critic episodes, pi_theta for actor episodes (the tables of
+        exploration_policy and softmax_policy of this iteration's theta)."""
         n_c = self.params.critic_episodes
         probs = np.empty((len(states), self.spec.n_local_actions))
-        probs[:n_c] = exploration_policy(self.theta, self.params.epsilon)[states[:n_c]]
-        probs[n_c:] = softmax_policy(self.theta)[states[n_c:]]
+        probs[:n_c] = pi_eps[states[:n_c]]
+        probs[n_c:] = pi[states[n_c:]]
         return sample_actions(probs, self._action_rng)
 
     def iteration(self, t: int):
@@ -160,9 +161,10 @@ class DistributedAgent:
         actions = np.empty((p.episodes, horizon), dtype=np.int64)
         rewards = np.empty((p.episodes, horizon, self.spec.n_objectives))
         current = np.asarray(resp.states, dtype=np.int64)
+        pi_eps, pi = exploration_policy(self.theta, p.epsilon), softmax_policy(self.theta)  # theta is fixed here
         for h in range(horizon):
             states[:, h] = current
-            actions[:, h] = self._act(current)
+            actions[:, h] = self._act(current, pi_eps, pi)
             resp = yield EnvRequest(t, h, actions[:, h].copy())
             rewards[:, h] = resp.rewards
             current = np.asarray(resp.states, dtype=np.int64)
