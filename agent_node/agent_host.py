@@ -75,6 +75,8 @@ class EnvClient:
         self.links, self.receiver, self.peers, self.run, self.i = links, receiver, peers, run, i
         self.ctx, self.dl, self.counters = ctx, deadlines, counters
         self.act_key = P.act_key(run, i)
+        self.obs_key = P.obs_key(run, i)
+        self.send_act = links.sender(self.act_key)
         self.obs_buf = RoundBuffer(MAX_FUTURE_OBS, passed=(0, 0))  # env messages by (t, h); one sender
         self.rtts: list[float] = []
         self.last_reply_at: float | None = None  # when the last reply came (the slot base of the rounds after it)
@@ -86,7 +88,7 @@ class EnvClient:
         self.obs_buf = RoundBuffer(MAX_FUTURE_OBS, passed=passed)
 
     def on_obs(self, m: Message) -> None:
-        if P.parse_env_key(m.key, self.run, "obs") != self.i:
+        if m.key != self.obs_key and P.parse_env_key(m.key, self.run, "obs") != self.i:
             raise P.Rejected("key", m.key[:80])
         msg = P.decode(m.data, "obs", self.ctx)
         if msg.src != P.ENV_SENDER:
@@ -100,7 +102,7 @@ class EnvClient:
         data = P.encode_act(self.run, self.i, req.t, req.h, req.actions, self.ctx.n_actions)
         clock = self.links.clock
         start = clock.now()
-        self.links.send(self.act_key, data)
+        self.send_act(data)
         self.counters.add("env_messages_sent")
         self.counters.add("env_bytes_sent", len(data))
         window = self.dl.startup_timeout_s + self.dl.env_reply_s if first else self.dl.env_reply_s

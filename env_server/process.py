@@ -72,6 +72,8 @@ class EnvServerHost:
         self.receiver = Receiver(links, self.peers, self.counters, log, {"act": self._on_act})
         self.receiver.on_item = self._check_ready
         self.obs_keys = [P.obs_key(self.rid, i) for i in range(self.n)]
+        self.send_obs = [links.sender(k) for k in self.obs_keys]
+        self.act_srcs = {P.act_key(self.rid, i): i for i in range(self.n)}  # the keys of the agents of this run
         self.part: set[int] = set()  # agents taking part in the current iteration (their s_0 request came)
         self._last_missing: tuple = ()
         self.acts = RoundBuffer(MAX_FUTURE_ACTS, passed=(0, -2))  # actions by (t, h), then agent
@@ -85,7 +87,9 @@ class EnvServerHost:
 
     # ------------------------------------------------------------------ receive path
     def _on_act(self, m: Message) -> None:
-        key_src = P.parse_env_key(m.key, self.rid, "act")
+        key_src = self.act_srcs.get(m.key)
+        if key_src is None:
+            key_src = P.parse_env_key(m.key, self.rid, "act")
         if key_src is None:
             raise P.Rejected("key", m.key[:80])
         if not 0 <= key_src < self.n:
@@ -176,12 +180,14 @@ class EnvServerHost:
         return slot
 
     def _reply(self, t: int, h: int, states: np.ndarray, rewards: np.ndarray | None) -> None:
-        for i in range(self.n):
+        sent = 0
+        for i, send in enumerate(self.send_obs):
             data = P.encode_obs(self.rid, i, t, h, states[:, i], None if rewards is None else rewards[:, i],
                                 self.spec.n_local_states)
-            self.links.send(self.obs_keys[i], data)
-            self.counters.add("messages_sent")
-            self.counters.add("bytes_sent", len(data))
+            send(data)
+            sent += len(data)
+        self.counters.add("messages_sent", self.n)
+        self.counters.add("bytes_sent", sent)
 
     def _iteration(self, t: int) -> dict:
         start, cpu0, main0 = time.perf_counter(), time.process_time(), time.thread_time()
