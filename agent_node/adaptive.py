@@ -93,6 +93,11 @@ class RetransmitTimer:
         self.one_way(d)
         return shifted
 
+    def state(self) -> dict:
+        """What the timer has learned (seconds; None before the first sample), for a run's summary."""
+        return {"srtt": self.srtt, "rttvar": self.rttvar, "rto": self.rto, "base_rto": self.base_rto,
+                "owd_var": self.owdvar, "samples": self.samples, "backoffs": self.backoffs, "shifts": self.shifts}
+
     def miss(self) -> None:
         """The round closed without this link's message: back off."""
         bound = MAX_BACKOFF * self.base_rto if self.samples else self.ceiling_s

@@ -600,6 +600,7 @@ class AgentHost:
             "restored_from": self.restored_from, "rejoined_at": self.rejoined_at, "skipped": self.skipped,
             "delayed_sends": self.links.delayed,
             "delayed_send_max_lateness_s": timer.max_lateness_s if timer is not None else 0.0,
+            "deadlines": {str(j): tm.state() for j, tm in self.rounds.timers.items()} if self.rounds.adaptive else {},
         })
         self.log.info("done: %d iterations in %.2f s; rejected %s", self.cfg.params.iterations, self._now() - t0,
                       rejected_view(totals) or "none")

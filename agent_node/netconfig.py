@@ -72,8 +72,10 @@ class Deadlines(BaseModel):
     gives exactly the theta of `momarl train`, also under injected faults."""
     adaptive_min_ms: float = Field(2.0, gt=0)
     """adaptive: the floor of a link's round deadline (milliseconds after the round started)."""
-    adaptive_initial_ms: float = Field(50.0, gt=0)
-    """adaptive: a link's round deadline before its first measured arrival (milliseconds)."""
+    adaptive_initial_ms: float = Field(1000.0, gt=0)
+    """adaptive: a link's round deadline before its first measured arrival (milliseconds); RFC 6298's initial RTO.
+    Below a link's delay, both ends wait alike for the first messages, and the samples less the senders' lag teach
+    a deadline far below the delay (docs/PROTOCOL.md, "Deadlines")."""
 
     @model_validator(mode="after")
     def _reply_after_step(self) -> Deadlines:

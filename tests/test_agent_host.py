@@ -149,9 +149,10 @@ class Part:
             self.peer.declare_token(P.live_key("r", "alive", who))
         self.receiver.drain()
 
-    def nb(self, src, t, phase, rnd, body, at, sent=None):
-        """Neighbour src's message, sent now or at virtual time `sent` (its `ts`), arriving at virtual time `at`."""
-        data = P.encode_nb("r", src, 1, t, phase, rnd, body, ts=self.clock.now() if sent is None else sent)
+    def nb(self, src, t, phase, rnd, body, at, sent=None, lag=0.0):
+        """Neighbour src's message, sent now or at virtual time `sent` (its `ts`), arriving at virtual time `at`; lag:
+        how long its sender's previous round waited for messages that did not come."""
+        data = P.encode_nb("r", src, 1, t, phase, rnd, body, lag, ts=self.clock.now() if sent is None else sent)
         self.clock.call_at(at, self.peer.send, P.link_key("r", src, 1), data)
 
 

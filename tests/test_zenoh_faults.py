@@ -231,6 +231,26 @@ def test_launched_n10_with_drops_and_delays_completes(tmp_path):
 
 @pytest.mark.zenoh
 @pytest.mark.timeout(120)
+def test_adaptive_rounds_learn_a_fixed_delay_above_the_first_deadline_and_miss_nothing(tmp_path):
+    """A fixed 100 ms delay on every agent-agent message, adaptive rounds. A link's first deadline is RFC 6298's
+    initial RTO (1 s), above the delay, so the first messages make their rounds and the deadlines learn the delay.
+    With a first deadline of 50 ms both ends of every link waited alike for the first messages, the samples less
+    the senders' lag taught deadlines far below the delay, which a 2x back-off cannot leave: values went missing in
+    every round (118 and 320 of this run's 496 messages in two runs, lambda-hat split by 0.75 in one)."""
+    params = {**SMALL_2EP, "iterations": 1, "k_lambda": 3, "consensus_rounds": 20}
+    args, run_dir = _args(tmp_path, "d100", 4, params, {"links": {"delay_ms": 100}}, "--round-schedule", "adaptive")
+    with LaunchedRun(args, run_dir) as run:
+        rc = run.wait(timeout=100)
+        assert rc == 0, run.output()
+    (m,) = _lines(run_dir / "metrics.jsonl")
+    rounds = 2 + params["k_lambda"] * params["consensus_rounds"]  # kappa = 1: 2 relay rounds
+    assert m["wall_time"] >= rounds * 0.100  # the delay was real
+    assert m["values_missing"] <= 10, m  # of 8 messages per round (4 agents, 2 neighbours each)
+    assert m["lam_disagreement"] < 1e-9, m
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(120)
 def test_launch_equals_train_under_the_same_faults(tmp_path):
     """Delays below the round deadline: the same seeded drops, duplicates and partition cuts in both engines,
     so the same theta, metrics and fault history."""
