@@ -270,7 +270,9 @@ def main() -> int:
     data = {"quick": quick, "command": command_line(), "machine": machine_info(), "T1": T,
             "part1_from": None if not args.part1_from else {"command": earlier["command"],
                                                             "machine": earlier["machine"]},
-            "part2_from": None if not args.part2_from else {"command": later["command"], "machine": later["machine"]},
+            # where part 2 was measured: the file's own run, or where that file had it from
+            "part2_from": None if not args.part2_from else (
+                later.get("part2_from") or {"command": later["command"], "machine": later["machine"]}),
             "setting": ("N = 4 ring, K_lambda = 2, L = 10" if quick else
                         "defaults: N = 10 ring, kappa = 1, Algorithm 2, K_lambda = 10, L = 40"),
             "rounds_per_iteration": rounds, "part1": part1, "part2": part2,

@@ -236,7 +236,7 @@ def test_adaptive_rounds_learn_a_fixed_delay_above_the_first_deadline_and_miss_n
     initial RTO (1 s), above the delay, so the first messages make their rounds and the deadlines learn the delay.
     With a first deadline of 50 ms both ends of every link waited alike for the first messages, the samples less
     the senders' lag taught deadlines far below the delay, which a 2x back-off cannot leave: values went missing in
-    every round (118 and 320 of this run's 496 messages in two runs, lambda-hat split by 0.75 in one)."""
+    every round (this test failed both times it was run with that first deadline)."""
     params = {**SMALL_2EP, "iterations": 1, "k_lambda": 3, "consensus_rounds": 20}
     args, run_dir = _args(tmp_path, "d100", 4, params, {"links": {"delay_ms": 100}}, "--round-schedule", "adaptive")
     with LaunchedRun(args, run_dir) as run:
