@@ -6,7 +6,10 @@ round that neighbour's message arrives (0 if it was there before the round start
     RTO = SRTT + max(G, 4 * RTTVAR),  clamped to [floor, ceiling]
 
 (RFC 6298 section 2: SRTT <- (1 - 1/8) SRTT + 1/8 R, RTTVAR <- (1 - 1/4) RTTVAR + 1/4 |SRTT - R|, the first sample
-sets SRTT = R, RTTVAR = R / 2). A round that closes without the neighbour's message doubles its RTO (section 5.5,
+sets SRTT = R, RTTVAR = R / 2; before it the RTO is the initial one, 1 s by default as in section 2.1: a first
+deadline below the link's delay makes both ends wait alike for the first messages, and samples less the sender's
+own wait then teach a deadline far below the delay, which the bounded back-off below cannot leave). A round that
+closes without the neighbour's message doubles its RTO (section 5.5,
 "back off the timer"), up to MAX_BACKOFF times the last measured RTO (before the first measurement: up to the
 ceiling); the next measured arrival recomputes it from SRTT and RTTVAR. A neighbour that stops sending costs a
 bounded wait instead of a fixed long one.
