@@ -163,8 +163,8 @@ class Links(ABC):
         """The next inbound item, or None once clock.now() >= deadline."""
 
     def sender(self, key: str) -> Callable[[bytes], None]:
-        """data -> send(key, data) without a Route (so without faults: FaultyLinks passes such a send through),
-        the key checked here once instead of at every message (ValueError)."""
+        """data -> send(key, data) without a Route (so without faults: FaultyLinks passes such a send through);
+        implementations check the key here, once, instead of at every message (ValueError)."""
         return functools.partial(self.send, key)
 
     @abstractmethod
@@ -465,10 +465,7 @@ class ZenohLinks(Links):
                 return None
 
     def send(self, key: str, data: bytes, route: Route | None = None) -> None:
-        pub = self._pubs.get(key)
-        if pub is None:
-            raise ValueError(f"this endpoint does not publish on {key}")
-        pub.put(data)
+        self.sender(key)(data)
 
     def sender(self, key: str) -> Callable[[bytes], None]:
         pub = self._pubs.get(key)
