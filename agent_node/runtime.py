@@ -178,6 +178,7 @@ def run_profiled(name: str, fn: Callable[[], None]) -> None:
         return
     import cProfile
 
+    os.makedirs(prof_dir, exist_ok=True)  # every process of a run writes there: the first one makes it
     pr = cProfile.Profile(time.thread_time)
     try:
         pr.runcall(fn)
