@@ -193,10 +193,13 @@ def render(data: dict) -> str:
         for m in range(la.shape[1]):
             a, ca = mean_ci95(la[:, m])
             b, cb = mean_ci95(tr[:, m])
+            # the same seed in both (same theta_0 and the same first iterations): the per-seed difference's mean and
+            # 95 % CI, in % of |fault-free mean|: whether 5 % can be told apart from 0 with these seeds
+            d, cd = mean_ci95(la[:, m] - tr[:, m])
             rows.append([f"J^{m + 1}", f"{a:.3f} ± {ca:.3f}", f"{b:.3f} ± {cb:.3f}", f"{(a - b) / abs(b):+.1%}",
-                         f"{tr[:, m].min():.3f} .. {tr[:, m].max():.3f}"])
+                         f"{d / abs(b):+.1%} ± {cd / abs(b):.1%}", f"{tr[:, m].min():.3f} .. {tr[:, m].max():.3f}"])
         out.append(md_table(["objective", "launched, 30 % drop, adaptive", "train, fault-free", "change",
-                             "fault-free seed range"], rows))
+                             "change, paired by seed (95 % CI)", "fault-free seed range"], rows))
         dis = [r["lam_i_disagreement_end"] for r in full["launched"]]
         out += ["", "lambda_{i,T} disagreement at the end (max_i ||lambda_i - mean||_1), per seed: "
                 + ", ".join(f"{x:.1e}" for x in dis)
