@@ -22,6 +22,9 @@ faults on every agent-agent link. Measured side by side in one run:
     python benchmarks/bench_rounds.py --before REF    # part 1, side by side with the code of commit REF
 
 --part1-from / --part2-from JSON take that part from an earlier results file (its command and machine are shown).
+--full N --full-first-seed K --part2-add JSON: part 2 for seeds K .. K + N - 1, shown together with the (other) seeds
+of an earlier results file's part 2; each seed's launched and train runs come from the same run, whose command and
+machine are shown with its seeds.
 """
 
 from __future__ import annotations
@@ -136,7 +139,11 @@ def render(data: dict) -> str:
     if data.get("part1_from"):
         src = data["part1_from"]
         out += [f"Part 1 (the first table) was measured by `{src['command']}`: " + machine_line(src["machine"]), ""]
-    if data.get("part2_from"):
+    if data.get("part2_sources"):
+        for src in data["part2_sources"]:
+            out += [f"Part 2 (the full runs), seeds {src['seeds']}, was measured by `{src['command']}`: "
+                    + machine_line(src["machine"]), ""]
+    elif data.get("part2_from"):
         src = data["part2_from"]
         out += [f"Part 2 (the full runs) was measured by `{src['command']}`: " + machine_line(src["machine"]), ""]
     p1 = data["part1"]
@@ -198,6 +205,13 @@ def render(data: dict) -> str:
             d, cd = mean_ci95(la[:, m] - tr[:, m])
             rows.append([f"J^{m + 1}", f"{a:.3f} ± {ca:.3f}", f"{b:.3f} ± {cb:.3f}", f"{(a - b) / abs(b):+.1%}",
                          f"{d / abs(b):+.1%} ± {cd / abs(b):.1%}", f"{tr[:, m].min():.3f} .. {tr[:, m].max():.3f}"])
+        # the runs end at different trade-offs between J^2 and J^3 (section Faults): the mean is the steadier figure
+        a, ca = mean_ci95(la.mean(axis=1))
+        b, cb = mean_ci95(tr.mean(axis=1))
+        d, cd = mean_ci95(la.mean(axis=1) - tr.mean(axis=1))
+        rows.append(["mean_m J^m", f"{a:.3f} ± {ca:.3f}", f"{b:.3f} ± {cb:.3f}", f"{(a - b) / abs(b):+.1%}",
+                     f"{d / abs(b):+.1%} ± {cd / abs(b):.1%}",
+                     f"{tr.mean(axis=1).min():.3f} .. {tr.mean(axis=1).max():.3f}"])
         out.append(md_table(["objective", "launched, 30 % drop, adaptive", "train, fault-free", "change",
                              "change, paired by seed (95 % CI)", "fault-free seed range"], rows))
         dis = [r["lam_i_disagreement_end"] for r in full["launched"]]
@@ -211,11 +225,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--full", type=int, default=0, metavar="SEEDS", help="also full T = 300 runs at 30 %% drop")
+    ap.add_argument("--full-first-seed", type=int, default=0, metavar="K", help="part 2's seeds: K .. K + SEEDS - 1")
     ap.add_argument("--T", type=int, default=4, help="iterations per part-1 run (default 4)")
     ap.add_argument("--before", metavar="REF", help="part 1 also with the code of commit REF, side by side")
     ap.add_argument("--render-only", type=Path, metavar="JSON")
     ap.add_argument("--part1-from", type=Path, metavar="JSON",
                     help="take part 1 from an earlier results file (measured then) and run part 2 only")
+    ap.add_argument("--part2-add", type=Path, metavar="JSON",
+                    help="part 2: this run's seeds and those of an earlier results file (other seeds), together")
     ap.add_argument("--part2-from", type=Path, metavar="JSON",
                     help="take part 2 (the full runs) from an earlier results file (measured then) and run part 1")
     args = ap.parse_args()
@@ -267,10 +284,23 @@ def main() -> int:
             later = json.loads(args.part2_from.read_text())
             part2 = later["part2"]
         elif args.full:
-            seeds = list(range(args.full))
+            seeds = list(range(args.full_first_seed, args.full_first_seed + args.full))
             part2 = {"launched": [launched(tmp, f"full-s{s}", "adaptive", 300, 0.3, seed=s) for s in seeds],
                      "train": [trained(tmp, s, 300) for s in seeds]}
-    data = {"quick": quick, "command": command_line(), "machine": machine_info(), "T1": T,
+    machine = machine_info()
+    sources = None  # part 2 from more than one run: which seeds each measured, with its command and machine
+    if part2 is not None and args.part2_add:
+        added = json.loads(args.part2_add.read_text())
+        old = added["part2"]
+        if {r["seed"] for r in old["launched"]} & {r["seed"] for r in part2["launched"]}:
+            raise SystemExit("bench_rounds: --part2-add holds some of this run's seeds")
+        sources = added.get("part2_sources") or [{
+            "seeds": [r["seed"] for r in old["launched"]],
+            **(added.get("part2_from") or {"command": added["command"], "machine": added["machine"]})}]
+        sources = [*sources, {"seeds": [r["seed"] for r in part2["launched"]], "command": command_line(),
+                              "machine": machine}]
+        part2 = {k: old[k] + part2[k] for k in ("launched", "train")}
+    data = {"quick": quick, "command": command_line(), "machine": machine, "T1": T,
             "part1_from": None if not args.part1_from else {"command": earlier["command"],
                                                             "machine": earlier["machine"]},
             # where part 2 was measured: the file's own run, or where that file had it from
@@ -278,7 +308,7 @@ def main() -> int:
                 later.get("part2_from") or {"command": later["command"], "machine": later["machine"]}),
             "setting": ("N = 4 ring, K_lambda = 2, L = 10" if quick else
                         "defaults: N = 10 ring, kappa = 1, Algorithm 2, K_lambda = 10, L = 40"),
-            "rounds_per_iteration": rounds, "part1": part1, "part2": part2,
+            "rounds_per_iteration": rounds, "part1": part1, "part2": part2, "part2_sources": sources,
             "shift_at": QUICK_SHIFT_AT if quick else SHIFT_AT, "before": before,
             "total_min": (time.perf_counter() - start) / 60}
     publish(NAME, quick, data, render(data))
