@@ -9,7 +9,6 @@ objectives, starts b1..b5, b1..b5. `RunConfig.model_dump()` is written to every 
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Literal
 
@@ -129,6 +128,8 @@ def load_config(path: Path | None = None, overrides: dict | None = None) -> RunC
     """Defaults <- TOML file <- overrides (nested dicts, e.g. {"env": {"n_agents": 4}})."""
     data: dict = {}
     if path is not None:
+        import tomllib  # here, not at the top: a runtime process reads its JSON run config and never a TOML file
+
         try:
             data = tomllib.loads(Path(path).read_text())
         except FileNotFoundError:

@@ -16,7 +16,6 @@ import os
 import re
 import secrets
 import socket
-import tempfile
 from pathlib import Path
 from typing import Literal, NamedTuple
 
@@ -392,13 +391,27 @@ def _base(listen: list[str], connect: list[str], lowlatency: bool = False) -> di
     return conf
 
 
+def _new_private_file(directory: Path, prefix: str, suffix: str) -> tuple[int, str]:
+    """What tempfile.mkstemp gives (a new file, created by this call, readable by this user only; a name that is
+    there already or a symlink is never opened), without tempfile: it imports shutil, bz2 and lzma, 0.8 MB
+    resident in every runtime process (docs/BENCHMARKS.md, "Memory per process")."""
+    flags = os.O_RDWR | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    for _ in range(100):
+        name = os.path.join(directory, f"{prefix}{secrets.token_hex(8)}{suffix}")
+        try:
+            return os.open(name, flags, 0o600), name
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{directory}: no new file name for {prefix}*{suffix} after 100 tries")
+
+
 def _auth_section(net: NetworkConfig, me: str, allowed: list[str], dictionary_dir: Path) -> dict:
     """usrpwd: my own credentials for the links I open, a dictionary of who may open links to me."""
     pw = net.auth.passwords
     if me not in pw:
         raise UserError(f"network.auth has no password for {me}: provision the run config first "
                         "(python -m agent_node.provision RUN_CONFIG)")
-    fd, name = tempfile.mkstemp(prefix=f"momarl-{me}-", suffix=".users", dir=dictionary_dir)
+    fd, name = _new_private_file(dictionary_dir, f"momarl-{me}-", ".users")
     with os.fdopen(fd, "w") as f:
         f.write("".join(f"{u}:{pw[u]}\n" for u in allowed))
     return {"usrpwd": {"user": me, "password": pw[me], "dictionary_file": name}}
@@ -508,7 +521,11 @@ def _secure(conf: dict, net: NetworkConfig, me: str, allowed: list[str], diction
     dict_file = None
     transport: dict = conf.setdefault("transport", {})
     if net.auth_on:
-        sec = _auth_section(net, me, allowed, dictionary_dir or Path(tempfile.gettempdir()))
+        if dictionary_dir is None:
+            import tempfile  # only here: the runtime processes pass their run directory (see _new_private_file)
+
+            dictionary_dir = Path(tempfile.gettempdir())
+        sec = _auth_section(net, me, allowed, dictionary_dir)
         dict_file = Path(sec["usrpwd"]["dictionary_file"])
         transport["auth"] = sec
     if net.tls_on:
