@@ -15,7 +15,6 @@ import json
 import os
 import re
 import secrets
-import socket
 from pathlib import Path
 from typing import Literal, NamedTuple
 
@@ -256,6 +255,8 @@ class NetworkConfig(BaseModel):
 # ----------------------------------------------------------------------------- the run-config file
 def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
     """n distinct TCP ports that are free right now (bound and released; a small race remains)."""
+    import socket  # here: the launcher's, not a runtime process's (socket and selectors: 0.5 MB resident there)
+
     socks, ports = [], []
     try:
         while len(ports) < n:

@@ -58,18 +58,21 @@ def test_agent_process_imports_no_libcrypto_numpy_ma_nor_importlib_metadata():
     assert out.stdout.split() == ["False", "False", "False"]
 
 
-def test_an_agent_session_config_with_usrpwd_imports_neither_tempfile_nor_tomllib(tmp_path):
-    """tempfile (with shutil, bz2, lzma: 0.8 MB) and tomllib stay out of a runtime process: the usrpwd dictionary
-    is a new private file made without tempfile, and a run config is JSON."""
+def test_an_agent_process_imports_neither_tempfile_socket_nor_tomllib(tmp_path):
+    """tempfile (with shutil, bz2, lzma), socket (with selectors) and tomllib stay out of an agent process: the
+    usrpwd dictionary is a new private file made without tempfile, only the launcher looks for free ports, and a
+    run config is JSON."""
+    net = default_network(4, run_id="mem", auth=True)  # here: finding free ports is the launcher's part
     code = ("import agent_node.lean, agent_node.process, sys, os, stat\n"
             "from pathlib import Path\n"
-            "from agent_node.netconfig import agent_session_config, default_network\n"
-            "net = default_network(4, run_id='mem', auth=True)\n"
+            "from agent_node.netconfig import NetworkConfig, agent_session_config\n"
+            f"net = NetworkConfig.model_validate_json({net.model_dump_json()!r})\n"
             f"conf, f = agent_session_config(net, 2, (1, 3), Path({str(tmp_path)!r}))\n"
             "mode = stat.S_IMODE(os.stat(f).st_mode)\n"
             "lines = sorted(Path(f).read_text().split())\n"
             "print(oct(mode), lines == sorted(f'{u}:{net.auth.passwords[u]}' for u in ('agent-1', 'agent-3')),\n"
-            "      [m for m in ('tempfile', 'shutil', 'bz2', 'lzma', 'tomllib') if m in sys.modules])\n")
+            "      [m for m in ('tempfile', 'shutil', 'bz2', 'lzma', 'tomllib', 'socket', 'selectors')\n"
+            "       if m in sys.modules])\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.stdout.split("\n")[0] == "0o600 True []", out.stdout + out.stderr
     assert [p.name.startswith("momarl-agent-2-") and p.suffix == ".users" for p in tmp_path.iterdir()] == [True]
