@@ -160,7 +160,8 @@ def render(data: dict) -> str:
                "--at`, set once the agents were ready; applied from iteration "
                + "/".join(str(r["shift_applied_at"]) for r in p1 if r.get("shift_ms"))
                + " in the runs below), the median of those iterations" if any(r.get("shift_ms") for r in p1) else "")
-            + (f". Code: `before` = commit {data['before']}, `after` = {data['machine'].get('git_commit', 'this tree')}"
+            + (f". Code: `before` = commit {data['before']}, `after` = "
+               f"{(data.get('part1_from') or data)['machine'].get('git_commit', 'this tree')}"  # part 1's own run
                ", taking turns" if side else "") + ".", ""]
     rows = []
     for r in p1:
