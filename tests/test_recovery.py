@@ -144,7 +144,7 @@ def _kill_everything(run: LaunchedRun) -> None:
 def test_launch_resume_after_killing_everything_equals_train(tmp_path):
     """Kill the launcher and all its processes twice at arbitrary moments, `momarl launch --resume` each time:
     theta == train, and metrics.jsonl, net_metrics.jsonl, progress.csv, TensorBoard hold 1..T once each."""
-    T = 120
+    T = 80  # two kills at t >= 15 and t >= first + 20, then the rest
     toml = _toml(tmp_path, T)
     ref = _train(tmp_path, toml)
     run_dir = tmp_path / "runs" / "resume"

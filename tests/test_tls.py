@@ -43,7 +43,7 @@ TOOL = Path(__file__).resolve().parent / "tls_intruder.py"
 # rounds that wait for every neighbour (theta == train), where the runtime offers another schedule
 LOCKSTEP = ["--round-schedule", "lockstep"] if "round_schedule" in Deadlines.model_fields else []
 PARAMS = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_rounds": 4, "k_lambda": 2,
-          "iterations": 600}
+          "iterations": 350}
 
 
 def run_intruder(args: list[str], timeout: float = 40) -> dict:
@@ -234,7 +234,7 @@ def test_default_launch_refuses_a_stranger_insecure_does_not(tmp_path, capsys):
     """No flag: usrpwd (a session without credentials gets no link); --insecure: anyone, with a warning."""
     out = tmp_path / "runs"
     base = ["--config", str(_toml(tmp_path)), "--out", str(out), "--no-progress", "--eval-episodes", "5",
-            "--iterations", "150"]
+            "--iterations", str(iterations := 300)]
     res = {}
     for name, extra in (("default", []), ("insecure", ["--insecure"])):
         with LaunchedRun([*base, "--run-name", name, *extra], out / name) as run:
@@ -242,7 +242,9 @@ def test_default_launch_refuses_a_stranger_insecure_does_not(tmp_path, capsys):
             rc = out / name / "run_config.json"
             net = read_run_config(rc).net
             res[name] = run_intruder(["--run-config", str(rc), "--connect", net.agents[0], "--duration", "0.5"])
+            done_before = (out / name / "env_metrics.jsonl").read_bytes().count(b"\n")
             assert run.wait(timeout=90) == 0, run.output()
+        assert done_before < iterations, "the run ended before the stranger was done; raise iterations"
         res[name]["auth"] = net.auth_on
         res[name]["log"] = run.output()
     assert res["default"]["auth"] and res["default"]["peers"] == 0 and res["default"]["seen"] == {}

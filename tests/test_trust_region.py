@@ -80,9 +80,14 @@ def _exact_reference(mdp: JointMDP, theta0: np.ndarray, params: AlgorithmParams,
 
 
 def test_trust_region_prevents_the_n3_collapse_of_seed_2():
-    """Seed 2 on the N = 3 ring: the plain update (18) ends in a saturated poor policy (exact J far below
+    """Seed 2 on the N = 3 ring: the plain update (18) falls into a saturated poor policy (exact J far below
     the exact-gradient reference although Pareto-stationary); with the trust region it closes >= 90 % of the
     gap to the reference and is Pareto-stationary (<= 1e-3), both by exact evaluation.
+
+    Both runs are the first iterations of the default T = 300 run, stopped where the outcome is settled (exact
+    evaluation every 25 iterations of the full runs: the plain one is below the start from t = 25 to t = 300, at
+    -1.49 of the gap at t = 50 and 300; the trust region's at 0.998 of the gap at t = 150, 1.000 from t = 175
+    on, Pareto-stationarity 3e-7 there), which keeps the test at a third of the full runs' time.
 
     With update (17) on each agent's own lambda (lambda_consensus = False), the setting this seed was found in:
     the runs are chaotic after t ~ 40 (a rounding-level change of lambda, which is all lambda_consensus makes on
@@ -90,11 +95,12 @@ def test_trust_region_prevents_the_n3_collapse_of_seed_2():
     env = PathNetworkEnv(n_agents=3, graph=ring(3))
     mdp = JointMDP(env)
     finals = {}
-    for kl in ("off", 0.2):
+    for kl, stop in (("off", 50), (0.2, 175)):
         params = AlgorithmParams(max_policy_kl=kl, lambda_consensus=False)
+        assert params.iterations == 300  # the schedules of the default run
         eng = DistributedEngine(env, params, seed=2)
         theta0 = eng.theta()
-        for t in range(1, params.iterations + 1):
+        for t in range(1, stop + 1):
             eng.run_iteration(t)
         finals[kl] = evaluate(mdp, eng.theta())
     lam_ref, j_ref = _exact_reference(mdp, theta0, AlgorithmParams())

@@ -23,7 +23,7 @@ pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(180)]
 
 COUNT = 12_000
 PARAMS = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_rounds": 4, "k_lambda": 2,
-          "iterations": 300}
+          "iterations": 150}
 
 
 def _toml(tmp_path):

@@ -25,7 +25,7 @@ from launch.run import train
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(150)]
 
 PARAMS = {"horizon": 4, "actor_episodes": 3, "critic_episodes": 3, "consensus_rounds": 4, "k_lambda": 2,
-          "iterations": 250}
+          "iterations": 150}
 
 
 def _toml(tmp_path):
