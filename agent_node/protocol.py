@@ -244,7 +244,7 @@ class NeighbourMsg(_Envelope):
 
     body None: "nothing for you this round" (the state machine sent dst no payload). Every agent sends
     every neighbour one message per round, so a receiver always knows whom to wait for. Payloads:
-      relay             {"traj": {j: {"s": states (E, H), "r": rewards (critic E, H, M)}}, ["have": [ids]]}
+      relay             {"traj": {j: {"s": states (E, H), "r": rewards (critic E, H, M)}}, "have": [ids]}
       alg2 / gram       metropolis: {"y": V} / {"G": V};  ratio: {"sy": V, "sz": float > 0}
                         (V = schedule.consensus_shape(M): (M,) / (M, M), with lambda_consensus (2M,) / (M + 1, M))
     """
@@ -299,7 +299,7 @@ class NeighbourMsg(_Envelope):
 
 
 def _relay_body(body: dict, c: Context, allowed: frozenset[int]) -> None:
-    if "traj" not in body or not set(body) <= {"traj", "have"} or not isinstance(body["traj"], dict):
+    if set(body) != {"traj", "have"} or not isinstance(body["traj"], dict):  # the state machine reads both
         raise ValueError("relay body must be {'traj': {j: {'s', 'r'}}, 'have': [ids]}")
     for j, tr in body["traj"].items():
         if j not in allowed:
@@ -309,11 +309,10 @@ def _relay_body(body: dict, c: Context, allowed: frozenset[int]) -> None:
         _array(tr["s"], f"traj[{j}].s", c.schedule.state_dtype, (c.episodes, c.horizon), upper=c.n_states)
         _array(tr["r"], f"traj[{j}].r", np.dtype(np.float64), (c.critic_episodes, c.horizon, c.n_objectives),
                finite=True)
-    if "have" in body:
-        have = body["have"]
-        if (not isinstance(have, list) or len(have) > c.n_agents
-                or not all(type(x) is int and 0 <= x < c.n_agents for x in have)):
-            raise ValueError("have must be a list of agent ids")
+    have = body["have"]
+    if (not isinstance(have, list) or len(have) > c.n_agents
+            or not all(type(x) is int and 0 <= x < c.n_agents for x in have)):
+        raise ValueError("have must be a list of agent ids")
 
 
 def _consensus_body(body: dict, c: Context, phase: str) -> None:
@@ -606,12 +605,14 @@ def decode(data: bytes, kind: str, ctx: Context, src: int | None = None) -> _Env
         raise Rejected("not_msgpack", type(e).__name__) from None
     if not isinstance(obj, dict):
         raise Rejected("schema", "not a map")
-    if obj.get("v") != PROTOCOL_VERSION:
-        raise Rejected("version", repr(obj.get("v"))[:40])
-    if obj.get("run") != ctx.run:
-        raise Rejected("run_id", repr(obj.get("run"))[:40])
-    if obj.get("kind") != kind:
-        raise Rejected("schema", f"kind {obj.get('kind')!r:.40} on a {kind} key")
+    # the types first: `!=` on an array (wire's ext type, anywhere in the map) is an array, whose truth value raises
+    v, run, k = obj.get("v"), obj.get("run"), obj.get("kind")
+    if type(v) is not int or v != PROTOCOL_VERSION:
+        raise Rejected("version", repr(v)[:40])
+    if type(run) is not str or run != ctx.run:
+        raise Rejected("run_id", repr(run)[:40])
+    if type(k) is not str or k != kind:
+        raise Rejected("schema", f"kind {k!r:.40} on a {kind} key")
     try:
         msg = _FAST[kind](obj, ctx)
     except Exception:  # noqa: BLE001 - an odd value the fast check did not foresee: the schema decides

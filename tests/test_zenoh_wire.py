@@ -54,6 +54,9 @@ def test_pack_still_refuses_object_arrays_and_unknown_types():
             wire.pack(bad)
 
 
+ENVELOPE_KEYS = ["v", "kind", "run", "src", "t", "dst", "phase", "rnd", "lag", "ts", "body", "h", "a", "s", "r"]
+
+
 def _ctx(cfg_over=None, me=1):
     cfg = load_config(None, cfg_over or {"env": {"n_agents": 4}, "params": {"horizon": 3, "actor_episodes": 2,
                                                                           "critic_episodes": 2, "iterations": 5}})
@@ -102,7 +105,14 @@ def test_valid_messages_decode_and_broken_ones_are_rejected_by_reason():
     assert P.decode(P.encode_nb(RUN, 0, 1, 1, "relay", 0, {"traj": {0: traj}, "have": [0]}), "nb", ctx)
     assert reason(P.encode_nb(RUN, 0, 1, 1, "relay", 0, {"traj": {2: traj}, "have": [0]})) == "schema"
     bad = {"s": np.full((e, h), 18, np.uint8), "r": traj["r"]}
-    assert reason(P.encode_nb(RUN, 0, 1, 1, "relay", 0, {"traj": {0: bad}})) == "schema"
+    assert reason(P.encode_nb(RUN, 0, 1, 1, "relay", 0, {"traj": {0: bad}, "have": [0]})) == "schema"
+    # the state machine reads both keys of a relay body: one without "have" would raise a KeyError in it
+    assert reason(P.encode_nb(RUN, 0, 1, 1, "relay", 0, {"traj": {}})) == "schema"
+    assert reason(P.encode_nb(RUN, 0, 1, 1, "relay", 0, {"traj": {0: traj}})) == "schema"
+    # an array (wire's ext type) where the envelope has an int or a str: compared with `!=`, its truth value raised
+    for field, why in (("v", "version"), ("run", "run_id"), ("kind", "schema")):
+        for kind in ("nb", "act", "obs"):
+            assert reason(wire.pack({**obj, field: np.zeros(2)}), kind) == why
     # obs and act
     obs = P.encode_obs(RUN, 1, 2, 0, np.zeros(e, np.int64), np.zeros((e, m)), 18)
     assert P.decode(obs, "obs", ctx).h == 0
@@ -112,11 +122,18 @@ def test_valid_messages_decode_and_broken_ones_are_rejected_by_reason():
     assert reason(P.encode_act(RUN, 1, 2, 0, np.full(e, 7), 4), "act") == "schema"
 
 
+_LEAVES = (st.none() | st.booleans() | st.integers(-(2**63), 2**63 - 1) | st.floats() | st.text(max_size=8)
+           | st.builds(np.zeros, st.integers(0, 3))  # wire's ext arrays (`==` on one is an array)
+           | st.sampled_from([P.PROTOCOL_VERSION, RUN, "nb", "act", "obs", "relay", "alg2"]))  # past the envelope
+_VALUES = st.recursive(_LEAVES, lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c,
+                                                                                     max_size=5), max_leaves=20)
+
+
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.binary(max_size=300) | st.builds(lambda x: wire.pack(x), st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**63 - 1) | st.floats() | st.text(max_size=8),
-    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c, max_size=5), max_leaves=20)))
+@given(st.binary(max_size=300) | st.builds(wire.pack, _VALUES)
+       | st.builds(wire.pack, st.fixed_dictionaries({}, optional={k: _LEAVES | _VALUES for k in ENVELOPE_KEYS})))
 def test_decode_never_raises_anything_but_rejected(data):
+    """Any bytes, any msgpack value, and maps with any of the envelope's keys holding any value (arrays too)."""
     _cfg, _env, ctx = _ctx()
     for kind in ("nb", "obs", "act"):
         try:

@@ -244,12 +244,13 @@ def _mutations(tpl: dict, ctx, rng: random.Random) -> bytes:
     if k == 1:
         return wire.pack(rng.choice([[1, 2, 3], 7, "x", None, b"raw", 1.5]))
     if k == 2:
-        msg["v"] = rng.choice([0, P.PROTOCOL_VERSION - 1, P.PROTOCOL_VERSION + 1, str(P.PROTOCOL_VERSION), None])
+        msg["v"] = rng.choice([0, P.PROTOCOL_VERSION - 1, P.PROTOCOL_VERSION + 1, str(P.PROTOCOL_VERSION), None,
+                               np.zeros(2)])  # (an array: `!=` on it is an array, whose truth value raises)
     elif k == 3:
-        msg["run"] = rng.choice(["", "other", msg["run"] + "x", 5])
+        msg["run"] = rng.choice(["", "other", msg["run"] + "x", 5, np.zeros(2)])
     elif k == 4:
-        msg["kind"] = rng.choice(["obs", "act", "nb", "hello", 3])
-        if msg["kind"] == tpl["kind"]:
+        msg["kind"] = rng.choice(["obs", "act", "nb", "hello", 3, np.zeros(2)])
+        if isinstance(msg["kind"], str) and msg["kind"] == tpl["kind"]:
             msg["kind"] = "bogus"
     elif k == 5:
         del msg[rng.choice([x for x in msg if x not in ("v", "run", "kind")])]
@@ -302,7 +303,7 @@ def _break_array(msg: dict, rng: random.Random) -> None:
     elif msg["phase"] == "relay":
         body = msg["body"]
         j = next(iter(body["traj"]))
-        choice = rng.randrange(5)
+        choice = rng.randrange(6)
         if choice == 0:
             body["traj"] = {99: body["traj"][j]}  # an agent not allowed over this link
         elif choice == 1:
@@ -311,6 +312,8 @@ def _break_array(msg: dict, rng: random.Random) -> None:
             body["traj"][j]["r"] = np.full_like(body["traj"][j]["r"], np.inf)
         elif choice == 3:
             body["have"] = ["x"]
+        elif choice == 4:
+            del body["have"]  # the state machine reads it
         else:
             body["junk"] = 1
     else:
