@@ -55,6 +55,7 @@ class Persister:
     def __init__(self):
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self.error: BaseException | None = None
+        self._stopping = False
         self._thread = threading.Thread(target=self._run, name="persister", daemon=True)
         self._thread.start()
 
@@ -79,9 +80,13 @@ class Persister:
         if self.error is not None:
             raise RuntimeError(f"writing the agent's files failed: {self.error!r}")
 
-    def close(self) -> None:
-        """Finish everything queued, then stop (idempotent)."""
-        if self._thread.is_alive():
+    def close(self, timeout_s: float = 60.0) -> None:
+        """Finish everything queued, then stop (idempotent). A writer stuck longer than timeout_s (a hung disk) is
+        left behind (a daemon thread): RuntimeError, so the process still ends with its error."""
+        if self._thread.is_alive() and not self._stopping:
+            self._stopping = True
             self._q.put(self._STOP)
-            self._thread.join()
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                self.error = self.error or TimeoutError(f"the writer thread did not finish within {timeout_s} s")
         self.check()

@@ -12,13 +12,16 @@ from collections import Counter
 from collections.abc import Callable
 
 from . import protocol as P
-from .links import Links, LivelinessChange, Message
+from .links import HOT_CAPACITY, Links, LivelinessChange, Message
 from .runtime import Counters
 
 # Woken this long after a deadline, the process was not running when it passed (SIGSTOP, swap, a VM pause): the
 # silence it did not watch is no evidence that a peer is silent, so a watched wait starts its window again.
 OVERSLEPT_S = 0.25
 MAX_KEYS_MEMO = 1024
+# Once its deadline has passed, a wait handles at most this many more items (about what can be queued when it
+# passes: the hot ring and the side queue), so a peer that floods cannot keep it open past its deadline.
+PAST_DEADLINE_ITEMS = 2 * HOT_CAPACITY
 _UNSEEN = object()
 
 
@@ -124,6 +127,8 @@ class Receiver:
         # general way (handlers[kind], which names the rejection): the hot keys' messages skip the kind lookup
         self.fast: dict[str, Callable[[Message], bool]] = {}
         self._kinds: dict[str, str | None] = {}  # key -> P.key_kind(key, run), for the keys seen (bounded)
+        self._now = links.clock.now
+        self._past_left = PAST_DEADLINE_ITEMS  # items a wait may still take after its deadline (reset before it)
 
     def _kind(self, key: str) -> str | None:
         kind = self._kinds.get(key, _UNSEEN)
@@ -154,7 +159,14 @@ class Receiver:
             self.on_item()
 
     def pump(self, deadline: float) -> bool:
-        """Handle one inbound item; False once the deadline has passed with nothing."""
+        """Handle one inbound item; False once the deadline has passed with nothing, or after PAST_DEADLINE_ITEMS
+        more items since it passed (a wait starts before its deadline: that resets the count)."""
+        if self._now() < deadline:
+            self._past_left = PAST_DEADLINE_ITEMS
+        elif self._past_left > 0:
+            self._past_left -= 1
+        else:
+            return False
         item = self.links.recv(deadline)
         if item is None:
             return False
@@ -180,7 +192,8 @@ class Receiver:
             deadline = now + window_s
 
     def drain(self) -> None:
-        """Handle everything already there."""
+        """Handle everything already there (at most PAST_DEADLINE_ITEMS: under a flood, what was there)."""
+        self._past_left = PAST_DEADLINE_ITEMS
         while self.pump(float("-inf")):
             pass
 

@@ -156,6 +156,39 @@ class Part:
         self.clock.call_at(at, self.peer.send, P.link_key("r", src, 1), data)
 
 
+class _FloodLinks:
+    """Links whose peer never stops sending garbage: every recv returns a message at once, 1 us later."""
+
+    def __init__(self, limit: int = 100_000):
+        self.clock, self.calls, self.limit = ManualClock(), 0, limit
+
+    def recv(self, deadline: float) -> Message:
+        self.calls += 1
+        if self.calls > self.limit:
+            raise AssertionError("the wait went on long after its deadline")
+        self.clock.advance_to(self.clock.now() + 1e-6)
+        return Message("momarl/r/link/0/1/nb", b"\xc1garbage")
+
+
+def test_a_flood_does_not_keep_a_wait_open_past_its_deadline():
+    """Every wait ends: after its deadline a wait handles at most PAST_DEADLINE_ITEMS more items, however fast a
+    peer sends (a 1 ms wait under a flood of one message per us: about 1000 before it, that many after)."""
+    from agent_node.receive import PAST_DEADLINE_ITEMS
+
+    links = _FloodLinks()
+    counters = Counters()
+    rec = Receiver(links, Peers("r"), counters, LOG, {})
+    assert not rec.wait_until(lambda: False, links.clock.now() + 1e-3)
+    assert 1000 <= links.calls <= 1000 + PAST_DEADLINE_ITEMS + 2
+    assert counters.c["rejected.key"] == links.calls  # every one was handled (and rejected), none skipped
+    before = links.calls
+    rec.drain()  # everything there: under a flood, a bounded number
+    assert links.calls - before <= PAST_DEADLINE_ITEMS + 1
+    before = links.calls
+    assert not rec.wait_until(lambda: False, links.clock.now() + 1e-3)  # a new wait has its own allowance
+    assert links.calls - before >= 1000
+
+
 def test_round_scheduler_fault_free_waits_for_both_then_returns_at_once():
     p = Part()
     y = {"sy": np.ones(V), "sz": 1.0}

@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -115,6 +116,26 @@ def test_checkpoint_file_restores_bit_for_bit(tmp_path):
     assert np.array_equal(fresh.theta(), ref.theta())
     with pytest.raises(ValueError, match="belongs to run"):
         load_checkpoint(tmp_path / "ckpt_0.msgpack", "other", 0)
+
+
+def test_persister_close_has_a_deadline_for_a_hung_writer():
+    """A write that never returns (a hung disk) does not make close() wait for ever: it raises within its
+    timeout, and again at once when called a second time (the agent's finally)."""
+    release = threading.Event()
+
+    class _Hung:
+        def write(self, _rec):
+            release.wait(30)
+
+    per = Persister()
+    per.line(_Hung(), {})
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match="did not finish within 0.2 s"):
+        per.close(timeout_s=0.2)
+    with pytest.raises(RuntimeError, match="did not finish"):
+        per.close(timeout_s=0.2)
+    assert time.monotonic() - t0 < 5.0
+    release.set()
 
 
 def test_delayed_sender_order_and_no_blocking():
