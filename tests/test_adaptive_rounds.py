@@ -180,6 +180,7 @@ def test_late_messages_never_cross_a_consensus_run_and_metropolis_never_absorbs(
     p.rounds.round(NeighbourRequest(1, "alg2", L - 1, {0: Y, 2: Y}))
     p.clock.advance_to(p.clock.now() + 2.0)
     p.receiver.drain()  # the late one is in, for run 0
+    assert p.counters.c["late_received"] == 1
     p.nb(2, 1, "alg2", L, Y, at=p.clock.now() + 0.001)
     got = p.rounds.round(NeighbourRequest(1, "alg2", L, {0: Y, 2: Y}))  # run 1: 0's message lost
     assert set(got) == {2} and p.counters.c["late_used"] == 0

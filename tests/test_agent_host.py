@@ -119,6 +119,9 @@ def test_hosts_under_faults_equal_the_engine_in_the_slot_model(tmp_path):
                                                                                        "jitter_ms": 8}}})
     theta = run_in_memory(cfg, tmp_path)
     assert np.array_equal(theta, _engine_theta(cfg))
+    reports = [json.loads(ln) for i in range(4) for ln in (tmp_path / "agents" / f"agent_{i}.jsonl").read_text()
+               .splitlines()]
+    assert sum(r["missing_messages"] for r in reports) > 0  # the drops happened: "equal" is not the fault-free run
 
 
 # ----------------------------------------------------------------------------- the parts, in virtual time

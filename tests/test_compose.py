@@ -529,7 +529,9 @@ def test_compose_tls_up_equals_train(image, tmp_path):
         assert len(net["auth"]["passwords"]) == n + 1
         tls = p.run_dir / "tls"
         assert describe(tls, "agent-2")["san"] == ["agent-2"] and describe(tls, "env")["san"] == ["env-server"]
-        for key in tls.glob("*.key"):
+        keys = sorted(tls.glob("*.key"))
+        assert [k.name for k in keys] == [f"agent-{i}.key" for i in range(n)] + ["env.key"]
+        for key in keys:
             st = key.stat()
             assert st.st_uid == 1000 and st.st_mode & 0o777 == 0o600
         assert np.array_equal(np.load(p.run_dir / "policy.npz")["theta"], _inproc_theta(p, tmp_path))
@@ -744,6 +746,8 @@ def test_compose_with_injected_faults_equals_train(image, tmp_path):
     fa = [json.loads(x) for x in (a / "faults.jsonl").read_text().splitlines()]
     fb = [json.loads(x) for x in (b / "faults.jsonl").read_text().splitlines()]
     assert fa == fb and fa, "fault histories differ"
+    for kind in ("dropped", "duplicated", "partitioned"):  # each injected fault fired (else "equal" is vacuous)
+        assert sum(n for r in fa if kind in r for _, _, n in r[kind]) > 0, kind
 
 
 def _fault_override(path: Path) -> dict:

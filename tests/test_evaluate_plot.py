@@ -200,6 +200,7 @@ def test_plot_tolerates_a_truncated_last_line(runs, capsys, tmp_path):
         f.write('{"t": 4, "j_mean": [1.0, ')
     rc, _, err = _run_cli(capsys, "plot", run, "--out", tmp_path / "o")
     assert rc == 0, err
+    assert _is_png(tmp_path / "o" / "J.png")
 
 
 def test_plot_errors(runs, capsys, tmp_path):

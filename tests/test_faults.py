@@ -137,11 +137,9 @@ def test_training_with_30pct_drops_keeps_lambda_agreement_with_ratio_consensus()
     assert all(r.messages_lost > 0 for r in recs)
     assert max(r.lam_disagreement for r in recs) < 1e-3
     assert max(r.consensus_disagreement for r in recs) < 1e-5
-    _, recs_m = _train(env, _params(consensus_rounds=60, consensus_protocol="metropolis", consensus="gram",
-                                    gram_solver="exact"), 0, faults)
-    _, recs_r = _train(env, _params(consensus_rounds=60, consensus="gram", gram_solver="exact"), 0, faults)
-    # exact local solver on the averaged Gram matrix: the ratio protocol agrees far better under loss
-    assert max(r.lam_disagreement for r in recs_r) < 0.1 * max(r.lam_disagreement for r in recs_m) + 1e-12
+    # (A comparison with Metropolis here, on lambda-hat's disagreement in Gram mode, was vacuous: both were exactly
+    # 0, and Metropolis agrees under loss too, on a biased value. Its bias is shown where the exact average is
+    # known: test_ratio_consensus_exact_under_30pct_drops_and_metropolis_is_biased.)
 
 
 def test_a_tied_frank_wolfe_step_under_drops_gives_one_lambda_hat(monkeypatch):

@@ -303,8 +303,9 @@ def test_zenoh_every_deadline_is_kept_and_the_wake_key_never_surfaces():
             assert c.recv(due) is None
             assert time.monotonic() >= due
         assert time.monotonic() - start < 20.0  # each returned near its deadline (0.4 s of deadlines in all)
+        peer.send(wake_key("t/a/*"), b"spoofed wake-up")  # delivered (the hot subscription matches it) ...
         peer.send("t/a/x", b"after")
-        got = _until(c, lambda x: isinstance(x, Message))
+        got = _until(c, lambda x: isinstance(x, Message))  # ... and never an item
         assert [x.data for x in got if isinstance(x, Message)] == [b"after"]
         del tok
     finally:

@@ -202,6 +202,7 @@ def test_tls_run_refuses_intruders_and_equals_train(tmp_path):
     # agent 0's, and its actions for agent 0 are dropped (the env server rejected nothing, below)
     as2 = res["agent-2 at the env server as agent 0"]
     assert as2["peers"] == 1 and set(as2["seen"]) <= {f"momarl/{r}/env/2/obs"}, as2
+    assert f"momarl/{r}/env/2/obs" in as2["seen"], as2  # the control: that link carried what 2 may have
     assert all("/agent/0" not in k for k in as2["liveliness"]), as2
     nb = res["neighbour agent-1 on others' keys"]
     assert nb["peers"] == 1 and nb["sent"] > 0
@@ -218,7 +219,9 @@ def test_tls_run_refuses_intruders_and_equals_train(tmp_path):
         assert s["counters"].get("stale", 0) == 0 and s["counters"].get("duplicate", 0) == 0
     assert json.loads((run_dir / "env_server.summary.json").read_text())["rejected"] == {}
     # private keys: 0600 and never in a log
-    for p in (run_dir / "tls").glob("*.key"):
+    keys = sorted((run_dir / "tls").glob("*.key"))
+    assert [p.name for p in keys] == [f"{x}.key" for x in ("agent-0", "agent-1", "agent-2", "agent-3", "env")]
+    for p in keys:
         assert stat.S_IMODE(p.stat().st_mode) == 0o600
     logs = b"".join(p.read_bytes() for p in (run_dir / "logs").iterdir()) + (out / "tls.launcher.log").read_bytes()
     assert b"PRIVATE KEY" not in logs and b"BEGIN" not in logs

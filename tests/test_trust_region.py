@@ -30,6 +30,7 @@ def test_max_state_kl_matches_scipy():
 @pytest.mark.parametrize("max_kl", [1e-3, 0.05, 0.2, 1.0])
 def test_scale_lands_on_the_trust_region_boundary(max_kl):
     rng = np.random.default_rng(1)
+    clipped = 0
     for _ in range(20):
         theta = rng.normal(size=(18, 4)) * rng.uniform(0, 5)
         step = rng.normal(size=(18, 4)) * rng.uniform(0.1, 10)
@@ -40,10 +41,12 @@ def test_scale_lands_on_the_trust_region_boundary(max_kl):
             assert c == 1.0
             continue
         assert 0.0 < c < 1.0
+        clipped += 1
         kl_c = _kl_rows(theta, theta + c * step).max()
         assert kl_c <= max_kl * (1 + 1e-9)
         assert kl_c >= max_kl * (1 - 1e-6)  # the largest such c, not just any
         assert _kl_rows(theta, theta + min(1.0, c * (1 + 1e-4)) * step).max() > max_kl
+    assert clipped >= 5  # the boundary was tested, not only steps inside the region
 
 
 def test_agents_respect_the_trust_region_and_the_first_step_is_clipped():

@@ -55,6 +55,7 @@ def test_ctrl_c_ends_every_process(tmp_path):
         run.wait_ready(60)
         run.wait_iterations(1, 60)
         pids = run.pids()
+        assert len(pids) == 5 and all(pid_alive(p) for p in pids.values())  # (else "all gone" proves nothing)
         os.kill(run.proc.pid, signal.SIGINT)
         rc = run.wait(timeout=20)
         out = run.output()
@@ -68,6 +69,7 @@ def test_children_exit_when_the_launcher_is_killed(tmp_path):
     with start(tmp_path, "orphans") as run:
         run.wait_ready(60)
         pids = run.pids()
+        assert len(pids) == 5 and all(pid_alive(p) for p in pids.values())
         os.kill(run.proc.pid, signal.SIGKILL)
         run.wait(timeout=10)
         # do not let LaunchedRun's clean-up do the work: check before leaving the block

@@ -96,14 +96,18 @@ def test_auth_refuses_everyone_but_configured_neighbours(tmp_path):
         lambda net: ["--connect", net.agents[0], *creds("agent-1", wrong=True)(net), *_publish(net)],
         lambda net: ["--connect", net.agents[1], *_publish(net)],  # a neighbour of 0, no credentials
         lambda net: ["--connect", net.env_server, *_publish(net)],  # the env server, no credentials
-        lambda net: ["--connect", net.agents[0], *creds("agent-1")(net)],  # control: a configured neighbour
+        # the controls: with a configured peer's credentials each of those endpoints is reachable, so only the
+        # credentials decided above
+        lambda net: ["--connect", net.agents[0], *creds("agent-1")(net)],
+        lambda net: ["--connect", net.agents[1], *creds("agent-0")(net)],
+        lambda net: ["--connect", net.env_server, *creds("agent-3")(net)],
     ]
     run_dir, net, res = _run(tmp_path, "auth", True, intruders)
     for k, r in enumerate(res[:5]):
         assert r["peers"] == 0 and r["peers_end"] == 0, (k, r)
         assert r["seen"] == {} and r["liveliness"] == [], (k, r)
         assert r["sent"] > 0
-    assert res[5]["peers"] == 1, res[5]  # the endpoint is reachable; only credentials decide
+    assert [r["peers"] for r in res[5:]] == [1, 1, 1], res[5:]
     assert any(k.startswith(f"momarl/{net.run_id}/alive/agent/0") for k in res[5]["liveliness"])
     _undisturbed(run_dir)
     _same_as_train(tmp_path, run_dir)

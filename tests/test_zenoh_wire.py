@@ -329,6 +329,7 @@ def test_act_and_obs_encoders_give_the_bytes_of_packing_the_map():
 def test_encode_nb_many_decodes_like_encode_nb():
     body = {"sy": np.arange(3.0), "sz": 0.5}
     many = P.encode_nb_many(RUN, 3, 2, "alg2", 7, {2: body, 4: body, 5: None})
+    assert set(many) == {2, 4, 5}
     for dst, data in many.items():
         a = wire.unpack(data)
         b = wire.unpack(P.encode_nb(RUN, 3, dst, 2, "alg2", 7, body if dst != 5 else None))
