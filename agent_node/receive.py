@@ -159,17 +159,19 @@ class Receiver:
             self.on_item()
 
     def pump(self, deadline: float) -> bool:
-        """Handle one inbound item; False once the deadline has passed with nothing, or after PAST_DEADLINE_ITEMS
-        more items since it passed (a wait starts before its deadline: that resets the count)."""
-        if self._now() < deadline:
+        """Handle one inbound item; False once the deadline has passed with nothing, or once PAST_DEADLINE_ITEMS
+        items in a row came after it (a flood: the count starts again before a deadline or when nothing is there)."""
+        past = self._now() >= deadline
+        if not past:
             self._past_left = PAST_DEADLINE_ITEMS
-        elif self._past_left > 0:
-            self._past_left -= 1
-        else:
+        elif self._past_left <= 0:
             return False
         item = self.links.recv(deadline)
         if item is None:
+            self._past_left = PAST_DEADLINE_ITEMS  # nothing queued: no flood
             return False
+        if past:
+            self._past_left -= 1
         if type(item) is Message:
             fast = self.fast.get(item.key)
             if fast is not None and fast(item):
@@ -192,7 +194,7 @@ class Receiver:
             deadline = now + window_s
 
     def drain(self) -> None:
-        """Handle everything already there (at most PAST_DEADLINE_ITEMS: under a flood, what was there)."""
+        """Handle everything already there (under a flood, at most PAST_DEADLINE_ITEMS)."""
         self._past_left = PAST_DEADLINE_ITEMS
         while self.pump(float("-inf")):
             pass
