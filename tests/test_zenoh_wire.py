@@ -54,7 +54,7 @@ def test_pack_still_refuses_object_arrays_and_unknown_types():
             wire.pack(bad)
 
 
-ENVELOPE_KEYS = ["v", "kind", "run", "src", "t", "dst", "phase", "rnd", "lag", "ts", "body", "h", "a", "s", "r"]
+ENVELOPE_KEYS = sorted(set(P.NeighbourMsg.model_fields) | set(P.ActMsg.model_fields) | set(P.ObsMsg.model_fields))
 
 
 def _ctx(cfg_over=None, me=1):
