@@ -380,7 +380,7 @@ class AgentHost:
         self.counters = Counters()
         self.fault_model = self._fault_model(cfg.faults)
         self.links = FaultyLinks(links, lambda: self.fault_model)
-        self.peers = Peers(self.rid, log)
+        self.peers = Peers(self.rid, log, cfg.env.n_agents)
         self.receiver = Receiver(self.links, self.peers, self.counters, log, {})
         ctx = P.make_context(cfg, spec, self.rid, i, net.max_message_bytes, graph)
         self.env = EnvClient(self.links, self.receiver, self.peers, self.rid, i, ctx, self.dl, self.counters)

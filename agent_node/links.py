@@ -16,6 +16,7 @@ conformance suite every implementation passes.
 
 from __future__ import annotations
 
+import collections
 import functools
 import heapq
 import itertools
@@ -310,6 +311,7 @@ class _ZenohToken(Token):
 
 WAKE_CHUNK = "_links_wake_"  # the chunk in place of a wildcard in the key a ZenohLinks wakes its own receiver on
 HOT_CAPACITY = 4096  # inbound messages of the first subscription held for the receiving thread
+SIDE_CAPACITY = 4096  # inbound items of the other subscriptions and liveliness held for it (then the oldest go)
 
 
 def wake_key(expr: str) -> str:
@@ -383,8 +385,10 @@ class ZenohLinks(Links):
     callbacks on zenoh-python's callback threads, which queue them and, if the receiver is blocked on the channel,
     wake it with a session-local put on `wake_key(spec.subscribe[0])`; so does a deadline, from the `_Alarm`
     thread. A sample on that key is never returned. The receiver takes the queued items first, so a flood on the
-    hot key cannot starve them. The channel is a ring of HOT_CAPACITY: a receiver that falls that far behind loses
-    the oldest (as on a lossy link) instead of stalling Zenoh's network thread and every other link with it.
+    hot key cannot starve them. The channel is a ring of HOT_CAPACITY and the queue one of SIDE_CAPACITY: a
+    receiver that falls that far behind loses the oldest (as on a lossy link; `side_dropped` counts the queue's)
+    instead of stalling Zenoh's network thread and every other link with it, or growing without bound under a
+    flood.
 
     Measured against the design before it (every message through a callback and a queue, two hand-offs) in launched
     runs: docs/BENCHMARKS.md, "Fault-free per-message cost". Running the callbacks on the network thread itself
@@ -403,7 +407,9 @@ class ZenohLinks(Links):
         self.spec, self.clock = spec, clock or MonotonicClock()
         if isinstance(self.clock, ManualClock):
             raise ValueError("ZenohLinks waits in real time: a ManualClock cannot drive it")
-        self._side: queue.SimpleQueue = queue.SimpleQueue()
+        # deque: append and popleft are atomic (callback threads append, the receiver pops); maxlen drops the oldest
+        self._side: collections.deque = collections.deque(maxlen=SIDE_CAPACITY)
+        self.side_dropped = 0  # items the full queue dropped (counted without a lock: a close count is enough)
         self._blocked = False  # the receiver is (about to be) blocked on the hot channel
         self._wake_key = wake_key(spec.subscribe[0])
         self._session = open_session(conf, dict_file)
@@ -416,15 +422,19 @@ class ZenohLinks(Links):
                 if self._blocked:
                     session.put(wake, b"", allowed_destination=local)
 
-            def on_data(sample):
-                side.put(Message(str(sample.key_expr), sample.payload.to_bytes()))
+            def queue_item(item) -> None:
+                if len(side) >= SIDE_CAPACITY:
+                    self.side_dropped += 1
+                side.append(item)
                 wake_receiver()
+
+            def on_data(sample):
+                queue_item(Message(str(sample.key_expr), sample.payload.to_bytes()))
 
             put_kind = zenoh.SampleKind.PUT
 
             def on_liveliness(sample):
-                side.put(LivelinessChange(str(sample.key_expr), sample.kind == put_kind))
-                wake_receiver()
+                queue_item(LivelinessChange(str(sample.key_expr), sample.kind == put_kind))
 
             self._hot = session.declare_subscriber(spec.subscribe[0], zenoh.handlers.RingChannel(HOT_CAPACITY))
             for expr in spec.subscribe[1:]:
@@ -442,8 +452,8 @@ class ZenohLinks(Links):
     def recv(self, deadline: float) -> Inbound | None:
         side, hot, wake = self._side, self._hot, self._wake_key
         while True:
-            if not side.empty():  # one consumer (this thread): not empty stays not empty
-                return side.get_nowait()
+            if side:  # one consumer (this thread): not empty stays not empty
+                return side.popleft()
             sample = hot.try_recv()
             if sample is None:
                 if self.clock.now() >= deadline:
@@ -451,7 +461,7 @@ class ZenohLinks(Links):
                 self._blocked = True  # before the last look at the queue: a callback that queues after it wakes us
                 alarm = self._alarm
                 try:
-                    if not side.empty():
+                    if side:
                         continue
                     alarm.arm(deadline)
                     sample = hot.recv()

@@ -57,6 +57,9 @@ class Deadlines(BaseModel):
     the launcher: longest wait for the whole run to be ready."""
     idle_timeout_s: float = Field(600.0, gt=0)
     """Env server: longest time without any valid action (e.g. all agents gone); then it exits with an error."""
+    finish_timeout_s: float = Field(600.0, gt=0)
+    """The launcher: longest wait, once one process has finished the run (exit 0, so every env step is done), for
+    the others to exit; then it kills them and fails naming them (a stopped or hung process would keep it waiting)."""
     env_return_timeout_s: float | None = Field(None, gt=0)
     """Agent: after the env server left, longest wait for a restarted one (`--restarts`, compose's restart policy;
     its liveliness token names the iteration every agent redoes), then it exits with an error. None:
@@ -371,7 +374,10 @@ def read_run_config(path: Path) -> RunFile:
 LOWLATENCY_MAX_BYTES = 32 * 1024
 
 
-def _base(listen: list[str], connect: list[str], lowlatency: bool = False) -> dict:
+def _base(listen: list[str], connect: list[str], lowlatency: bool = False, max_message_size: int | None = None) -> dict:
+    """max_message_size: the largest message the session takes in (sizes.transport_limit; None: Zenoh's 1 GiB). A
+    larger one is dropped on arrival, before it is reassembled, and the link stays (eclipse-zenoh 1.10.2, the usual
+    transport; the low-latency transport never takes more than one 64 KiB batch)."""
     conf = {
         "mode": "peer",
         # No discovery at all: a process talks only to the endpoints it is told to connect to.
@@ -389,6 +395,8 @@ def _base(listen: list[str], connect: list[str], lowlatency: bool = False) -> di
     }
     if lowlatency:  # both ends of a link must ask for it; a link to a session without it uses the usual transport
         conf["transport"]["unicast"] = {"lowlatency": True, "qos": {"enabled": False}}
+    if max_message_size is not None:
+        conf["transport"]["link"] = {"rx": {"max_message_size": int(max_message_size)}}
     return conf
 
 
@@ -531,7 +539,7 @@ def _secure(conf: dict, net: NetworkConfig, me: str, allowed: list[str], diction
         transport["auth"] = sec
     if net.tls_on:
         try:
-            transport["link"] = tls_link_section(Path(net.tls.dir), me)
+            transport.setdefault("link", {}).update(tls_link_section(Path(net.tls.dir), me))
         except UserError:
             if dict_file is not None:
                 dict_file.unlink(missing_ok=True)
@@ -542,21 +550,24 @@ def _secure(conf: dict, net: NetworkConfig, me: str, allowed: list[str], diction
 
 
 def agent_session_config(net: NetworkConfig, i: int, neighbours: tuple[int, ...],
-                         dictionary_dir: Path | None = None) -> tuple[dict, Path | None]:
-    """Agent i listens on its endpoint and connects to its lower-index neighbours and the env server.
+                         dictionary_dir: Path | None = None,
+                         max_message_size: int | None = None) -> tuple[dict, Path | None]:
+    """Agent i listens on its endpoint and connects to its lower-index neighbours and the env server;
+    max_message_size: see _base.
 
     Returns (config dict, dictionary file to delete once the session is open, or None).
     """
     connect = [net.agents[j] for j in neighbours if j < i] + [net.env_server]
-    conf = _base([net.agent_listen(i)], connect, bool(net.lowlatency))
+    conf = _base([net.agent_listen(i)], connect, bool(net.lowlatency), max_message_size)
     dict_file = _secure(conf, net, agent_principal(i), [agent_principal(j) for j in neighbours], dictionary_dir,
                         lambda: agent_access_control(net.run_id, i, tuple(neighbours)))
     return conf, dict_file
 
 
-def env_session_config(net: NetworkConfig, dictionary_dir: Path | None = None) -> tuple[dict, Path | None]:
-    """The env server only listens; every agent connects to it."""
-    conf = _base([net.env_listen], [], bool(net.lowlatency))
+def env_session_config(net: NetworkConfig, dictionary_dir: Path | None = None,
+                       max_message_size: int | None = None) -> tuple[dict, Path | None]:
+    """The env server only listens; every agent connects to it. max_message_size: see _base."""
+    conf = _base([net.env_listen], [], bool(net.lowlatency), max_message_size)
     n = len(net.agents)
     dict_file = _secure(conf, net, ENV_PRINCIPAL, [agent_principal(i) for i in range(n)], dictionary_dir,
                         lambda: env_access_control(net.run_id, n))

@@ -21,6 +21,7 @@ from .links import MonotonicClock, ZenohLinks
 from .netconfig import RunFile, agent_session_config
 from .rundir import RunDir
 from .runtime import EXIT_CONFIG, ProcessFailure, run_process, run_profiled
+from .sizes import transport_limit
 
 
 def add_agent_flags(p: argparse.ArgumentParser) -> None:
@@ -39,10 +40,12 @@ def run_agent(run_config: Path, agent: int, run_dir: Path | None = None) -> int:
         files = RunDir(run_dir or Path(run_config).parent)
         files.agents.mkdir(parents=True, exist_ok=True)
         try:
-            neighbours = build_graph_from_config(cfg.env).neighbours(agent)  # the session connects to them
+            graph = build_graph_from_config(cfg.env)
         except UserError as e:
             raise ProcessFailure(str(e), EXIT_CONFIG) from None
-        conf, dict_file = agent_session_config(net, agent, neighbours, files.agents)
+        neighbours = graph.neighbours(agent)  # the session connects to them
+        conf, dict_file = agent_session_config(net, agent, neighbours, files.agents,
+                                               transport_limit(cfg.params, run_file.spec, graph, net.max_message_bytes))
         with ZenohLinks(conf, P.agent_endpoint(net.run_id, agent, neighbours), dict_file, net.express,
                         MonotonicClock()) as links:
             run_profiled(f"agent_{agent}", AgentHost(run_file, agent, files.root, log, links).run)

@@ -30,7 +30,7 @@ from coordinator_free.schedule import PHASE_ALG2, PHASE_RELAY, PHASES, MessageSc
 
 from . import wire
 from .links import Endpoint
-from .sizes import message_bound
+from .sizes import RECEIVE_MARGIN, message_bound
 
 PROTOCOL_VERSION = wire.PROTOCOL_VERSION
 ENV_SENDER = -1
@@ -186,9 +186,9 @@ def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, 
     (its relay expectations and the message-size bound of its neighbourhood)."""
     p = cfg.params
     e, h, m = p.episodes, p.horizon, spec.n_objectives
-    if max_bytes is None:  # twice the bound: an honest message is never near it
+    if max_bytes is None:
         n_traj = spec.n_agents if graph is None or me < 0 else len(khop(graph, me, p.kappa))
-        max_bytes = 2 * message_bound(p, spec, n_traj)
+        max_bytes = RECEIVE_MARGIN * message_bound(p, spec, n_traj)
     schedule = MessageSchedule.of(p, spec.n_local_states, spec.n_local_actions, graph, me if me >= 0 else None)
     return Context(
         run=run_id, n_agents=spec.n_agents, iterations=p.iterations, episodes=e,

@@ -22,6 +22,11 @@ MAX_KEYS_MEMO = 1024
 # Once its deadline has passed, a wait handles at most this many more items (about what can be queued when it
 # passes: the hot ring and the side queue), so a peer that floods cannot keep it open past its deadline.
 PAST_DEADLINE_ITEMS = 2 * HOT_CAPACITY
+# Distinct liveliness tokens of one process (an agent id, or the env server) held at once. An honest process has
+# at most alive (or alive/from/<t>), ready and done, and a restarted one's token may overlap its predecessor's for a
+# moment; a peer declaring ever new tokens (alive/agent/j/from/<t> for every t) must not grow Peers or the views
+# computed from it without bound: further ones are ignored while this many are present.
+MAX_TOKENS_PER_PROCESS = 16
 _UNSEEN = object()
 
 
@@ -33,9 +38,12 @@ class Peers:
     process dies. The env server's first process declares alive/env, its k-th restart
     alive/env/from/<t>/restart/<k> (env_newest)."""
 
-    def __init__(self, run: str, log=None):
-        self.run, self.log = run, log
-        self._present: Counter = Counter()  # LiveToken -> declarations present
+    def __init__(self, run: str, log=None, n_agents: int | None = None):
+        """n_agents: tokens naming an agent outside 0..n_agents-1 are ignored (None: any id)."""
+        self.run, self.log, self.n_agents = run, log, n_agents
+        self._present: Counter = Counter()  # LiveToken -> declarations present (> 0: a token gone is forgotten)
+        self._held: Counter = Counter()  # agent id (None: the env server) -> distinct tokens in _present
+        self.ignored = 0  # tokens refused by MAX_TOKENS_PER_PROCESS
         self.env_done_seen = False  # sticky: the env server has stepped its last iteration
         self._done_seen: set[int | None] = set()  # sticky: who declared done (agent id, None: the env server)
         # The views below are asked on every inbound message (whom a round or a step still waits for) but change
@@ -45,23 +53,46 @@ class Peers:
 
     def update(self, change: LivelinessChange) -> P.LiveToken | None:
         tok = P.parse_live_key(change.key, self.run)
-        if tok is None:
+        if tok is None or (self.n_agents is not None and tok.agent is not None
+                           and not 0 <= tok.agent < self.n_agents):
             return None
-        self._memo.clear()
-        self.version += 1
+        n = self._present.get(tok, 0)
         if change.present:
-            self._present[tok] += 1
+            if n == 0:
+                if self._held[tok.agent] >= MAX_TOKENS_PER_PROCESS:
+                    self.ignored += 1
+                    if self.ignored == 1 and self.log is not None:
+                        self.log.warning("ignoring liveliness tokens of %s beyond %d at once (%s)", tok.name,
+                                         MAX_TOKENS_PER_PROCESS, change.key[:120])
+                    return None
+                self._held[tok.agent] += 1
+            self._memo.clear()
+            self.version += 1
+            self._present[tok] = n + 1
             if tok.state == "done":
                 self._done_seen.add(tok.agent)
                 self.env_done_seen = self.env_done_seen or tok.agent is None
-        elif self._present[tok] > 0:
-            self._present[tok] -= 1
+        elif n > 0:
+            self._memo.clear()
+            self.version += 1
+            if n == 1:
+                del self._present[tok]
+                self._held[tok.agent] -= 1
+                if not self._held[tok.agent]:
+                    del self._held[tok.agent]
+            else:
+                self._present[tok] = n - 1
             if tok.state == "alive" and self.log is not None:
                 if tok.agent in self._done_seen:  # the normal end of a run: it had sent everything
                     self.log.info("%s finished and left", tok.name)
                 else:
                     self.log.warning("%s left (liveliness token gone)", tok.name)
         return tok
+
+    @property
+    def held(self) -> int:
+        """Distinct tokens present now."""
+        return len(self._present)
 
     def has(self, state: str, agent: int | None = None) -> bool:
         k = ("has", state, agent)

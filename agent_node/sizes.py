@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from coordinator_free.graph import khop
 
+RECEIVE_MARGIN = 2  # a receiver's size limit is this many times the bound: an honest message is never near it
+
 
 def message_bound(params, spec, n_traj: int) -> int:
     """An upper bound on the size of any message of a run that carries at most n_traj trajectories (a relay
@@ -18,3 +20,9 @@ def largest_message_bound(params, spec, graph) -> int:
     """message_bound of the largest message any process of the run sends: an agent relays at most the
     trajectories of its kappa-hop neighbourhood."""
     return message_bound(params, spec, max(len(khop(graph, i, params.kappa)) for i in range(spec.n_agents)))
+
+
+def transport_limit(params, spec, graph, max_message_bytes: int | None = None) -> int:
+    """The largest message a process's Zenoh session takes in (transport.link.rx.max_message_size): the run's
+    max_message_bytes, else RECEIVE_MARGIN x largest_message_bound."""
+    return max_message_bytes or RECEIVE_MARGIN * largest_message_bound(params, spec, graph)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from agent_node import protocol as P
-from agent_node.config import UserError
+from agent_node.config import UserError, build_graph_from_config
 from agent_node.links import Links, Message, MonotonicClock, ZenohLinks
 from agent_node.netconfig import RunFile, env_session_config
 from agent_node.receive import Peers, Receiver
@@ -41,6 +41,7 @@ from agent_node.runtime import (
     run_process,
     run_profiled,
 )
+from agent_node.sizes import transport_limit
 
 from .factory import build_env, env_spec_of, make_env_server
 from .progress import ProgressLog
@@ -68,7 +69,7 @@ class EnvServerHost:
         self.dl = net.deadlines
         self.files = RunDir(run_dir)
         self.counters = Counters()
-        self.peers = Peers(self.rid, log)
+        self.peers = Peers(self.rid, log, self.n)
         self.receiver = Receiver(links, self.peers, self.counters, log, {"act": self._on_act})
         self.receiver.on_item = self._check_ready
         self.obs_keys = [P.obs_key(self.rid, i) for i in range(self.n)]
@@ -312,7 +313,9 @@ def run_env_server(run_config: Path, run_dir: Path | None = None) -> int:
     def body(run_file: RunFile, log) -> None:
         files = RunDir(run_dir or Path(run_config).parent)
         net = run_file.net
-        conf, dict_file = env_session_config(net, files.root)
+        cfg = run_file.cfg  # its graph was built once already, when the run config was read
+        limit = transport_limit(cfg.params, run_file.spec, build_graph_from_config(cfg.env), net.max_message_bytes)
+        conf, dict_file = env_session_config(net, files.root, limit)
         with ZenohLinks(conf, P.env_endpoint(net.run_id, run_file.cfg.env.n_agents), dict_file, net.express,
                         MonotonicClock()) as links:
             run_profiled("env_server", EnvServerHost(run_file, files.root, log, links).run)

@@ -217,6 +217,7 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
         atomic_write_json(files.pids, {c.name: c.pid for c in group.children})
         while True:
             sup.check(ready_at is not None)  # failures (restart policy), the crash schedule
+            sup.check_finish(opts.deadlines.finish_timeout_s)  # no process outlives the run's end for long
             if ready_at is None:
                 if files.ready.exists():
                     ready_at = time.perf_counter() - start

@@ -117,6 +117,7 @@ class Supervisor:
         self.restarts = [0] * self.n  # restarts after unplanned deaths (limited by restart_agents)
         self.starts = [1] * self.n
         self.gone: set[int] = set()  # agents dead for good (the run goes on without them)
+        self.finished_at: float | None = None  # time.monotonic() the first process was seen finished (exit 0)
         self.history = FaultHistory(self.files.root, self.n, resumed_through)
 
     def _agent(self, i: int):
@@ -190,6 +191,20 @@ class Supervisor:
                 self.starts[i] += 1
                 self._event(event="restart", agent=i, pid=c.pid, attempt=self.starts[i] - 1)
                 self.group.write_pids()
+
+    def check_finish(self, timeout_s: float) -> None:
+        """Raises LaunchError once processes are still running timeout_s after the first one finished (exit 0)."""
+        if self.finished_at is None:
+            if any(c.proc is not None and c.proc.poll() == 0 for c in self.group.children):
+                self.finished_at = time.monotonic()
+            return
+        if time.monotonic() - self.finished_at <= timeout_s:
+            return
+        left = [c.name for c in self.group.children if c.proc is not None and c.proc.poll() is None]
+        due = [f"agent_{i}" for i in sorted(self.restart_due)]
+        if left or due:
+            raise LaunchError(f"{', '.join(left + due)} still {'running' if left else 'to restart'} {timeout_s:g} s "
+                              f"after the first process finished the run (deadlines.finish_timeout_s); stopped")
 
     def all_done(self) -> bool:
         if self.restart_due:

@@ -138,6 +138,27 @@ def test_a_message_of_the_lowlatency_limit_crosses_a_lowlatency_link_and_the_lin
         b.close()
 
 
+def test_a_message_above_the_sessions_size_limit_is_dropped_on_arrival_and_the_link_stays():
+    """transport.link.rx.max_message_size (netconfig._base, sizes.transport_limit), on the usual transport: a
+    neighbour cannot make the receiver take in a message larger than the run's bound (Zenoh's default: 1 GiB)."""
+    p, q = free_ports(2)
+    limit = 100_000
+    b = ZenohLinks(_base([f"tcp/127.0.0.1:{p}"], [], max_message_size=limit), B)
+    a = ZenohLinks(_base([f"tcp/127.0.0.1:{q}"], [f"tcp/127.0.0.1:{p}"]), A)
+    try:
+        tokens = [_connected(a, b), a.declare_token("t/live/a")]
+        _until(b, lambda x: isinstance(x, LivelinessChange) and x.key == "t/live/a" and x.present)
+        for payload in (b"x" * (limit // 2), b"y" * (3 * limit), b"after"):
+            a.send("t/a/x", payload)
+        got = _until(b, lambda x: isinstance(x, Message) and x.data == b"after")
+        assert [len(x.data) for x in got if isinstance(x, Message)] == [limit // 2, len(b"after")]
+        assert not [x for x in got if isinstance(x, LivelinessChange)]  # the link stayed: a's token never went
+        del tokens
+    finally:
+        a.close()
+        b.close()
+
+
 def test_publishing_on_a_foreign_key_is_refused(pair):
     a = pair(A)
     with pytest.raises(ValueError):
@@ -364,4 +385,33 @@ def test_zenoh_a_flood_of_wake_ups_does_not_hold_the_receiver_past_its_deadline(
         assert time.monotonic() >= start + 0.05
         c._hot = real
     finally:
+        c.close()
+
+
+def test_zenoh_a_flood_on_a_callback_subscription_is_bounded_and_keeps_the_newest():
+    """The queue of the callback subscriptions (an agent's observations, liveliness) holds at most SIDE_CAPACITY
+    items for a receiver that does not read: a flood costs the oldest items (counted), not unbounded memory."""
+    from agent_node.links import SIDE_CAPACITY
+
+    p, q = free_ports(2)
+    c = _zenoh_links(C, p, q, True)
+    peer = ZenohLinks(_base([f"tcp/127.0.0.1:{q}"], [f"tcp/127.0.0.1:{p}"]),
+                      Endpoint(subscribe=("t/none",), publish=("t/b/x",)))
+    try:
+        tok = peer.declare_token("t/live/p")
+        _until(c, lambda x: isinstance(x, LivelinessChange) and x.key == "t/live/p" and x.present)
+        total = SIDE_CAPACITY + 1500
+        for k in range(total):
+            peer.send("t/b/x", k.to_bytes(4, "big"))
+        limit = time.monotonic() + 30.0
+        while c.side_dropped + len(c._side) < total and time.monotonic() < limit:
+            time.sleep(0.01)  # polling the callbacks' progress, not waiting for readiness
+        assert len(c._side) == SIDE_CAPACITY and c.side_dropped == total - SIDE_CAPACITY
+        got = []
+        while (item := c.recv(time.monotonic() + 0.2)) is not None:
+            got.append(int.from_bytes(item.data, "big"))
+        assert got == list(range(total - SIDE_CAPACITY, total))  # the newest, in order
+        del tok
+    finally:
+        peer.close()
         c.close()

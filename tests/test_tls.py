@@ -73,7 +73,7 @@ def test_run_pki_names_modes_and_no_ca_key(tmp_path):
 def test_session_configs_tls_acl_and_usrpwd(tmp_path):
     net = default_network(4, run_id="r", auth=True, tls_dir=tmp_path / "tls")
     assert all(e.startswith("tls/127.0.0.1:") for e in [*net.agents, net.env_server])
-    conf, dict_file = agent_session_config(net, 0, (1, 3), tmp_path)
+    conf, dict_file = agent_session_config(net, 0, (1, 3), tmp_path, max_message_size=123456)
     try:
         assert sorted(dict_file.read_text().split()) == sorted([f"agent-1:{net.auth.passwords['agent-1']}",
                                                                 f"agent-3:{net.auth.passwords['agent-3']}"])
@@ -82,6 +82,7 @@ def test_session_configs_tls_acl_and_usrpwd(tmp_path):
     link = conf["transport"]["link"]
     assert link["protocols"] == ["tls"] and link["tls"]["enable_mtls"] and link["tls"]["verify_name_on_connect"]
     assert link["tls"]["connect_certificate"].endswith("/agent-0.pem")
+    assert link["rx"] == {"max_message_size": 123456}  # TLS's link section joins the size limit, not replaces it
     acl = conf["access_control"]
     assert acl["enabled"] and acl["default_permission"] == "deny"
     assert [s["cert_common_names"] for s in acl["subjects"]] == [["agent-1"], ["agent-3"], ["env"]]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import time
 
@@ -101,3 +102,29 @@ def test_frozen_agent_makes_the_others_use_their_deadlines(tmp_path):
     assert sum(r["round_deadline_misses"] for r in net) > 0
     assert sum(r["missing_actions"] for r in net) > 0
     assert sum(r["stale"] for r in net) > 0  # what agent 2 sent late was dropped as stale
+
+
+def test_a_process_that_never_exits_after_the_run_finished_is_stopped_at_the_finish_deadline(tmp_path):
+    """An agent stopped for good (SIGSTOP) while the others finish: the launcher does not wait for it forever; once
+    the first process has finished, the rest get deadlines.finish_timeout_s, then the launcher names them, ends
+    them and fails."""
+    out = tmp_path / "runs"
+    args = ["--agents", "4", "--iterations", "6", "--no-progress", "--eval-episodes", "5", "--config",
+            str(small_toml(tmp_path)), "--out", str(out), "--run-name", "stuck", "--neighbour-timeout", "0.1",
+            "--env-step-timeout", "0.3", "--finish-timeout", "2"]
+    with LaunchedRun(args, out / "stuck") as run:
+        run.wait_ready(60)
+        run.wait_iterations(1, 60)
+        pids = run.pids()
+        assert len(pids) == 5 and all(pid_alive(p) for p in pids.values())
+        os.kill(pids["agent_2"], signal.SIGSTOP)
+        rc = run.wait(timeout=100)
+        text = run.output()
+    assert rc != 0, text
+    # a neighbour of agent 2 may still be closing its session then (its link to the stopped process takes ~10 s)
+    named = re.search(r"error: ([a-z_0-9, ]+) still running 2 s after the first process finished the run "
+                      r"\(deadlines.finish_timeout_s\)", text)
+    assert named and "agent_2" in named[1].split(", ") and set(named[1].split(", ")) <= {"agent_1", "agent_2",
+                                                                                         "agent_3"}, text
+    assert (out / "stuck" / "env_metrics.jsonl").read_bytes().count(b"\n") == 6  # the others did finish
+    assert_all_gone(pids)

@@ -25,7 +25,7 @@ from agent_node.faults import FaultConfig, LinkFaults, OverrideWatcher, changed_
 from agent_node.linkfaults import DelayedSender
 from agent_node.links import LivelinessChange
 from agent_node.protocol import LiveToken, live_key, parse_live_key
-from agent_node.receive import Peers
+from agent_node.receive import MAX_TOKENS_PER_PROCESS, Peers
 from agent_node.rundir import JsonlWriter, RunDir, read_jsonl
 from launch.run import train
 
@@ -180,6 +180,36 @@ def test_liveliness_tokens_and_participation():
     p.update(LivelinessChange(live_key(run, "alive"), False))
     assert p.env_newest() == LiveToken("alive", None, 7, 1)
 
+
+
+def test_peers_forget_tokens_that_are_gone_and_bound_those_of_one_process():
+    """A neighbour churning ever new tokens (alive/agent/j/from/<t>), holding many at once, or naming agents that
+    are not in the run grows neither Peers nor the work of its views."""
+    run = "r1"
+    p = Peers(run, n_agents=4)
+    for t in range(2, 5000):  # churn: each declared and gone again
+        p.update(LivelinessChange(live_key(run, "alive", 1, t), True))
+        p.update(LivelinessChange(live_key(run, "alive", 1, t), False))
+    assert p.held == 0 and not p.alive(1)
+    p.update(LivelinessChange(live_key(run, "alive", 1), True))
+    p.update(LivelinessChange(live_key(run, "alive", 1), True))  # two declarations of one token (two sessions)
+    p.update(LivelinessChange(live_key(run, "alive", 1), False))
+    assert p.alive(1) and p.held == 1  # one declaration is still there
+    for t in range(2, 200):  # held at once: only MAX_TOKENS_PER_PROCESS of agent 1's
+        p.update(LivelinessChange(live_key(run, "alive", 1, t), True))
+    assert p.held == MAX_TOKENS_PER_PROCESS and p.ignored == 200 - 2 - (MAX_TOKENS_PER_PROCESS - 1)
+    p.update(LivelinessChange(live_key(run, "alive", 2), True))  # another process's token still counts
+    p.update(LivelinessChange(live_key(run, "ready", None), True))  # (not a token: the env server has no ready)
+    p.update(LivelinessChange(live_key(run, "alive"), True))
+    assert p.alive(2) and p.env_alive and p.held == MAX_TOKENS_PER_PROCESS + 2
+    p.update(LivelinessChange(live_key(run, "alive", 1, 199), False))  # an ignored token going: no effect
+    assert p.held == MAX_TOKENS_PER_PROCESS + 2
+    p.update(LivelinessChange(live_key(run, "alive", 1, 2), False))  # one of agent 1's goes: a new one fits
+    p.update(LivelinessChange(live_key(run, "alive", 1, 500), True))
+    assert p.takes_part(1, 1) and p.held == MAX_TOKENS_PER_PROCESS + 2
+    p.update(LivelinessChange(live_key(run, "done", 4), True))  # agents 0..3 only
+    p.update(LivelinessChange(live_key(run, "alive", 10**6), True))
+    assert not p.done(4) and not p.alive(10**6) and p.held == MAX_TOKENS_PER_PROCESS + 2
 
 def test_override_versions_and_from_iteration(tmp_path):
     base = FaultConfig(round_timeout_ms=50)
