@@ -52,7 +52,8 @@ from .runtime import (
     rejected_view,
 )
 
-MAX_FUTURE_NB = 4096  # buffered future-round neighbour messages (all senders); beyond: dropped as overflow
+MAX_FUTURE_NB = 4096  # buffered future-round messages per neighbour (beyond: dropped as overflow); an honest one
+# runs at most about an iteration ahead (the env steps hold every agent together): 402 rounds at the defaults
 MAX_FUTURE_OBS = 64
 
 

@@ -586,6 +586,16 @@ class Rejected(Exception):
         self.reason = reason
 
 
+def _shown(x) -> str:
+    """A peer's value in a rejection: a scalar's repr (at most 40 characters), else its type. repr of a container
+    is built whole before it is cut, and msgpack nests up to 1024 levels, past Python 3.11's recursion limit."""
+    if x is None or type(x) in (bool, int, float):
+        return repr(x)[:40]
+    if type(x) in (str, bytes):
+        return repr(x[:40])[:40]
+    return type(x).__name__
+
+
 def decode(data: bytes, kind: str, ctx: Context, src: int | None = None) -> _Envelope:
     """bytes -> validated message of `kind`, or raise Rejected(reason). Never raises anything else.
 
@@ -608,11 +618,11 @@ def decode(data: bytes, kind: str, ctx: Context, src: int | None = None) -> _Env
     # the types first: `!=` on an array (wire's ext type, anywhere in the map) is an array, whose truth value raises
     v, run, k = obj.get("v"), obj.get("run"), obj.get("kind")
     if type(v) is not int or v != PROTOCOL_VERSION:
-        raise Rejected("version", repr(v)[:40])
+        raise Rejected("version", _shown(v))
     if type(run) is not str or run != ctx.run:
-        raise Rejected("run_id", repr(run)[:40])
+        raise Rejected("run_id", _shown(run))
     if type(k) is not str or k != kind:
-        raise Rejected("schema", f"kind {k!r:.40} on a {kind} key")
+        raise Rejected("schema", f"kind {_shown(k)} on a {kind} key")
     try:
         msg = _FAST[kind](obj, ctx)
     except Exception:  # noqa: BLE001 - an odd value the fast check did not foresee: the schema decides

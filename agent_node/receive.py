@@ -27,6 +27,7 @@ PAST_DEADLINE_ITEMS = 2 * HOT_CAPACITY
 # moment; a peer declaring ever new tokens (alive/agent/j/from/<t> for every t) must not grow Peers or the views
 # computed from it without bound: further ones are ignored while this many are present.
 MAX_TOKENS_PER_PROCESS = 16
+LOGGED_DEPARTURES = 5  # "left" lines logged per process (restarts included); then one note, then none
 _UNSEEN = object()
 
 
@@ -44,6 +45,7 @@ class Peers:
         self._present: Counter = Counter()  # LiveToken -> declarations present (> 0: a token gone is forgotten)
         self._held: Counter = Counter()  # agent id (None: the env server) -> distinct tokens in _present
         self.ignored = 0  # tokens refused by MAX_TOKENS_PER_PROCESS
+        self._departures: Counter = Counter()  # agent id (None: the env server) -> its alive tokens gone
         self.env_done_seen = False  # sticky: the env server has stepped its last iteration
         self._done_seen: set[int | None] = set()  # sticky: who declared done (agent id, None: the env server)
         # The views below are asked on every inbound message (whom a round or a step still waits for) but change
@@ -83,10 +85,15 @@ class Peers:
             else:
                 self._present[tok] = n - 1
             if tok.state == "alive" and self.log is not None:
-                if tok.agent in self._done_seen:  # the normal end of a run: it had sent everything
+                self._departures[tok.agent] += 1
+                k = self._departures[tok.agent]  # a peer toggling its token must not grow the log without bound
+                if k > LOGGED_DEPARTURES:
+                    pass
+                elif tok.agent in self._done_seen:  # the normal end of a run: it had sent everything
                     self.log.info("%s finished and left", tok.name)
                 else:
-                    self.log.warning("%s left (liveliness token gone)", tok.name)
+                    self.log.warning("%s left (liveliness token gone)%s", tok.name,
+                                     "; its further departures are not logged" if k == LOGGED_DEPARTURES else "")
         return tok
 
     @property
@@ -160,6 +167,7 @@ class Receiver:
         self._kinds: dict[str, str | None] = {}  # key -> P.key_kind(key, run), for the keys seen (bounded)
         self._now = links.clock.now
         self._past_left = PAST_DEADLINE_ITEMS  # items a wait may still take after its deadline (reset before it)
+        self.flood_stopped = False  # the last pump returned False for PAST_DEADLINE_ITEMS, not for silence
 
     def _kind(self, key: str) -> str | None:
         kind = self._kinds.get(key, _UNSEEN)
@@ -196,6 +204,7 @@ class Receiver:
         if not past:
             self._past_left = PAST_DEADLINE_ITEMS
         elif self._past_left <= 0:
+            self.flood_stopped = True
             return False
         item = self.links.recv(deadline)
         if item is None:
@@ -215,10 +224,14 @@ class Receiver:
 
     def pump_watched(self, deadline: float, window_s: float) -> float | None:
         """Handle one inbound item; return the deadline to wait on (moved to now + window_s if the process was
-        asleep when it passed), or None once it passed with nothing while the process was running."""
+        asleep when it passed), or None once it passed with nothing while the process was running, or under a
+        flood (PAST_DEADLINE_ITEMS items past it: the time went to handling them, which is no sleep)."""
         while True:
+            self.flood_stopped = False
             if self.pump(deadline):
                 return deadline
+            if self.flood_stopped:
+                return None
             now = self.links.clock.now()
             if now - deadline <= OVERSLEPT_S:
                 return None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import heapq
 import logging
 import os
 import signal
@@ -82,15 +83,18 @@ class RoundBuffer:
     """Messages that arrived for positions (rounds, steps) not yet taken, by position and then sender.
 
     `offer` refuses, and names why, a message at or before the last taken position ("stale"), a second one from
-    the same sender ("duplicate") and any beyond `capacity` buffered messages ("overflow": a flooding peer must not
-    exhaust memory); `take(pos)` hands over the messages of pos and discards everything up to it. `newest` is the
-    latest position offered, refused or not: where the sender is, even when the buffer is full."""
+    the same sender ("duplicate") and one from a sender that already has `capacity` messages buffered ("overflow":
+    a flooding peer must not exhaust memory, and since the limit is per sender, it cannot crowd out the others'
+    messages either); `take(pos)` hands over the messages of pos and discards everything up to it. `newest` is
+    the latest position offered, refused or not: where the sender is, even when it is refused."""
 
     def __init__(self, capacity: int, passed: tuple):
-        self.capacity = capacity
+        self.capacity = capacity  # per sender
         self.passed = passed  # messages at or before this position are stale
         self.slots: dict[tuple, dict[int, object]] = {}
         self.size = 0
+        self.held: Counter = Counter()  # sender -> messages buffered
+        self._order: list[tuple] = []  # a heap of the positions in slots: discarding costs log(n) each, no scan
         self.newest: tuple | None = None
 
     def offer(self, pos: tuple, src: int, value) -> str | None:
@@ -101,9 +105,13 @@ class RoundBuffer:
         slot = self.slots.get(pos)
         if slot is not None and src in slot:
             return "duplicate"
-        if self.size >= self.capacity:
+        if self.held[src] >= self.capacity:
             return "overflow"
-        self.slots.setdefault(pos, {})[src] = value
+        if slot is None:
+            slot = self.slots[pos] = {}
+            heapq.heappush(self._order, pos)
+        slot[src] = value
+        self.held[src] += 1
         self.size += 1
         return None
 
@@ -118,8 +126,11 @@ class RoundBuffer:
     def skip_to(self, passed: tuple) -> None:
         """Mark every position up to `passed` as passed (never moving back) and drop what was buffered for them."""
         self.passed = max(self.passed, passed)
-        for k in [k for k in self.slots if k <= passed]:
-            self.size -= len(self.slots.pop(k))
+        order, held = self._order, self.held
+        while order and order[0] <= passed:
+            for src in self.slots.pop(heapq.heappop(order)):
+                held[src] -= 1
+                self.size -= 1
 
 
 class Counters:

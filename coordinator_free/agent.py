@@ -47,6 +47,15 @@ STREAM_UNIFORM_ITERATE = 3
 
 
 
+# A consensus result with an entry beyond this (or not a number) can only come from a neighbour's absurd values:
+# honest Gram entries and lambdas are many orders smaller, and near 1e308 LAPACK's norms overflow (lstsq then hung).
+SANE_LIMIT = 1e150
+
+
+def _sane(x: np.ndarray) -> bool:
+    return bool(np.all(np.abs(x) <= SANE_LIMIT))  # NaN fails the comparison
+
+
 def agent_rng(seed: int, stream: int, agent_id: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(stream, agent_id)))
 
@@ -136,6 +145,7 @@ class DistributedAgent:
         self.last_member_states: np.ndarray | None = None
         self._last_consensus_value: np.ndarray | None = None
         self.completed_iterations = 0
+        self.insane_consensus = 0  # consensus results replaced because a neighbour's values made them absurd (_sane)
         self._relay_plan = relay_plan(graph, agent_id, params.kappa)  # the schedule's, shared with the hosts
         self._state_dtype = state_dtype(env_spec.n_local_states)
 
@@ -212,6 +222,11 @@ class DistributedAgent:
             lam_hat, lam_prev = yield from self._algorithm2(t, g_flat, missing)
         else:
             lam_hat, lam_prev = yield from self._gram_mode(t, g_flat, missing)
+
+        if not (_sane(lam_hat) and _sane(lam_prev)):  # as in _gram_mode: a neighbour's absurd consensus values
+            self.insane_consensus += 1
+            lam_hat = lam_hat if _sane(lam_hat) else np.full(len(self.lam), 1.0 / len(self.lam))
+            lam_prev = lam_prev if _sane(lam_prev) else self.lam
 
         # 6. updates (17), (18)
         eta_l = p.eta_lambda_at(t)
@@ -304,8 +319,11 @@ class DistributedAgent:
         Returns (lambda-hat_t, the lambda_{t-1} update (17) starts from); with lambda_consensus lambda_{t-1} is
         averaged as an extra row of the Gram matrix."""
         missing = {} if missing is None else missing
-        gram, lam_prev = yield from self._consensus_with_lambda(t, PHASE_GRAM, 0, g_flat @ g_flat.T, "G", self.lam,
-                                                                missing)
+        local = g_flat @ g_flat.T
+        gram, lam_prev = yield from self._consensus_with_lambda(t, PHASE_GRAM, 0, local, "G", self.lam, missing)
+        if not _sane(gram):  # only a neighbour's absurd values get here: solve on what this agent knows itself
+            self.insane_consensus += 1
+            gram = local if _sane(local) else np.eye(len(local))
         if self.params.gram_solver == "exact":
             return min_norm_weights(gram)[0], lam_prev
         return frank_wolfe_weights(gram, self.params.k_lambda), lam_prev

@@ -46,7 +46,8 @@ from agent_node.sizes import transport_limit
 from .factory import build_env, env_spec_of, make_env_server
 from .progress import ProgressLog
 
-MAX_FUTURE_ACTS = 1 << 14
+MAX_FUTURE_ACTS = 256  # buffered actions per agent (beyond: dropped as overflow); an honest agent sends step h + 1
+# only after the reply to step h, so it is at most a step (or the next iteration's s_0 request) ahead
 
 
 class EnvServerHost:

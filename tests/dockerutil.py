@@ -34,6 +34,19 @@ def run_cmd(cmd: list[str], timeout: float = CMD_TIMEOUT, check: bool = True, **
     return r
 
 
+def train_in_image(image: str, root: Path, args: list[str], timeout: float = 600) -> None:
+    """`momarl train ARGS` in a container of the image, `root` mounted at its own path (so ARGS may name files
+    under it as they are on the host): the reference a containerized run is compared with, bit for bit.
+
+    It runs in the image, not on the host, because the two need not compute the same bits: OpenBLAS picks its
+    kernels by CPU unless OPENBLAS_CORETYPE says which, and a host may set it (this one: Haswell) where the
+    image does not. On a CPU with AVX-512 the two then part by 1 ulp after a few iterations (2026-12-21:
+    `momarl train` of the N = 4 test setting, equal through T = 2, apart at T = 5, 4e-4 by T = 50)."""
+    root = Path(root).resolve()
+    run_cmd(["docker", "run", "--rm", "--user", f"{os.getuid()}:{os.getgid()}", "-v", f"{root}:{root}", "-w",
+             str(root), image, "train", "--no-progress", *args], timeout)
+
+
 def recording_bin(tmp_path: Path) -> dict:
     """An environment whose `momarl` only appends its arguments to tmp_path/started, and whose `python` is this
     interpreter (python -m agent_node.provision): for running the generated entrypoints with sh."""

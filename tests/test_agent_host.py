@@ -192,6 +192,27 @@ def test_a_flood_does_not_keep_a_wait_open_past_its_deadline():
     assert links.calls - before >= 1000
 
 
+
+def test_a_flood_slower_than_the_oversleep_window_does_not_restart_a_watched_wait():
+    """pump_watched starts a deadline's window again when the process slept through it (SIGSTOP); time spent
+    handling a flood is no sleep: at 1 ms per garbage message, PAST_DEADLINE_ITEMS of them past the deadline take
+    8 s, far beyond OVERSLEPT_S, and the wait must still end (the env server's collect, an agent's env reply)."""
+    from agent_node.receive import PAST_DEADLINE_ITEMS
+
+    class SlowFlood(_FloodLinks):
+        def recv(self, deadline):
+            item = super().recv(deadline)
+            self.clock.advance_to(self.clock.now() + 1e-3)
+            return item
+
+    links = SlowFlood()
+    rec = Receiver(links, Peers("r"), Counters(), LOG, {})
+    deadline = links.clock.now() + 0.01
+    while (deadline := rec.pump_watched(deadline, 0.01)) is not None:
+        pass
+    assert links.calls <= 12 + PAST_DEADLINE_ITEMS
+
+
 def test_round_scheduler_fault_free_waits_for_both_then_returns_at_once():
     p = Part()
     y = {"sy": np.ones(V), "sz": 1.0}

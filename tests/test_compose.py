@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SMALL
-from dockerutil import CMD_TIMEOUT, docker_unusable_reason, recording_bin, run_cmd
+from dockerutil import CMD_TIMEOUT, docker_unusable_reason, recording_bin, run_cmd, train_in_image
 
 from agent_node.config import load_config
 from agent_node.netconfig import Deadlines, NetworkConfig, agent_session_config, env_session_config
@@ -22,7 +22,6 @@ from launch.cli import main as cli_main
 from launch.compose import ComposeOptions, build_compose
 from launch.engine import IterationRecord
 from launch.launch import LaunchOptions, finalize_run, launch
-from launch.run import train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -409,9 +408,10 @@ class ComposeProject:
         assert not left.strip() and not nets.strip(), f"left behind: containers {left.split()}, networks {nets.split()}"
 
 
-def _inproc_theta(p: ComposeProject, tmp_path: Path) -> np.ndarray:
-    cfg = load_config(p.toml, {"out": tmp_path / "inproc", "run_name": p.project, "progress": False})
-    train(cfg, eval_episodes=5, log=lambda *a: None)
+def _inproc_theta(p: ComposeProject, tmp_path: Path, *args: str) -> np.ndarray:
+    """theta of in-process `momarl train` of the project's config (and ARGS), run in the image (train_in_image)."""
+    train_in_image(IMAGE, tmp_path, ["--config", str(p.toml), "--out", str(tmp_path / "inproc"), "--run-name",
+                                     p.project, "--eval-episodes", "5", *args])
     return np.load(tmp_path / "inproc" / p.project / "policy.npz")["theta"]
 
 
@@ -738,10 +738,8 @@ def test_compose_with_injected_faults_equals_train(image, tmp_path):
         r = p.up()
         assert r.returncode == 0 and all(c == 0 for c in p.exit_codes().values()), (p.exit_codes(), r.stdout[-3000:])
         _check_run_dir(p, 4, iterations)
-    cfg = load_config(p.toml, {"out": tmp_path / "inproc", "run_name": "f", "progress": False,
-                               **_fault_override(sched)})
-    train(cfg, eval_episodes=5, log=lambda *a: None)
-    a, b = tmp_path / "inproc" / "f", p.run_dir
+    _inproc_theta(p, tmp_path, "--fault-schedule", str(sched))
+    a, b = tmp_path / "inproc" / p.project, p.run_dir
     assert np.abs(np.load(a / "policy.npz")["theta"] - np.load(b / "policy.npz")["theta"]).max() <= 1e-9
     fa = [json.loads(x) for x in (a / "faults.jsonl").read_text().splitlines()]
     fb = [json.loads(x) for x in (b / "faults.jsonl").read_text().splitlines()]
@@ -749,8 +747,3 @@ def test_compose_with_injected_faults_equals_train(image, tmp_path):
     for kind in ("dropped", "duplicated", "partitioned"):  # each injected fault fired (else "equal" is vacuous)
         assert sum(n for r in fa if kind in r for _, _, n in r[kind]) > 0, kind
 
-
-def _fault_override(path: Path) -> dict:
-    import tomllib
-
-    return {"faults": tomllib.loads(path.read_text())}

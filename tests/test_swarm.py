@@ -13,12 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SMALL
-from dockerutil import docker_unusable_reason, recording_bin, run_cmd
+from dockerutil import docker_unusable_reason, recording_bin, run_cmd, train_in_image
 
 from agent_node.config import build_graph_from_config, load_config
 from launch.cli import main as cli_main
 from launch.compose import CONTAINER_CONFIG, CONTAINER_RUNS, ComposeOptions, build_compose
-from launch.run import train
 
 ROOT = Path(__file__).resolve().parents[1]
 # keys `docker stack deploy` ignores or refuses (compose-file v3 reference, "Not supported for docker stack deploy",
@@ -340,8 +339,9 @@ class Stack:
 
 
 def _train_theta(stack: Stack, tmp_path: Path) -> np.ndarray:
-    cfg = load_config(stack.toml, {"out": tmp_path / "inproc", "run_name": stack.name, "progress": False})
-    train(cfg, eval_episodes=5, log=lambda *a: None)
+    """theta of in-process `momarl train` of the stack's config, run in the image (dockerutil.train_in_image)."""
+    train_in_image(IMAGE, tmp_path, ["--config", str(stack.toml), "--out", str(tmp_path / "inproc"), "--run-name",
+                                     stack.name, "--eval-episodes", "5"])
     return np.load(tmp_path / "inproc" / stack.name / "policy.npz")["theta"]
 
 

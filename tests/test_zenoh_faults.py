@@ -25,7 +25,7 @@ from agent_node.faults import FaultConfig, LinkFaults, OverrideWatcher, changed_
 from agent_node.linkfaults import DelayedSender
 from agent_node.links import LivelinessChange
 from agent_node.protocol import LiveToken, live_key, parse_live_key
-from agent_node.receive import MAX_TOKENS_PER_PROCESS, Peers
+from agent_node.receive import LOGGED_DEPARTURES, MAX_TOKENS_PER_PROCESS, Peers
 from agent_node.rundir import JsonlWriter, RunDir, read_jsonl
 from launch.run import train
 
@@ -207,6 +207,19 @@ def test_peers_forget_tokens_that_are_gone_and_bound_those_of_one_process():
     p.update(LivelinessChange(live_key(run, "alive", 1, 2), False))  # one of agent 1's goes: a new one fits
     p.update(LivelinessChange(live_key(run, "alive", 1, 500), True))
     assert p.takes_part(1, 1) and p.held == MAX_TOKENS_PER_PROCESS + 2
+    logged = []
+
+    class Log:
+        def info(self, *a):
+            logged.append(a)
+
+        warning = info
+
+    q = Peers(run, Log(), n_agents=4)
+    for _ in range(1000):  # a peer toggling its own token: the log does not grow with it
+        q.update(LivelinessChange(live_key(run, "alive", 3), True))
+        q.update(LivelinessChange(live_key(run, "alive", 3), False))
+    assert len(logged) == LOGGED_DEPARTURES and not q.alive(3)
     p.update(LivelinessChange(live_key(run, "done", 4), True))  # agents 0..3 only
     p.update(LivelinessChange(live_key(run, "alive", 10**6), True))
     assert not p.done(4) and not p.alive(10**6) and p.held == MAX_TOKENS_PER_PROCESS + 2

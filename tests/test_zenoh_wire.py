@@ -99,6 +99,10 @@ def test_valid_messages_decode_and_broken_ones_are_rejected_by_reason():
                                              for k, v in body.items()}})) == "schema"
     assert reason(wire.pack({**obj, "phase": "gram"})) == "schema"
     assert reason(wire.pack([1, 2])) == "schema"
+    deep = b"\x91" * 1000 + b"\xc0"  # [[[...[None]...]]]: msgpack unpacks up to 1024 levels, and repr of it passes
+    for key, why in (("v", "version"), ("run", "run_id"), ("kind", "schema")):  # Python 3.11's recursion limit
+        entries = b"".join(wire.pack(k) + (deep if k == key else wire.pack(x)) for k, x in obj.items())
+        assert reason(b"\xde" + len(obj).to_bytes(2, "big") + entries) == why
     # relay: only the agents the plan routes over this link in this hop
     e, h, m = cfg.params.episodes, cfg.params.horizon, 3
     traj = {"s": np.zeros((e, h), np.uint8), "r": np.zeros((cfg.params.critic_episodes, h, m))}
