@@ -500,9 +500,12 @@ def render(compose: dict, header: list[str]) -> str:
 def write_compose(opts: ComposeOptions) -> ComposeResult:
     compose, run_cfg, net, result, header = build_compose(opts)
     out = Path(opts.output)
-    out.parent.mkdir(parents=True, exist_ok=True)
     cdir = _config_dir(opts)
-    cdir.mkdir(parents=True, exist_ok=True)
+    for folder in (out.parent, cdir):
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as e:  # a user's --output / --config-dir: one line, not a traceback
+            raise UserError(f"cannot create {folder}: {e.strerror or e}") from None
     if opts.run.env.graph == "edges":
         (cdir / EDGES_FILE).write_text(Path(opts.run.env.edges_file).read_text())
     write_run_config(cdir / RUN_CONFIG_FILE, run_cfg, net, env_spec_of(build_env(opts.run.env)))

@@ -99,8 +99,11 @@ def prepare_run_dir(cfg: RunConfig) -> Path:
     files = RunDir(cfg.run_dir())
     if files.metrics.exists():
         raise UserError(f"run directory {files.root} already holds a run; pass another --out or --run-name")
-    files.root.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(files.config, json.loads(cfg.model_dump_json()))
+    try:
+        files.root.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(files.config, json.loads(cfg.model_dump_json()))
+    except OSError as e:  # a user's --out: one line, not a traceback
+        raise UserError(f"cannot create run directory {files.root}: {e.strerror or e}") from None
     return files.root
 
 

@@ -88,6 +88,18 @@ def test_bad_input_is_one_clear_line(argv, fragment, tmp_path, capsys):
     assert fragment in err
 
 
+@pytest.mark.parametrize("command", [["train"], ["launch"], ["compose", "--output"]])
+def test_an_output_folder_that_cannot_be_made_is_one_clear_line(command, tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")  # a folder cannot be made under a file
+    target = blocker / "sub"
+    argv = [*command, str(target / "dc.yml")] if command[0] == "compose" else [*command, "--out", str(target), *TINY]
+    rc = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("momarl: error: cannot create") and "\n" not in err, err
+    assert "Not a directory" in err
+
+
 def test_toml_errors(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text("[env\nn_agents = 3\n")
