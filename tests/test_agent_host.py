@@ -460,3 +460,19 @@ def test_rejoin_without_an_env_server_fails_after_the_startup_window(tmp_path):
         r.rejoin.run(r.ck)
     assert r.clock.now() == pytest.approx(40.0)  # the wait for a restarted env server, then the startup window
     r.lines()
+
+
+def test_a_replaced_consensus_result_is_counted_and_logged_once(tmp_path, monkeypatch, caplog):
+    """The state machine's count of consensus results it replaced (coordinator_free.agent._sane) reaches the
+    agent's counters (its summary) with one warning. SANE_LIMIT = 0 makes every result count as absurd."""
+    import coordinator_free.agent as core
+
+    monkeypatch.setattr(core, "SANE_LIMIT", 0.0)
+    cfg = load_config(None, {"env": {"n_agents": 3}, "params": {**SMALL, "iterations": 2}, "out": tmp_path,
+                             "progress": False})
+    with caplog.at_level(logging.WARNING):
+        run_in_memory(cfg, tmp_path)
+    for i in range(3):
+        counters = json.loads((tmp_path / "agents" / f"agent_{i}.summary.json").read_text())["counters"]
+        assert counters["insane_consensus"] >= 2, counters  # at least once per iteration (lambda-hat)
+    assert sum("a consensus result was absurd" in r.getMessage() for r in caplog.records) == 3  # once per agent
