@@ -28,6 +28,7 @@ def _absurd(payload, rnd):
     return out
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
 @pytest.mark.parametrize("consensus,solver,protocol", [("gram", "exact", "ratio"),
                                                        ("gram", "frank_wolfe", "metropolis"),
                                                        ("algorithm2", "exact", "ratio")])
