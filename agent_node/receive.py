@@ -87,13 +87,12 @@ class Peers:
             if tok.state == "alive" and self.log is not None:
                 self._departures[tok.agent] += 1
                 k = self._departures[tok.agent]  # a peer toggling its token must not grow the log without bound
-                if k > LOGGED_DEPARTURES:
-                    pass
-                elif tok.agent in self._done_seen:  # the normal end of a run: it had sent everything
-                    self.log.info("%s finished and left", tok.name)
-                else:
-                    self.log.warning("%s left (liveliness token gone)%s", tok.name,
-                                     "; its further departures are not logged" if k == LOGGED_DEPARTURES else "")
+                if k <= LOGGED_DEPARTURES:
+                    if tok.agent in self._done_seen:  # the normal end of a run: it had sent everything
+                        self.log.info("%s finished and left", tok.name)
+                    else:
+                        self.log.warning("%s left (liveliness token gone)%s", tok.name,
+                                         "; its further departures are not logged" if k == LOGGED_DEPARTURES else "")
         return tok
 
     @property
