@@ -24,6 +24,14 @@ class UserError(ValueError):
     one line and exits with status 2, never a traceback. The one user-error type of the project."""
 
 
+def make_folder(path: Path, what: str = "folder") -> None:
+    """mkdir -p a folder the user named (an output folder); one that cannot be made is a UserError."""
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot create {what} {path}: {e.strerror or e}") from None
+
+
 class EnvConfig(BaseModel):
     """The environment: the paper's robot path network (../shared/spec/path_network.md)."""
 

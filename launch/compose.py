@@ -60,7 +60,7 @@ import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent_node.config import RunConfig, UserError, build_graph_from_config
+from agent_node.config import RunConfig, UserError, build_graph_from_config, make_folder
 from agent_node.netconfig import (
     INSECURE_WARNING,
     Deadlines,
@@ -501,11 +501,8 @@ def write_compose(opts: ComposeOptions) -> ComposeResult:
     compose, run_cfg, net, result, header = build_compose(opts)
     out = Path(opts.output)
     cdir = _config_dir(opts)
-    for folder in (out.parent, cdir):
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError as e:  # a user's --output / --config-dir: one line, not a traceback
-            raise UserError(f"cannot create {folder}: {e.strerror or e}") from None
+    make_folder(out.parent)
+    make_folder(cdir)
     if opts.run.env.graph == "edges":
         (cdir / EDGES_FILE).write_text(Path(opts.run.env.edges_file).read_text())
     write_run_config(cdir / RUN_CONFIG_FILE, run_cfg, net, env_spec_of(build_env(opts.run.env)))

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node.config import UserError
+from agent_node.config import UserError, make_folder
 from agent_node.rundir import RunDir
 
 REQUIRED_KEYS = ("t", "j_mean", "j_se", "g_norm")
@@ -210,10 +210,7 @@ def main(cfg: PlotConfig) -> int:
     out = Path(cfg.out) if cfg.out is not None else Path(cfg.run_dirs[0])
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"cannot create output folder {out}: {e.strerror}") from None
+    make_folder(out, "output folder")
     for path in plot_runs(runs, out):
         print(path)
     return 0

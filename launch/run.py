@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from agent_node import wire
-from agent_node.config import RunConfig, UserError
+from agent_node.config import RunConfig, UserError, make_folder
 from agent_node.faults import OverrideWatcher
 from agent_node.resume import unpack_checkpoint, version_stamp
 from agent_node.rundir import JsonlWriter, RunDir, atomic_write, atomic_write_json
@@ -99,11 +99,11 @@ def prepare_run_dir(cfg: RunConfig) -> Path:
     files = RunDir(cfg.run_dir())
     if files.metrics.exists():
         raise UserError(f"run directory {files.root} already holds a run; pass another --out or --run-name")
+    make_folder(files.root, "run directory")
     try:
-        files.root.mkdir(parents=True, exist_ok=True)
         atomic_write_json(files.config, json.loads(cfg.model_dump_json()))
     except OSError as e:  # a user's --out: one line, not a traceback
-        raise UserError(f"cannot create run directory {files.root}: {e.strerror or e}") from None
+        raise UserError(f"cannot write {files.config}: {e.strerror or e}") from None
     return files.root
 
 
