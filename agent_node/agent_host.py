@@ -613,6 +613,7 @@ class AgentHost:
                 self.log.warning("iteration %d: a consensus result was absurd (a neighbour's values); replaced by "
                                  "this agent's own (counted as insane_consensus)", t)
             self.counters.c["insane_consensus"] = insane
+        self.receiver.count_inbound_dropped()
         d = self.counters.delta()
         rec = {k: _jsonable(v) for k, v in dataclasses.asdict(self.agent.last_report).items()}  # every field
         rejected = rejected_view(d)
@@ -625,7 +626,7 @@ class AgentHost:
             "rejected": rejected, "rejected_total": sum(rejected.values()),
             "stale": d.get("stale", 0), "duplicate": d.get("duplicate", 0), "overflow": d.get("overflow", 0),
             "round_deadline_misses": d.get("round_deadline_misses", 0),
-            "missing_messages": d.get("missing_messages", 0),
+            "missing_messages": d.get("missing_messages", 0), "inbound_dropped": d.get("inbound_dropped", 0),
             "env_rtt_s": percentiles(self.env.rtts), "round_wait_s": percentiles(self.rounds.waits),
         })
         self.env.rtts, self.rounds.waits = [], []

@@ -178,6 +178,12 @@ class Links(ABC):
     def flush(self, timeout_s: float = 5.0) -> None:  # noqa: B027 - optional: only wrappers that delay need it
         """Hand over what is still in flight (delayed copies) before closing."""
 
+    @property
+    def inbound_dropped(self) -> int:
+        """Inbound items this endpoint dropped so far because its receiver fell too far behind (0 where nothing is
+        ever dropped on arrival)."""
+        return 0
+
     def __enter__(self):
         return self
 
@@ -477,6 +483,10 @@ class ZenohLinks(Links):
     def send(self, key: str, data: bytes, route: Route | None = None) -> None:
         self.sender(key)(data)
 
+    @property
+    def inbound_dropped(self) -> int:
+        return self.side_dropped  # (the hot channel's ring drops its oldest uncounted: Zenoh does not tell)
+
     def sender(self, key: str) -> Callable[[bytes], None]:
         pub = self._pubs.get(key)
         if pub is None:
@@ -538,6 +548,10 @@ class FaultyLinks(Links):
 
     def declare_token(self, key: str) -> Token:
         return self.inner.declare_token(key)
+
+    @property
+    def inbound_dropped(self) -> int:
+        return self.inner.inbound_dropped
 
     def flush(self, timeout_s: float = 5.0) -> None:
         self.clock.close(timeout_s)

@@ -207,6 +207,7 @@ class EnvServerHost:
                 first_step_epoch = time.time()
             self._reply(t, h, nxt, rew)
         ret = self.core.finish()
+        self.receiver.count_inbound_dropped()
         d = self.counters.delta()
         return {
             "t": t, "j_mean": ret.j_mean.tolist(), "j_se": ret.j_se.tolist(), "samples": int(ret.env_steps),
@@ -218,7 +219,7 @@ class EnvServerHost:
             "received": d.get("received", 0), "rejected": rejected_view(d),
             "rejected_total": sum(rejected_view(d).values()), "stale": d.get("stale", 0),
             "duplicate": d.get("duplicate", 0), "overflow": d.get("overflow", 0),
-            "missing_actions": d.get("missing_actions", 0),
+            "missing_actions": d.get("missing_actions", 0), "inbound_dropped": d.get("inbound_dropped", 0),
         }
 
     # ------------------------------------------------------------------ checkpoint and restart

@@ -139,6 +139,7 @@ def merge_iteration(env: dict, reports: list[dict]) -> tuple[IterationRecord, di
         "round_deadline_misses": sum(r["round_deadline_misses"] for r in reports),
         "missing_messages": sum(r["missing_messages"] for r in reports),
         "missing_actions": env["missing_actions"],
+        "inbound_dropped": sum(r.get("inbound_dropped", 0) for r in reports) + env.get("inbound_dropped", 0),
         "agent_missing": _sum_dicts([r["missing"] for r in reports]),
         "env_rtt_p50_s": float(np.median(rtt_p50)) if rtt_p50 else None,
         "env_rtt_max_s": max((r["env_rtt_s"].get("max", 0.0) for r in reports if r.get("env_rtt_s")), default=None),
@@ -351,6 +352,8 @@ def network_totals(run_dir: Path, n: int) -> dict:
         "stale": sum(a["counters"].get("stale", 0) for a in agents) + env["counters"].get("stale", 0),
         "round_deadline_misses": sum(a["counters"].get("round_deadline_misses", 0) for a in agents),
         "missing_actions": env["counters"].get("missing_actions", 0),
+        "inbound_dropped": sum(a["counters"].get("inbound_dropped", 0) for a in agents)
+        + env["counters"].get("inbound_dropped", 0),
         "agent_startup_s": [a["startup_s"] for a in agents],
     }
 

@@ -16,6 +16,7 @@ from agent_node.links import (
     ManualClock,
     MemoryNetwork,
     Message,
+    MonotonicClock,
     Route,
     ZenohLinks,
     key_matches,
@@ -407,6 +408,8 @@ def test_zenoh_a_flood_on_a_callback_subscription_is_bounded_and_keeps_the_newes
         while c.side_dropped + len(c._side) < total and time.monotonic() < limit:
             time.sleep(0.01)  # polling the callbacks' progress, not waiting for readiness
         assert len(c._side) == SIDE_CAPACITY and c.side_dropped == total - SIDE_CAPACITY
+        # what the hosts count (Receiver.count_inbound_dropped), also through the fault wrapper
+        assert c.inbound_dropped == FaultyLinks(c, lambda: None).inbound_dropped == total - SIDE_CAPACITY
         got = []
         while (item := c.recv(time.monotonic() + 0.2)) is not None:
             got.append(int.from_bytes(item.data, "big"))
@@ -415,3 +418,24 @@ def test_zenoh_a_flood_on_a_callback_subscription_is_bounded_and_keeps_the_newes
     finally:
         peer.close()
         c.close()
+
+
+def test_a_receiver_counts_what_its_links_dropped_and_warns_once(caplog):
+    import logging
+    from types import SimpleNamespace
+
+    from agent_node.receive import Peers, Receiver
+    from agent_node.runtime import Counters
+
+    links = SimpleNamespace(clock=MonotonicClock(), inbound_dropped=0)
+    counters, log = Counters(), logging.getLogger("test-inbound")
+    r = Receiver(links, Peers("run"), counters, log, {})
+    r.count_inbound_dropped()
+    assert counters.delta() == {} and not caplog.records
+    for n, want in ((3, 3), (7, 4), (7, 0)):
+        links.inbound_dropped = n
+        with caplog.at_level(logging.WARNING, logger="test-inbound"):
+            r.count_inbound_dropped()
+        assert counters.delta().get("inbound_dropped", 0) == want
+    assert len([x for x in caplog.records if "inbound item(s) dropped" in x.getMessage()]) == 1
+    assert MemoryNetwork().endpoint(Endpoint(subscribe=("a",), publish=("b",))).inbound_dropped == 0
