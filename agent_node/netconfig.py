@@ -167,11 +167,6 @@ class NetworkConfig(BaseModel):
     """Receivers drop larger messages before decoding; None: a bound derived from the run's sizes."""
     express: bool = True
     """Send every message at once (Zenoh express) instead of batching; lowers latency."""
-    batch_scheduling: bool = True
-    """Run every runtime process under Linux's SCHED_BATCH (no privilege needed; elsewhere ignored): a process
-    that a message wakes does not preempt the sender in the middle of its round, which matters on a host with more
-    processes than cores (measured: docs/BENCHMARKS.md, "Fault-free per-message cost"). False: the default
-    policy."""
     lowlatency: bool | None = None
     """Zenoh's low-latency transport (QoS off): less CPU and latency per message (docs/BENCHMARKS.md). It does not
     fragment, and a message too large for one batch closes its link, so it is refused for a run whose largest

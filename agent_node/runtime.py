@@ -47,23 +47,6 @@ def configure_zenoh_runtime() -> None:
     os.environ.setdefault("ZENOH_RUNTIME", COMPACT_ZENOH_RUNTIME)
 
 
-def use_batch_scheduling(log=None) -> bool:
-    """Put the calling thread, and so every thread it starts from now on (Zenoh's included), under SCHED_BATCH
-    (NetworkConfig.batch_scheduling): a woken SCHED_BATCH task does not preempt the running one, it waits for
-    the running one to block or for the scheduler's tick. True if set; False where the OS has no such policy or
-    refuses it (logged once)."""
-    policy = getattr(os, "SCHED_BATCH", None)
-    if policy is None:
-        return False
-    try:
-        os.sched_setscheduler(0, policy, os.sched_param(0))
-    except OSError as e:
-        if log is not None:
-            log.warning("cannot use SCHED_BATCH (%s); running under the default scheduling policy", e)
-        return False
-    return True
-
-
 def setup_logging(name: str) -> logging.Logger:
     logging.basicConfig(stream=sys.stderr, level=logging.INFO,
                         format=f"%(asctime)s {name} %(levelname)s %(message)s")
@@ -186,8 +169,6 @@ def run_process(log_name: str, label: str, run_config: Path, body) -> int:
             run_file = read_run_config(run_config)
         except UserError as e:
             raise ProcessFailure(str(e), EXIT_CONFIG) from None
-        if run_file.net.batch_scheduling and use_batch_scheduling(log):  # before the Zenoh session starts its
-            log.info("scheduling policy: SCHED_BATCH")  # threads: they inherit it
         body(run_file, log)
         return EXIT_OK
     except ProcessFailure as e:

@@ -159,9 +159,7 @@ def _launched_row(d: Path, n: int) -> dict:
     m = _lines(d / "metrics.jsonl")
     reps = [r for i in range(n) for r in _lines(d / "agents" / f"agent_{i}.jsonl") if r["t"] > 1]
     env = [r for r in _lines(d / "env_metrics.jsonl") if r["t"] > 1 and "cpu_s" in r]  # (not in older code)
-    net = json.loads((d / "run_config.json").read_text())["network"]
     return {"s_per_it": statistics.median(r["wall_time"] for r in m[1:] or m),
-            "batch": bool(net.get("batch_scheduling", False)),  # (no such field in older code: the default policy)
             "env_cpu_per_step": statistics.median(r["cpu_s"] for r in env) / STEPS_PER_ITERATION if env else None,
             "cpu_per_agent_it": statistics.median(r["cpu_s"] for r in reps),
             "main_cpu_per_agent_it": statistics.median(r["main_thread_cpu_s"] for r in reps),
@@ -196,12 +194,10 @@ def per_message(tmp: Path, iterations: int, repeats: int, before: str | None, dr
                 m = _lines(d / "metrics.jsonl")
                 trains.append({"code": label, "repeat": k,
                                "s_per_it": statistics.median(r["wall_time"] for r in m[1:])})
-            for batch in (False, True):  # each policy a runtime process may run under (batch_scheduling)
-                ring = run_floor("ring", 10, 1000, batch=batch)["per_round_s"]
-                env = run_floor("env", 11, 1000, batch=batch)["per_round_s"]
-                floors.append({"repeat": k, "batch": batch, "ring_round_s": ring, "env_step_s": env})
-                print(f"floor{' (SCHED_BATCH)' if batch else ''}: ring round {ms(ring)}, env step {ms(env)}",
-                      flush=True)
+            ring = run_floor("ring", 10, 1000)["per_round_s"]
+            env = run_floor("env", 11, 1000)["per_round_s"]
+            floors.append({"repeat": k, "ring_round_s": ring, "env_step_s": env})
+            print(f"floor: ring round {ms(ring)}, env step {ms(env)}", flush=True)
     return {"iterations": iterations, "repeats": repeats, "before": before, "drop": drop, "runs": runs,
             "floors": floors, "trains": trains}
 
@@ -210,17 +206,12 @@ def render_per_message(data: dict) -> str:
     from _common import machine_line, md_table
 
     med = statistics.median
+    fl = data["floors"]
+    ring, env = med(f["ring_round_s"] for f in fl), med(f["env_step_s"] for f in fl)
     rounds = data["runs"][0]["rounds"]
-    policies = [False, True] if any(f.get("batch") for f in data["floors"]) else [False]
-    floors = {b: [f for f in data["floors"] if f.get("batch", False) == b] for b in policies}
-    ring_of = {b: med(f["ring_round_s"] for f in fl) for b, fl in floors.items()}
-    env_med = {b: med(f["env_step_s"] for f in fl) for b, fl in floors.items()}
-    it_floor_med = {b: rounds * ring_of[b] + STEPS_PER_ITERATION * env_med[b] for b in policies}
-    it_floor = it_floor_med[False]
-    # (repeat, policy) -> that repeat's floor under the policy the run used
-    it_floor_of = {(f["repeat"], f.get("batch", False)): rounds * f["ring_round_s"] + STEPS_PER_ITERATION
-                   * f["env_step_s"] for f in data["floors"]}
-    env_of = {(f["repeat"], f.get("batch", False)): f["env_step_s"] for f in data["floors"]}
+    it_floor = rounds * ring + STEPS_PER_ITERATION * env
+    it_floor_of = {f["repeat"]: rounds * f["ring_round_s"] + STEPS_PER_ITERATION * f["env_step_s"] for f in fl}
+    env_of = {f["repeat"]: f["env_step_s"] for f in fl}
     codes = [c for c in ("before", "after") if any(r["code"] == c for r in data["runs"])]
     train = {c: med(t["s_per_it"] for t in data["trains"] if t["code"] == c) for c in codes}
     out = [f"Command: `{data['command']}` (total {data['total_min']:.1f} min)", "", machine_line(data["machine"]), "",
@@ -228,11 +219,9 @@ def render_per_message(data: dict) -> str:
            f"iteration), fault-free, {data['iterations']} iterations per run, s/iteration = median of iterations "
            f"2..T (metrics.jsonl wall_time); {data['repeats']} repeats"
            + (f", the code before (commit {data['before']}) and after taking turns" if data["before"] else "")
-           + ", the floor measured in every repeat" + (" under both scheduling policies" if len(policies) > 1 else "")
-           + "; medians over the repeats (per-run values in brackets); the x floor columns are the medians of each "
-           "run against the floor of its own repeat (the load changes between repeats)"
-           + (" under the scheduling policy the run used (SCHED_BATCH where its run config has batch_scheduling)"
-              if len(policies) > 1 else "") + ".", ""]
+           + ", the floor measured in every repeat; medians over the repeats (per-run values in brackets); the x floor "
+           "columns are the medians of each run against the floor of its own repeat (the load changes between "
+           "repeats).", ""]
     rows = []
     cases = [("adaptive", 0.0), ("lockstep", 0.0)] + ([("adaptive", data["drop"])] if data.get("drop") else [])
     for sched, p in cases:
@@ -241,10 +230,8 @@ def render_per_message(data: dict) -> str:
             s = med(r["s_per_it"] for r in rs)
             step = med(r["env_step_p50"] for r in rs)
             what = f"launched, {sched}" + (f", {p:.0%} drop" if p else "") + (f" ({c})" if len(codes) > 1 else "")
-            x_floor = med(r["s_per_it"] / it_floor_of[r["repeat"], r.get("batch", False)] for r in rs)
-            x_step = med(r["env_step_p50"] / env_of[r["repeat"], r.get("batch", False)] for r in rs)
-            if len(policies) > 1:
-                what += ", SCHED_BATCH" if rs[0].get("batch") else ", default policy"
+            x_floor = med(r["s_per_it"] / it_floor_of[r["repeat"]] for r in rs)  # against the same repeat's floor
+            x_step = med(r["env_step_p50"] / env_of[r["repeat"]] for r in rs)
             env_cpu = [r["env_cpu_per_step"] for r in rs if r.get("env_cpu_per_step") is not None]
             rows.append([what,
                          f"{s:.3f} [" + " ".join(f"{r['s_per_it']:.2f}" for r in rs) + "]",
@@ -256,15 +243,10 @@ def render_per_message(data: dict) -> str:
         rows.append(["in-process `momarl train`" + (f" ({c})" if len(codes) > 1 else ""),
                      f"{train[c]:.3f} [" + " ".join(f"{t['s_per_it']:.2f}" for t in data["trains"] if t["code"] == c)
                      + "]", f"{train[c] / it_floor:.2f}x", "1.0x", "", "", "", "", ""])
-    for b in policies:
-        fl = floors[b]
-        rows.append([f"floor{', SCHED_BATCH' if b else (', default policy' if len(policies) > 1 else '')}: "
-                     f"{rounds:.0f} bare ring rounds ({ring_of[b] * 1e3:.2f} ms) + {STEPS_PER_ITERATION} bare env "
-                     f"steps ({env_med[b] * 1e3:.2f} ms)",
-                     f"{it_floor_med[b]:.3f} [" + " ".join(f"{it_floor_of[f['repeat'], b]:.2f}" for f in fl) + "]",
-                     "1.00x", f"{it_floor_med[b] / train[codes[-1]]:.1f}x",
-                     f"{env_med[b] * 1e3:.2f} [" + " ".join(f"{f['env_step_s'] * 1e3:.2f}" for f in fl) + "]",
-                     "1.0x", "", "", ""])
+    rows.append([f"floor: {rounds:.0f} bare ring rounds ({ring * 1e3:.2f} ms) + {STEPS_PER_ITERATION} bare env steps "
+                 f"({env * 1e3:.2f} ms)", f"{it_floor:.3f} [" + " ".join(f"{it_floor_of[f['repeat']]:.2f}" for f in fl)
+                 + "]", "1.00x", "", f"{env * 1e3:.2f} [" + " ".join(f"{f['env_step_s'] * 1e3:.2f}" for f in fl) + "]",
+                 "1.0x", "", "", ""])
     out.append(md_table(["what", "s / iteration", "x floor", "x train", "env step p50 [ms]", "x bare env step",
                          "env server CPU / step [ms]", "CPU / agent / iteration [s]", "of it main thread [s]"], rows))
     return "\n".join(out)

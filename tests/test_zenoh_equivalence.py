@@ -73,8 +73,6 @@ def test_launch_equals_train_n4(tmp_path):
     a, b = run_both(tmp_path, {"n_agents": 4}, {**SMALL, "iterations": 4})
     assert_same_run(a, b, 4)
     assert _transport(b) == "low-latency"
-    for name in ("env_server", "agent_0", "agent_3"):  # NetworkConfig.batch_scheduling (tests/test_scheduling.py)
-        assert "scheduling policy: SCHED_BATCH" in (b / "logs" / f"{name}.log").read_text(), name
 
 
 def test_launch_equals_train_over_the_usual_transport_when_messages_exceed_the_lowlatency_limit(tmp_path):

@@ -25,7 +25,7 @@ from agent_node import wire
 from agent_node.config import build_graph_from_config
 from agent_node.netconfig import _base, free_ports, open_session, read_run_config
 from agent_node.rundir import RUN_CONFIG_FILE
-from agent_node.runtime import configure_zenoh_runtime, use_batch_scheduling
+from agent_node.runtime import configure_zenoh_runtime
 from coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM, MessageSchedule
 
 TOOL = Path(__file__).resolve()  # run as a script in its own process: `python TOOL ...`
@@ -482,23 +482,20 @@ def pingpong(role: str, listen: str, connect: str, count: int, size: int, expres
         session.close()
 
 
-def floor(kind: str, i: int, endpoints: list[str], count: int, size: int, lowlatency: bool = True,
-          batch: bool = False) -> dict:
+def floor(kind: str, i: int, endpoints: list[str], count: int, size: int, lowlatency: bool = True) -> dict:
     """The transport floor of the runtime's two exchange patterns, with minimal Python around Zenoh.
 
     kind "ring": processes 0..n-1 on a ring do `count` sequential rounds, each sending `size` bytes to both
     neighbours and waiting for both (a consensus round without the algorithm). kind "env": process 0 is a
     server that waits for one message from each of processes 1..n-1 and answers each (an env step without the
     env); `count` steps. Same session settings as the runtime (with Zenoh's low-latency transport, as a default run
-    has it: netconfig.read_run_config; lowlatency=False for the usual one); batch: under SCHED_BATCH, as a runtime
-    process with NetworkConfig.batch_scheduling. -> per-round (per-step) seconds, measured by 0.
+    has it: netconfig.read_run_config; lowlatency=False for the usual one). -> per-round (per-step) seconds,
+    measured by 0.
     """
     import queue
 
     import zenoh
 
-    if batch and not use_batch_scheduling():
-        raise RuntimeError("SCHED_BATCH refused")
     configure_zenoh_runtime()
     n = len(endpoints)
     if kind == "ring":
@@ -557,13 +554,13 @@ def floor(kind: str, i: int, endpoints: list[str], count: int, size: int, lowlat
 
 
 def run_floor(kind: str, n: int, count: int = 1000, size: int = 128, timeout: float = 120.0,
-              lowlatency: bool = True, batch: bool = False) -> dict:
+              lowlatency: bool = True) -> dict:
     """Spawn the n processes of `floor(kind, ...)`; the result of process 0."""
 
     eps = ",".join(f"tcp/127.0.0.1:{p}" for p in free_ports(n))
     procs = [subprocess.Popen([sys.executable, str(TOOL), "floor", "--kind", kind, "--i", str(i),
                                "--endpoints", eps, "--count", str(count), "--size", str(size)]
-                              + ([] if lowlatency else ["--usual-transport"]) + (["--batch"] if batch else []),
+                              + ([] if lowlatency else ["--usual-transport"]),
                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
                               start_new_session=True, text=True) for i in range(n)]
     try:
@@ -610,10 +607,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--count", type=int, default=1000)
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--usual-transport", action="store_true", help="without Zenoh's low-latency transport")
-    p.add_argument("--batch", action="store_true", help="under SCHED_BATCH (NetworkConfig.batch_scheduling)")
     a = ap.parse_args(argv)
     if a.cmd == "floor":
-        res = floor(a.kind, a.i, a.endpoints.split(","), a.count, a.size, not a.usual_transport, a.batch)
+        res = floor(a.kind, a.i, a.endpoints.split(","), a.count, a.size, not a.usual_transport)
     elif a.cmd == "sizes":
         res = sizes(a.sizes, not a.usual_transport)
     elif a.cmd == "intruder":
