@@ -30,7 +30,7 @@ from coordinator_free.schedule import PHASE_ALG2, PHASE_RELAY, PHASES, MessageSc
 
 from . import wire
 from .links import Endpoint
-from .sizes import RECEIVE_MARGIN, message_bound
+from .sizes import RECEIVE_MARGIN, array_bound, message_bound
 
 PROTOCOL_VERSION = wire.PROTOCOL_VERSION
 ENV_SENDER = -1
@@ -178,6 +178,7 @@ class Context:
     me: int  # receiver id (ENV_SENDER for the env server)
     schedule: MessageSchedule  # the core's message schedule (phases, rounds, relay plan, dtypes) as seen by `me`
     max_bytes: int = 1 << 20
+    max_arrays: int | None = None  # ext values (arrays) one message may hold (sizes.array_bound; None: any number)
     nb_layouts: dict = field(default_factory=dict, repr=False, compare=False)  # src -> _NbLayout (decode's memo)
 
 
@@ -186,14 +187,15 @@ def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, 
     (its relay expectations and the message-size bound of its neighbourhood)."""
     p = cfg.params
     e, h, m = p.episodes, p.horizon, spec.n_objectives
+    n_traj = spec.n_agents if graph is None or me < 0 else len(khop(graph, me, p.kappa))
     if max_bytes is None:
-        n_traj = spec.n_agents if graph is None or me < 0 else len(khop(graph, me, p.kappa))
         max_bytes = RECEIVE_MARGIN * message_bound(p, spec, n_traj)
     schedule = MessageSchedule.of(p, spec.n_local_states, spec.n_local_actions, graph, me if me >= 0 else None)
     return Context(
         run=run_id, n_agents=spec.n_agents, iterations=p.iterations, episodes=e,
         critic_episodes=p.critic_episodes, horizon=h, n_objectives=m, n_states=spec.n_local_states,
         n_actions=spec.n_local_actions, me=me, schedule=schedule, max_bytes=max_bytes,
+        max_arrays=array_bound(n_traj),
     )
 
 
@@ -610,7 +612,9 @@ def decode(data: bytes, kind: str, ctx: Context, src: int | None = None) -> _Env
         if msg is not None:
             return msg
     try:
-        obj = wire.unpack(data)
+        obj = wire.unpack(data, max_arrays=ctx.max_arrays)
+    except wire.TooManyArrays as e:
+        raise Rejected("oversized", str(e)) from None
     except Exception as e:  # noqa: BLE001 - any decoding failure is a rejection
         raise Rejected("not_msgpack", type(e).__name__) from None
     if not isinstance(obj, dict):

@@ -16,6 +16,15 @@ def message_bound(params, spec, n_traj: int) -> int:
     return n_traj * traj + e * (8 + 8 * m) + (m * m * 8) + 4096
 
 
+def array_bound(n_traj: int) -> int:
+    """The most arrays (msgpack ext values) a receiver takes in one message of a run whose messages carry at most
+    n_traj trajectories: a relay message has two per trajectory (states, rewards), every other message at most two
+    (an observation's states and rewards); RECEIVE_MARGIN times that. A message of many tiny arrays costs its
+    receiver microseconds per array to decode (a 48 kB one of 4000 empty arrays 9 ms): it is refused at the first
+    array past the bound."""
+    return RECEIVE_MARGIN * (2 * n_traj + 2)
+
+
 def largest_message_bound(params, spec, graph) -> int:
     """message_bound of the largest message any process of the run sends: an agent relays at most the
     trajectories of its kappa-hop neighbourhood."""

@@ -107,7 +107,23 @@ def pack(obj) -> bytes:
     return msgpack.packb(_prepare(obj), default=_default, use_bin_type=True)
 
 
-def unpack(data: bytes, max_size: int | None = None):
+class TooManyArrays(ValueError):
+    """unpack met more ext values (arrays) than max_arrays allows."""
+
+
+def unpack(data: bytes, max_size: int | None = None, max_arrays: int | None = None):
+    """max_arrays: raise TooManyArrays at the first ext value past it, before decoding the rest."""
     if max_size is not None and len(data) > max_size:
         raise ValueError(f"message of {len(data)} bytes exceeds the limit of {max_size}")
-    return msgpack.unpackb(data, ext_hook=_ext_hook, raw=False, strict_map_key=False)
+    if max_arrays is None:
+        return msgpack.unpackb(data, ext_hook=_ext_hook, raw=False, strict_map_key=False)
+    left = max_arrays
+
+    def counted(code, ext):
+        nonlocal left
+        left -= 1
+        if left < 0:
+            raise TooManyArrays(f"more than {max_arrays} arrays")
+        return _ext_hook(code, ext)
+
+    return msgpack.unpackb(data, ext_hook=counted, raw=False, strict_map_key=False)

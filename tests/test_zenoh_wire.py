@@ -48,6 +48,24 @@ def test_pack_is_byte_identical_to_the_default_hook(obj):
     assert wire.pack(obj) == _old_pack(obj)
 
 
+def test_unpack_takes_at_most_max_arrays_arrays():
+    data = wire.pack({"a": [np.arange(3)] * 4, "b": np.zeros((2, 2))})
+    assert len(wire.unpack(data, max_arrays=5)["a"]) == 4
+    with pytest.raises(wire.TooManyArrays):
+        wire.unpack(data, max_arrays=4)
+    assert wire.unpack(data)["b"].shape == (2, 2)  # no bound
+
+
+def test_the_array_bound_covers_the_largest_relay_message():
+    """An agent's relay message carries at most its kappa-hop neighbourhood's trajectories, two arrays each."""
+    cfg, env, ctx = _ctx({"env": {"n_agents": 6, "graph": "complete"}, "params": {"kappa": 2}})
+    traj = {"s": np.zeros((ctx.episodes, ctx.horizon), ctx.schedule.state_dtype),
+            "r": np.zeros((ctx.critic_episodes, ctx.horizon, ctx.n_objectives))}
+    largest = wire.pack({"traj": dict.fromkeys(range(6), traj), "have": list(range(6))})
+    assert len(wire.unpack(largest, max_arrays=ctx.max_arrays)["traj"]) == 6
+    assert ctx.max_arrays >= 2 * 6 + 2
+
+
 def test_pack_still_refuses_object_arrays_and_unknown_types():
     for bad in (np.array([object()]), {"x": object()}):
         with pytest.raises(TypeError):
@@ -98,6 +116,10 @@ def test_valid_messages_decode_and_broken_ones_are_rejected_by_reason():
     assert reason(wire.pack({**obj, "body": {k: (np.full(v.shape, np.nan) if isinstance(v, np.ndarray) else v)
                                              for k, v in body.items()}})) == "schema"
     assert reason(wire.pack({**obj, "phase": "gram"})) == "schema"
+    # more arrays than any honest message holds (sizes.array_bound): refused before the rest is decoded
+    many = wire.pack({**obj, "body": {"traj": {0: [np.zeros(0)] * (ctx.max_arrays + 1)}, "have": []}})
+    assert len(many) <= ctx.max_bytes and reason(many) == "oversized"
+    assert reason(wire.pack({**obj, "body": [np.zeros(0)] * ctx.max_arrays})) == "schema"  # decoded, then refused
     assert reason(wire.pack([1, 2])) == "schema"
     deep = b"\x91" * 1000 + b"\xc0"  # [[[...[None]...]]]: msgpack unpacks up to 1024 levels, and repr of it passes
     for key, why in (("v", "version"), ("run", "run_id"), ("kind", "schema")):  # Python 3.11's recursion limit
