@@ -20,8 +20,8 @@ def array_bound(n_traj: int) -> int:
     """The most arrays (msgpack ext values) a receiver takes in one message of a run whose messages carry at most
     n_traj trajectories: a relay message has two per trajectory (states, rewards), every other message at most two
     (an observation's states and rewards); RECEIVE_MARGIN times that. A message of many tiny arrays costs its
-    receiver microseconds per array to decode (a 48 kB one of 4000 empty arrays 9 ms): it is refused at the first
-    array past the bound."""
+    receiver microseconds per array to decode (milliseconds for one of the default run's 48 kB): it is refused at
+    the first array past the bound."""
     return RECEIVE_MARGIN * (2 * n_traj + 2)
 
 
