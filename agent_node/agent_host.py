@@ -607,12 +607,10 @@ class AgentHost:
                       rejected_view(totals) or "none")
 
     def _report(self, t: int, wall: float) -> dict:
-        insane = self.agent.insane_consensus  # the state machine's count: into the counters (summary, totals)
-        if insane > self.counters.c["insane_consensus"]:
-            if not self.counters.c["insane_consensus"]:
-                self.log.warning("iteration %d: a consensus result was absurd (a neighbour's values); replaced by "
-                                 "this agent's own (counted as insane_consensus)", t)
-            self.counters.c["insane_consensus"] = insane
+        # the state machine's count: into the counters (summary, totals)
+        if self.counters.catch_up("insane_consensus", self.agent.insane_consensus):
+            self.log.warning("iteration %d: a consensus result was absurd (a neighbour's values); replaced by "
+                             "this agent's own (counted as insane_consensus)", t)
         self.receiver.count_inbound_dropped()
         d = self.counters.delta()
         rec = {k: _jsonable(v) for k, v in dataclasses.asdict(self.agent.last_report).items()}  # every field

@@ -198,12 +198,9 @@ class Receiver:
 
     def count_inbound_dropped(self) -> None:
         """Links.inbound_dropped into the counters as `inbound_dropped` (warned the first time)."""
-        n, c = self.links.inbound_dropped, self.counters.c
-        if n > c["inbound_dropped"]:
-            if not c["inbound_dropped"]:
-                self.log.warning("the receive queue was full: %d inbound item(s) dropped (counted as inbound_dropped)",
-                                 n)
-            c["inbound_dropped"] = n
+        n = self.links.inbound_dropped
+        if self.counters.catch_up("inbound_dropped", n):
+            self.log.warning("the receive queue was full: %d inbound item(s) dropped (counted as inbound_dropped)", n)
 
     def pump(self, deadline: float) -> bool:
         """Handle one inbound item; False once the deadline has passed with nothing, or once PAST_DEADLINE_ITEMS

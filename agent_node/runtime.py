@@ -143,6 +143,15 @@ class Counters:
     def add(self, key: str, n: int = 1) -> None:
         self.c[key] += n
 
+    def catch_up(self, key: str, total: int) -> bool:
+        """Raise `key` to `total`, a running count kept elsewhere (the state machine, the links); True when it
+        leaves zero (the moment to warn once)."""
+        was = self.c[key]
+        if total <= was:
+            return False
+        self.c[key] = total
+        return was == 0
+
     def delta(self) -> dict[str, int]:
         d = {k: v - self._last.get(k, 0) for k, v in self.c.items() if v - self._last.get(k, 0)}
         self._last = Counter(self.c)
