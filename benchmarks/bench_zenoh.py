@@ -194,9 +194,12 @@ def per_message(tmp: Path, iterations: int, repeats: int, before: str | None, dr
                 m = _lines(d / "metrics.jsonl")
                 trains.append({"code": label, "repeat": k,
                                "s_per_it": statistics.median(r["wall_time"] for r in m[1:])})
-            ring = run_floor("ring", 10, 1000)["per_round_s"]
-            env = run_floor("env", 11, 1000)["per_round_s"]
-            floors.append({"repeat": k, "ring_round_s": ring, "env_step_s": env})
+            ring_r, env_r = run_floor("ring", 10, 1000), run_floor("env", 11, 1000)
+            ring, env = ring_r["per_round_s"], env_r["per_round_s"]
+            floors.append({"repeat": k, "ring_round_s": ring, "env_step_s": env,
+                           "ring_cpu_per_round_s": ring_r["cpu_per_round_s"],
+                           "ring_main_cpu_per_round_s": ring_r["main_cpu_per_round_s"],
+                           "env_server_cpu_per_step_s": env_r["cpu_per_round_s"]})
             print(f"floor: ring round {ms(ring)}, env step {ms(env)}", flush=True)
     return {"iterations": iterations, "repeats": repeats, "before": before, "drop": drop, "runs": runs,
             "floors": floors, "trains": trains}
@@ -221,7 +224,10 @@ def render_per_message(data: dict) -> str:
            + (f", the code before (commit {data['before']}) and after taking turns" if data["before"] else "")
            + ", the floor measured in every repeat; medians over the repeats (per-run values in brackets); the x floor "
            "columns are the medians of each run against the floor of its own repeat (the load changes between "
-           "repeats).", ""]
+           "repeats). CPU columns: process CPU time, every thread (Zenoh's too), and its main thread's; an agent's "
+           "for its whole iteration (rounds, env steps, learning), the floor's for the same "
+           f"{rounds:.0f} rounds in a ring process (tests/zenoh_tools.py floor) and per step in the env floor's "
+           "server.", ""]
     rows = []
     cases = [("adaptive", 0.0), ("lockstep", 0.0)] + ([("adaptive", data["drop"])] if data.get("drop") else [])
     for sched, p in cases:
@@ -243,10 +249,16 @@ def render_per_message(data: dict) -> str:
         rows.append(["in-process `momarl train`" + (f" ({c})" if len(codes) > 1 else ""),
                      f"{train[c]:.3f} [" + " ".join(f"{t['s_per_it']:.2f}" for t in data["trains"] if t["code"] == c)
                      + "]", f"{train[c] / it_floor:.2f}x", "1.0x", "", "", "", "", ""])
+    # A floor process's CPU (older results have none): the server's per env step, and a ring process's for the
+    # rounds of an iteration, next to what an agent spends on its whole iteration.
+    has_cpu = all("ring_cpu_per_round_s" in f for f in fl)
     rows.append([f"floor: {rounds:.0f} bare ring rounds ({ring * 1e3:.2f} ms) + {STEPS_PER_ITERATION} bare env steps "
                  f"({env * 1e3:.2f} ms)", f"{it_floor:.3f} [" + " ".join(f"{it_floor_of[f['repeat']]:.2f}" for f in fl)
                  + "]", "1.00x", "", f"{env * 1e3:.2f} [" + " ".join(f"{f['env_step_s'] * 1e3:.2f}" for f in fl) + "]",
-                 "1.0x", "", "", ""])
+                 "1.0x",
+                 f"{med(f['env_server_cpu_per_step_s'] for f in fl) * 1e3:.2f}" if has_cpu else "",
+                 f"{rounds * med(f['ring_cpu_per_round_s'] for f in fl):.3f}" if has_cpu else "",
+                 f"{rounds * med(f['ring_main_cpu_per_round_s'] for f in fl):.3f}" if has_cpu else ""])
     out.append(md_table(["what", "s / iteration", "x floor", "x train", "env step p50 [ms]", "x bare env step",
                          "env server CPU / step [ms]", "CPU / agent / iteration [s]", "of it main thread [s]"], rows))
     return "\n".join(out)

@@ -490,7 +490,7 @@ def floor(kind: str, i: int, endpoints: list[str], count: int, size: int, lowlat
     server that waits for one message from each of processes 1..n-1 and answers each (an env step without the
     env); `count` steps. Same session settings as the runtime (with Zenoh's low-latency transport, as a default run
     has it: netconfig.read_run_config; lowlatency=False for the usual one). -> per-round (per-step) seconds,
-    measured by 0.
+    measured by 0, with 0's CPU time per round (all threads, and its main thread's).
     """
     import queue
 
@@ -530,10 +530,10 @@ def floor(kind: str, i: int, endpoints: list[str], count: int, size: int, lowlat
             del buf[r]
 
         warm = 20
-        start = 0.0
+        start = cpu0 = main0 = 0.0
         for r in range(count + warm):
             if r == warm:
-                start = time.perf_counter()
+                start, cpu0, main0 = time.perf_counter(), time.process_time(), time.thread_time()
             head = r.to_bytes(4, "little")
             if kind == "ring":
                 for p in pubs.values():
@@ -547,10 +547,13 @@ def floor(kind: str, i: int, endpoints: list[str], count: int, size: int, lowlat
                 pubs[0].put(head + pad)
                 wait_round(r, 1)
         per = (time.perf_counter() - start) / count
+        cpu, main = (time.process_time() - cpu0) / count, (time.thread_time() - main0) / count
         time.sleep(0.3)  # let the neighbours finish their last round before this session goes
     finally:
         session.close()
-    return {"kind": kind, "n": n, "i": i, "count": count, "per_round_s": per}
+    # cpu: this process's CPU time (every thread: Zenoh's as well) per round, main_cpu: its main thread's
+    return {"kind": kind, "n": n, "i": i, "count": count, "per_round_s": per, "cpu_per_round_s": cpu,
+            "main_cpu_per_round_s": main}
 
 
 def run_floor(kind: str, n: int, count: int = 1000, size: int = 128, timeout: float = 120.0,
