@@ -4,6 +4,14 @@ dashboard_synth.py, dashboard_screenshots.py)."""
 
 from __future__ import annotations
 
+import signal
+
+# A runner that starts pytest in the background without job control (`cmd &` in a script) leaves SIGINT ignored, and
+# every process a test starts would inherit that; the Ctrl-C tests (test_zenoh_failure, test_dashboard_launch) send
+# SIGINT and expect it to interrupt. A handler set here becomes the default disposition in the children.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
 # Algorithm parameters small enough for multi-process and Docker tests to finish in seconds: H = 4 steps, 3 + 3
 # episodes, K_lambda = 2 Frank-Wolfe steps of L = 4 consensus rounds (with kappa = 1: 2 relay + 2 x 4 consensus
 # rounds and 5 env steps per iteration).
