@@ -13,6 +13,8 @@ control: garbage there reaches agent 0, which rejects it); the run equals `momar
 from __future__ import annotations
 
 import json
+import os
+import signal
 import stat
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -235,10 +237,12 @@ def test_tls_run_refuses_intruders_and_equals_train(tmp_path):
 @pytest.mark.zenoh
 @pytest.mark.timeout(120)
 def test_default_launch_refuses_a_stranger_insecure_does_not(tmp_path, capsys):
-    """No flag: usrpwd (a session without credentials gets no link); --insecure: anyone, with a warning."""
+    """No flag: usrpwd (a session without credentials gets no link); --insecure: anyone, with a warning. Either
+    way the run goes on after the stranger left; the test then ends it with Ctrl-C (it is long enough to outlast
+    the stranger on any machine)."""
     out = tmp_path / "runs"
     base = ["--config", str(_toml(tmp_path)), "--out", str(out), "--no-progress", "--eval-episodes", "5",
-            "--iterations", str(iterations := 300)]
+            "--iterations", "100000"]
     res = {}
     for name, extra in (("default", []), ("insecure", ["--insecure"])):
         with LaunchedRun([*base, "--run-name", name, *extra], out / name) as run:
@@ -246,9 +250,10 @@ def test_default_launch_refuses_a_stranger_insecure_does_not(tmp_path, capsys):
             rc = out / name / "run_config.json"
             net = read_run_config(rc).net
             res[name] = run_intruder(["--run-config", str(rc), "--connect", net.agents[0], "--duration", "0.5"])
-            done_before = (out / name / "env_metrics.jsonl").read_bytes().count(b"\n")
-            assert run.wait(timeout=90) == 0, run.output()
-        assert done_before < iterations, "the run ended before the stranger was done; raise iterations"
+            done = (out / name / "env_metrics.jsonl").read_bytes().count(b"\n")
+            run.wait_iterations(done + 2, 60)  # still stepping after the stranger (raises if the run ended)
+            os.kill(run.proc.pid, signal.SIGINT)
+            assert run.wait(timeout=30) == 130, run.output()
         res[name]["auth"] = net.auth_on
         res[name]["log"] = run.output()
     assert res["default"]["auth"] and res["default"]["peers"] == 0 and res["default"]["seen"] == {}
