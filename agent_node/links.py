@@ -20,7 +20,9 @@ import collections
 import functools
 import heapq
 import itertools
+import os
 import queue
+import struct
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -381,6 +383,76 @@ class _Alarm:
         self._thread.join(timeout=5.0)
 
 
+class _TimerfdAlarm:
+    """_Alarm's contract on a Linux timerfd: the kernel keeps the armed time, and the thread blocks in read() until
+    it passes. Re-arming (timerfd_settime) replaces the armed time without waking the thread, so it wakes only when
+    a deadline passes while still armed, not once per deadline period as _Alarm's condition wait does: measured in
+    docs/BENCHMARKS.md ("Fault-free per-message cost"). A setting replaces the previous one and clears an expiry not
+    yet read, and a time already past expires at once: one fire per arming, also for the same time again."""
+
+    _CLOCK_MONOTONIC, _TFD_CLOEXEC, _TFD_TIMER_ABSTIME = 1, 0o2000000, 1  # <linux/time.h>, <sys/timerfd.h>
+
+    def __init__(self, fire: Callable[[], None]):
+        import ctypes  # already loaded with numpy: no memory of its own
+
+        if ctypes.sizeof(ctypes.c_long) != 8:
+            raise OSError("the timespec layout below is a 64-bit one")
+        libc = ctypes.CDLL(None, use_errno=True)
+        create, self._settime = libc.timerfd_create, libc.timerfd_settime  # AttributeError off Linux: _Alarm
+        fd = create(self._CLOCK_MONOTONIC, self._TFD_CLOEXEC)
+        if fd < 0:
+            raise OSError(ctypes.get_errno(), "timerfd_create failed")
+        self._fd, self._fire, self._closed = fd, fire, False
+        self._spec = ctypes.create_string_buffer(32)  # struct itimerspec: it_interval (left 0: one-shot), it_value
+        self._thread = threading.Thread(target=self._run, name="links-alarm", daemon=True)
+        self._thread.start()
+
+    def _set(self, sec: int, nsec: int) -> None:
+        _ITIMERSPEC_VALUE.pack_into(self._spec, 16, sec, nsec)
+        self._settime(self._fd, self._TFD_TIMER_ABSTIME, self._spec, None)
+
+    def arm(self, due: float) -> None:
+        if due < 1.0:  # (also -inf) long past: expire at once (an it_value of 0 would disarm instead)
+            self._set(0, 1)
+        elif due < 1e9:  # ~30 years of monotonic time; beyond (also inf) it never comes: disarmed
+            sec = int(due)
+            self._set(sec, int((due - sec) * 1e9))
+        else:
+            self._set(0, 0)
+
+    def disarm(self) -> None:
+        self._set(0, 0)
+
+    def _run(self) -> None:
+        while True:
+            try:
+                os.read(self._fd, 8)  # the expiry count: at least 1
+            except OSError:
+                return
+            if self._closed:
+                return
+            self._fire()
+
+    def close(self) -> None:
+        if self._closed:  # ZenohLinks.close may come twice; the fd's number may already be another file's
+            return
+        self._closed = True
+        self._set(0, 1)
+        self._thread.join(timeout=5.0)
+        os.close(self._fd)
+
+
+_ITIMERSPEC_VALUE = struct.Struct("=qq")  # struct timespec of a 64-bit Linux: tv_sec, tv_nsec
+
+
+def make_alarm(fire: Callable[[], None]) -> _TimerfdAlarm | _Alarm:
+    """The timerfd alarm where the kernel has timerfd (Linux), else the portable _Alarm."""
+    try:
+        return _TimerfdAlarm(fire)
+    except (AttributeError, OSError):
+        return _Alarm(fire)
+
+
 class ZenohLinks(Links):
     """One Zenoh session. Publishers are declared once per key (congestion control BLOCK, so a message is never
     dropped by the sender's own queue).
@@ -450,7 +522,7 @@ class ZenohLinks(Links):
                                                         history=True)
             qos = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": express}
             self._pubs = {key: session.declare_publisher(key, **qos) for key in spec.publish}
-            self._alarm = _Alarm(wake_receiver)
+            self._alarm = make_alarm(wake_receiver)
         except BaseException:
             self._session.close()
             raise

@@ -335,13 +335,19 @@ def test_zenoh_every_deadline_is_kept_and_the_wake_key_never_surfaces():
         c.close()
 
 
-def test_alarm_fires_once_per_arming_also_for_the_same_time_again():
+@pytest.mark.parametrize("kind", ["timerfd", "condition"])
+def test_alarm_fires_once_per_arming_also_for_the_same_time_again(kind):
     """A fire() that found the receiver not blocked yet is no wake-up: the receiver that then arms the same
-    deadline again and blocks must be woken too (a lost wake-up would leave it waiting for the next message)."""
-    from agent_node.links import _Alarm
+    deadline again and blocks must be woken too (a lost wake-up would leave it waiting for the next message).
+    Both implementations: the timerfd one (Linux, what make_alarm gives here) and the portable one."""
+    from agent_node.links import _Alarm, _TimerfdAlarm, make_alarm
 
     fired: list[float] = []
-    alarm = _Alarm(lambda: fired.append(time.monotonic()))
+    alarm = (_TimerfdAlarm if kind == "timerfd" else _Alarm)(lambda: fired.append(time.monotonic()))
+    if kind == "timerfd":
+        other = make_alarm(lambda: None)
+        assert isinstance(other, _TimerfdAlarm)  # this machine is Linux: the runtime uses it
+        other.close()
     try:
         due = time.monotonic() + 0.05
         for k in (1, 2, 3):
