@@ -388,7 +388,11 @@ class _TimerfdAlarm:
     it passes. Re-arming (timerfd_settime) replaces the armed time without waking the thread, so it wakes only when
     a deadline passes while still armed, not once per deadline period as _Alarm's condition wait does: measured in
     docs/BENCHMARKS.md ("Fault-free per-message cost"). A setting replaces the previous one and clears an expiry not
-    yet read, and a time already past expires at once: one fire per arming, also for the same time again."""
+    yet read, and a time already past expires at once: one fire per arming, also for the same time again.
+
+    disarm() does nothing (a syscall saved per wait): an arming left behind fires once when its time passes, and
+    fire() must then do nothing harmful. ZenohLinks' wake_receiver does nothing unless the receiver is blocked, and
+    a receiver that blocks has armed its own deadline first, which replaced the old one."""
 
     _CLOCK_MONOTONIC, _TFD_CLOEXEC, _TFD_TIMER_ABSTIME = 1, 0o2000000, 1  # <linux/time.h>, <sys/timerfd.h>
 
@@ -398,30 +402,27 @@ class _TimerfdAlarm:
         if ctypes.sizeof(ctypes.c_long) != 8:
             raise OSError("the timespec layout below is a 64-bit one")
         libc = ctypes.CDLL(None, use_errno=True)
-        create, self._settime = libc.timerfd_create, libc.timerfd_settime  # AttributeError off Linux: _Alarm
+        create, settime = libc.timerfd_create, libc.timerfd_settime  # AttributeError off Linux: _Alarm
         fd = create(self._CLOCK_MONOTONIC, self._TFD_CLOEXEC)
         if fd < 0:
             raise OSError(ctypes.get_errno(), "timerfd_create failed")
         self._fd, self._fire, self._closed = fd, fire, False
-        self._spec = ctypes.create_string_buffer(32)  # struct itimerspec: it_interval (left 0: one-shot), it_value
+        spec = ctypes.create_string_buffer(32)  # struct itimerspec: it_interval (left 0: one-shot), it_value
+        self._value = functools.partial(_TIMESPEC.pack_into, spec, 16)  # (sec, nsec) -> it_value
+        self._settime = functools.partial(settime, fd, self._TFD_TIMER_ABSTIME, spec, None)
         self._thread = threading.Thread(target=self._run, name="links-alarm", daemon=True)
         self._thread.start()
 
-    def _set(self, sec: int, nsec: int) -> None:
-        _ITIMERSPEC_VALUE.pack_into(self._spec, 16, sec, nsec)
-        self._settime(self._fd, self._TFD_TIMER_ABSTIME, self._spec, None)
-
     def arm(self, due: float) -> None:
-        if due < 1.0:  # (also -inf) long past: expire at once (an it_value of 0 would disarm instead)
-            self._set(0, 1)
-        elif due < 1e9:  # ~30 years of monotonic time; beyond (also inf) it never comes: disarmed
+        if 1.0 <= due < 1e9:  # monotonic seconds (1e9: ~30 years)
             sec = int(due)
-            self._set(sec, int((due - sec) * 1e9))
-        else:
-            self._set(0, 0)
+            self._value(sec, int((due - sec) * 1e9))
+        else:  # long past (also -inf): at once, as 1 ns (0 would disarm); never (also inf): disarmed
+            self._value(0, 1 if due < 1.0 else 0)
+        self._settime()
 
     def disarm(self) -> None:
-        self._set(0, 0)
+        pass
 
     def _run(self) -> None:
         while True:
@@ -437,12 +438,12 @@ class _TimerfdAlarm:
         if self._closed:  # ZenohLinks.close may come twice; the fd's number may already be another file's
             return
         self._closed = True
-        self._set(0, 1)
+        self.arm(-INF)
         self._thread.join(timeout=5.0)
         os.close(self._fd)
 
 
-_ITIMERSPEC_VALUE = struct.Struct("=qq")  # struct timespec of a 64-bit Linux: tv_sec, tv_nsec
+_TIMESPEC = struct.Struct("=qq")  # struct timespec of a 64-bit Linux: tv_sec, tv_nsec
 
 
 def make_alarm(fire: Callable[[], None]) -> _TimerfdAlarm | _Alarm:
@@ -461,8 +462,8 @@ class ZenohLinks(Links):
     actions) is read by the receiving thread straight from Zenoh's channel, one thread hand-off per message
     (Zenoh's network thread -> the receiver). The other subscriptions and the liveliness changes arrive through
     callbacks on zenoh-python's callback threads, which queue them and, if the receiver is blocked on the channel,
-    wake it with a session-local put on `wake_key(spec.subscribe[0])`; so does a deadline, from the `_Alarm`
-    thread. A sample on that key is never returned. The receiver takes the queued items first, so a flood on the
+    wake it with a session-local put on `wake_key(spec.subscribe[0])`; so does a deadline, from the alarm thread
+    (`make_alarm`). A sample on that key is never returned. The receiver takes the queued items first, so a flood on the
     hot key cannot starve them. The channel is a ring of HOT_CAPACITY and the queue one of SIDE_CAPACITY: a
     receiver that falls that far behind loses the oldest (as on a lossy link; `side_dropped` counts the queue's)
     instead of stalling Zenoh's network thread and every other link with it, or growing without bound under a
