@@ -12,10 +12,10 @@ Measures
      control) side by side, small N, interleaved repeats (`--security-only` runs just this part).
   6. `--per-message [--before REF]` (issue 10, item 3): the fault-free per-message cost, side by side in one run:
      launched N = 10 s/iteration with both round schedules (and, with --before, the same from a git worktree of REF,
-     the code before a change, the runs taking turns), the bare-transport floor (tests/zenoh_tools.py floor: a ring
-     round of 10 processes and an env step of 11) measured between them, in-process `momarl train`, the env step as
-     an agent sees it, CPU per agent process; writes benchmarks/results/bench_zenoh_permsg.{json,md} and its block
-     of docs/BENCHMARKS.md.
+     the code before a change, each case run by both back to back in alternating order), the bare-transport floor
+     (tests/zenoh_tools.py floor: a ring round of 10 processes and an env step of 11) measured between them,
+     in-process `momarl train`, the env step as an agent sees it, CPU per agent process; writes
+     benchmarks/results/bench_zenoh_permsg.{json,md} and its block of docs/BENCHMARKS.md.
 Everything runs on loopback; results depend on the load of the machine (other processes share the cores).
 """
 
@@ -169,8 +169,8 @@ def _launched_row(d: Path, n: int) -> dict:
 
 def per_message(tmp: Path, iterations: int, repeats: int, before: str | None, drop: float = 0.0) -> dict:
     """Launched vs floor vs train, N = 10 default setting, fault-free; with `before`, also the code of that commit
-    (a temporary git worktree), the two trees taking turns in every repeat; with `drop`, also an adaptive run with
-    that drop rate on every agent-agent link (bench_rounds' row, side by side)."""
+    (a temporary git worktree), each case run by the two trees back to back, in alternating order; with `drop`, also
+    an adaptive run with that drop rate on every agent-agent link (bench_rounds' row, side by side)."""
     from _common import ROOT, worktree_of
 
     trees = {"after": ROOT}
@@ -180,16 +180,20 @@ def per_message(tmp: Path, iterations: int, repeats: int, before: str | None, dr
     with contextlib.ExitStack() as stack:
         if before:
             trees = {"before": stack.enter_context(worktree_of(before, tmp / "before")), "after": ROOT}
+        cases = [("adaptive", 0.0), ("lockstep", 0.0)] + ([("adaptive", drop)] if drop else [])
         for k in range(repeats):
-            for label, tree in trees.items():
-                cases = [("adaptive", 0.0), ("lockstep", 0.0)] + ([("adaptive", drop)] if drop else [])
-                for sched, p in cases:
+            # each case by the two trees back to back, first one then the other in turn (the machine's speed drifts
+            # within a repeat: a fixed order would give one tree the later, slower, place every time)
+            order = list(trees.items())[::1 if k % 2 == 0 else -1]
+            for sched, p in cases:
+                for label, tree in order:
                     d = _cli_run(tree, tmp / "runs", f"{label}-{sched}-{p}-{k}", "launch", iterations,
                                  "--round-schedule", sched, *(["--drop", str(p)] if p else []))
                     runs.append({"code": label, "schedule": sched, "drop": p, "repeat": k,
                                  "load": os.getloadavg()[0], **_launched_row(d, 10)})
                     print(f"{label:6s} {sched:9s} drop {p:.0%} {runs[-1]['s_per_it']:.3f} s/it "
                           f"(load {runs[-1]['load']:.1f})", flush=True)
+            for label, tree in order:
                 d = _cli_run(tree, tmp / "runs", f"{label}-train-{k}", "train", iterations)
                 m = _lines(d / "metrics.jsonl")
                 trains.append({"code": label, "repeat": k,
@@ -221,7 +225,8 @@ def render_per_message(data: dict) -> str:
            f"N = 10 ring, default setting ({rounds:.0f} neighbour rounds + {STEPS_PER_ITERATION} env steps per "
            f"iteration), fault-free, {data['iterations']} iterations per run, s/iteration = median of iterations "
            f"2..T (metrics.jsonl wall_time); {data['repeats']} repeats"
-           + (f", the code before (commit {data['before']}) and after taking turns" if data["before"] else "")
+           + (f", the code before (commit {data['before']}) and after run back to back for each case, in alternating "
+              "order" if data["before"] else "")
            + ", the floor measured in every repeat; medians over the repeats (per-run values in brackets); the x floor "
            "columns are the medians of each run against the floor of its own repeat (the load changes between "
            "repeats). CPU columns: process CPU time, every thread (Zenoh's too), and its main thread's; an agent's "
