@@ -180,6 +180,7 @@ class Context:
     max_bytes: int = 1 << 20
     max_arrays: int | None = None  # ext values (arrays) one message may hold (sizes.array_bound; None: any number)
     nb_layouts: dict = field(default_factory=dict, repr=False, compare=False)  # src -> _NbLayout (decode's memo)
+    act_layouts: dict = field(default_factory=dict, repr=False, compare=False)  # src -> _ActLayout
 
 
 def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, graph=None) -> Context:
@@ -580,6 +581,73 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
     return _model(NeighbourMsg, {"v": PROTOCOL_VERSION, "kind": "nb", "run": c.run, "src": src, "t": t,
                                  "phase": c.schedule.consensus_phase, "rnd": rnd, "lag": lag, "ts": ts, "dst": c.me,
                                  "body": body})
+
+
+# ----------------------------------------------------------------------------- an act message's layout
+# encode_act writes a sender's act messages as the same bytes but for t's and h's values (msgpack ints of the
+# smallest width) and the actions' raw bytes. The env server's fast way (EnvServerHost._on_act_fast) compares the
+# constant parts, reads the two ints and the array in place, and checks the rules of _fast_act; anything else (another
+# layout, a value outside a rule) goes the general way, which names the rejection.
+@dataclass(frozen=True)
+class _ActLayout:
+    head: bytes  # the map of 7 entries up to t's value (v, kind, run, src, the key "t")
+    array_head: bytes  # the actions' ext value up to their raw bytes (dtype, shape (E,))
+    dtype: np.dtype
+    count: int  # E
+    nbytes: int
+
+
+_UINT_WIDTH = {0xcc: 1, 0xcd: 2, 0xce: 4}  # msgpack's uint 8 / 16 / 32 markers
+
+
+def _msgpack_int(data: bytes, i: int) -> tuple[int, int]:
+    """The msgpack int at data[i] in the encodings msgpack writes for -32..2**32-1 (fixints, uint 8/16/32) and the
+    index after it; ValueError for anything else."""
+    b = data[i]
+    if b < 0x80:
+        return b, i + 1
+    if b >= 0xe0:
+        return b - 0x100, i + 1
+    n = _UINT_WIDTH.get(b)
+    if n is None or i + 1 + n > len(data):
+        raise ValueError("not an int of the layout")
+    return int.from_bytes(data[i + 1:i + 1 + n], "big"), i + 1 + n
+
+
+def read_act_layout(data: bytes, c: Context, src: int) -> tuple | None:
+    """(t, h, a) of an act message from src in encode_act's layout that passes every rule (no larger than the run's
+    max_message_bytes), else None: then `decode` decides, and names the rejection."""
+    lay = c.act_layouts.get(src)
+    if lay is None:
+        if not 0 <= src < c.n_agents:
+            return None
+        dtype = c.schedule.action_dtype
+        zeros = np.zeros(c.episodes, dtype)
+        packed = wire.pack_array(zeros)
+        lay = c.act_layouts[src] = _ActLayout(_env_head("act", c.run, src, 7) + _K_T,
+                                              packed[:len(packed) - zeros.nbytes], dtype, c.episodes, zeros.nbytes)
+    if len(data) > c.max_bytes or not data.startswith(lay.head):
+        return None
+    try:
+        t, i = _msgpack_int(data, len(lay.head))
+        if not data.startswith(_K_H, i):
+            return None
+        h, i = _msgpack_int(data, i + len(_K_H))
+    except (ValueError, IndexError):
+        return None
+    if not (1 <= t <= c.iterations and -1 <= h < c.horizon and data.startswith(_K_A, i)):
+        return None
+    i += len(_K_A)
+    if h < 0:
+        return (t, h, None) if len(data) == i + 1 and data[i] == 0xc0 else None
+    if len(data) != i + len(lay.array_head) + lay.nbytes or not data.startswith(lay.array_head, i):
+        return None
+    a = np.frombuffer(data, lay.dtype, lay.count, i + len(lay.array_head)).copy()
+    try:
+        _array(a, "a", lay.dtype, (c.episodes,), upper=c.n_actions)
+    except ValueError:
+        return None
+    return t, h, a
 
 
 class Rejected(Exception):

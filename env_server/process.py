@@ -76,6 +76,8 @@ class EnvServerHost:
         self.obs_keys = [P.obs_key(self.rid, i) for i in range(self.n)]
         self.send_obs = [links.sender(k) for k in self.obs_keys]
         self.act_srcs = {P.act_key(self.rid, i): i for i in range(self.n)}  # the keys of the agents of this run
+        for key in self.act_srcs:
+            self.receiver.fast[key] = self._on_act_fast
         self.part: set[int] = set()  # agents taking part in the current iteration (their s_0 request came)
         self._last_missing: tuple = ()
         self.acts = RoundBuffer(MAX_FUTURE_ACTS, passed=(0, -2))  # actions by (t, h), then agent
@@ -102,6 +104,18 @@ class EnvServerHost:
         refused = self.acts.offer((msg.t, msg.h), msg.src, msg.a)
         if refused:
             self.counters.add(refused)
+
+    def _on_act_fast(self, m: Message) -> bool:
+        """Receiver.fast for an agent's act key: a message in encode_act's layout that passes every rule
+        (protocol.read_act_layout) is taken here; False leaves anything else to _on_act (decode's general way)."""
+        src = self.act_srcs[m.key]
+        v = P.read_act_layout(m.data, self.ctx, src)
+        if v is None:
+            return False
+        refused = self.acts.offer((v[0], v[1]), src, v[2])
+        if refused:
+            self.counters.add(refused)
+        return True
 
     def _not_ready(self) -> list[int]:
         return [i for i in range(self.n) if not self.peers.ready(i)]

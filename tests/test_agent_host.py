@@ -376,6 +376,55 @@ def test_the_fast_receive_path_takes_what_decode_takes_and_leaves_the_rest_to_it
     assert fast_c["rejected.range"] == 1 and fast_c["rejected.schema"] == 1
 
 
+def test_the_env_servers_fast_path_takes_what_decode_takes_and_leaves_the_rest_to_it(tmp_path, monkeypatch):
+    """Receiver.fast on the env server: an act message in encode_act's layout is buffered by
+    EnvServerHost._on_act_fast (protocol.read_act_layout); anything else on an act key goes the general way and gets
+    decode's rejection reason. The same messages handled through the general path only end the same."""
+    cfg = load_config(None, {"env": {"n_agents": 3, "graph": "line"}, "params": {**SMALL, "iterations": 300}})
+    e = cfg.params.episodes
+    rid = "mem"
+    n_actions = env_spec_of(build_env(cfg.env)).n_local_actions
+
+    def act(src, t, h, a, key_src=None):
+        return P.act_key(rid, src if key_src is None else key_src), P.encode_act(rid, src, t, h, a, n_actions)
+
+    ok = np.arange(e) % n_actions
+    msgs = [act(0, 2, 0, ok), act(1, 2, -1, None), act(2, 200, 3, ok), act(0, 299, 1, ok),  # t of 1, 2 bytes
+            act(0, 2, 0, ok),  # a second copy: a duplicate
+            act(1, 301, 0, ok),  # t out of range: the layout refuses, the schema names it
+            act(1, 2, 0, np.full(e, n_actions)),  # an action outside the local actions
+            act(2, 2, 0, ok[:-1]),  # one action short
+            act(2, 2, -1, ok),  # actions with the s_0 request
+            act(0, 3, 0, ok, key_src=1),  # agent 0's message on agent 1's key
+            (P.act_key(rid, 2), wire.pack({"v": 2, "kind": "act", "run": rid, "src": 2, "h": 1, "t": 4,
+                                           "a": ok.astype(np.uint8)}))]  # valid, keys in another order
+
+    def run(fast: bool):
+        net = MemoryNetwork(ManualClock())
+        host = EnvServerHost(_run_file(cfg), tmp_path, LOG, net.endpoint(P.env_endpoint(rid, 3)))
+        peer = net.endpoint(Endpoint(subscribe=("none",), publish=(f"momarl/{rid}/**",)))
+        if not fast:
+            host.receiver.fast.clear()
+        general = []
+        on_act = host.receiver.handlers["act"]
+        host.receiver.handlers["act"] = lambda m: (general.append(m.data), on_act(m))[1]
+        for key, data in msgs:
+            peer.send(key, data)
+        host.receiver.drain()
+        buf = {pos: {i: (None if a is None else a.tolist()) for i, a in slot.items()}
+               for pos, slot in host.acts.slots.items()}
+        return host.counters.c, buf, general
+
+    fast_c, fast_buf, fast_general = run(True)
+    slow_c, slow_buf, slow_general = run(False)
+    assert fast_buf == slow_buf == {(2, 0): {0: ok.tolist()}, (2, -1): {1: None}, (200, 3): {2: ok.tolist()},
+                                    (299, 1): {0: ok.tolist()}, (4, 1): {2: ok.tolist()}}
+    assert fast_general == [d for _, d in msgs[5:]] and slow_general == [d for _, d in msgs]
+    assert fast_c == slow_c
+    assert fast_c["received"] == len(msgs) and fast_c["duplicate"] == 1
+    assert fast_c["rejected.range"] == 1 and fast_c["rejected.schema"] == 3 and fast_c["rejected.sender"] == 1
+
+
 def test_agent_host_refuses_an_agent_id_outside_the_run(tmp_path):
     cfg = load_config(None, {"env": {"n_agents": 3}, "params": SMALL})
     with pytest.raises(ProcessFailure, match="outside"):
