@@ -332,6 +332,63 @@ def test_the_fixed_layout_path_agrees_with_the_general_path(protocol, consensus,
     assert len([n for n in took if n.startswith("mut")]) > 0  # mutations inside the array or a value stay valid
 
 
+def test_the_act_layout_reader_takes_only_what_decode_takes():
+    """protocol.read_act_layout (the env server's fast way) on valid act messages, on every border of the rules and on
+    thousands of byte mutations: whatever it takes, decode takes with the same t, h and actions; whatever decode
+    rejects, it leaves (None); and it takes every valid message in encode_act's layout."""
+    import random
+
+    cfg, env, _ = _ctx()
+    ctx = P.make_context(cfg, env_spec_of(env), RUN, P.ENV_SENDER)
+    e, n_actions, horizon = ctx.episodes, ctx.n_actions, ctx.horizon
+    ok = np.arange(e) % n_actions
+    msgs = {"valid": P.encode_act(RUN, 0, 2, 1, ok, n_actions), "s0": P.encode_act(RUN, 0, 1, -1, None, n_actions)}
+    for t in (0, 1, 5, 6, 200, 70000, 2**32, -1):
+        for h in (-2, -1, 0, horizon - 1, horizon):
+            msgs[f"t{t}h{h}"] = wire.pack({"v": 2, "kind": "act", "run": RUN, "src": 0, "t": t, "h": h,
+                                           "a": None if h < 0 else ok.astype(np.uint8)})
+    for v in (n_actions - 1, n_actions, 255):
+        msgs[f"value{v}"] = wire.pack({"v": 2, "kind": "act", "run": RUN, "src": 0, "t": 1, "h": 0,
+                                       "a": np.full(e, v, np.uint8)})
+    msgs["s0_with_actions"] = P.encode_act(RUN, 0, 1, -1, ok, n_actions)
+    msgs["short"] = P.encode_act(RUN, 0, 1, 0, ok[:-1], n_actions)
+    msgs["int64"] = wire.pack({"v": 2, "kind": "act", "run": RUN, "src": 0, "t": 1, "h": 0, "a": ok})
+    msgs["other_src"] = P.encode_act(RUN, 1, 1, 0, ok, n_actions)  # read as 0's: the layout of 0 does not match
+    msgs["other_run"] = P.encode_act("another", 0, 1, 0, ok, n_actions)
+    msgs["wide_ints"] = msgs["valid"].replace(b"\xa1t\x02", b"\xa1t\xce\x00\x00\x00\x02")  # t as uint32
+    msgs["bool_t"] = msgs["valid"].replace(b"\xa1t\x02", b"\xa1t\xc3")
+    rng = random.Random(7)
+    base = [msgs["valid"], msgs["s0"]]
+    for k in range(3000):
+        d = bytearray(rng.choice(base))
+        op = rng.random()
+        if op < 0.6:
+            for _ in range(rng.randint(1, 3)):
+                d[rng.randrange(len(d))] = rng.randrange(256)
+        elif op < 0.8:
+            del d[rng.randrange(len(d)):]
+        else:
+            d += bytes(rng.randrange(256) for _ in range(rng.randint(1, 9)))
+        msgs[f"mut{k}"] = bytes(d)
+    took = []
+    for name, data in msgs.items():
+        try:
+            want = P.decode(data, "act", ctx)
+        except P.Rejected:
+            want = None
+        got = P.read_act_layout(data, ctx, 0)
+        if got is None:
+            continue
+        took.append(name)
+        assert want is not None and want.src == 0, name
+        assert got[:2] == (want.t, want.h), name
+        assert (got[2] is None and want.a is None) or wire.pack(got[2]) == wire.pack(want.a), name
+    assert {"valid", "s0", "t1h-1", "t5h0", f"t5h{horizon - 1}", "wide_ints", f"value{n_actions - 1}"} <= set(took)
+    assert not {"t0h0", "t6h0", "t1h-2", f"t1h{horizon}", "t-1h0", f"value{n_actions}", "value255", "s0_with_actions",
+                "short", "int64", "other_src", "other_run", "bool_t"} & set(took)
+    assert len([n for n in took if n.startswith("mut")]) > 0  # mutations of the actions' bytes in range stay valid
+
+
 def test_act_and_obs_encoders_give_the_bytes_of_packing_the_map():
     """encode_act / encode_obs assemble packed pieces; the bytes are those of wire.pack of the whole map."""
     rng = np.random.default_rng(0)
