@@ -254,14 +254,32 @@ def test_the_fast_path_of_decode_agrees_with_the_schemas(protocol, consensus):
     assert "relay/0" not in took
 
 
+def _byte_mutations(base: list[bytes], seed: int, count: int = 3000) -> dict[str, bytes]:
+    """mut0..: copies of the base messages with 1-3 bytes replaced, cut short, or with up to 9 bytes appended."""
+    import random
+
+    rng = random.Random(seed)
+    out = {}
+    for k in range(count):
+        d = bytearray(rng.choice(base))
+        op = rng.random()
+        if op < 0.6:
+            for _ in range(rng.randint(1, 3)):
+                d[rng.randrange(len(d))] = rng.randrange(256)
+        elif op < 0.8:
+            del d[rng.randrange(len(d)):]
+        else:
+            d += bytes(rng.randrange(256) for _ in range(rng.randint(1, 9)))
+        out[f"mut{k}"] = bytes(d)
+    return out
+
+
 @pytest.mark.parametrize("protocol,consensus", [("ratio", "algorithm2"), ("metropolis", "algorithm2"),
                                                 ("ratio", "gram")])
 def test_the_fixed_layout_path_agrees_with_the_general_path(protocol, consensus, monkeypatch):
     """decode(..., src) reads a consensus message in encode_nb's fixed layout at its offsets: on valid messages, on
     every border of the rules and on thousands of byte mutations it gives what msgpack + the dict checks or the
     schema give (the same model, or the same rejection reason), and it takes every valid one."""
-    import random
-
     cfg, env, ctx = _ctx({"env": {"n_agents": 4}, "params": {
         "horizon": 3, "actor_episodes": 2, "critic_episodes": 2, "iterations": 5, "consensus_protocol": protocol,
         "consensus": consensus}})
@@ -292,19 +310,7 @@ def test_the_fixed_layout_path_agrees_with_the_general_path(protocol, consensus,
     msgs["relay_phase"] = P.encode_nb(RUN, 0, 1, 1, "relay", 0, None)
     msgs["float32"] = P.encode_nb(RUN, 0, 1, 1, phase, 0, {**good, key: good[key].astype(np.float32)})
     msgs["minimal_ints"] = wire.pack({**wire.unpack(msgs["valid"])})  # the same map, t and rnd packed shortest
-    rng = random.Random(5)
-    base = [msgs["valid"], msgs["empty"]]
-    for k in range(3000):
-        d = bytearray(rng.choice(base))
-        op = rng.random()
-        if op < 0.6:
-            for _ in range(rng.randint(1, 3)):
-                d[rng.randrange(len(d))] = rng.randrange(256)
-        elif op < 0.8:
-            del d[rng.randrange(len(d)):]
-        else:
-            d += bytes(rng.randrange(256) for _ in range(rng.randint(1, 9)))
-        msgs[f"mut{k}"] = bytes(d)
+    msgs.update(_byte_mutations([msgs["valid"], msgs["empty"]], seed=5))
     layout = P._layout_nb
     took: list[str] = []
     for name, data in msgs.items():
@@ -336,8 +342,6 @@ def test_the_act_layout_reader_takes_only_what_decode_takes():
     """protocol.read_act_layout (the env server's fast way) on valid act messages, on every border of the rules and on
     thousands of byte mutations: whatever it takes, decode takes with the same t, h and actions; whatever decode
     rejects, it leaves (None); and it takes every valid message in encode_act's layout."""
-    import random
-
     cfg, env, _ = _ctx()
     ctx = P.make_context(cfg, env_spec_of(env), RUN, P.ENV_SENDER)
     e, n_actions, horizon = ctx.episodes, ctx.n_actions, ctx.horizon
@@ -357,19 +361,7 @@ def test_the_act_layout_reader_takes_only_what_decode_takes():
     msgs["other_run"] = P.encode_act("another", 0, 1, 0, ok, n_actions)
     msgs["wide_ints"] = msgs["valid"].replace(b"\xa1t\x02", b"\xa1t\xce\x00\x00\x00\x02")  # t as uint32
     msgs["bool_t"] = msgs["valid"].replace(b"\xa1t\x02", b"\xa1t\xc3")
-    rng = random.Random(7)
-    base = [msgs["valid"], msgs["s0"]]
-    for k in range(3000):
-        d = bytearray(rng.choice(base))
-        op = rng.random()
-        if op < 0.6:
-            for _ in range(rng.randint(1, 3)):
-                d[rng.randrange(len(d))] = rng.randrange(256)
-        elif op < 0.8:
-            del d[rng.randrange(len(d)):]
-        else:
-            d += bytes(rng.randrange(256) for _ in range(rng.randint(1, 9)))
-        msgs[f"mut{k}"] = bytes(d)
+    msgs.update(_byte_mutations([msgs["valid"], msgs["s0"]], seed=7))
     took = []
     for name, data in msgs.items():
         try:
