@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import time
 import uuid
@@ -164,7 +165,11 @@ def test_swarm_entrypoints_wait_for_prepare_claim_and_refuse_another_deployment(
         (run / "agents" / f"theta_{n - 1}.npy").write_bytes(b"")
         assert fin.wait(timeout=30) == 0
         assert started.read_text().splitlines()[-1].startswith(f"finalize {CONTAINER_RUNS}/s1 --eval-episodes 500")
-        assert "finalize: waiting for the run to finish (0 of 4 processes done)" in fin.stdout.read()
+        # its first progress line: how many were done when it started waiting depends on how soon after prepare
+        # it looked (3 of 4 once, on a loaded machine), but never all of them
+        waited = fin.stdout.read()
+        line = r"^finalize: waiting for the run to finish \([0-3] of 4 processes done\)$"
+        assert re.search(line, waited, re.M), waited
         # a second deployment's prepare refuses (the directory holds a run); its processes then say why
         r = prepare()
         assert r.returncode == 0 and "already holds a run (this deployment at " in r.stderr
