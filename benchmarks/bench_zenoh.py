@@ -14,7 +14,8 @@ Measures
      launched N = 10 s/iteration with both round schedules (and, with --before, the same from a git worktree of REF,
      the code before a change, each case run by both back to back in alternating order), the bare-transport floor
      (tests/zenoh_tools.py floor: a ring round of 10 processes and an env step of 11) measured between them,
-     in-process `momarl train`, the env step as an agent sees it, CPU per agent process; writes
+     in-process `momarl train`, the env step as an agent sees it, CPU per agent process, and what the 1.5x-floor
+     and 3x-train targets leave per round for the runtime's own work (from those medians); writes
      benchmarks/results/bench_zenoh_permsg.{json,md} and its block of docs/BENCHMARKS.md.
 Everything runs on loopback; results depend on the load of the machine (other processes share the cores).
 """
@@ -266,7 +267,49 @@ def render_per_message(data: dict) -> str:
                  f"{rounds * med(f['ring_main_cpu_per_round_s'] for f in fl):.3f}" if has_cpu else ""])
     out.append(md_table(["what", "s / iteration", "x floor", "x train", "env step p50 [ms]", "x bare env step",
                          "env server CPU / step [ms]", "CPU / agent / iteration [s]", "of it main thread [s]"], rows))
+    if has_cpu:
+        out += ["", _budget(data, rounds, it_floor, train[codes[-1]], codes[-1], len(codes) > 1)]
     return "\n".join(out)
+
+
+def _budget(data: dict, rounds: float, it_floor: float, train_s: float, code: str, both: bool) -> str:
+    """What each fault-free target leaves for the runtime's own per-message work, from the run's medians: the
+    processes are CPU-bound (s/iteration ~ their CPU over the cores, times the measured factor k), so a target time
+    allows the agents so much CPU; from it go a floor process's CPU for the same rounds (the transport, almost no
+    Python) and the algorithm's own compute (in-process train per agent, an upper bound: it also steps the
+    environment and moves the messages). The rest, per round, is what receiving, checking, encoding and sending a
+    round's messages and its bookkeeping may cost, against what they cost now."""
+    from _common import md_table
+
+    med = statistics.median
+    n, cores = 10, data["machine"]["nproc"]
+    fl = data["floors"]
+    floor_agent = rounds * med(f["ring_cpu_per_round_s"] for f in fl)
+    algorithm = train_s / n
+    rows = []
+    for sched in ("adaptive", "lockstep"):
+        rs = [r for r in data["runs"] if r["code"] == code and r["schedule"] == sched and not r.get("drop")]
+        env_cpu = [r["env_cpu_per_step"] for r in rs if r.get("env_cpu_per_step") is not None]
+        if not rs or not env_cpu:
+            continue
+        agent, env_it = med(r["cpu_per_agent_it"] for r in rs), STEPS_PER_ITERATION * med(env_cpu)
+        k = med(r["s_per_it"] for r in rs) / ((n * agent + env_it) / cores)
+        spent = (agent - floor_agent - algorithm) / rounds
+        for target, wall in (("1.5x the floor", 1.5 * it_floor), ("3x train", 3 * train_s)):
+            allowed = (wall * cores / k - env_it) / n
+            left = (allowed - floor_agent - algorithm) / rounds
+            rows.append([f"{sched}: {target}", f"{wall:.3f}", f"{k:.2f}", f"{allowed:.3f}",
+                         f"{floor_agent:.3f} + {algorithm:.3f}", f"{left * 1e6:.0f}", f"{spent * 1e6:.0f}",
+                         f"{spent / left:.1f}x" if left > 0 else "no room"])
+    return ("What each target leaves for the runtime's own work, from the medians above"
+            + (f" (the code {code})" if both else "") + ": "
+            "s/iteration = k x (10 agents' CPU + the env server's) / " + str(cores) + " cores, k measured; the CPU an "
+            "agent may spend at the target's s/iteration, less a floor process's CPU for the same rounds and the "
+            "algorithm's own compute (in-process `train` per agent, an upper bound), per round: what receiving, "
+            "checking, encoding and sending a round's messages and its bookkeeping may cost, against what they cost "
+            "now (an agent's CPU less the same two).\n\n"
+            + md_table(["schedule: target", "s / iteration at the target", "k", "CPU / agent allowed [s]",
+                        "floor + algorithm [s]", "left / round [us]", "spent / round now [us]", "cut needed"], rows))
 
 
 def main(argv=None) -> int:
