@@ -267,8 +267,9 @@ def render_per_message(data: dict) -> str:
                  f"{rounds * med(f['ring_main_cpu_per_round_s'] for f in fl):.3f}" if has_cpu else ""])
     out.append(md_table(["what", "s / iteration", "x floor", "x train", "env step p50 [ms]", "x bare env step",
                          "env server CPU / step [ms]", "CPU / agent / iteration [s]", "of it main thread [s]"], rows))
-    if has_cpu:
-        out += ["", _budget(data, rounds, it_floor, train[codes[-1]], codes[-1], len(codes) > 1)]
+    budget = _budget(data, rounds, it_floor, train[codes[-1]], codes[-1], len(codes) > 1) if has_cpu else ""
+    if budget:
+        out += ["", budget]
     return "\n".join(out)
 
 
@@ -301,6 +302,8 @@ def _budget(data: dict, rounds: float, it_floor: float, train_s: float, code: st
             rows.append([f"{sched}: {target}", f"{wall:.3f}", f"{k:.2f}", f"{allowed:.3f}",
                          f"{floor_agent:.3f} + {algorithm:.3f}", f"{left * 1e6:.0f}", f"{spent * 1e6:.0f}",
                          f"{spent / left:.1f}x" if left > 0 else "no room"])
+    if not rows:  # runs of code without the env server's CPU in its metrics
+        return ""
     return ("What each target leaves for the runtime's own work, from the medians above"
             + (f" (the code {code})" if both else "") + ": "
             "s/iteration = k x (10 agents' CPU + the env server's) / " + str(cores) + " cores, k measured; the CPU an "
