@@ -24,6 +24,15 @@ def docker_unusable_reason(executables: tuple[str, ...] = ("docker",)) -> str | 
 
 CMD_TIMEOUT = 120  # s, per docker / docker-compose command
 
+# The image the docker tests build and run; MOMARL_TEST_IMAGE lets parallel checkouts sharing one engine keep theirs
+# apart (docker/build-image.sh tags it via MOMARL_IMAGE_TAG, which image_build_env sets).
+IMAGE = os.environ.get("MOMARL_TEST_IMAGE", "momarl:latest")
+
+
+def image_build_env() -> dict[str, str]:
+    """The environment for docker/build-image.sh in a test: the base image built already, the tag IMAGE."""
+    return {**os.environ, "MOMARL_SKIP_BASE": "1", "MOMARL_IMAGE_TAG": IMAGE}
+
 
 def run_cmd(cmd: list[str], timeout: float = CMD_TIMEOUT, check: bool = True, **kw) -> subprocess.CompletedProcess:
     """Run a docker command; with check, a failure raises AssertionError with its output."""

@@ -14,7 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SMALL
-from dockerutil import CMD_TIMEOUT, docker_unusable_reason, recording_bin, run_cmd, train_in_image
+from dockerutil import (
+    CMD_TIMEOUT,
+    IMAGE,
+    docker_unusable_reason,
+    image_build_env,
+    recording_bin,
+    run_cmd,
+    train_in_image,
+)
 
 from agent_node.config import load_config
 from agent_node.netconfig import Deadlines, NetworkConfig, agent_session_config, env_session_config
@@ -268,7 +276,6 @@ def test_edges_file_travels_with_the_run_config(tmp_path):
 
 
 # ============================================================================= on the real Docker Engine
-IMAGE = "momarl:latest"
 BASE_SCRIPT = ROOT / "docker" / "build-base-image.sh"
 IMAGE_SCRIPT = ROOT / "docker" / "build-image.sh"
 ZENOH_TOOLS = ROOT / "tests" / "zenoh_tools.py"  # the intruder, mounted into a container of the image
@@ -290,7 +297,7 @@ def on_docker(f):
 def image() -> str:
     """python:3.11-slim (debootstrap, offline) and momarl:latest (host wheelhouse), both cached."""
     run_cmd(["bash", str(BASE_SCRIPT)], BUILD_TIMEOUT, cwd=ROOT)
-    run_cmd(["bash", str(IMAGE_SCRIPT)], BUILD_TIMEOUT, cwd=ROOT, env={**os.environ, "MOMARL_SKIP_BASE": "1"})
+    run_cmd(["bash", str(IMAGE_SCRIPT)], BUILD_TIMEOUT, cwd=ROOT, env=image_build_env())
     return IMAGE
 
 

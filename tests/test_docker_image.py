@@ -7,18 +7,16 @@ then runs the image. Skipped only when there is no usable Docker engine.
 
 from __future__ import annotations
 
-import os
 import subprocess
 from pathlib import Path
 
 import pytest
-from dockerutil import docker_unusable_reason
+from dockerutil import IMAGE, docker_unusable_reason, image_build_env
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE_SCRIPT = ROOT / "docker" / "build-base-image.sh"
 IMAGE_SCRIPT = ROOT / "docker" / "build-image.sh"
 PY_TAG = "python:3.11-slim"
-IMAGE = "momarl:latest"
 
 BUILD_TIMEOUT = 1800  # s, per script: from scratch takes ~1-3 min here
 RUN_TIMEOUT = 120  # s, per `docker run`
@@ -53,7 +51,7 @@ def base_image() -> str:
 @pytest.fixture(scope="module")
 def image(base_image: str) -> str:
     _check(
-        _run(["bash", str(IMAGE_SCRIPT)], BUILD_TIMEOUT, env={**os.environ, "MOMARL_SKIP_BASE": "1"}),
+        _run(["bash", str(IMAGE_SCRIPT)], BUILD_TIMEOUT, env=image_build_env()),
         "docker/build-image.sh",
     )
     return IMAGE

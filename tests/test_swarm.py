@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SMALL
-from dockerutil import docker_unusable_reason, recording_bin, run_cmd, train_in_image
+from dockerutil import IMAGE, docker_unusable_reason, image_build_env, recording_bin, run_cmd, train_in_image
 
 from agent_node.config import build_graph_from_config, load_config
 from launch.cli import main as cli_main
@@ -191,7 +191,6 @@ def test_swarm_entrypoints_wait_for_prepare_claim_and_refuse_another_deployment(
 
 
 # ============================================================================= on a single-node Docker Swarm
-IMAGE = "momarl:latest"
 BUILD_TIMEOUT = 1800  # s, per build script
 RUN_TIMEOUT = 240  # s, a whole stack run
 _REASON = docker_unusable_reason(("docker",))
@@ -252,7 +251,7 @@ def image(swarm) -> str:
     stack uses the local image (--resolve-image never)."""
     run_cmd(["bash", str(ROOT / "docker" / "build-base-image.sh")], BUILD_TIMEOUT, cwd=ROOT)
     run_cmd(["bash", str(ROOT / "docker" / "build-image.sh")], BUILD_TIMEOUT, cwd=ROOT,
-         env={**os.environ, "MOMARL_SKIP_BASE": "1"})
+         env=image_build_env())
     return IMAGE
 
 
