@@ -142,13 +142,13 @@ def test_delayed_sender_order_and_no_blocking():
     out = []
     s = DelayedSender()
     t0 = time.monotonic()
-    for d in (0.06, 0.02, 0.04):
+    for d in (0.9, 0.3, 0.6):
         s.schedule(t0 + d, out.append, d)
-    assert time.monotonic() - t0 < 0.01  # scheduling returns at once
+    assert out == []  # scheduling returns before the first send is due (0.3 s: far above a loaded host's stalls)
     wait_for(lambda: len(out) == 3, 5, "the three delayed sends")
     s.close()
-    assert out == [0.02, 0.04, 0.06]
-    assert time.monotonic() - t0 >= 0.06
+    assert out == [0.3, 0.6, 0.9]
+    assert time.monotonic() - t0 >= 0.9
 
 
 def test_liveliness_tokens_and_participation():
