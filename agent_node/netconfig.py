@@ -258,7 +258,7 @@ class NetworkConfig(BaseModel):
 # ----------------------------------------------------------------------------- the run-config file
 def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
     """n distinct TCP ports that are free right now (bound and released; a small race remains)."""
-    import socket  # here: the launcher's, not a runtime process's (socket and selectors: 0.5 MB resident there)
+    import socket  # here: the launcher's, not a runtime process's (socket and selectors would stay resident there)
 
     socks, ports = [], []
     try:
@@ -388,7 +388,7 @@ def _base(listen: list[str], connect: list[str], lowlatency: bool = False, max_m
         "connect": {"endpoints": connect, "retry": {"period_init_ms": 50, "period_max_ms": 500}},
         "transport": {
             # No shared memory: Zenoh 1.x otherwise maps a 16 MiB pool per process, and one of every peer on the
-            # host that sent it a message above 3 KiB (a relay message), about 34 MB resident per agent process;
+            # host that sent it a message above 3 KiB (a relay message), resident in every agent process;
             # the messages here are small and cross processes that need not share a host.
             "shared_memory": {"enabled": False},
         },
@@ -402,8 +402,8 @@ def _base(listen: list[str], connect: list[str], lowlatency: bool = False, max_m
 
 def _new_private_file(directory: Path, prefix: str, suffix: str) -> tuple[int, str]:
     """What tempfile.mkstemp gives (a new file, created by this call, readable by this user only; a name that is
-    there already or a symlink is never opened), without tempfile: it imports shutil, bz2 and lzma, 0.8 MB
-    resident in every runtime process (docs/BENCHMARKS.md, "Memory per process")."""
+    there already or a symlink is never opened), without tempfile: it imports shutil, bz2 and lzma, resident
+    in every runtime process (docs/BENCHMARKS.md, "Memory per process")."""
     flags = os.O_RDWR | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
     for _ in range(100):
         name = os.path.join(directory, f"{prefix}{secrets.token_hex(8)}{suffix}")

@@ -383,7 +383,7 @@ SCHEMAS: dict[str, type[_Envelope]] = {"nb": NeighbourMsg, "act": ActMsg, "obs":
 
 # ----------------------------------------------------------------------------- the fast path of decode
 # The messages of a run's schedule, checked by the very rules of the schemas above but without pydantic's machinery
-# (a pydantic validation of a small message costs ~15 us, two thirds of its decode). Each `_fast_*` accepts a subset
+# (most of a small message's decode; docs/BENCHMARKS.md, "Codec cost per message"). Each `_fast_*` accepts a subset
 # of what its schema accepts: exactly the field set, exact types (strict), every range and body rule of the
 # validators; it returns the model the schema would give, or None for anything else (a relay body, a missing `lag`,
 # anything invalid), which then goes through the schema and gets its rejection reason there. tests/test_zenoh_wire.py
@@ -475,9 +475,8 @@ _FAST = {"nb": _fast_nb, "act": _fast_act, "obs": _fast_obs}
 # layout of a sender's consensus messages (run, sender, receiver, phase and body shape fixed) takes t, rnd, lag, ts,
 # the array and sz at their offsets in one struct call, compares the constant bytes between them, and checks the
 # rules on the values (the same rules as _fast_nb). Anything else (another layout, a relay round, a value outside a
-# rule) goes the general way: msgpack, then _fast_nb or the schema, which gives the rejection reason. Measured hot,
-# one consensus message of the default setting (150 bytes before `ts`): 6.0 us against 11.9 us on the general path
-# (benchmarks/bench_codec.py).
+# rule) goes the general way: msgpack, then _fast_nb or the schema, which gives the rejection reason. The cost of
+# both paths: docs/BENCHMARKS.md, "Codec cost per message".
 
 
 @dataclass(frozen=True)

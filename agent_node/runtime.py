@@ -36,8 +36,8 @@ class ProcessFailure(RuntimeError):
         self.code = code
 
 
-# One Zenoh worker thread, shared by its tx/rx/accept/net runtimes, instead of two per runtime: 11 processes share
-# 2 cores here, and fewer threads cut CPU and context switches (about 10-15 % faster iterations at N = 10).
+# One Zenoh worker thread, shared by its tx/rx/accept/net runtimes, instead of two per runtime: a run's N + 1
+# processes often share a few cores, and fewer threads cut CPU and context switches.
 COMPACT_ZENOH_RUNTIME = ("(app: (worker_threads: 1), tx: (handover: app), rx: (handover: app), "
                          "acc: (handover: app), net: (handover: app))")
 
@@ -208,7 +208,8 @@ def run_profiled(name: str, fn: Callable[[], None]) -> None:
 
 def percentile_sorted(s: np.ndarray, q: float) -> float:
     """np.percentile(s, q) of a sorted float array (method "linear", numpy's interpolation to the bit), without
-    np.percentile itself: that imports numpy.ma, 1 MB resident in every runtime process."""
+    np.percentile itself: that imports numpy.ma into every runtime process (docs/BENCHMARKS.md, "Memory per
+    process")."""
     v = (len(s) - 1) * (q / 100)
     lo = int(v)
     a, b = s[lo], s[min(lo + 1, len(s) - 1)]

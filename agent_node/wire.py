@@ -84,8 +84,8 @@ def _ext_hook(code, data):
 def _prepare(obj):
     """Replace numpy arrays and scalars by what _default would give, before packing.
 
-    msgpack calls `default` for a numpy array only after slow probing (~15 us per array); converting
-    the tree first gives the same bytes about 4x faster.
+    msgpack calls `default` for a numpy array only after slow probing; converting the tree first gives
+    the same bytes faster (docs/BENCHMARKS.md, "Codec cost per message").
     """
     t = type(obj)
     if t in _PLAIN:

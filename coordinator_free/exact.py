@@ -207,7 +207,7 @@ class JointMDP:
         assert np.all(self.cols >= 0)
         self.nnz = self.rows.size
         # Envs whose local moves are monotone (the path network: acyclic up to self loops) give an upper
-        # triangular kernel in BFS order; then the LU needs no fill-reducing permutation (10x faster).
+        # triangular kernel in BFS order; then the LU needs no fill-reducing permutation.
         self.upper_triangular = bool(np.all(self.rows <= self.cols))
         # (S, n) selection matrix per agent: sums over joint states that share agent i's local state.
         ones = np.ones(n)

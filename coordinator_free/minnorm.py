@@ -102,7 +102,7 @@ def frank_wolfe_weights(gram: np.ndarray, n_steps: int) -> np.ndarray:
 # Entries of y within FW_TIE_RTOL * max|y| of the minimum count as tied. Exact ties are common (at lambda = e_u,
 # G_uu and G_mu can coincide), and every agent holds its own consensus estimate of y: with a plain argmin,
 # rounding-level differences between the estimates split the agents between vertices, and through (17) with
-# eta_lambda,t = 1/(t+1)^2 an early split never decays (measured: docs/BENCHMARKS.md, "Faults").
+# eta_lambda,t = 1/(t+1)^2 an early split never decays (measured: docs/BENCHMARKS.md, "Faults in-process").
 FW_TIE_RTOL = 1e-6
 
 

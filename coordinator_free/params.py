@@ -54,7 +54,8 @@ class AlgorithmParams:
     max_s KL(pi_{theta_i}(.|s) || pi_{theta_i + c eta_theta g_{i,t}}(.|s)) <= max_policy_kl (a local rule on the
     agent's own policy; the direction of each agent's block is kept). "off": the plain update (18) as
     printed. Without it one noisy early step (B = 10 episodes, the estimate's error larger than the gradient)
-    moves logits by ~5 and saturates a softmax in a poor stationary point (docs/BENCHMARKS.md, c).
+    moves logits by ~5 and saturates a softmax in a poor stationary point (docs/BENCHMARKS.md, "Small N against
+    the exact optimum").
     The distributed algorithm only: the centralized baseline keeps its plain update."""
     eta_lambda: Literal["inverse_square"] | float = "inverse_square"
     """eta_lambda,t of update (17): "inverse_square" = 1/(t+1)^2 as in Theorem 2, or a constant in (0, 1]."""

@@ -71,7 +71,8 @@ class ProcessGroup:
         env[PARENT_ENV] = str(os.getpid())
         env["PYTHONUNBUFFERED"] = "1"
         # At most two glibc malloc arenas instead of one per thread that allocates (the Zenoh runtime's, the timer):
-        # 0.5 MB less resident per agent process (benchmarks/bench_memory.py), unless the caller chose otherwise.
+        # less resident memory per agent process (docs/BENCHMARKS.md, "Memory per process"), unless the caller
+        # chose otherwise.
         env.setdefault("MALLOC_ARENA_MAX", "2")
         c.log_path.parent.mkdir(parents=True, exist_ok=True)
         log = open(c.log_path, "ab" if append else "wb")

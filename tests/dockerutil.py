@@ -48,9 +48,9 @@ def train_in_image(image: str, root: Path, args: list[str], timeout: float = 600
     under it as they are on the host): the reference a containerized run is compared with, bit for bit.
 
     It runs in the image, not on the host, because the two need not compute the same bits: OpenBLAS picks its
-    kernels by CPU unless OPENBLAS_CORETYPE says which, and a host may set it (this one: Haswell) where the
-    image does not. On a CPU with AVX-512 the two then part by 1 ulp after a few iterations (2026-12-21:
-    `momarl train` of the N = 4 test setting, equal through T = 2, apart at T = 5, 4e-4 by T = 50)."""
+    kernels by CPU unless OPENBLAS_CORETYPE says which, and a host may set it (e.g. to Haswell) where the
+    image does not. On a CPU with AVX-512 the two can then part by 1 ulp after a few iterations (`momarl train`
+    of the N = 4 test setting: equal through T = 2, apart at T = 5, 4e-4 by T = 50)."""
     root = Path(root).resolve()
     run_cmd(["docker", "run", "--rm", "--user", f"{os.getuid()}:{os.getgid()}", "-v", f"{root}:{root}", "-w",
              str(root), image, "train", "--no-progress", *args], timeout)

@@ -620,7 +620,7 @@ def test_network_disconnect_and_connect_mid_run(image, tmp_path):
     """`docker network disconnect` agent 1 from its edge network with agent 2 for 6 s (less than Zenoh's 10 s
     lease, so the session survives) and connect it again: meanwhile their rounds end at the 1 s neighbour
     deadline with stale values; afterwards the link carries messages again and the run completes."""
-    iterations = 100  # the cut lasts 6 s of wall time whatever the speed: the link was back at t = 7 (2026-12-21)
+    iterations = 100  # the cut lasts 6 s of wall time whatever the speed, a few iterations: 100 leave a margin
     with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--neighbour-timeout", "1"],
                         {**SMALL, "iterations": iterations}, {"n_agents": 4}) as p:
         p.start_up()
@@ -655,7 +655,7 @@ def test_docker_kill_and_start_an_agent_mid_run(image, tmp_path):
 
     The processes are brought up with `up -d` and finalize run afterwards with `run --no-deps`: compose v1's
     service_completed_successfully gate would see the killed container's exit code 137 and fail the `up`."""
-    iterations = 160  # ~0.15 s each; the restarted agent needs seconds to rejoin (killed at t = 7-8, back at 36-69)
+    iterations = 160  # short ones; the restarted agent needs seconds, i.e. tens of iterations, to rejoin
     with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--env-step-timeout", "5", "--startup-timeout", "30"],
                         {**SMALL, "consensus_rounds": 20, "k_lambda": 5, "iterations": iterations},
                         {"n_agents": 4}) as p:

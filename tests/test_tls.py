@@ -202,7 +202,7 @@ def test_tls_run_refuses_intruders_and_equals_train(tmp_path):
     stolen = res["agent-2 cert, stolen agent-1 password"]
     assert stolen["peers"] == 1 and stolen["seen"] == {} and stolen["liveliness"] == [], stolen
     # agent 2's certificate at the env server: at most agent 2's own observations (it holds 2's identity; whether
-    # they reach it depends on timing: seen in one run of 2026-12-21, not in the next), never agent 0's, and its
+    # they reach it depends on timing: seen in some runs, not in others), never agent 0's, and its
     # actions for agent 0 are dropped (the env server rejected nothing, below); the link itself is up
     as2 = res["agent-2 at the env server as agent 0"]
     assert as2["peers"] == 1 and set(as2["seen"]) <= {f"momarl/{r}/env/2/obs"}, as2

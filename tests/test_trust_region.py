@@ -90,13 +90,14 @@ def test_trust_region_prevents_the_n3_collapse_of_seed_2():
     The plain run is stopped at t = 50 of the default T = 300 run, where its outcome is settled (exact evaluation
     every 25 iterations: below the start from t = 25 to t = 300, at -1.49 of the gap at t = 50 and 300). The
     trust region's run is checked at the end, t = 300: its path there depends on the machine at rounding level
-    (numpy's SIMD dispatch). On an AMD EPYC without AVX-512 it was at 0.998 of the gap at t = 150 and 1.000 from
-    t = 175 on; on one with AVX-512 (2026-12-21) at 0.996 (t = 150), 0.917 (175, stationarity 4.5e-3), 0.663
-    (225), then 0.998, 1.000 and 1.0005 at t = 250, 275, 300 (stationarity 9e-8 at the end).
+    (numpy's SIMD dispatch): on one CPU it is at 0.998 of the gap at t = 150 and 1.000 from t = 175 on, on one
+    with AVX-512 at 0.996 (t = 150), 0.917 (175, stationarity 4.5e-3), 0.663 (225), then 0.998, 1.000 and 1.0005
+    at t = 250, 275, 300 (stationarity 9e-8 at the end).
 
     With update (17) on each agent's own lambda (lambda_consensus = False), the setting this seed was found in:
     the runs are chaotic after t ~ 40 (a rounding-level change of lambda, which is all lambda_consensus makes on
-    a 3-ring, gives another run; docs/BENCHMARKS.md, c), so a seed-level test pins the setting."""
+    a 3-ring, gives another run; docs/BENCHMARKS.md, "lambda_consensus at N = 3"), so a seed-level test pins the
+    setting."""
     env = PathNetworkEnv(n_agents=3, graph=ring(3))
     mdp = JointMDP(env)
     finals = {}

@@ -298,9 +298,9 @@ def test_launched_n10_with_drops_and_delays_completes(tmp_path):
 def test_adaptive_rounds_learn_a_fixed_delay_above_the_first_deadline_and_miss_nothing(tmp_path):
     """A fixed 100 ms delay on every agent-agent message, adaptive rounds. A link's first deadline is RFC 6298's
     initial RTO (1 s), above the delay, so the first messages make their rounds and the deadlines learn the delay.
-    With a first deadline of 50 ms both ends of every link waited alike for the first messages, the samples less
-    the senders' lag taught deadlines far below the delay, which a 2x back-off cannot leave: values went missing in
-    every round (this test failed both times it was run with that first deadline)."""
+    With a first deadline of 50 ms both ends of every link would wait alike for the first messages, the samples
+    less the senders' lag would teach deadlines far below the delay, which a 2x back-off cannot leave: values
+    would go missing in every round, and this test fails."""
     params = {**SMALL_2EP, "iterations": 1, "k_lambda": 3, "consensus_rounds": 20}
     args, run_dir = _args(tmp_path, "d100", 4, params, {"links": {"delay_ms": 100}}, "--round-schedule", "adaptive")
     with LaunchedRun(args, run_dir) as run:
