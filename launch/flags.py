@@ -204,7 +204,8 @@ def add_train_flags(p: argparse.ArgumentParser) -> None:
         group = groups[f.path[0] if len(f.path) > 1 else ""]
         group.add_argument(*f.names, dest=f.dest, default=None, **f.kwargs)
     groups["faults"].add_argument("--fault-schedule", type=Path,
-                                  help="TOML file with [links], [per_link], [[partitions]], [[crashes]] (see README)")
+                                  help="TOML file with [links], [per_link], [[partitions]], [[crashes]] "
+                                       "(docs/USAGE.md, Faults)")
     p.add_argument("--eval-episodes", type=int, default=500, help="Monte Carlo episodes for summary.json")
 
 

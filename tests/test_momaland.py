@@ -118,7 +118,7 @@ def test_bad_actions_and_arguments():
 
 def test_momaland_api_test():
     """MOMAland's own AEC api_test on mo_parallel_to_aec(env); skipped unless momaland is installed (its 0.2.0
-    release pulls wandb, pygame and Box2D, so it is not in the test extra; see README, Logging)."""
+    release pulls wandb, pygame and Box2D, so it is not in the test extra; docs/USAGE.md, "MOMAland / PettingZoo")."""
     pytest.importorskip("momaland")
     from momaland.test.api_test import api_test
     from momaland.utils.conversions import mo_parallel_to_aec
