@@ -45,6 +45,7 @@ from .runtime import (
     EXIT_ENV,
     EXIT_ERROR,
     EXIT_STARTUP,
+    MISSING_REASONS,
     Counters,
     ProcessFailure,
     RoundBuffer,
@@ -170,6 +171,12 @@ class RoundScheduler:
         self.newest_from: dict[int, tuple] = {}  # src -> the latest position of a valid message from it
         self.late: dict[int, tuple[tuple, tuple, dict]] = {}  # src -> (absorb group, pos, body) of its newest late one
         self.used: dict[int, tuple] = {}  # src -> the position of its newest message handed to the state machine
+        self.crash_s = deadlines.neighbour_round_timeout_s
+        # adaptive: neighbours whose message was not there at the crash bound on a link the fault model cannot drop
+        # (stopped, hung, a broken link): RTO deadlines for them until a message of theirs comes again
+        self.suspect: set[int] = set()
+        self._droppy_at: tuple = (None, -1)  # (fault model, t) of self._droppy
+        self._droppy: frozenset[int] = frozenset()  # neighbours whose link towards this agent may drop at that t
         self.waits: list[float] = []
         self.slot_base: float | None = None
         self.k = 0  # rounds so far in this iteration
@@ -186,6 +193,7 @@ class RoundScheduler:
         self.nb_buf = RoundBuffer(MAX_FUTURE_NB, passed=passed)
         self.arrived, self.newest_from, self.late, self.used = {}, {}, {}, {}
         self.lag, self.slot_base, self.k = 0.0, None, 0
+        self.suspect = set()
 
     def _group(self, t: int, phase: str, rnd: int) -> tuple | None:
         g = self.schedule.absorb_group(phase, rnd)
@@ -220,6 +228,8 @@ class RoundScheduler:
         """A valid message of neighbour src for round pos = (t, phase position, round)."""
         if pos > self.newest_from.get(src, ()):
             self.newest_from[src] = pos
+        if self.suspect:
+            self.suspect.discard(src)  # it sends again: wait for its messages again
         refused = self.nb_buf.offer(pos, src, body)
         if refused is None:
             now = self.now()
@@ -240,6 +250,27 @@ class RoundScheduler:
 
     def begin_iteration(self) -> None:
         self.slot_base, self.k = None, 0
+
+    def droppy(self, t: int) -> frozenset[int]:
+        """The neighbours j whose link j -> this agent the fault model may drop in iteration t (FaultModel.can_drop:
+        a pure function of the fault configuration, which changes only at iteration boundaries): adaptive rounds
+        wait for the others' messages up to the crash bound, and use RTO deadlines for these."""
+        fm = self.fault_model()
+        if self._droppy_at[0] is not fm or self._droppy_at[1] != t:
+            self._droppy_at = (fm, t)
+            self._droppy = frozenset() if fm is None else frozenset(
+                j for j in self.neighbours if fm.can_drop(j, self.i, t))
+        return self._droppy
+
+    def _why_missing(self, j: int, t: int, phase: str, rnd: int) -> str:
+        """Why neighbour j's message of this round is missing: "gone" (it does not take part), "drop" (the fault
+        model lost it: the sender computes the same pure function), else "late" (not there by the deadline)."""
+        if not self.peers.takes_part(j, t):
+            return "gone"
+        fm = self.fault_model()
+        if fm is not None and fm.dropped(j, self.i, t, phase, rnd):
+            return "drop"
+        return "late"
 
     def lockstep_deadline(self, start: float) -> float:
         fm = self.fault_model()
@@ -285,7 +316,9 @@ class RoundScheduler:
             # wait for every live neighbour whose message of pos is neither here nor known lost (a later one came),
             # until the latest of their deadlines; who takes part and a restart change only with the liveliness
             # (Peers.version)
+            # (a link the fault model cannot drop waits up to the crash bound: its message is late, not lost)
             timers, pump, restart_due, peers = self.timers, self.receiver.pump, self.restart_due, self.peers
+            droppy, suspect, crash_s = self.droppy(t), self.suspect, self.crash_s
             seen, live = -1, nbs
             while True:
                 if peers.version != seen:
@@ -297,7 +330,7 @@ class RoundScheduler:
                 rto = -1.0
                 for j in live:
                     if j not in slot and not newest.get(j, ()) > pos:
-                        r = timers[j].rto
+                        r = timers[j].rto if j in droppy or j in suspect else crash_s
                         if r > rto:
                             rto = r
                 if rto < 0.0 or not pump(start + rto):
@@ -333,9 +366,18 @@ class RoundScheduler:
                 timer = timers[j]
                 timer.sample(st[0] - start - st[1])
                 timer.one_way(st[2])
+            droppy = self.droppy(t)
             for j in absent:
                 if j not in stamps and takes_part(j, t) and not newest.get(j, ()) > pos:
-                    timers[j].miss()  # silence, not a loss proven by a later message: back off
+                    if j in droppy or j in self.suspect:
+                        timers[j].miss()  # silence, not a loss proven by a later message: back off
+                    else:  # silent up to the crash bound on a link without injected loss: stopped, hung, cut off
+                        self.suspect.add(j)
+                        self.counters.add("suspected")
+                        if self.counters.c["suspected"] <= 3:
+                            self.receiver.log.warning(
+                                "agent %d's message of iteration %d %s round %d not there after %.1f s: RTO deadlines "
+                                "for it until it sends again", j, t, req.phase, req.rnd, self.crash_s)
         used, out = self.used, {}
         for j in nbs:
             if j in slot:
@@ -355,6 +397,8 @@ class RoundScheduler:
         if absent:
             self.counters.add("round_deadline_misses")
             self.counters.add("missing_messages", len(absent))
+            for j in absent:
+                self.counters.add("missing_" + self._why_missing(j, t, req.phase, req.rnd))
         if len(arrived) > MAX_FUTURE_NB:  # arrival stamps of rounds that were skipped (a rejoin)
             self.arrived = {k: v for k, v in arrived.items() if k[0] > pos}
         return out
@@ -625,6 +669,7 @@ class AgentHost:
             "stale": d.get("stale", 0), "duplicate": d.get("duplicate", 0), "overflow": d.get("overflow", 0),
             "round_deadline_misses": d.get("round_deadline_misses", 0),
             "missing_messages": d.get("missing_messages", 0), "inbound_dropped": d.get("inbound_dropped", 0),
+            "missing_by_reason": {k: d.get("missing_" + k, 0) for k in MISSING_REASONS},
             "env_rtt_s": percentiles(self.env.rtts), "round_wait_s": percentiles(self.rounds.waits),
         })
         self.env.rtts, self.rounds.waits = [], []

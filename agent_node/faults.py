@@ -191,22 +191,38 @@ class FaultModel:
         return any(p.start <= t < p.end and e in cut for p, cut in zip(self.config.partitions, self._cuts,
                                                                        strict=True))
 
+    def can_drop(self, src: int, dst: int, t: int) -> bool:
+        """Whether this model may lose a message of link src -> dst in iteration t (partitioned, or a drop
+        probability above 0). A pure function of the configuration: every agent answers alike."""
+        return self.link_faults(src, dst).drop > 0 or self.partitioned(src, dst, t)
+
+    def dropped(self, src: int, dst: int, t: int, phase: str, rnd: int) -> bool:
+        """Whether `fate` loses this message (dropped or partitioned), without counting it in the tally: what a
+        receiver computes to tell an injected loss from a late message."""
+        return not self._fate(src, dst, t, phase, rnd, None)
+
     def fate(self, src: int, dst: int, t: int, phase: str, rnd: int) -> tuple[float, ...]:
         """Delays (seconds) of the copies of this message that are delivered; () = lost."""
+        return self._fate(src, dst, t, phase, rnd, self.tally)
+
+    def _fate(self, src: int, dst: int, t: int, phase: str, rnd: int, tally: FaultTally | None) -> tuple[float, ...]:
         link = (src, dst)
         if self.partitioned(src, dst, t):
-            self.tally.add("partitioned", link)
+            if tally is not None:
+                tally.add("partitioned", link)
             return ()
         lf = self.link_faults(src, dst)
         if not lf.active:
             return (0.0,)
         u_drop, u_jit, u_dup, u_jit2 = _uniforms((self.config.seed, src, dst, t, PHASE_CODE[phase], rnd))
         if u_drop < lf.drop:
-            self.tally.add("dropped", link)
+            if tally is not None:
+                tally.add("dropped", link)
             return ()
         delays = [(lf.delay_ms + lf.jitter_ms * u_jit) / 1000.0]
         if u_dup < lf.duplicate:
-            self.tally.add("duplicated", link)
+            if tally is not None:
+                tally.add("duplicated", link)
             delays.append((lf.delay_ms + lf.jitter_ms * u_jit2) / 1000.0)
         return tuple(delays)
 

@@ -133,6 +133,11 @@ class RoundBuffer:
                 self.size -= 1
 
 
+# Why a neighbour's message was missing when its round closed (agent_host.RoundScheduler._why_missing): an injected
+# drop or partition, late (not there by the deadline: delayed, a stopped or hung sender, a broken link), or its
+# sender gone (its liveliness token, or it takes part only from a later iteration)
+MISSING_REASONS = ("drop", "late", "gone")
+
 class Counters:
     """Monotone counters; `delta()` gives what changed since the last call."""
 

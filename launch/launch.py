@@ -33,6 +33,7 @@ import numpy as np
 from agent_node.config import RunConfig, UserError
 from agent_node.netconfig import INSECURE_WARNING, Deadlines, default_network, read_run_config, write_run_config
 from agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_write_json
+from agent_node.runtime import MISSING_REASONS
 from env_server.factory import build_env, env_spec_of
 
 from .dashboard import DashboardConfig, DashboardError, DashboardServer, start_in_thread
@@ -138,6 +139,7 @@ def merge_iteration(env: dict, reports: list[dict]) -> tuple[IterationRecord, di
         "duplicate": sum(r["duplicate"] for r in reports) + env["duplicate"],
         "round_deadline_misses": sum(r["round_deadline_misses"] for r in reports),
         "missing_messages": sum(r["missing_messages"] for r in reports),
+        "missing_by_reason": _sum_dicts([r.get("missing_by_reason", {}) for r in reports]),
         "missing_actions": env["missing_actions"],
         "inbound_dropped": sum(r.get("inbound_dropped", 0) for r in reports) + env.get("inbound_dropped", 0),
         "agent_missing": _sum_dicts([r["missing"] for r in reports]),
@@ -351,6 +353,8 @@ def network_totals(run_dir: Path, n: int) -> dict:
         "rejected_by_reason": _sum_dicts([a["rejected"] for a in agents] + [env["rejected"]]),
         "stale": sum(a["counters"].get("stale", 0) for a in agents) + env["counters"].get("stale", 0),
         "round_deadline_misses": sum(a["counters"].get("round_deadline_misses", 0) for a in agents),
+        "missing_messages": sum(a["counters"].get("missing_messages", 0) for a in agents),
+        "missing_by_reason": {k: sum(a["counters"].get("missing_" + k, 0) for a in agents) for k in MISSING_REASONS},
         "missing_actions": env["counters"].get("missing_actions", 0),
         "inbound_dropped": sum(a["counters"].get("inbound_dropped", 0) for a in agents)
         + env["counters"].get("inbound_dropped", 0),

@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 from test_agent_host import Part
 
+from agent_node import protocol as P
 from agent_node.adaptive import RetransmitTimer
+from agent_node.links import LivelinessChange
 from agent_node.netconfig import Deadlines
 from coordinator_free.agent import NeighbourRequest
 from coordinator_free.consensus import RatioConsensus
@@ -82,8 +84,12 @@ def test_a_late_message_moves_the_deadline_only_if_its_one_way_delay_grew():
     assert t2.shifts == 1 and t2.rto == pytest.approx(ref.rto) and t2.rto > rto + 0.040
 
 
-def _adaptive_part(**dl):
-    return Part(dl=Deadlines(round_schedule="adaptive", adaptive_min_ms=1.0, adaptive_initial_ms=50.0, **dl),
+LOSSY = {"links": {"drop": 0.3}}  # RTO deadlines apply to links the fault model can drop (the tests deliver by hand)
+
+
+def _adaptive_part(faults=LOSSY, **dl):
+    return Part(faults=faults, dl=Deadlines(round_schedule="adaptive", adaptive_min_ms=1.0, adaptive_initial_ms=50.0,
+                                            **dl),
                 params={"k_lambda": 10, "consensus_rounds": 40})
 
 
@@ -247,3 +253,51 @@ def test_ratio_consensus_with_late_deliveries_reaches_the_exact_average(seed):
         assert np.allclose(mass_y, x0.sum(axis=0), atol=1e-9) and mass_z == pytest.approx(8.0)
     est = np.stack([a.estimate() for a in agents])
     assert np.abs(est - x0.mean(axis=0)).max() < 1e-6
+
+
+def test_a_link_the_fault_model_cannot_drop_waits_up_to_the_crash_bound_then_rto_until_it_sends_again():
+    """Fault-free, a message that has not come is late, not lost: the round waits for it (as lockstep does), at most
+    neighbour_round_timeout_s (the crash bound). A neighbour silent that long (stopped, hung, cut off) gets RTO
+    deadlines, so it costs the crash bound once, until a message of its comes again."""
+    p = _adaptive_part(faults=None, neighbour_round_timeout_s=5.0)
+    for rnd in range(10):
+        _round(p, rnd, {0: 0.003, 2: 0.003})
+    assert p.rounds.timers[0].rto < 0.05
+    got, waited = _round(p, 10, {0: None, 2: 0.003})  # silent: the crash bound, then RTO deadlines
+    assert set(got) == {2} and waited == pytest.approx(5.0) and p.rounds.suspect == {0}
+    rto = p.rounds.timers[0].rto
+    got, waited = _round(p, 11, {0: None, 2: 0.003})
+    assert set(got) == {2} and waited == pytest.approx(rto) and rto < 0.05
+    got, waited = _round(p, 12, {0: 0.004, 2: 0.003})  # it sends again: waited for again
+    assert set(got) == {0, 2} and not p.rounds.suspect
+    got, waited = _round(p, 13, {0: 3.0, 2: 0.003})  # far beyond its RTO: still waited for
+    assert set(got) == {0, 2} and waited == pytest.approx(3.0)
+    assert p.counters.c["missing_messages"] == 2 == p.counters.c["missing_late"]
+    assert p.counters.c["suspected"] == 1
+
+
+def test_rto_deadlines_only_on_the_links_and_iterations_the_fault_model_can_drop():
+    """can_drop is per directed link and per iteration (per-link drops, scheduled partitions), the same pure
+    function of the fault configuration in every agent; a missing message is counted by why it is missing."""
+    faults = {"per_link": {"0->1": {"drop": 0.3}, "1->2": {"drop": 0.5}}, "links": {"delay_ms": 1.0},
+              "partitions": [{"start": 2, "end": 3, "links": [[1, 2]]}]}
+    p = _adaptive_part(faults=faults, neighbour_round_timeout_s=5.0)
+    assert p.rounds.droppy(1) == {0} and p.rounds.droppy(2) == {0, 2} and p.rounds.droppy(3) == {0}
+    for rnd in range(5):
+        _round(p, rnd, {0: 0.003, 2: 0.003})
+    got, waited = _round(p, 5, {0: None, 2: 1.0})  # 0 -> 1 may drop: its RTO; 2 -> 1 cannot: waited for
+    assert set(got) == {2} and waited == pytest.approx(1.0)
+    got, waited = _round(p, 6, {0: 0.003, 2: None})
+    assert set(got) == {0} and waited == pytest.approx(5.0)  # the crash bound: 2 is late, not dropped
+    fm = p.rounds.fault_model()
+    drops = [r for r in range(7, 200) if fm.dropped(0, 1, 1, "alg2", r)]
+    assert drops and fm.take_tally().total("dropped") == 0  # the receiver's question is not a send: no tally
+    r = drops[0]
+    _round(p, r, {0: None, 2: 0.003})
+    by = p.rounds.counters.c
+    d5 = int(fm.dropped(0, 1, 1, "alg2", 5))  # round 5's missing message of 0: dropped by the model, or late
+    assert (by["missing_drop"], by["missing_late"], by["missing_gone"]) == (1 + d5, 2 - d5, 0)
+    p.peers.update(LivelinessChange(P.live_key("r", "alive", 2), False))  # 2 leaves: not waited for, "gone"
+    got, waited = _round(p, r + 1, {0: 0.003})
+    assert set(got) == {0} and waited == pytest.approx(0.003)
+    assert (by["missing_drop"], by["missing_late"], by["missing_gone"]) == (1 + d5, 2 - d5, 1)

@@ -25,7 +25,7 @@ def write_toml(path, env: dict, params: dict) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-def run_both(tmp_path, env: dict, params: dict, seed: int = 3, extra: list[str] = ()):
+def run_both(tmp_path, env: dict, params: dict, seed: int = 3, extra: list[str] = (), launcher_default: bool = False):
     toml = tmp_path / "cfg.toml"
     write_toml(toml, env, params)
     out = tmp_path / "runs"
@@ -33,7 +33,7 @@ def run_both(tmp_path, env: dict, params: dict, seed: int = 3, extra: list[str] 
     train(cfg, eval_episodes=5, log=lambda *a: None)
     args = ["--config", str(toml), "--seed", str(seed), "--out", str(out), "--run-name", "zenoh", "--no-progress",
             "--eval-episodes", "5", "--startup-timeout", "60", *extra]
-    with LaunchedRun(args, out / "zenoh") as run:
+    with LaunchedRun(args, out / "zenoh", launcher_default=launcher_default) as run:
         rc = run.wait(timeout=120)
         assert rc == 0, run.output()
         pids = run.pids()
@@ -91,8 +91,31 @@ def test_launch_equals_train_line_kappa2_gram(tmp_path):
     assert_same_run(a, b, 3)
 
 
+def assert_bit_identical(a, b):
+    """Fault-free, the default round schedule loses nothing: every value of every round is train's, so theta and
+    every metric but timing are equal bit for bit, and no message was missing for any reason."""
+    pa, pb = np.load(a / "policy.npz"), np.load(b / "policy.npz")
+    for k in pa.files:
+        if k != "config_json":  # names the run
+            assert np.array_equal(pa[k], pb[k]), k
+    ma = [json.loads(x) for x in (a / "metrics.jsonl").read_text().splitlines()]
+    mb = [json.loads(x) for x in (b / "metrics.jsonl").read_text().splitlines()]
+    for ra, rb in zip(ma, mb, strict=True):
+        assert {k: v for k, v in ra.items() if k not in ("wall_time", "bytes_per_agent")} == \
+            {k: v for k, v in rb.items() if k not in ("wall_time", "bytes_per_agent")}
+        assert rb["values_missing"] == 0 == rb["messages_lost"]
+    for line in (b / "net_metrics.jsonl").read_text().splitlines():
+        net = json.loads(line)
+        assert net["missing_messages"] == 0 and net["missing_by_reason"] == {"drop": 0, "late": 0, "gone": 0}
+    sb = json.loads((b / "summary.json").read_text())
+    assert sb["network"]["missing_by_reason"] == {"drop": 0, "late": 0, "gone": 0}
+
+
 def test_launch_equals_train_default_n10(tmp_path):
-    a, b = run_both(tmp_path, {}, {**SMALL, "iterations": 2})
-    assert_same_run(a, b, 2)
+    """The default (adaptive) round schedule without faults == train bit for bit."""
+    a, b = run_both(tmp_path, {}, {**SMALL, "iterations": 3}, launcher_default=True)
+    assert_same_run(a, b, 3)
+    assert_bit_identical(a, b)
     cfg = json.loads((b / "config.json").read_text())
     assert cfg["env"]["n_agents"] == 10 and cfg["env"]["graph"] == "ring"
+    assert json.loads((b / "run_config.json").read_text())["network"]["deadlines"]["round_schedule"] == "adaptive"

@@ -60,11 +60,13 @@ def wait_for(pred, timeout: float, what: str, poll: float = 0.02, check=None):
 class LaunchedRun:
     """`momarl launch ARGS` in its own process group; ended (with every pid it started) on exit."""
 
-    def __init__(self, args: list[str], run_dir: Path, log_path: Path | None = None, cwd: Path | None = None):
-        """cwd: where to run it (a git worktree's root: its packages are then the ones imported)."""
+    def __init__(self, args: list[str], run_dir: Path, log_path: Path | None = None, cwd: Path | None = None,
+                 launcher_default: bool = False):
+        """cwd: where to run it (a git worktree's root: its packages are then the ones imported); launcher_default:
+        the launcher's own round schedule (else lockstep unless args name one)."""
         # Tests compare launched runs with `momarl train` bit for bit, which the lockstep round schedule
-        # guarantees; a test of the adaptive schedule says so with --round-schedule adaptive.
-        self.args = (list(args) if "--round-schedule" in args or "--resume" in args  # a resumed run keeps its own
+        # guarantees also under faults; a test of the adaptive schedule says so with --round-schedule adaptive.
+        self.args = (list(args) if "--round-schedule" in args or "--resume" in args or launcher_default
                      else [*args, "--round-schedule", "lockstep"])
         self.run_dir = Path(run_dir)
         self.log_path = Path(log_path) if log_path else self.run_dir.parent / (self.run_dir.name + ".launcher.log")
