@@ -229,6 +229,9 @@ def main() -> int:
     ap.add_argument("--full-first-seed", type=int, default=0, metavar="K", help="part 2's seeds: K .. K + SEEDS - 1")
     ap.add_argument("--T", type=int, default=4, help="iterations per part-1 run (default 4)")
     ap.add_argument("--before", metavar="REF", help="part 1 also with the code of commit REF, side by side")
+    ap.add_argument("--cases", metavar="LIST",
+                    help="part 1 only for these cases, SCHEDULE:DROP:DELAY_MS comma-separated "
+                         "(e.g. adaptive:0:0,lockstep:0:0,adaptive:0.3:0); default: the whole table")
     ap.add_argument("--render-only", type=Path, metavar="JSON")
     ap.add_argument("--part1-from", type=Path, metavar="JSON",
                     help="take part 1 from an earlier results file (measured then) and run part 2 only")
@@ -255,6 +258,12 @@ def main() -> int:
         if quick:
             cases = [("adaptive", 0.0, 0, 0, 0), ("lockstep", 0.0, 0, 0, 0), ("adaptive", 0.3, 0, 0, 0),
                      ("adaptive", 0.0, 0, 20, 0), ("adaptive", 0.0, 0, 0, 10)]
+        if args.cases:
+            try:
+                cases = [(sc, float(dr), float(dl), 0, 0)
+                         for sc, dr, dl in (c.split(":") for c in args.cases.split(","))]
+            except ValueError:
+                raise SystemExit(f"bench_rounds: --cases {args.cases!r}: expected SCHEDULE:DROP:DELAY_MS,...") from None
         part1 = []
         if args.part1_from:
             earlier = json.loads(args.part1_from.read_text())
