@@ -40,6 +40,7 @@ from urllib.parse import parse_qs, urlparse
 import numpy as np
 
 from agent_node.rundir import RunDir
+from agent_node.runtime import MISSING_REASONS
 from coordinator_free.graph import build_graph, parse_edge_list
 
 DEFAULT_PORT = 8765
@@ -229,6 +230,20 @@ def _spring(n: int, edges, steps: int = 200) -> list[tuple[float, float]]:
     return [(float(x), float(y)) for x, y in pos]
 
 
+def _missing_by(v) -> dict | None:
+    if not isinstance(v, dict):
+        return None
+    return {k: int(v.get(k, 0) or 0) for k in MISSING_REASONS}
+
+
+def _sum_by(ds) -> dict:
+    out = dict.fromkeys(MISSING_REASONS, 0)
+    for d in ds:
+        for k in MISSING_REASONS:
+            out[k] += (d or {}).get(k, 0)
+    return out
+
+
 # ============================================================================ one run
 @dataclass
 class _Report:
@@ -240,6 +255,7 @@ class _Report:
     g_sq: float = 0.0
     messages: int = 0
     missing: int = 0
+    missing_by: dict | None = None  # why (MISSING_REASONS -> count); None in reports written without it
 
 
 @dataclass
@@ -381,7 +397,7 @@ class RunReader:
                 else:
                     rep = _Report(False, _nums(r.get("lam")), _nums(r.get("lambda_hat")),
                                   float(r.get("g_sq_norm", 0.0)), int(r.get("messages_sent", 0)),
-                                  int(r.get("missing_messages", 0)))
+                                  int(r.get("missing_messages", 0)), _missing_by(r.get("missing_by_reason")))
                 self.reports[i][t] = rep
                 self._agg.pop(t, None)  # a late report changes that iteration's aggregate
             changed |= bool(recs) or reset
@@ -460,7 +476,8 @@ class RunReader:
             last = reps.get(last_t)
             rec = {"id": i, "degree": self._degree(i), "crashes": n_crash, "restarts": n_restart,
                    "t": max(done_ts, default=0), "sat_out": skipped, "lam": None, "lambda_hat": None,
-                   "missing_messages": sum(r.missing for r in reps.values() if not r.skipped)}
+                   "missing_messages": sum(r.missing for r in reps.values() if not r.skipped),
+                   "missing_by_reason": _sum_by(r.missing_by for r in reps.values() if not r.skipped)}
             if done_ts:
                 lr = reps[max(done_ts)]
                 rec["lam"], rec["lambda_hat"] = lr.lam, lr.lambda_hat
@@ -606,6 +623,20 @@ class RunReader:
                         "loss_share": None if not s else min(1.0, lost / s)})
         return out, lost_per_t
 
+    def _missed_per_t(self) -> list[list[int]]:
+        """[t, drop, late, gone]: the messages the agents' rounds closed without in iteration t, by why (a report
+        without reasons counts its missing messages as late)."""
+        per_t: dict[int, list[int]] = {}
+        for reps in self.reports:
+            for t, r in reps.items():
+                if r.skipped:
+                    continue
+                row = per_t.setdefault(t, [0] * len(MISSING_REASONS))
+                by = r.missing_by if r.missing_by is not None else {"late": r.missing}
+                for n, k in enumerate(MISSING_REASONS):
+                    row[n] += by.get(k, 0)
+        return [[t, *row] for t, row in sorted(per_t.items())]
+
     def status(self) -> str:
         if self.config is None:
             return "empty"
@@ -635,6 +666,7 @@ class RunReader:
         agents = self._agent_states(events, finished)
         series = self._series_train() if self.kind == "train" else self._series_multi(agents, finished)
         links, lost_per_t = self._links(self._tallies())
+        missed = self._missed_per_t() if self.kind != "train" else []
         env = self.config.get("env") or {}
         params = self.config.get("params") or {}
         faults = self.config.get("faults") or {}
@@ -695,6 +727,11 @@ class RunReader:
             "agent_report_ts": report_ts,
             "links": links,
             "lost_per_t": [[t, c] for t, c in sorted(lost_per_t.items())],
+            # messages missing when their rounds closed, by why (agents' reports): [t, drop, late, gone] per
+            # iteration, and the run's totals (None for train runs: the in-process engine misses only injected ones)
+            "missed_per_t": missed,
+            "missed_total": None if self.kind == "train" else
+            {k: sum(row[1 + n] for row in missed) for n, k in enumerate(MISSING_REASONS)},
             "series": series,
             "timeline": timeline,
             "started_epoch": started,

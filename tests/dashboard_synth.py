@@ -99,8 +99,9 @@ class LaunchRun:
         append(self.dir / "env_metrics.jsonl", line)
         return line
 
-    def report(self, i: int, t: int, dropped: dict[int, int] | None = None) -> dict:
-        """Agent i's report of iteration t (and its fault tally: dropped[j] = messages i -> j dropped)."""
+    def report(self, i: int, t: int, dropped: dict[int, int] | None = None, missing_by: dict | None = None) -> dict:
+        """Agent i's report of iteration t (and its fault tally: dropped[j] = messages i -> j dropped); missing_by:
+        its missing messages by reason (default: 3 late)."""
         r = self.rng
         rep = {"t": t, "agent_id": i, "lambda_hat": r.dirichlet(np.ones(M)).tolist(),
                "lam": r.dirichlet(np.ones(M)).tolist(), "g_sq_norm": float(r.random() * 1e-3),
@@ -108,7 +109,10 @@ class LaunchRun:
                "missing": {"alg2": 3}, "agent": i, "wall_time": 1.0, "messages_sent": 804, "bytes_sent": 114096,
                "env_messages_sent": 21, "env_bytes_sent": 1544, "received": 684, "rejected": {},
                "rejected_total": 0, "stale": 0, "duplicate": 0, "overflow": 0, "round_deadline_misses": 2,
-               "missing_messages": 3}
+               "missing_messages": 3, "missing_by_reason": {"drop": 0, "late": 3, "gone": 0}}
+        if missing_by is not None:
+            rep["missing_by_reason"] = {"drop": 0, "late": 0, "gone": 0, **missing_by}
+            rep["missing_messages"] = sum(missing_by.values())
         self.reports.setdefault(t, {})[i] = rep
         if dropped is not None:
             append(self.dir / "agents" / f"faults_{i}.jsonl",

@@ -110,6 +110,33 @@ def test_launch_aggregates_equal_the_launchers_merge(tmp_path):
     assert [a["lam"] for a in s["agents"]] == [run.reports[4][i]["lam"] for i in range(5)]
 
 
+def test_missed_messages_by_reason_per_iteration_and_zero_for_a_fault_free_run(tmp_path):
+    """The agents' missing_by_reason: per iteration [t, drop, late, gone] summed over the agents, the run's totals,
+    and per agent; a run whose reports miss nothing shows 0 (and the page's table stays empty)."""
+    run = LaunchRun(tmp_path / "r", n=3, iterations=3, graph="line")
+    run.ready()
+    for t in (1, 2, 3):
+        run.env(t)
+        for i in range(3):
+            run.report(i, t, missing_by={"drop": 2, "late": 1} if (t, i) == (2, 1) else
+                       {"gone": 1} if (t, i) == (3, 0) else {})
+    s = snap(RunReader(run.dir))
+    assert s["missed_per_t"] == [[1, 0, 0, 0], [2, 2, 1, 0], [3, 0, 0, 1]]
+    assert s["missed_total"] == {"drop": 2, "late": 1, "gone": 1}
+    assert [a["missing_by_reason"] for a in s["agents"]] == [{"drop": 0, "late": 0, "gone": 1},
+                                                             {"drop": 2, "late": 1, "gone": 0},
+                                                             {"drop": 0, "late": 0, "gone": 0}]
+    assert [a["missing_messages"] for a in s["agents"]] == [1, 3, 0]
+    clean = LaunchRun(tmp_path / "c", n=3, iterations=2, graph="line")
+    for t in (1, 2):
+        clean.env(t)
+        for i in range(3):
+            clean.report(i, t, missing_by={})
+    s = snap(RunReader(clean.dir))
+    assert s["missed_total"] == {"drop": 0, "late": 0, "gone": 0} and all(a["missing_messages"] == 0
+                                                                           for a in s["agents"])
+
+
 def test_spread_of_the_agents_own_lambda(tmp_path):
     """lam_spread = max_i ||lambda_i - mean_j lambda_j||_1, by hand: lambda = (1, 0, 0), (0, 1, 0), (0, 1, 0)
     -> mean (1/3, 2/3, 0) -> distances 4/3, 2/3, 2/3."""
