@@ -305,7 +305,9 @@ class ComposeProject:
     """A generated compose file in its own folder under a unique project name; always taken down on exit
     (containers, networks, and the throwaway containers the test started)."""
 
-    def __init__(self, folder: Path, compose_args: list[str], params: dict | None = None, env: dict | None = None):
+    def __init__(self, folder: Path, compose_args: list[str], params: dict | None = None, env: dict | None = None,
+                 default_schedule: bool = False):
+        """default_schedule: the generator's own round schedule (else lockstep unless compose_args name one)."""
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.project = f"momarltest{uuid.uuid4().hex[:10]}"
@@ -315,7 +317,7 @@ class ComposeProject:
         toml.write_text("\n".join(lines) + "\n")
         self.toml = toml
         self.file = self.folder / "docker-compose.yml"
-        if "--round-schedule" not in compose_args:  # the up == train tests need the lockstep rounds
+        if "--round-schedule" not in compose_args and not default_schedule:  # == train also under faults
             compose_args = [*compose_args, "--round-schedule", "lockstep"]
         assert cli_main(["compose", "--config", str(toml), "--output", str(self.file), *compose_args]) == 0
         self.compose = (self.folder / "compose" / "run_config.json")
@@ -481,11 +483,13 @@ def _ips(cid: str) -> list[str]:
 @pytest.mark.timeout(BUILD_TIMEOUT * 2 + RUN_TIMEOUT)
 @on_docker
 def test_compose_up_equals_train(image, tmp_path, n):
-    """The default layout (N = 10 ring, 20 networks) with a small budget: `docker-compose up` runs to completion,
-    every service exits 0, the run directory holds the assembled results, and theta == in-process `momarl train`."""
-    iterations = 2
+    """The default layout (N = 10 ring, 20 networks, the default round schedule) with a small budget, fault-free:
+    `docker-compose up` runs to completion, every service exits 0, the run directory holds the assembled results,
+    no message was missing, and theta == in-process `momarl train` bit for bit."""
+    iterations = 3
     with ComposeProject(tmp_path / "c", ["--eval-episodes", "20"], {**SMALL, "iterations": iterations},
-                        {"n_agents": n}) as p:
+                        {"n_agents": n}, default_schedule=True) as p:
+        assert json.loads(p.compose.read_text())["network"]["deadlines"]["round_schedule"] == "adaptive"
         t0 = time.perf_counter()
         r = p.up()
         wall = time.perf_counter() - t0
@@ -494,9 +498,12 @@ def test_compose_up_equals_train(image, tmp_path, n):
         assert codes == {s: 0 for s in ["prepare", "env-server", "finalize"] + [f"agent-{i}" for i in range(n)]}
         summary = _check_run_dir(p, n, iterations)
         assert summary["network"]["round_deadline_misses"] == 0 and summary["network"]["rejected_by_reason"] == {}
+        assert summary["network"]["missing_by_reason"] == {"drop": 0, "late": 0, "gone": 0}
+        metrics = [json.loads(x) for x in (p.run_dir / "metrics.jsonl").read_text().splitlines()]
+        assert [m["values_missing"] for m in metrics] == [0] * iterations
         assert "final J: J1 = " in r.stdout
         assert f"run directory ./runs/{p.run_dir.name} (on the host, relative to the folder of the compose" in r.stdout
-        assert "env-server INFO iteration 2/2: J estimate (horizon 4) " in r.stdout and " WARNING " not in r.stdout
+        assert "env-server INFO iteration 3/3: J estimate (horizon 4) " in r.stdout and " WARNING " not in r.stdout
         # the results belong to the image's user, who may write them; the run config is private; ./runs, which the
         # engine created for the bind mount, has the owner of the compose folder
         st = (p.run_dir / "policy.npz").stat()
@@ -512,7 +519,7 @@ def test_compose_up_equals_train(image, tmp_path, n):
         assert sum(f"not started: {refusal}" in ln for ln in again.stdout.splitlines()) == n + 1
         assert (p.run_dir / "metrics.jsonl").read_bytes() == before
     theta = np.load(p.run_dir / "policy.npz")["theta"]
-    assert np.abs(theta - _inproc_theta(p, tmp_path)).max() <= 1e-9
+    assert np.array_equal(theta, _inproc_theta(p, tmp_path))
     print(f"\ncompose up, N={n}, T={iterations}: {wall:.1f} s")
 
 
