@@ -135,7 +135,12 @@ class RoundScheduler:
 
     Deadlines (Deadlines.round_schedule; docs/PROTOCOL.md, "Deadlines"):
 
-    adaptive (the default): the round waits for each missing neighbour until a message of a later round from it
+    adaptive (the default): a neighbour whose link the fault model cannot drop in this iteration (`droppy`: no
+    faults, or neither a drop probability nor a partition on that link) is waited for like in lockstep, up to
+    neighbour_round_timeout_s (the crash bound: over a reliable transport its message is late, not lost, unless
+    its sender died, which liveliness reports, or hangs); one silent that long is `suspect` and gets RTO deadlines
+    until a message of its comes again. So a fault-free run equals `momarl train` bit for bit. For a link the
+    fault model can drop, the round waits until a message of a later round from the neighbour
     shows that its message of this round is lost (its link delivers in order), or until the neighbour's own
     RetransmitTimer deadline (RFC 6298 from the measured arrival times, less the sender's own wait, `lag`;
     doubled once after a miss; moved up by a late message whose one-way delay shows a slower link), never longer

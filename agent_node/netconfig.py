@@ -65,12 +65,14 @@ class Deadlines(BaseModel):
     its liveliness token names the iteration every agent redoes), then it exits with an error. None:
     startup_timeout_s."""
     round_schedule: Literal["adaptive", "lockstep"] = "adaptive"
-    """Agent: when a neighbour round closes (docs/PROTOCOL.md, "Deadlines"). adaptive: at a deadline per link that
-    follows the measured arrival times (RFC 6298: smoothed delay + 4 x its variation, doubled after a miss), and a
-    message that comes after its round closed is still used where the protocol allows (ratio consensus: its
-    running sums; relay: its trajectories); fast under loss, not bit-identical to `momarl train`. lockstep: every
-    round waits for every live neighbour (with injected faults: fixed slots of faults.round_timeout_ms), so a run
-    gives exactly the theta of `momarl train`, also under injected faults."""
+    """Agent: when a neighbour round closes (docs/PROTOCOL.md, "Deadlines"). adaptive: a link the fault model cannot
+    drop in that iteration (no faults, or no drop and no partition on it) waits for its message, up to
+    neighbour_round_timeout_s, so a fault-free run gives exactly the theta of `momarl train`; a link it can drop
+    closes at a deadline that follows the measured arrival times (RFC 6298: smoothed delay + 4 x its variation,
+    doubled after a miss), and a message that comes after its round closed is still used where the protocol allows
+    (ratio consensus: its running sums; relay: its trajectories): fast under loss, not bit-identical to `momarl
+    train` then. lockstep: every round waits for every live neighbour (with injected faults: fixed slots of
+    faults.round_timeout_ms), so a run gives exactly the theta of `momarl train`, also under injected faults."""
     adaptive_min_ms: float = Field(2.0, gt=0)
     """adaptive: the floor of a link's round deadline (milliseconds after the round started)."""
     adaptive_initial_ms: float = Field(1000.0, gt=0)
