@@ -77,14 +77,17 @@ def test_children_exit_when_the_launcher_is_killed(tmp_path):
         assert_all_gone(pids, within=10.0)
 
 
-def test_frozen_agent_makes_the_others_use_their_deadlines(tmp_path):
+@pytest.mark.parametrize("default_schedule", [False, True], ids=["lockstep", "default"])
+def test_frozen_agent_makes_the_others_use_their_deadlines(tmp_path, default_schedule):
     """SIGSTOP an agent for a while: its neighbours close rounds at the deadline (stale values, counted), the
-    env server steps with the default action for it, and once resumed it catches up; the run completes."""
+    env server steps with the default action for it, and once resumed it catches up; the run completes. With the
+    default (adaptive) schedule and no injected faults, the crash bound (--neighbour-timeout) ends the wait: a
+    loss that is not injected is counted as late."""
     out = tmp_path / "runs"
     args = ["--agents", "4", "--iterations", "60", "--no-progress", "--eval-episodes", "5", "--config",
             str(small_toml(tmp_path)), "--out", str(out), "--run-name", "frozen", "--neighbour-timeout", "0.1",
             "--env-step-timeout", "0.3"]
-    with LaunchedRun(args, out / "frozen") as run:
+    with LaunchedRun(args, out / "frozen", launcher_default=default_schedule) as run:
         run.wait_ready(60)
         run.wait_iterations(2, 60)
         pid = run.pids()["agent_2"]
@@ -102,6 +105,9 @@ def test_frozen_agent_makes_the_others_use_their_deadlines(tmp_path):
     assert sum(r["round_deadline_misses"] for r in net) > 0
     assert sum(r["missing_actions"] for r in net) > 0
     assert sum(r["stale"] for r in net) > 0  # what agent 2 sent late was dropped as stale
+    missed = {k: sum(r["missing_by_reason"][k] for r in net) for k in ("drop", "late", "gone")}
+    assert missed["late"] > 0 and missed["drop"] == 0, missed
+    assert sum(missed.values()) == sum(r["missing_messages"] for r in net)
 
 
 def test_a_process_that_never_exits_after_the_run_finished_is_stopped_at_the_finish_deadline(tmp_path):
