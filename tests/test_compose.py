@@ -319,6 +319,8 @@ class ComposeProject:
         self.file = self.folder / "docker-compose.yml"
         if "--round-schedule" not in compose_args and not default_schedule:  # == train also under faults
             compose_args = [*compose_args, "--round-schedule", "lockstep"]
+        if "--image" not in compose_args:  # the image this checkout's tests built (MOMARL_TEST_IMAGE)
+            compose_args = [*compose_args, "--image", IMAGE]
         assert cli_main(["compose", "--config", str(toml), "--output", str(self.file), *compose_args]) == 0
         self.compose = (self.folder / "compose" / "run_config.json")
         rc = json.loads(self.compose.read_text())

@@ -300,9 +300,12 @@ def test_adaptive_rounds_learn_a_fixed_delay_above_the_first_deadline_and_miss_n
     initial RTO (1 s), above the delay, so the first messages make their rounds and the deadlines learn the delay.
     With a first deadline of 50 ms both ends of every link waited alike for the first messages, the samples less
     the senders' lag taught deadlines far below the delay, which a 2x back-off cannot leave: values went missing in
-    every round (this test failed both times it was run with that first deadline)."""
+    every round (this test failed both times it was run with that first deadline). A drop probability of 1e-9
+    (no message of this run is dropped) makes every link one the fault model can drop, so the deadlines are the
+    RTO ones: a link that cannot drop waits for its message up to the crash bound instead."""
     params = {**SMALL_2EP, "iterations": 1, "k_lambda": 3, "consensus_rounds": 20}
-    args, run_dir = _args(tmp_path, "d100", 4, params, {"links": {"delay_ms": 100}}, "--round-schedule", "adaptive")
+    args, run_dir = _args(tmp_path, "d100", 4, params, {"links": {"delay_ms": 100, "drop": 1e-9}},
+                          "--round-schedule", "adaptive")
     with LaunchedRun(args, run_dir) as run:
         rc = run.wait(timeout=100)
         assert rc == 0, run.output()
