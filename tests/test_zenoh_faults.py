@@ -289,6 +289,9 @@ def test_launched_n10_with_drops_and_delays_completes(tmp_path):
     dropped = sum(_total(r, "dropped") for r in tallies)
     assert 0.1 * 3 * n_links < dropped < 0.3 * 3 * n_links  # ~20 %
     assert all(m["messages_lost"] > 0 and m["values_missing"] > 0 for m in metrics)
+    for net in _lines(run_dir / "net_metrics.jsonl"):  # why: the receivers' reading of the same fault model
+        by = net["missing_by_reason"]
+        assert sum(by.values()) == net["missing_messages"] and by["drop"] > 0 and by["gone"] == 0, net
     summaries = [json.loads((run_dir / "agents" / f"agent_{i}.summary.json").read_text()) for i in range(10)]
     assert all(s["delayed_sends"] > 0 for s in summaries)
 
