@@ -289,6 +289,9 @@ def test_launched_n10_with_drops_and_delays_completes(tmp_path):
     dropped = sum(_total(r, "dropped") for r in tallies)
     assert 0.1 * 3 * n_links < dropped < 0.3 * 3 * n_links  # ~20 %
     assert all(m["messages_lost"] > 0 and m["values_missing"] > 0 for m in metrics)
+    for net in _lines(run_dir / "net_metrics.jsonl"):  # why: the receivers' reading of the same fault model
+        by = net["missing_by_reason"]
+        assert sum(by.values()) == net["missing_messages"] and by["drop"] > 0 and by["gone"] == 0, net
     summaries = [json.loads((run_dir / "agents" / f"agent_{i}.summary.json").read_text()) for i in range(10)]
     assert all(s["delayed_sends"] > 0 for s in summaries)
 
@@ -298,11 +301,14 @@ def test_launched_n10_with_drops_and_delays_completes(tmp_path):
 def test_adaptive_rounds_learn_a_fixed_delay_above_the_first_deadline_and_miss_nothing(tmp_path):
     """A fixed 100 ms delay on every agent-agent message, adaptive rounds. A link's first deadline is RFC 6298's
     initial RTO (1 s), above the delay, so the first messages make their rounds and the deadlines learn the delay.
-    With a first deadline of 50 ms both ends of every link would wait alike for the first messages, the samples
-    less the senders' lag would teach deadlines far below the delay, which a 2x back-off cannot leave: values
-    would go missing in every round, and this test fails."""
+    With a first deadline of 50 ms both ends of every link waited alike for the first messages, the samples less
+    the senders' lag taught deadlines far below the delay, which a 2x back-off cannot leave: values went missing in
+    every round. A drop probability of 1e-9
+    (no message of this run is dropped) makes every link one the fault model can drop, so the deadlines are the
+    RTO ones: a link that cannot drop waits for its message up to the crash bound instead."""
     params = {**SMALL_2EP, "iterations": 1, "k_lambda": 3, "consensus_rounds": 20}
-    args, run_dir = _args(tmp_path, "d100", 4, params, {"links": {"delay_ms": 100}}, "--round-schedule", "adaptive")
+    args, run_dir = _args(tmp_path, "d100", 4, params, {"links": {"delay_ms": 100, "drop": 1e-9}},
+                          "--round-schedule", "adaptive")
     with LaunchedRun(args, run_dir) as run:
         rc = run.wait(timeout=100)
         assert rc == 0, run.output()
