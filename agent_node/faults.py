@@ -11,8 +11,10 @@ are processed in, and a fault scenario replays exactly from its seed.
 A message copy whose delay exceeds the round deadline (`round_timeout_ms`) misses its round; the
 receiver treats it as missing (the algorithm then uses its stale-value / running-sum rules).
 
-Users: the in-memory transport (agent_node.transport) and the Zenoh agents' link layer (agent_node.process,
-agent_node.linkfaults) both call `FaultModel.send_fate`. Live changes: `<run_dir>/faults_override.json`
+The fault kinds are one table (LINK_KINDS: the per-link parameters with their flags; TALLY_KINDS: what the
+tally counts), read by the flags, `momarl fault`, the supervisor's fault history and the dashboard. Users: the
+in-memory transport (agent_node.transport) and the Zenoh agents' link layer (agent_node.links.FaultyLinks) both
+carry out a message's fate with `FaultModel.apply`. Live changes: `<run_dir>/faults_override.json`
 (`FaultOverride`, written by `momarl fault`), read at iteration boundaries through `OverrideWatcher`.
 """
 
@@ -21,33 +23,78 @@ from __future__ import annotations
 import fcntl
 import json
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
 
 from coordinator_free.schedule import PHASE_CODE
 
 from .rundir import atomic_write_json
 
 
-class LinkFaults(BaseModel):
-    """Faults of one directed agent-to-agent link."""
+# ----------------------------------------------------------------------------- the fault-kind table
+@dataclass(frozen=True)
+class LinkFaultKind:
+    """One per-message fault of a link: a LinkFaults field, with its flag, help and unit. LinkFaults, the flags
+    of `momarl fault` and of the training commands, and the run descriptions are all built from LINK_KINDS; what
+    the fault does to a message is `FaultModel._fate`."""
 
-    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
+    field: str
+    """LinkFaults field (the key in [faults.links] / [faults.per_link."i->j"])."""
+    flag: str
+    """Command-line flag."""
+    help: str
+    unit: str
+    """"probability" (0..1) or "ms" (a duration: the flag takes 20ms, 0.1s)."""
+    train_flag: bool = False
+    """Also a flag of train / launch / compose (otherwise only `momarl fault` and the config file)."""
 
-    drop: float = Field(0.0, ge=0.0, le=1.0)
-    """Probability that a message is lost."""
-    delay_ms: float = Field(0.0, ge=0.0)
-    """Fixed delay added to every message, milliseconds."""
-    jitter_ms: float = Field(0.0, ge=0.0)
-    """Extra delay drawn uniformly from [0, jitter_ms] per message."""
-    duplicate: float = Field(0.0, ge=0.0, le=1.0)
-    """Probability that a delivered message is delivered twice (a second copy with its own delay)."""
+    @property
+    def label(self) -> str:
+        return self.field.removesuffix("_ms")
+
+
+@dataclass(frozen=True)
+class TallyKind:
+    """One key of the fault tally (FaultTally, faults.jsonl, the dashboard's per-link counts)."""
+
+    key: str
+    lost: bool
+    """The copy did not arrive in its round (counted in messages_lost and the dashboard's "lost")."""
+
+
+LINK_KINDS: tuple[LinkFaultKind, ...] = (
+    LinkFaultKind("drop", "--drop", "Probability that a message is lost.", "probability", train_flag=True),
+    LinkFaultKind("delay_ms", "--delay", "Fixed delay added to every message, milliseconds.", "ms", train_flag=True),
+    LinkFaultKind("jitter_ms", "--jitter", "Extra delay drawn uniformly from [0, jitter_ms] per message.", "ms",
+                  train_flag=True),
+    LinkFaultKind("duplicate", "--duplicate", "Probability that a delivered message is delivered twice (a second "
+                  "copy with its own delay).", "probability"),
+)
+TALLY_KINDS: tuple[TallyKind, ...] = (
+    TallyKind("dropped", lost=True),
+    TallyKind("late", lost=True),
+    TallyKind("duplicated", lost=False),
+    TallyKind("partitioned", lost=True),
+)
+TALLY_KEYS = tuple(k.key for k in TALLY_KINDS)
+LOST_KEYS = tuple(k.key for k in TALLY_KINDS if k.lost)
+
+
+class _LinkFaultsBase(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
     @property
     def active(self) -> bool:
-        return self.drop > 0 or self.delay_ms > 0 or self.jitter_ms > 0 or self.duplicate > 0
+        return any(getattr(self, k.field) > 0 for k in LINK_KINDS)
+
+
+LinkFaults = create_model(
+    "LinkFaults", __base__=_LinkFaultsBase, __module__=__name__, __doc__="Faults of one directed agent-to-agent link.",
+    **{k.field: (float, Field(0.0, ge=0.0, le=1.0 if k.unit == "probability" else None, description=k.help))
+       for k in LINK_KINDS})
 
 
 class Partition(BaseModel):
@@ -146,25 +193,27 @@ def _uniforms(key: tuple[int, ...], n: int = 4) -> list[float]:
     return out
 
 
-@dataclass
 class FaultTally:
-    """What was injected, per directed link, since the last `take`."""
+    """What was injected, per directed link, since the last `take`: one counter dict per TALLY_KEYS key."""
 
-    dropped: dict[tuple[int, int], int] = field(default_factory=dict)
-    late: dict[tuple[int, int], int] = field(default_factory=dict)
-    duplicated: dict[tuple[int, int], int] = field(default_factory=dict)
-    partitioned: dict[tuple[int, int], int] = field(default_factory=dict)
+    __slots__ = ("counts",)
+
+    def __init__(self):
+        self.counts: dict[str, dict[tuple[int, int], int]] = {k: {} for k in TALLY_KEYS}
 
     def add(self, kind: str, link: tuple[int, int]) -> None:
-        d = getattr(self, kind)
+        d = self.counts[kind]
         d[link] = d.get(link, 0) + 1
 
     def total(self, kind: str) -> int:
-        return sum(getattr(self, kind).values())
+        return sum(self.counts[kind].values())
+
+    def lost(self) -> int:
+        """Copies that did not arrive in their round (the LOST_KEYS kinds)."""
+        return sum(self.total(k) for k in LOST_KEYS)
 
     def to_json(self) -> dict:
-        return {k: [[a, b, n] for (a, b), n in sorted(getattr(self, k).items())]
-                for k in ("dropped", "late", "duplicated", "partitioned")}
+        return {k: [[a, b, n] for (a, b), n in sorted(d.items())] for k, d in self.counts.items()}
 
 
 class FaultModel:
@@ -229,14 +278,27 @@ class FaultModel:
     def send_fate(self, src: int, dst: int, t: int, phase: str, rnd: int) -> tuple[float, ...]:
         """`fate` plus the tally of copies delayed beyond the round deadline ("late").
 
-        What a sender does with one message: the in-memory transport (delivered_in_round) and the Zenoh link
-        layer (agent_node.linkfaults) both call this, so both record the same history for the same scenario.
+        What a sender does with one message (through `apply`, which both engines call), so both record the same
+        history for the same scenario.
         """
         delays = self.fate(src, dst, t, phase, rnd)
         deadline = self.config.round_timeout_ms / 1000.0
         if any(d > deadline for d in delays):
             self.tally.add("late", (src, dst))
         return delays
+
+    def apply(self, src: int, dst: int, t: int, phase: str, rnd: int, send: Callable[[], object],
+              send_later: Callable[[float], object]) -> int:
+        """Apply the fate of one message (`send_fate`): send() for each copy without delay, send_later(delay_s)
+        for each delayed one. Returns the number of copies (0 = lost). The one place a fate is carried out: the
+        Zenoh agents' links (agent_node.links.FaultyLinks) and the in-memory exchange (agent_node.transport)."""
+        delays = self.send_fate(src, dst, t, phase, rnd)
+        for d in delays:
+            if d <= 0.0:
+                send()
+            else:
+                send_later(d)
+        return len(delays)
 
     def delivered_in_round(self, src: int, dst: int, t: int, phase: str, rnd: int) -> int:
         """Copies that reach dst before the round deadline (0 = the receiver sees it as missing)."""
@@ -296,24 +358,23 @@ def write_override(path: Path, change, base: FaultConfig, from_iteration: int = 
     return new
 
 
-def changed_faults(current: FaultConfig, *, drop: float | None = None, delay_ms: float | None = None,
-                   jitter_ms: float | None = None, duplicate: float | None = None,
-                   partition_halves: tuple[int, int] | None = None, round_timeout_ms: float | None = None,
-                   seed: int | None = None, clear: bool = False) -> FaultConfig:
+def changed_faults(current: FaultConfig, *, partition_halves: tuple[int, int] | None = None,
+                   round_timeout_ms: float | None = None, seed: int | None = None, clear: bool = False,
+                   **links: float | None) -> FaultConfig:
     """The `momarl fault` flags applied to a fault configuration.
 
     clear first removes every link fault, per-link override and partition (crashes stay: they are the
-    launcher's schedule); then drop / delay / jitter / duplicate set the faults of every link, a partition of
-    the graph into halves for iterations START <= t < END is added, and the round deadline or seed replaced.
+    launcher's schedule); then the LINK_KINDS fields given in `links` (drop=, delay_ms=, ...; None = unchanged)
+    set the faults of every link, a partition of the graph into halves for iterations START <= t < END is added,
+    and the round deadline or seed replaced.
     """
     data = current.model_dump()
     if clear:
         data.update(links={}, per_link={}, partitions=[])
-    links = dict(data["links"])
-    for key, v in (("drop", drop), ("delay_ms", delay_ms), ("jitter_ms", jitter_ms), ("duplicate", duplicate)):
-        if v is not None:
-            links[key] = v
-    data["links"] = links
+    unknown = set(links) - {k.field for k in LINK_KINDS}
+    if unknown:
+        raise TypeError(f"changed_faults: unknown link fault(s) {sorted(unknown)}")
+    data["links"] = {**data["links"], **{k: v for k, v in links.items() if v is not None}}
     if partition_halves is not None:
         data["partitions"] = list(data["partitions"]) + [{"start": partition_halves[0], "end": partition_halves[1],
                                                            "halves": True}]

@@ -599,16 +599,13 @@ class FaultyLinks(Links):
         if route is None or fm is None:
             self.inner.send(key, data, route)
             return
-        delays = fm.send_fate(route.src, route.dst, route.t, route.phase, route.rnd)
-        if not delays:
+        if not fm.apply(route.src, route.dst, route.t, route.phase, route.rnd,
+                        lambda: self.inner.send(key, data, route), lambda delay: self._later(delay, key, data, route)):
             self.dropped += 1
-        now = self.clock.now()
-        for delay in delays:
-            if delay <= 0.0:
-                self.inner.send(key, data, route)
-            else:
-                self.delayed += 1
-                self.clock.call_at(now + delay, self.inner.send, key, data, route)
+
+    def _later(self, delay: float, key: str, data: bytes, route: Route) -> None:
+        self.delayed += 1
+        self.clock.call_at(self.clock.now() + delay, self.inner.send, key, data, route)
 
     def __post_init__(self) -> None:
         self.recv = self.inner.recv  # receiving is the inner one's: no wrapper call per message

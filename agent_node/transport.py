@@ -23,6 +23,7 @@ class InMemoryTransport:
                  rnd: int = 0) -> dict[int, dict[int, object]]:
         """outgoing[i][j] = payload from i to j -> inbox[j][i] = decoded payload (absent if lost)."""
         faults = self.fault_model
+        deadline = faults.config.round_timeout_ms / 1000.0 if faults is not None else 0.0
         inbox: dict[int, dict[int, object]] = {i: {} for i in outgoing}
         for i, per_dest in outgoing.items():
             encoded: dict[int, bytes] = {}  # a payload broadcast to several neighbours is encoded once
@@ -34,7 +35,12 @@ class InMemoryTransport:
                     data = encoded[id(payload)] = wire.pack(payload)
                 self.messages_sent[i] += 1
                 self.bytes_sent[i] += len(data)
-                if faults is not None and faults.delivered_in_round(i, j, t, phase, rnd) == 0:
-                    continue  # lost, partitioned or late: the receiver's round closes without it
-                inbox.setdefault(j, {})[i] = wire.unpack(data)
+                if faults is None:
+                    inbox.setdefault(j, {})[i] = wire.unpack(data)
+                    continue
+
+                def deliver(i=i, j=j, data=data):
+                    inbox.setdefault(j, {})[i] = wire.unpack(data)  # a second copy replaces the first
+                # lost, partitioned or late (a copy delayed past the deadline): the receiver's round closes without it
+                faults.apply(i, j, t, phase, rnd, deliver, lambda d, deliver=deliver: d <= deadline and deliver())
         return inbox

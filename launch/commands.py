@@ -92,8 +92,8 @@ def cmd_fault(args) -> int:
         flags[f.path[-1]] = f.convert(v, f.names[0]) if v is not None and f.convert is not None else v
     halves = tuple(args.partition_halves) if args.partition_halves else None
     if not args.clear and halves is None and all(v is None for v in flags.values()):
-        raise UserError("nothing to change: give --drop, --delay, --jitter, --duplicate, --partition-halves, "
-                        "--round-timeout, --fault-seed or --clear")
+        raise UserError("nothing to change: give " + ", ".join(f.names[0] for f in fault_flags())
+                        + ", --partition-halves or --clear")
     at = args.at if args.at is not None else files.progress() + 3
     try:
         ov = write_override(files.faults_override,

@@ -39,14 +39,15 @@ from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
+from agent_node.faults import LINK_KINDS, LOST_KEYS, TALLY_KEYS, TALLY_KINDS
 from agent_node.rundir import RunDir
 from agent_node.runtime import MISSING_REASONS
 from coordinator_free.graph import build_graph, parse_edge_list
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
-KINDS = ("dropped", "late", "duplicated", "partitioned")
-LOST_KINDS = ("dropped", "late", "partitioned")  # a copy that did not arrive in its round
+KINDS = TALLY_KEYS  # the fault tally's keys (agent_node.faults.TALLY_KINDS)
+LOST_KINDS = LOST_KEYS  # a copy that did not arrive in its round
 MIN_POLL_S = 0.2  # the files are read at most this often, however many pages poll
 
 
@@ -726,6 +727,9 @@ class RunReader:
             "agents": agents,
             "agent_report_ts": report_ts,
             "links": links,
+            # the fault kinds (agent_node.faults): the per-link count keys of "links", and the link parameters
+            "fault_kinds": {"tally": [{"key": k.key, "lost": k.lost} for k in TALLY_KINDS],
+                            "link": [{"field": k.field, "label": k.label, "unit": k.unit} for k in LINK_KINDS]},
             "lost_per_t": [[t, c] for t, c in sorted(lost_per_t.items())],
             # messages missing when their rounds closed, by why (agents' reports): [t, drop, late, gone] per
             # iteration, and the run's totals (None for train runs: the in-process engine misses only injected ones)

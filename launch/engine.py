@@ -154,7 +154,7 @@ class DistributedEngine:
         self.last_fault_tally = None
         if self.fault_model is not None:
             self.last_fault_tally = self.fault_model.take_tally()
-            lost = sum(self.last_fault_tally.total(k) for k in ("dropped", "partitioned", "late"))
+            lost = self.last_fault_tally.lost()
         return build_iteration_record(
             t, returns.j_mean, returns.j_se, returns.env_steps, [vars(a.last_report) for a in self.agents],
             wall_time=time.perf_counter() - start,

@@ -36,7 +36,7 @@ from agent_node.config import (
     format_validation_error,
     load_config,
 )
-from agent_node.faults import FaultConfig, LinkFaults
+from agent_node.faults import LINK_KINDS, FaultConfig, LinkFaultKind
 from agent_node.netconfig import Deadlines
 from coordinator_free.graph import hop_distances
 from coordinator_free.params import AlgorithmParams
@@ -159,20 +159,23 @@ def _duration(value, flag: str) -> float:
     return parse_duration_ms(str(value), flag)
 
 
+def _kind_flag(k: LinkFaultKind) -> Flag:
+    if k.unit == "ms":
+        return Flag(("faults", "links", k.field), (k.flag,),
+                    {"metavar": "DURATION", "help": k.help + " (e.g. 20ms, 0.1s)"}, _duration)
+    return Flag(("faults", "links", k.field), (k.flag,), {"type": float, "metavar": "P", "help": k.help})
+
+
 @cache
 def fault_flags() -> tuple[Flag, ...]:
-    """The fault flags, documented by LinkFaults' and FaultConfig's fields: `momarl fault` takes them all, the
-    training commands the first four (the rest via --fault-schedule)."""
-    link, fault = field_docs(LinkFaults), field_docs(FaultConfig)
+    """The fault flags, one per fault kind (agent_node.faults.LINK_KINDS) plus FaultConfig's seed and round
+    deadline: `momarl fault` takes them all, the training commands those of `train_fault_flags` (the rest via
+    --config / --fault-schedule)."""
+    fault = field_docs(FaultConfig)
     return (
-        Flag(("faults", "links", "drop"), ("--drop",), {"type": float, "metavar": "P", "help": link["drop"]}),
-        Flag(("faults", "links", "delay_ms"), ("--delay",),
-             {"metavar": "DURATION", "help": link["delay_ms"] + " (e.g. 20ms, 0.1s)"}, _duration),
-        Flag(("faults", "links", "jitter_ms"), ("--jitter",),
-             {"metavar": "DURATION", "help": link["jitter_ms"] + " (e.g. 10ms)"}, _duration),
+        *(_kind_flag(k) for k in LINK_KINDS if k.train_flag),
         Flag(("faults", "seed"), ("--fault-seed",), {"type": int, "metavar": "SEED", "help": fault["seed"]}),
-        Flag(("faults", "links", "duplicate"), ("--duplicate",), {"type": float, "metavar": "P",
-                                                                  "help": link["duplicate"]}),
+        *(_kind_flag(k) for k in LINK_KINDS if not k.train_flag),
         Flag(("faults", "round_timeout_ms"), ("--round-timeout",),
              {"metavar": "DURATION", "help": fault["round_timeout_ms"] + " (e.g. 200ms)"}, _duration),
     )
@@ -180,10 +183,14 @@ def fault_flags() -> tuple[Flag, ...]:
 
 def _fault_flags() -> list[Flag]:
     """The training commands' fault flags (unlike `momarl fault`'s, a flag not given means the default)."""
-    out = list(fault_flags()[:4])
-    seed = out[3]
-    out[3] = dataclasses.replace(seed, kwargs={**seed.kwargs, "help": _help(seed.kwargs["help"],
-                                                                            FaultConfig.model_fields["seed"].default)})
+    train = {k.field for k in LINK_KINDS if k.train_flag}
+    out = []
+    for f in fault_flags():
+        if f.path == ("faults", "seed"):
+            out.append(dataclasses.replace(f, kwargs={**f.kwargs, "help": _help(
+                f.kwargs["help"], FaultConfig.model_fields["seed"].default)}))
+        elif f.path[:2] == ("faults", "links") and f.path[2] in train:
+            out.append(f)
     return out
 
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from agent_node import wire
 from agent_node.config import RunConfig, UserError, make_folder
-from agent_node.faults import OverrideWatcher
+from agent_node.faults import LINK_KINDS, OverrideWatcher
 from agent_node.resume import unpack_checkpoint, version_stamp
 from agent_node.rundir import JsonlWriter, RunDir, atomic_write, atomic_write_json
 from env_server.factory import build_env
@@ -122,9 +122,8 @@ def describe_faults(f) -> str:
         return "none"
     parts = []
     link = f.links
-    every = [f"drop {_num(link.drop)}" if link.drop else "", f"delay {_num(link.delay_ms)} ms" if link.delay_ms else "",
-             f"jitter {_num(link.jitter_ms)} ms" if link.jitter_ms else "",
-             f"duplicate {_num(link.duplicate)}" if link.duplicate else ""]
+    every = [f"{k.label} {_num(getattr(link, k.field))}{' ms' if k.unit == 'ms' else ''}" if getattr(link, k.field)
+             else "" for k in LINK_KINDS]
     if any(every):
         parts.append(", ".join(x for x in every if x) + " on every link")
     for what, items in (("per-link override", f.per_link), ("partition", f.partitions), ("crash", f.crashes)):

@@ -28,12 +28,13 @@ from pathlib import Path
 import numpy as np
 
 from agent_node.checkpoint import load_checkpoint
+from agent_node.faults import TALLY_KEYS
 from agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_save_npy, atomic_write_json, read_jsonl
 from coordinator_free.agent import uniform_iterate
 
 from .procs import LaunchError, killpg
 
-KINDS = ("dropped", "late", "duplicated", "partitioned")
+KINDS = TALLY_KEYS  # the fault tally's keys (agent_node.faults.TALLY_KINDS)
 
 
 def merge_tallies(lines: list[dict]) -> dict:
