@@ -72,12 +72,16 @@ LINK_KINDS: tuple[LinkFaultKind, ...] = (
                   train_flag=True),
     LinkFaultKind("duplicate", "--duplicate", "Probability that a delivered message is delivered twice (a second "
                   "copy with its own delay).", "probability"),
+    LinkFaultKind("reorder", "--reorder", "Probability that a message is held back by half the round deadline, so "
+                  "that the link's next messages overtake it (it still arrives in its round unless its delay and "
+                  "jitter exceed the other half).", "probability"),
 )
 TALLY_KINDS: tuple[TallyKind, ...] = (
     TallyKind("dropped", lost=True),
     TallyKind("late", lost=True),
     TallyKind("duplicated", lost=False),
     TallyKind("partitioned", lost=True),
+    TallyKind("reordered", lost=False),
 )
 TALLY_KEYS = tuple(k.key for k in TALLY_KINDS)
 LOST_KEYS = tuple(k.key for k in TALLY_KINDS if k.lost)
@@ -263,16 +267,23 @@ class FaultModel:
         lf = self.link_faults(src, dst)
         if not lf.active:
             return (0.0,)
-        u_drop, u_jit, u_dup, u_jit2 = _uniforms((self.config.seed, src, dst, t, PHASE_CODE[phase], rnd))
+        key = (self.config.seed, src, dst, t, PHASE_CODE[phase], rnd)
+        # a fifth number only for reorder: the first four, hence the other kinds' decisions, stay as they were
+        u_drop, u_jit, u_dup, u_jit2, *u_reo = _uniforms(key, 5 if lf.reorder > 0 else 4)
         if u_drop < lf.drop:
             if tally is not None:
                 tally.add("dropped", link)
             return ()
-        delays = [(lf.delay_ms + lf.jitter_ms * u_jit) / 1000.0]
+        hold = 0.0
+        if u_reo and u_reo[0] < lf.reorder:
+            hold = self.config.round_timeout_ms / 2.0
+            if tally is not None:
+                tally.add("reordered", link)
+        delays = [(lf.delay_ms + lf.jitter_ms * u_jit + hold) / 1000.0]
         if u_dup < lf.duplicate:
             if tally is not None:
                 tally.add("duplicated", link)
-            delays.append((lf.delay_ms + lf.jitter_ms * u_jit2) / 1000.0)
+            delays.append((lf.delay_ms + lf.jitter_ms * u_jit2 + hold) / 1000.0)
         return tuple(delays)
 
     def send_fate(self, src: int, dst: int, t: int, phase: str, rnd: int) -> tuple[float, ...]:
