@@ -225,6 +225,10 @@ class FaultModel:
         self.config = config
         self.n_agents = n_agents
         self._per_link = {tuple(int(x) for x in k.split("->")): v for k, v in config.per_link.items()}
+        # (faults, active) per link: `active` is evaluated once here, not per message
+        self._per_link_active = {k: (v, v.active) for k, v in self._per_link.items()}
+        self._default_active = (config.links, config.links.active)
+        self._deadline = config.round_timeout_ms / 1000.0
         self._cuts = [self._cut_set(p, edges) for p in config.partitions]
         self.tally = FaultTally()
 
@@ -264,18 +268,21 @@ class FaultModel:
             if tally is not None:
                 tally.add("partitioned", link)
             return ()
-        lf = self.link_faults(src, dst)
-        if not lf.active:
+        lf, active = self._per_link_active.get(link, self._default_active)
+        if not active:
             return (0.0,)
         key = (self.config.seed, src, dst, t, PHASE_CODE[phase], rnd)
-        # a fifth number only for reorder: the first four, hence the other kinds' decisions, stay as they were
-        u_drop, u_jit, u_dup, u_jit2, *u_reo = _uniforms(key, 5 if lf.reorder > 0 else 4)
+        if lf.reorder > 0:  # a fifth number: the first four, hence the other kinds' decisions, stay as they were
+            u_drop, u_jit, u_dup, u_jit2, u_reo = _uniforms(key, 5)
+        else:
+            u_drop, u_jit, u_dup, u_jit2 = _uniforms(key)
+            u_reo = 1.0
         if u_drop < lf.drop:
             if tally is not None:
                 tally.add("dropped", link)
             return ()
         hold = 0.0
-        if u_reo and u_reo[0] < lf.reorder:
+        if u_reo < lf.reorder:
             hold = self.config.round_timeout_ms / 2.0
             if tally is not None:
                 tally.add("reordered", link)
@@ -298,17 +305,23 @@ class FaultModel:
             self.tally.add("late", (src, dst))
         return delays
 
-    def apply(self, src: int, dst: int, t: int, phase: str, rnd: int, send: Callable[[], object],
-              send_later: Callable[[float], object]) -> int:
-        """Apply the fate of one message (`send_fate`): send() for each copy without delay, send_later(delay_s)
-        for each delayed one. Returns the number of copies (0 = lost). The one place a fate is carried out: the
-        Zenoh agents' links (agent_node.links.FaultyLinks) and the in-memory exchange (agent_node.transport)."""
-        delays = self.send_fate(src, dst, t, phase, rnd)
+    def apply(self, src: int, dst: int, t: int, phase: str, rnd: int, send: Callable[..., object],
+              send_later: Callable[..., object], *args) -> int:
+        """Apply the fate of one message (`send_fate`): send(*args) for each copy without delay,
+        send_later(delay_s, *args) for each delayed one. Returns the number of copies (0 = lost). The one place a
+        fate is carried out: the Zenoh agents' links (agent_node.links.FaultyLinks) and the in-memory exchange
+        (agent_node.transport); `args` rather than a closure per message keeps it cheap."""
+        delays = self._fate(src, dst, t, phase, rnd, self.tally)  # send_fate, inlined: it runs per message
+        deadline = self._deadline
+        late = False
         for d in delays:
             if d <= 0.0:
-                send()
+                send(*args)
             else:
-                send_later(d)
+                late = late or d > deadline
+                send_later(d, *args)
+        if late:
+            self.tally.add("late", (src, dst))
         return len(delays)
 
     def delivered_in_round(self, src: int, dst: int, t: int, phase: str, rnd: int) -> int:

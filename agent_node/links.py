@@ -599,8 +599,8 @@ class FaultyLinks(Links):
         if route is None or fm is None:
             self.inner.send(key, data, route)
             return
-        if not fm.apply(route.src, route.dst, route.t, route.phase, route.rnd,
-                        lambda: self.inner.send(key, data, route), lambda delay: self._later(delay, key, data, route)):
+        if not fm.apply(route.src, route.dst, route.t, route.phase, route.rnd, self.inner.send, self._later,
+                        key, data, route):
             self.dropped += 1
 
     def _later(self, delay: float, key: str, data: bytes, route: Route) -> None:

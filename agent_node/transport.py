@@ -23,8 +23,18 @@ class InMemoryTransport:
                  rnd: int = 0) -> dict[int, dict[int, object]]:
         """outgoing[i][j] = payload from i to j -> inbox[j][i] = decoded payload (absent if lost)."""
         faults = self.fault_model
-        deadline = faults.config.round_timeout_ms / 1000.0 if faults is not None else 0.0
         inbox: dict[int, dict[int, object]] = {i: {} for i in outgoing}
+        if faults is not None:
+            deadline = faults.config.round_timeout_ms / 1000.0
+
+            def deliver(i: int, j: int, data: bytes) -> None:
+                box = inbox.setdefault(j, {})
+                if i not in box:  # a second copy is the same message
+                    box[i] = wire.unpack(data)
+
+            def delayed(d: float, i: int, j: int, data: bytes) -> None:
+                if d <= deadline:  # a copy delayed past the deadline: the receiver's round closes without it
+                    deliver(i, j, data)
         for i, per_dest in outgoing.items():
             encoded: dict[int, bytes] = {}  # a payload broadcast to several neighbours is encoded once
             for j, payload in per_dest.items():
@@ -37,10 +47,6 @@ class InMemoryTransport:
                 self.bytes_sent[i] += len(data)
                 if faults is None:
                     inbox.setdefault(j, {})[i] = wire.unpack(data)
-                    continue
-
-                def deliver(i=i, j=j, data=data):
-                    inbox.setdefault(j, {})[i] = wire.unpack(data)  # a second copy replaces the first
-                # lost, partitioned or late (a copy delayed past the deadline): the receiver's round closes without it
-                faults.apply(i, j, t, phase, rnd, deliver, lambda d, deliver=deliver: d <= deadline and deliver())
+                else:  # lost, partitioned or late: the receiver's round closes without it
+                    faults.apply(i, j, t, phase, rnd, deliver, delayed, i, j, data)
         return inbox
