@@ -23,6 +23,7 @@ import dataclasses
 import json
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 
 import numpy as np
@@ -180,6 +181,7 @@ class RoundScheduler:
         # adaptive: neighbours whose message was not there at the crash bound on a link the fault model cannot drop
         # (stopped, hung, a broken link): RTO deadlines for them until a message of theirs comes again
         self.suspect: set[int] = set()
+        self.missed: Counter = Counter()  # (neighbour, reason) -> its messages missing since the last report
         self._droppy_at: tuple = (None, -1)  # (fault model, t) of self._droppy
         self._droppy: frozenset[int] = frozenset()  # neighbours whose link towards this agent may drop at that t
         self.waits: list[float] = []
@@ -403,7 +405,9 @@ class RoundScheduler:
             self.counters.add("round_deadline_misses")
             self.counters.add("missing_messages", len(absent))
             for j in absent:
-                self.counters.add("missing_" + self._why_missing(j, t, req.phase, req.rnd))
+                why = self._why_missing(j, t, req.phase, req.rnd)
+                self.counters.add("missing_" + why)
+                self.missed[(j, why)] += 1
         if len(arrived) > MAX_FUTURE_NB:  # arrival stamps of rounds that were skipped (a rejoin)
             self.arrived = {k: v for k, v in arrived.items() if k[0] > pos}
         return out
@@ -675,9 +679,12 @@ class AgentHost:
             "round_deadline_misses": d.get("round_deadline_misses", 0),
             "missing_messages": d.get("missing_messages", 0), "inbound_dropped": d.get("inbound_dropped", 0),
             "missing_by_reason": {k: d.get("missing_" + k, 0) for k in MISSING_REASONS},
+            # which: [neighbour, reason, messages] for the links towards this agent that missed any
+            "missing_from": [[j, why, n] for (j, why), n in sorted(self.rounds.missed.items())],
             "env_rtt_s": percentiles(self.env.rtts), "round_wait_s": percentiles(self.rounds.waits),
         })
         self.env.rtts, self.rounds.waits = [], []
+        self.rounds.missed.clear()
         return rec
 
 

@@ -301,3 +301,5 @@ def test_rto_deadlines_only_on_the_links_and_iterations_the_fault_model_can_drop
     got, waited = _round(p, r + 1, {0: 0.003})
     assert set(got) == {0} and waited == pytest.approx(0.003)
     assert (by["missing_drop"], by["missing_late"], by["missing_gone"]) == (1 + d5, 2 - d5, 1)
+    want = {(0, "drop"): 1 + d5, (0, "late"): 1 - d5, (2, "late"): 1, (2, "gone"): 1}
+    assert p.rounds.missed == {k: n for k, n in want.items() if n}

@@ -122,6 +122,17 @@ def test_hosts_under_faults_equal_the_engine_in_the_slot_model(tmp_path):
     reports = [json.loads(ln) for i in range(4) for ln in (tmp_path / "agents" / f"agent_{i}.jsonl").read_text()
                .splitlines()]
     assert sum(r["missing_messages"] for r in reports) > 0  # the drops happened: "equal" is not the fault-free run
+    # the receivers' "drop" reasons are the senders' fault-model decisions, iteration by iteration and link by link
+    # (a pure function of the fault seed: independent of timing, unlike "late")
+    tallies = [json.loads(ln) for i in range(4) for ln in (tmp_path / "agents" / f"faults_{i}.jsonl").read_text()
+               .splitlines()]
+    for t in (1, 2):
+        mine = [r for r in reports if r["t"] == t]
+        assert all(sum(r["missing_by_reason"].values()) == r["missing_messages"] and r["missing_by_reason"]["gone"]
+                   == 0 for r in mine)
+        received = sorted((j, r["agent"], n) for r in mine for j, why, n in r["missing_from"] if why == "drop")
+        sent = sorted((a, b, n) for f in tallies if f["t"] == t for a, b, n in f["dropped"] + f["partitioned"])
+        assert received == sent
 
 
 # ----------------------------------------------------------------------------- the parts, in virtual time
