@@ -29,7 +29,7 @@ than K variations (and the clock granularity) shows that the link got slower, by
 it (`late`). A late message whose one-way delay is the usual one came late because its sender sent late (it
 waited, or was not scheduled): no evidence about the link, and no change, which is what keeps loss from raising
 the deadlines (the timing of a late message's arrival does not enter: sampled as an arrival, it fed back into the
-deadlines and ran away at 50 % drop, docs/BENCHMARKS.md).
+deadlines and ran away at 50 % drop).
 """
 
 from __future__ import annotations

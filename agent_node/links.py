@@ -386,8 +386,7 @@ class _Alarm:
 class _TimerfdAlarm:
     """_Alarm's contract on a Linux timerfd: the kernel keeps the armed time, and the thread blocks in read() until
     it passes. Re-arming (timerfd_settime) replaces the armed time without waking the thread, so it wakes only when
-    a deadline passes while still armed, not once per deadline period as _Alarm's condition wait does: measured in
-    docs/BENCHMARKS.md ("Fault-free per-message cost"). A setting replaces the previous one and clears an expiry not
+    a deadline passes while still armed, not once per deadline period as _Alarm's condition wait does. A setting replaces the previous one and clears an expiry not
     yet read, and a time already past expires at once: one fire per arming, also for the same time again.
 
     disarm() does nothing (a syscall saved per wait): an arming left behind fires once when its time passes, and
@@ -469,10 +468,8 @@ class ZenohLinks(Links):
     instead of stalling Zenoh's network thread and every other link with it, or growing without bound under a
     flood.
 
-    Measured against the design before it (every message through a callback and a queue, two hand-offs) in launched
-    runs: docs/BENCHMARKS.md, "Fault-free per-message cost". Running the callbacks on the network thread itself
-    (`Callback(indirect=False)`) was measured slower (CPU per agent and iteration 0.23 s against 0.19 s): the
-    network thread, the only Zenoh worker (runtime.COMPACT_ZENOH_RUNTIME), then waits for the GIL whenever the main
+    One hand-off instead of a callback and a queue per message. Running the callbacks on the network thread itself
+    (`Callback(indirect=False)`) is slower: the network thread, the only Zenoh worker (runtime.COMPACT_ZENOH_RUNTIME), then waits for the GIL whenever the main
     thread runs Python.
 
     Deadlines are real time (`clock` must be a real clock; it also runs FaultyLinks' delayed copies)."""

@@ -86,9 +86,9 @@ def machine_info() -> dict:
 
 
 def machine_line(info: dict) -> str:
-    return (f"Machine: {info['nproc']} cores ({info['cpu']}), Python {info['python']}, numpy {info['numpy']}, "
-            f"scipy {info['scipy']}; load average at start {info['load_average_at_start']} (the cores are shared "
-            f"with other jobs); commit {info['git_commit']}, {info['date']}.")
+    # The CPU model, commit and date stay in the JSON results: docs say what is true, history is in git.
+    return (f"Setting: {info['nproc']} cores, Python {info['python']}, numpy {info['numpy']}, scipy {info['scipy']}; "
+            f"load average at start {info['load_average_at_start']} (the cores are shared with other jobs).")
 
 
 def md_table(headers: list[str], rows: list[list]) -> str:
