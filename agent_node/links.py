@@ -386,7 +386,8 @@ class _Alarm:
 class _TimerfdAlarm:
     """_Alarm's contract on a Linux timerfd: the kernel keeps the armed time, and the thread blocks in read() until
     it passes. Re-arming (timerfd_settime) replaces the armed time without waking the thread, so it wakes only when
-    a deadline passes while still armed, not once per deadline period as _Alarm's condition wait does. A setting replaces the previous one and clears an expiry not
+    a deadline passes while still armed, not once per deadline period as _Alarm's condition wait does. A setting
+    replaces the previous one and clears an expiry not
     yet read, and a time already past expires at once: one fire per arming, also for the same time again.
 
     disarm() does nothing (a syscall saved per wait): an arming left behind fires once when its time passes, and
@@ -469,7 +470,8 @@ class ZenohLinks(Links):
     flood.
 
     One hand-off instead of a callback and a queue per message. Running the callbacks on the network thread itself
-    (`Callback(indirect=False)`) is slower: the network thread, the only Zenoh worker (runtime.COMPACT_ZENOH_RUNTIME), then waits for the GIL whenever the main
+    (`Callback(indirect=False)`) is slower: the network thread, the only Zenoh worker (runtime.COMPACT_ZENOH_RUNTIME),
+    then waits for the GIL whenever the main
     thread runs Python.
 
     Deadlines are real time (`clock` must be a real clock; it also runs FaultyLinks' delayed copies)."""
