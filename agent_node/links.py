@@ -469,9 +469,8 @@ class ZenohLinks(Links):
     flood.
 
     One hand-off instead of a callback and a queue per message. Running the callbacks on the network thread itself
-    (`Callback(indirect=False)`) is slower: the network thread, the only Zenoh worker (runtime.COMPACT_ZENOH_RUNTIME),
-    then waits for the GIL whenever the main
-    thread runs Python.
+    (`Callback(indirect=False)`) is slower: the network thread, the only Zenoh worker
+    (runtime.COMPACT_ZENOH_RUNTIME), then waits for the GIL whenever the main thread runs Python.
 
     Deadlines are real time (`clock` must be a real clock; it also runs FaultyLinks' delayed copies)."""
 
