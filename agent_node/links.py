@@ -387,7 +387,8 @@ class _TimerfdAlarm:
     """_Alarm's contract on a Linux timerfd: the kernel keeps the armed time, and the thread blocks in read() until
     it passes. Re-arming (timerfd_settime) replaces the armed time without waking the thread, so it wakes only when
     a deadline passes while still armed, not once per deadline period as _Alarm's condition wait does. A setting
-    replaces the previous one and clears an expiry not yet read, and a time already past expires at once: one fire per arming, also for the same time again.
+    replaces the previous one and clears an expiry not yet read, and a time already past expires at once: one fire
+    per arming, also for the same time again.
 
     disarm() does nothing (a syscall saved per wait): an arming left behind fires once when its time passes, and
     fire() must then do nothing harmful. ZenohLinks' wake_receiver does nothing unless the receiver is blocked, and
