@@ -101,9 +101,29 @@ class RunConfig(BaseModel):
     out: Path = Path("runs")
     """Parent folder of run directories."""
     run_name: str | None = None
-    """Run directory name; default <algorithm>-N<n>-<graph>-k<kappa>-T<iterations>-s<seed>."""
+    """Run directory name; default <algorithm>-N<n>-<graph>-k<kappa>-T<iterations>[-<engine>][-<faults>]-s<seed>
+    (the engine and its round schedule when not `train`'s, the injected faults when any: see run_name_tags)."""
     progress: bool = True
     """Show a progress bar."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fault_seed_follows_seed(cls, data):
+        """faults.seed not given: the run's seed, so that a seed sweep also varies the fault realization (an explicit
+        faults.seed fixes it). Resolved here, so config.json and every process see the concrete value."""
+        if not isinstance(data, dict):
+            return data
+        seed = data.get("seed", 0)
+        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+            return data  # the seed's own validation reports it
+        f = data.get("faults")
+        if f is None:
+            return {**data, "faults": {"seed": seed}}
+        if isinstance(f, dict) and "seed" not in f:
+            return {**data, "faults": {**f, "seed": seed}}
+        if isinstance(f, FaultConfig) and "seed" not in f.model_fields_set:
+            return {**data, "faults": f.model_copy(update={"seed": seed})}
+        return data
 
     @model_validator(mode="after")
     def _lambda_init_size(self) -> RunConfig:
@@ -113,14 +133,44 @@ class RunConfig(BaseModel):
                              f"M = {m} objectives")
         return self
 
-    def resolved_run_name(self) -> str:
+    def resolved_run_name(self, engine: tuple[str, ...] = ()) -> str:
+        """run_name, or the default name. engine: the words naming the engine where it is not `train`'s, e.g.
+        ("launch",) or ("launch", "lockstep") (the caller knows its defaults)."""
         if self.run_name:
             return self.run_name
         e, p = self.env, self.params
-        return f"{self.algorithm}-N{e.n_agents}-{e.graph}-k{p.kappa}-T{p.iterations}-s{self.seed}"
+        tags = "".join(f"-{t}" for t in (*engine, *fault_tags(self.faults, self.seed)))
+        return f"{self.algorithm}-N{e.n_agents}-{e.graph}-k{p.kappa}-T{p.iterations}{tags}-s{self.seed}"
 
-    def run_dir(self) -> Path:
-        return self.out / self.resolved_run_name()
+    def run_dir(self, engine: tuple[str, ...] = ()) -> Path:
+        return self.out / self.resolved_run_name(engine)
+
+
+def _g(x: float) -> str:
+    return f"{x:g}"
+
+
+def fault_tags(f: FaultConfig, seed: int) -> list[str]:
+    """The words of a default run name that tell the injected faults apart: [] without faults; drop0.3, delay20ms,
+    jitter10ms, dup0.1 for the faults of every link; a short hash of the rest of the schedule (per-link overrides,
+    partitions, crashes); the fault seed when it is not the run's; the round timeout when not the default."""
+    if not f.active:
+        return []
+    link = f.links
+    tags = [t for t, v in ((f"drop{_g(link.drop)}", link.drop), (f"delay{_g(link.delay_ms)}ms", link.delay_ms),
+                           (f"jitter{_g(link.jitter_ms)}ms", link.jitter_ms), (f"dup{_g(link.duplicate)}", link.duplicate))
+            if v]
+    if f.per_link or f.partitions or f.crashes:
+        import hashlib
+
+        rest = f.model_dump_json(include={"per_link", "partitions", "crashes"})
+        kinds = "".join(k for k, v in (("link", f.per_link), ("part", f.partitions), ("crash", f.crashes)) if v)
+        tags.append(f"{kinds}{hashlib.sha1(rest.encode()).hexdigest()[:6]}")
+    if f.seed != seed:
+        tags.append(f"fs{f.seed}")
+    if f.round_timeout_ms != FaultConfig.model_fields["round_timeout_ms"].default:
+        tags.append(f"rt{_g(f.round_timeout_ms)}ms")
+    return tags
 
 
 def format_validation_error(err: ValidationError) -> str:

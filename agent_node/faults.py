@@ -97,7 +97,8 @@ class FaultConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
 
     seed: int = Field(0, ge=0)
-    """Seed of every fault decision (independent of the run's seed)."""
+    """Seed of every fault decision; not given in a run config: the run's seed (agent_node.config.RunConfig), so
+    each seed of a sweep meets its own fault realization."""
     links: LinkFaults = LinkFaults()
     """Faults of every agent-to-agent link."""
     per_link: dict[str, LinkFaults] = {}

@@ -50,7 +50,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    return plot.main(plot.PlotConfig(run_dirs=args.run_dirs, out=args.out))
+    return plot.main(plot.PlotConfig(run_dirs=args.run_dirs, out=args.out, labels=args.label, group_by=args.group_by))
 
 
 def cmd_launch(args) -> int:
@@ -137,6 +137,12 @@ def add_commands(sub) -> None:
     p = sub.add_parser("plot", help="PNGs of J^m(theta_t) and ||g_t|| over t, runs overlaid")
     p.add_argument("run_dirs", type=Path, nargs="+", help="run directories")
     p.add_argument("--out", type=Path, help="output folder (default: the first run directory)")
+    p.add_argument("--label", action="append", metavar="TEXT",
+                   help="the label of each run directory, in order (once per run; runs with one label are averaged); "
+                        "default: the config fields that differ between the runs")
+    p.add_argument("--group-by", metavar="FIELD",
+                   help="average runs by this dotted config field (e.g. algorithm, faults.links.drop, engine) "
+                        "instead of by every differing field")
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser("launch", help="train with one OS process per agent and an env server, over Zenoh")
     launch.add_launch_flags(p)

@@ -60,7 +60,7 @@ import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent_node.config import RunConfig, UserError, build_graph_from_config, make_folder
+from agent_node.config import RunConfig, UserError, build_graph_from_config, fault_tags, make_folder
 from agent_node.netconfig import (
     INSECURE_WARNING,
     Deadlines,
@@ -139,8 +139,10 @@ class ComposeResult:
 
 
 def default_run_name(cfg: RunConfig) -> str:
+    """As a run's default name (RunConfig.resolved_run_name) with the fault words, '.' as 'p' (a Zenoh run id)."""
     e, p = cfg.env, cfg.params
-    return f"compose-N{e.n_agents}-{e.graph}-k{p.kappa}-T{p.iterations}-s{cfg.seed}"
+    tags = "".join(f"-{t.replace('.', 'p')}" for t in fault_tags(cfg.faults, cfg.seed))
+    return f"compose-N{e.n_agents}-{e.graph}-k{p.kappa}-T{p.iterations}{tags}-s{cfg.seed}"
 
 
 def _mount_path(p: Path) -> str:

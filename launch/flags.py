@@ -182,8 +182,7 @@ def _fault_flags() -> list[Flag]:
     """The training commands' fault flags (unlike `momarl fault`'s, a flag not given means the default)."""
     out = list(fault_flags()[:4])
     seed = out[3]
-    out[3] = dataclasses.replace(seed, kwargs={**seed.kwargs, "help": _help(seed.kwargs["help"],
-                                                                            FaultConfig.model_fields["seed"].default)})
+    out[3] = dataclasses.replace(seed, kwargs={**seed.kwargs, "help": seed.kwargs["help"] + " (default: --seed)"})
     return out
 
 

@@ -156,6 +156,12 @@ def _sum_dicts(ds: list[dict]) -> dict:
     return out
 
 
+def engine_tags(deadlines: Deadlines) -> tuple[str, ...]:
+    """The words of a launched run's default name: launch, and the round schedule when it is not the default."""
+    default = Deadlines.model_fields["round_schedule"].default
+    return ("launch",) if deadlines.round_schedule == default else ("launch", deadlines.round_schedule)
+
+
 def children_for(run_dir: Path, n: int, python: str) -> list[Child]:
     files = RunDir(run_dir)
     rc = str(files.run_config)
@@ -178,7 +184,7 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
         raise LaunchError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
     spec = env_spec_of(build_env(cfg.env))  # also fails early on a bad graph, before any process starts
     n = cfg.env.n_agents
-    run_dir = prepare_run_dir(cfg) if resumed is None else Path(opts.resume)
+    run_dir = prepare_run_dir(cfg, engine_tags(opts.deadlines)) if resumed is None else Path(opts.resume)
     if opts.dashboard is not None:
         opts.dashboard.add_run(run_dir)
         log(f"dashboard: {opts.dashboard.url}")

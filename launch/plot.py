@@ -1,15 +1,21 @@
 """`momarl plot`: the paper's Fig. 1(b,c) from run directories, runs overlaid.
 
   J.png          one subplot per objective: the per-iteration estimate of J^m(theta_t) (metrics.jsonl
-                 j_mean) with a shaded +/- 1.96 SE band (j_se), one line per run; when several runs share
-                 an algorithm, their mean over runs (on the iterations all of them have) as a thick line.
+                 j_mean) with a shaded +/- 1.96 SE band (j_se), one line per run; when several runs form
+                 a group, their mean over runs (on the iterations all of them have) as a thick line.
   grad_norm.png  ||g_t||_2 over t (g_norm), log y axis, the same overlay.
 
-Runs of one algorithm share a colour family (shades), so seeds stay distinguishable.
+Runs are grouped and labelled by what differs between their configs (config.json, and `engine` /
+`round_schedule` from a launched run's run_config.json), the seed aside: `train` and `train --drop 0.3` of one
+seed are two groups, "faults.links.drop=0" and "faults.links.drop=0.3". `--group-by FIELD` (a dotted config
+field, e.g. algorithm or params.kappa) groups by that field instead; `--label TEXT` (once per run directory)
+names each run, and runs with one label form one group. A group shares a colour family (shades), so seeds stay
+distinguishable.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +35,10 @@ class PlotConfig:
     """Run directories (each with metrics.jsonl; config.json for the legend)."""
     out: Path | None = None
     """Output folder; default the first run directory."""
+    labels: list[str] | None = None
+    """One label per run directory (runs with one label form a group); default: what differs between configs."""
+    group_by: str | None = None
+    """A dotted config field to group runs by (e.g. algorithm, faults.links.drop); default: every differing field."""
 
 
 @dataclass
@@ -40,19 +50,86 @@ class RunMetrics:
     j_mean: np.ndarray  # (T, M)
     j_se: np.ndarray  # (T, M)
     g_norm: np.ndarray  # (T,)
+    fields: dict = dataclasses.field(default_factory=dict)  # run_fields(run_dir)
+    group: str = ""  # assign_groups sets both; by default the algorithm
+    label: str = ""
 
-    @property
-    def label(self) -> str:
-        return f"{self.algorithm} s{self.seed}"
+    def __post_init__(self):
+        self.group = self.group or self.algorithm
+        self.label = self.label or f"{self.group} s{self.seed}"
 
 
-def _run_identity(run_dir: Path) -> tuple[str, int | str]:
-    cfg_path = RunDir(run_dir).config
+# What never tells two runs' settings apart (the seed is shown on its own).
+IDENTITY_FIELDS = ("seed", "out", "run_name", "progress")
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = json.dumps(v, sort_keys=True) if isinstance(v, dict | list) else v
+    return out
+
+
+def run_fields(run_dir: Path) -> dict:
+    """A run's settings as dotted fields: config.json flattened, plus engine (train or launch) and, launched,
+    round_schedule (run_config.json's network deadlines). {} when config.json is unreadable."""
+    files = RunDir(run_dir)
     try:
-        cfg = json.loads(cfg_path.read_text())
-        return str(cfg.get("algorithm", "?")), cfg.get("seed", "?")
+        cfg = json.loads(files.config.read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(cfg, dict):
+        return {}
+    fields = _flatten(cfg)
+    fields["engine"] = "train"
+    try:
+        net = json.loads(files.run_config.read_text()).get("network", {})
+        fields["engine"] = "launch"
+        fields["round_schedule"] = net.get("deadlines", {}).get("round_schedule")
     except (OSError, ValueError, AttributeError):
-        return run_dir.name, "?"
+        pass
+    return fields
+
+
+def differing_fields(all_fields: list[dict]) -> list[str]:
+    """The fields whose values are not the same in every run (identity fields aside; faults.seed aside where each
+    run's follows its seed, the default)."""
+    keys = sorted(set().union(*all_fields)) if all_fields else []
+    follows = all(f.get("faults.seed") == f.get("seed") for f in all_fields)
+    skip = set(IDENTITY_FIELDS) | ({"faults.seed"} if follows else set())
+    return [k for k in keys if k not in skip and len({json.dumps(f.get(k), default=str) for f in all_fields}) > 1]
+
+
+def _value(v) -> str:
+    return "-" if v is None else f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def assign_groups(runs: list[RunMetrics], labels: list[str] | None = None, group_by: str | None = None) -> None:
+    """Set each run's group and label (see the module docstring)."""
+    if labels is not None:
+        if len(labels) != len(runs):
+            raise UserError(f"--label given {len(labels)} times for {len(runs)} run directories (give one per run)")
+        for r, lab in zip(runs, labels, strict=True):
+            r.group, r.label = lab, f"{lab} s{r.seed}"
+        return
+    if group_by is not None:
+        known = set().union(*(r.fields for r in runs))
+        if group_by not in known:
+            close = sorted(k for k in known if group_by.split(".")[-1] in k)[:5]
+            hint = f" (did you mean {', '.join(close)}?)" if close else " (a dotted config field, e.g. params.kappa)"
+            raise UserError(f"--group-by {group_by}: no run has this field{hint}")
+        keys = [group_by]
+    else:
+        keys = differing_fields([r.fields for r in runs])
+    for r in runs:
+        if keys:
+            r.group = ", ".join(f"{k}={_value(r.fields.get(k))}" for k in keys)
+        else:
+            r.group = r.algorithm
+        r.label = f"{r.group} s{r.seed}"
 
 
 def load_metrics(run_dir: Path) -> RunMetrics:
@@ -96,11 +173,12 @@ def load_metrics(run_dir: Path) -> RunMetrics:
     if len(n_obj) != 1 or 0 in n_obj:
         raise UserError(f"{path}: j_mean / j_se do not have one consistent number of objectives")
     records.sort(key=lambda r: r[0])
-    algorithm, seed = _run_identity(run_dir)
+    fields = run_fields(run_dir)
     return RunMetrics(
         run_dir=run_dir,
-        algorithm=algorithm,
-        seed=seed,
+        algorithm=str(fields.get("algorithm", run_dir.name)),
+        seed=fields.get("seed", "?"),
+        fields=fields,
         t=np.array([r[0] for r in records], dtype=np.int64),
         j_mean=np.array([r[1] for r in records], dtype=np.float64),
         j_se=np.array([r[2] for r in records], dtype=np.float64),
@@ -108,15 +186,15 @@ def load_metrics(run_dir: Path) -> RunMetrics:
     )
 
 
-def _group_by_algorithm(runs: list[RunMetrics]) -> dict[str, list[RunMetrics]]:
+def _groups(runs: list[RunMetrics]) -> dict[str, list[RunMetrics]]:
     groups: dict[str, list[RunMetrics]] = {}
     for r in runs:
-        groups.setdefault(r.algorithm, []).append(r)
+        groups.setdefault(r.group, []).append(r)
     return groups
 
 
 def _colours(groups: dict[str, list[RunMetrics]]):
-    """-> ({id(run): colour}, {algorithm: dark colour}) with one colour family per algorithm."""
+    """-> ({id(run): colour}, {group: dark colour}) with one colour family per group."""
     from matplotlib import colormaps
 
     run_colour, mean_colour = {}, {}
@@ -145,7 +223,7 @@ def plot_runs(runs: list[RunMetrics], out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups = _group_by_algorithm(runs)
+    groups = _groups(runs)
     run_colour, mean_colour = _colours(groups)
     n_obj = max(r.j_mean.shape[1] for r in runs)
     written = []
@@ -207,6 +285,7 @@ def main(cfg: PlotConfig) -> int:
     if not cfg.run_dirs:
         raise UserError("pass at least one run directory")
     runs = [load_metrics(Path(d)) for d in cfg.run_dirs]
+    assign_groups(runs, cfg.labels, cfg.group_by)
     out = Path(cfg.out) if cfg.out is not None else Path(cfg.run_dirs[0])
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a directory")

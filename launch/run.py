@@ -95,8 +95,10 @@ def make_engine(cfg: RunConfig, env):
     return CentralizedEngine(env, cfg.params, cfg.seed)
 
 
-def prepare_run_dir(cfg: RunConfig) -> Path:
-    files = RunDir(cfg.run_dir())
+def prepare_run_dir(cfg: RunConfig, engine: tuple[str, ...] = ()) -> Path:
+    """Create the run directory (the default name with engine's words, RunConfig.resolved_run_name) and write
+    config.json; one that already holds a run is refused, never overwritten."""
+    files = RunDir(cfg.run_dir(engine))
     if files.metrics.exists():
         raise UserError(f"run directory {files.root} already holds a run; pass another --out or --run-name")
     make_folder(files.root, "run directory")

@@ -162,12 +162,13 @@ def test_train_prints_a_readable_config_and_what_final_j_measures(tmp_path, caps
                  "--delay", "5ms", *TINY]) == 0
     out = capsys.readouterr().out.splitlines()
     assert all(len(ln.replace(str(tmp_path), "")) <= 100 and "{" not in ln for ln in out), out
-    assert out[0] == f"run directory: {tmp_path}/distributed-N4-ring-k1-T2-s3 (config.json there: the whole config)"
+    name = "distributed-N4-ring-k1-T2-drop0.1-delay5ms-s3"  # the faults in the default name
+    assert out[0] == f"run directory: {tmp_path}/{name} (config.json there: the whole config)"
     assert out[1] == "config: distributed, N = 4 agents on a ring graph, kappa = 1, T = 2 iterations, seed 3"
     assert out[2].startswith("  per iteration: H = 5 steps, 2 actor + 2 critic episodes; eta_theta = 20")
     assert out[3] == "  consensus: algorithm2 (ratio, L = 3 rounds, K_lambda = 2)"
-    assert out[4] == "  faults: drop 0.1, delay 5 ms on every link (fault seed 0, round timeout 200 ms)"
-    summary = json.loads((tmp_path / "distributed-N4-ring-k1-T2-s3" / "summary.json").read_text())
+    assert out[4] == "  faults: drop 0.1, delay 5 ms on every link (fault seed 3, round timeout 200 ms)"  # the run's seed
+    summary = json.loads((tmp_path / name / "summary.json").read_text())
     j = ", ".join(f"J{m + 1} = {a:.4f} +/- {b:.4f}"
                   for m, (a, b) in enumerate(zip(summary["final_J"], summary["final_J_se"], strict=True)))
     i = out.index(f"final J: {j}")
@@ -190,3 +191,48 @@ def test_kappa_beyond_the_diameter_gets_a_one_line_notice(argv, diameter, tmp_pa
         assert err.startswith(f"momarl: note: kappa = {kappa} is beyond the diameter ({diameter}) of this ")
         assert "\n" not in err
         assert f"every agent sees every other's state and reward, as with kappa = {diameter}" in err
+
+
+def test_default_run_names_tell_engine_schedule_and_faults_apart():
+    """train, train --drop 0.3 and launch of one seed never share a default folder; the fault seed follows the run
+    seed unless given (and then the name says so)."""
+    from launch.launch import engine_tags
+    from agent_node.netconfig import Deadlines
+
+    base = {"seed": 2, "env": {"n_agents": 3}, "params": {"iterations": 3}}
+    train = load_config(None, base)
+    drop = load_config(None, {**base, "faults": {"links": {"drop": 0.3}}})
+    names = {train.resolved_run_name(), drop.resolved_run_name(), train.resolved_run_name(engine_tags(Deadlines())),
+             train.resolved_run_name(engine_tags(Deadlines(round_schedule="lockstep"))),
+             drop.resolved_run_name(engine_tags(Deadlines()))}
+    assert len(names) == 5 and train.resolved_run_name() == "distributed-N3-ring-k1-T3-s2"
+    assert drop.faults.seed == 2 and load_config(None, {**base, "seed": 5}).faults.seed == 5
+    fixed = load_config(None, {**base, "faults": {"seed": 7, "links": {"drop": 0.3}}})
+    assert fixed.faults.seed == 7 and fixed.resolved_run_name() == "distributed-N3-ring-k1-T3-drop0.3-fs7-s2"
+    assert RunConfig(seed=4).faults.seed == 4 and RunConfig.model_validate_json(fixed.model_dump_json()) == fixed
+    part = {**base, "faults": {"partitions": [{"start": 2, "end": 3, "halves": True}]}}
+    part2 = {**base, "faults": {"partitions": [{"start": 1, "end": 3, "halves": True}]}}
+    assert load_config(None, part).resolved_run_name() != load_config(None, part2).resolved_run_name()
+    assert load_config(None, {**base, "run_name": "x"}).resolved_run_name(("launch",)) == "x"
+
+
+def test_plot_groups_runs_by_what_differs(tmp_path, capsys):
+    from launch import plot
+
+    common = ["--config", _tiny_toml(tmp_path), "--out", str(tmp_path / "r"), *TINY]
+    for extra in ([], ["--seed", "1"], ["--drop", "0.3"]):
+        assert main(["train", *common, *extra]) == 0
+    dirs = sorted((tmp_path / "r").iterdir())
+    runs = [plot.load_metrics(d) for d in dirs]
+    plot.assign_groups(runs)
+    assert sorted({r.group for r in runs}) == ["faults.links.drop=0", "faults.links.drop=0.3"]
+    assert sorted(r.label for r in runs) == ["faults.links.drop=0 s0", "faults.links.drop=0 s1",
+                                             "faults.links.drop=0.3 s0"]
+    plot.assign_groups(runs, group_by="algorithm")
+    assert {r.group for r in runs} == {"algorithm=distributed"}
+    plot.assign_groups(runs, labels=["a", "b", "a"])
+    assert [r.group for r in runs] == ["a", "b", "a"]
+    assert main(["plot", *map(str, dirs), "--label", "a"]) == 2
+    assert main(["plot", *map(str, dirs), "--group-by", "params.nope"]) == 2
+    assert main(["plot", *map(str, dirs), "--out", str(tmp_path / "p"), "--group-by", "faults.links.drop"]) == 0
+    assert (tmp_path / "p" / "J.png").exists()
