@@ -157,9 +157,9 @@ def fault_tags(f: FaultConfig, seed: int) -> list[str]:
     if not f.active:
         return []
     link = f.links
-    tags = [t for t, v in ((f"drop{_g(link.drop)}", link.drop), (f"delay{_g(link.delay_ms)}ms", link.delay_ms),
-                           (f"jitter{_g(link.jitter_ms)}ms", link.jitter_ms), (f"dup{_g(link.duplicate)}", link.duplicate))
-            if v]
+    every = ((f"drop{_g(link.drop)}", link.drop), (f"delay{_g(link.delay_ms)}ms", link.delay_ms),
+             (f"jitter{_g(link.jitter_ms)}ms", link.jitter_ms), (f"dup{_g(link.duplicate)}", link.duplicate))
+    tags = [t for t, v in every if v]
     if f.per_link or f.partitions or f.crashes:
         import hashlib
 

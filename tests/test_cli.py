@@ -167,7 +167,7 @@ def test_train_prints_a_readable_config_and_what_final_j_measures(tmp_path, caps
     assert out[1] == "config: distributed, N = 4 agents on a ring graph, kappa = 1, T = 2 iterations, seed 3"
     assert out[2].startswith("  per iteration: H = 5 steps, 2 actor + 2 critic episodes; eta_theta = 20")
     assert out[3] == "  consensus: algorithm2 (ratio, L = 3 rounds, K_lambda = 2)"
-    assert out[4] == "  faults: drop 0.1, delay 5 ms on every link (fault seed 3, round timeout 200 ms)"  # the run's seed
+    assert out[4] == "  faults: drop 0.1, delay 5 ms on every link (fault seed 3, round timeout 200 ms)"
     summary = json.loads((tmp_path / name / "summary.json").read_text())
     j = ", ".join(f"J{m + 1} = {a:.4f} +/- {b:.4f}"
                   for m, (a, b) in enumerate(zip(summary["final_J"], summary["final_J_se"], strict=True)))
@@ -196,8 +196,8 @@ def test_kappa_beyond_the_diameter_gets_a_one_line_notice(argv, diameter, tmp_pa
 def test_default_run_names_tell_engine_schedule_and_faults_apart():
     """train, train --drop 0.3 and launch of one seed never share a default folder; the fault seed follows the run
     seed unless given (and then the name says so)."""
-    from launch.launch import engine_tags
     from agent_node.netconfig import Deadlines
+    from launch.launch import engine_tags
 
     base = {"seed": 2, "env": {"n_agents": 3}, "params": {"iterations": 3}}
     train = load_config(None, base)
