@@ -13,7 +13,7 @@ from agent_node.config import RunConfig, UserError, load_config
 from agent_node.faults import changed_faults, write_override
 from agent_node.rundir import RunDir
 
-from . import compose, dashboard, evaluate, front, launch, plot
+from . import compose, dashboard, evaluate, front, launch, plot, study, study_report
 from .flags import add_train_flags, check_eval_episodes, fault_flags, load_run_config, resume_conflicts
 from .procs import LaunchError
 from .run import final_j_lines, train
@@ -63,6 +63,10 @@ def cmd_dashboard(args) -> int:
 
 def cmd_front(args) -> int:
     return front.main(front.config_from_args(args))
+
+
+def cmd_study(args) -> int:
+    return study_report.main(args)
 
 
 def cmd_compose(args) -> int:
@@ -153,6 +157,10 @@ def add_commands(sub) -> None:
     p = sub.add_parser("front", help="K trainings in parallel -> a measured Pareto front (front.json, front.png)")
     front.add_flags(p)
     p.set_defaults(func=cmd_front)
+    p = sub.add_parser("study", help="conditions x seeds as runs, in parallel and resumable -> a paired comparison "
+                       "against a baseline (study.json, study.csv, summary.md, plots)")
+    study.add_flags(p)
+    p.set_defaults(func=cmd_study)
     p = sub.add_parser("dashboard", help="a live web page of one or more runs (127.0.0.1)")
     dashboard.add_flags(p)
     p.set_defaults(func=cmd_dashboard)
