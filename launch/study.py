@@ -60,7 +60,14 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from agent_node.config import RunConfig, UserError, format_validation_error, load_config, make_folder
+from agent_node.config import (
+    RunConfig,
+    UserError,
+    build_graph_from_config,
+    format_validation_error,
+    load_config,
+    make_folder,
+)
 from agent_node.netconfig import Deadlines
 from agent_node.rundir import RunDir, atomic_write, atomic_write_json
 
@@ -299,6 +306,10 @@ def parse_study(data: dict, where: str = "study", source: str = "") -> Study:
                 resolved = load_config(None, {**cfg, "seed": seeds[0], "progress": False})
             except UserError as e:
                 raise UserError(f"{cplace}: {e}") from None
+            try:
+                build_graph_from_config(resolved.env)  # an edge list that cannot be read, a graph that cannot be
+            except UserError as e:
+                raise UserError(f"{cplace}: {e}") from None
             launch_opts = {**base_launch, **_check_launch_table(c.get("launch", {}), cplace)}
             if c_engine == "launch" and resolved.algorithm != "distributed":
                 raise UserError(f"{cplace}: engine = launch runs algorithm = distributed only")
@@ -435,7 +446,7 @@ class Runner:
         self.study, self.opts, self.study_path = study, opts, study_path
         self.dir = StudyDir(Path(opts.out))
         self.cells = cells_of(study, self.dir.root)
-        self.budget = opts.workers or os.cpu_count() or 1
+        self.budget = opts.workers or len(os.sched_getaffinity(0)) or 1
         self.state: dict[str, dict] = {}
         self.running: dict[str, Running] = {}
 
