@@ -74,7 +74,8 @@ def test_lists_expand_into_named_conditions_and_cells_are_run_directories(tmp_pa
     path = _study(tmp_path, '[[condition]]\nname = "free"\n[[condition]]\nname = "drop"\n'
                             'faults = { links = { drop = [0.1, 0.3] } }\n[[condition]]\nname = "grid"\n'
                             'params = { kappa = [1, 2] }\nengine = ["train", "launch"]\n'
-                            '[[condition]]\nname = "lam"\nparams = { lambda_init = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]] }\n'
+                            '[[condition]]\nname = "lam"\n'
+                            'params = { lambda_init = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]] }\n'
                             '[[condition]]\nname = "bon"\nenv = { bonuses = [1.0, 1.0, 1.0] }\n',
                   head='name = "t"\nseeds = [3, 4]\n')
     study = load_study(path)
