@@ -23,6 +23,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -74,21 +75,35 @@ class Partition(BaseModel):
 
 
 class Crash(BaseModel):
-    """Kill an agent process (SIGKILL) at an iteration and start it again (multi-process runtime)."""
+    """Kill an agent process or the env server (SIGKILL) at an iteration and start it again (multi-process
+    runtime)."""
 
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
 
-    agent: int = Field(ge=0)
-    """Agent id."""
+    agent: int | None = Field(None, ge=0)
+    """Agent id (process = agent)."""
     at_iteration: int = Field(ge=1)
     """Kill when the run reaches this iteration."""
     restart_after_s: float | None = Field(1.0, ge=0.0)
-    """Seconds until the same command starts it again; None (in TOML: "never") = never restarted."""
+    """Seconds until the same command starts it again; None (in TOML: "never") = never restarted (agents only)."""
+    process: Literal["agent", "env_server"] = "agent"
+    """What is killed: agent `agent`, or the env server (it restores its checkpoint and every agent redoes the
+    iteration it was in, so theta ends as in an uninterrupted run)."""
 
     @field_validator("restart_after_s", mode="before")
     @classmethod
     def _never(cls, v):
         return None if v == "never" else v
+
+    @model_validator(mode="after")
+    def _which(self) -> Crash:
+        if self.process == "agent" and self.agent is None:
+            raise ValueError("a crash needs agent = <id> (or process = \"env_server\")")
+        if self.process == "env_server" and self.agent is not None:
+            raise ValueError("a crash of the env server names no agent")
+        if self.process == "env_server" and self.restart_after_s is None:
+            raise ValueError("the env server must be restarted (restart_after_s: seconds, not never)")
+        return self
 
 
 class FaultConfig(BaseModel):

@@ -8,7 +8,9 @@
 - Crash schedule (`faults.crashes` of the run config): agent i is killed with SIGKILL (its whole process
   group) as soon as it has finished iteration at_iteration - 1, i.e. early in iteration at_iteration, and
   started again with the same command restart_after_s later (never, if that is null: the run completes
-  without it, and its last checkpoint's theta goes into policy.npz).
+  without it, and its last checkpoint's theta goes into policy.npz). A crash with process = "env_server" kills
+  the env server once it has finished iteration at_iteration - 1 and starts it again restart_after_s later, as
+  the restart policy does (not counted against --restarts).
 - Fault history: `<run_dir>/faults.jsonl` merges the agents' `agents/faults_<i>.jsonl` (per iteration and
   per directed link, what each sender's fault model injected) into the in-process engine's format
   `{"t": t, "dropped": [[src, dst, n], ...], "late": ..., "duplicated": ..., "partitioned": ...}`, plus
@@ -112,7 +114,11 @@ class Supervisor:
         self.env_t = 0  # iterations the env server has finished
         self.report_tails = [JsonlTail(self.files.agent_report(i)) for i in range(self.n)]
         self.reported = [0] * self.n  # last iteration each agent reported (or sat out)
-        self.crashes = sorted(cfg.faults.crashes, key=lambda c: (c.at_iteration, c.agent))
+        self.crashes = sorted((c for c in cfg.faults.crashes if c.process == "agent"),
+                              key=lambda c: (c.at_iteration, c.agent))
+        self.env_crashes = sorted((c for c in cfg.faults.crashes if c.process == "env_server"),
+                                  key=lambda c: c.at_iteration)
+        self.env_restart_due: float | None = None  # time.monotonic() of a scheduled env-server restart
         self.restart_due: dict[int, float] = {}  # agent -> time.monotonic() of its restart
         self.restarts = [0] * self.n  # restarts after unplanned deaths (limited by restart_agents)
         self.starts = [1] * self.n
@@ -142,6 +148,25 @@ class Supervisor:
         """Raises LaunchError when the run cannot go on."""
         self._progress()
         env = self.by_name["env_server"]
+        now = time.monotonic()
+        if self.env_restart_due is not None:  # a scheduled env-server crash: down until its restart is due
+            if now < self.env_restart_due:
+                return
+            self.env_restart_due = None
+            self.group.start_child(env, append=True)
+            self._event(event="restart", process="env_server", pid=env.pid, scheduled=True)
+            self.group.write_pids()
+        for crash in list(self.env_crashes) if ready else []:
+            if self.env_t < crash.at_iteration - 1:
+                continue
+            self.env_crashes.remove(crash)
+            if env.proc is None or env.proc.poll() is not None:
+                continue  # not running: nothing to kill
+            self._kill(env)
+            self._event(event="crash", process="env_server", scheduled=True, signal="SIGKILL", pid=env.pid,
+                        restart_after_s=crash.restart_after_s)
+            self.env_restart_due = now + crash.restart_after_s
+            return
         rc = env.proc.poll() if env.proc is not None else None
         if rc not in (None, 0):
             if self.env_restarts >= self.restart_agents:
@@ -152,7 +177,6 @@ class Supervisor:
             self.group.start_child(env, append=True)
             self._event(event="restart", process="env_server", pid=env.pid, attempt=self.env_restarts)
             self.group.write_pids()
-        now = time.monotonic()
         # the crash schedule
         for crash in list(self.crashes) if ready else []:
             if self.reported[crash.agent] < crash.at_iteration - 1:

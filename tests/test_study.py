@@ -57,6 +57,10 @@ def _study(tmp_path: Path, body: str, head: str = 'name = "t"\nseeds = [0]\neval
      "[[condition]] 1", "engine = \"launch\""),
     ('seeds = [0]\n', '[[condition]]\nname = "a"\nenv = { graph = "edges", edges_file = "nope.txt" }\n',
      "[[condition]] 1", "edges_file"),
+    ('seeds = [0]\nengine = "launch"\n', '[[condition]]\nname = "a"\nfaults = { crashes = [{ at_iteration = 2 }] }\n',
+     "[[condition]] 1", "needs agent"),
+    ('seeds = [0]\nengine = "launch"\n', '[[condition]]\nname = "a"\nfaults = { crashes = [{ process = "env_server", '
+     'at_iteration = 2, restart_after_s = "never" }] }\n', "[[condition]] 1", "must be restarted"),
 ])
 def test_bad_study_files_are_one_line_naming_the_place(tmp_path, capsys, head, body, place, what):
     path = _study(tmp_path, body, head)
@@ -216,20 +220,27 @@ def test_a_failed_cell_is_recorded_and_the_others_go_on(tmp_path, capsys):
 
 
 @pytest.mark.zenoh
-def test_a_launched_two_cell_study_end_to_end(tmp_path):
-    """train vs launch --round-schedule lockstep of one seed: the same theta, so every paired difference is 0."""
+def test_a_launched_study_end_to_end(tmp_path):
+    """train vs launch --round-schedule lockstep of one seed, and launched with the env server killed (SIGKILL) at
+    iteration 2 and restarted: the same theta, so every paired difference is 0."""
     path = _study(tmp_path, '[[condition]]\nname = "train"\n[[condition]]\nname = "launched"\nengine = "launch"\n'
-                            'launch = { round_schedule = "lockstep" }\n', head='name = "l"\nseeds = [1]\n'
-                                                                               'eval_episodes = 20\n')
+                            'launch = { round_schedule = "lockstep" }\n[[condition]]\nname = "env-crash"\n'
+                            'engine = "launch"\nlaunch = { round_schedule = "lockstep" }\nfaults = { crashes = '
+                            '[{ process = "env_server", at_iteration = 2, restart_after_s = 0.2 }] }\n',
+                  head='name = "l"\nseeds = [1]\neval_episodes = 20\n')
     out = tmp_path / "out"
     assert main(["study", str(path), "--out", str(out), "--no-progress"]) == 0
     d = StudyDir(out)
     assert RunDir(d.run_dir("launched-s1")).run_config.exists()  # a launched run directory
-    with np.load(RunDir(d.run_dir("launched-s1")).policy) as x, np.load(RunDir(d.run_dir("train-s1")).policy) as y:
-        assert np.array_equal(x["theta"], y["theta"])
+    for name in ("launched-s1", "env-crash-s1"):
+        with np.load(RunDir(d.run_dir(name)).policy) as x, np.load(RunDir(d.run_dir("train-s1")).policy) as y:
+            assert np.array_equal(x["theta"], y["theta"]), name
+    events = [json.loads(x) for x in RunDir(d.run_dir("env-crash-s1")).faults.read_text().splitlines()]
+    assert any(e.get("event") == "crash" and e.get("process") == "env_server" and e["scheduled"] for e in events)
     rep = json.loads((out / "study.json").read_text())
-    v = rep["conditions"]["launched"]["vs_baseline"]
-    assert v["J_diff"] == [0.0, 0.0, 0.0] and rep["conditions"]["launched"]["engine"] == "launch"
+    for name in ("launched", "env-crash"):
+        v = rep["conditions"][name]["vs_baseline"]
+        assert v["J_diff"] == [0.0, 0.0, 0.0] and rep["conditions"][name]["engine"] == "launch"
     rows = (out / "study.csv").read_text().splitlines()
-    assert len(rows) == 3 and "J1_exact" in rows[0]  # N = 3: exact J^m too
+    assert len(rows) == 4 and "J1_exact" in rows[0]  # N = 3: exact J^m too
     assert (out / "comparison.png").exists() and (out / "curves.png").exists()
