@@ -2,6 +2,7 @@
 
     momarl dashboard runs/distributed-N10-ring-k1-T300-s0 [--port 8765] [--host 127.0.0.1]
     momarl dashboard runs/          # a folder of runs: every run in it (new ones appear as they start)
+    momarl dashboard STUDY_DIR      # a `momarl study` folder: its cells with their state, the comparison plots
 
 Two parts, kept apart:
 
@@ -19,7 +20,9 @@ Two parts, kept apart:
   the same page as a launched one.
 - The HTTP layer (`DashboardServer`): Python's http.server on 127.0.0.1 by default; `GET /` is one page (inline
   JavaScript drawing SVG by hand: no build step, no CDN, works offline), `GET /api/state?run=K` the JSON the
-  page polls every second. Nothing from the run directories is served as a file.
+  page polls every second. Nothing from the run directories is served as a file. A study folder (`momarl
+  study`, its state.json and runs/) adds "studies" to that JSON (every cell with its state) and
+  `GET /study/<k>/comparison.png` and `curves.png`, the study report's plots.
 """
 
 from __future__ import annotations
@@ -711,12 +714,41 @@ def is_run_dir(p: Path) -> bool:
     return files.config.is_file() or files.run_config.is_file()
 
 
+STUDY_STATE = "state.json"  # launch.study.StudyDir names these files; the dashboard reads them only
+STUDY_PLOTS = ("comparison.png", "curves.png")
+
+
+def is_study_dir(p: Path) -> bool:
+    return (Path(p) / STUDY_STATE).is_file() and (Path(p) / "runs").is_dir()
+
+
+def study_brief(root: Path) -> dict:
+    """A study folder's cells and their states (state.json), and which report plots exist."""
+    try:
+        st = json.loads((root / STUDY_STATE).read_text())
+    except (OSError, ValueError):
+        st = {}
+    cells = []
+    for name, c in (st.get("cells") or {}).items():
+        files = RunDir(root / "runs" / name)
+        state = "done" if files.summary.exists() else c.get("state", "pending")
+        cells.append({"name": name, "condition": c.get("condition"), "seed": c.get("seed"), "engine": c.get("engine"),
+                      "state": state, "t": files.progress(), "log_tail": c.get("log_tail")})
+    plots = [{"name": n, "version": int((root / n).stat().st_mtime_ns)} for n in STUDY_PLOTS if (root / n).is_file()]
+    counts: dict[str, int] = {}
+    for c in cells:
+        counts[c["state"]] = counts.get(c["state"], 0) + 1
+    return {"path": str(root), "name": st.get("name", root.name), "baseline": st.get("baseline"), "cells": cells,
+            "counts": counts, "plots": plots}
+
+
 class RunCollection:
     """The runs a dashboard follows: the given run directories, and every run inside a given folder of runs (a
     RUN_DIR without a config of its own; looked at again on every poll, so runs started later appear)."""
 
     def __init__(self, paths: list[Path]):
-        self.roots = [Path(p) for p in paths]
+        self.studies = [Path(p) for p in paths if is_study_dir(Path(p))]  # followed through their runs/
+        self.roots = [Path(p) / "runs" if is_study_dir(Path(p)) else Path(p) for p in paths]
         self.readers: list[RunReader] = []
         self._by_path: dict[Path, RunReader] = {}
         self._lock = threading.Lock()
@@ -763,7 +795,17 @@ class RunCollection:
             runs = [r.brief() for r in self.readers]
             run = min(max(run, 0), len(self.readers) - 1) if self.readers else -1
             snap = self.readers[run].snapshot() if run >= 0 else None
-        return {"now": time.time(), "runs": runs, "selected": run, "run": snap}
+        out = {"now": time.time(), "runs": runs, "selected": run, "run": snap}
+        if self.studies:
+            out["studies"] = [study_brief(p) for p in self.studies]
+        return out
+
+    def study_plot(self, k: int, name: str) -> Path | None:
+        """The report plot `name` of the k-th study followed (only the names of STUDY_PLOTS)."""
+        if name not in STUDY_PLOTS or not 0 <= k < len(self.studies):
+            return None
+        path = self.studies[k] / name
+        return path if path.is_file() else None
 
 
 # ============================================================================ HTTP
@@ -787,6 +829,15 @@ class _Handler(BaseHTTPRequestHandler):
                 run = 0
             body = json.dumps(self.collection.state(run), allow_nan=False).encode()
             self._send(200, body, "application/json")
+        elif url.path.startswith("/study/"):  # /study/<k>/<plot>.png: a study's report plots, nothing else
+            parts = url.path.split("/")
+            path = None
+            if len(parts) == 4 and parts[2].isdigit():
+                path = self.collection.study_plot(int(parts[2]), parts[3])
+            if path is None:
+                self._send(404, b"not found\n", "text/plain")
+            else:
+                self._send(200, path.read_bytes(), "image/png")
         elif url.path == "/favicon.ico":
             self._send(204, b"", "image/x-icon")
         else:
@@ -855,7 +906,8 @@ class DashboardConfig:
 
 def add_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR",
-                   help="run directories to follow (or a folder of runs: every run in it)")
+                   help="run directories to follow (or a folder of runs: every run in it; or a study folder of "
+                        "`momarl study`: its cells and comparison plots)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0: any free one)")
     p.add_argument("--host", default=DEFAULT_HOST,
                    help=f"address to listen on (default {DEFAULT_HOST}: this machine only)")

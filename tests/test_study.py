@@ -214,9 +214,27 @@ def test_a_failed_cell_is_recorded_and_the_others_go_on(tmp_path, capsys):
     assert counts["done"] == 1 and counts["failed"] == 1
     st = json.loads(StudyDir(out).state.read_text())["cells"]["bad-s0"]
     assert st["state"] == "failed" and "edges_file" in st["log_tail"]
-    rep = write_report(study, out, plots=False)
+    rep = write_report(study, out)
     assert rep["cells"] == {"done": 1, "failed": 1, "running": 0, "pending": 0, "interrupted": 0}
     assert "edges_file" in (out / "summary.md").read_text()
+    # the dashboard of the study folder: its cells with their state, the runs, the report's plots
+    import urllib.request
+
+    from launch.dashboard import DashboardServer, RunCollection
+
+    server = DashboardServer(RunCollection([out]), port=0).start()
+    try:
+        with urllib.request.urlopen(server.url + "api/state", timeout=10) as r:
+            state = json.loads(r.read())
+        with urllib.request.urlopen(server.url + "study/0/comparison.png", timeout=10) as r:
+            assert r.read()[:8] == b"\x89PNG\r\n\x1a\n"
+        with pytest.raises(urllib.error.HTTPError):
+            urllib.request.urlopen(server.url + "study/0/state.json", timeout=10)
+    finally:
+        server.close()
+    cells = {c["name"]: c for c in state["studies"][0]["cells"]}
+    assert cells["ok-s0"]["state"] == "done" and cells["bad-s0"]["state"] == "failed"
+    assert "edges_file" in cells["bad-s0"]["log_tail"] and [r["name"] for r in state["runs"]] == ["ok-s0"]
 
 
 @pytest.mark.zenoh
