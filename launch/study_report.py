@@ -413,6 +413,8 @@ def main(args) -> int:
     runner = Runner(study, RunnerOptions(out=args.out, workers=args.workers, fail_fast=args.fail_fast,
                                          progress=args.progress), str(args.study))
     counts = None
+    if args.report_only and not d.state.exists():
+        raise UserError(f"--report-only: {d.root} holds no study yet (no {d.state.name}); run the study first")
     if not args.report_only:
         try:
             counts = runner.run()

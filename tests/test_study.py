@@ -71,6 +71,9 @@ def test_bad_study_files_are_one_line_naming_the_place(tmp_path, capsys, head, b
     out = tmp_path / "out"
     assert main(["study", str(path), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
+    if "unknown field 'seed'" in what:  # once: --report-only of a folder without a study
+        good = _study(tmp_path, '[[condition]]\nname = "a"\n')
+        assert main(["study", str(good), "--out", str(out), "--report-only"]) == 2 and not out.exists()
     assert err.count("\n") == 0 and what in err and not out.exists()  # before any cell starts: nothing written
 
 
