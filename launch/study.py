@@ -551,7 +551,8 @@ class Runner:
         d = self.dir
         make_folder(d.root, "study folder")
         check_specs(d, self.cells, self.study_path)
-        atomic_write(d.study_toml, self.study.source.encode())
+        if self.study.source:  # a study built in code (a benchmark) has no file to copy
+            atomic_write(d.study_toml, self.study.source.encode())
         self._load_state()
         todo = [c for c in self.cells if self.state[c.name]["state"] != "done"]
         skipped = len(self.cells) - len(todo)
