@@ -15,7 +15,8 @@ benchmarks/results/paper/runs/ (git-ignored), then from the run directories:
 
 eta_theta grid mode (issue 11, item 4; its own block bench_paper_eta and result files): both algorithms over
 the same eta_theta grid on selection seeds, each one's best (mean over objectives of final J) reported on
-other seeds beside the same-eta rows, with the J^m and ||g_t|| curves of both at their best; 2 worker processes:
+other seeds beside the same-eta rows, with the J^m and ||g_t|| curves of both at their best; the grid runs as
+the cells of a study (launch.study, the runner of `momarl study`; 2 cells at a time, runs/eta_grid/<phase>/):
 
     python benchmarks/bench_paper.py --eta-grid 0.5,2,5,20,50 --select-seeds 100,101,102 --report-seeds 0,1,2,3,4
     python benchmarks/bench_paper.py --eta-grid 2,20 --quick --iterations 5 --select-seeds 100 --report-seeds 0
@@ -80,10 +81,10 @@ def finished_run(run_dir: Path, cfg: RunConfig, eval_episodes: int) -> dict | No
 
 
 def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, eval_episodes: int,
-            reuse: bool = False) -> dict:
+            reuse: bool = False, name: str | None = None) -> dict:
     """Train one run (or, with reuse, read a complete earlier run of the same config: its CPU time is then
-    unknown, NaN) and collect its curves and final J."""
-    name = f"{algorithm}-s{seed}"
+    unknown, NaN) and collect its curves and final J. name: the run directory's name (default <algorithm>-s<seed>)."""
+    name = name or f"{algorithm}-s{seed}"
     run_dir = runs_dir / name
     cfg = RunConfig(algorithm=algorithm, seed=seed, out=runs_dir, run_name=name, progress=False, params=params)
     summary = finished_run(run_dir, cfg, eval_episodes) if reuse else None
@@ -395,43 +396,46 @@ SELECT_SEEDS = (100, 101, 102)
 REPORT_SEEDS = (0, 1, 2, 3, 4)
 
 
-def _grid_job(job: tuple) -> dict:
-    """One training of the grid (a top-level function, so that a worker process can run it)."""
-    alg, seed, eta, iterations, eval_episodes, runs_dir, reuse = job
-    params = AlgorithmParams(iterations=iterations, eta_theta=eta)
-    r = run_one(alg, seed, params, Path(runs_dir), eval_episodes, reuse=reuse)
-    r["eta_theta"] = eta
-    return r
-
-
 def run_grid_jobs(keys: list[tuple[str, float, int]], iterations: int, eval_episodes: int, out_dir: Path,
                   workers: int, phase: str, reuse: bool) -> dict[tuple[str, float, int], dict]:
-    """Train every (algorithm, eta_theta, seed) of keys, `workers` at a time; longest (distributed) first."""
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    """Train every (algorithm, eta_theta, seed) of keys (a product) as the cells of one study (launch.study: the
+    project's one runner), `workers` cells at a time, into out_dir/runs/eta_grid/<phase>/; then read each run
+    back. reuse: keep the cells an earlier invocation finished there (the study's resume) and mark them reused;
+    otherwise the folder is regenerated from scratch. Cells finished now have no CPU time per iteration (a cell
+    runs in its own process): NaN, as for reused runs."""
+    from launch.study import Runner, RunnerOptions, StudyDir, parse_study
 
-    keys = sorted(keys, key=lambda k: (k[0] != "distributed", k[1], k[2]))
-    jobs = {}
-    for alg, eta, seed in keys:
-        runs_dir = out_dir / "runs" / "eta_grid" / f"eta_{eta:g}"
-        runs_dir.mkdir(parents=True, exist_ok=True)
-        jobs[(alg, eta, seed)] = (alg, seed, eta, iterations, eval_episodes, str(runs_dir), reuse)
+    pairs = sorted({(a, e) for a, e, _ in keys}, key=lambda k: (k[0] != "distributed", k[1]))  # longest first
+    seeds = sorted({s for _, _, s in keys})
+    if len(keys) != len(pairs) * len(seeds):
+        raise ValueError("run_grid_jobs needs the product of (algorithm, eta_theta) pairs and seeds")
+
+    def cond(alg: str, eta: float) -> str:
+        return f"{alg}-eta{eta:g}"
+
+    study = parse_study({"name": f"eta-grid-{phase}", "seeds": seeds, "eval_episodes": eval_episodes,
+                         "base": {"params": {"iterations": iterations}},
+                         "condition": [{"name": cond(a, e), "algorithm": a, "params": {"eta_theta": e}}
+                                       for a, e in pairs]}, f"bench_paper eta grid ({phase})")
+    folder = out_dir / "runs" / "eta_grid" / phase
+    if not reuse and folder.exists():
+        shutil.rmtree(folder)  # results are regenerated from scratch
+    d = StudyDir(folder)
+    earlier = {k for k in keys if (d.run_dir(f"{cond(k[0], k[1])}-s{k[2]}") / "summary.json").exists()}
+    counts = Runner(study, RunnerOptions(out=folder, workers=workers, progress=False,
+                                         log=lambda line: print(f"[eta grid, {phase}] {line}", flush=True))).run()
+    if counts["failed"]:
+        raise SystemExit(f"{counts['failed']} cells of the eta grid failed; see {d.state}")
     out: dict[tuple[str, float, int], dict] = {}
-
-    def report(key, r) -> None:
-        out[key] = r
-        print(f"[eta grid, {phase} {len(out)}/{len(jobs)}] {key[0]:12s} eta_theta = {key[1]:g} seed {key[2]}: "
-              f"final J = {np.round(r['summary']['final_J'], 3).tolist()}, "
-              + ("reused" if r["reused"] else f"train() {r['train_call_s']:.1f} s"),
-              flush=True)
-
-    if workers <= 1:
-        for key, job in jobs.items():
-            report(key, _grid_job(job))
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = {pool.submit(_grid_job, job): key for key, job in jobs.items()}
-            for f in as_completed(futures):
-                report(futures[f], f.result())
+    for alg, eta, seed in keys:
+        name = f"{cond(alg, eta)}-s{seed}"
+        params = AlgorithmParams(iterations=iterations, eta_theta=eta)
+        cfg = RunConfig(algorithm=alg, seed=seed, out=d.runs, run_name=name, progress=False, params=params)
+        if finished_run(d.run_dir(name), cfg, eval_episodes) is None:  # never train again here
+            raise SystemExit(f"{d.run_dir(name)} does not hold the run of {alg}, eta_theta = {eta:g}, seed {seed}")
+        r = run_one(alg, seed, params, d.runs, eval_episodes, reuse=True, name=name)
+        r["eta_theta"], r["reused"] = eta, (alg, eta, seed) in earlier
+        out[(alg, eta, seed)] = r
     return out
 
 
