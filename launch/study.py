@@ -45,7 +45,9 @@ of its log) and the others go on, unless --fail-fast.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import fcntl
 import itertools
 import json
 import os
@@ -550,6 +552,11 @@ class Runner:
         """Run every cell not done; returns {state: count}. Raises KeyboardInterrupt after ending every cell."""
         d = self.dir
         make_folder(d.root, "study folder")
+        with study_lock(d):
+            return self._run()
+
+    def _run(self) -> dict:
+        d = self.dir
         check_specs(d, self.cells, self.study_path)
         if self.study.source:  # a study built in code (a benchmark) has no file to copy
             atomic_write(d.study_toml, self.study.source.encode())
@@ -624,6 +631,25 @@ class Runner:
         for st in self.state.values():
             counts[st["state"]] += 1
         return counts
+
+
+@contextlib.contextmanager
+def study_lock(d: StudyDir):
+    """One runner per study folder: a second `momarl study` on it is refused (two would start the same cells)."""
+    path = d.root / ".lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            other = os.pread(fd, 32, 0).decode(errors="replace").strip()
+            raise UserError(f"{d.root} is being run by another momarl study (pid {other or '?'}); wait for it or "
+                            "end it first") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def threading_main() -> bool:

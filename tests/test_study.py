@@ -175,6 +175,7 @@ def test_resume_after_a_killed_study(tmp_path):
     try:
         _wait(lambda: RunDir(d.run_dir("b-s0")).progress() >= 3, 120, "cell b's third iteration")
         assert RunDir(d.run_dir("a-s0")).summary.exists() and not RunDir(d.run_dir("b-s0")).summary.exists()
+        assert main(["study", str(path), "--out", str(out), "--no-progress"]) == 2  # one runner per folder
         os.killpg(proc.pid, signal.SIGTERM)  # as Ctrl-C: the runner ends its cells
         proc.wait(timeout=60)
     finally:
