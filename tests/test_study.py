@@ -19,7 +19,7 @@ import pytest
 from agent_node.config import UserError
 from agent_node.rundir import RunDir, atomic_write_json
 from launch.cli import main
-from launch.study import Runner, RunnerOptions, StudyDir, cells_of, load_study, parse_study
+from launch.study import Runner, RunnerOptions, StudyDir, cells_of, load_study, parse_study, study_lock
 from launch.study_report import aggregate, collect, csv_text, write_report
 
 TINY = ("[base.env]\nn_agents = 3\n[base.params]\niterations = 2\nhorizon = 5\nactor_episodes = 2\n"
@@ -175,7 +175,8 @@ def test_resume_after_a_killed_study(tmp_path):
     try:
         _wait(lambda: RunDir(d.run_dir("b-s0")).progress() >= 3, 120, "cell b's third iteration")
         assert RunDir(d.run_dir("a-s0")).summary.exists() and not RunDir(d.run_dir("b-s0")).summary.exists()
-        assert main(["study", str(path), "--out", str(out), "--no-progress"]) == 2  # one runner per folder
+        with pytest.raises(UserError, match="being run by another momarl study"), study_lock(d):
+            pass  # one runner per folder (what `momarl study` takes first)
         os.killpg(proc.pid, signal.SIGTERM)  # as Ctrl-C: the runner ends its cells
         proc.wait(timeout=60)
     finally:
