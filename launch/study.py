@@ -437,6 +437,8 @@ class RunnerOptions:
     progress: bool = True
     python: str = sys.executable
     log: typing.Callable[[str], None] = field(default=lambda s: print(s, flush=True))
+    on_cell_done: typing.Callable[[], None] | None = None
+    """Called after each finished cell while others remain (the command refreshes the report with it)."""
 
 
 class StudyInterrupted(KeyboardInterrupt):
@@ -600,6 +602,8 @@ class Runner:
                     finished_it += r.cell.config.params.iterations
                     n_fin = skipped + done + failed
                     log(f"[{n_fin}/{len(self.cells)}] {line}")
+                    if self.opts.on_cell_done is not None and (queue or self.running):
+                        self.opts.on_cell_done()
                     if not ok:
                         tail = self.state[r.cell.name].get("log_tail")
                         if tail:

@@ -25,6 +25,7 @@ import io
 import json
 import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,7 @@ from .study import Runner, RunnerOptions, Study, StudyDir, cells_of, load_study
 
 EXACT_MAX_AGENTS = 4
 RESOLVE_PCT = 5.0
+REFRESH_S = 60.0  # the report is rewritten at most this often while a study runs
 POWER_Z = 1.959963984540054 + 0.8416212335729143  # z_0.975 + z_0.8
 
 
@@ -410,8 +412,15 @@ def main(args) -> int:
     d = StudyDir(args.out)
     if d.root.exists() and not d.root.is_dir():
         raise UserError(f"--out {d.root} exists and is not a directory")
+    last = [time.monotonic()]
+
+    def refresh() -> None:  # the report (and the dashboard's plots) while the study runs, at most once a minute
+        if time.monotonic() - last[0] >= REFRESH_S:
+            write_report(study, d.root)
+            last[0] = time.monotonic()
+
     runner = Runner(study, RunnerOptions(out=args.out, workers=args.workers, fail_fast=args.fail_fast,
-                                         progress=args.progress), str(args.study))
+                                         progress=args.progress, on_cell_done=refresh), str(args.study))
     counts = None
     if args.report_only and not d.state.exists():
         raise UserError(f"--report-only: {d.root} holds no study yet (no {d.state.name}); run the study first")
