@@ -13,7 +13,7 @@ from agent_node.config import RunConfig, UserError, load_config
 from agent_node.faults import changed_faults, write_override
 from agent_node.rundir import RunDir
 
-from . import compose, dashboard, evaluate, front, launch, plot
+from . import compose, dashboard, evaluate, front, launch, plot, study, study_report
 from .flags import add_train_flags, check_eval_episodes, fault_flags, load_run_config, resume_conflicts
 from .procs import LaunchError
 from .run import final_j_lines, train
@@ -50,7 +50,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    return plot.main(plot.PlotConfig(run_dirs=args.run_dirs, out=args.out))
+    return plot.main(plot.PlotConfig(run_dirs=args.run_dirs, out=args.out, labels=args.label, group_by=args.group_by))
 
 
 def cmd_launch(args) -> int:
@@ -63,6 +63,10 @@ def cmd_dashboard(args) -> int:
 
 def cmd_front(args) -> int:
     return front.main(front.config_from_args(args))
+
+
+def cmd_study(args) -> int:
+    return study_report.main(args)
 
 
 def cmd_compose(args) -> int:
@@ -137,6 +141,12 @@ def add_commands(sub) -> None:
     p = sub.add_parser("plot", help="PNGs of J^m(theta_t) and ||g_t|| over t, runs overlaid")
     p.add_argument("run_dirs", type=Path, nargs="+", help="run directories")
     p.add_argument("--out", type=Path, help="output folder (default: the first run directory)")
+    p.add_argument("--label", action="append", metavar="TEXT",
+                   help="the label of each run directory, in order (once per run; runs with one label are averaged); "
+                        "default: the config fields that differ between the runs")
+    p.add_argument("--group-by", metavar="FIELD",
+                   help="average runs by this dotted config field (e.g. algorithm, faults.links.drop, engine) "
+                        "instead of by every differing field")
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser("launch", help="train with one OS process per agent and an env server, over Zenoh")
     launch.add_launch_flags(p)
@@ -147,6 +157,10 @@ def add_commands(sub) -> None:
     p = sub.add_parser("front", help="K trainings in parallel -> a measured Pareto front (front.json, front.png)")
     front.add_flags(p)
     p.set_defaults(func=cmd_front)
+    p = sub.add_parser("study", help="conditions x seeds as runs, in parallel and resumable -> a paired comparison "
+                       "against a baseline (study.json, study.csv, summary.md, plots)")
+    study.add_flags(p)
+    p.set_defaults(func=cmd_study)
     p = sub.add_parser("dashboard", help="a live web page of one or more runs (127.0.0.1)")
     dashboard.add_flags(p)
     p.set_defaults(func=cmd_dashboard)
