@@ -43,6 +43,8 @@ __all__ = [
     "evaluate",
     "grad_app",
     "pareto_stationarity",
+    "truncation_bound",
+    "truncation_error",
 ]
 
 _PROB_ATOL = 1e-9
@@ -428,6 +430,35 @@ def grad_app(
     for i in range(mdp.n_agents):
         out[:, i] = ctx.grad_from_q(i, ctx.q_action_averaged(i, _neighbourhood(mdp, i, kappa)))
     return out
+
+
+def truncation_error(
+    mdp: JointMDP, theta: np.ndarray | None, kappa: int, *, probs: np.ndarray | None = None
+) -> np.ndarray:
+    """(M, N) ||grad_{theta_i} J_app,i^m - grad_{theta_i} J^m||_2 of Theorem 1 (9), exact, for every agent i.
+
+    Qhat_i of (7) and the Qbar_i of the exact gradient are both linear in the set of agents whose rewards they
+    sum, so the difference of the two gradients is (minus) the gradient (8) built from the rewards of the agents
+    OUTSIDE N_i^kappa alone. Computing that directly keeps errors far below the gradient's own size exact
+    (no cancellation between two large gradients); it is 0 once N_i^kappa holds every agent.
+    """
+    ctx = _ctx(mdp, theta, probs)
+    out = np.zeros((mdp.n_objectives, mdp.n_agents))
+    for i in range(mdp.n_agents):
+        inside = set(_neighbourhood(mdp, i, kappa))
+        outside = [j for j in range(mdp.n_agents) if j not in inside]
+        if not outside:
+            continue
+        g = ctx.grad_from_q(i, ctx.q_action_averaged(i, outside))  # (M, S, A)
+        out[:, i] = np.sqrt((g**2).sum(axis=(1, 2)))
+    return out
+
+
+def truncation_bound(gamma, reward_bound: float, kappa: int) -> np.ndarray:
+    """The right side of Theorem 1 (9) / Lemma 5 (29) per objective: sqrt(2) R / (1 - gamma^m)^2 (gamma^m)^(kappa+1),
+    R the reward bound of Assumption 2 (|r_i^m| <= R)."""
+    g = np.asarray(gamma, dtype=np.float64).reshape(-1)
+    return np.sqrt(2.0) * float(reward_bound) / (1.0 - g) ** 2 * g ** (kappa + 1)
 
 
 def discounted_visitation(

@@ -271,6 +271,16 @@ def khop_all(graph: Graph, kappa: int) -> list[tuple[int, ...]]:
     return [khop(graph, i, kappa) for i in range(graph.n)]
 
 
+def eccentricity(graph: Graph, i: int) -> int:
+    """Largest hop distance from i to a node it can reach: the smallest kappa with N_i^kappa = i's component."""
+    return max(hop_distances(graph, i, None).values())
+
+
+def diameter(graph: Graph) -> int:
+    """Largest eccentricity (of a connected graph: the smallest kappa with N_i^kappa = every agent, for every i)."""
+    return max(eccentricity(graph, i) for i in range(graph.n))
+
+
 # -------------------------------------------------------------------------------- Metropolis weights
 
 

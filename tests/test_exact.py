@@ -14,8 +14,10 @@ from coordinator_free.exact import (
     evaluate,
     grad_app,
     pareto_stationarity,
+    truncation_bound,
+    truncation_error,
 )
-from coordinator_free.graph import Graph, khop, line, ring
+from coordinator_free.graph import Graph, diameter, eccentricity, khop, line, ring
 from coordinator_free.minnorm import min_norm_weights
 from coordinator_free.policy import exploration_policy, softmax_policy
 from env_server.path_network import PathNetworkEnv
@@ -303,6 +305,32 @@ def test_theorem_1_line4(line4_mdps, gamma):
         assert np.all(errs[2][:, [1, 2]] <= 1e-14)
         # The truncation error decays with kappa (Lemma 4's exponential decay).
         assert np.all(errs[2][:, [0, 3]] < errs[1][:, [0, 3]])
+
+
+def test_truncation_error_line4_decreases_under_bound(line4_mdps):
+    """The kappa study's exact truncation error on a 4-agent line: it is the difference of the two gradients,
+    it falls with every hop until N_i^kappa holds everybody (then exactly 0), and it stays under Theorem 1."""
+    mdp = line4_mdps[0.9]
+    r_bound = mdp.env.reward_bound
+    theta = np.random.default_rng(7).normal(size=(4, 18, 4))
+    ev = evaluate(mdp, theta)
+    kappas = range(0, diameter(mdp.graph) + 1)
+    errs = np.stack([truncation_error(mdp, theta, k) for k in kappas])  # (K, M, N)
+    for k in kappas:
+        diff = np.linalg.norm((grad_app(mdp, theta, k) - ev.grad).reshape(3, 4, -1), axis=-1)
+        np.testing.assert_allclose(errs[k], diff, rtol=1e-9, atol=1e-15)
+        bound = truncation_bound(mdp.gamma, r_bound, k)  # (M,)
+        np.testing.assert_allclose(bound, np.sqrt(2) * r_bound * 0.9 ** (k + 1) / 0.1**2)
+        assert np.all(errs[k] <= bound[:, None])
+    for i in range(4):
+        ecc = eccentricity(mdp.graph, i)  # 3 for the end agents, 2 for the interior ones
+        for k in kappas:
+            if k >= ecc:
+                assert np.all(errs[k][:, i] == 0.0)
+            else:
+                assert np.all(errs[k][:, i] > 1e-12), (k, i, errs[k][:, i])
+                if k > 0:
+                    assert np.all(errs[k][:, i] < errs[k - 1][:, i]), (k, i)
 
 
 def test_visitation_and_value_consistency(mdp_ring3):

@@ -10,6 +10,8 @@ from coordinator_free.graph import (
     Graph,
     build_graph,
     complete,
+    diameter,
+    eccentricity,
     from_edges,
     grid,
     hop_distances,
@@ -215,6 +217,20 @@ def test_khop_basics():
         khop(g, 0, -1)
     with pytest.raises(ValueError):
         khop(g, 10, 1)
+
+
+def test_eccentricity_and_diameter_against_shortest_path():
+    graphs = [ring(9), ring(4), line(6), grid(12, cols=4), complete(5), random_geometric(40, 0.3, 1),
+              from_edges(7, parse_edge_list(EDGE_TEXT))]
+    for g in graphs:
+        d = dist_matrix(g)
+        ecc = [eccentricity(g, i) for i in range(g.n)]
+        assert ecc == [int(d[i].max()) for i in range(g.n)]
+        assert diameter(g) == int(d.max())
+        for i in range(g.n):  # the smallest kappa whose neighbourhood is every agent
+            assert len(khop(g, i, ecc[i])) == g.n
+            assert len(khop(g, i, ecc[i] - 1)) < g.n
+    assert (diameter(line(4)), diameter(ring(4)), diameter(ring(10)), diameter(line(1))) == (3, 2, 5, 0)
 
 
 def test_neighbours_fast_on_large_graph():
