@@ -124,32 +124,41 @@ def truncation_figure(cases: list[dict], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    from coordinator_free.exact import truncation_bound
+
+    colours = {n: f"C{k}" for k, n in enumerate(sorted({c["N"] for c in cases}))}
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), sharey=True)
     for ax, graph in zip(axes, ("line", "ring"), strict=True):
         sel = [c for c in cases if c["graph"] == graph]
-        kmax = 0
+        kmax = max((max(c["kappas"]) for c in sel), default=1)
         for c in sel:
             kappas = np.asarray(c["kappas"])
-            kmax = max(kmax, int(kappas.max()))
             for p in c["policies"]:
                 e = np.asarray(p["error"]).max(axis=(1, 2))
                 keep = e > 0
-                style = "-" if p["policy"].startswith("trained") else ("--" if p["policy"] == "uniform" else ":")
-                ax.plot(kappas[keep], e[keep], style, marker="o", ms=4, label=f"N={c['N']} {p['policy']}")
+                if p["policy"].startswith("trained"):
+                    style, marker = "-", "o"
+                elif p["policy"] == "uniform":
+                    style, marker = "--", "s"
+                else:
+                    style, marker = ":", "^"
+                ax.plot(kappas[keep], e[keep], style, marker=marker, ms=4, color=colours[c["N"]],
+                        label=f"N={c['N']} {p['policy']}")
         if sel:
             ks = np.arange(0, kmax + 1)
             c = sel[0]
-            from coordinator_free.exact import truncation_bound
-
             b = [float(np.max(truncation_bound(c["gamma"], c["reward_bound"], int(k)))) for k in ks]
-            ax.plot(ks, b, "k-", lw=2, label="bound (9): sqrt(2) R γ^(κ+1) / (1-γ)^2")
+            ax.plot(ks, b, "k-", lw=2, label="bound (9): √2 R γ^(κ+1) / (1−γ)²")
         ax.set_yscale("log")
-        ax.set_xlabel("kappa")
-        ax.set_title(f"{graph}: max over agents and objectives (0 at κ ≥ eccentricity: not drawn)", fontsize=9)
+        ax.set_xticks(range(0, kmax + 1))
+        ax.set_xlabel("κ (0: own state only, below the paper's κ ≥ 1)")
+        ax.set_title(f"{graph}: max over agents i and objectives m\n(exactly 0 once N_i^κ holds every agent: "
+                     "not drawn)", fontsize=9)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=6.5, loc="lower left")
-    axes[0].set_ylabel("||∇_θi J_app,i^m − ∇_θi J^m||₂ (exact)")
-    fig.suptitle("Truncation error of the κ-hop gradient (8) against Theorem 1, exact joint MDP", fontsize=10)
+        ax.legend(fontsize=6.5, loc="lower left", ncol=2)
+    axes[0].set_ylabel("‖∇_θi J_app,i^m − ∇_θi J^m‖₂ (exact)")
+    fig.suptitle("Truncation error of the κ-hop gradient (8) against Theorem 1, exact joint MDP "
+                 f"(R = {cases[0]['reward_bound']}, γ = {cases[0]['gamma'][0]})", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -197,7 +206,7 @@ def learning_run(n: int, kappa: int, seed: int, iterations: int, eval_episodes: 
     for t in range(1, iterations + 1):
         recs.append(eng.run_iteration(t))
     wall = time.perf_counter() - t0
-    out = {"kappa": kappa, "seed": seed, "iterations": iterations, "wall_s": wall,
+    out = {"N": n, "kappa": kappa, "seed": seed, "iterations": iterations, "wall_s": wall,
            "cpu_per_agent_per_iteration_s": float(cpu.mean() / iterations),
            "cpu_max_agent_per_iteration_s": float(cpu.max() / iterations),
            "messages_per_agent": float(np.mean([r.messages_per_agent for r in recs])),
@@ -253,9 +262,34 @@ def learning_markdown(runs: list[dict], n: int) -> str:
 # ------------------------------------------------------------------------------------------------------ main
 
 
+def report(args) -> int:
+    if not args.source:
+        print("error: report needs --from FILE (a --json file of an earlier run)", file=sys.stderr)
+        return 2
+    try:
+        with open(args.source) as f:
+            data = json.load(f)
+    except (OSError, ValueError) as e:
+        print(f"error: cannot read {args.source}: {e}", file=sys.stderr)
+        return 2
+    md = [f"Command: `{data['command']}`", "", machine_line(data["machine"]), ""]
+    if "truncation" in data:
+        t = data["truncation"]
+        md += ["### (a) Truncation error of the kappa-hop gradient against Theorem 1 (exact)", "",
+               truncation_markdown(t["cases"], t["skipped"]), ""]
+        if args.figure and t["cases"]:
+            truncation_figure(t["cases"], args.figure)
+    if "learning" in data:
+        md += ["### (b) Learning against kappa", "", learning_markdown(data["learning"], data["learning"][0]["N"])]
+    print("\n".join(md))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("part", choices=("truncation", "learning", "all"))
+    ap.add_argument("part", choices=("truncation", "learning", "all", "report"),
+                    help="report: re-print the markdown (and --figure) from a --json file of an earlier run")
+    ap.add_argument("--from", dest="source", help="report: the --json file to read")
     ap.add_argument("--sizes", type=int, nargs="+", default=[4, 5])
     ap.add_argument("--graphs", nargs="+", default=["line", "ring"], choices=("line", "ring"))
     ap.add_argument("--random-policies", type=int, default=2)
@@ -271,6 +305,8 @@ def main() -> int:
     if any(s < 2 for s in args.sizes) or args.agents < 2 or any(k < 0 for k in args.kappas):
         print("error: sizes and --agents must be >= 2, kappas >= 0", file=sys.stderr)
         return 2
+    if args.part == "report":
+        return report(args)
     info = machine_info()
     start = time.perf_counter()
     data: dict = {"command": command_line(), "machine": info}

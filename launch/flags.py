@@ -38,7 +38,7 @@ from agent_node.config import (
 )
 from agent_node.faults import FaultConfig, LinkFaults
 from agent_node.netconfig import Deadlines
-from coordinator_free.graph import hop_distances
+from coordinator_free.graph import diameter, eccentricity
 from coordinator_free.params import AlgorithmParams
 
 
@@ -289,15 +289,15 @@ def kappa_notice(cfg: RunConfig) -> str | None:
     if k <= 1 or n == 1:
         return None
     graph = build_graph_from_config(cfg.env)
-    if k <= max(hop_distances(graph, 0, None).values()):  # the eccentricity of node 0 <= diameter: the common case
+    if k <= eccentricity(graph, 0):  # the eccentricity of node 0 <= diameter: the common case
         return None
     if n * (n + len(graph.edges)) > 5_000_000:
         return None
-    diameter = max(max(hop_distances(graph, i, None).values()) for i in range(n))
-    if k <= diameter:
+    diam = diameter(graph)
+    if k <= diam:
         return None
-    return (f"note: kappa = {k} is beyond the diameter ({diameter}) of this {cfg.env.graph} graph of {n} agents: "
-            f"every agent sees every other's state and reward, as with kappa = {diameter} (fewer relay rounds)")
+    return (f"note: kappa = {k} is beyond the diameter ({diam}) of this {cfg.env.graph} graph of {n} agents: "
+            f"every agent sees every other's state and reward, as with kappa = {diam} (fewer relay rounds)")
 
 
 def load_run_config(args) -> RunConfig:
