@@ -127,7 +127,7 @@ def truncation_figure(cases: list[dict], path: str) -> None:
     from coordinator_free.exact import truncation_bound
 
     colours = {n: f"C{k}" for k, n in enumerate(sorted({c["N"] for c in cases}))}
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.4), sharey=True)
     for ax, graph in zip(axes, ("line", "ring"), strict=True):
         sel = [c for c in cases if c["graph"] == graph]
         kmax = max((max(c["kappas"]) for c in sel), default=1)
@@ -154,12 +154,17 @@ def truncation_figure(cases: list[dict], path: str) -> None:
         ax.set_xlabel("κ (0: own state only, below the paper's κ ≥ 1)")
         ax.set_title(f"{graph}: max over agents i and objectives m\n(exactly 0 once N_i^κ holds every agent: "
                      "not drawn)", fontsize=9)
+        ax.axhspan(1e-18, 1e-15, color="0.85", zorder=0)
+        ax.text(0.02, 3e-17, "round-off level of the exact computation", fontsize=7, color="0.3",
+                transform=ax.get_yaxis_transform())
+        ax.set_ylim(1e-18, 1e4)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=6.5, loc="lower left", ncol=2)
     axes[0].set_ylabel("‖∇_θi J_app,i^m − ∇_θi J^m‖₂ (exact)")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=7.5, frameon=False)
     fig.suptitle("Truncation error of the κ-hop gradient (8) against Theorem 1, exact joint MDP "
                  f"(R = {cases[0]['reward_bound']}, γ = {cases[0]['gamma'][0]})", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.14, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -329,12 +334,15 @@ def main() -> int:
             truncation_figure(cases, args.figure)
     if args.part in ("learning", "all"):
         runs = []
-        for k in args.kappas:
-            for s in args.seeds:
+        for s in args.seeds:  # seeds outer: an interrupted run still covers every kappa
+            for k in args.kappas:
                 r = learning_run(args.agents, k, s, args.iterations, args.eval_episodes)
                 runs.append(r)
                 print(f"[learning] kappa={k} seed={s}: {r['wall_s']:.0f} s, final J {r.get('final_J')}",
                       file=sys.stderr)
+                if args.json:  # after every run: an interrupted study keeps what it measured
+                    with open(args.json, "w") as f:
+                        json.dump({**data, "learning": runs}, f, indent=1)
         data["learning"] = runs
         md += ["### (b) Learning against kappa", "", learning_markdown(runs, args.agents)]
     md.append(f"(total {(time.perf_counter() - start) / 60:.1f} min)")
