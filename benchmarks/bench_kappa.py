@@ -229,26 +229,33 @@ def learning_run(n: int, kappa: int, seed: int, iterations: int, eval_episodes: 
 
 def learning_markdown(runs: list[dict], n: int) -> str:
     kappas = sorted({r["kappa"] for r in runs})
-    head = ["kappa", "|N_i^kappa|", "d_i = |S_N| |A_i| (per objective)", "critic keys stored (mean / max agent)",
-            "messages / agent / it.", "bytes / agent / it.", "agent CPU / it. [ms] (mean / max agent)",
-            "seeds", "T"]
+    from coordinator_free.params import AlgorithmParams
+
+    p = AlgorithmParams()  # the runs change kappa only
+    head = ["kappa", "|N_i^kappa|", "d_i = |S_N| |A_i| (per objective)", "critic keys stored at T (mean / max agent)",
+            "TD updates per stored key", "messages / agent / it.", "bytes / agent / it.",
+            "agent CPU / it. [ms] (mean / max agent)", "peak RSS, whole process [MB]", "seeds", "T"]
     rows = []
     for k in kappas:
         rs = [r for r in runs if r["kappa"] == k]
+        keys = float(np.mean([r["critic_keys_mean"] for r in rs]))
+        updates = rs[0]["iterations"] * p.critic_episodes * (p.horizon - 1)
         rows.append([k, rs[0]["members"], f"{rs[0]['d_i']:,}",
-                     f"{np.mean([r['critic_keys_mean'] for r in rs]):,.0f} / {max(r['critic_keys_max'] for r in rs):,}",
+                     f"{keys:,.0f} / {max(r['critic_keys_max'] for r in rs):,}", f"{updates / keys:.1f}",
                      f"{np.mean([r['messages_per_agent'] for r in rs]):.1f}",
                      f"{np.mean([r['bytes_per_agent'] for r in rs]):,.0f}",
                      f"{1e3 * np.mean([r['cpu_per_agent_per_iteration_s'] for r in rs]):.1f} / "
                      f"{1e3 * np.mean([r['cpu_max_agent_per_iteration_s'] for r in rs]):.1f}",
-                     ",".join(str(r["seed"]) for r in rs), rs[0]["iterations"]])
+                     f"{max(r['peak_rss_mb'] for r in rs):.0f}", ",".join(str(r["seed"]) for r in rs),
+                     rs[0]["iterations"]])
     lines = [f"N = {n} ring, default AlgorithmParams with kappa changed; in-process engine.", "",
              md_table(head, rows), ""]
     scored = [r for r in runs if "final_J" in r]
     if scored:
         m = len(scored[0]["final_J"])
         head = ["kappa", "seeds", "T", *[f"final J^{j + 1} (95 % CI)" for j in range(m)],
-                "mean over objectives (95 % CI)", "initial J, mean over objectives", "seeds ending below start (mean)"]
+                "mean over objectives (95 % CI)", "initial J, mean over objectives (95 % CI)",
+                "seeds ending below start: in the mean / in some objective"]
         rows = []
         for k in kappas:
             rs = [r for r in scored if r["kappa"] == k]
@@ -258,8 +265,9 @@ def learning_markdown(runs: list[dict], n: int) -> str:
             ij = np.asarray([r["initial_J"] for r in rs])
             cells = [fmt_ci(*mean_ci95(fj[:, j])) for j in range(m)]
             below = int(np.sum(fj.mean(axis=1) < ij.mean(axis=1)))
+            below_any = int(np.sum(np.any(fj < ij, axis=1)))
             rows.append([k, len(rs), rs[0]["iterations"], *cells, fmt_ci(*mean_ci95(fj.mean(axis=1))),
-                         fmt_ci(*mean_ci95(ij.mean(axis=1))), f"{below}/{len(rs)}"])
+                         fmt_ci(*mean_ci95(ij.mean(axis=1))), f"{below}/{len(rs)} / {below_any}/{len(rs)}"])
         lines += [md_table(head, rows), ""]
     return "\n".join(lines)
 
@@ -268,24 +276,31 @@ def learning_markdown(runs: list[dict], n: int) -> str:
 
 
 def report(args) -> int:
+    """The markdown (and figure) of one or more --json files; learning runs and truncation cases are pooled."""
     if not args.source:
-        print("error: report needs --from FILE (a --json file of an earlier run)", file=sys.stderr)
+        print("error: report needs --from FILE [FILE ...] (--json files of earlier runs)", file=sys.stderr)
         return 2
-    try:
-        with open(args.source) as f:
-            data = json.load(f)
-    except (OSError, ValueError) as e:
-        print(f"error: cannot read {args.source}: {e}", file=sys.stderr)
-        return 2
-    md = [f"Command: `{data['command']}`", "", machine_line(data["machine"]), ""]
-    if "truncation" in data:
-        t = data["truncation"]
+    parts = []
+    for path in args.source:
+        try:
+            with open(path) as f:
+                parts.append(json.load(f))
+        except (OSError, ValueError) as e:
+            print(f"error: cannot read {path}: {e}", file=sys.stderr)
+            return 2
+    md = []
+    for d in parts:
+        md += [f"Command: `{d['command']}`", "", machine_line(d["machine"]), ""]
+    cases = [c for d in parts for c in d.get("truncation", {}).get("cases", [])]
+    skipped = [x for d in parts for x in d.get("truncation", {}).get("skipped", [])]
+    runs = [r for d in parts for r in d.get("learning", [])]
+    if cases or skipped:
         md += ["### (a) Truncation error of the kappa-hop gradient against Theorem 1 (exact)", "",
-               truncation_markdown(t["cases"], t["skipped"]), ""]
-        if args.figure and t["cases"]:
-            truncation_figure(t["cases"], args.figure)
-    if "learning" in data:
-        md += ["### (b) Learning against kappa", "", learning_markdown(data["learning"], data["learning"][0]["N"])]
+               truncation_markdown(cases, skipped), ""]
+        if args.figure and cases:
+            truncation_figure(cases, args.figure)
+    if runs:
+        md += ["### (b) Learning against kappa", "", learning_markdown(runs, runs[0]["N"])]
     print("\n".join(md))
     return 0
 
@@ -294,7 +309,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("part", choices=("truncation", "learning", "all", "report"),
                     help="report: re-print the markdown (and --figure) from a --json file of an earlier run")
-    ap.add_argument("--from", dest="source", help="report: the --json file to read")
+    ap.add_argument("--from", dest="source", nargs="+", help="report: the --json file(s) to read")
     ap.add_argument("--sizes", type=int, nargs="+", default=[4, 5])
     ap.add_argument("--graphs", nargs="+", default=["line", "ring"], choices=("line", "ring"))
     ap.add_argument("--random-policies", type=int, default=2)
