@@ -228,7 +228,7 @@ def learning_run(n: int, kappa: int, seed: int, iterations: int, eval_episodes: 
 
 
 def learning_markdown(runs: list[dict], n: int) -> str:
-    kappas = sorted({r["kappa"] for r in runs})
+    groups = sorted({(r["kappa"], r["iterations"]) for r in runs})  # pooled files may differ in T
     from coordinator_free.params import AlgorithmParams
 
     p = AlgorithmParams()  # the runs change kappa only
@@ -236,8 +236,8 @@ def learning_markdown(runs: list[dict], n: int) -> str:
             "TD updates per stored key", "messages / agent / it.", "bytes / agent / it.",
             "agent CPU / it. [ms] (mean / max agent)", "peak RSS, whole process [MB]", "seeds", "T"]
     rows = []
-    for k in kappas:
-        rs = [r for r in runs if r["kappa"] == k]
+    for k, t in groups:
+        rs = [r for r in runs if (r["kappa"], r["iterations"]) == (k, t)]
         keys = float(np.mean([r["critic_keys_mean"] for r in rs]))
         updates = rs[0]["iterations"] * p.critic_episodes * (p.horizon - 1)
         rows.append([k, rs[0]["members"], f"{rs[0]['d_i']:,}",
@@ -257,8 +257,8 @@ def learning_markdown(runs: list[dict], n: int) -> str:
                 "mean over objectives (95 % CI)", "initial J, mean over objectives (95 % CI)",
                 "seeds ending below start: in the mean / in some objective"]
         rows = []
-        for k in kappas:
-            rs = [r for r in scored if r["kappa"] == k]
+        for k, t in groups:
+            rs = [r for r in scored if (r["kappa"], r["iterations"]) == (k, t)]
             if not rs:
                 continue
             fj = np.asarray([r["final_J"] for r in rs])
