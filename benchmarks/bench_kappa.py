@@ -193,7 +193,8 @@ def _timed_method(agent, acc: np.ndarray):
     return lambda t: _timed(plain(agent, t), acc, agent.id)
 
 
-def learning_run(n: int, kappa: int, seed: int, iterations: int, eval_episodes: int) -> dict:
+def learning_run(n: int, kappa: int, seed: int, iterations: int, eval_episodes: int,
+                 critic_episodes: int | None = None) -> dict:
     from agent_node.config import EnvConfig
     from coordinator_free.params import AlgorithmParams
     from env_server.factory import build_env
@@ -201,7 +202,10 @@ def learning_run(n: int, kappa: int, seed: int, iterations: int, eval_episodes: 
     from launch.run import final_evaluation
 
     env = build_env(EnvConfig(n_agents=n, graph="ring"))
-    eng = DistributedEngine(env, AlgorithmParams(kappa=kappa, iterations=iterations), seed=seed)
+    params = AlgorithmParams(kappa=kappa, iterations=iterations)
+    if critic_episodes is not None:
+        params = AlgorithmParams(kappa=kappa, iterations=iterations, critic_episodes=critic_episodes)
+    eng = DistributedEngine(env, params, seed=seed)
     theta0 = eng.theta()
     cpu = np.zeros(n)
     for a in eng.agents:  # instance attribute: the engine calls a.iteration(t), now timed, same bits
@@ -211,7 +215,8 @@ def learning_run(n: int, kappa: int, seed: int, iterations: int, eval_episodes: 
     for t in range(1, iterations + 1):
         recs.append(eng.run_iteration(t))
     wall = time.perf_counter() - t0
-    out = {"N": n, "kappa": kappa, "seed": seed, "iterations": iterations, "wall_s": wall,
+    out = {"N": n, "kappa": kappa, "seed": seed, "critic_episodes": params.critic_episodes, "iterations": iterations,
+           "wall_s": wall,
            "cpu_per_agent_per_iteration_s": float(cpu.mean() / iterations),
            "cpu_max_agent_per_iteration_s": float(cpu.max() / iterations),
            "messages_per_agent": float(np.mean([r.messages_per_agent for r in recs])),
@@ -228,19 +233,25 @@ def learning_run(n: int, kappa: int, seed: int, iterations: int, eval_episodes: 
 
 
 def learning_markdown(runs: list[dict], n: int) -> str:
-    groups = sorted({(r["kappa"], r["iterations"]) for r in runs})  # pooled files may differ in T
     from coordinator_free.params import AlgorithmParams
 
-    p = AlgorithmParams()  # the runs change kappa only
-    head = ["kappa", "|N_i^kappa|", "d_i = |S_N| |A_i| (per objective)", "critic keys stored at T (mean / max agent)",
+    p = AlgorithmParams()  # the defaults; a run records its own critic budget
+
+    def key(r):  # pooled files may differ in T or the critic budget
+        return r["kappa"], r["iterations"], r.get("critic_episodes", p.critic_episodes)
+
+    groups = sorted({key(r) for r in runs})
+    head = ["kappa", "critic episodes / it.", "|N_i^kappa|", "d_i = |S_N| |A_i| (per objective)",
+            "critic keys stored at T (mean / max agent)",
             "TD updates per stored key", "messages / agent / it.", "bytes / agent / it.",
             "agent CPU / it. [ms] (mean / max agent)", "peak RSS, whole process [MB]", "seeds", "T"]
     rows = []
-    for k, t in groups:
-        rs = [r for r in runs if (r["kappa"], r["iterations"]) == (k, t)]
+    for g in groups:
+        k, t, n_c = g
+        rs = [r for r in runs if key(r) == g]
         keys = float(np.mean([r["critic_keys_mean"] for r in rs]))
-        updates = rs[0]["iterations"] * p.critic_episodes * (p.horizon - 1)
-        rows.append([k, rs[0]["members"], f"{rs[0]['d_i']:,}",
+        updates = t * n_c * (p.horizon - 1)
+        rows.append([k, n_c, rs[0]["members"], f"{rs[0]['d_i']:,}",
                      f"{keys:,.0f} / {max(r['critic_keys_max'] for r in rs):,}", f"{updates / keys:.1f}",
                      f"{np.mean([r['messages_per_agent'] for r in rs]):.1f}",
                      f"{np.mean([r['bytes_per_agent'] for r in rs]):,.0f}",
@@ -248,17 +259,19 @@ def learning_markdown(runs: list[dict], n: int) -> str:
                      f"{1e3 * np.mean([r['cpu_max_agent_per_iteration_s'] for r in rs]):.1f}",
                      f"{max(r['peak_rss_mb'] for r in rs):.0f}", ",".join(str(r["seed"]) for r in rs),
                      rs[0]["iterations"]])
-    lines = [f"N = {n} ring, default AlgorithmParams with kappa changed; in-process engine.", "",
+    lines = [f"N = {n} ring, default AlgorithmParams with kappa (and where shown the critic budget) changed; "
+             "in-process engine.", "",
              md_table(head, rows), ""]
     scored = [r for r in runs if "final_J" in r]
     if scored:
         m = len(scored[0]["final_J"])
-        head = ["kappa", "seeds", "T", *[f"final J^{j + 1} (95 % CI)" for j in range(m)],
+        head = ["kappa", "critic episodes / it.", "seeds", "T", *[f"final J^{j + 1} (95 % CI)" for j in range(m)],
                 "mean over objectives (95 % CI)", "initial J, mean over objectives (95 % CI)",
                 "seeds ending below start: in the mean / in some objective"]
         rows = []
-        for k, t in groups:
-            rs = [r for r in scored if (r["kappa"], r["iterations"]) == (k, t)]
+        for g in groups:
+            k, t, n_c = g
+            rs = [r for r in scored if key(r) == g]
             if not rs:
                 continue
             fj = np.asarray([r["final_J"] for r in rs])
@@ -266,7 +279,7 @@ def learning_markdown(runs: list[dict], n: int) -> str:
             cells = [fmt_ci(*mean_ci95(fj[:, j])) for j in range(m)]
             below = int(np.sum(fj.mean(axis=1) < ij.mean(axis=1)))
             below_any = int(np.sum(np.any(fj < ij, axis=1)))
-            rows.append([k, len(rs), rs[0]["iterations"], *cells, fmt_ci(*mean_ci95(fj.mean(axis=1))),
+            rows.append([k, n_c, len(rs), t, *cells, fmt_ci(*mean_ci95(fj.mean(axis=1))),
                          fmt_ci(*mean_ci95(ij.mean(axis=1))), f"{below}/{len(rs)} / {below_any}/{len(rs)}"])
         lines += [md_table(head, rows), ""]
     return "\n".join(lines)
@@ -318,6 +331,7 @@ def main() -> int:
     ap.add_argument("--kappas", type=int, nargs="+", default=[0, 1, 2, 3])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--iterations", type=int, default=100, help="T of each learning run")
+    ap.add_argument("--critic-episodes", type=int, help="critic episodes per iteration (default: AlgorithmParams')")
     ap.add_argument("--eval-episodes", type=int, default=500, help="final Monte Carlo evaluation (0: costs only)")
     ap.add_argument("--json", help="write the raw results here")
     ap.add_argument("--figure", help="write the truncation figure here (PNG)")
@@ -351,7 +365,7 @@ def main() -> int:
         runs = []
         for s in args.seeds:  # seeds outer: an interrupted run still covers every kappa
             for k in args.kappas:
-                r = learning_run(args.agents, k, s, args.iterations, args.eval_episodes)
+                r = learning_run(args.agents, k, s, args.iterations, args.eval_episodes, args.critic_episodes)
                 runs.append(r)
                 print(f"[learning] kappa={k} seed={s}: {r['wall_s']:.0f} s, final J {r.get('final_J')}",
                       file=sys.stderr)
