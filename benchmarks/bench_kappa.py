@@ -15,8 +15,10 @@
 Prints markdown; writes nothing unless told (--json FILE, --figure FILE). Never touches docs/ by itself.
 
     python benchmarks/bench_kappa.py truncation [--sizes 4 5] [--graphs line ring] [--random-policies 2]
-    python benchmarks/bench_kappa.py learning [--agents 10] [--kappas 0 1 2 3] [--seeds 0 1 2] [--iterations 100]
+    python benchmarks/bench_kappa.py learning [--agents 10] [--kappas 0 1 2 3] [--seeds 0 1 2] [--iterations 150]
+        [--critic-episodes C]
     python benchmarks/bench_kappa.py all ... --json out.json --figure docs/kappa_truncation.png
+    python benchmarks/bench_kappa.py report --from out.json [more.json ...] [--figure FILE]
 """
 
 from __future__ import annotations
@@ -330,7 +332,7 @@ def main() -> int:
     ap.add_argument("--agents", type=int, default=10)
     ap.add_argument("--kappas", type=int, nargs="+", default=[0, 1, 2, 3])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--iterations", type=int, default=100, help="T of each learning run")
+    ap.add_argument("--iterations", type=int, default=150, help="T of each learning run")
     ap.add_argument("--critic-episodes", type=int, help="critic episodes per iteration (default: AlgorithmParams')")
     ap.add_argument("--eval-episodes", type=int, default=500, help="final Monte Carlo evaluation (0: costs only)")
     ap.add_argument("--json", help="write the raw results here")
