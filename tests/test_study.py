@@ -267,3 +267,14 @@ def test_a_launched_study_end_to_end(tmp_path):
     rows = (out / "study.csv").read_text().splitlines()
     assert len(rows) == 4 and "J1_exact" in rows[0]  # N = 3: exact J^m too
     assert (out / "comparison.png").exists() and (out / "curves.png").exists()
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[1] / "studies").glob("*.toml")),
+                         ids=lambda p: p.name)
+def test_every_shipped_study_file_is_valid(tmp_path, path):
+    """The study files users run as they are: each parses, names its baseline, and every cell is a valid run config."""
+    study = load_study(path)
+    cells = cells_of(study, tmp_path)
+    assert study.baseline in {c.name for c in study.conditions}
+    assert len(cells) == len(study.conditions) * len(study.seeds) >= 2
+    assert len({(c.condition, c.seed) for c in cells}) == len(cells)
