@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .actor import policy_gradient_estimate
+from .actor import critic_baseline, policy_gradient_estimate
 from .consensus import RatioConsensus, metropolis_step
 from .critic import SparseLinearQ
 from .features import OneHotFeatures
@@ -214,7 +214,11 @@ class DistributedAgent:
 
             # 4. actor (13)-(14)
             q = self.critic.values(keys[n_c:, :, None])  # (M, B, H)
-            g = policy_gradient_estimate(self.theta, states[n_c:], actions[n_c:], q, self.gamma)
+            baseline = None
+            if p.actor_baseline == "critic_value":  # the action has stride 1 in the key: swap it for every a
+                all_actions = (keys[n_c:] - actions[n_c:])[..., None] + np.arange(self.spec.n_local_actions)
+                baseline = critic_baseline(self.theta, states[n_c:], self.critic.values(all_actions[..., None]))
+            g = policy_gradient_estimate(self.theta, states[n_c:], actions[n_c:], q, self.gamma, baseline)
         g_flat = g.reshape(self.spec.n_objectives, -1)
 
         # 5. lambda-hat (and, with lambda_consensus, the network's estimate of lambda_{t-1})

@@ -10,7 +10,8 @@ gradient estimator; what differs is the critic and the weights:
   Q^m(s, a) = w_0^m + sum_j w_j^m[s_j, a_j], dimension 1 + N |S_i| |A_i|; TD reward
   (1/N) sum_j r_j^m. This is a linear approximation of the global Q^m (4); it cannot represent
   interactions between agents, which is the approximation error the paper points to.
-- policy gradient: (14) with that global Q-hat for every agent's block.
+- policy gradient: (14) with that global Q-hat for every agent's block (minus the same actor_baseline as the
+  distributed agents use, with agent i's action swapped in the global Q-hat).
 - multi-gradient weights: lambda-hat is the exact min-norm solution of (15) on the full gradients
   (no consensus needed: the learner holds every block), then (17) and (18).
 """
@@ -19,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .actor import policy_gradient_estimate
+from .actor import critic_baseline, policy_gradient_estimate
 from .agent import STREAM_AGENT_ACTIONS, STREAM_AGENT_INIT, EnvSpec, agent_rng
 from .critic import SparseLinearQ
 from .minnorm import min_norm_weights
@@ -59,6 +60,17 @@ class CentralizedMOAC:
         probs[n_c:] = softmax_policy(self.theta)[agents, states[n_c:]]
         return sample_actions(probs, self._rng)
 
+    def _baseline(self, i: int, states: np.ndarray, keys: np.ndarray) -> np.ndarray | None:
+        """actor_baseline for agent i's block: sum_b pi_i(b|s_i) Qhat(s, (b, a_{-i})), the global Q-hat with agent
+        i's own action swapped for each b (the others' actions as sampled: independent of a_i under the product
+        policy, so the baseline is action-independent for agent i). (M, B, H) or None."""
+        if self.params.actor_baseline == "none":
+            return None
+        n_a = self.spec.n_local_actions
+        swapped = np.repeat(keys[..., None, :], n_a, axis=-2)  # (B, H, A, N + 1)
+        swapped[..., i + 1] = (self._offsets[i] + states[..., i] * n_a)[..., None] + np.arange(n_a)
+        return critic_baseline(self.theta[i], states[..., i], self.critic.values(swapped))
+
     def learn(self, t: int, states: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
         """One policy iteration from the batch: states, actions (E, H, N), rewards (E, H, N, M)."""
         p = self.params
@@ -70,7 +82,8 @@ class CentralizedMOAC:
                            visit_harmonic=p.eta_w_schedule == "visit_harmonic")
         q = self.critic.values(keys[n_c:])  # (M, B, H)
         g = np.stack(
-            [policy_gradient_estimate(self.theta[i], states[n_c:, :, i], actions[n_c:, :, i], q, self.gamma)
+            [policy_gradient_estimate(self.theta[i], states[n_c:, :, i], actions[n_c:, :, i], q, self.gamma,
+                                      self._baseline(i, states[n_c:], keys[n_c:]))
              for i in range(self.spec.n_agents)],
             axis=1,
         )  # (M, N, S, A)

@@ -47,6 +47,13 @@ class AlgorithmParams:
     which averages a key's first targets instead of creeping up from w = 0 (see coordinator_free.critic)."""
     critic_warm_start: bool = True
     """Start Algorithm 1 from the previous iteration's w instead of w = 0 (the paper resets to 0)."""
+    actor_baseline: Literal["none", "critic_value"] = "critic_value"
+    """Baseline b_i subtracted from Q-hat in the actor estimate (14): "none" = (14) as printed (b_i = 0);
+    "critic_value" = the critic's own value b_i^m(s) = sum_a pi_i(a|s_i) Qhat_i^m(s, a) (action-independent,
+    so the estimate's expectation is unchanged; see coordinator_free.actor). Without it the score is weighted by
+    Q-hat ~ -2 whose action differences are ~0.1, B = 10 episodes give a direction at cosine ~0.1 with the exact
+    gradient, and the KL-bounded steps of that noise can walk a run below its start (docs/BENCHMARKS.md, the N = 3
+    collapses). The centralized baseline uses the same rule with its global Q-hat, per agent block."""
     eta_theta: float = 20.0
     """eta_theta: policy step size of update (18), constant over t."""
     max_policy_kl: Literal["off"] | float = 0.2
@@ -108,6 +115,8 @@ class AlgorithmParams:
         _check(self.eta_w_schedule in ("constant", "visit_harmonic"),
                f"eta_w_schedule must be 'constant' or 'visit_harmonic', got {self.eta_w_schedule!r}")
         _check(self.eta_theta > 0.0, f"eta_theta must be > 0, got {self.eta_theta}")
+        _check(self.actor_baseline in ("none", "critic_value"),
+               f"actor_baseline must be 'none' or 'critic_value', got {self.actor_baseline!r}")
         if isinstance(self.max_policy_kl, str):
             _check(self.max_policy_kl == "off", f"max_policy_kl must be 'off' or > 0, got {self.max_policy_kl!r}")
         else:
@@ -167,10 +176,10 @@ PRESETS: dict[str, dict] = {
     "default": {},
     # The algorithm as printed where the paper is specific: constant eta_w (Algorithm 1), the critic restarted
     # from w = 0 in every iteration (Algorithm 1, line 2), plain averaging with the Metropolis weights (16) in
-    # Algorithm 2, update (18) without a trust region, Algorithm 3's output theta_{T-hat} (line 17) as the
-    # policy, and update (17) on each agent's own lambda_{i,t-1}. One correction stays: the TD update multiplies
-    # delta by phi at k, not at k + 1 as (11) prints (a misprint: phi_{k+1} is not the gradient of the prediction
-    # phi_k^T w being corrected; see critic.py).
+    # Algorithm 2, update (18) without a trust region, (14) without a baseline, Algorithm 3's output theta_{T-hat}
+    # (line 17) as the policy, and update (17) on each agent's own lambda_{i,t-1}. One correction stays: the TD
+    # update multiplies delta by phi at k, not at k + 1 as (11) prints (a misprint: phi_{k+1} is not the gradient
+    # of the prediction phi_k^T w being corrected; see critic.py).
     # Values the paper leaves open (eta_w, eta_theta, B, H, K, L, K_lambda, epsilon) keep their defaults.
     "paper": {
         "eta_w_schedule": "constant",
@@ -178,6 +187,7 @@ PRESETS: dict[str, dict] = {
         "consensus": "algorithm2",
         "consensus_protocol": "metropolis",
         "max_policy_kl": "off",
+        "actor_baseline": "none",
         "eta_lambda": "inverse_square",
         "keep_uniform_iterate": True,
         "output_iterate": "uniform",
