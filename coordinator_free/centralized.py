@@ -13,7 +13,8 @@ gradient estimator; what differs is the critic and the weights:
 - policy gradient: (14) with that global Q-hat for every agent's block (minus the same actor_baseline as the
   distributed agents use, with agent i's action swapped in the global Q-hat).
 - multi-gradient weights: lambda-hat is the exact min-norm solution of (15) on the full gradients
-  (no consensus needed: the learner holds every block), then (17) and (18).
+  (no consensus needed: the learner holds every block), then (17) and (18), with the same trust region
+  (max_policy_kl) on every agent's block as the distributed agents apply to their own.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from .agent import STREAM_AGENT_ACTIONS, STREAM_AGENT_INIT, EnvSpec, agent_rng
 from .critic import SparseLinearQ
 from .minnorm import min_norm_weights
 from .params import AlgorithmParams
-from .policy import exploration_policy, sample_actions, softmax_policy
+from .policy import exploration_policy, kl_trust_region_scale, sample_actions, softmax_policy
 
 CENTRAL_ID = -1  # stream id of the single learner
 
@@ -92,6 +93,10 @@ class CentralizedMOAC:
         eta_l = p.eta_lambda_at(t)
         self.lam = (1.0 - eta_l) * self.lam + eta_l * lam_hat
         direction = np.tensordot(self.lam, g, axes=1)
-        self.theta = self.theta + p.eta_theta * direction
+        step = p.eta_theta * direction
+        if p.max_policy_kl != "off":  # the distributed agents' rule, on every agent's block of the product policy
+            step = np.stack([kl_trust_region_scale(self.theta[i], step[i], p.max_policy_kl) * step[i]
+                             for i in range(self.spec.n_agents)])
+        self.theta = self.theta + step
         self.last_lambda_hat = lam_hat
         self.last_g_sq_norm = float(np.sum(direction**2))

@@ -62,7 +62,7 @@ class AlgorithmParams:
     agent's own policy; the direction of each agent's block is kept). "off": the plain update (18) as
     printed. Without it one noisy early step (B = 10 episodes, the estimate's error larger than the gradient)
     moves logits by ~5 and saturates a softmax in a poor stationary point (docs/BENCHMARKS.md, c).
-    The distributed algorithm only: the centralized baseline keeps its plain update."""
+    The centralized baseline applies the same rule to every agent's block of its step."""
     eta_lambda: Literal["inverse_square"] | float = "inverse_square"
     """eta_lambda,t of update (17): "inverse_square" = 1/(t+1)^2 as in Theorem 2, or a constant in (0, 1]."""
     k_lambda: int = 10

@@ -94,14 +94,15 @@ def test_trust_region_prevents_the_n3_collapse_of_seed_2():
     t = 175 on; on one with AVX-512 (2026-12-21) at 0.996 (t = 150), 0.917 (175, stationarity 4.5e-3), 0.663
     (225), then 0.998, 1.000 and 1.0005 at t = 250, 275, 300 (stationarity 9e-8 at the end).
 
-    With update (17) on each agent's own lambda (lambda_consensus = False), the setting this seed was found in:
+    With update (17) on each agent's own lambda (lambda_consensus = False) and the actor estimate (14) without a
+    baseline (actor_baseline = "none"), the setting this seed was found in:
     the runs are chaotic after t ~ 40 (a rounding-level change of lambda, which is all lambda_consensus makes on
     a 3-ring, gives another run; docs/BENCHMARKS.md, c), so a seed-level test pins the setting."""
     env = PathNetworkEnv(n_agents=3, graph=ring(3))
     mdp = JointMDP(env)
     finals = {}
     for kl, stop in (("off", 50), (0.2, 300)):
-        params = AlgorithmParams(max_policy_kl=kl, lambda_consensus=False)
+        params = AlgorithmParams(max_policy_kl=kl, lambda_consensus=False, actor_baseline="none")
         assert params.iterations == 300  # the schedules of the default run
         eng = DistributedEngine(env, params, seed=2)
         theta0 = eng.theta()
@@ -122,8 +123,8 @@ def test_trust_region_prevents_the_n3_collapse_of_seed_2():
 def test_paper_preset_resolves_to_the_printed_algorithm():
     p = AlgorithmParams.preset("paper")
     assert (p.eta_w_schedule, p.critic_warm_start, p.consensus, p.consensus_protocol, p.max_policy_kl,
-            p.eta_lambda, p.output_iterate) == ("constant", False, "algorithm2", "metropolis", "off",
-                                                "inverse_square", "uniform")
+            p.eta_lambda, p.output_iterate, p.actor_baseline) == ("constant", False, "algorithm2", "metropolis", "off",
+                                                                  "inverse_square", "uniform", "none")
     assert p.keep_uniform_iterate
     assert not p.lambda_consensus and AlgorithmParams().lambda_consensus  # (17) on each agent's own lambda
     assert AlgorithmParams.preset("paper", iterations=7).iterations == 7
