@@ -1,14 +1,17 @@
 """Ablation: the defaults against the paper, one deviation switched back at a time (N = 10 ring, paper setting).
 
-Configurations (CONFIGS below), all with the same sample budget (T = 300 iterations of 10 critic + 10 actor
-episodes of H = 20 steps):
+Configurations (CONFIGS below), all but paper_critic_K with the same sample budget (T = 300 iterations of 10
+critic + 10 actor episodes of H = 20 steps):
   default            AlgorithmParams defaults
   no_trust_region    max_policy_kl = "off" (the plain update (18))
   critic_reset       critic_warm_start = False (Algorithm 1 restarts from w = 0 every iteration)
   constant_eta_w     eta_w_schedule = "constant" (the paper's fixed TD rate)
   metropolis         consensus_protocol = "metropolis" (plain averaging with the weights (16))
   own_lambda         lambda_consensus = False (update (17) on each agent's own lambda_{i,t-1})
-  paper              the `paper` preset: all five switched back (its policy is theta_T-hat)
+  no_baseline        actor_baseline = "none" (the actor estimate (14) as printed, without a baseline)
+  paper              the `paper` preset: all six switched back (its policy is theta_T-hat)
+  paper_critic_K     the paper preset with K = 40, 160, 640 critic episodes per iteration (more samples for the
+                     critic it restarts from w = 0 every iteration)
 
 Per run: the in-process engine (DistributedEngine), then J^m of theta_0, theta_T (the last iterate) and
 theta_T-hat (Algorithm 3's output) by Monte Carlo (500 episodes, the evaluation seed of `momarl train`).
@@ -60,7 +63,12 @@ CONFIGS: dict[str, tuple[dict, str]] = {
     "constant_eta_w": (dict(eta_w_schedule="constant"), "eta_w_schedule = constant (eta_w = 0.2)"),
     "metropolis": (dict(consensus_protocol="metropolis"), "consensus_protocol = metropolis (weights (16))"),
     "own_lambda": (dict(lambda_consensus=False), "lambda_consensus = False: (17) on each agent's own lambda"),
-    "paper": (dict(PRESETS["paper"]), "the paper preset: all five switched back, output theta_T-hat"),
+    "no_baseline": (dict(actor_baseline="none"), "actor_baseline = none: (14) as printed, Q-hat uncentred"),
+    "paper": (dict(PRESETS["paper"]), "the paper preset: all six switched back, output theta_T-hat"),
+    # The printed algorithm with more samples for its restarted critic (critic_episodes; B = 10 actor episodes).
+    **{f"paper_critic_{k}": ({**PRESETS["paper"], "critic_episodes": k},
+                             f"the paper preset with {k} critic episodes per iteration (K = {k * 19} TD samples)")
+       for k in (40, 160, 640)},
 }
 
 
@@ -101,8 +109,29 @@ def run_one(env, config: str, seed: int, iterations: int | None) -> dict:
     }
 
 
+# What a run recorded before a field existed did: the plain update (18), (17) on each agent's own lambda, (14)
+# without a baseline.
+BEFORE_THE_FIELD = {"max_policy_kl": "off", "lambda_consensus": False, "actor_baseline": "none"}
+
+
 def cache_path(config: str, seed: int, quick: bool) -> Path:
     return RESULTS / ("quick" if quick else "") / "ablation_runs" / f"{config}-s{seed}.json"
+
+
+def cached(config: str, seed: int, quick: bool) -> dict | None:
+    """The cached run if it ran with the configuration's parameters of today's code (a changed default, or a new
+    field, makes it stale)."""
+    path = cache_path(config, seed, quick)
+    if not path.exists():
+        return None
+    r = json.loads(path.read_text())
+    for k, v in BEFORE_THE_FIELD.items():
+        r.get("params", {}).setdefault(k, v)
+    if r.get("params", {}).get("max_policy_kl", "off") is None:  # the trust region's "off" was once spelled None
+        r["params"]["max_policy_kl"] = "off"
+    want = json.loads(json.dumps(vars(AlgorithmParams(**{**CONFIGS[config][0], "iterations": r["iterations"]}))))
+    have = r.get("params", {})
+    return r if all(have.get(k) == v for k, v in want.items()) else None  # lambda_init None: absent in old runs
 
 
 def fmt_ci(values) -> str:
@@ -181,7 +210,7 @@ def main() -> int:
         for c in configs:
             for seed in seeds:
                 path = cache_path(c, seed, quick)
-                if path.exists() and not args.rerun:
+                if cached(c, seed, quick) is not None and not args.rerun:
                     continue
                 r = run_one(env, c, seed, 5 if quick else None)
                 path.parent.mkdir(parents=True, exist_ok=True)
@@ -190,8 +219,7 @@ def main() -> int:
                       f"{np.round(r['J_T_hat'], 3).tolist()} collapsed {r['collapsed']} ({r['wall_s']:.0f} s)",
                       flush=True)
     all_configs = list(CONFIGS)
-    results = [json.loads(cache_path(c, s, quick).read_text()) for c in all_configs for s in seeds
-               if cache_path(c, s, quick).exists()]
+    results = [r for c in all_configs for s in seeds if (r := cached(c, s, quick)) is not None]
     shown = [c for c in all_configs if any(r["config"] == c for r in results)]
     md = render(results, shown, seeds, cmd, info, time.perf_counter() - start)
     publish(NAME, quick, {"benchmark": NAME, "command": cmd, "machine": info, "seeds": seeds,
