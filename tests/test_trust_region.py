@@ -51,7 +51,8 @@ def test_scale_lands_on_the_trust_region_boundary(max_kl):
 
 def test_agents_respect_the_trust_region_and_the_first_step_is_clipped():
     """N = 3 ring, defaults: no agent's policy moves by more than max_policy_kl (max over states) in an
-    iteration; at t = 1 the plain step eta_theta g_{i,1} would exceed it (the noisy first step)."""
+    iteration; at t = 1 the plain step eta_theta g_{i,1} would exceed it for some agent (clipped to c = 0.76 on
+    this seed; without the actor's baseline, whose estimate is noisier, to c = 0.22)."""
     env = PathNetworkEnv(n_agents=3, graph=ring(3))
     params = AlgorithmParams(iterations=8)
     eng = DistributedEngine(env, params, seed=2)
@@ -64,7 +65,7 @@ def test_agents_respect_the_trust_region_and_the_first_step_is_clipped():
             if agent.last_report.step_scale < 1.0:  # clipped: on the boundary
                 assert _kl_rows(before[i], after[i]).max() == pytest.approx(params.max_policy_kl, rel=1e-6)
         if t == 1:
-            assert min(a.last_report.step_scale for a in eng.agents) < 0.5
+            assert min(a.last_report.step_scale for a in eng.agents) < 0.9
 
 
 def _exact_reference(mdp: JointMDP, theta0: np.ndarray, params: AlgorithmParams, tol: float = 1e-7) -> np.ndarray:
