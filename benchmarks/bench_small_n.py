@@ -56,9 +56,11 @@ TARGET_PS = 1e-3
 
 PARAM_SETS: dict[str, tuple[dict, str]] = {
     "default": ({}, "AlgorithmParams defaults (T = 300, B = 10 actor + 10 critic episodes, Algorithm 2, L = 40, "
-                    "trust region max_policy_kl = 0.2)"),
+                    "trust region max_policy_kl = 0.2, actor_baseline = critic_value)"),
     "no_trust_region": (dict(max_policy_kl="off"), "the defaults without the trust region (max_policy_kl = off: "
                         "plain update (18), the defaults before the change)"),
+    "no_baseline": (dict(actor_baseline="none"), "the defaults with the actor estimate (14) as printed "
+                    "(actor_baseline = none, the defaults before the change)"),
     "own_lambda": (dict(lambda_consensus=False), "the defaults with update (17) on each agent's own lambda "
                    "(lambda_consensus = False, the defaults before the change)"),
     # The same two with lambda_0 moved by 4e-16 (a rounding-level change): after t ~ 40 a run is chaotic in such
