@@ -330,6 +330,10 @@ def main() -> int:
     ])
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{args.out}.md").write_text(md + "\n")
+    keep = ("seed", "J0", "J_final", "ps_final", "gap_closed", "ref_J", "ref_lam", "wall_s", "iterations")
+    summary = {"command": command_line(), "machine": machine_info(),
+               "runs": {p: [{k: r[k] for k in keep} for r in rs] for p, rs in runs.items()}}
+    (RESULTS / f"{args.out}.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(md)
     return 0
 
