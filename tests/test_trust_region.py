@@ -51,7 +51,8 @@ def test_scale_lands_on_the_trust_region_boundary(max_kl):
 
 def test_agents_respect_the_trust_region_and_the_first_step_is_clipped():
     """N = 3 ring, defaults: no agent's policy moves by more than max_policy_kl (max over states) in an
-    iteration; at t = 1 the plain step eta_theta g_{i,1} would exceed it (the noisy first step)."""
+    iteration; at t = 1 the plain step eta_theta g_{i,1} would exceed it for some agent (clipped to c = 0.76 on
+    this seed; without the actor's baseline, whose estimate is noisier, to c = 0.22)."""
     env = PathNetworkEnv(n_agents=3, graph=ring(3))
     params = AlgorithmParams(iterations=8)
     eng = DistributedEngine(env, params, seed=2)
@@ -64,7 +65,7 @@ def test_agents_respect_the_trust_region_and_the_first_step_is_clipped():
             if agent.last_report.step_scale < 1.0:  # clipped: on the boundary
                 assert _kl_rows(before[i], after[i]).max() == pytest.approx(params.max_policy_kl, rel=1e-6)
         if t == 1:
-            assert min(a.last_report.step_scale for a in eng.agents) < 0.5
+            assert min(a.last_report.step_scale for a in eng.agents) < 0.9
 
 
 def _exact_reference(mdp: JointMDP, theta0: np.ndarray, params: AlgorithmParams, tol: float = 1e-7) -> np.ndarray:
@@ -94,7 +95,8 @@ def test_trust_region_prevents_the_n3_collapse_of_seed_2():
     with AVX-512 at 0.996 (t = 150), 0.917 (175, stationarity 4.5e-3), 0.663 (225), then 0.998, 1.000 and 1.0005
     at t = 250, 275, 300 (stationarity 9e-8 at the end).
 
-    With update (17) on each agent's own lambda (lambda_consensus = False), the setting this seed was found in:
+    With update (17) on each agent's own lambda (lambda_consensus = False) and the actor estimate (14) without a
+    baseline (actor_baseline = "none"), the setting this seed was found in:
     the runs are chaotic after t ~ 40 (a rounding-level change of lambda, which is all lambda_consensus makes on
     a 3-ring, gives another run; docs/BENCHMARKS.md, "lambda_consensus at N = 3"), so a seed-level test pins the
     setting."""
@@ -102,7 +104,7 @@ def test_trust_region_prevents_the_n3_collapse_of_seed_2():
     mdp = JointMDP(env)
     finals = {}
     for kl, stop in (("off", 50), (0.2, 300)):
-        params = AlgorithmParams(max_policy_kl=kl, lambda_consensus=False)
+        params = AlgorithmParams(max_policy_kl=kl, lambda_consensus=False, actor_baseline="none")
         assert params.iterations == 300  # the schedules of the default run
         eng = DistributedEngine(env, params, seed=2)
         theta0 = eng.theta()
@@ -123,8 +125,8 @@ def test_trust_region_prevents_the_n3_collapse_of_seed_2():
 def test_paper_preset_resolves_to_the_printed_algorithm():
     p = AlgorithmParams.preset("paper")
     assert (p.eta_w_schedule, p.critic_warm_start, p.consensus, p.consensus_protocol, p.max_policy_kl,
-            p.eta_lambda, p.output_iterate) == ("constant", False, "algorithm2", "metropolis", "off",
-                                                "inverse_square", "uniform")
+            p.eta_lambda, p.output_iterate, p.actor_baseline) == ("constant", False, "algorithm2", "metropolis", "off",
+                                                                  "inverse_square", "uniform", "none")
     assert p.keep_uniform_iterate
     assert not p.lambda_consensus and AlgorithmParams().lambda_consensus  # (17) on each agent's own lambda
     assert AlgorithmParams.preset("paper", iterations=7).iterations == 7
