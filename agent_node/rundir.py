@@ -142,6 +142,16 @@ class RunDir:
         return self.root / CLAIMS_DIR
 
     @property
+    def task_records(self) -> Path:
+        """compose --swarm: one <task ID>.json per task that started (service, node), written by its entrypoint."""
+        return self.root / CLAIMS_DIR / TASKS_SUBDIR
+
+    @property
+    def placement(self) -> Path:
+        """compose --swarm: where every task ran (finalize, from task_records)."""
+        return self.root / PLACEMENT_FILE
+
+    @property
     def agents(self) -> Path:
         return self.root / "agents"
 
@@ -182,6 +192,8 @@ EDGES_FILE = "edges.txt"
 REFUSED_FILE = "up_refused.txt"
 PREPARED_FILE = ".prepared"
 CLAIMS_DIR = ".services"
+TASKS_SUBDIR = "tasks"
+PLACEMENT_FILE = "placement.json"
 
 
 class JsonlWriter:

@@ -69,7 +69,16 @@ from agent_node.netconfig import (
     UsrPwdAuth,
     write_run_config,
 )
-from agent_node.rundir import CLAIMS_DIR, EDGES_FILE, PREPARED_FILE, REFUSED_FILE, RUN_CONFIG_FILE, TLS_DIR, RunDir
+from agent_node.rundir import (
+    CLAIMS_DIR,
+    EDGES_FILE,
+    PREPARED_FILE,
+    REFUSED_FILE,
+    RUN_CONFIG_FILE,
+    TASKS_SUBDIR,
+    TLS_DIR,
+    RunDir,
+)
 from env_server.factory import build_env, env_spec_of
 
 from .flags import add_deadline_flags, add_train_flags, deadlines_from_args, load_run_config
@@ -90,6 +99,11 @@ SWARM_DEFAULT_RESTART = "on-failure:3"
 SWARM_MAX_NETWORKS = 65535  # swarm's default address pool 10.0.0.0/8 in /24 subnets, less the ingress network's
 ONESHOT_NETWORK = "oneshot"  # swarm: prepare's and finalize's network (no network_mode: none in swarm)
 SWARM_WAIT_S = 600  # a swarm service waits this long for prepare, then exits 3 (its restart policy decides)
+PLACEMENT_GROUPS = ("all", "agents", "processes")  # --constraint groups besides a service's own name
+# swarm templates filled in per task: each task records where it ran (finalize assembles placement.json)
+TASK_ENV = {"MOMARL_SERVICE_ID": "{{.Service.ID}}", "MOMARL_TASK_ID": "{{.Task.ID}}",
+            "MOMARL_NODE": "{{.Node.Hostname}}", "MOMARL_NODE_ID": "{{.Node.ID}}"}
+_CONSTRAINT = re.compile(r"^\s*[A-Za-z][A-Za-z0-9_.-]*\s*(==|!=)\s*\S.*$")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
@@ -116,6 +130,9 @@ class ComposeOptions:
     """Restart policy of the env-server and agent services; None: "no" (SWARM_DEFAULT_RESTART with swarm)."""
     swarm: bool = False
     """A Docker Swarm stack file for `docker stack deploy` instead of a docker-compose file."""
+    constraints: list[tuple[str, str]] = field(default_factory=list)
+    """swarm: (group, placement constraint) pairs (`--constraint GROUP=EXPR`): deploy.placement.constraints of the
+    group's services; groups: PLACEMENT_GROUPS or a service name (agent-<i>, env-server, prepare, finalize)."""
 
     def __post_init__(self):
         if self.output is None:
@@ -248,7 +265,7 @@ def _prepare_script(run_name: str, extra_files: list[str], provision: bool = Fal
         "mkdir -p \"$d\"",
         *copies,
         *([f"python -m agent_node.provision \"$d/{RUN_CONFIG_FILE}\""] if provision else []),
-        *([f"mkdir \"$d/{CLAIMS_DIR}\""] if swarm else []),
+        *([f"mkdir \"$d/{CLAIMS_DIR}\"", *_task_record("prepare")] if swarm else []),
         f"chown -R {IMAGE_UID}:{IMAGE_UID} \"$d\"",
         f"chmod 0600 \"$d/{RUN_CONFIG_FILE}\"",
         "# the runs folder keeps its owner; one the engine created for the bind mount (root's) gets the owner of the",
@@ -268,6 +285,22 @@ def _guard(run_name: str, finalize: bool = False) -> list[str]:
            else "echo \"not started: $(cat \"$m\")\"; exit 0")
     script = f"m={CONTAINER_RUNS}/{run_name}/{REFUSED_FILE}; if [ -e \"$m\" ]; then {say}; fi; exec momarl \"$@\""
     return ["sh", "-c", script.replace("$", "$$"), "momarl"]
+
+
+def _task_record(service: str) -> list[str]:
+    """sh lines (after $d is set and the claims folder exists): this task's record in .services/tasks/<task ID>.json
+    (a file per task, written by temp file + rename: no two hosts append to one file on shared storage)."""
+    tasks = f"$d/{CLAIMS_DIR}/{TASKS_SUBDIR}"
+    rec = (f'{{"service": "{service}", "task": "%s", "node": "%s", "node_id": "%s", "service_id": "%s", '
+           '"started": "%s"}\\n')
+    return [
+        "if [ -n \"${MOMARL_TASK_ID:-}\" ]; then",  # (unset outside swarm)
+        f"  mkdir -p \"{tasks}\"",
+        f"  printf '{rec}' \"$MOMARL_TASK_ID\" \"${{MOMARL_NODE:-}}\" \"${{MOMARL_NODE_ID:-}}\" "
+        f"\"${{MOMARL_SERVICE_ID:-}}\" \"$(date -u +%FT%T.%NZ)\" > \"{tasks}/.$MOMARL_TASK_ID.tmp\"",
+        f"  mv \"{tasks}/.$MOMARL_TASK_ID.tmp\" \"{tasks}/$MOMARL_TASK_ID.json\"",
+        "fi",
+    ]
 
 
 def _swarm_guard(run_name: str, service: str, n: int | None = None) -> list[str]:
@@ -294,6 +327,7 @@ def _swarm_guard(run_name: str, service: str, n: int | None = None) -> list[str]
         f"--run-name\" >&2; {refuse}",
         "fi",
         "echo \"$MOMARL_SERVICE_ID\" > \"$c\"",
+        *_task_record(service),
     ]
     if finalize:
         files = RunDir(Path(d))
@@ -384,7 +418,7 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
     after_prepare = {"prepare": {"condition": "service_completed_successfully"}}
     edge_nets = {(a, b): f"edge-{a}-{b}" for a, b in graph.edges}
 
-    service_id = {"MOMARL_SERVICE_ID": "{{.Service.ID}}"}  # swarm's template, filled in per task
+    service_id = dict(TASK_ENV)  # swarm's templates, filled in per task
 
     def proc_service(host: str, command: list[str], networks: list[str]) -> dict:
         if swarm:
@@ -401,6 +435,7 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
                else {"network_mode": "none"})
     services: dict = {
         "prepare": {"image": opts.image, "user": "0:0", "entrypoint": ["sh", "-c"],
+                    **({"environment": dict(service_id)} if swarm else {}),
                     # compose interpolates $VAR: $$ is a literal $
                     "command": [_prepare_script(run_name, extra_files, net.secured, host_dir, swarm)
                                 .replace("$", "$$")],
@@ -424,6 +459,7 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
             "network_mode": "none", "volumes": [runs_mount],
             "depends_on": {s: {"condition": "service_completed_successfully"} for s in services if s != "prepare"},
         }
+    _place(services, opts.constraints, swarm)
     net_def = {"driver": "overlay", "internal": True} if swarm else {"internal": True}
     if mode == "per-link":
         networks = {name: dict(net_def) for name in edge_nets.values()}
@@ -487,6 +523,26 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
     return compose, run_cfg, net, result, header
 
 
+def _place(services: dict, constraints: list[tuple[str, str]], swarm: bool) -> None:
+    """--constraint GROUP=EXPR as deploy.placement.constraints (several on one service: all must hold)."""
+    if constraints and not swarm:
+        raise UserError("--constraint places the services of a swarm stack: it needs --swarm")
+    procs = [s for s in services if s not in ("prepare", "finalize")]
+    groups = {"all": list(services), "processes": procs, "agents": [s for s in procs if s.startswith("agent-")]}
+    for group, expr in constraints:
+        targets = groups.get(group, [group] if group in services else None)
+        if targets is None:
+            raise UserError(f"--constraint {group}=...: no such service or group (groups: {', '.join(groups)}; "
+                            f"services: prepare, env-server, agent-0 .. agent-{len(groups['agents']) - 1}, finalize)")
+        if not _CONSTRAINT.match(expr):
+            raise UserError(f"--constraint {group}={expr}: a placement constraint is ATTRIBUTE==VALUE or "
+                            "ATTRIBUTE!=VALUE (e.g. node.role==worker, node.labels.momarl==agents)")
+        for t in targets:  # (copies: prepare and finalize start from one dict)
+            deploy = services[t]["deploy"] = dict(services[t].get("deploy", {}))
+            place = deploy["placement"] = dict(deploy.get("placement", {}))
+            place["constraints"] = [*place.get("constraints", []), expr.strip()]
+
+
 def _config_dir(opts: ComposeOptions) -> Path:
     d = Path(opts.config_dir)
     return d if d.is_absolute() else Path(opts.output).parent / d
@@ -548,11 +604,23 @@ def add_compose_flags(p: argparse.ArgumentParser) -> None:
                           "send everything")
     sec.add_argument("--auth", action=argparse.BooleanOptionalAction, default=None,
                      help="Zenoh usrpwd authentication (default: on; passwords generated by the prepare service)")
+    p.add_argument("--constraint", action="append", default=[], metavar="GROUP=EXPR",
+                   help="with --swarm: a placement constraint (deploy.placement.constraints) for GROUP: all, "
+                        "processes (env server and agents), agents, or one service (env-server, agent-<i>, prepare, "
+                        "finalize); EXPR as `docker service create --constraint`, e.g. env-server=node.role==worker, "
+                        "agents=node.labels.momarl!=env; repeatable (all must hold)")
     add_deadline_flags(p)
     p.add_argument("--restart",
                    help="restart policy of the env-server and agent services: no (default), on-failure[:N], ...; "
                         f"with --swarm no or on-failure[:N] (default {SWARM_DEFAULT_RESTART}), as "
                         "deploy.restart_policy")
+
+
+def _constraint_arg(text: str) -> tuple[str, str]:
+    group, sep, expr = text.partition("=")
+    if not sep or not group or not expr:
+        raise UserError(f"--constraint takes GROUP=EXPR (e.g. env-server=node.role==worker), got {text!r}")
+    return group, expr
 
 
 def options_from_args(args, argv: list[str] | None = None) -> ComposeOptions:
@@ -569,7 +637,8 @@ def options_from_args(args, argv: list[str] | None = None) -> ComposeOptions:
                           runs_dir=runs_dir, network_mode=args.network_mode, max_networks=args.max_networks,
                           auth=False if args.insecure else args.auth, tls=args.tls,
                           deadlines=deadlines_from_args(args), eval_episodes=args.eval_episodes,
-                          restart=args.restart, swarm=args.swarm)
+                          restart=args.restart, swarm=args.swarm,
+                          constraints=[_constraint_arg(c) for c in args.constraint])
     return opts
 
 

@@ -263,6 +263,36 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
                         spawned_epoch=spawned_epoch)
 
 
+def write_placement(run_dir: Path) -> dict | None:
+    """A swarm run (`momarl compose --swarm`): placement.json from the records its tasks' entrypoints left in
+    .services/tasks/ - every task that started, restarts included, in start order, and the nodes they ran on;
+    `restarts` counts the tasks of a service beyond its first. None (nothing written) for another run."""
+    files = RunDir(run_dir)
+    if not files.task_records.is_dir():
+        return None
+    tasks = []
+    for p in files.task_records.glob("*.json"):
+        try:
+            tasks.append(json.loads(p.read_text()))
+        except (OSError, ValueError):
+            continue  # (a record being renamed into place is whole or absent; anything else is not ours)
+    tasks.sort(key=lambda r: (r.get("started", ""), r.get("service", "")))
+    nodes: dict[str, dict] = {}
+    per_service: dict[str, int] = {}
+    for r in tasks:
+        node = nodes.setdefault(r.get("node_id", ""), {"node": r.get("node", ""), "node_id": r.get("node_id", ""),
+                                                       "services": []})
+        if r.get("service") not in node["services"]:
+            node["services"].append(r.get("service"))
+        per_service[r.get("service")] = per_service.get(r.get("service"), 0) + 1
+    for node in nodes.values():
+        node["services"].sort()
+    out = {"tasks": tasks, "nodes": sorted(nodes.values(), key=lambda x: x["node"]),
+           "restarts": {s: k - 1 for s, k in sorted(per_service.items()) if k > 1}}
+    atomic_write_json(files.placement, out)
+    return out
+
+
 def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | None = None, merge: bool = True,
                  wall_time_s: float | None = None, startup_s: float | None = None,
                  spawned_epoch: float | None = None) -> dict:
@@ -298,6 +328,7 @@ def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | No
             writer.close()
             os.replace(tmp, path)
         write_fault_history(run_dir, n)  # faults.jsonl from agents/faults_<i>.jsonl, if the run had faults
+    write_placement(run_dir)
     if not files.config.exists():
         atomic_write_json(files.config, json.loads(cfg.model_dump_json()))
     env = build_env(cfg.env)

@@ -18,7 +18,8 @@ from dockerutil import IMAGE, docker_unusable_reason, image_build_env, recording
 
 from agent_node.config import build_graph_from_config, load_config
 from launch.cli import main as cli_main
-from launch.compose import CONTAINER_CONFIG, CONTAINER_RUNS, ComposeOptions, build_compose
+from launch.compose import CONTAINER_CONFIG, CONTAINER_RUNS, TASK_ENV, ComposeOptions, build_compose
+from launch.launch import write_placement
 
 ROOT = Path(__file__).resolve().parents[1]
 # keys `docker stack deploy` ignores or refuses (compose-file v3 reference, "Not supported for docker stack deploy",
@@ -54,7 +55,7 @@ def test_stack_file_is_the_graph_on_overlay_networks_without_ignored_keys(graph,
     procs = ["env-server"] + [f"agent-{i}" for i in range(n)]
     for name in procs:
         assert svc[name]["deploy"]["restart_policy"] == {"condition": "on-failure", "delay": "1s", "max_attempts": 3}
-        assert svc[name]["environment"] == {"MOMARL_SERVICE_ID": "{{.Service.ID}}"}
+        assert svc[name]["environment"] == TASK_ENV
     for name in ("prepare", "finalize"):
         assert svc[name]["deploy"]["restart_policy"] == {"condition": "none"}
 
@@ -88,6 +89,34 @@ def test_swarm_flags(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "x.yml").exists()
 
 
+def test_constraint_flag_places_groups_of_services(tmp_path, capsys):
+    cfg = load_config(None, {"env": {"n_agents": 3}})
+    opts = ComposeOptions(run=cfg, swarm=True, constraints=[("agents", "node.labels.momarl != env"),
+                                                            ("env-server", "node.labels.momarl==env"),
+                                                            ("all", "node.role==worker"), ("agent-2", "node.id!=x")])
+    svc = build_compose(opts)[0]["services"]
+    place = {k: s.get("deploy", {}).get("placement", {}).get("constraints") for k, s in svc.items()}
+    assert place == {"prepare": ["node.role==worker"], "finalize": ["node.role==worker"],
+                     "env-server": ["node.labels.momarl==env", "node.role==worker"],
+                     "agent-0": ["node.labels.momarl != env", "node.role==worker"],
+                     "agent-1": ["node.labels.momarl != env", "node.role==worker"],
+                     "agent-2": ["node.labels.momarl != env", "node.role==worker", "node.id!=x"]}
+    assert all(s["deploy"]["restart_policy"] for k, s in svc.items())  # (placement beside the restart policy)
+    out = tmp_path / "s.yml"
+    assert cli_main(["compose", "--swarm", "--agents", "3", "--output", str(out), "--constraint",
+                     "processes=node.labels.momarl==run"]) == 0
+    assert out.read_text().count("node.labels.momarl==run") == 4
+    for argv, msg in [(["--swarm", "--constraint", "agents"], "--constraint takes GROUP=EXPR"),
+                      (["--swarm", "--constraint", "agent-7=node.role==worker"], "no such service or group"),
+                      (["--swarm", "--constraint", "agents=node.role"], "is ATTRIBUTE==VALUE or ATTRIBUTE!=VALUE"),
+                      (["--constraint", "agents=node.role==worker"], "it needs --swarm")]:
+        bad = tmp_path / "bad.yml"
+        assert cli_main(["compose", "--agents", "3", "--output", str(bad), *argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert msg in err and "Traceback" not in err, (argv, err)
+        assert not bad.exists()
+
+
 # ----------------------------------------------------------------------------- the entrypoints, by sh (no Docker)
 def _local(script: str, tmp_path: Path) -> str:
     return (script.replace("$$", "$").replace(CONTAINER_RUNS, str(tmp_path / "runs"))
@@ -116,10 +145,13 @@ def test_swarm_entrypoints_wait_for_prepare_claim_and_refuse_another_deployment(
     env = recording_bin(tmp_path)
     started = tmp_path / "started"
 
+    tasks = iter(range(1000))
+
     def service(name: str, service_id: str) -> subprocess.Popen:
         entry = svc[name]["entrypoint"]
+        task = {"MOMARL_TASK_ID": f"t{next(tasks)}", "MOMARL_NODE": "node-a", "MOMARL_NODE_ID": "nid-a"}
         return subprocess.Popen([*entry[:2], _local(entry[2], tmp_path), *entry[3:], *svc[name]["command"]],
-                                env={**env, "MOMARL_SERVICE_ID": service_id}, stdout=subprocess.PIPE,
+                                env={**env, **task, "MOMARL_SERVICE_ID": service_id}, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
 
     def prepare() -> subprocess.CompletedProcess:
@@ -144,6 +176,17 @@ def test_swarm_entrypoints_wait_for_prepare_claim_and_refuse_another_deployment(
         again = service("agent-1", "svcA1")
         procs.append(again)
         assert again.wait(timeout=30) == 0 and len(started.read_text().splitlines()) == 2
+        # each task that started left its record (service, task, node): finalize's placement.json
+        _wait(lambda: (run / ".services" / "tasks" / "t1.json").exists(), 30, "record of finalize's task")
+        recs = [json.loads(p.read_text()) for p in sorted((run / ".services" / "tasks").glob("*.json"))]
+        assert [(r["service"], r["task"], r["node"], r["node_id"], r["service_id"]) for r in recs] == [
+            ("agent-1", "t0", "node-a", "nid-a", "svcA1"), ("finalize", "t1", "node-a", "nid-a", "svcF"),
+            ("agent-1", "t2", "node-a", "nid-a", "svcA1")], recs
+        placement = write_placement(run)
+        assert sorted(t["task"] for t in placement["tasks"]) == ["t0", "t1", "t2"]
+        assert placement["tasks"][-1]["task"] == "t2" and placement["restarts"] == {"agent-1": 1}
+        assert placement["nodes"] == [{"node": "node-a", "node_id": "nid-a", "services": ["agent-1", "finalize"]}]
+        assert json.loads((run / "placement.json").read_text()) == placement
         # another deployment on this run directory (its prepare not yet run, so no refusal file yet)
         other = service("agent-1", "svcOTHER")
         procs.append(other)
