@@ -302,7 +302,12 @@ class Stack:
     """A generated stack file in its own folder, deployed under a unique stack name; always removed on exit, and
     checked to leave no service, container or network behind."""
 
-    def __init__(self, folder: Path, params: dict, env: dict, compose_args: list[str]):
+    def __init__(self, folder: Path, params: dict, env: dict, compose_args: list[str],
+                 docker: tuple[str, ...] = ("docker",), engines: tuple[tuple[str, ...], ...] | None = None):
+        """docker: the CLI of a manager (test_multinode: `docker -H <node's socket>`); engines: the CLIs of every
+        engine whose containers the exit check looks at (default: the manager's)."""
+        self.docker = list(docker)
+        self.engines = [list(e) for e in engines] if engines is not None else [self.docker]
         self.folder = Path(folder)
         self.folder.mkdir(parents=True)
         self.name = f"momarlswarm{uuid.uuid4().hex[:8]}"
@@ -319,24 +324,28 @@ class Stack:
     def deploy(self) -> None:
         # from another folder: the stack file's relative bind mounts are resolved against its own folder
         self.deployed = True
-        run_cmd(["docker", "stack", "deploy", "--resolve-image", "never", "-c", str(self.file), self.name],
-             cwd=self.folder.parent)
+        run_cmd([*self.docker, "stack", "deploy", "--resolve-image", "never", "-c", str(self.file), self.name],
+                cwd=self.folder.parent)
 
     def tasks(self) -> list[dict]:
-        r = run_cmd(["docker", "stack", "ps", self.name, "--no-trunc", "--format", "{{json .}}"], check=False)
+        r = run_cmd([*self.docker, "stack", "ps", self.name, "--no-trunc", "--format", "{{json .}}"], check=False)
         return [json.loads(x) for x in r.stdout.splitlines() if x.strip()]
 
-    def states(self) -> dict[str, list[str]]:
-        """service -> the current states of its tasks (newest first), e.g. ["Complete 2 seconds ago", ...]."""
+    def states(self, ignore_nodes: frozenset[str] = frozenset()) -> dict[str, list[str]]:
+        """service -> the current states of its tasks (newest first), e.g. ["Complete 2 seconds ago", ...]; tasks
+        on ignore_nodes (hostnames: nodes that are down, whose last reported state stays "Running") left out."""
         out: dict[str, list[str]] = {}
         for t in self.tasks():
+            if t["Node"] in ignore_nodes:
+                continue
             svc = t["Name"].split(".")[0].removeprefix(self.name + "_")
             err = t["Error"].strip('"')
             out.setdefault(svc, []).append(t["CurrentState"].split()[0] + (f" {err}" if err else ""))
         return out
 
     def logs(self, service: str, tail: int = 30) -> str:
-        r = run_cmd(["docker", "service", "logs", "--raw", "--tail", str(tail), f"{self.name}_{service}"], check=False)
+        r = run_cmd([*self.docker, "service", "logs", "--raw", "--tail", str(tail), f"{self.name}_{service}"],
+                    check=False)
         return r.stdout + r.stderr
 
     def container(self, service: str) -> str:
@@ -352,12 +361,13 @@ class Stack:
             assert time.monotonic() < deadline, f"no {k} iterations within {timeout} s: {self.states()}"
             time.sleep(0.2)
 
-    def wait_finalized(self, timeout: float = RUN_TIMEOUT) -> dict[str, list[str]]:
+    def wait_finalized(self, timeout: float = RUN_TIMEOUT, ignore_nodes: frozenset[str] = frozenset()
+                       ) -> dict[str, list[str]]:
         """Until finalize's task has ended and every task of the stack has (a process may still be leaving when
-        finalize has assembled its results); -> states."""
+        finalize has assembled its results); -> states (see states for ignore_nodes)."""
         deadline = time.monotonic() + timeout
         while True:
-            states = self.states()
+            states = self.states(ignore_nodes)
             if "finalize" in states and all(st.split(" ")[0] in TERMINAL for v in states.values() for st in v):
                 return states
             if time.monotonic() > deadline:
@@ -367,9 +377,12 @@ class Stack:
 
     def _left(self) -> dict[str, list[str]]:
         label = f"label=com.docker.stack.namespace={self.name}"
-        return {what: run_cmd(cmd + ["--filter", label]).stdout.split() for what, cmd in
-                [("services", ["docker", "service", "ls", "-q"]), ("containers", ["docker", "ps", "-aq"]),
-                 ("networks", ["docker", "network", "ls", "-q"])]}
+        left = {what: run_cmd(cmd + ["--filter", label]).stdout.split() for what, cmd in
+                [("services", [*self.docker, "service", "ls", "-q"]), ("networks", [*self.docker, "network", "ls",
+                                                                                     "-q"])]}
+        left["containers"] = [c for e in self.engines for c in run_cmd([*e, "ps", "-aq", "--filter", label]
+                                                                       ).stdout.split()]
+        return left
 
     def __enter__(self) -> Stack:
         return self
@@ -377,7 +390,7 @@ class Stack:
     def __exit__(self, *exc) -> None:
         if not self.deployed:
             return
-        run_cmd(["docker", "stack", "rm", self.name], check=False)
+        run_cmd([*self.docker, "stack", "rm", self.name], check=False)
         deadline = time.monotonic() + 120  # stack rm returns before the containers and networks are gone
         while any(self._left().values()) and time.monotonic() < deadline:
             time.sleep(0.5)
