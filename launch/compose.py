@@ -46,7 +46,9 @@ build). Swarm has no depends_on, so every service starts at once and its entrypo
 `.services/<service>`, so a task that swarm restarts in the same deployment starts again (and restores its
 checkpoint), while a later deployment on a run directory that holds a run starts nothing and says why; finalize
 waits until every process has left its results. The one-shot services get an internal network of their own
-(swarm has no network_mode: none). docs/DOCKER.md, "Swarm".
+(swarm has no network_mode: none). `--constraint GROUP=EXPR` places groups of services on nodes
+(deploy.placement.constraints); every task records its node in .services/tasks/, and finalize writes placement.json
+(where every task ran, restarts included). docs/DOCKER.md, "Swarm" and "Several nodes".
 """
 
 from __future__ import annotations

@@ -19,7 +19,6 @@ import os
 import shutil
 import subprocess
 import tempfile
-import threading
 import time
 import uuid
 from pathlib import Path
@@ -37,7 +36,11 @@ BUILD_TIMEOUT = 1800  # s, per build script
 RUN_TIMEOUT = 300  # s, a whole stack run
 NODES = 4
 LABELS = {0: "agents", 1: "env", 2: "agents", 3: "env"}  # node -> its momarl label (node 0: the manager)
-MANAGER, ENV_NODE, AGENT_WORKER, ENV_STANDBY = 0, 1, 2, 3
+MANAGER, AGENT_WORKER = 0, 2
+ENV_NODES = (1, 3)  # the env server runs on one of them (swarm's choice), the other is its standby
+# the agents wait this long for a new env server (and every process for its peers at the start): the lost node's
+# detection and a new container's start, on 2 loaded cores
+LOSS_ARGS = ["--startup-timeout", "150"]
 HEARTBEAT = "2s"  # the dispatcher's heartbeat: a node is down after ~3 missed ones
 PLACE = ["--constraint", "agents=node.labels.momarl==agents", "--constraint", "env-server=node.labels.momarl==env",
          "--constraint", "finalize=node.role==manager"]  # finalize has no restart policy: not on a node we stop
@@ -127,11 +130,8 @@ class Cluster:
     def _load(self, image: str) -> None:
         """`docker save IMAGE` read once, streamed into `docker load` on every engine at once."""
         save = subprocess.Popen(["docker", "save", image], stdout=subprocess.PIPE)
-        loads = [subprocess.Popen([*self.cli(k), "load", "-q"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+        loads = [subprocess.Popen([*self.cli(k), "load", "-q"], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.PIPE) for k in range(NODES)]
-        outs: dict[int, bytes] = {}
-        readers = [threading.Thread(target=lambda k=k, p=p: outs.__setitem__(k, p.communicate()[1] or b""))
-                   for k, p in enumerate(loads)]
         try:
             while chunk := save.stdout.read(1 << 20):
                 for p in loads:
@@ -139,12 +139,11 @@ class Cluster:
         finally:
             for p in loads:
                 p.stdin.close()
-            for t in readers:
-                t.start()
-            for t in readers:
-                t.join(BUILD_TIMEOUT)
+            errs = [p.stderr.read().decode(errors="replace")[-500:] for p in loads]  # (a few lines at most)
+            for p in loads:
+                p.wait(BUILD_TIMEOUT)
             save.wait(BUILD_TIMEOUT)
-        assert save.returncode == 0 and all(p.returncode == 0 for p in loads), (save.returncode, outs)
+        assert save.returncode == 0 and all(p.returncode == 0 for p in loads), (save.returncode, errs)
         for k in range(NODES):
             run_cmd([*self.cli(k), "image", "inspect", image])
 
@@ -235,7 +234,10 @@ def _placement(st: Stack, cluster: Cluster, n: int) -> dict:
 
 
 def _train_theta(st: Stack, tmp_path: Path) -> np.ndarray:
-    train_in_image(IMAGE, tmp_path, ["--config", str(st.toml), "--out", str(tmp_path / "inproc"), "--run-name",
+    """theta of in-process `momarl train` of the stack's config, in the image (dockerutil.train_in_image)."""
+    toml = tmp_path / "run.toml"  # (train_in_image mounts tmp_path only)
+    shutil.copy(st.toml, toml)
+    train_in_image(IMAGE, tmp_path, ["--config", str(toml), "--out", str(tmp_path / "inproc"), "--run-name",
                                      st.name, "--eval-episodes", "5"])
     return np.load(tmp_path / "inproc" / st.name / "policy.npz")["theta"]
 
@@ -263,7 +265,7 @@ def test_run_across_engines_tls_equals_train_and_overlay_isolation(cluster, tmp_
         where = _running_on(st)
         agents = {where[f"agent-{i}"] for i in range(n)}
         assert agents == {cluster.hostnames[MANAGER], cluster.hostnames[AGENT_WORKER]}, where
-        assert where["env-server"] == cluster.hostnames[ENV_NODE], where
+        assert where["env-server"] in {cluster.hostnames[k] for k in ENV_NODES}, where
         # the probe, from agent 0's container on its engine
         k0 = cluster.hostnames.index(where["agent-0"])
         k2 = cluster.hostnames.index(where["agent-2"])
@@ -301,26 +303,30 @@ def test_run_across_engines_tls_equals_train_and_overlay_isolation(cluster, tmp_
 
 
 def _lose_node_mid_run(cluster: Cluster, st: Stack, k: int, at: int) -> tuple[dict, int, float]:
-    """Deploy, wait for iteration `at`, lose node k; -> (where the processes ran before, t at the loss, s until
-    the manager marked it down)."""
-    st.deploy()
+    """(Deploy unless deployed,) wait for iteration `at`, lose node k; -> (where the processes ran before, t at the
+    loss, s until the manager marked it down)."""
+    if not st.deployed:
+        st.deploy()
     st.wait_iterations(at, timeout=180)
     before = _running_on(st)
     t_loss = st.run_dir.joinpath("env_metrics.jsonl").read_bytes().count(b"\n")
     t0 = time.monotonic()
     cluster.lose(k)
+    st.engines = [list(e) for e in cluster.live()]  # (the exit check asks the engines that are left)
     _wait(lambda: cluster.nodes()[cluster.hostnames[k]] == "down", 60, f"node {k} marked down", 0.5)
     return before, t_loss, time.monotonic() - t0
 
 
 def test_a_worker_running_agents_lost_mid_run(cluster, tmp_path):
-    """The worker that runs agents is lost at t >= 5 of 40: swarm starts those agents' tasks on the other agents'
-    node, each restores its checkpoint from the shared run directory and takes part again; the run completes (every
-    iteration reported once), and placement.json records each moved agent's second task on the other node."""
-    n, iterations = 4, 40
+    """The worker that runs agents is lost at t >= 3 of 120: swarm starts those agents' tasks on the other agents'
+    node, each restores its checkpoint from the shared run directory and takes part again (the env server and
+    their neighbours go on without them meanwhile: the run must outlast the node's detection and the new
+    containers' start); the run completes (every iteration reported once), and placement.json records each moved
+    agent's second task on the other node."""
+    n, iterations = 4, 120
     lost = cluster.hostnames[AGENT_WORKER]
-    with _stack(cluster, "worker", iterations, []) as st:
-        before, t_loss, t_down = _lose_node_mid_run(cluster, st, AGENT_WORKER, 5)
+    with _stack(cluster, "worker", iterations, LOSS_ARGS) as st:
+        before, t_loss, t_down = _lose_node_mid_run(cluster, st, AGENT_WORKER, 3)
         moved = sorted(s for s, node in before.items() if node == lost and s.startswith("agent-"))
         assert moved and before["env-server"] != lost, before
         states = st.wait_finalized(ignore_nodes=frozenset({lost}))
@@ -332,8 +338,16 @@ def test_a_worker_running_agents_lost_mid_run(cluster, tmp_path):
             assert runs == [lost, cluster.hostnames[MANAGER]], (s, runs)
         for s in moved:
             assert "restarted: restored the checkpoint of iteration" in st.logs(s, 400), (s, st.logs(s, 50))
+        rejoined = {}
+        for s in moved:  # its report: the iterations it sat out after the restore, then it takes part again
+            i = int(s.removeprefix("agent-"))
+            recs = [json.loads(x) for x in (st.run_dir / "agents" / f"agent_{i}.jsonl").read_text().splitlines()]
+            assert [r["t"] for r in recs] == list(range(1, iterations + 1)), s
+            assert any("restored_from" in r for r in recs) and not recs[-1].get("skipped"), (s, recs[-3:])
+            rejoined[s] = next(r["t"] for r in recs if r["t"] > t_loss and not r.get("skipped"))
         assert t_loss < iterations - 15, "the run was nearly over at the loss; raise iterations"
-    print(f"\nnode {lost} lost at t={t_loss} of {iterations} (marked down after {t_down:.1f} s); moved {moved}")
+    print(f"\nnode {lost} lost at t={t_loss} of {iterations} (marked down after {t_down:.1f} s); took part "
+          f"again from t = {rejoined}")
 
 
 def test_the_env_servers_node_lost_mid_run_theta_equals_train(cluster, tmp_path):
@@ -341,16 +355,20 @@ def test_the_env_servers_node_lost_mid_run_theta_equals_train(cluster, tmp_path)
     the standby node, which restores its checkpoint from the shared run directory; every agent redoes the
     interrupted iteration, and theta == `momarl train` bit for bit (lockstep)."""
     n, iterations = 4, 40
-    lost = cluster.hostnames[ENV_NODE]
-    with _stack(cluster, "env", iterations, []) as st:
-        before, t_loss, t_down = _lose_node_mid_run(cluster, st, ENV_NODE, 5)
+    with _stack(cluster, "env", iterations, LOSS_ARGS) as st:
+        st.deploy()
+        st.wait_iterations(1, timeout=180)
+        lost = _running_on(st)["env-server"]
+        k = cluster.hostnames.index(lost)
+        standby = cluster.hostnames[next(j for j in ENV_NODES if j != k)]
+        before, t_loss, t_down = _lose_node_mid_run(cluster, st, k, 5)
         assert before["env-server"] == lost and all(v != lost for s, v in before.items() if s != "env-server")
         states = st.wait_finalized(ignore_nodes=frozenset({lost}))
         _completed(st, states, n, iterations)
         placement = _placement(st, cluster, n)
         assert placement["restarts"] == {"env-server": 1}, placement
         runs = [t["node"] for t in placement["tasks"] if t["service"] == "env-server"]
-        assert runs == [lost, cluster.hostnames[ENV_STANDBY]], runs
+        assert runs == [lost, standby], runs
         assert "restart 1: restored the checkpoint before iteration" in st.logs("env-server", 400)
         assert t_loss < iterations - 15, "the run was nearly over at the loss; raise iterations"
     assert np.array_equal(np.load(st.run_dir / "policy.npz")["theta"], _train_theta(st, tmp_path))
