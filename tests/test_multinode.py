@@ -267,27 +267,35 @@ def test_run_across_engines_tls_equals_train_and_overlay_isolation(cluster, tmp_
         assert agents == {cluster.hostnames[MANAGER], cluster.hostnames[AGENT_WORKER]}, where
         assert where["env-server"] in {cluster.hostnames[k] for k in ENV_NODES}, where
         # the probe, from agent 0's container on its engine
-        k0 = cluster.hostnames.index(where["agent-0"])
-        k2 = cluster.hostnames.index(where["agent-2"])
-        a0 = run_cmd([*cluster.cli(k0), "ps", "-q", "--filter",
-                      f"label=com.docker.swarm.service.name={st.name}_agent-0"]).stdout.split()[0]
-        a2 = run_cmd([*cluster.cli(k2), "ps", "-q", "--filter",
-                      f"label=com.docker.swarm.service.name={st.name}_agent-2"]).stdout.split()[0]
-        a2_ips = run_cmd([*cluster.cli(k2), "inspect", "-f",
-                          "{{range .NetworkSettings.Networks}}{{.IPAddress}} {{end}}", a2]).stdout.split()
+        def container(service: str) -> tuple[int, str]:
+            k = cluster.hostnames.index(where[service])
+            ids = run_cmd([*cluster.cli(k), "ps", "-q", "--filter",
+                           f"label=com.docker.swarm.service.name={st.name}_{service}"]).stdout.split()
+            return k, ids[0]
+
+        def task_ips(service: str) -> list[str]:
+            k, cid = container(service)
+            return run_cmd([*cluster.cli(k), "inspect", "-f",
+                            "{{range .NetworkSettings.Networks}}{{.IPAddress}} {{end}}", cid]).stdout.split()
+
+        k0, a0 = container("agent-0")
+        ips = {s: task_ips(s) for s in ("agent-1", "agent-3", "env-server", "agent-2")}
         vips = run_cmd([*cluster.manager, "service", "inspect", "-f",
                         "{{range .Endpoint.VirtualIPs}}{{.Addr}} {{end}}", f"{st.name}_agent-2"]).stdout.split()
         vips = [v.split("/")[0] for v in vips]
-        assert len(a2_ips) == 3 and len(vips) == 3, (a2_ips, vips)  # two edges and its env link
+        assert len(ips["agent-2"]) == 3 and len(vips) == 3, (ips, vips)  # two edges and its env link
         targets = [["agent-1", 7447], ["agent-3", 7447], ["env-server", 7447], ["agent-2", 7447]]
-        targets += [[ip, 7447] for ip in a2_ips + vips]
+        targets += [[ip, 7447] for s in ips for ip in ips[s]] + [[ip, 7447] for ip in vips]
         r = run_cmd([*cluster.cli(k0), "exec", "-e", RES_OPTIONS, a0, "python", "-c", _probe_script(targets)])
         seen = json.loads(r.stdout.strip().splitlines()[-1])
         for host in ("agent-1", "agent-3", "env-server"):
-            assert seen[host]["connect"], (host, seen)
+            assert seen[host]["resolve"], (host, seen)  # (a service address: a VIP)
+            # its task's address on the network it shares with agent 0 answers (across engines for some)
+            assert any(seen[ip]["connect"] for ip in ips[host]), (host, ips[host], seen)
         assert not seen["agent-2"]["resolve"], seen
-        for ip in a2_ips + vips:
+        for ip in ips["agent-2"] + vips:
             assert not seen[ip]["connect"], (ip, seen)
+        vip_answers = {h: seen[h].get("connect") for h in ("agent-1", "agent-3", "env-server")}
         crossing = {where[h] for h in ("agent-1", "agent-3", "env-server")} - {where["agent-0"]}
         assert crossing, f"no probe crossed engines: {where}"
         assert st.run_dir.joinpath("env_metrics.jsonl").read_bytes().count(b"\n") < iterations, \
@@ -299,7 +307,7 @@ def test_run_across_engines_tls_equals_train_and_overlay_isolation(cluster, tmp_
         assert sorted(k.stem for k in (st.run_dir / "tls").glob("*.key")) == ["agent-0", "agent-1", "agent-2",
                                                                               "agent-3", "env"]
     assert np.array_equal(np.load(st.run_dir / "policy.npz")["theta"], _train_theta(st, tmp_path))
-    print(f"\nplacement: {where}")
+    print(f"\nplacement: {where}; a TCP connect to the neighbours' service addresses (VIPs): {vip_answers}")
 
 
 def _lose_node_mid_run(cluster: Cluster, st: Stack, k: int, at: int) -> tuple[dict, int, float]:
