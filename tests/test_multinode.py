@@ -258,7 +258,7 @@ def test_run_across_engines_tls_equals_train_and_overlay_isolation(cluster, tmp_
     agent 2 (a non-neighbour, on another engine or the same) neither resolves nor answers at any of its task's
     addresses or its service address; every task Complete, placement.json == swarm's account, theta == `momarl
     train` bit for bit."""
-    n, iterations = 4, 40  # (the probe takes a while on loaded engines: the run must still be on)
+    n, iterations = 4, 150  # (the probe takes a while: the run must still be on; ~0.3 s an iteration here)
     with _stack(cluster, "tls", iterations, ["--tls"]) as st:
         st.deploy()
         st.wait_iterations(1, timeout=180)
