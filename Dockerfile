@@ -54,5 +54,5 @@ COPY --from=build /dist /tmp/dist
 RUN PIP_PYTHON=/opt/momarl/bin/python PIP_ROOT_USER_ACTION=ignore PIP_DISABLE_PIP_VERSION_CHECK=1 \
         pip install --no-cache-dir --no-index --no-deps /tmp/dist/*.whl \
     && rm -rf /tmp/dist \
-    && python -c 'import coordinator_free, numpy, zenoh'
+    && python -c 'import momarl.coordinator_free, numpy, zenoh'
 USER momarl

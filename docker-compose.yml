@@ -28,7 +28,7 @@ services:
         fi
         mkdir -p "$$d"
         cp /etc/momarl/run_config.json "$$d/run_config.json"
-        python -m agent_node.provision "$$d/run_config.json"
+        python -m momarl.agent_node.provision "$$d/run_config.json"
         chown -R 1000:1000 "$$d"
         chmod 0600 "$$d/run_config.json"
         # the runs folder keeps its owner; one the engine created for the bind mount (root's) gets the owner of the

@@ -28,8 +28,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, NeighbourRequest
-from coordinator_free.schedule import PHASE_AFTER_LAST, PHASE_POSITION
+from momarl.coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, NeighbourRequest
+from momarl.coordinator_free.schedule import PHASE_AFTER_LAST, PHASE_POSITION
 
 from . import protocol as P
 from .adaptive import RetransmitTimer

@@ -14,9 +14,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from agent_node.faults import FaultConfig
-from coordinator_free.graph import GRAPH_KINDS, Graph, build_graph, parse_edge_list
-from coordinator_free.params import PRESETS, AlgorithmParams
+from momarl.agent_node.faults import FaultConfig
+from momarl.coordinator_free.graph import GRAPH_KINDS, Graph, build_graph, parse_edge_list
+from momarl.coordinator_free.params import PRESETS, AlgorithmParams
 
 
 class UserError(ValueError):

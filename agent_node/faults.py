@@ -30,7 +30,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
 
-from coordinator_free.schedule import PHASE_CODE
+from momarl.coordinator_free.schedule import PHASE_CODE
 
 from .rundir import atomic_write_json
 

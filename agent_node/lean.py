@@ -1,4 +1,4 @@
-"""Imported first by the agent process's entry point (`python -m agent_node`), before anything imports pydantic.
+"""Imported first by the agent process's entry point (`python -m momarl.agent_node`), before anything imports pydantic.
 
 - pydantic imports `secrets`, whose `hmac` loads OpenSSL's libcrypto through `_hashlib`, resident in every
   process. An agent process hashes nothing (TLS is Zenoh's own, in Rust); without `_hashlib`, hashlib and hmac use
@@ -18,6 +18,6 @@ import types
 sys.modules.setdefault("_hashlib", None)  # `import _hashlib` raises ImportError; hashlib and hmac fall back
 
 if "pydantic.plugin._loader" not in sys.modules:
-    _no_plugins = types.ModuleType("pydantic.plugin._loader", "No pydantic plugins (agent_node.lean).")
+    _no_plugins = types.ModuleType("pydantic.plugin._loader", "No pydantic plugins (momarl.agent_node.lean).")
     _no_plugins.get_plugins = lambda: ()
     sys.modules["pydantic.plugin._loader"] = _no_plugins

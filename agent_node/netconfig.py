@@ -20,7 +20,7 @@ from typing import Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from coordinator_free.agent import EnvSpec
+from momarl.coordinator_free.agent import EnvSpec
 
 from .config import RunConfig, UserError, build_graph_from_config, format_validation_error
 from .rundir import atomic_write
@@ -105,7 +105,7 @@ class UsrPwdAuth(BaseModel):
     enabled: bool = True
     """Turn authentication on."""
     passwords: dict[str, str] = {}
-    """Principal ("agent-<i>" or "env") -> password; empty: not provisioned yet (`python -m agent_node.provision
+    """Principal ("agent-<i>" or "env") -> password; empty: not provisioned yet (`python -m momarl.agent_node.provision
     FILE` fills it in; a process refuses to start without its password)."""
 
     @field_validator("passwords")
@@ -127,7 +127,7 @@ class TlsConfig(BaseModel):
     """Turn TLS on."""
     dir: str
     """Absolute path of the folder holding ca.pem, <principal>.pem and <principal>.key (agent_node/tls.py), as
-    the processes see it; empty files: not provisioned yet (`python -m agent_node.provision FILE`)."""
+    the processes see it; empty files: not provisioned yet (`python -m momarl.agent_node.provision FILE`)."""
     access_control: bool = True
     """Zenoh access control by certificate common name: each process accepts from, and sends to, a neighbour
     or the env server only the keys of the protocol between the two (docs/PROTOCOL.md, "Security")."""
@@ -421,7 +421,7 @@ def _auth_section(net: NetworkConfig, me: str, allowed: list[str], dictionary_di
     pw = net.auth.passwords
     if me not in pw:
         raise UserError(f"network.auth has no password for {me}: provision the run config first "
-                        "(python -m agent_node.provision RUN_CONFIG)")
+                        "(python -m momarl.agent_node.provision RUN_CONFIG)")
     fd, name = _new_private_file(dictionary_dir, f"momarl-{me}-", ".users")
     with os.fdopen(fd, "w") as f:
         f.write("".join(f"{u}:{pw[u]}\n" for u in allowed))
@@ -436,7 +436,7 @@ def tls_link_section(tls_dir: Path, me: str) -> dict:
     absent = [f.name for f in files if not f.exists()]
     if absent:
         raise UserError(f"{d}: no {', '.join(absent)}: provision the run config first "
-                        "(python -m agent_node.provision RUN_CONFIG)")
+                        "(python -m momarl.agent_node.provision RUN_CONFIG)")
     cert, key = str(cert_file(d, me)), str(key_file(d, me))
     return {"protocols": ["tls"],
             "tls": {"root_ca_certificate": str(d / CA_FILE), "enable_mtls": True,

@@ -1,6 +1,6 @@
 """The agent OS process: one AgentHost (agent_node.agent_host) on Zenoh links.
 
-    python -m agent_node --run-config RUN_DIR/run_config.json --agent I     (or `momarl agent ...`)
+    python -m momarl.agent_node --run-config RUN_DIR/run_config.json --agent I     (or `momarl agent ...`)
 
 It hosts exactly the state machine the in-process engine hosts, `DistributedAgent(i, graph, spec, cfg.params,
 cfg.seed)`, with the graph from the run config and the sizes from its env_spec (it never builds the environment),

@@ -25,8 +25,8 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator, model_validator
 
-from coordinator_free.graph import khop
-from coordinator_free.schedule import PHASE_ALG2, PHASE_RELAY, PHASES, MessageSchedule, action_dtype, state_dtype
+from momarl.coordinator_free.graph import khop
+from momarl.coordinator_free.schedule import PHASE_ALG2, PHASE_RELAY, PHASES, MessageSchedule, action_dtype, state_dtype
 
 from . import wire
 from .links import Endpoint

@@ -1,4 +1,4 @@
-"""Fill in the secrets a run config asks for: `python -m agent_node.provision RUN_CONFIG`.
+"""Fill in the secrets a run config asks for: `python -m momarl.agent_node.provision RUN_CONFIG`.
 
 A run config may ask for usrpwd authentication with no passwords yet (`network.auth.passwords` = {}) and for
 mutual TLS with no certificates yet (`network.tls.dir` without ca.pem). This fills in both, once: random
@@ -36,7 +36,7 @@ def provision_run_config(path: Path) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m agent_node.provision",
+    ap = argparse.ArgumentParser(prog="python -m momarl.agent_node.provision",
                                  description="generate the passwords (network.auth) and the run's certificates "
                                              "(network.tls) that a run config asks for and does not have yet")
     ap.add_argument("run_config", type=Path)

@@ -3,7 +3,7 @@ protocol.make_context and the transport choice of netconfig (Zenoh's low-latency
 
 from __future__ import annotations
 
-from coordinator_free.graph import khop
+from momarl.coordinator_free.graph import khop
 
 RECEIVE_MARGIN = 2  # a receiver's size limit is this many times the bound: an honest message is never near it
 

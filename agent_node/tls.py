@@ -10,7 +10,7 @@ certificate for the run once the run's files exist). In the TLS folder:
     <principal>.key            its private key (PKCS#8 PEM, mode 0600; never logged)
 
 The folder is mode 0700. Keys are ECDSA P-256; certificates are valid from one hour ago (clock skew) for
-`days` days. `python -m agent_node.provision RUN_CONFIG` (agent_node/provision.py) writes them for a run
+`days` days. `python -m momarl.agent_node.provision RUN_CONFIG` (agent_node/provision.py) writes them for a run
 config that asks for TLS and has no certificates yet (the compose file's `prepare` service runs it).
 """
 

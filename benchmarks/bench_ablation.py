@@ -40,16 +40,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
 
-from agent_node.config import EnvConfig  # noqa: E402
-from coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
-from coordinator_free.policy import softmax_policy  # noqa: E402
-from env_server.rollout import monte_carlo_returns  # noqa: E402
-from launch.engine import DistributedEngine  # noqa: E402
+from momarl.agent_node.config import EnvConfig  # noqa: E402
+from momarl.coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
+from momarl.coordinator_free.policy import softmax_policy  # noqa: E402
+from momarl.env_server.rollout import monte_carlo_returns  # noqa: E402
+from momarl.launch.engine import DistributedEngine  # noqa: E402
 
 try:
-    from env_server.factory import build_env  # noqa: E402
+    from momarl.env_server.factory import build_env  # noqa: E402
 except ImportError:  # before the factory moved
-    from agent_node.config import build_env  # noqa: E402
+    from momarl.agent_node.config import build_env  # noqa: E402
 
 NAME = "bench_ablation"
 N_AGENTS = 10

@@ -24,12 +24,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agent_node.config import load_config  # noqa: E402
-from coordinator_free.graph import hop_distances  # noqa: E402
-from coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM  # noqa: E402
-from env_server.factory import build_env  # noqa: E402
-from launch.engine import DistributedEngine  # noqa: E402
-from launch.run import final_evaluation  # noqa: E402
+from momarl.agent_node.config import load_config  # noqa: E402
+from momarl.coordinator_free.graph import hop_distances  # noqa: E402
+from momarl.coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM  # noqa: E402
+from momarl.env_server.factory import build_env  # noqa: E402
+from momarl.launch.engine import DistributedEngine  # noqa: E402
+from momarl.launch.run import final_evaluation  # noqa: E402
 
 CONSENSUS_KEYS = ("sy", "y", "G")  # ratio consensus running sums; Metropolis values (Algorithm 2, Gram)
 

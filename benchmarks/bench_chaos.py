@@ -23,10 +23,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import command_line, machine_info, machine_line, md_table, publish  # noqa: E402
 
-from coordinator_free.graph import ring  # noqa: E402
-from coordinator_free.params import AlgorithmParams  # noqa: E402
-from env_server.path_network import PathNetworkEnv  # noqa: E402
-from launch.engine import DistributedEngine  # noqa: E402
+from momarl.coordinator_free.graph import ring  # noqa: E402
+from momarl.coordinator_free.params import AlgorithmParams  # noqa: E402
+from momarl.env_server.path_network import PathNetworkEnv  # noqa: E402
+from momarl.launch.engine import DistributedEngine  # noqa: E402
 
 NAME = "bench_chaos"
 MOVED = (1 / 3 + 4e-16, 1 / 3 - 4e-16, 1 / 3)

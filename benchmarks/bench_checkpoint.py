@@ -19,12 +19,12 @@ import tempfile
 import time
 from pathlib import Path
 
-from agent_node.checkpoint import encode_checkpoint
-from agent_node.config import load_config
-from agent_node.rundir import atomic_write
-from env_server.factory import build_env
-from launch.engine import DistributedEngine
-from launch.run import write_train_checkpoint
+from momarl.agent_node.checkpoint import encode_checkpoint
+from momarl.agent_node.config import load_config
+from momarl.agent_node.rundir import atomic_write
+from momarl.env_server.factory import build_env
+from momarl.launch.engine import DistributedEngine
+from momarl.launch.run import write_train_checkpoint
 
 
 def main() -> None:

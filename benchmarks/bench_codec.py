@@ -24,9 +24,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, command_line, machine_info, machine_line, md_table, publish  # noqa: E402
 
 sys.path.insert(0, str(ROOT))
-from agent_node import protocol as P  # noqa: E402
-from agent_node.config import RunConfig, build_graph_from_config  # noqa: E402
-from env_server.factory import build_env, env_spec_of  # noqa: E402
+from momarl.agent_node import protocol as P  # noqa: E402
+from momarl.agent_node.config import RunConfig, build_graph_from_config  # noqa: E402
+from momarl.env_server.factory import build_env, env_spec_of  # noqa: E402
 
 NAME = "bench_codec"
 

@@ -38,11 +38,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, command_line, machine_info, machine_line, md_table, mean_ci95  # noqa: E402
 from bench_small_n import exact_ascent, gap_closed  # noqa: E402
 
-from agent_node.config import EnvConfig  # noqa: E402
-from coordinator_free.exact import JointMDP, evaluate, pareto_stationarity  # noqa: E402
-from coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
-from env_server.factory import build_env  # noqa: E402
-from launch.engine import DistributedEngine  # noqa: E402
+from momarl.agent_node.config import EnvConfig  # noqa: E402
+from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity  # noqa: E402
+from momarl.coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
+from momarl.env_server.factory import build_env  # noqa: E402
+from momarl.launch.engine import DistributedEngine  # noqa: E402
 
 N_AGENTS = 3
 CACHE = RESULTS / "collapse_runs"

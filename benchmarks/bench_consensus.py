@@ -30,16 +30,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import command_line, machine_info, machine_line, md_table, publish  # noqa: E402
 
-from agent_node.config import EnvConfig  # noqa: E402
-from agent_node.transport import InMemoryTransport  # noqa: E402
-from coordinator_free.agent import DistributedAgent, NeighbourRequest  # noqa: E402
-from coordinator_free.minnorm import frank_wolfe_weights, min_norm_weights  # noqa: E402
-from coordinator_free.params import AlgorithmParams  # noqa: E402
-from env_server.factory import (
+from momarl.agent_node.config import EnvConfig  # noqa: E402
+from momarl.agent_node.transport import InMemoryTransport  # noqa: E402
+from momarl.coordinator_free.agent import DistributedAgent, NeighbourRequest  # noqa: E402
+from momarl.coordinator_free.minnorm import frank_wolfe_weights, min_norm_weights  # noqa: E402
+from momarl.coordinator_free.params import AlgorithmParams  # noqa: E402
+from momarl.env_server.factory import (
     build_env,  # noqa: E402
     env_spec_of,  # noqa: E402
 )
-from launch.engine import DistributedEngine, run_lockstep  # noqa: E402
+from momarl.launch.engine import DistributedEngine, run_lockstep  # noqa: E402
 
 NAME = "bench_consensus"
 L_VALUES = (0, 1, 2, 5, 10, 20, 40, 80, 160)

@@ -29,11 +29,11 @@ def measure(n: int, iterations: int) -> dict:
     """In this process: the numbers for one N."""
     import numpy as np
 
-    from agent_node.config import EnvConfig
-    from coordinator_free.exact import JointMDP, evaluate
-    from coordinator_free.params import AlgorithmParams
-    from env_server.factory import build_env
-    from launch.engine import DistributedEngine
+    from momarl.agent_node.config import EnvConfig
+    from momarl.coordinator_free.exact import JointMDP, evaluate
+    from momarl.coordinator_free.params import AlgorithmParams
+    from momarl.env_server.factory import build_env
+    from momarl.launch.engine import DistributedEngine
 
     env = build_env(EnvConfig(n_agents=n))
     out: dict = {"N": n}
@@ -67,7 +67,7 @@ def measure(n: int, iterations: int) -> dict:
 
 
 def _budget() -> str:
-    from coordinator_free.params import AlgorithmParams
+    from momarl.coordinator_free.params import AlgorithmParams
 
     p = AlgorithmParams()
     return f"{p.actor_episodes} actor + {p.critic_episodes} critic episodes of H = {p.horizon} steps"
@@ -108,7 +108,7 @@ def main() -> None:
     md = "\n".join([
         f"Command: `{cmd}` (total {(time.perf_counter() - start) / 60:.1f} min)", "", machine_line(info), "",
         f"Ring, default env and AlgorithmParams ({_budget()} per iteration). One exact "
-        "evaluation = J and its gradient for a new policy (coordinator_free.exact.evaluate, median of 3); the "
+        "evaluation = J and its gradient for a new policy (momarl.coordinator_free.exact.evaluate, median of 3); the "
         f"exact reference of section c takes about {args.ref_steps} of them. Distributed: in-process "
         f"DistributedEngine.run_iteration, median of {iterations}; T = {T} for a training. Peak RSS: the "
         "subprocess that measured that N (MDP and training).", "",

@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, command_line, fmt_ci, machine_info, machine_line, md_table, write_results  # noqa: E402
 from bench_paper import grid_cell, parse_floats, parse_ints, run_one  # noqa: E402
 
-from coordinator_free.params import AlgorithmParams  # noqa: E402
+from momarl.coordinator_free.params import AlgorithmParams  # noqa: E402
 
 NAME = "bench_fair"
 

@@ -9,9 +9,9 @@ import time
 
 import numpy as np
 
-from agent_node.faults import FaultConfig, FaultModel, LinkFaults
-from agent_node.links import FaultyLinks, ManualClock, Route
-from agent_node.transport import InMemoryTransport
+from momarl.agent_node.faults import FaultConfig, FaultModel, LinkFaults
+from momarl.agent_node.links import FaultyLinks, ManualClock, Route
+from momarl.agent_node.transport import InMemoryTransport
 
 
 class Null:

@@ -37,8 +37,8 @@ QUICK_PARAMS = ["--k-lambda", "2", "--consensus-rounds", "4"]
 
 
 def _train(out: Path, n: int, T: int, seed: int, quick: bool) -> Path:
-    from agent_node.config import load_config
-    from launch.run import train
+    from momarl.agent_node.config import load_config
+    from momarl.launch.run import train
 
     params = {"iterations": T, **({"k_lambda": 2, "consensus_rounds": 4} if quick else {})}
     cfg = load_config(None, {"seed": seed, "out": out, "run_name": f"train-n{n}", "progress": False,

@@ -40,12 +40,12 @@ EVAL_EPISODES = 1000
 
 # ----------------------------------------------------------------------------- 1. in-process
 def inprocess_job(job: dict) -> dict:
-    from agent_node.config import EnvConfig
-    from agent_node.faults import FaultConfig, LinkFaults
-    from coordinator_free.params import AlgorithmParams
-    from env_server.factory import build_env
-    from launch.engine import DistributedEngine
-    from launch.run import final_evaluation
+    from momarl.agent_node.config import EnvConfig
+    from momarl.agent_node.faults import FaultConfig, LinkFaults
+    from momarl.coordinator_free.params import AlgorithmParams
+    from momarl.env_server.factory import build_env
+    from momarl.launch.engine import DistributedEngine
+    from momarl.launch.run import final_evaluation
 
     env = build_env(EnvConfig())
     params = AlgorithmParams(iterations=job["T"], consensus_protocol=job["protocol"], consensus_rounds=job["L"],

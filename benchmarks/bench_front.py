@@ -33,12 +33,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, command_line, machine_info, machine_line, md_table, publish  # noqa: E402
 
-from agent_node.config import load_config  # noqa: E402
-from coordinator_free.exact import JointMDP, evaluate  # noqa: E402
-from coordinator_free.minnorm import min_norm_weights  # noqa: E402
-from env_server.factory import build_env  # noqa: E402
-from launch.front import FrontConfig, run_front  # noqa: E402
-from launch.pareto import (  # noqa: E402
+from momarl.agent_node.config import load_config  # noqa: E402
+from momarl.coordinator_free.exact import JointMDP, evaluate  # noqa: E402
+from momarl.coordinator_free.minnorm import min_norm_weights  # noqa: E402
+from momarl.env_server.factory import build_env  # noqa: E402
+from momarl.launch.front import FrontConfig, run_front  # noqa: E402
+from momarl.launch.pareto import (  # noqa: E402
     expected_utility,
     hypervolume,
     igd,
@@ -123,7 +123,7 @@ def _n10_from_file(path: Path, command: str | None) -> dict:
         if (path.parent / f).resolve() != (dest / f).resolve():  # already in place when given from results/
             shutil.copy2(path.parent / f, dest / f)
     return {"name": path.parent.name, "front": json.loads(path.read_text()), "wall_s": None,
-            "command": command or f"python -m launch.front ... (front.json {path})"}
+            "command": command or f"python -m momarl.launch.front ... (front.json {path})"}
 
 
 def main() -> int:
@@ -138,7 +138,8 @@ def main() -> int:
     ap.add_argument("--only-reference", action="store_true", help="compute the reference front, cache it, stop")
     ap.add_argument("--reuse-reference", action="store_true", help=f"read the cached reference ({REF_CACHE.name})")
     ap.add_argument("--n10-front", type=Path, default=None,
-                    help="front.json of an N = 10 front made with `python -m launch.front` (instead of --n10-runs)")
+                    help="front.json of an N = 10 front made with `python -m momarl.launch.front` (instead of "
+                         "--n10-runs)")
     ap.add_argument("--n10-command", default=None, help="the command that made --n10-front (for the doc)")
     ap.add_argument("--render-only", action="store_true",
                     help="re-render the markdown from results/bench_front.json (adding --n10-front if given)")

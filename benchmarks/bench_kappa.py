@@ -37,8 +37,8 @@ from _common import command_line, fmt_ci, machine_info, machine_line, md_table, 
 
 def trained_theta(env, iterations: int, seed: int) -> np.ndarray:
     """theta after `iterations` of the distributed algorithm at the defaults (kappa = 1), in-process."""
-    from coordinator_free.params import AlgorithmParams
-    from launch.engine import DistributedEngine
+    from momarl.coordinator_free.params import AlgorithmParams
+    from momarl.launch.engine import DistributedEngine
 
     eng = DistributedEngine(env, AlgorithmParams(iterations=iterations), seed=seed)
     for t in range(1, iterations + 1):
@@ -48,10 +48,10 @@ def trained_theta(env, iterations: int, seed: int) -> np.ndarray:
 
 def truncation_case(n: int, graph: str, random_policies: int, train_iterations: int) -> dict:
     """Every policy of one (N, graph): errors (kappa, M, N), gradient norms (M, N), bounds (kappa, M)."""
-    from agent_node.config import EnvConfig
-    from coordinator_free.exact import JointMDP, evaluate, truncation_bound, truncation_error
-    from coordinator_free.graph import diameter, eccentricity
-    from env_server.factory import build_env
+    from momarl.agent_node.config import EnvConfig
+    from momarl.coordinator_free.exact import JointMDP, evaluate, truncation_bound, truncation_error
+    from momarl.coordinator_free.graph import diameter, eccentricity
+    from momarl.env_server.factory import build_env
 
     env = build_env(EnvConfig(n_agents=n, graph=graph))
     shape = (n, env.n_local_states, env.n_local_actions)
@@ -126,7 +126,7 @@ def truncation_figure(cases: list[dict], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from coordinator_free.exact import truncation_bound
+    from momarl.coordinator_free.exact import truncation_bound
 
     colours = {n: f"C{k}" for k, n in enumerate(sorted({c["N"] for c in cases}))}
     fig, axes = plt.subplots(1, 2, figsize=(11, 5.4), sharey=True)
@@ -197,11 +197,11 @@ def _timed_method(agent, acc: np.ndarray):
 
 def learning_run(n: int, kappa: int, seed: int, iterations: int, eval_episodes: int,
                  critic_episodes: int | None = None) -> dict:
-    from agent_node.config import EnvConfig
-    from coordinator_free.params import AlgorithmParams
-    from env_server.factory import build_env
-    from launch.engine import DistributedEngine
-    from launch.run import final_evaluation
+    from momarl.agent_node.config import EnvConfig
+    from momarl.coordinator_free.params import AlgorithmParams
+    from momarl.env_server.factory import build_env
+    from momarl.launch.engine import DistributedEngine
+    from momarl.launch.run import final_evaluation
 
     env = build_env(EnvConfig(n_agents=n, graph="ring"))
     params = AlgorithmParams(kappa=kappa, iterations=iterations)
@@ -235,7 +235,7 @@ def learning_run(n: int, kappa: int, seed: int, iterations: int, eval_episodes: 
 
 
 def learning_markdown(runs: list[dict], n: int) -> str:
-    from coordinator_free.params import AlgorithmParams
+    from momarl.coordinator_free.params import AlgorithmParams
 
     p = AlgorithmParams()  # the defaults; a run records its own critic budget
 

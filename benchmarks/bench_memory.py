@@ -6,7 +6,7 @@ agent process and of the env server, from pids.json; also the proportional set s
 /proc/<pid>/smaps_rollup, sampled every second, its maximum), which splits the pages several processes share (the
 code of the interpreter and of the libraries) among them: what one more process really costs. And the resident set
 of a bare interpreter that only imports what an agent process imports (the floor of any agent written in Python
-with these libraries), step by step in the order the agent's entry point (python -m agent_node) imports them.
+with these libraries), step by step in the order the agent's entry point (python -m momarl.agent_node) imports them.
 The first size is also run from a byte-compiled copy of the project's packages, as a wheel install has them (pip
 compiles at install, e.g. the Docker image): an editable checkout under PYTHONDONTWRITEBYTECODE=1 compiles the
 project's sources in every process at every start.
@@ -48,11 +48,12 @@ def _hwm_kb(pid: int) -> int | None:
     return None
 
 
-_FLOOR_STEPS = [("interpreter", "pass"), ("agent_node.lean", "import agent_node.lean"), ("numpy", "import numpy"),
+_FLOOR_STEPS = [("interpreter", "pass"), ("momarl.agent_node.lean", "import momarl.agent_node.lean"),
+                ("numpy", "import numpy"),
                 ("msgpack", "import msgpack"), ("zenoh", "import zenoh"), ("pydantic", "import pydantic"),
                 ("pydantic.BaseModel and a first model",
                  "from pydantic import BaseModel\nclass _M(BaseModel):\n    x: int = 0"),
-                ("the project (agent_node.process)", "import agent_node.process")]
+                ("the project (momarl.agent_node.process)", "import momarl.agent_node.process")]
 
 
 def import_floor() -> list[tuple[str, float]]:
@@ -82,7 +83,7 @@ def compiled_copy(tmp: Path) -> Path:
     whatever PYTHONDONTWRITEBYTECODE says)."""
     dst = tmp / "compiled"
     for pkg in ("coordinator_free", "env_server", "agent_node", "launch"):
-        shutil.copytree(ROOT / pkg, dst / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+        shutil.copytree(ROOT / pkg, dst / "momarl" / pkg, ignore=shutil.ignore_patterns("__pycache__"))
     subprocess.run([sys.executable, "-m", "compileall", "-q", str(dst)], check=True, timeout=300)
     return dst
 

@@ -49,11 +49,11 @@ from _common import (  # noqa: E402
     welch_ci95,
 )
 
-from agent_node.config import RunConfig  # noqa: E402
-from coordinator_free.params import AlgorithmParams  # noqa: E402
-from env_server.factory import build_env  # noqa: E402
-from env_server.rollout import monte_carlo_returns  # noqa: E402
-from launch.run import train  # noqa: E402
+from momarl.agent_node.config import RunConfig  # noqa: E402
+from momarl.coordinator_free.params import AlgorithmParams  # noqa: E402
+from momarl.env_server.factory import build_env  # noqa: E402
+from momarl.env_server.rollout import monte_carlo_returns  # noqa: E402
+from momarl.launch.run import train  # noqa: E402
 
 NAME = "bench_paper"
 ALGORITHMS = ("distributed", "centralized")
@@ -403,7 +403,7 @@ def run_grid_jobs(keys: list[tuple[str, float, int]], iterations: int, eval_epis
     back. reuse: keep the cells an earlier invocation finished there (the study's resume) and mark them reused;
     otherwise the folder is regenerated from scratch. Cells finished now have no CPU time per iteration (a cell
     runs in its own process): NaN, as for reused runs."""
-    from launch.study import Runner, RunnerOptions, StudyDir, parse_study
+    from momarl.launch.study import Runner, RunnerOptions, StudyDir, parse_study
 
     pairs = sorted({(a, e) for a, e, _ in keys}, key=lambda k: (k[0] != "distributed", k[1]))  # longest first
     seeds = sorted({s for _, _, s in keys})

@@ -75,9 +75,9 @@ def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, del
     if jitter_ms:
         args += ["--jitter", f"{jitter_ms}ms"]
     if shift_ms:  # `momarl fault` in this process, warmed up: a new one starts too slowly beside 11 busy ones
-        from agent_node.config import load_config
-        from launch.cli import build_parser
-        from launch.cli import main as momarl
+        from momarl.agent_node.config import load_config
+        from momarl.launch.cli import build_parser
+        from momarl.launch.cli import main as momarl
 
         build_parser()
         load_config(None, {})
@@ -124,8 +124,8 @@ def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, del
 
 
 def trained(tmp: Path, seed: int, T: int, extra: dict | None = None) -> dict:
-    from agent_node.config import load_config
-    from launch.run import train
+    from momarl.agent_node.config import load_config
+    from momarl.launch.run import train
 
     cfg = load_config(None, {"seed": seed, "out": tmp / "train", "run_name": f"train-s{seed}", "progress": False,
                              "params": {"iterations": T, **(extra or {})}})

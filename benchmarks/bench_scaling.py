@@ -61,10 +61,10 @@ def worker(algorithm: str, n: int, kappa: int, warmup: int, min_iters: int, min_
     if gc_mode == "off":
         gc.disable()  # diagnostic only: how much of the cost is Python's cyclic garbage collector
 
-    from agent_node.config import EnvConfig
-    from coordinator_free.params import AlgorithmParams
-    from env_server.factory import build_env
-    from launch.engine import CentralizedEngine, DistributedEngine
+    from momarl.agent_node.config import EnvConfig
+    from momarl.coordinator_free.params import AlgorithmParams
+    from momarl.env_server.factory import build_env
+    from momarl.launch.engine import CentralizedEngine, DistributedEngine
 
     rss_imports = rss_mb()
     peak_imports = peak_rss_mb()

@@ -36,16 +36,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, ROOT, command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
 
-from coordinator_free.exact import JointMDP, evaluate, pareto_stationarity  # noqa: E402
-from coordinator_free.minnorm import min_norm_weights  # noqa: E402
-from coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
+from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity  # noqa: E402
+from momarl.coordinator_free.minnorm import min_norm_weights  # noqa: E402
+from momarl.coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
 
 try:  # the config moved from launch/config.py to agent_node/config.py, the env factory to env_server/factory.py
-    from agent_node.config import EnvConfig  # noqa: E402
-    from env_server.factory import build_env  # noqa: E402
+    from momarl.agent_node.config import EnvConfig  # noqa: E402
+    from momarl.env_server.factory import build_env  # noqa: E402
 except ImportError:  # before the move
-    from launch.config import EnvConfig, build_env  # noqa: E402
-from launch.engine import DistributedEngine  # noqa: E402
+    from momarl.launch.config import EnvConfig, build_env  # noqa: E402
+from momarl.launch.engine import DistributedEngine  # noqa: E402
 
 NAME = "bench_small_n"
 N_AGENTS = 3
@@ -88,9 +88,9 @@ def diagnose(env, mdp, seed: int) -> dict:
     evaluation: the estimated direction's error against the exact one, the largest logit change of one step,
     and the saturation of the softmax at the agents' start nodes; plus the pure sampling noise of B actor
     episodes at theta_0 (the estimate (13)-(14) with the exact Q-hat (7) in place of the critic)."""
-    from coordinator_free.actor import policy_gradient_estimate
-    from coordinator_free.exact import action_averaged_q
-    from coordinator_free.policy import sample_actions, softmax_policy
+    from momarl.coordinator_free.actor import policy_gradient_estimate
+    from momarl.coordinator_free.exact import action_averaged_q
+    from momarl.coordinator_free.policy import sample_actions, softmax_policy
 
     params = AlgorithmParams(max_policy_kl="off")
     eng = DistributedEngine(env, params, seed)

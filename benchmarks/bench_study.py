@@ -36,7 +36,7 @@ def study_text(cells: int, iterations: int, eval_episodes: int) -> str:
 
 
 def run_study(path: Path, workers: int) -> tuple[float, Path]:
-    from launch.cli import main
+    from momarl.launch.cli import main
 
     out = Path(tempfile.mkdtemp(prefix="h30-bench-study-"))
     t0 = time.perf_counter()
@@ -49,8 +49,8 @@ def run_study(path: Path, workers: int) -> tuple[float, Path]:
 
 def in_process(path: Path) -> tuple[float, float]:
     """The same cells through launch.run.train in this process: (total wall, mean training s/iteration)."""
-    from launch.run import train
-    from launch.study import cells_of, load_study
+    from momarl.launch.run import train
+    from momarl.launch.study import cells_of, load_study
 
     study = load_study(path)
     tmp = Path(tempfile.mkdtemp(prefix="h30-bench-train-"))
@@ -73,7 +73,7 @@ def main() -> int:
     path = tmp / "bench.toml"
     path.write_text(study_text(args.cells, args.iterations, args.eval_episodes))
     w1, w2, inproc, per_it, eval_s, report = [], [], [], [], [], []
-    from launch.cli import main as momarl
+    from momarl.launch.cli import main as momarl
 
     for r in range(args.rounds):
         a, folder = run_study(path, 1)
@@ -103,7 +103,7 @@ def main() -> int:
         f"`{command_line()}`", "", machine_line(info), "",
         f"An in-process study of K = {k} cells (default setting N = 10, T = {args.iterations}, "
         f"{args.eval_episodes} evaluation episodes); each round runs it with --workers 1, with --workers 2 and the "
-        "same K trainings by `launch.run.train` in the benchmark's process, one after the other.", "",
+        "same K trainings by `momarl.launch.run.train` in the benchmark's process, one after the other.", "",
         md_table(["round", "workers 1 (s)", "workers 2 (s)", "cells/h w1", "cells/h w2", "w2 / w1",
                   "in-process K trainings (s)", "report alone (s)", "runner cost per cell (s)",
                   "of it: the cell's process (s)", f"default cell T = {DEFAULT_T} (s)", "cost / default cell"], rows),

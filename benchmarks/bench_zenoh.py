@@ -42,10 +42,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # _common
 
 from zenoh_tools import TOOL, run_floor, run_tool  # noqa: E402
 
-from agent_node.config import load_config  # noqa: E402
-from agent_node.netconfig import free_ports  # noqa: E402
-from launch.launch import LaunchOptions, launch  # noqa: E402
-from launch.run import train  # noqa: E402
+from momarl.agent_node.config import load_config  # noqa: E402
+from momarl.agent_node.netconfig import free_ports  # noqa: E402
+from momarl.launch.launch import LaunchOptions, launch  # noqa: E402
+from momarl.launch.run import train  # noqa: E402
 
 
 def _lines(path: Path) -> list[dict]:
@@ -64,7 +64,7 @@ SECURITY_MODES = {"--insecure": {"auth": False}, "usrpwd (default)": {}, "--tls"
 
 def _lockstep() -> dict:
     """Rounds that wait for every neighbour (theta == train in every run), where the runtime has that choice."""
-    from agent_node.netconfig import Deadlines
+    from momarl.agent_node.netconfig import Deadlines
 
     return {"deadlines": Deadlines(round_schedule="lockstep")} if "round_schedule" in Deadlines.model_fields else {}
 
@@ -145,9 +145,9 @@ STEPS_PER_ITERATION = 21  # H + 1 env steps of the default setting
 
 
 def _cli_run(tree: Path, out: Path, name: str, command: str, iterations: int, *extra: str) -> Path:
-    """`python -m launch.cli COMMAND` with cwd = tree, so that tree's packages are the ones imported (they come
+    """`python -m momarl.launch.cli COMMAND` with cwd = tree, so that tree's packages are the ones imported (they come
     before the editable install on sys.path)."""
-    args = [sys.executable, "-m", "launch.cli", command, "--iterations", str(iterations), "--out", str(out),
+    args = [sys.executable, "-m", "momarl.launch.cli", command, "--iterations", str(iterations), "--out", str(out),
             "--run-name", name, "--no-progress", "--eval-episodes", "10", *extra]
     r = subprocess.run(args, cwd=tree, capture_output=True, text=True, timeout=1800, stdin=subprocess.DEVNULL)
     if r.returncode != 0:

@@ -31,9 +31,9 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from coordinator_free.graph import khop
-from coordinator_free.minnorm import min_norm_weights
-from coordinator_free.policy import softmax_policy
+from momarl.coordinator_free.graph import khop
+from momarl.coordinator_free.minnorm import min_norm_weights
+from momarl.coordinator_free.policy import softmax_policy
 
 __all__ = [
     "ExactEvaluation",

@@ -12,7 +12,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from coordinator_free.graph import Graph, khop
+from momarl.coordinator_free.graph import Graph, khop
 
 
 @runtime_checkable
@@ -114,7 +114,7 @@ def _check_attributes(env) -> None:
     _check(bool(np.all((g >= 0) & (g < 1))), f"gamma must lie in [0, 1), got {g}")
     r = env.reward_bound
     _check(isinstance(r, float | int | np.floating) and math.isfinite(r) and r > 0, f"reward_bound {r!r}")
-    _check(isinstance(env.graph, Graph), f"graph must be a coordinator_free.graph.Graph, got {env.graph!r}")
+    _check(isinstance(env.graph, Graph), f"graph must be a momarl.coordinator_free.graph.Graph, got {env.graph!r}")
     _check(env.graph.n == env.n_agents, f"graph.n = {env.graph.n} != n_agents = {env.n_agents}")
 
 

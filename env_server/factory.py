@@ -6,9 +6,9 @@ engines and the evaluator call it; agent processes never do: they read the sizes
 
 from __future__ import annotations
 
-from agent_node.config import EnvConfig, UserError, build_graph_from_config
-from coordinator_free.agent import STREAM_ENV, EnvSpec, agent_rng
-from coordinator_free.params import AlgorithmParams
+from momarl.agent_node.config import EnvConfig, UserError, build_graph_from_config
+from momarl.coordinator_free.agent import STREAM_ENV, EnvSpec, agent_rng
+from momarl.coordinator_free.params import AlgorithmParams
 
 from .path_network import PathNetworkEnv
 from .server import EnvServerCore

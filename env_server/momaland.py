@@ -1,6 +1,6 @@
 """The path network as a MOMAland-style PettingZoo `ParallelEnv` (vector rewards).
 
-    from env_server.momaland import parallel_env
+    from momarl.env_server.momaland import parallel_env
     env = parallel_env(n_agents=3)
     obs, infos = env.reset(seed=0)
     while env.agents:

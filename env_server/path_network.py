@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from coordinator_free.graph import Graph, ring
+from momarl.coordinator_free.graph import Graph, ring
 
 NODE_NAMES: list[str] = (
     [f"b{k}" for k in range(1, 6)] + [f"c{k}" for k in range(1, 6)] + [f"d{k}" for k in range(1, 6)]

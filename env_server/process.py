@@ -1,6 +1,6 @@
 """The env-server OS process of a multi-process run over Zenoh.
 
-    momarl env-server --run-config RUN_DIR/run_config.json      (or python -m env_server.process ...)
+    momarl env-server --run-config RUN_DIR/run_config.json      (or python -m momarl.env_server.process ...)
 
 It owns the environment (env_server.factory.build_env) and the same EnvServerCore the in-process engine
 uses (env_server.factory.make_env_server: same RNG stream, hence the same trajectories). For every step
@@ -23,14 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node import protocol as P
-from agent_node.config import UserError, build_graph_from_config
-from agent_node.links import Links, Message, MonotonicClock, ZenohLinks
-from agent_node.netconfig import RunFile, env_session_config
-from agent_node.receive import Peers, Receiver
-from agent_node.resume import load_env_checkpoint, set_rng_state, write_env_checkpoint
-from agent_node.rundir import JsonlWriter, RunDir, atomic_write_json, read_jsonl
-from agent_node.runtime import (
+from momarl.agent_node import protocol as P
+from momarl.agent_node.config import UserError, build_graph_from_config
+from momarl.agent_node.links import Links, Message, MonotonicClock, ZenohLinks
+from momarl.agent_node.netconfig import RunFile, env_session_config
+from momarl.agent_node.receive import Peers, Receiver
+from momarl.agent_node.resume import load_env_checkpoint, set_rng_state, write_env_checkpoint
+from momarl.agent_node.rundir import JsonlWriter, RunDir, atomic_write_json, read_jsonl
+from momarl.agent_node.runtime import (
     EXIT_CONFIG,
     EXIT_ENV,
     EXIT_STARTUP,
@@ -41,7 +41,7 @@ from agent_node.runtime import (
     run_process,
     run_profiled,
 )
-from agent_node.sizes import transport_limit
+from momarl.agent_node.sizes import transport_limit
 
 from .factory import build_env, env_spec_of, make_env_server
 from .progress import ProgressLog

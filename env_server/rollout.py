@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from coordinator_free.policy import sample_actions, softmax_policy
+from momarl.coordinator_free.policy import sample_actions, softmax_policy
 
 TRUNCATION_TOL = 1e-6
 

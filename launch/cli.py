@@ -2,7 +2,7 @@
 
 The training flags are generated from the config models (launch.flags); each command module owns the flags of
 its own options (launch.commands assembles them). A user mistake (agent_node.config.UserError) prints one line
-and exits with status 2 however the CLI is started (`momarl`, `python -m launch.cli`). `momarl agent` and
+and exits with status 2 however the CLI is started (`momarl`, `python -m momarl.launch.cli`). `momarl agent` and
 `momarl env-server` (the processes of a run, one per container in compose) import only what a process needs:
 not the evaluator, scipy, plotting or the other commands (agent_node/lean.py; benchmarks/bench_memory.py).
 """
@@ -25,8 +25,8 @@ class OneLineErrors(argparse.ArgumentParser):
 
 
 def add_process_commands(sub) -> None:
-    from agent_node import process as agent_process
-    from env_server import process as env_process
+    from momarl.agent_node import process as agent_process
+    from momarl.env_server import process as env_process
 
     p = sub.add_parser("agent", help="one agent process of a `launch` run (reads its run_config.json)")
     agent_process.add_agent_flags(p)
@@ -51,8 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     process = bool(argv) and argv[0] in PROCESS_COMMANDS
     if process:
-        import agent_node.lean  # noqa: F401 - before pydantic imports hashlib (see there)
-    from agent_node.config import UserError
+        import momarl.agent_node.lean  # noqa: F401 - before pydantic imports hashlib (see there)
+    from momarl.agent_node.config import UserError
 
     try:
         args = build_parser(processes_only=process).parse_args(argv)

@@ -8,7 +8,7 @@ It writes the compose file and, in the config folder next to it, run_config.json
 `network` section every process reads, see docs/PROTOCOL.md); both are deterministic for a given command
 line and hold no secret: the `prepare` service generates the run's passwords (usrpwd, on unless
 `--insecure`) and, with `--tls`, the run CA and certificates into the run directory at `docker-compose up`
-(`python -m agent_node.provision`). The top-level docker-compose.yml and compose/run_config.json
+(`python -m momarl.agent_node.provision`). The top-level docker-compose.yml and compose/run_config.json
 of this repository are exactly its output for the defaults (the paper's setting: N = 10 on a ring).
 
 Services (all from one image, momarl:latest by default; entry point `momarl`):
@@ -62,8 +62,8 @@ import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent_node.config import RunConfig, UserError, build_graph_from_config, fault_tags, make_folder
-from agent_node.netconfig import (
+from momarl.agent_node.config import RunConfig, UserError, build_graph_from_config, fault_tags, make_folder
+from momarl.agent_node.netconfig import (
     INSECURE_WARNING,
     Deadlines,
     NetworkConfig,
@@ -71,7 +71,7 @@ from agent_node.netconfig import (
     UsrPwdAuth,
     write_run_config,
 )
-from agent_node.rundir import (
+from momarl.agent_node.rundir import (
     CLAIMS_DIR,
     EDGES_FILE,
     PREPARED_FILE,
@@ -81,7 +81,7 @@ from agent_node.rundir import (
     TLS_DIR,
     RunDir,
 )
-from env_server.factory import build_env, env_spec_of
+from momarl.env_server.factory import build_env, env_spec_of
 
 from .flags import add_deadline_flags, add_train_flags, deadlines_from_args, load_run_config
 
@@ -268,7 +268,7 @@ def _prepare_script(run_name: str, extra_files: list[str], provision: bool = Fal
         "fi",
         "mkdir -p \"$d\"",
         *copies,
-        *([f"python -m agent_node.provision \"$d/{RUN_CONFIG_FILE}\""] if provision else []),
+        *([f"python -m momarl.agent_node.provision \"$d/{RUN_CONFIG_FILE}\""] if provision else []),
         *([f"mkdir \"$d/{CLAIMS_DIR}\"", *_task_record("prepare")] if swarm else []),
         f"chown -R {IMAGE_UID}:{IMAGE_UID} \"$d\"",
         f"chmod 0600 \"$d/{RUN_CONFIG_FILE}\"",

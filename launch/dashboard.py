@@ -42,10 +42,10 @@ from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
-from agent_node.faults import LINK_KINDS, LOST_KEYS, TALLY_KEYS, TALLY_KINDS
-from agent_node.rundir import RunDir
-from agent_node.runtime import MISSING_REASONS
-from coordinator_free.graph import build_graph, parse_edge_list
+from momarl.agent_node.faults import LINK_KINDS, LOST_KEYS, TALLY_KEYS, TALLY_KINDS
+from momarl.agent_node.rundir import RunDir
+from momarl.agent_node.runtime import MISSING_REASONS
+from momarl.coordinator_free.graph import build_graph, parse_edge_list
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"

@@ -12,13 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent_node.faults import FaultConfig, FaultModel, FaultTally
-from agent_node.resume import rng_state_text, set_rng_state
-from agent_node.transport import InMemoryTransport
-from coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, NeighbourRequest
-from coordinator_free.centralized import CentralizedMOAC
-from coordinator_free.params import AlgorithmParams
-from env_server.factory import env_spec_of, make_env_server
+from momarl.agent_node.faults import FaultConfig, FaultModel, FaultTally
+from momarl.agent_node.resume import rng_state_text, set_rng_state
+from momarl.agent_node.transport import InMemoryTransport
+from momarl.coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, NeighbourRequest
+from momarl.coordinator_free.centralized import CentralizedMOAC
+from momarl.coordinator_free.params import AlgorithmParams
+from momarl.env_server.factory import env_spec_of, make_env_server
 
 
 @dataclass

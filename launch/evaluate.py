@@ -21,11 +21,11 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from agent_node.config import EnvConfig, RunConfig, UserError, format_validation_error
-from agent_node.rundir import RunDir
-from coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
-from env_server.factory import build_env
-from env_server.rollout import monte_carlo_returns
+from momarl.agent_node.config import EnvConfig, RunConfig, UserError, format_validation_error
+from momarl.agent_node.rundir import RunDir
+from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
+from momarl.env_server.factory import build_env
+from momarl.env_server.rollout import monte_carlo_returns
 
 EXACT_MAX_AGENTS = 4
 N_LOCAL_STATES = 18

@@ -28,7 +28,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from agent_node.config import (
+from momarl.agent_node.config import (
     EnvConfig,
     RunConfig,
     UserError,
@@ -36,10 +36,10 @@ from agent_node.config import (
     format_validation_error,
     load_config,
 )
-from agent_node.faults import LINK_KINDS, FaultConfig, LinkFaultKind
-from agent_node.netconfig import Deadlines
-from coordinator_free.graph import diameter, eccentricity
-from coordinator_free.params import AlgorithmParams
+from momarl.agent_node.faults import LINK_KINDS, FaultConfig, LinkFaultKind
+from momarl.agent_node.netconfig import Deadlines
+from momarl.coordinator_free.graph import diameter, eccentricity
+from momarl.coordinator_free.params import AlgorithmParams
 
 
 @cache
@@ -249,7 +249,7 @@ def check_eval_episodes(args) -> int:
 
 
 # ----------------------------------------------------------------------------- deadlines (launch, compose)
-# Generated from agent_node.netconfig.Deadlines like the train flags; a field named x_s gets the flag --x.
+# Generated from momarl.agent_node.netconfig.Deadlines like the train flags; a field named x_s gets the flag --x.
 DEADLINE_ALIASES = {"neighbour_round_timeout_s": ("--neighbour-timeout",)}
 
 
@@ -268,7 +268,7 @@ def deadline_flags() -> tuple[Flag, ...]:
 
 
 def add_deadline_flags(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("deadlines (agent_node.netconfig.Deadlines)")
+    g = p.add_argument_group("deadlines (momarl.agent_node.netconfig.Deadlines)")
     for f in deadline_flags():
         g.add_argument(*f.names, dest="deadline__" + f.path[-1], default=None, **f.kwargs)
 

@@ -50,9 +50,9 @@ from typing import Literal
 
 import numpy as np
 
-from agent_node.config import RunConfig, UserError
-from agent_node.rundir import RunDir, atomic_write_json
-from env_server.factory import build_env
+from momarl.agent_node.config import RunConfig, UserError
+from momarl.agent_node.rundir import RunDir, atomic_write_json
+from momarl.env_server.factory import build_env
 
 from .evaluate import exact_evaluation, monte_carlo
 from .flags import add_train_flags, check_eval_episodes, load_run_config
@@ -467,7 +467,7 @@ def main(config: FrontConfig) -> int:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    """Standalone entry (`python -m launch.front ...`, the same flags as `momarl front`)."""
+    """Standalone entry (`python -m momarl.launch.front ...`, the same flags as `momarl front`)."""
     parser = argparse.ArgumentParser(prog="momarl front", description="K trainings -> a measured Pareto front")
     add_flags(parser)
     args = parser.parse_args(argv)

@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node.config import RunConfig, UserError
-from agent_node.netconfig import INSECURE_WARNING, Deadlines, default_network, read_run_config, write_run_config
-from agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_write_json
-from agent_node.runtime import MISSING_REASONS
-from env_server.factory import build_env, env_spec_of
+from momarl.agent_node.config import RunConfig, UserError
+from momarl.agent_node.netconfig import INSECURE_WARNING, Deadlines, default_network, read_run_config, write_run_config
+from momarl.agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_write_json
+from momarl.agent_node.runtime import MISSING_REASONS
+from momarl.env_server.factory import build_env, env_spec_of
 
 from .dashboard import DashboardConfig, DashboardError, DashboardServer, start_in_thread
 from .engine import IterationRecord, build_iteration_record
@@ -167,9 +167,9 @@ def engine_tags(deadlines: Deadlines) -> tuple[str, ...]:
 def children_for(run_dir: Path, n: int, python: str) -> list[Child]:
     files = RunDir(run_dir)
     rc = str(files.run_config)
-    out = [Child("env_server", [python, "-m", "env_server.process", "--run-config", rc],
+    out = [Child("env_server", [python, "-m", "momarl.env_server.process", "--run-config", rc],
                  files.process_log("env_server"))]
-    out += [Child(f"agent_{i}", [python, "-m", "agent_node", "--run-config", rc, "--agent", str(i)],
+    out += [Child(f"agent_{i}", [python, "-m", "momarl.agent_node", "--run-config", rc, "--agent", str(i)],
                   files.process_log(f"agent_{i}")) for i in range(n)]
     return out
 

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node.config import UserError, make_folder
-from agent_node.rundir import RunDir
+from momarl.agent_node.config import UserError, make_folder
+from momarl.agent_node.rundir import RunDir
 
 REQUIRED_KEYS = ("t", "j_mean", "j_se", "g_norm")
 _FAMILIES = ("Blues", "Oranges", "Greens", "Reds", "Purples", "Greys")

@@ -25,11 +25,11 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from agent_node.checkpoint import load_checkpoint
-from agent_node.config import UserError, load_config
-from agent_node.netconfig import RunFile, read_run_config
-from agent_node.resume import load_env_checkpoint, version_stamp
-from agent_node.rundir import RunDir, atomic_write, read_jsonl
+from momarl.agent_node.checkpoint import load_checkpoint
+from momarl.agent_node.config import UserError, load_config
+from momarl.agent_node.netconfig import RunFile, read_run_config
+from momarl.agent_node.resume import load_env_checkpoint, version_stamp
+from momarl.agent_node.rundir import RunDir, atomic_write, read_jsonl
 
 from .tblog import RunLogs
 

@@ -21,13 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node import wire
-from agent_node.config import RunConfig, UserError, make_folder
-from agent_node.faults import LINK_KINDS, OverrideWatcher
-from agent_node.resume import unpack_checkpoint, version_stamp
-from agent_node.rundir import JsonlWriter, RunDir, atomic_write, atomic_write_json
-from env_server.factory import build_env
-from env_server.rollout import monte_carlo_returns
+from momarl.agent_node import wire
+from momarl.agent_node.config import RunConfig, UserError, make_folder
+from momarl.agent_node.faults import LINK_KINDS, OverrideWatcher
+from momarl.agent_node.resume import unpack_checkpoint, version_stamp
+from momarl.agent_node.rundir import JsonlWriter, RunDir, atomic_write, atomic_write_json
+from momarl.env_server.factory import build_env
+from momarl.env_server.rollout import monte_carlo_returns
 
 from .engine import CentralizedEngine, DistributedEngine, IterationRecord
 from .resume import check_train as check_train_resume

@@ -32,7 +32,7 @@ DIR holds:
   study.toml           the study file as last run
   study.json, study.csv, summary.md, curves.png, comparison.png   the report (launch.study_report)
 
-Running: each cell is a child process (`python -m launch.study --cell SPEC`) in its own session, so a cell never
+Running: each cell is a child process (`python -m momarl.launch.study --cell SPEC`) in its own session, so a cell never
 sees the terminal's Ctrl-C; the runner ends them all (SIGTERM, which a launched cell turns into ending its own
 processes, then SIGKILL). At most W cores' worth of cells run at once (default: the CPU count): an in-process
 cell counts 1, a launched cell its N + 1 processes. The same command again skips the cells with a summary.json,
@@ -62,7 +62,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from agent_node.config import (
+from momarl.agent_node.config import (
     RunConfig,
     UserError,
     build_graph_from_config,
@@ -70,8 +70,8 @@ from agent_node.config import (
     load_config,
     make_folder,
 )
-from agent_node.netconfig import Deadlines
-from agent_node.rundir import RunDir, atomic_write, atomic_write_json
+from momarl.agent_node.netconfig import Deadlines
+from momarl.agent_node.rundir import RunDir, atomic_write, atomic_write_json
 
 from .flags import _model_fields, _strip_none, read_toml
 from .procs import killpg, last_lines
@@ -81,7 +81,7 @@ TOP_KEYS = ("name", "description", "baseline", "seeds", "engine", "eval_episodes
 CONFIG_KEYS = ("algorithm", "preset", "env", "params", "faults")  # RunConfig fields a study sets
 CONDITION_KEYS = ("name", "engine", "eval_episodes", "launch", *CONFIG_KEYS)
 LAUNCH_OPTIONS = {"tls": bool, "insecure": bool, "restarts": int, "host": str}  # LaunchOptions a study sets
-CELL_ARGV = ("-m", "launch.study", "--cell")
+CELL_ARGV = ("-m", "momarl.launch.study", "--cell")
 TERM_GRACE_S = 10.0  # a launched cell ends its N + 1 processes within launch.procs' grace (3 s) and finalizes nothing
 POLL_S = 0.2
 LOG_TAIL_LINES = 15

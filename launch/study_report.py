@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node.config import UserError, load_config
-from agent_node.rundir import RunDir, atomic_write, atomic_write_json, read_jsonl
+from momarl.agent_node.config import UserError, load_config
+from momarl.agent_node.rundir import RunDir, atomic_write, atomic_write_json, read_jsonl
 
 from .study import Runner, RunnerOptions, Study, StudyDir, cells_of, load_study
 
@@ -101,7 +101,7 @@ def _exact_j(d: StudyDir, name: str, env, run_dir: Path) -> list[float] | None:
 
 def collect(study: Study, root: Path, exact: bool = True) -> list[dict]:
     """One row per cell of the study (its state from state.json; the numbers of a finished one)."""
-    from env_server.factory import build_env
+    from momarl.env_server.factory import build_env
 
     d = StudyDir(Path(root))
     try:
@@ -136,7 +136,7 @@ def collect(study: Study, root: Path, exact: bool = True) -> list[dict]:
 
 # ----------------------------------------------------------------------------------------------- aggregation
 def _hypervolume(points: list[list[float]], env_cfg) -> tuple[float | None, list[float] | None]:
-    from env_server.factory import build_env
+    from momarl.env_server.factory import build_env
 
     from .pareto import ReferencePointError, hypervolume, stay_forever_value
 

@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node.checkpoint import load_checkpoint
-from agent_node.faults import TALLY_KEYS
-from agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_save_npy, atomic_write_json, read_jsonl
-from coordinator_free.agent import uniform_iterate
+from momarl.agent_node.checkpoint import load_checkpoint
+from momarl.agent_node.faults import TALLY_KEYS
+from momarl.agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_save_npy, atomic_write_json, read_jsonl
+from momarl.coordinator_free.agent import uniform_iterate
 
 from .procs import LaunchError, killpg
 

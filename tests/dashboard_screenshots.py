@@ -21,7 +21,7 @@ def main() -> int:
     from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.support.ui import WebDriverWait
 
-    from launch.dashboard import DashboardConfig, start_in_thread
+    from momarl.launch.dashboard import DashboardConfig, start_in_thread
 
     p = argparse.ArgumentParser()
     p.add_argument("run_dir", type=Path)

@@ -58,7 +58,7 @@ def train_in_image(image: str, root: Path, args: list[str], timeout: float = 600
 
 def recording_bin(tmp_path: Path) -> dict:
     """An environment whose `momarl` only appends its arguments to tmp_path/started, and whose `python` is this
-    interpreter (python -m agent_node.provision): for running the generated entrypoints with sh."""
+    interpreter (python -m momarl.agent_node.provision): for running the generated entrypoints with sh."""
     bindir = tmp_path / "bin"
     bindir.mkdir()
     (bindir / "momarl").write_text(f"#!/bin/sh\necho \"$@\" >> {tmp_path}/started\n")

@@ -8,11 +8,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coordinator_free.graph import ring
-from coordinator_free.params import AlgorithmParams
-from coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM
-from env_server.path_network import PathNetworkEnv
-from launch.engine import DistributedEngine
+from momarl.coordinator_free.graph import ring
+from momarl.coordinator_free.params import AlgorithmParams
+from momarl.coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM
+from momarl.env_server.path_network import PathNetworkEnv
+from momarl.launch.engine import DistributedEngine
 
 BAD = 0
 HUGE = 1.7e308

@@ -7,13 +7,13 @@ import itertools
 
 import numpy as np
 
-from coordinator_free.actor import critic_baseline, policy_gradient_estimate
-from coordinator_free.agent import EnvSpec
-from coordinator_free.centralized import CentralizedMOAC
-from coordinator_free.critic import SparseLinearQ
-from coordinator_free.features import OneHotFeatures
-from coordinator_free.params import AlgorithmParams
-from coordinator_free.policy import score_function, softmax_policy
+from momarl.coordinator_free.actor import critic_baseline, policy_gradient_estimate
+from momarl.coordinator_free.agent import EnvSpec
+from momarl.coordinator_free.centralized import CentralizedMOAC
+from momarl.coordinator_free.critic import SparseLinearQ
+from momarl.coordinator_free.features import OneHotFeatures
+from momarl.coordinator_free.params import AlgorithmParams
+from momarl.coordinator_free.policy import score_function, softmax_policy
 
 GAMMA = np.array([0.9, 0.6])
 

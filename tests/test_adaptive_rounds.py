@@ -14,15 +14,15 @@ import numpy as np
 import pytest
 from test_agent_host import Part
 
-from agent_node import protocol as P
-from agent_node.adaptive import RetransmitTimer
-from agent_node.links import LivelinessChange
-from agent_node.netconfig import Deadlines
-from coordinator_free.agent import NeighbourRequest
-from coordinator_free.consensus import RatioConsensus
-from coordinator_free.graph import build_graph
-from coordinator_free.params import AlgorithmParams
-from coordinator_free.schedule import MessageSchedule
+from momarl.agent_node import protocol as P
+from momarl.agent_node.adaptive import RetransmitTimer
+from momarl.agent_node.links import LivelinessChange
+from momarl.agent_node.netconfig import Deadlines
+from momarl.coordinator_free.agent import NeighbourRequest
+from momarl.coordinator_free.consensus import RatioConsensus
+from momarl.coordinator_free.graph import build_graph
+from momarl.coordinator_free.params import AlgorithmParams
+from momarl.coordinator_free.schedule import MessageSchedule
 
 # The shape of a consensus value with the default parameters ((2M,): y and lambda_{t-1}, lambda_consensus)
 V = MessageSchedule.of(AlgorithmParams(), 2, 2).consensus_shape(3)
@@ -197,8 +197,8 @@ def test_late_messages_never_cross_a_consensus_run_and_metropolis_never_absorbs(
 
 
 def load_metropolis_schedule():
-    from agent_node.config import load_config
-    from coordinator_free.schedule import MessageSchedule
+    from momarl.agent_node.config import load_config
+    from momarl.coordinator_free.schedule import MessageSchedule
 
     cfg = load_config(None, {"params": {"consensus_protocol": "metropolis"}})
     return MessageSchedule.of(cfg.params, 18, 4)

@@ -16,24 +16,24 @@ import numpy as np
 import pytest
 from conftest import SMALL
 
-from agent_node import protocol as P
-from agent_node import wire
-from agent_node.agent_host import AgentHost, EnvClient, Rejoin, RoundScheduler
-from agent_node.checkpoint import Persister, load_checkpoint
-from agent_node.config import load_config
-from agent_node.faults import FaultModel
-from agent_node.links import Endpoint, LivelinessChange, ManualClock, MemoryNetwork, Message
-from agent_node.netconfig import Deadlines, RunFile, default_network
-from agent_node.receive import Peers, Receiver
-from agent_node.rundir import JsonlWriter, atomic_write, read_jsonl
-from agent_node.runtime import Counters, ProcessFailure
-from coordinator_free.agent import EnvRequest, NeighbourRequest
-from coordinator_free.graph import build_graph
-from coordinator_free.params import AlgorithmParams
-from coordinator_free.schedule import MessageSchedule
-from env_server.factory import build_env, env_spec_of
-from env_server.process import EnvServerHost
-from launch.engine import DistributedEngine
+from momarl.agent_node import protocol as P
+from momarl.agent_node import wire
+from momarl.agent_node.agent_host import AgentHost, EnvClient, Rejoin, RoundScheduler
+from momarl.agent_node.checkpoint import Persister, load_checkpoint
+from momarl.agent_node.config import load_config
+from momarl.agent_node.faults import FaultModel
+from momarl.agent_node.links import Endpoint, LivelinessChange, ManualClock, MemoryNetwork, Message
+from momarl.agent_node.netconfig import Deadlines, RunFile, default_network
+from momarl.agent_node.receive import Peers, Receiver
+from momarl.agent_node.rundir import JsonlWriter, atomic_write, read_jsonl
+from momarl.agent_node.runtime import Counters, ProcessFailure
+from momarl.coordinator_free.agent import EnvRequest, NeighbourRequest
+from momarl.coordinator_free.graph import build_graph
+from momarl.coordinator_free.params import AlgorithmParams
+from momarl.coordinator_free.schedule import MessageSchedule
+from momarl.env_server.factory import build_env, env_spec_of
+from momarl.env_server.process import EnvServerHost
+from momarl.launch.engine import DistributedEngine
 
 LOG = logging.getLogger("test")
 
@@ -187,7 +187,7 @@ class _FloodLinks:
 def test_a_flood_does_not_keep_a_wait_open_past_its_deadline():
     """Every wait ends: after its deadline a wait handles at most PAST_DEADLINE_ITEMS more items, however fast a
     peer sends (a 1 ms wait under a flood of one message per us: about 1000 before it, that many after)."""
-    from agent_node.receive import PAST_DEADLINE_ITEMS
+    from momarl.agent_node.receive import PAST_DEADLINE_ITEMS
 
     links = _FloodLinks()
     counters = Counters()
@@ -208,7 +208,7 @@ def test_a_flood_slower_than_the_oversleep_window_does_not_restart_a_watched_wai
     """pump_watched starts a deadline's window again when the process slept through it (SIGSTOP); time spent
     handling a flood is no sleep: at 1 ms per garbage message, PAST_DEADLINE_ITEMS of them past the deadline take
     8 s, far beyond OVERSLEPT_S, and the wait must still end (the env server's collect, an agent's env reply)."""
-    from agent_node.receive import PAST_DEADLINE_ITEMS
+    from momarl.agent_node.receive import PAST_DEADLINE_ITEMS
 
     class SlowFlood(_FloodLinks):
         def recv(self, deadline):
@@ -525,7 +525,7 @@ def test_rejoin_without_an_env_server_fails_after_the_startup_window(tmp_path):
 def test_a_replaced_consensus_result_is_counted_and_logged_once(tmp_path, monkeypatch, caplog):
     """The state machine's count of consensus results it replaced (coordinator_free.agent._sane) reaches the
     agent's counters (its summary) with one warning. SANE_LIMIT = 0 makes every result count as absurd."""
-    import coordinator_free.agent as core
+    import momarl.coordinator_free.agent as core
 
     monkeypatch.setattr(core, "SANE_LIMIT", 0.0)
     cfg = load_config(None, {"env": {"n_agents": 3}, "params": {**SMALL, "iterations": 2}, "out": tmp_path,

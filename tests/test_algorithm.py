@@ -7,19 +7,19 @@ import itertools
 import numpy as np
 import pytest
 
-from agent_node.transport import InMemoryTransport
-from coordinator_free.actor import policy_gradient_estimate
-from coordinator_free.agent import DistributedAgent, EnvSpec, NeighbourRequest
-from coordinator_free.consensus import metropolis_step
-from coordinator_free.critic import SparseLinearQ
-from coordinator_free.features import OneHotFeatures
-from coordinator_free.graph import build_graph, grid, khop, line, metropolis_matrix, metropolis_row, ring
-from coordinator_free.minnorm import min_norm_weights
-from coordinator_free.params import AlgorithmParams
-from coordinator_free.policy import score_function, softmax_policy
-from coordinator_free.schedule import MessageSchedule
-from env_server.path_network import PathNetworkEnv
-from launch.engine import DistributedEngine, run_lockstep
+from momarl.agent_node.transport import InMemoryTransport
+from momarl.coordinator_free.actor import policy_gradient_estimate
+from momarl.coordinator_free.agent import DistributedAgent, EnvSpec, NeighbourRequest
+from momarl.coordinator_free.consensus import metropolis_step
+from momarl.coordinator_free.critic import SparseLinearQ
+from momarl.coordinator_free.features import OneHotFeatures
+from momarl.coordinator_free.graph import build_graph, grid, khop, line, metropolis_matrix, metropolis_row, ring
+from momarl.coordinator_free.minnorm import min_norm_weights
+from momarl.coordinator_free.params import AlgorithmParams
+from momarl.coordinator_free.policy import score_function, softmax_policy
+from momarl.coordinator_free.schedule import MessageSchedule
+from momarl.env_server.path_network import PathNetworkEnv
+from momarl.launch.engine import DistributedEngine, run_lockstep
 
 
 def test_one_hot_keys_are_a_bijection_onto_0_to_d():
@@ -209,7 +209,7 @@ def test_relay_delivers_exactly_the_kappa_hop_trajectories(graph, kappa):
 
 
 def test_checkpoint_restore_continues_bit_for_bit():
-    from agent_node import wire
+    from momarl.agent_node import wire
 
     env = PathNetworkEnv(n_agents=4)
     params = _tiny_params(iterations=4)

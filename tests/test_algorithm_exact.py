@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from coordinator_free.actor import policy_gradient_estimate
-from coordinator_free.exact import JointMDP, action_averaged_q, discounted_visitation, evaluate
-from coordinator_free.graph import ring
-from coordinator_free.params import AlgorithmParams
-from coordinator_free.policy import exploration_policy, sample_actions, softmax_policy
-from env_server.path_network import PathNetworkEnv
-from launch.engine import DistributedEngine
+from momarl.coordinator_free.actor import policy_gradient_estimate
+from momarl.coordinator_free.exact import JointMDP, action_averaged_q, discounted_visitation, evaluate
+from momarl.coordinator_free.graph import ring
+from momarl.coordinator_free.params import AlgorithmParams
+from momarl.coordinator_free.policy import exploration_policy, sample_actions, softmax_policy
+from momarl.env_server.path_network import PathNetworkEnv
+from momarl.launch.engine import DistributedEngine
 
 
 def _critic_errors(n_agents: int, iterations: int, checkpoints: tuple[int, ...], schedule: str, seed: int = 11):

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from agent_node.config import RunConfig, UserError, load_config
-from launch.cli import main
+from momarl.agent_node.config import RunConfig, UserError, load_config
+from momarl.launch.cli import main
 
 TINY = ["--iterations", "2", "--no-progress", "--eval-episodes", "20"]
 
@@ -115,18 +115,18 @@ def test_edges_file_graph(tmp_path):
     edges = tmp_path / "e.txt"
     edges.write_text("# a path\n0 1\n1 2\n2 3\n")
     cfg = load_config(None, {"env": {"n_agents": 4, "graph": "edges", "edges_file": str(edges)}})
-    from env_server.factory import build_env
+    from momarl.env_server.factory import build_env
 
     env = build_env(cfg.env)
     assert env.graph.neighbours(0) == (1,) and env.graph.neighbours(1) == (0, 2)
 
 
-@pytest.mark.parametrize("how", [["-m", "launch.cli"],
-                                 ["-c", "import sys; from launch.cli import main; sys.exit(main())"]])
+@pytest.mark.parametrize("how", [["-m", "momarl.launch.cli"],
+                                 ["-c", "import sys; from momarl.launch.cli import main; sys.exit(main())"]])
 @pytest.mark.parametrize("argv", [["evaluate", "/nonexistent/policy.npz"], ["plot", "/nonexistent/run"],
                                   ["train", "--agents", "0"], ["train", "--kappa", "x"]])
 def test_user_errors_are_one_line_however_the_cli_starts(how, argv, tmp_path):
-    """`python -m launch.cli` runs cli.py as __main__: a user mistake raised in another module must still be
+    """`python -m momarl.launch.cli` runs cli.py as __main__: a user mistake raised in another module must still be
     caught (one error type, agent_node.config.UserError), print one line and exit 2."""
     import subprocess
     import sys
@@ -196,8 +196,8 @@ def test_kappa_beyond_the_diameter_gets_a_one_line_notice(argv, diameter, tmp_pa
 def test_default_run_names_tell_engine_schedule_and_faults_apart():
     """train, train --drop 0.3 and launch of one seed never share a default folder; the fault seed follows the run
     seed unless given (and then the name says so)."""
-    from agent_node.netconfig import Deadlines
-    from launch.launch import engine_tags
+    from momarl.agent_node.netconfig import Deadlines
+    from momarl.launch.launch import engine_tags
 
     base = {"seed": 2, "env": {"n_agents": 3}, "params": {"iterations": 3}}
     train = load_config(None, base)
@@ -217,7 +217,7 @@ def test_default_run_names_tell_engine_schedule_and_faults_apart():
 
 
 def test_plot_groups_runs_by_what_differs(tmp_path, capsys):
-    from launch import plot
+    from momarl.launch import plot
 
     common = ["--config", _tiny_toml(tmp_path), "--out", str(tmp_path / "r"), *TINY]
     for extra in ([], ["--seed", "1"], ["--drop", "0.3"]):

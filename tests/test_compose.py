@@ -24,12 +24,12 @@ from dockerutil import (
     train_in_image,
 )
 
-from agent_node.config import load_config
-from agent_node.netconfig import Deadlines, NetworkConfig, agent_session_config, env_session_config
-from launch.cli import main as cli_main
-from launch.compose import ComposeOptions, build_compose
-from launch.engine import IterationRecord
-from launch.launch import LaunchOptions, finalize_run, launch
+from momarl.agent_node.config import load_config
+from momarl.agent_node.netconfig import Deadlines, NetworkConfig, agent_session_config, env_session_config
+from momarl.launch.cli import main as cli_main
+from momarl.launch.compose import ComposeOptions, build_compose
+from momarl.launch.engine import IterationRecord
+from momarl.launch.launch import LaunchOptions, finalize_run, launch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -147,7 +147,7 @@ def _services_networks(compose: dict) -> dict[str, set[str]]:
 def test_per_link_networks_are_the_graph(graph, n, kappa):
     cfg = load_config(None, {"env": {"n_agents": n, "graph": graph}, "params": {"kappa": kappa}})
     compose, run_cfg, net, res, _ = build_compose(ComposeOptions(run=cfg))
-    from agent_node.config import build_graph_from_config
+    from momarl.agent_node.config import build_graph_from_config
 
     g = build_graph_from_config(cfg.env)
     nets = _services_networks(compose)
@@ -177,7 +177,7 @@ def test_above_the_network_limit_shared_network_with_auth(tmp_path, capsys):
     rc = json.loads((tmp_path / "big" / "run_config.json").read_text())
     # usrpwd on, the passwords generated at `up` by the prepare service: the written file holds no secret
     assert rc["network"]["auth"] == {"enabled": True, "passwords": {}}
-    assert "python -m agent_node.provision" in text
+    assert "python -m momarl.agent_node.provision" in text
     assert (tmp_path / "big" / "run_config.json").stat().st_mode & 0o777 == 0o644
     cfg = load_config(None, {"env": {"n_agents": 16}})
     compose, *_ = build_compose(ComposeOptions(run=cfg))
@@ -207,7 +207,7 @@ def test_compose_usage_errors(tmp_path, capsys):
 
 def _local(script: str, tmp_path: Path) -> str:
     """A service's shell script with the container paths moved under tmp_path (compose's $$ back to $)."""
-    from launch.compose import CONTAINER_CONFIG, CONTAINER_RUNS
+    from momarl.launch.compose import CONTAINER_CONFIG, CONTAINER_RUNS
 
     return (script.replace("$$", "$").replace(CONTAINER_RUNS, str(tmp_path / "runs"))
             .replace(CONTAINER_CONFIG, str(tmp_path / "compose")))
@@ -530,7 +530,7 @@ def test_compose_up_equals_train(image, tmp_path, n):
 def test_compose_tls_up_equals_train(image, tmp_path):
     """`momarl compose --tls`: the prepare service generates the passwords, the run CA and one certificate per
     service (SAN = the service name) in the run directory; the run over tls/ links equals `momarl train`."""
-    from agent_node.tls import describe
+    from momarl.agent_node.tls import describe
 
     n, iterations = 4, 2
     with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--tls"], {**SMALL, "iterations": iterations},

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from dashboard_synth import LaunchRun, TrainRun, append
 
-from launch.dashboard import DashboardConfig, JsonLines, RunCollection, RunReader, layout, main, start_in_thread
+from momarl.launch.dashboard import DashboardConfig, JsonLines, RunCollection, RunReader, layout, main, start_in_thread
 
 
 def snap(reader: RunReader) -> dict:
@@ -84,7 +84,7 @@ def test_nan_in_a_metrics_line_is_sent_as_null(tmp_path):
 def test_launch_aggregates_equal_the_launchers_merge(tmp_path):
     """g_norm, lam_mean and lam_disagreement per iteration, as launch.launch.merge_iteration computes them for
     metrics.jsonl (here from the same synthetic reports, one agent sitting out iteration 3)."""
-    from launch.launch import merge_iteration
+    from momarl.launch.launch import merge_iteration
 
     run = LaunchRun(tmp_path / "r", n=5, iterations=4)
     run.ready()
@@ -248,7 +248,7 @@ def test_fault_override_events_from_the_agents_files_once(tmp_path):
 # ----------------------------------------------------------------------------- graph drawing
 @pytest.mark.parametrize("kind,n", [("ring", 7), ("grid", 10), ("line", 5), ("complete", 4)])
 def test_graph_from_the_config_matches_coordinator_free(tmp_path, kind, n):
-    from coordinator_free.graph import build_graph
+    from momarl.coordinator_free.graph import build_graph
 
     run = LaunchRun(tmp_path / "r", n=n, graph=kind)
     s = snap(RunReader(run.dir))
@@ -260,7 +260,7 @@ def test_graph_from_the_config_matches_coordinator_free(tmp_path, kind, n):
 
 def test_random_geometric_layout_is_the_graphs_own_points():
     """Edges of coordinator_free's random geometric graph are exactly the pairs within radius in the drawing."""
-    from coordinator_free.graph import random_geometric
+    from momarl.coordinator_free.graph import random_geometric
 
     g = random_geometric(30, 0.35, seed=4)
     pos = np.array(layout("random_geometric", 30, g.edges, {"graph_seed": 4}))
@@ -342,7 +342,7 @@ def test_main_busy_port_is_one_line_exit_2(tmp_path, capsys):
 def test_add_flags_defaults_bind_loopback(tmp_path):
     import argparse
 
-    from launch.dashboard import add_flags, config_from_args
+    from momarl.launch.dashboard import add_flags, config_from_args
 
     p = argparse.ArgumentParser()
     add_flags(p)

@@ -9,7 +9,7 @@ import shutil
 import pytest
 from dashboard_synth import LaunchRun, TrainRun
 
-from launch.dashboard import DashboardConfig, start_in_thread
+from momarl.launch.dashboard import DashboardConfig, start_in_thread
 
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium not installed (the test extra)")
 

@@ -13,7 +13,7 @@ import urllib.request
 
 import pytest
 
-from agent_node.netconfig import free_ports
+from momarl.agent_node.netconfig import free_ports
 
 pytestmark = pytest.mark.zenoh
 
@@ -21,7 +21,8 @@ pytestmark = pytest.mark.zenoh
 @pytest.mark.timeout(120)
 def test_launch_dashboard_serves_the_run_and_stops_on_ctrl_c(tmp_path):
     port = free_ports(1)[0]
-    argv = [sys.executable, "-m", "launch.cli", "launch", "--agents", "2", "--graph", "line", "--iterations", "2",
+    argv = [sys.executable, "-m", "momarl.launch.cli", "launch", "--agents", "2", "--graph", "line", "--iterations",
+            "2",
             "--horizon", "3", "--actor-episodes", "2", "--critic-episodes", "2", "--no-progress", "--eval-episodes",
             "5", "--out", str(tmp_path), "--run-name", "dash", "--dashboard", "--dashboard-port", str(port)]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,

@@ -89,7 +89,7 @@ def test_image_imports(image: str) -> None:
             "python",
             image,
             "-c",
-            "import zenoh, numpy, coordinator_free; print('imports-ok')",
+            "import zenoh, numpy, momarl.coordinator_free; print('imports-ok')",
         ],
         RUN_TIMEOUT,
     )

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from coordinator_free.graph import Graph, complete, grid, khop, line, random_geometric, ring
-from env_server.base import NetworkedMOEnv, check_env_conformance
-from env_server.path_network import PathNetworkEnv
+from momarl.coordinator_free.graph import Graph, complete, grid, khop, line, random_geometric, ring
+from momarl.env_server.base import NetworkedMOEnv, check_env_conformance
+from momarl.env_server.path_network import PathNetworkEnv
 
 
 def graphs_for(n):

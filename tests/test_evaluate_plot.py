@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_node.config import load_config
-from launch.cli import main as cli_main
-from launch.run import train
+from momarl.agent_node.config import load_config
+from momarl.launch.cli import main as cli_main
+from momarl.launch.run import train
 
 TINY = {"iterations": 3, "horizon": 5, "actor_episodes": 2, "critic_episodes": 2, "consensus_rounds": 3,
         "k_lambda": 2}
@@ -83,8 +83,8 @@ def test_exact_matches_monte_carlo(runs, capsys):
 
 
 def test_exact_agrees_with_coordinator_free_exact(runs, capsys):
-    from coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
-    from env_server.factory import build_env
+    from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
+    from momarl.env_server.factory import build_env
 
     res = _evaluate_json(capsys, runs[0], "--exact", "--episodes", 10)
     cfg = load_config(None, {"env": {"n_agents": 3}})

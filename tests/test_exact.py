@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from coordinator_free.exact import (
+from momarl.coordinator_free.exact import (
     JointMDP,
     action_averaged_q,
     discounted_visitation,
@@ -17,10 +17,10 @@ from coordinator_free.exact import (
     truncation_bound,
     truncation_error,
 )
-from coordinator_free.graph import Graph, diameter, eccentricity, khop, line, ring
-from coordinator_free.minnorm import min_norm_weights
-from coordinator_free.policy import exploration_policy, softmax_policy
-from env_server.path_network import PathNetworkEnv
+from momarl.coordinator_free.graph import Graph, diameter, eccentricity, khop, line, ring
+from momarl.coordinator_free.minnorm import min_norm_weights
+from momarl.coordinator_free.policy import exploration_policy, softmax_policy
+from momarl.env_server.path_network import PathNetworkEnv
 
 # --------------------------------------------------------------------------------------- toy env
 

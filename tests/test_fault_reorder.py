@@ -8,13 +8,13 @@ import pytest
 from conftest import SMALL
 from zenoh_tools import LaunchedRun
 
-from agent_node.config import load_config
-from agent_node.faults import FaultConfig, FaultModel, changed_faults
-from agent_node.links import Endpoint, FaultyLinks, ManualClock, MemoryNetwork, Route
-from agent_node.rundir import read_jsonl
-from launch.cli import build_parser
-from launch.flags import fault_flags
-from launch.run import train
+from momarl.agent_node.config import load_config
+from momarl.agent_node.faults import FaultConfig, FaultModel, changed_faults
+from momarl.agent_node.links import Endpoint, FaultyLinks, ManualClock, MemoryNetwork, Route
+from momarl.agent_node.rundir import read_jsonl
+from momarl.launch.cli import build_parser
+from momarl.launch.flags import fault_flags
+from momarl.launch.run import train
 
 A = Endpoint(subscribe=("t/b/**",), publish=("t/a/x",), liveliness="t/live/**")
 B = Endpoint(subscribe=("t/a/**",), publish=("t/b/x",), liveliness="t/live/**")

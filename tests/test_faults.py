@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent_node.config import load_config
-from agent_node.faults import FaultConfig, FaultModel, LinkFaults, Partition
-from coordinator_free.consensus import RatioConsensus, metropolis_step
-from coordinator_free.graph import metropolis_row, ring
-from coordinator_free.params import AlgorithmParams
-from env_server.path_network import PathNetworkEnv
-from launch.engine import DistributedEngine
+from momarl.agent_node.config import load_config
+from momarl.agent_node.faults import FaultConfig, FaultModel, LinkFaults, Partition
+from momarl.coordinator_free.consensus import RatioConsensus, metropolis_step
+from momarl.coordinator_free.graph import metropolis_row, ring
+from momarl.coordinator_free.params import AlgorithmParams
+from momarl.env_server.path_network import PathNetworkEnv
+from momarl.launch.engine import DistributedEngine
 
 
 def _run_consensus(protocol: str, graph, values: dict[int, np.ndarray], model: FaultModel, rounds: int,
@@ -146,7 +146,7 @@ def test_a_tied_frank_wolfe_step_under_drops_gives_one_lambda_hat(monkeypatch):
     """Measured in bench_faults (seed 2, 30 % drops, L = 150): at t = 1 two entries of y are exactly tied in
     several Frank-Wolfe steps; with a plain argmin, consensus errors of ~1e-10 split the agents between the two
     vertices (lambda-hat disagreement 0.2 at t = 1), and (17) keeps that split to the end."""
-    from coordinator_free import minnorm
+    from momarl.coordinator_free import minnorm
 
     env = PathNetworkEnv(n_agents=10)
     faults = FaultConfig(seed=2, links=LinkFaults(drop=0.3))
@@ -172,8 +172,8 @@ def test_partition_then_heal_lambdas_agree_again():
 
 
 def test_fault_flags_reach_the_config():
-    from launch.cli import build_parser
-    from launch.flags import overrides, parse_duration_ms
+    from momarl.launch.cli import build_parser
+    from momarl.launch.flags import overrides, parse_duration_ms
 
     args = build_parser().parse_args(["train", "--drop", "0.2", "--delay", "20ms", "--jitter", "0.01s"])
     cfg = load_config(None, overrides(args))

@@ -13,9 +13,9 @@ import pytest
 
 pytest.importorskip("moocore")
 
-from agent_node.config import RunConfig, UserError, load_config  # noqa: E402
-from launch.front import FrontConfig, build_front, run_front  # noqa: E402
-from launch.pareto import hypervolume, stay_forever_value  # noqa: E402
+from momarl.agent_node.config import RunConfig, UserError, load_config  # noqa: E402
+from momarl.launch.front import FrontConfig, build_front, run_front  # noqa: E402
+from momarl.launch.pareto import hypervolume, stay_forever_value  # noqa: E402
 
 TINY = {"env": {"n_agents": 3}, "params": {"iterations": 3, "horizon": 8, "actor_episodes": 4,
                                             "critic_episodes": 4, "consensus_rounds": 5, "k_lambda": 3}}
@@ -38,13 +38,13 @@ def test_front_end_to_end(tmp_path):
     assert on_disk["evaluation"] == "exact"
 
     # reference point = stay forever of the run's env (-0.5 / (1 - 0.9) = -5 per objective)
-    from env_server.factory import build_env
+    from momarl.env_server.factory import build_env
 
     np.testing.assert_allclose(on_disk["reference_point"], stay_forever_value(build_env(cfg.base.env)))
     np.testing.assert_allclose(on_disk["reference_point"], [-5.0, -5.0, -5.0])
 
     # every policy path resolves relative to front.json and re-evaluates exactly to its J
-    from coordinator_free.exact import JointMDP, evaluate
+    from momarl.coordinator_free.exact import JointMDP, evaluate
 
     mdp = JointMDP(build_env(cfg.base.env))
     seeds, stds = set(), set()
@@ -131,7 +131,7 @@ def test_cli_one_line_errors_exit_2(tmp_path):
     blocker.write_text("not a folder")
     cases = [["--runs", "0"], ["--out", str(blocker), "--runs", "1"], ["--reference-point", "a,b,c"]]
     for extra in cases:
-        proc = subprocess.run([sys.executable, "-m", "launch.front", "--n-agents", "3", "--iterations", "1",
+        proc = subprocess.run([sys.executable, "-m", "momarl.launch.front", "--n-agents", "3", "--iterations", "1",
                                "--out", str(tmp_path), "--run-name", "x", *extra],
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2, (extra, proc.stderr)
@@ -159,8 +159,8 @@ def test_run_configs_steering():
 def test_monte_carlo_evaluation_above_the_exact_limit():
     """N = 5 > 4: Monte Carlo with standard errors; a policy that (almost surely) stays is worth the stay-forever
     value, up to the evaluator's truncation (<= 1e-6)."""
-    from env_server.path_network import PathNetworkEnv
-    from launch.front import evaluate_theta
+    from momarl.env_server.path_network import PathNetworkEnv
+    from momarl.launch.front import evaluate_theta
 
     env = PathNetworkEnv(n_agents=5)
     theta = np.zeros((5, 18, 4))

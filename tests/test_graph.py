@@ -5,7 +5,7 @@ import pytest
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from coordinator_free.graph import (
+from momarl.coordinator_free.graph import (
     GRAPH_KINDS,
     Graph,
     build_graph,

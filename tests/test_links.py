@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from agent_node.faults import FaultConfig, FaultModel
-from agent_node.links import (
+from momarl.agent_node.faults import FaultConfig, FaultModel
+from momarl.agent_node.links import (
     Endpoint,
     FaultyLinks,
     LivelinessChange,
@@ -21,7 +21,7 @@ from agent_node.links import (
     ZenohLinks,
     key_matches,
 )
-from agent_node.netconfig import LOWLATENCY_MAX_BYTES, _base, free_ports
+from momarl.agent_node.netconfig import LOWLATENCY_MAX_BYTES, _base, free_ports
 
 A = Endpoint(subscribe=("t/b/**",), publish=("t/a/x", "t/a/y"), liveliness="t/live/**")
 B = Endpoint(subscribe=("t/a/*",), publish=("t/b/x",), liveliness="t/live/**")
@@ -310,7 +310,7 @@ def test_zenoh_a_second_subscription_and_liveliness_wake_a_receiver_blocked_on_t
 def test_zenoh_every_deadline_is_kept_and_the_wake_key_never_surfaces():
     """Many short deadlines in a row (as the adaptive rounds arm them), each kept by the alarm thread; a message
     on the receiver's own wake key (here from a peer) is a wake-up, never an item."""
-    from agent_node.links import wake_key
+    from momarl.agent_node.links import wake_key
 
     p, q = free_ports(2)
     c = _zenoh_links(C, p, q, True)
@@ -340,7 +340,7 @@ def test_alarm_fires_once_per_arming_also_for_the_same_time_again(kind):
     """A fire() that found the receiver not blocked yet is no wake-up: the receiver that then arms the same
     deadline again and blocks must be woken too (a lost wake-up would leave it waiting for the next message).
     Both implementations: the timerfd one (Linux, what make_alarm gives here) and the portable one."""
-    from agent_node.links import _Alarm, _TimerfdAlarm, make_alarm
+    from momarl.agent_node.links import _Alarm, _TimerfdAlarm, make_alarm
 
     fired: list[float] = []
     alarm = (_TimerfdAlarm if kind == "timerfd" else _Alarm)(lambda: fired.append(time.monotonic()))
@@ -376,7 +376,7 @@ def test_alarm_fires_once_per_arming_also_for_the_same_time_again(kind):
 def test_zenoh_a_flood_of_wake_ups_does_not_hold_the_receiver_past_its_deadline():
     """The receiver's loop over its channel: wake-ups without end (a peer may publish on the wake key where no
     access control forbids it) still let recv return at its deadline."""
-    from agent_node.links import wake_key
+    from momarl.agent_node.links import wake_key
 
     class Sample:
         key_expr = wake_key(C.subscribe[0])
@@ -405,7 +405,7 @@ def test_zenoh_a_flood_of_wake_ups_does_not_hold_the_receiver_past_its_deadline(
 def test_zenoh_a_flood_on_a_callback_subscription_is_bounded_and_keeps_the_newest():
     """The queue of the callback subscriptions (an agent's observations, liveliness) holds at most SIDE_CAPACITY
     items for a receiver that does not read: a flood costs the oldest items (counted), not unbounded memory."""
-    from agent_node.links import SIDE_CAPACITY
+    from momarl.agent_node.links import SIDE_CAPACITY
 
     p, q = free_ports(2)
     c = _zenoh_links(C, p, q, True)
@@ -437,8 +437,8 @@ def test_a_receiver_counts_what_its_links_dropped_and_warns_once(caplog):
     import logging
     from types import SimpleNamespace
 
-    from agent_node.receive import Peers, Receiver
-    from agent_node.runtime import Counters
+    from momarl.agent_node.receive import Peers, Receiver
+    from momarl.agent_node.runtime import Counters
 
     links = SimpleNamespace(clock=MonotonicClock(), inbound_dropped=0)
     counters, log = Counters(), logging.getLogger("test-inbound")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from coordinator_free.minnorm import frank_wolfe_weights, min_norm_weights
+from momarl.coordinator_free.minnorm import frank_wolfe_weights, min_norm_weights
 
 
 def _random_vectors(rng: np.random.Generator, m: int, d: int, rank: int | None = None) -> np.ndarray:
@@ -190,7 +190,7 @@ def test_frank_wolfe_proposition_1_iii(k):
 
 
 def test_frank_wolfe_vertex_ties_and_near_ties_go_to_the_smallest_index():
-    from coordinator_free.minnorm import FW_TIE_RTOL, frank_wolfe_vertex
+    from momarl.coordinator_free.minnorm import FW_TIE_RTOL, frank_wolfe_vertex
 
     assert frank_wolfe_vertex(np.array([3.0, 1.0, 2.0])) == 1
     assert frank_wolfe_vertex(np.array([2.0, 1.0, 1.0])) == 1  # exact tie
@@ -206,7 +206,7 @@ def test_frank_wolfe_vertex_ties_and_near_ties_go_to_the_smallest_index():
 def test_frank_wolfe_vertex_agrees_across_noisy_estimates_of_a_tie(seed):
     """Agents whose consensus estimates of a tied y differ by rounding-level noise pick the same vertex (a plain
     argmin splits them about half and half)."""
-    from coordinator_free.minnorm import frank_wolfe_vertex
+    from momarl.coordinator_free.minnorm import frank_wolfe_vertex
 
     rng = np.random.default_rng(seed)
     y = rng.normal(size=4)

@@ -12,9 +12,9 @@ pytest.importorskip("gymnasium")
 from gymnasium.spaces import Box, Discrete  # noqa: E402
 from pettingzoo.test import parallel_api_test  # noqa: E402
 
-from coordinator_free.graph import build_graph  # noqa: E402
-from env_server.momaland import PathNetworkParallelEnv, parallel_env  # noqa: E402
-from env_server.path_network import NODE_INDEX, PathNetworkEnv  # noqa: E402
+from momarl.coordinator_free.graph import build_graph  # noqa: E402
+from momarl.env_server.momaland import PathNetworkParallelEnv, parallel_env  # noqa: E402
+from momarl.env_server.path_network import NODE_INDEX, PathNetworkEnv  # noqa: E402
 
 
 @pytest.mark.parametrize("n", [1, 3, 10])
@@ -97,7 +97,7 @@ def test_truncation_after_max_cycles_when_staying():
 
 
 def test_default_max_cycles_is_the_evaluator_horizon():
-    from env_server.rollout import default_horizon
+    from momarl.env_server.rollout import default_horizon
 
     env = parallel_env(n_agents=3)
     assert env.max_cycles == default_horizon(env.path_env.gamma, env.path_env.reward_bound) > 50

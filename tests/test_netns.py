@@ -23,14 +23,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_node.config import build_graph_from_config, load_config
-from agent_node.netconfig import Deadlines, NetworkConfig, TlsConfig, random_passwords, write_run_config
-from agent_node.rundir import RunDir
-from agent_node.runtime import PARENT_ENV
-from agent_node.tls import generate_run_pki
-from env_server.factory import build_env, env_spec_of
-from launch.launch import finalize_run
-from launch.run import train
+from momarl.agent_node.config import build_graph_from_config, load_config
+from momarl.agent_node.netconfig import Deadlines, NetworkConfig, TlsConfig, random_passwords, write_run_config
+from momarl.agent_node.rundir import RunDir
+from momarl.agent_node.runtime import PARENT_ENV
+from momarl.agent_node.tls import generate_run_pki
+from momarl.env_server.factory import build_env, env_spec_of
+from momarl.launch.launch import finalize_run
+from momarl.launch.run import train
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(240)]
 
@@ -173,10 +173,10 @@ def test_run_across_namespaces_equals_train(topology, tmp_path, security):
     rc = str(files.run_config)
     procs = []
     try:
-        procs.append(_start(topology, "env", [sys.executable, "-m", "env_server.process", "--run-config", rc],
+        procs.append(_start(topology, "env", [sys.executable, "-m", "momarl.env_server.process", "--run-config", rc],
                             files.process_log("env_server")))
         for i in range(N):
-            procs.append(_start(topology, f"a{i}", [sys.executable, "-m", "agent_node", "--run-config", rc,
+            procs.append(_start(topology, f"a{i}", [sys.executable, "-m", "momarl.agent_node", "--run-config", rc,
                                                     "--agent", str(i)], files.process_log(f"agent_{i}")))
         deadline = time.monotonic() + 180
         for p in procs:

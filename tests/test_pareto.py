@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("moocore")
 
-from launch.pareto import (  # noqa: E402
+from momarl.launch.pareto import (  # noqa: E402
     ReferencePointError,
     expected_utility,
     hypervolume,
@@ -93,8 +93,8 @@ def test_simplex_lattice_and_expected_utility():
 
 
 def test_stay_forever_value_matches_the_exact_evaluator():
-    from coordinator_free.exact import JointMDP, evaluate
-    from env_server.path_network import PathNetworkEnv
+    from momarl.coordinator_free.exact import JointMDP, evaluate
+    from momarl.env_server.path_network import PathNetworkEnv
 
     env = PathNetworkEnv(n_agents=2, gamma=(0.9, 0.8, 0.5))
     ref = stay_forever_value(env)

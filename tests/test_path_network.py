@@ -4,8 +4,8 @@
 import numpy as np
 import pytest
 
-from coordinator_free.graph import Graph, complete, from_edges, grid, line, random_geometric, ring
-from env_server.path_network import DESTINATIONS, NODE_NAMES, SUCCESSORS, TARGET, PathNetworkEnv
+from momarl.coordinator_free.graph import Graph, complete, from_edges, grid, line, random_geometric, ring
+from momarl.env_server.path_network import DESTINATIONS, NODE_NAMES, SUCCESSORS, TARGET, PathNetworkEnv
 
 IDX = {name: i for i, name in enumerate(NODE_NAMES)}
 

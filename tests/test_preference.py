@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from conftest import SMALL
 
-from agent_node.config import UserError, load_config
-from env_server.factory import build_env
-from launch.engine import DistributedEngine
-from launch.front import FrontConfig
+from momarl.agent_node.config import UserError, load_config
+from momarl.env_server.factory import build_env
+from momarl.launch.engine import DistributedEngine
+from momarl.launch.front import FrontConfig
 
 SMALL_T2 = {**SMALL, "iterations": 2}
 

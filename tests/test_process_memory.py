@@ -10,8 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from agent_node.netconfig import _base, agent_session_config, default_network, env_session_config
-from agent_node.runtime import percentile_sorted, percentiles
+from momarl.agent_node.netconfig import _base, agent_session_config, default_network, env_session_config
+from momarl.agent_node.runtime import percentile_sorted, percentiles
 
 
 @pytest.mark.parametrize("auth", [False, True])
@@ -42,12 +42,12 @@ def test_percentiles_equal_numpy():
 
 def test_agent_process_imports_no_libcrypto_numpy_ma_nor_importlib_metadata():
     """agent_node.lean: no _hashlib, pydantic without its plugin scan (importlib.metadata); models still validate."""
-    code = ("import agent_node.lean, agent_node.process, sys, hashlib, hmac, secrets\n"
-            "from agent_node.runtime import percentiles\n"
+    code = ("import momarl.agent_node.lean, momarl.agent_node.process, sys, hashlib, hmac, secrets\n"
+            "from momarl.agent_node.runtime import percentiles\n"
             "percentiles([0.1, 0.3, 0.2])\n"
             "assert hashlib.sha256(b'').hexdigest().startswith('e3b0c442') and len(secrets.token_hex(4)) == 8\n"
             "assert hmac.new(b'k', b'm', 'sha256').hexdigest()\n"
-            "from agent_node.config import RunConfig\n"
+            "from momarl.agent_node.config import RunConfig\n"
             "import pydantic\n"
             "assert RunConfig.model_validate({'seed': 7}).seed == 7\n"
             "try:\n    RunConfig.model_validate({'seed': 'x'})\nexcept pydantic.ValidationError:\n    pass\n"
@@ -63,9 +63,9 @@ def test_an_agent_process_imports_neither_tempfile_socket_nor_tomllib(tmp_path):
     usrpwd dictionary is a new private file made without tempfile, only the launcher looks for free ports, and a
     run config is JSON."""
     net = default_network(4, run_id="mem", auth=True)  # here: finding free ports is the launcher's part
-    code = ("import agent_node.lean, agent_node.process, sys, os, stat\n"
+    code = ("import momarl.agent_node.lean, momarl.agent_node.process, sys, os, stat\n"
             "from pathlib import Path\n"
-            "from agent_node.netconfig import NetworkConfig, agent_session_config\n"
+            "from momarl.agent_node.netconfig import NetworkConfig, agent_session_config\n"
             f"net = NetworkConfig.model_validate_json({net.model_dump_json()!r})\n"
             f"conf, f = agent_session_config(net, 2, (1, 3), Path({str(tmp_path)!r}))\n"
             "mode = stat.S_IMODE(os.stat(f).st_mode)\n"
@@ -82,12 +82,15 @@ def test_an_agent_process_imports_neither_tempfile_socket_nor_tomllib(tmp_path):
 def test_momarl_process_commands_import_only_what_a_process_needs(argv):
     """Compose's containers start `momarl agent` / `momarl env-server`: the CLI must not load the evaluator
     (scipy), plotting, the other commands or OpenSSL for them; `momarl train` still gets the whole CLI."""
-    code = ("import sys\nfrom launch.cli import main\n"
+    code = ("import sys\nfrom momarl.launch.cli import main\n"
             f"rc = main({argv!r} + ['--run-config', '/nonexistent/run_config.json'])\n"
-            "heavy = [m for m in ('scipy', 'matplotlib', 'launch.commands', 'launch.evaluate') if m in sys.modules]\n"
+            "heavy = [m for m in ('scipy', 'matplotlib', 'momarl.launch.commands', 'momarl.launch.evaluate') if m in "
+            "sys.modules]\n"
             "print(rc != 0, heavy, 'libcrypto' in open('/proc/self/maps').read())\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.stdout.split("\n")[-2] == "True [] False", out.stdout + out.stderr
-    full = subprocess.run([sys.executable, "-c", "import sys\nfrom launch.cli import build_parser\nbuild_parser()\n"
-                           "print('launch.commands' in sys.modules)"], capture_output=True, text=True, timeout=120)
+    full = subprocess.run([sys.executable, "-c",
+                           "import sys\nfrom momarl.launch.cli import build_parser\nbuild_parser()\n"
+                           "print('momarl.launch.commands' in sys.modules)"], capture_output=True, text=True,
+                          timeout=120)
     assert full.stdout.strip() == "True"

@@ -16,9 +16,9 @@ import pytest
 from conftest import SMALL
 from zenoh_tools import LaunchedRun, pid_alive, wait_for
 
-from agent_node import wire
-from agent_node.config import load_config
-from launch.run import train
+from momarl.agent_node import wire
+from momarl.agent_node.config import load_config
+from momarl.launch.run import train
 
 SEED = 3
 
@@ -118,7 +118,7 @@ def test_env_server_killed_mid_run_is_restarted_and_theta_equals_train(tmp_path)
 
 
 def _cli(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "launch.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "momarl.launch.cli", *args], capture_output=True, text=True,
                           timeout=timeout, start_new_session=True)
 
 
@@ -181,7 +181,8 @@ def test_train_resume_after_sigkill_equals_train(tmp_path):
     toml = _toml(tmp_path, T)
     ref = _train(tmp_path, toml)
     run_dir = tmp_path / "runs" / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "launch.cli", "train", "--config", str(toml), "--seed", str(SEED),
+    proc = subprocess.Popen([sys.executable, "-m", "momarl.launch.cli", "train", "--config", str(toml), "--seed",
+                             str(SEED),
                              "--out", str(tmp_path / "runs"), "--run-name", "killed", "--no-progress",
                              "--eval-episodes", "5"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
@@ -234,11 +235,11 @@ def test_train_resume_refuses_a_damaged_run_dir_and_leaves_it(tmp_path, damage):
 def _fake_launch_run(tmp_path):
     """A launch run directory as a killed run leaves it, built without processes: run_config.json, the env
     server's checkpoint before iteration 3 and agent checkpoints after 2 (prev 1), the lines of 1..2."""
-    from agent_node.checkpoint import encode_checkpoint
-    from agent_node.netconfig import default_network, write_run_config
-    from agent_node.resume import version_stamp, write_env_checkpoint
-    from coordinator_free.agent import DistributedAgent
-    from env_server.factory import build_env, env_spec_of, make_env_server
+    from momarl.agent_node.checkpoint import encode_checkpoint
+    from momarl.agent_node.netconfig import default_network, write_run_config
+    from momarl.agent_node.resume import version_stamp, write_env_checkpoint
+    from momarl.coordinator_free.agent import DistributedAgent
+    from momarl.env_server.factory import build_env, env_spec_of, make_env_server
 
     cfg = load_config(_toml(tmp_path, 6, n=2), {"seed": SEED, "out": tmp_path / "runs", "run_name": "fake",
                                                 "env": {"graph": "line"}})

@@ -3,9 +3,9 @@ import math
 import numpy as np
 import pytest
 
-from coordinator_free.graph import line
-from env_server.path_network import NODE_NAMES, PathNetworkEnv
-from env_server.rollout import default_horizon, monte_carlo_returns
+from momarl.coordinator_free.graph import line
+from momarl.env_server.path_network import NODE_NAMES, PathNetworkEnv
+from momarl.env_server.rollout import default_horizon, monte_carlo_returns
 
 IDX = {name: i for i, name in enumerate(NODE_NAMES)}
 BIG = 50.0  # logit gap: exp(-50) ~ 2e-22, i.e. deterministic in float64

@@ -10,11 +10,11 @@ import pytest
 from conftest import SMALL
 from test_agent_host import run_in_memory
 
-from agent_node import protocol as P
-from agent_node.config import load_config
-from agent_node.links import LivelinessChange
-from agent_node.receive import Peers
-from env_server.progress import ProgressLog
+from momarl.agent_node import protocol as P
+from momarl.agent_node.config import load_config
+from momarl.agent_node.links import LivelinessChange
+from momarl.agent_node.receive import Peers
+from momarl.env_server.progress import ProgressLog
 
 
 class FakeClock:

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_node.config import UserError
-from agent_node.rundir import RunDir, atomic_write_json
-from launch.cli import main
-from launch.study import Runner, RunnerOptions, StudyDir, cells_of, load_study, parse_study, study_lock
-from launch.study_report import aggregate, collect, csv_text, write_report
+from momarl.agent_node.config import UserError
+from momarl.agent_node.rundir import RunDir, atomic_write_json
+from momarl.launch.cli import main
+from momarl.launch.study import Runner, RunnerOptions, StudyDir, cells_of, load_study, parse_study, study_lock
+from momarl.launch.study_report import aggregate, collect, csv_text, write_report
 
 TINY = ("[base.env]\nn_agents = 3\n[base.params]\niterations = 2\nhorizon = 5\nactor_episodes = 2\n"
         "critic_episodes = 2\nconsensus_rounds = 3\nk_lambda = 2\n")
@@ -169,7 +169,8 @@ def test_resume_after_a_killed_study(tmp_path):
     path = _study(tmp_path, body)
     out = tmp_path / "out"
     d = StudyDir(out)
-    proc = subprocess.Popen([sys.executable, "-m", "launch.cli", "study", str(path), "--out", str(out), "--workers",
+    proc = subprocess.Popen([sys.executable, "-m", "momarl.launch.cli", "study", str(path), "--out", str(out),
+                             "--workers",
                              "1", "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             start_new_session=True)
     try:
@@ -191,7 +192,7 @@ def test_resume_after_a_killed_study(tmp_path):
     state = json.loads(d.state.read_text())["cells"]
     assert state["b-s0"]["state"] == "done" and state["b-s0"]["resumed"] is True
     # the uninterrupted reference: the same cell config through `momarl train`
-    from launch.run import train
+    from momarl.launch.run import train
 
     cell = next(c for c in cells_of(load_study(path), out) if c.name == "b-s0")
     ref = train(cell.config.model_copy(update={"out": tmp_path / "ref"}), eval_episodes=20, log=lambda *a: None)
@@ -225,7 +226,7 @@ def test_a_failed_cell_is_recorded_and_the_others_go_on(tmp_path, capsys):
     # the dashboard of the study folder: its cells with their state, the runs, the report's plots
     import urllib.request
 
-    from launch.dashboard import DashboardServer, RunCollection
+    from momarl.launch.dashboard import DashboardServer, RunCollection
 
     server = DashboardServer(RunCollection([out]), port=0).start()
     try:

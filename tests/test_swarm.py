@@ -16,10 +16,10 @@ import pytest
 from conftest import SMALL
 from dockerutil import IMAGE, docker_unusable_reason, image_build_env, recording_bin, run_cmd, train_in_image
 
-from agent_node.config import build_graph_from_config, load_config
-from launch.cli import main as cli_main
-from launch.compose import CONTAINER_CONFIG, CONTAINER_RUNS, TASK_ENV, ComposeOptions, build_compose
-from launch.launch import write_placement
+from momarl.agent_node.config import build_graph_from_config, load_config
+from momarl.launch.cli import main as cli_main
+from momarl.launch.compose import CONTAINER_CONFIG, CONTAINER_RUNS, TASK_ENV, ComposeOptions, build_compose
+from momarl.launch.launch import write_placement
 
 ROOT = Path(__file__).resolve().parents[1]
 # keys `docker stack deploy` ignores or refuses (compose-file v3 reference, "Not supported for docker stack deploy",

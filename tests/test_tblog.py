@@ -14,7 +14,7 @@ pytest.importorskip("tensorboardX")
 
 from tensorboardX.proto import event_pb2  # noqa: E402
 
-from launch.tblog import RunLogs, TensorBoardLog, hparams_markdown, scalars_of_record  # noqa: E402
+from momarl.launch.tblog import RunLogs, TensorBoardLog, hparams_markdown, scalars_of_record  # noqa: E402
 
 
 def _crc32c_table():
@@ -131,7 +131,7 @@ def test_reopened_run_logs_only_new_iterations(tmp_path):
 
 
 def test_metrics_writer_feeds_tensorboard_and_csv(tmp_path):
-    from launch.run import MetricsWriter
+    from momarl.launch.run import MetricsWriter
 
     w = MetricsWriter(tmp_path / "metrics.jsonl")
     for t in (1, 2):

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 from scipy.special import rel_entr, softmax
 
-from coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
-from coordinator_free.graph import ring
-from coordinator_free.minnorm import min_norm_weights
-from coordinator_free.params import PRESETS, AlgorithmParams
-from coordinator_free.policy import kl_trust_region_scale, max_state_kl
-from env_server.path_network import PathNetworkEnv
-from launch.engine import DistributedEngine
+from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
+from momarl.coordinator_free.graph import ring
+from momarl.coordinator_free.minnorm import min_norm_weights
+from momarl.coordinator_free.params import PRESETS, AlgorithmParams
+from momarl.coordinator_free.policy import kl_trust_region_scale, max_state_kl
+from momarl.env_server.path_network import PathNetworkEnv
+from momarl.launch.engine import DistributedEngine
 
 
 def _kl_rows(theta: np.ndarray, new_theta: np.ndarray) -> np.ndarray:

@@ -9,8 +9,8 @@ import pytest
 from conftest import SMALL
 from zenoh_tools import LaunchedRun, pid_alive
 
-from agent_node.config import load_config
-from launch.run import train
+from momarl.agent_node.config import load_config
+from momarl.launch.run import train
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(150)]
 

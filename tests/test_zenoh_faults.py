@@ -19,15 +19,15 @@ import pytest
 from conftest import SMALL
 from zenoh_tools import LaunchedRun, pid_alive, wait_for
 
-from agent_node.checkpoint import Persister, encode_checkpoint, load_checkpoint
-from agent_node.config import load_config
-from agent_node.faults import FaultConfig, LinkFaults, OverrideWatcher, changed_faults, write_override
-from agent_node.linkfaults import DelayedSender
-from agent_node.links import LivelinessChange
-from agent_node.protocol import LiveToken, live_key, parse_live_key
-from agent_node.receive import LOGGED_DEPARTURES, MAX_TOKENS_PER_PROCESS, Peers
-from agent_node.rundir import JsonlWriter, RunDir, read_jsonl
-from launch.run import train
+from momarl.agent_node.checkpoint import Persister, encode_checkpoint, load_checkpoint
+from momarl.agent_node.config import load_config
+from momarl.agent_node.faults import FaultConfig, LinkFaults, OverrideWatcher, changed_faults, write_override
+from momarl.agent_node.linkfaults import DelayedSender
+from momarl.agent_node.links import LivelinessChange
+from momarl.agent_node.protocol import LiveToken, live_key, parse_live_key
+from momarl.agent_node.receive import LOGGED_DEPARTURES, MAX_TOKENS_PER_PROCESS, Peers
+from momarl.agent_node.rundir import JsonlWriter, RunDir, read_jsonl
+from momarl.launch.run import train
 
 SMALL_2EP = {**SMALL, "actor_episodes": 2, "critic_episodes": 2}  # 2 + 2 episodes: the fault runs are long
 
@@ -88,9 +88,9 @@ def test_jsonl_writer_whole_lines_and_torn_tail(tmp_path):
 
 
 def test_checkpoint_file_restores_bit_for_bit(tmp_path):
-    from coordinator_free.params import AlgorithmParams
-    from env_server.path_network import PathNetworkEnv
-    from launch.engine import DistributedEngine
+    from momarl.coordinator_free.params import AlgorithmParams
+    from momarl.env_server.path_network import PathNetworkEnv
+    from momarl.launch.engine import DistributedEngine
 
     params = AlgorithmParams(iterations=4, **SMALL_2EP)
     env = PathNetworkEnv(n_agents=3)
@@ -256,7 +256,7 @@ def test_train_picks_up_a_live_fault_change(tmp_path):
     events = [(r["t"], r["version"]) for r in lines if r.get("event") == "fault_override"]
     assert events == [(4, 1), (6, 2)]
     assert [(r["t"], _total(r, "dropped") > 0) for r in lines if "event" not in r] == [(4, True), (5, True)]
-    from launch.cli import main
+    from momarl.launch.cli import main
 
     assert main(["fault", str(run_dir), "--drop", "0.1", "--delay", "5ms", "--at", "2"]) == 0
     assert main(["fault", str(run_dir), "--drop", "1.5"]) == 2
@@ -452,7 +452,8 @@ def test_live_fault_change_with_momarl_fault(tmp_path):
                           {"round_timeout_ms": 100, "links": {"delay_ms": 3}})
 
     def fault(*flags):
-        out = subprocess.run([sys.executable, "-m", "launch.cli", "fault", str(run_dir), *flags], capture_output=True,
+        out = subprocess.run([sys.executable, "-m", "momarl.launch.cli", "fault", str(run_dir), *flags],
+                             capture_output=True,
                              text=True, timeout=60)
         assert out.returncode == 0, out.stderr
         return json.loads((run_dir / "faults_override.json").read_text())
@@ -490,8 +491,8 @@ def test_agents_stop_with_a_clear_error_when_the_env_server_dies(tmp_path):
     """No launcher: the env server and two agents by hand; SIGKILL the env server; each agent waits
     env_return_timeout_s (2 s here) for a restarted one, then exits by itself (status 3) naming the env server, well
     before any long deadline."""
-    from agent_node.netconfig import Deadlines, default_network, write_run_config
-    from env_server.factory import build_env, env_spec_of
+    from momarl.agent_node.netconfig import Deadlines, default_network, write_run_config
+    from momarl.env_server.factory import build_env, env_spec_of
 
     cfg = load_config(None, {"env": {"n_agents": 2, "graph": "line"}, "params": {**SMALL_2EP, "iterations": 100000},
                              "out": tmp_path, "run_name": "envdeath", "progress": False})
@@ -502,8 +503,9 @@ def test_agents_stop_with_a_clear_error_when_the_env_server_dies(tmp_path):
                      env_spec_of(build_env(cfg.env)))
     procs = {}
     try:
-        for name, argv in [("env", ["env_server.process", "--run-config", str(rc_file)])] + [
-                (f"agent_{i}", ["agent_node", "--run-config", str(rc_file), "--agent", str(i)]) for i in range(2)]:
+        for name, argv in [("env", ["momarl.env_server.process", "--run-config", str(rc_file)])] + [
+                (f"agent_{i}",
+                 ["momarl.agent_node", "--run-config", str(rc_file), "--agent", str(i)]) for i in range(2)]:
             procs[name] = subprocess.Popen([sys.executable, "-m", *argv], stdin=subprocess.DEVNULL,
                                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
         wait_for(lambda: len(_lines(run_dir / "env_metrics.jsonl")) >= 3, 60, "3 iterations")

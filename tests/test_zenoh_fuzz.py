@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from zenoh_tools import LaunchedRun, build_fuzz, run_tool
 
-from agent_node import protocol as P
-from agent_node.config import build_graph_from_config, load_config
-from agent_node.netconfig import read_run_config
-from launch.run import train
+from momarl.agent_node import protocol as P
+from momarl.agent_node.config import build_graph_from_config, load_config
+from momarl.agent_node.netconfig import read_run_config
+from momarl.launch.run import train
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(180)]
 

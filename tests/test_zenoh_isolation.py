@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from zenoh_tools import LaunchedRun, run_tool
 
-from agent_node.config import load_config
-from agent_node.netconfig import read_run_config
-from launch.run import train
+from momarl.agent_node.config import load_config
+from momarl.agent_node.netconfig import read_run_config
+from momarl.launch.run import train
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(150)]
 

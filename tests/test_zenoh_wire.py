@@ -10,10 +10,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from agent_node import protocol as P
-from agent_node import wire
-from agent_node.config import UserError, build_graph_from_config, load_config
-from agent_node.netconfig import (
+from momarl.agent_node import protocol as P
+from momarl.agent_node import wire
+from momarl.agent_node.config import UserError, build_graph_from_config, load_config
+from momarl.agent_node.netconfig import (
     LOWLATENCY_MAX_BYTES,
     Deadlines,
     NetworkConfig,
@@ -23,10 +23,10 @@ from agent_node.netconfig import (
     read_run_config,
     write_run_config,
 )
-from agent_node.sizes import largest_message_bound
-from coordinator_free.graph import build_graph, khop
-from coordinator_free.schedule import MessageSchedule, relay_expectations, relay_plan
-from env_server.factory import build_env, env_spec_of
+from momarl.agent_node.sizes import largest_message_bound
+from momarl.coordinator_free.graph import build_graph, khop
+from momarl.coordinator_free.schedule import MessageSchedule, relay_expectations, relay_plan
+from momarl.env_server.factory import build_env, env_spec_of
 
 pytestmark = pytest.mark.zenoh
 

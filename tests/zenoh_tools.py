@@ -20,13 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node import protocol as P
-from agent_node import wire
-from agent_node.config import build_graph_from_config
-from agent_node.netconfig import _base, free_ports, open_session, read_run_config
-from agent_node.rundir import RUN_CONFIG_FILE
-from agent_node.runtime import configure_zenoh_runtime
-from coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM, MessageSchedule
+from momarl.agent_node import protocol as P
+from momarl.agent_node import wire
+from momarl.agent_node.config import build_graph_from_config
+from momarl.agent_node.netconfig import _base, free_ports, open_session, read_run_config
+from momarl.agent_node.rundir import RUN_CONFIG_FILE
+from momarl.agent_node.runtime import configure_zenoh_runtime
+from momarl.coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM, MessageSchedule
 
 TOOL = Path(__file__).resolve()  # run as a script in its own process: `python TOOL ...`
 
@@ -77,7 +77,7 @@ class LaunchedRun:
     def __enter__(self) -> LaunchedRun:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "launch.cli", "launch", *self.args],
+        self.proc = subprocess.Popen([sys.executable, "-m", "momarl.launch.cli", "launch", *self.args],
                                      stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
                                      start_new_session=True, cwd=self.cwd)
         return self
