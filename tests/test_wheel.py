@@ -95,9 +95,9 @@ def test_wheel_holds_every_module_under_momarl_only(installed):
 
 def test_installed_wheel_runs_with_stand_ins_first_on_pythonpath(installed):
     wheel, python, env, work = installed
-    where = _run([str(python), "-c", "import launch, agent_node, env_server, coordinator_free, momarl.launch.cli as c;"
-                  "print(launch.STAND_IN and agent_node.STAND_IN and env_server.STAND_IN and coordinator_free.STAND_IN,"
-                  " c.__file__)"], env=env, cwd=work).split()
+    code = ("import importlib, sys\nstand_ins = [importlib.import_module(name) for name in sys.argv[1:]]\n"
+            "import momarl.launch.cli as cli\nprint(all(m.STAND_IN for m in stand_ins), cli.__file__)")
+    where = _run([str(python), "-c", code, *PACKAGES], env=env, cwd=work).split()
     assert where[0] == "True" and Path(where[1]).is_relative_to(python.parent.parent), where
 
     _run(["momarl", "train", *SMALL_FLAGS, "--out", str(work), "--run-name", "train"], env=env, cwd=work)
