@@ -135,3 +135,13 @@ def test_installed_wheel_dashboard_and_momaland(installed):
                 "env = parallel_env(n_agents=3)\nobs, infos = env.reset(seed=0)\n"
                 "obs, rewards, *_ = env.step({a: 0 for a in env.agents})\nprint(sorted(rewards))"], env=env, cwd=work)
     assert out.strip().startswith("[")
+
+
+@pytest.mark.parametrize("name", PACKAGES)
+def test_a_folder_imported_under_its_bare_name_refuses(name):
+    """From the repository root the folders are on sys.path (`python -m pytest` puts the working directory first):
+    importing one under its folder name would load a second copy of its modules; its __init__ refuses."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", f"import {name}"], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode != 0 and f"ImportError: import momarl.{name}, not {name}" in out.stderr, out.stderr
