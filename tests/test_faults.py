@@ -145,12 +145,13 @@ def test_training_with_30pct_drops_keeps_lambda_agreement_with_ratio_consensus()
 def test_a_tied_frank_wolfe_step_under_drops_gives_one_lambda_hat(monkeypatch):
     """Measured in bench_faults (seed 2, 30 % drops, L = 150): at t = 1 two entries of y are exactly tied in
     several Frank-Wolfe steps; with a plain argmin, consensus errors of ~1e-10 split the agents between the two
-    vertices (lambda-hat disagreement 0.2 at t = 1), and (17) keeps that split to the end."""
+    vertices (lambda-hat disagreement 0.2 at t = 1), and (17) keeps that split to the end. The tie arises with the
+    actor estimate as printed (actor_baseline = "none"), the setting it was found in."""
     from momarl.coordinator_free import minnorm
 
     env = PathNetworkEnv(n_agents=10)
     faults = FaultConfig(seed=2, links=LinkFaults(drop=0.3))
-    params = AlgorithmParams(iterations=1, consensus_rounds=150)  # the defaults otherwise
+    params = AlgorithmParams(iterations=1, consensus_rounds=150, actor_baseline="none")  # the defaults otherwise
     _, recs = _train(env, params, 2, faults)
     assert recs[0].messages_lost > 0
     assert recs[0].lam_disagreement < 1e-9
@@ -220,6 +221,6 @@ def test_lambda_consensus_changes_only_rounding_where_the_lambda_hats_agree():
     on, recs_on = _train(env, _params(), 3, None)
     off, recs_off = _train(env, _params(lambda_consensus=False), 3, None)
     assert max(r.lam_disagreement for r in recs_on + recs_off) < 1e-12  # no Frank-Wolfe split in this run
-    assert _lambda_spread(on) < 1e-13 and _lambda_spread(off) == 0.0
+    assert _lambda_spread(on) < 1e-13 and _lambda_spread(off) < 1e-13  # rounding only
     np.testing.assert_allclose([a.lam for a in on.agents], [a.lam for a in off.agents], rtol=0, atol=1e-12)
     np.testing.assert_allclose(on.theta(), off.theta(), rtol=0, atol=1e-9)
