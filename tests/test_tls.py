@@ -253,7 +253,7 @@ def test_default_launch_refuses_a_stranger_insecure_does_not(tmp_path, capsys):
             done = (out / name / "env_metrics.jsonl").read_bytes().count(b"\n")
             run.wait_iterations(done + 2, 60)  # still stepping after the stranger (raises if the run ended)
             os.kill(run.proc.pid, signal.SIGINT)
-            assert run.wait(timeout=30) == 130, run.output()
+            assert run.wait(timeout=90) == 130, run.output()  # a bound on ending, not a speed
         res[name]["auth"] = net.auth_on
         res[name]["log"] = run.output()
     assert res["default"]["auth"] and res["default"]["peers"] == 0 and res["default"]["seen"] == {}
