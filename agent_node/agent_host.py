@@ -35,7 +35,7 @@ from . import protocol as P
 from .adaptive import RetransmitTimer
 from .checkpoint import Persister, encode_checkpoint, load_checkpoint
 from .config import UserError, build_graph_from_config
-from .faults import FaultConfig, FaultModel, OverrideWatcher
+from .faults import FaultConfig, FaultModel, OverrideWatcher, crash_points
 from .links import FaultyLinks, Links, Message, MonotonicClock, Route
 from .netconfig import Deadlines, RunFile
 from .receive import Peers, Receiver
@@ -52,6 +52,7 @@ from .runtime import (
     RoundBuffer,
     percentiles,
     rejected_view,
+    scheduled_crash,
 )
 
 MAX_FUTURE_NB = 4096  # buffered future-round messages per neighbour (beyond: dropped as overflow); an honest one
@@ -457,6 +458,10 @@ class AgentHost:
         self.unconfirmed: tuple[int, list] | None = None
         self.first_requests: set[int] = {1}  # iterations whose s_0 request may wait for a start-up
         self.env.restart_due = self.rounds.restart_due = self._restart_due
+        # scheduled crashes of this agent: it dies early in each of these iterations, once t - 1 is confirmed (a
+        # restarted process drops the ones up to where it rejoins); `die` is injectable for an in-process host
+        self.crash_at = crash_points(self.cfg.faults.crashes, i)
+        self.die: Callable[[str], None] = lambda what: scheduled_crash(self.log, what)
 
     def _fault_model(self, faults: FaultConfig) -> FaultModel | None:
         return FaultModel(faults, self.cfg.env.n_agents, self.graph.edges) if faults.active else None
@@ -472,6 +477,9 @@ class AgentHost:
                 self.rounds.slot_base = self.env.last_reply_at
                 if req.h < 0:
                     self._confirm()  # the env server has started t: no restart redoes t - 1 any more
+                    if t in self.crash_at:
+                        self._durable()  # the lines of t - 1 on disk: the launcher sees where the crash was
+                        self.die(f"agent {self.i} early in iteration {t}")
             else:
                 resp = self.rounds.round(req)
             try:
@@ -600,6 +608,7 @@ class AgentHost:
                 first_t = 1
             else:
                 first_t = Rejoin(self, reports, fault_log).run(ck)
+                self.crash_at = frozenset(t for t in self.crash_at if t > (first_t or self.cfg.params.iterations))
             self.startup_s = self._now() - t0
             self.log.info("ready after %.3f s (neighbours %s)", self.startup_s, list(self.neighbours))
             t = first_t or self.cfg.params.iterations + 1

@@ -157,6 +157,13 @@ class Crash(BaseModel):
         return self
 
 
+def crash_points(crashes: list[Crash], agent: int | None) -> frozenset[int]:
+    """The iterations at which agent `agent` (None: the env server) is to crash: the process kills itself early in
+    each, once it has finished the one before (multi-process runtime; agent_node.runtime.scheduled_crash)."""
+    process = "env_server" if agent is None else "agent"
+    return frozenset(c.at_iteration for c in crashes if c.process == process and c.agent == agent)
+
+
 class FaultConfig(BaseModel):
     """Everything injected into a run; empty = no faults."""
 

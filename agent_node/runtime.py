@@ -170,6 +170,16 @@ def rejected_view(counts: dict[str, int]) -> dict[str, int]:
     return {k.removeprefix("rejected."): v for k, v in counts.items() if k.startswith("rejected.")}
 
 
+def scheduled_crash(log, what: str) -> None:
+    """A scheduled crash (faults.crashes): this process kills itself with SIGKILL at its crash point, so the point
+    is where the schedule says whatever the launcher's polling sees (a run faster than its poll would otherwise be
+    killed later, or after it finished). The launcher recognises the signal and starts the process again."""
+    log.warning("scheduled crash: %s; SIGKILL", what)
+    for h in logging.getLogger().handlers + log.handlers:
+        h.flush()
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
 def run_process(log_name: str, label: str, run_config: Path, body) -> int:
     """The frame every runtime process shares: logging, signal handlers, parent watchdog, Zenoh runtime and the
     run config; body(run_file, log) does the work. A ProcessFailure becomes one error line and its exit status,

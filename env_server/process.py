@@ -19,12 +19,14 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from momarl.agent_node import protocol as P
 from momarl.agent_node.config import UserError, build_graph_from_config
+from momarl.agent_node.faults import crash_points
 from momarl.agent_node.links import Links, Message, MonotonicClock, ZenohLinks
 from momarl.agent_node.netconfig import RunFile, env_session_config
 from momarl.agent_node.receive import Peers, Receiver
@@ -40,6 +42,7 @@ from momarl.agent_node.runtime import (
     rejected_view,
     run_process,
     run_profiled,
+    scheduled_crash,
 )
 from momarl.agent_node.sizes import transport_limit
 
@@ -68,6 +71,10 @@ class EnvServerHost:
         self.n = cfg.env.n_agents
         self.ctx = P.make_context(cfg, self.spec, self.rid, P.ENV_SENDER, net.max_message_bytes)
         self.dl = net.deadlines
+        # scheduled crashes of this process: it dies early in each of these iterations (a restart drops the ones
+        # it starts at or before); `die` is injectable so an in-process host can stand in for the kill
+        self.crash_at = crash_points(cfg.faults.crashes, None)
+        self.die: Callable[[str], None] = lambda what: scheduled_crash(self.log, what)
         self.files = RunDir(run_dir)
         self.counters = Counters()
         self.peers = Peers(self.rid, log, self.n)
@@ -209,6 +216,8 @@ class EnvServerHost:
         start, cpu0, main0 = time.perf_counter(), time.process_time(), time.thread_time()
         self._collect(t, -1)
         self._started(t)
+        if t in self.crash_at:
+            self.die(f"the env server at the start of iteration {t} (its checkpoint before {t} is on disk)")
         states = self.core.begin(t)
         begin_epoch = time.time()
         self._reply(t, -1, states, None)
@@ -260,6 +269,7 @@ class EnvServerHost:
             write_env_checkpoint(self.files.env_checkpoint, self.rid, 1, self.core.rng, None, 0)
             return
         self.first_t, self.restarts = int(ck["next_t"]), int(ck["restarts"]) + 1
+        self.crash_at = frozenset(t for t in self.crash_at if t > self.first_t)  # the one at first_t has happened
         set_rng_state(self.core.rng, ck["rng"])
         have = [int(r["t"]) for r in read_jsonl(self.files.env_metrics)]
         line = ck["line"]

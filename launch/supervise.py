@@ -5,12 +5,13 @@
   rejoins (sits out, takes part again); a restarted env server restores its checkpoint and every agent redoes the
   iteration it was in, so the run ends with the theta of an uninterrupted one (docs/PROTOCOL.md, "Crash and
   restart").
-- Crash schedule (`faults.crashes` of the run config): agent i is killed with SIGKILL (its whole process
-  group) as soon as it has finished iteration at_iteration - 1, i.e. early in iteration at_iteration, and
+- Crash schedule (`faults.crashes` of the run config): agent i kills itself with SIGKILL early in iteration
+  at_iteration, once the env server has started it (the agent's line of at_iteration - 1 is on disk), and is
   started again with the same command restart_after_s later (never, if that is null: the run completes
-  without it, and its last checkpoint's theta goes into policy.npz). A crash with process = "env_server" kills
-  the env server once it has finished iteration at_iteration - 1 and starts it again restart_after_s later, as
-  the restart policy does (not counted against --restarts).
+  without it, and its last checkpoint's theta goes into policy.npz). A crash with process = "env_server": the
+  env server kills itself at the start of iteration at_iteration (its checkpoint before it on disk) and is
+  started again restart_after_s later, as the restart policy does (not counted against --restarts). The
+  process dies at its crash point itself, so where a crash falls never depends on when this loop looks.
 - Fault history: `<run_dir>/faults.jsonl` merges the agents' `agents/faults_<i>.jsonl` (per iteration and
   per directed link, what each sender's fault model injected) into the in-process engine's format
   `{"t": t, "dropped": [[src, dst, n], ...], "late": ..., "duplicated": ..., "partitioned": ...}`, plus
@@ -34,7 +35,7 @@ from momarl.agent_node.faults import TALLY_KEYS
 from momarl.agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_save_npy, atomic_write_json, read_jsonl
 from momarl.coordinator_free.agent import uniform_iterate
 
-from .procs import LaunchError, killpg
+from .procs import LaunchError
 
 KINDS = TALLY_KEYS  # the fault tally's keys (agent_node.faults.TALLY_KINDS)
 
@@ -141,9 +142,19 @@ class Supervisor:
         self.history.event(rec)
         self.log(f"fault history: {json.dumps(rec)}")
 
-    def _kill(self, c) -> int:
-        killpg(c.proc.pid, signal.SIGKILL)
-        return c.proc.wait(timeout=10)
+    def _scheduled(self, rc: int, agent: int | None):
+        """The crash of the schedule that a death with exit status rc is, or None (an unplanned death). A process
+        kills itself with SIGKILL at its crash point, once the line of the iteration before is on disk
+        (agent_node.runtime.scheduled_crash)."""
+        if rc != -signal.SIGKILL:
+            return None
+        self._progress()  # the line before the crash point may have come after this check's first read
+        pending = self.env_crashes if agent is None else [c for c in self.crashes if c.agent == agent]
+        done = self.env_t if agent is None else self.reported[agent]
+        crash = next((c for c in pending if c.at_iteration - 1 <= done), None)
+        if crash is not None:
+            (self.env_crashes if agent is None else self.crashes).remove(crash)
+        return crash
 
     def check(self, ready: bool) -> None:
         """Raises LaunchError when the run cannot go on."""
@@ -157,18 +168,12 @@ class Supervisor:
             self.group.start_child(env, append=True)
             self._event(event="restart", process="env_server", pid=env.pid, scheduled=True)
             self.group.write_pids()
-        for crash in list(self.env_crashes) if ready else []:
-            if self.env_t < crash.at_iteration - 1:
-                continue
-            self.env_crashes.remove(crash)
-            if env.proc is None or env.proc.poll() is not None:
-                continue  # not running: nothing to kill
-            self._kill(env)
-            self._event(event="crash", process="env_server", scheduled=True, signal="SIGKILL", pid=env.pid,
-                        restart_after_s=crash.restart_after_s)
+        rc = env.proc.poll() if env.proc is not None else None
+        if rc not in (None, 0) and (crash := self._scheduled(rc, None)) is not None:
+            self._event(t=crash.at_iteration, event="crash", process="env_server", scheduled=True, signal="SIGKILL",
+                        pid=env.pid, restart_after_s=crash.restart_after_s)
             self.env_restart_due = now + crash.restart_after_s
             return
-        rc = env.proc.poll() if env.proc is not None else None
         if rc not in (None, 0):
             if self.env_restarts >= self.restart_agents:
                 raise LaunchError(env.describe_exit(rc) + (f" (after {self.env_restarts} restarts)"
@@ -178,21 +183,6 @@ class Supervisor:
             self.group.start_child(env, append=True)
             self._event(event="restart", process="env_server", pid=env.pid, attempt=self.env_restarts)
             self.group.write_pids()
-        # the crash schedule
-        for crash in list(self.crashes) if ready else []:
-            if self.reported[crash.agent] < crash.at_iteration - 1:
-                continue
-            self.crashes.remove(crash)
-            c = self._agent(crash.agent)
-            if c.proc is None or c.proc.poll() is not None or crash.agent in self.restart_due:
-                continue  # not running (done, or already down): nothing to kill
-            self._kill(c)
-            self._event(t=self.reported[crash.agent] + 1, event="crash", agent=crash.agent, scheduled=True,
-                        signal="SIGKILL", pid=c.pid, restart_after_s=crash.restart_after_s)
-            if crash.restart_after_s is None:
-                self.gone.add(crash.agent)
-            else:
-                self.restart_due[crash.agent] = now + crash.restart_after_s
         # unplanned deaths
         for i in range(self.n):
             c = self._agent(i)
@@ -200,6 +190,14 @@ class Supervisor:
                 continue
             rc = c.proc.poll()
             if rc in (None, 0):
+                continue
+            if (crash := self._scheduled(rc, i)) is not None:
+                self._event(t=crash.at_iteration, event="crash", agent=i, scheduled=True, signal="SIGKILL", pid=c.pid,
+                            restart_after_s=crash.restart_after_s)
+                if crash.restart_after_s is None:
+                    self.gone.add(i)
+                else:
+                    self.restart_due[i] = now + crash.restart_after_s
                 continue
             if self.restarts[i] >= self.restart_agents:
                 raise LaunchError(c.describe_exit(rc) + (f" (after {self.restarts[i]} restarts)" if self.restarts[i]

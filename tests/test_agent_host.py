@@ -47,9 +47,10 @@ def _run_file(cfg, deadlines=None) -> RunFile:
     return RunFile(cfg, net, env_spec_of(build_env(cfg.env)))
 
 
-def run_in_memory(cfg, run_dir, deadlines=None, log_for=lambda name: LOG, timeout: float = 120) -> np.ndarray:
+def run_in_memory(cfg, run_dir, deadlines=None, log_for=lambda name: LOG, timeout: float = 120,
+                  prepare=lambda hosts: None) -> np.ndarray:
     """The env-server host and every agent host on one MemoryNetwork, a thread each; returns theta.
-    log_for(name): the logger of host "env" or "agent<i>"."""
+    log_for(name): the logger of host "env" or "agent<i>"; prepare(hosts) runs before they start."""
     rf = _run_file(cfg, deadlines)
     net = MemoryNetwork()
     graph = build_graph(cfg.env.graph, cfg.env.n_agents)
@@ -57,6 +58,7 @@ def run_in_memory(cfg, run_dir, deadlines=None, log_for=lambda name: LOG, timeou
     hosts = [EnvServerHost(rf, run_dir, log_for("env"), net.endpoint(P.env_endpoint(rid, cfg.env.n_agents)))]
     hosts += [AgentHost(rf, i, run_dir, log_for(f"agent{i}"),
                         net.endpoint(P.agent_endpoint(rid, i, graph.neighbours(i)))) for i in range(cfg.env.n_agents)]
+    prepare(hosts)
     errors: list[BaseException] = []
 
     def run(h):
@@ -92,6 +94,29 @@ def test_hosts_on_memory_links_equal_the_in_process_engine(over, tmp_path):
     cfg = load_config(None, {**over, "out": tmp_path, "progress": False})
     theta = run_in_memory(cfg, tmp_path)
     assert np.array_equal(theta, _engine_theta(cfg))
+
+
+def test_a_scheduled_crash_falls_where_the_schedule_says_however_fast_the_run(tmp_path):
+    """faults.crashes: each process dies at its crash point itself (here `die` records instead of killing): the env
+    server at the start of iteration 2 with its checkpoint before 2 and the line of 1 on disk, agent 1 early in
+    iteration 3 with its line of 2 on disk; once each, in a run far faster than any launcher's poll."""
+    from momarl.agent_node.resume import load_env_checkpoint
+    from momarl.agent_node.rundir import RunDir
+    cfg = load_config(None, {"env": {"n_agents": 3}, "params": {**SMALL, "iterations": 4}, "out": tmp_path,
+                             "progress": False, "faults": {"crashes": [
+                                 {"process": "env_server", "at_iteration": 2}, {"agent": 1, "at_iteration": 3}]}})
+    files, seen = RunDir(tmp_path), []
+
+    def prepare(hosts):
+        env, agent1 = hosts[0], hosts[2]
+        env.die = lambda what: seen.append(("env", [r["t"] for r in read_jsonl(files.env_metrics)],
+                                            load_env_checkpoint(files.env_checkpoint, "mem")["next_t"]))
+        agent1.die = lambda what: seen.append(("agent1", [r["t"] for r in read_jsonl(files.agent_report(1))]))
+        assert hosts[1].crash_at == hosts[3].crash_at == frozenset()
+
+    theta = run_in_memory(cfg, tmp_path, prepare=prepare)
+    assert sorted(seen) == [("agent1", [1, 2]), ("env", [1], 2)]
+    assert np.array_equal(theta, _engine_theta(cfg))  # nothing else changed
 
 
 def test_adaptive_hosts_under_drops_complete_and_agree(tmp_path):
