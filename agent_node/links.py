@@ -148,6 +148,145 @@ class ManualClock(Clock):
         self.t = max(self.t, t)
 
 
+class VirtualClock(Clock):
+    """Virtual time for several threads: a deterministic simulation of a whole run (the FoundationDB way).
+
+    The threads started by `run` take turns: one runs at a time, until it waits in a recv (MemoryLinks) or in
+    `sleep_until`; then the next one that can go on (an item in its queue, its deadline reached) runs, the
+    lowest-numbered first, or one drawn from `seed` (another interleaving, as reproducible). Time moves only when
+    none can go on: to the earliest deadline or `call_at` due (the callbacks due then run first, so a delayed copy
+    due at a deadline is there before the deadline is). Nothing sleeps, and the run is a function of its inputs
+    and `seed` only. Threads outside `run` may do real work the runner waits for (a writer thread), but must not
+    wait on the clock; a recv in a thread outside `run` while none runs jumps like a ManualClock."""
+
+    def __init__(self, start: float = 0.0, seed: int | None = None):
+        import random
+
+        self.t = start
+        self._heap: list = []
+        self._seq = itertools.count()
+        self._cv = threading.Condition(threading.RLock())  # RLock: a callback run under it may call call_at
+        self._rng = random.Random(seed) if seed is not None else None
+        self._threads: list[_SimThread] = []
+        self._running: _SimThread | None = None
+        self._local = threading.local()
+        self.stuck = False  # every thread waited without a deadline and nothing was due: the run cannot go on
+
+    def now(self) -> float:
+        return self.t
+
+    def call_at(self, due: float, fn: Callable, *args) -> None:
+        with self._cv:
+            heapq.heappush(self._heap, (due, next(self._seq), fn, args))
+
+    def run(self, fns: list[Callable[[], None]], timeout_s: float = 600.0) -> None:
+        """Run fns, each on a thread of its own, in turns as above; returns once all have returned. Exceptions
+        are fns' own to catch; timeout_s (real seconds) only bounds a hang."""
+        with self._cv:
+            if self._threads:
+                raise RuntimeError("VirtualClock.run is already running")
+            self._threads = [_SimThread(k) for k in range(len(fns))]
+        ths = [threading.Thread(target=self._body, args=(st, fn), name=f"sim-{st.k}", daemon=True)
+               for st, fn in zip(self._threads, fns, strict=True)]
+        for th in ths:
+            th.start()
+        with self._cv:
+            self._switch()
+        limit = time.monotonic() + timeout_s
+        for th in ths:
+            th.join(max(0.0, limit - time.monotonic()))
+        alive = [th.name for th in ths if th.is_alive()]
+        with self._cv:
+            self._threads, self._running = [], None
+        if alive:
+            raise TimeoutError(f"simulated threads {alive} still running after {timeout_s} s")
+
+    def _body(self, st: _SimThread, fn: Callable[[], None]) -> None:
+        self._local.me = st
+        with self._cv:
+            while self._running is not st:
+                self._cv.wait()
+        try:
+            fn()
+        finally:
+            with self._cv:
+                st.done = True
+                self._switch()
+
+    def _can_go_on(self, st: _SimThread) -> bool:
+        return not st.done and (st.deadline is None or self.t >= st.deadline or st.ready())
+
+    def _switch(self) -> None:
+        """Under the lock: hand the turn to the next thread that can go on, moving time until one can."""
+        while True:
+            ready = [st for st in self._threads if self._can_go_on(st)]
+            if ready:
+                self._running = ready[0] if self._rng is None else self._rng.choice(ready)
+                break
+            waiting = [st for st in self._threads if not st.done]
+            if not waiting:
+                self._running = None
+                break
+            nxt = min(min(st.deadline for st in waiting), self._heap[0][0] if self._heap else INF)
+            if nxt == INF:
+                self.stuck = True
+                self._running = None
+                break
+            self._advance_to(nxt)
+        self._cv.notify_all()
+
+    def _advance_to(self, t: float) -> None:
+        while self._heap and self._heap[0][0] <= t:
+            due, _, fn, args = heapq.heappop(self._heap)
+            self.t = max(self.t, due)
+            fn(*args)
+        self.t = max(self.t, t)
+
+    def wait(self, ready: Callable[[], bool], deadline: float) -> None:
+        """Give up the turn until ready() holds or the deadline has come (then the caller runs again)."""
+        with self._cv:
+            st = getattr(self._local, "me", None)
+            if st is None or st not in self._threads:
+                if self._running is not None:
+                    raise RuntimeError("a thread outside VirtualClock.run waited on it during a run")
+                due = self._heap[0][0] if self._heap else INF
+                self._advance_to(min(due, deadline))
+                return
+            st.ready, st.deadline = ready, deadline
+            self._switch()
+            while self._running is not st:
+                if self.stuck:
+                    raise RuntimeError("VirtualClock: every thread waits without a deadline and nothing is due")
+                self._cv.wait()
+            st.deadline = None
+
+    def sleep_until(self, t: float) -> None:
+        self.wait(_nothing, t)
+
+    def close(self, flush_timeout_s: float = 5.0) -> None:
+        """Wait (virtual time) until the callbacks due within flush_timeout_s have run; the later ones stay (the
+        clock is shared)."""
+        limit = self.t + flush_timeout_s
+        while True:
+            with self._cv:
+                due = max((d for d, *_ in self._heap if d <= limit), default=None)
+            if due is None:
+                return
+            self.sleep_until(due)
+
+
+def _nothing() -> bool:
+    return False
+
+
+@dataclass(eq=False)
+class _SimThread:
+    k: int
+    deadline: float | None = None  # None: running, or not started yet (both can go on)
+    ready: Callable[[], bool] = _nothing
+    done: bool = False
+
+
 # ----------------------------------------------------------------------------- the interface
 class Token(ABC):
     @abstractmethod
@@ -216,10 +355,17 @@ class _QueueRecv:
                 due = clock.next_due()
                 clock.advance_to(deadline if due is None else min(due, deadline))
                 continue
+            if isinstance(clock, VirtualClock):
+                clock.wait(functools.partial(_nonempty, q), deadline)
+                continue
             try:
                 return q.get(timeout=deadline - now)
             except queue.Empty:
                 return None
+
+
+def _nonempty(q: queue.SimpleQueue) -> bool:
+    return not q.empty()
 
 
 # ----------------------------------------------------------------------------- in memory
@@ -482,8 +628,8 @@ class ZenohLinks(Links):
         if not spec.subscribe:
             raise ValueError("a ZenohLinks endpoint subscribes to at least one key expression")
         self.spec, self.clock = spec, clock or MonotonicClock()
-        if isinstance(self.clock, ManualClock):
-            raise ValueError("ZenohLinks waits in real time: a ManualClock cannot drive it")
+        if isinstance(self.clock, (ManualClock, VirtualClock)):
+            raise ValueError("ZenohLinks waits in real time: a virtual clock cannot drive it")
         # deque: append and popleft are atomic (callback threads append, the receiver pops); maxlen drops the oldest
         self._side: collections.deque = collections.deque(maxlen=SIDE_CAPACITY)
         self.side_dropped = 0  # items the full queue dropped (counted without a lock: a close count is enough)

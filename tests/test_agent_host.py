@@ -22,7 +22,7 @@ from momarl.agent_node.agent_host import AgentHost, EnvClient, Rejoin, RoundSche
 from momarl.agent_node.checkpoint import Persister, load_checkpoint
 from momarl.agent_node.config import load_config
 from momarl.agent_node.faults import FaultModel
-from momarl.agent_node.links import Endpoint, LivelinessChange, ManualClock, MemoryNetwork, Message
+from momarl.agent_node.links import Endpoint, LivelinessChange, ManualClock, MemoryNetwork, Message, VirtualClock
 from momarl.agent_node.netconfig import Deadlines, RunFile, default_network
 from momarl.agent_node.receive import Peers, Receiver
 from momarl.agent_node.rundir import JsonlWriter, atomic_write, read_jsonl
@@ -48,11 +48,12 @@ def _run_file(cfg, deadlines=None) -> RunFile:
 
 
 def run_in_memory(cfg, run_dir, deadlines=None, log_for=lambda name: LOG, timeout: float = 120,
-                  prepare=lambda hosts: None) -> np.ndarray:
+                  prepare=lambda hosts: None, clock: VirtualClock | None = None) -> np.ndarray:
     """The env-server host and every agent host on one MemoryNetwork, a thread each; returns theta.
-    log_for(name): the logger of host "env" or "agent<i>"; prepare(hosts) runs before they start."""
+    log_for(name): the logger of host "env" or "agent<i>"; prepare(hosts) runs before they start; clock: run the
+    hosts in virtual time (VirtualClock.run: in turns, nothing sleeps) instead of the real clock."""
     rf = _run_file(cfg, deadlines)
-    net = MemoryNetwork()
+    net = MemoryNetwork(clock)
     graph = build_graph(cfg.env.graph, cfg.env.n_agents)
     rid = rf.net.run_id
     hosts = [EnvServerHost(rf, run_dir, log_for("env"), net.endpoint(P.env_endpoint(rid, cfg.env.n_agents)))]
@@ -69,12 +70,15 @@ def run_in_memory(cfg, run_dir, deadlines=None, log_for=lambda name: LOG, timeou
         finally:
             h.links.close()
 
-    threads = [threading.Thread(target=run, args=(h,), daemon=True) for h in hosts]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join(timeout=timeout)
-    assert not any(th.is_alive() for th in threads), "a host did not finish"
+    if clock is not None:
+        clock.run([lambda h=h: run(h) for h in hosts], timeout)
+    else:
+        threads = [threading.Thread(target=run, args=(h,), daemon=True) for h in hosts]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(timeout=timeout)
+        assert not any(th.is_alive() for th in threads), "a host did not finish"
     assert not errors, errors
     return np.stack([h.agent.theta for h in hosts[1:]])
 

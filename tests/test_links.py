@@ -1,5 +1,6 @@
 """The Links conformance suite (agent_node.links): every implementation passes the same tests, as PettingZoo ships
-its API test. Implementations: MemoryLinks (real clock), MemoryLinks on a ManualClock, FaultyLinks without faults
+its API test. Implementations: MemoryLinks (real clock), MemoryLinks on a ManualClock and on a VirtualClock (used
+from one thread, outside VirtualClock.run: it jumps like a ManualClock), FaultyLinks without faults
 around MemoryLinks, ZenohLinks (two sessions on loopback ports of this machine) and FaultyLinks around it."""
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from momarl.agent_node.links import (
     Message,
     MonotonicClock,
     Route,
+    VirtualClock,
     ZenohLinks,
     key_matches,
 )
@@ -28,8 +30,8 @@ B = Endpoint(subscribe=("t/a/*",), publish=("t/b/x",), liveliness="t/live/**")
 
 
 class MemoryPair:
-    def __init__(self, manual=False, faulty=False):
-        self.net = MemoryNetwork(ManualClock() if manual else None)
+    def __init__(self, clock=None, faulty=False):
+        self.net = MemoryNetwork(clock)
         self.faulty = faulty
 
     def open(self, spec):
@@ -57,7 +59,8 @@ class ZenohPair:
         pass
 
 
-IMPLS = {"memory": lambda: MemoryPair(), "memory-manual-clock": lambda: MemoryPair(manual=True),
+IMPLS = {"memory": lambda: MemoryPair(), "memory-manual-clock": lambda: MemoryPair(ManualClock()),
+         "memory-virtual-clock": lambda: MemoryPair(VirtualClock()),
          "faulty(memory)": lambda: MemoryPair(faulty=True), "zenoh": ZenohPair,
          "faulty(zenoh)": lambda: ZenohPair(faulty=True), "zenoh-lowlatency": lambda: ZenohPair(lowlatency=True)}
 
