@@ -21,8 +21,6 @@ from contextlib import contextmanager
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 RESULTS = ROOT / "benchmarks" / "results"
 DOC = ROOT / "docs" / "BENCHMARKS.md"
@@ -35,7 +33,10 @@ def results_dir(quick: bool) -> Path:
 
 
 def command_line() -> str:
-    """The command that ran this script, relative to the repository root."""
+    """The command that ran this script, relative to the repository root (`python -m benchmarks.<name>`)."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    if spec is not None and spec.name:
+        return " ".join(["python", "-m", spec.name, *sys.argv[1:]])
     script = Path(sys.argv[0]).resolve()
     try:
         script = script.relative_to(ROOT)

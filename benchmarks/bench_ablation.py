@@ -21,30 +21,27 @@ mean over objectives of J(theta_T) is below that of J(theta_0).
 Runs are cached one JSON file per (config, seed) under benchmarks/results/ablation_runs/, so the table can
 be built up over several invocations (`--configs`, `--seeds`) and rendered from the cache (`--render-only`).
 
-    nice -n 10 python benchmarks/bench_ablation.py --seeds 5                     # all configurations
-    nice -n 10 python benchmarks/bench_ablation.py --seeds 5 --configs default,paper
-    python benchmarks/bench_ablation.py --seeds 5 --render-only
-    python benchmarks/bench_ablation.py --quick                                   # smoke test
+    nice -n 10 python -m benchmarks.bench_ablation --seeds 5                     # all configurations
+    nice -n 10 python -m benchmarks.bench_ablation --seeds 5 --configs default,paper
+    python -m benchmarks.bench_ablation --seeds 5 --render-only
+    python -m benchmarks.bench_ablation --quick                                   # smoke test
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
-
-from momarl.agent_node.config import EnvConfig  # noqa: E402
-from momarl.coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
-from momarl.coordinator_free.policy import softmax_policy  # noqa: E402
-from momarl.env_server.rollout import monte_carlo_returns  # noqa: E402
-from momarl.launch.engine import DistributedEngine  # noqa: E402
+from benchmarks._common import RESULTS, command_line, machine_info, machine_line, md_table, mean_ci95, publish
+from momarl.agent_node.config import EnvConfig
+from momarl.coordinator_free.params import PRESETS, AlgorithmParams
+from momarl.coordinator_free.policy import softmax_policy
+from momarl.env_server.rollout import monte_carlo_returns
+from momarl.launch.engine import DistributedEngine
 
 try:
     from momarl.env_server.factory import build_env  # noqa: E402

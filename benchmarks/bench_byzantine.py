@@ -1,6 +1,6 @@
 """One agent that sends wrong consensus values: what it does to every agent's lambda and to J (issue 12, item 6).
 
-    python benchmarks/bench_byzantine.py [--agents 6] [--iterations 60] [--bad 0] [--eval-episodes 400]
+    python -m benchmarks.bench_byzantine [--agents 6] [--iterations 60] [--bad 0] [--eval-episodes 400]
 
 In-process distributed engine (launch.engine.DistributedEngine, the same state machines as `momarl launch`),
 default parameters otherwise (ring, Algorithm 2, ratio consensus). Agent `--bad` is honest in everything except
@@ -22,14 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from momarl.agent_node.config import load_config  # noqa: E402
-from momarl.coordinator_free.graph import hop_distances  # noqa: E402
-from momarl.coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM  # noqa: E402
-from momarl.env_server.factory import build_env  # noqa: E402
-from momarl.launch.engine import DistributedEngine  # noqa: E402
-from momarl.launch.run import final_evaluation  # noqa: E402
+from momarl.agent_node.config import load_config
+from momarl.coordinator_free.graph import hop_distances
+from momarl.coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM
+from momarl.env_server.factory import build_env
+from momarl.launch.engine import DistributedEngine
+from momarl.launch.run import final_evaluation
 
 CONSENSUS_KEYS = ("sy", "y", "G")  # ratio consensus running sums; Metropolis values (Algorithm 2, Gram)
 
@@ -97,7 +95,7 @@ def main(argv=None) -> int:
              f"({cfg.params.consensus}, {cfg.params.consensus_protocol} consensus, K_lambda = {cfg.params.k_lambda}, "
              f"L = {cfg.params.consensus_rounds}); agent {a.bad} misbehaves; J of the final policy from "
              f"{a.eval_episodes} Monte Carlo episodes (same seed in every row).\n",
-             f"Command: `python benchmarks/bench_byzantine.py --agents {a.agents} --iterations {a.iterations} "
+             f"Command: `python -m benchmarks.bench_byzantine --agents {a.agents} --iterations {a.iterations} "
              f"--bad {a.bad} --eval-episodes {a.eval_episodes}`\n",
              "| agent {bad} sends | final J (+/- s.e.) | max_i L1(lambda_i - honest lambda_i) | spread between agents "
              "(max_i L1 to the mean) | L1 by hop distance from the bad agent |".replace("{bad}", str(a.bad)),

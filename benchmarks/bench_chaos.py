@@ -7,8 +7,8 @@ theta_off|, max |lambda_on - lambda_off|, max |lambda-hat_on - lambda-hat_off|, 
 |.| over agents), the same theta distance for off against off_moved, and ||g_t|| of each run; and the mean growth
 factor of the theta distance per iteration while it is below 1e-3.
 
-    python benchmarks/bench_chaos.py [--seeds 1 2] [--T 300]    # about 1 min
-    python benchmarks/bench_chaos.py --quick                   # seed 1, T = 30
+    python -m benchmarks.bench_chaos [--seeds 1 2] [--T 300]    # about 1 min
+    python -m benchmarks.bench_chaos --quick                   # seed 1, T = 30
 """
 
 from __future__ import annotations
@@ -16,17 +16,14 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import command_line, machine_info, machine_line, md_table, publish  # noqa: E402
-
-from momarl.coordinator_free.graph import ring  # noqa: E402
-from momarl.coordinator_free.params import AlgorithmParams  # noqa: E402
-from momarl.env_server.path_network import PathNetworkEnv  # noqa: E402
-from momarl.launch.engine import DistributedEngine  # noqa: E402
+from benchmarks._common import command_line, machine_info, machine_line, md_table, publish
+from momarl.coordinator_free.graph import ring
+from momarl.coordinator_free.params import AlgorithmParams
+from momarl.env_server.path_network import PathNetworkEnv
+from momarl.launch.engine import DistributedEngine
 
 NAME = "bench_chaos"
 MOVED = (1 / 3 + 4e-16, 1 / 3 - 4e-16, 1 / 3)

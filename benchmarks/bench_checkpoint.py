@@ -2,7 +2,7 @@
 every agent's state + the env server core's RNG, msgpack, temp file + fsync + rename) against the iteration it
 follows, on the default config (N = 10, ring, kappa = 1) unless flags say otherwise.
 
-    nice -n 10 python benchmarks/bench_checkpoint.py [--iterations 40] [--agents 10]
+    nice -n 10 python -m benchmarks.bench_checkpoint [--iterations 40] [--agents 10]
 
 Prints one JSON line: median iteration and checkpoint times (ms), the checkpoint's size at the first and the last
 iteration (the warm-started critic grows), and the checkpoint time as a share of the iteration; and the same for

@@ -5,8 +5,8 @@ path (`protocol.decode(..., src)`, as an agent's receiver calls it) and by the g
 checks: the same call without the sender), `encode_nb_many` for the agent's two neighbours, and `act` / `obs`
 decode and encode. Median of `--repeats` timeit runs of `--number` calls each.
 
-    python benchmarks/bench_codec.py
-    python benchmarks/bench_codec.py --quick     # smoke test, fewer calls
+    python -m benchmarks.bench_codec
+    python -m benchmarks.bench_codec --quick     # smoke test, fewer calls
 """
 
 from __future__ import annotations
@@ -16,17 +16,13 @@ import statistics
 import sys
 import time
 import timeit
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, command_line, machine_info, machine_line, md_table, publish  # noqa: E402
-
-sys.path.insert(0, str(ROOT))
-from momarl.agent_node import protocol as P  # noqa: E402
-from momarl.agent_node.config import RunConfig, build_graph_from_config  # noqa: E402
-from momarl.env_server.factory import build_env, env_spec_of  # noqa: E402
+from benchmarks._common import command_line, machine_info, machine_line, md_table, publish
+from momarl.agent_node import protocol as P
+from momarl.agent_node.config import RunConfig, build_graph_from_config
+from momarl.env_server.factory import build_env, env_spec_of
 
 NAME = "bench_codec"
 

@@ -20,29 +20,26 @@ joint MDP gives the exact quantities at theta_t:
 A run "ends below its start" if J^m(theta_T) < J^m(theta_0) for some m. Runs are cached one JSON per
 (set, seed) under benchmarks/results/collapse_runs/; `--render-only` rebuilds table and figure from the cache.
 
-    nice -n 10 python benchmarks/bench_collapse.py --sets default --seeds 0-99
-    python benchmarks/bench_collapse.py --sets default,baseline --seeds 0-99 --render-only --figure docs/collapse.png
+    nice -n 10 python -m benchmarks.bench_collapse --sets default --seeds 0-99
+    python -m benchmarks.bench_collapse --sets default,baseline --seeds 0-99 --render-only --figure docs/collapse.png
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, command_line, machine_info, machine_line, md_table, mean_ci95  # noqa: E402
-from bench_small_n import exact_ascent, gap_closed  # noqa: E402
-
-from momarl.agent_node.config import EnvConfig  # noqa: E402
-from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity  # noqa: E402
-from momarl.coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
-from momarl.env_server.factory import build_env  # noqa: E402
-from momarl.launch.engine import DistributedEngine  # noqa: E402
+from benchmarks._common import RESULTS, command_line, machine_info, machine_line, md_table, mean_ci95
+from benchmarks.bench_small_n import exact_ascent, gap_closed
+from momarl.agent_node.config import EnvConfig
+from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
+from momarl.coordinator_free.params import PRESETS, AlgorithmParams
+from momarl.env_server.factory import build_env
+from momarl.launch.engine import DistributedEngine
 
 N_AGENTS = 3
 CACHE = RESULTS / "collapse_runs"

@@ -14,32 +14,28 @@
    agents, the distance to the centralized values (Frank-Wolfe / exact min-norm on the full Gram matrix
    sum_i G_i), the relative sub-optimality in problem (15), and messages / bytes of the consensus alone.
 
-    python benchmarks/bench_consensus.py            # T = 300, L in 0..160
-    python benchmarks/bench_consensus.py --quick    # T = 20, fewer L (smoke test)
+    python -m benchmarks.bench_consensus            # T = 300, L in 0..160
+    python -m benchmarks.bench_consensus --quick    # T = 20, fewer L (smoke test)
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import command_line, machine_info, machine_line, md_table, publish  # noqa: E402
-
-from momarl.agent_node.config import EnvConfig  # noqa: E402
-from momarl.agent_node.transport import InMemoryTransport  # noqa: E402
-from momarl.coordinator_free.agent import DistributedAgent, NeighbourRequest  # noqa: E402
-from momarl.coordinator_free.minnorm import frank_wolfe_weights, min_norm_weights  # noqa: E402
-from momarl.coordinator_free.params import AlgorithmParams  # noqa: E402
+from benchmarks._common import command_line, machine_info, machine_line, md_table, publish
+from momarl.agent_node.config import EnvConfig
+from momarl.agent_node.transport import InMemoryTransport
+from momarl.coordinator_free.agent import DistributedAgent, NeighbourRequest
+from momarl.coordinator_free.minnorm import frank_wolfe_weights, min_norm_weights
+from momarl.coordinator_free.params import AlgorithmParams
 from momarl.env_server.factory import (
     build_env,  # noqa: E402
     env_spec_of,  # noqa: E402
 )
-from momarl.launch.engine import DistributedEngine, run_lockstep  # noqa: E402
+from momarl.launch.engine import DistributedEngine, run_lockstep
 
 NAME = "bench_consensus"
 L_VALUES = (0, 1, 2, 5, 10, 20, 40, 80, 160)

@@ -8,7 +8,7 @@ For each N (ring, default env and parameters) in its own subprocess (so that pea
   * peak resident memory of the subprocess.
 From these: an exact reference of `--ref-steps` evaluations against a distributed training of T = 300.
 
-    python benchmarks/bench_exact_cost.py [--sizes 3 4 5] [--iterations 5] [--ref-steps 300] [--quick]
+    python -m benchmarks.bench_exact_cost [--sizes 3 4 5] [--iterations 5] [--ref-steps 300] [--quick]
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import subprocess
 import sys
 import time
 
-from _common import command_line, machine_info, machine_line, md_table, publish  # noqa: E402
+from benchmarks._common import command_line, machine_info, machine_line, md_table, publish
 
 NAME = "exact_cost"
 

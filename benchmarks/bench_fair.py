@@ -5,22 +5,18 @@ For every (algorithm, trust region) pair: eta_theta over the grid on the selecti
 objectives of final J) rerun on the report seeds. Runs go to benchmarks/results/paper/runs/fair/ (git-ignored) and
 are reused with --reuse. Results: benchmarks/results/bench_fair.{json,md} (no docs/ block is written).
 
-    nice -n 10 python benchmarks/bench_fair.py --algorithms centralized --eta-grid 0.5,1,2,5 --reuse
-    nice -n 10 python benchmarks/bench_fair.py --algorithms distributed,centralized --eta-grid 5,20 --reuse
+    nice -n 10 python -m benchmarks.bench_fair --algorithms centralized --eta-grid 0.5,1,2,5 --reuse
+    nice -n 10 python -m benchmarks.bench_fair --algorithms distributed,centralized --eta-grid 5,20 --reuse
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, command_line, fmt_ci, machine_info, machine_line, md_table, write_results  # noqa: E402
-from bench_paper import grid_cell, parse_floats, parse_ints, run_one  # noqa: E402
-
-from momarl.coordinator_free.params import AlgorithmParams  # noqa: E402
+from benchmarks._common import RESULTS, command_line, fmt_ci, machine_info, machine_line, md_table, write_results
+from benchmarks.bench_paper import grid_cell, parse_floats, parse_ints, run_one
+from momarl.coordinator_free.params import AlgorithmParams
 
 NAME = "bench_fair"
 

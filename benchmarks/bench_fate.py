@@ -1,6 +1,6 @@
 """Per-message cost of a fate: FaultyLinks.send (null inner links, manual clock) or the in-memory exchange.
 
-    python benchmarks/bench_fate.py links|mem N [--print]
+    python -m benchmarks.bench_fate links|mem N [--print]
 
 N sends (links) or N two-message rounds (mem) under drop, delay, jitter and duplication; --print prints the
 process CPU time per send / round. Compare two trees side by side with farm-bench --vs."""

@@ -8,9 +8,9 @@ values_missing, all iterations), the missing messages by reason (summary.json ne
 theta (and theta at t-hat) equals train's bit for bit, max |theta - theta_train|, and s/iteration (metrics.jsonl
 wall_time, median of iterations 2..T).
 
-    python benchmarks/bench_faultfree.py                  # N = 10 (T = 5) and N = 30 (T = 3), default params
-    python benchmarks/bench_faultfree.py --quick          # smoke test: N = 4, small params
-    python benchmarks/bench_faultfree.py --n 10 --T 8
+    python -m benchmarks.bench_faultfree                  # N = 10 (T = 5) and N = 30 (T = 3), default params
+    python -m benchmarks.bench_faultfree --quick          # smoke test: N = 4, small params
+    python -m benchmarks.bench_faultfree --n 10 --T 8
 
 The results go to benchmarks/results/bench_faultfree.{json,md} (docs/BENCHMARKS.md is not touched).
 """
@@ -26,11 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, command_line, machine_info, machine_line, md_table, write_results  # noqa: E402
-
-sys.path.insert(0, str(ROOT / "tests"))
-from zenoh_tools import LaunchedRun  # noqa: E402
+from benchmarks._common import ROOT, command_line, machine_info, machine_line, md_table, write_results
+from benchmarks.processes import LaunchedRun
 
 NAME = "bench_faultfree"
 QUICK_PARAMS = ["--k-lambda", "2", "--consensus-rounds", "4"]

@@ -14,8 +14,8 @@ N = 3 ring (exact evaluation on the joint MDP, 1188 reachable joint states):
     IGD(distributed -> reference front), expected utility over the simplex lattice (10 divisions, 66 weights).
 N = 10 default setting (optional, --n10): K runs with the defaults and init-spread, Monte Carlo evaluation.
 
-    python benchmarks/bench_front.py [--runs 8] [--n10-runs 10] [--workers 2]
-    python benchmarks/bench_front.py --quick      # smoke test: tiny settings, results/quick/
+    python -m benchmarks.bench_front [--runs 8] [--n10-runs 10] [--workers 2]
+    python -m benchmarks.bench_front --quick      # smoke test: tiny settings, results/quick/
 """
 
 from __future__ import annotations
@@ -30,15 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, command_line, machine_info, machine_line, md_table, publish  # noqa: E402
-
-from momarl.agent_node.config import load_config  # noqa: E402
-from momarl.coordinator_free.exact import JointMDP, evaluate  # noqa: E402
-from momarl.coordinator_free.minnorm import min_norm_weights  # noqa: E402
-from momarl.env_server.factory import build_env  # noqa: E402
-from momarl.launch.front import FrontConfig, run_front  # noqa: E402
-from momarl.launch.pareto import (  # noqa: E402
+from benchmarks._common import RESULTS, command_line, machine_info, machine_line, md_table, publish
+from momarl.agent_node.config import load_config
+from momarl.coordinator_free.exact import JointMDP, evaluate
+from momarl.coordinator_free.minnorm import min_norm_weights
+from momarl.env_server.factory import build_env
+from momarl.launch.front import FrontConfig, run_front
+from momarl.launch.pareto import (
     expected_utility,
     hypervolume,
     igd,

@@ -14,11 +14,11 @@
 
 Prints markdown; writes nothing unless told (--json FILE, --figure FILE). Never touches docs/ by itself.
 
-    python benchmarks/bench_kappa.py truncation [--sizes 4 5] [--graphs line ring] [--random-policies 2]
-    python benchmarks/bench_kappa.py learning [--agents 10] [--kappas 0 1 2 3] [--seeds 0 1 2] [--iterations 150]
+    python -m benchmarks.bench_kappa truncation [--sizes 4 5] [--graphs line ring] [--random-policies 2]
+    python -m benchmarks.bench_kappa learning [--agents 10] [--kappas 0 1 2 3] [--seeds 0 1 2] [--iterations 150]
         [--critic-episodes C]
-    python benchmarks/bench_kappa.py all ... --json out.json --figure docs/kappa_truncation.png
-    python benchmarks/bench_kappa.py report --from out.json [more.json ...] [--figure FILE]
+    python -m benchmarks.bench_kappa all ... --json out.json --figure docs/kappa_truncation.png
+    python -m benchmarks.bench_kappa report --from out.json [more.json ...] [--figure FILE]
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ import sys
 import time
 
 import numpy as np
-from _common import command_line, fmt_ci, machine_info, machine_line, md_table, mean_ci95  # noqa: E402
+
+from benchmarks._common import command_line, fmt_ci, machine_info, machine_line, md_table, mean_ci95
 
 # ------------------------------------------------------------------------------------------- (a) truncation
 

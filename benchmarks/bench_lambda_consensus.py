@@ -9,9 +9,9 @@ final J^m (Monte Carlo, 1000 episodes of theta_T), lambda_{i,T} disagreement max
 end, the lambda-hat disagreement over the iterations, and, fault-free, how far theta_T of the two settings is
 apart (rounding only: the lambdas agree, and their consensus estimate equals them up to rounding).
 
-    python benchmarks/bench_lambda_consensus.py [--seeds 3] [--workers 2]    # about 20 min on 2 shared cores
-    python benchmarks/bench_lambda_consensus.py --quick                      # T = 20, 1 seed
-    python benchmarks/bench_lambda_consensus.py --render-only benchmarks/results/bench_lambda_consensus.json
+    python -m benchmarks.bench_lambda_consensus [--seeds 3] [--workers 2]    # about 20 min on 2 shared cores
+    python -m benchmarks.bench_lambda_consensus --quick                      # T = 20, 1 seed
+    python -m benchmarks.bench_lambda_consensus --render-only benchmarks/results/bench_lambda_consensus.json
 """
 
 from __future__ import annotations
@@ -24,9 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
-from bench_faults import inprocess_job  # noqa: E402
+from benchmarks._common import command_line, machine_info, machine_line, md_table, mean_ci95, publish
+from benchmarks.bench_faults import inprocess_job
 
 NAME = "bench_lambda_consensus"
 DROPS = (0.0, 0.3, 0.5)

@@ -11,7 +11,7 @@ The first size is also run from a byte-compiled copy of the project's packages, 
 compiles at install, e.g. the Docker image): an editable checkout under PYTHONDONTWRITEBYTECODE=1 compiles the
 project's sources in every process at every start.
 
-    python benchmarks/bench_memory.py [--sizes 10 30 60]
+    python -m benchmarks.bench_memory [--sizes 10 30 60]
 """
 
 from __future__ import annotations
@@ -29,11 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, command_line, machine_info, machine_line, md_table, publish  # noqa: E402
-
-sys.path.insert(0, str(ROOT / "tests"))
-from zenoh_tools import LaunchedRun  # noqa: E402
+from benchmarks._common import ROOT, command_line, machine_info, machine_line, md_table, publish
+from benchmarks.processes import LaunchedRun
 
 NAME = "bench_memory"
 

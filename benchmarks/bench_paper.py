@@ -10,16 +10,16 @@ benchmarks/results/paper/runs/ (git-ignored), then from the run directories:
     distributed runs also the uniformly drawn iterate theta_T-hat of Algorithm 3 line 17;
   * wall time per iteration (IterationRecord.wall_time), samples per iteration (checked equal).
 
-    python benchmarks/bench_paper.py            # 10 seeds, T = 300, 2000 evaluation episodes
-    python benchmarks/bench_paper.py --quick    # 2 seeds, T = 15, 200 episodes (smoke test)
+    python -m benchmarks.bench_paper            # 10 seeds, T = 300, 2000 evaluation episodes
+    python -m benchmarks.bench_paper --quick    # 2 seeds, T = 15, 200 episodes (smoke test)
 
 eta_theta grid mode (issue 11, item 4; its own block bench_paper_eta and result files): both algorithms over
 the same eta_theta grid on selection seeds, each one's best (mean over objectives of final J) reported on
 other seeds beside the same-eta rows, with the J^m and ||g_t|| curves of both at their best; the grid runs as
 the cells of a study (launch.study, the runner of `momarl study`; 2 cells at a time, runs/eta_grid/<phase>/):
 
-    python benchmarks/bench_paper.py --eta-grid 0.5,2,5,20,50 --select-seeds 100,101,102 --report-seeds 0,1,2,3,4
-    python benchmarks/bench_paper.py --eta-grid 2,20 --quick --iterations 5 --select-seeds 100 --report-seeds 0
+    python -m benchmarks.bench_paper --eta-grid 0.5,2,5,20,50 --select-seeds 100,101,102 --report-seeds 0,1,2,3,4
+    python -m benchmarks.bench_paper --eta-grid 2,20 --quick --iterations 5 --select-seeds 100 --report-seeds 0
 """
 
 from __future__ import annotations
@@ -27,14 +27,12 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (  # noqa: E402
+from benchmarks._common import (
     RESULTS,
     ROOT,
     command_line,
@@ -48,12 +46,11 @@ from _common import (  # noqa: E402
     t_quantile_975,
     welch_ci95,
 )
-
-from momarl.agent_node.config import RunConfig  # noqa: E402
-from momarl.coordinator_free.params import AlgorithmParams  # noqa: E402
-from momarl.env_server.factory import build_env  # noqa: E402
-from momarl.env_server.rollout import monte_carlo_returns  # noqa: E402
-from momarl.launch.run import train  # noqa: E402
+from momarl.agent_node.config import RunConfig
+from momarl.coordinator_free.params import AlgorithmParams
+from momarl.env_server.factory import build_env
+from momarl.env_server.rollout import monte_carlo_returns
+from momarl.launch.run import train
 
 NAME = "bench_paper"
 ALGORITHMS = ("distributed", "centralized")

@@ -16,10 +16,10 @@ faults on every agent-agent link. Measured side by side in one run:
    runs of the same seeds (`momarl train`, which a fault-free lockstep launch equals bit for bit): final J^m
    (Monte Carlo of theta_T), its change per objective, and lambda_{i,T} disagreement.
 
-    python benchmarks/bench_rounds.py                 # part 1 (about 10 min on 2 cores)
-    python benchmarks/bench_rounds.py --full 3        # and part 2 (about 35 min more)
-    python benchmarks/bench_rounds.py --quick         # smoke test: N = 4, short setting
-    python benchmarks/bench_rounds.py --before REF    # part 1, side by side with the code of commit REF
+    python -m benchmarks.bench_rounds                 # part 1 (about 10 min on 2 cores)
+    python -m benchmarks.bench_rounds --full 3        # and part 2 (about 35 min more)
+    python -m benchmarks.bench_rounds --quick         # smoke test: N = 4, short setting
+    python -m benchmarks.bench_rounds --before REF    # part 1, side by side with the code of commit REF
 
 --part1-from / --part2-from JSON take that part from an earlier results file (its command and machine are shown).
 --full N --full-first-seed K --part2-add JSON: part 2 for seeds K .. K + N - 1, shown together with the (other) seeds
@@ -40,8 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (  # noqa: E402
+from benchmarks._common import (
     ROOT,
     command_line,
     machine_info,
@@ -51,9 +50,7 @@ from _common import (  # noqa: E402
     publish,
     worktree_of,
 )
-
-sys.path.insert(0, str(ROOT / "tests"))
-from zenoh_tools import LaunchedRun  # noqa: E402
+from benchmarks.processes import LaunchedRun
 
 NAME = "bench_rounds"
 SHIFT_AT = 4  # the mid-run delay applies from this iteration (set once the agents are ready; --quick: QUICK_SHIFT_AT)

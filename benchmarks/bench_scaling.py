@@ -11,8 +11,8 @@ MIN_ITERS iterations and MIN_SECONDS seconds are measured. Reported per configur
 
 Target (issue 2): per-agent time at N = 1000 within 1.5x of N = 10.
 
-    python benchmarks/bench_scaling.py            # N = 10, 100, 1000; kappa = 1, 2; centralized
-    python benchmarks/bench_scaling.py --quick    # N = 10, 100 only, few iterations (smoke test)
+    python -m benchmarks.bench_scaling            # N = 10, 100, 1000; kappa = 1, 2; centralized
+    python -m benchmarks.bench_scaling --quick    # N = 10, 100 only, few iterations (smoke test)
 """
 
 from __future__ import annotations
@@ -26,8 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, command_line, machine_info, machine_line, md_table, publish  # noqa: E402
+from benchmarks._common import ROOT, command_line, machine_info, machine_line, md_table, publish
 
 NAME = "bench_scaling"
 TARGET_RATIO = 1.5

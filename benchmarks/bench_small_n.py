@@ -20,32 +20,29 @@ Hyper-parameter sets of the distributed algorithm (PARAM_SETS below, `--param-se
 trust region), the defaults without it, the paper preset, and a set chosen for N = 3 before the trust region.
 A diagnosis (`diagnose`) measures the first iterations of the plain update (18) against the exact gradient.
 
-    python benchmarks/bench_small_n.py --seeds 20  # default and no_trust_region, 20 seeds, + diagnosis
-    python benchmarks/bench_small_n.py --quick    # 1 seed, few iterations (smoke test)
+    python -m benchmarks.bench_small_n --seeds 20  # default and no_trust_region, 20 seeds, + diagnosis
+    python -m benchmarks.bench_small_n --quick    # 1 seed, few iterations (smoke test)
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, ROOT, command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
-
-from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity  # noqa: E402
-from momarl.coordinator_free.minnorm import min_norm_weights  # noqa: E402
-from momarl.coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
+from benchmarks._common import RESULTS, ROOT, command_line, machine_info, machine_line, md_table, mean_ci95, publish
+from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
+from momarl.coordinator_free.minnorm import min_norm_weights
+from momarl.coordinator_free.params import PRESETS, AlgorithmParams
 
 try:  # the config moved from launch/config.py to agent_node/config.py, the env factory to env_server/factory.py
     from momarl.agent_node.config import EnvConfig  # noqa: E402
     from momarl.env_server.factory import build_env  # noqa: E402
 except ImportError:  # before the move
     from momarl.launch.config import EnvConfig, build_env  # noqa: E402
-from momarl.launch.engine import DistributedEngine  # noqa: E402
+from momarl.launch.engine import DistributedEngine
 
 NAME = "bench_small_n"
 N_AGENTS = 3

@@ -11,8 +11,8 @@ whose duration is T_default x the measured s/iteration of the cells + their fina
 
 Writes nothing outside its temporary folders (no docs/ block); prints a markdown block.
 
-    python benchmarks/bench_study.py                  # K = 4 cells of T = 10, 2 rounds
-    python benchmarks/bench_study.py --cells 2 --iterations 3 --rounds 1   # smoke test
+    python -m benchmarks.bench_study                  # K = 4 cells of T = 10, 2 rounds
+    python -m benchmarks.bench_study --cells 2 --iterations 3 --rounds 1   # smoke test
 """
 
 from __future__ import annotations
@@ -24,8 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import command_line, machine_info, machine_line, md_table  # noqa: E402
+from benchmarks._common import command_line, machine_info, machine_line, md_table
 
 DEFAULT_T = 300
 

@@ -1,6 +1,6 @@
 """Benchmarks of the multi-process Zenoh runtime (`momarl launch`) on this machine; prints a markdown section.
 
-    /work/venv/bin/python benchmarks/bench_zenoh.py [--iterations 3] [--sizes 4 10 20] [--output FILE]
+    /work/venv/bin/python -m benchmarks.bench_zenoh [--iterations 3] [--sizes 4 10 20] [--output FILE]
 
 Measures
   1. messages and bytes per agent per iteration for N = 4, 10, 20 processes (ring, default parameters),
@@ -13,7 +13,7 @@ Measures
   6. `--per-message [--before REF]` (issue 10, item 3): the fault-free per-message cost, side by side in one run:
      launched N = 10 s/iteration with both round schedules (and, with --before, the same from a git worktree of REF,
      the code before a change, each case run by both back to back in alternating order), the bare-transport floor
-     (tests/zenoh_tools.py floor: a ring round of 10 processes and an env step of 11) measured between them,
+     (benchmarks/zenoh_floor.py floor: a ring round of 10 processes and an env step of 11) measured between them,
      in-process `momarl train`, the env step as an agent sees it, CPU per agent process, and what the 1.5x-floor
      and 3x-train targets leave per round for the runtime's own work (from those medians); writes
      benchmarks/results/bench_zenoh_permsg.{json,md} and its block of docs/BENCHMARKS.md.
@@ -36,16 +36,12 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the floor and ping-pong tools
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # _common
-
-from zenoh_tools import TOOL, run_floor, run_tool  # noqa: E402
-
-from momarl.agent_node.config import load_config  # noqa: E402
-from momarl.agent_node.netconfig import free_ports  # noqa: E402
-from momarl.launch.launch import LaunchOptions, launch  # noqa: E402
-from momarl.launch.run import train  # noqa: E402
+from benchmarks.processes import run_tool
+from benchmarks.zenoh_floor import TOOL, run_floor
+from momarl.agent_node.config import load_config
+from momarl.agent_node.netconfig import free_ports
+from momarl.launch.launch import LaunchOptions, launch
+from momarl.launch.run import train
 
 
 def _lines(path: Path) -> list[dict]:
@@ -125,7 +121,7 @@ def pingpong(count: int = 2000, size: int = 128) -> dict:
                              "--connect", la], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     try:
-        return run_tool(["pingpong", "--role", "ping", "--listen", la, "--connect", lb, "--count", str(count),
+        return run_tool(TOOL, ["pingpong", "--role", "ping", "--listen", la, "--connect", lb, "--count", str(count),
                          "--size", str(size)], timeout=120)
     finally:
         try:
@@ -172,7 +168,7 @@ def per_message(tmp: Path, iterations: int, repeats: int, before: str | None, dr
     """Launched vs floor vs train, N = 10 default setting, fault-free; with `before`, also the code of that commit
     (a temporary git worktree), each case run by the two trees back to back, in alternating order; with `drop`, also
     an adaptive run with that drop rate on every agent-agent link (bench_rounds' row, side by side)."""
-    from _common import ROOT, worktree_of
+    from benchmarks._common import ROOT, worktree_of
 
     trees = {"after": ROOT}
     runs: list[dict] = []
@@ -211,7 +207,7 @@ def per_message(tmp: Path, iterations: int, repeats: int, before: str | None, dr
 
 
 def render_per_message(data: dict) -> str:
-    from _common import machine_line, md_table
+    from benchmarks._common import machine_line, md_table
 
     med = statistics.median
     fl = data["floors"]
@@ -232,7 +228,7 @@ def render_per_message(data: dict) -> str:
            "columns are the medians of each run against the floor of its own repeat (the load changes between "
            "repeats). CPU columns: process CPU time, every thread (Zenoh's too), and its main thread's; an agent's "
            "for its whole iteration (rounds, env steps, learning), the floor's for the same "
-           f"{rounds:.0f} rounds in a ring process (tests/zenoh_tools.py floor) and per step in the env floor's "
+           f"{rounds:.0f} rounds in a ring process (benchmarks/zenoh_floor.py floor) and per step in the env floor's "
            "server.", ""]
     rows = []
     cases = [("adaptive", 0.0), ("lockstep", 0.0)] + ([("adaptive", data["drop"])] if data.get("drop") else [])
@@ -280,7 +276,7 @@ def _budget(data: dict, rounds: float, it_floor: float, train_s: float, code: st
     Python) and the algorithm's own compute (in-process train per agent, an upper bound: it also steps the
     environment and moves the messages). The rest, per round, is what receiving, checking, encoding and sending a
     round's messages and its bookkeeping may cost, against what they cost now."""
-    from _common import md_table
+    from benchmarks._common import md_table
 
     med = statistics.median
     n, cores = 10, data["machine"]["nproc"]
@@ -332,7 +328,7 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_zenoh_"))
     lines: list[str] = []
     if args.per_message:
-        from _common import command_line, machine_info, publish
+        from benchmarks._common import command_line, machine_info, publish
 
         start = time.perf_counter()
         data = {"command": command_line(), "machine": machine_info(),
@@ -343,7 +339,7 @@ def main(argv=None) -> int:
     if args.security_only:
         lines.append(f"Measured {time.strftime('%Y-%m-%d %H:%M')} on {platform.machine()} with {os.cpu_count()} "
                      f"cores, Python {platform.python_version()}, loopback, default parameters.\n")
-        lines.append(f"Command: `python benchmarks/bench_zenoh.py --security-only --iterations {T} --security-n "
+        lines.append(f"Command: `python -m benchmarks.bench_zenoh --security-only --iterations {T} --security-n "
                      f"{args.security_n} --security-repeats {args.security_repeats}`\n")
         lines += security_section(tmp, args.security_n, T, args.security_repeats)
         text = "\n".join(lines)
@@ -398,7 +394,7 @@ def main(argv=None) -> int:
                  f"(load average at the end {load[0]:.1f}, other work shares the cores), Python "
                  f"{platform.python_version()}, loopback TCP, default parameters (ring, kappa = 1, Algorithm 2 with "
                  f"K_lambda = 10, L = 40, ratio consensus, E = 20 episodes of H = 20 steps), {T} iterations per run.\n")
-    lines.append("Command: `/work/venv/bin/python benchmarks/bench_zenoh.py" + (
+    lines.append("Command: `/work/venv/bin/python -m benchmarks.bench_zenoh" + (
         f" --iterations {T}" if T != 3 else "") + "`\n")
     lines.append("### Messages and bytes per agent per iteration\n")
     lines.append("| N processes | agent-to-agent msgs / agent | bytes / agent | env msgs / agent (sent) | "

@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import SMALL
-from zenoh_tools import LaunchedRun
+from conftest import SMALL, LaunchedRun
 
 from momarl.agent_node.config import load_config
 from momarl.agent_node.faults import FaultConfig, FaultModel, changed_faults

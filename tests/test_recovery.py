@@ -13,8 +13,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import SMALL
-from zenoh_tools import LaunchedRun, pid_alive, wait_for
+from conftest import SMALL, LaunchedRun, pid_alive, wait_for
 
 from momarl.agent_node import wire
 from momarl.agent_node.config import load_config

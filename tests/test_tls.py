@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from zenoh_tools import LaunchedRun, run_tool
+from conftest import LaunchedRun, run_tool
 
 from momarl.agent_node.config import load_config
 from momarl.agent_node.netconfig import (

@@ -6,8 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import SMALL
-from zenoh_tools import LaunchedRun, pid_alive
+from conftest import SMALL, LaunchedRun, pid_alive
 
 from momarl.agent_node.config import load_config
 from momarl.launch.run import train

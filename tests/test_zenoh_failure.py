@@ -8,7 +8,7 @@ import signal
 import time
 
 import pytest
-from zenoh_tools import LaunchedRun, pid_alive, wait_for
+from conftest import LaunchedRun, pid_alive, wait_for
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(120)]
 

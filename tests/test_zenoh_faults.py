@@ -1,6 +1,6 @@
 """Faults in the multi-process runtime: injected on real Zenoh links, changed live, crash and restart.
 
-Every launched run is a `momarl launch` child process group (tests/zenoh_tools.LaunchedRun, ended by process
+Every launched run is a `momarl launch` child process group (conftest.LaunchedRun, ended by process
 group on exit); loopback only; waits poll files with deadlines, no fixed sleeps for readiness.
 """
 
@@ -16,8 +16,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import SMALL
-from zenoh_tools import LaunchedRun, pid_alive, wait_for
+from conftest import SMALL, LaunchedRun, pid_alive, wait_for
 
 from momarl.agent_node.checkpoint import Persister, encode_checkpoint, load_checkpoint
 from momarl.agent_node.config import load_config

@@ -12,7 +12,8 @@ import json
 
 import numpy as np
 import pytest
-from zenoh_tools import LaunchedRun, build_fuzz, run_tool
+from conftest import LaunchedRun, run_tool
+from zenoh_tools import build_fuzz
 
 from momarl.agent_node import protocol as P
 from momarl.agent_node.config import build_graph_from_config, load_config

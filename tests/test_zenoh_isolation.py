@@ -16,7 +16,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
-from zenoh_tools import LaunchedRun, run_tool
+from conftest import LaunchedRun, run_tool
 
 from momarl.agent_node.config import load_config
 from momarl.agent_node.netconfig import read_run_config

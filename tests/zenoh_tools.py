@@ -1,19 +1,15 @@
-"""Test and benchmark tools for the multi-process runtime: a launched run, an intruder, a fuzzer, ping-pong.
+"""The adversaries of the multi-process runtime's tests: an intruder and a fuzzer.
 
-`python tests/zenoh_tools.py intruder|fuzz|pingpong|floor|sizes ...` runs one of them as its own OS process (its
-own Zenoh session; a test process itself never opens one) and prints one JSON line with what it saw.
-`LaunchedRun` starts `momarl launch` as a child process group and always ends it (and every process
-it started, by pid) on exit.
+`python tests/zenoh_tools.py intruder|fuzz ...` runs one of them as its own OS process (its own Zenoh session; a
+test process itself never opens one) and prints one JSON line with what it saw (conftest.run_tool). The file
+imports only the project: it also runs alone inside a container of the image (tests/test_compose.py).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import random
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -23,135 +19,11 @@ import numpy as np
 from momarl.agent_node import protocol as P
 from momarl.agent_node import wire
 from momarl.agent_node.config import build_graph_from_config
-from momarl.agent_node.netconfig import _base, free_ports, open_session, read_run_config
+from momarl.agent_node.netconfig import _base, open_session, read_run_config
 from momarl.agent_node.rundir import RUN_CONFIG_FILE
-from momarl.agent_node.runtime import configure_zenoh_runtime
 from momarl.coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM, MessageSchedule
 
 TOOL = Path(__file__).resolve()  # run as a script in its own process: `python TOOL ...`
-
-
-# ----------------------------------------------------------------------------- process helpers
-def pid_alive(pid: int) -> bool:
-    """True if pid exists and is not a zombie."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            state = f.read().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-    return state not in ("Z", "X")
-
-
-def wait_for(pred, timeout: float, what: str, poll: float = 0.02, check=None):
-    """Poll pred() until true (returns its value); raise TimeoutError after `timeout` s.
-    check(): called every poll, may raise (e.g. when a process died)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        if check is not None:
-            check()
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(poll)
-
-
-class LaunchedRun:
-    """`momarl launch ARGS` in its own process group; ended (with every pid it started) on exit."""
-
-    def __init__(self, args: list[str], run_dir: Path, log_path: Path | None = None, cwd: Path | None = None,
-                 launcher_default: bool = False):
-        """cwd: where to run it (a git worktree's root: its packages are then the ones imported); launcher_default:
-        the launcher's own round schedule (else lockstep unless args name one)."""
-        # Tests compare launched runs with `momarl train` bit for bit, which the lockstep round schedule
-        # guarantees also under faults; a test of the adaptive schedule says so with --round-schedule adaptive.
-        self.args = (list(args) if "--round-schedule" in args or "--resume" in args or launcher_default
-                     else [*args, "--round-schedule", "lockstep"])
-        self.run_dir = Path(run_dir)
-        self.log_path = Path(log_path) if log_path else self.run_dir.parent / (self.run_dir.name + ".launcher.log")
-        self.proc: subprocess.Popen | None = None
-        self._log = None
-        self.cwd = cwd
-
-    def __enter__(self) -> LaunchedRun:
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "momarl.launch.cli", "launch", *self.args],
-                                     stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True, cwd=self.cwd)
-        return self
-
-    def _check_running(self) -> None:
-        if self.proc.poll() is not None:
-            raise RuntimeError(f"momarl launch exited with {self.proc.returncode}:\n{self.output()}")
-
-    def wait_ready(self, timeout: float = 60.0) -> dict:
-        path = self.run_dir / "ready.json"
-        wait_for(path.exists, timeout, "ready.json", check=self._check_running)
-        return json.loads(path.read_text())
-
-    def wait_iterations(self, k: int, timeout: float = 60.0) -> None:
-        path = self.run_dir / "env_metrics.jsonl"
-
-        def enough():
-            return path.exists() and path.read_bytes().count(b"\n") >= k
-
-        wait_for(enough, timeout, f"{k} iterations", check=self._check_running)
-
-    def wait(self, timeout: float = 120.0) -> int:
-        return self.proc.wait(timeout=timeout)
-
-    def output(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def pids(self) -> dict[str, int]:
-        try:
-            return json.loads((self.run_dir / "pids.json").read_text())
-        except (OSError, json.JSONDecodeError):
-            return {}
-
-    def __exit__(self, *exc) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout=8)
-            except subprocess.TimeoutExpired:
-                pass
-        if self.proc is not None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            self.proc.wait(timeout=5)
-        for pid in self.pids().values():  # whatever the launcher started, should it have failed to end it
-            try:
-                os.killpg(pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-        if self._log is not None:
-            self._log.close()
-
-
-def run_tool(args: list[str], timeout: float, tool: Path = TOOL) -> dict:
-    """`python TOOL ARGS` (this file by default) in its own process group; its JSON line. Killed on timeout."""
-    proc = subprocess.Popen([sys.executable, str(tool), *args], stdin=subprocess.DEVNULL,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=5)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{Path(tool).name} {args[0]} exited with {proc.returncode}: {err[-2000:]}")
-    return json.loads(out.strip().splitlines()[-1])
 
 
 # ----------------------------------------------------------------------------- an intruder
@@ -385,7 +257,11 @@ def fuzz(run_config: Path, count: int, seed: int) -> dict:
     items = build_fuzz(run_config, count, seed)
     session = open_session(_peer_conf(list(net.agents) + [net.env_server], None, None))
     try:
-        wait_for(lambda: len(session.info.peers_zid()) == len(net.agents) + 1, 20.0, "links to every process")
+        deadline = time.monotonic() + 20.0
+        while len(session.info.peers_zid()) < len(net.agents) + 1:  # Zenoh tells no event of a new link: polled
+            if time.monotonic() > deadline:
+                raise TimeoutError("timed out after 20 s waiting for links to every process")
+            time.sleep(0.02)
         pubs: dict[str, object] = {}
         start = time.monotonic()
         by_key: dict[str, int] = {}
@@ -400,184 +276,6 @@ def fuzz(run_config: Path, count: int, seed: int) -> dict:
     finally:
         session.close()
     return {"sent": len(items), "seconds": elapsed, "keys": len(by_key), "by_key": by_key}
-
-
-# ----------------------------------------------------------------------------- message sizes over a transport
-def sizes(sizes_: list[int], lowlatency: bool, settle_s: float = 1.0) -> dict:
-    """For each size: a fresh pair of sessions on loopback (with Zenoh's low-latency transport or the usual one),
-    a message of that size and a small one after it. -> per size: whether each arrived (a link that the large
-    message closed loses the small one too). Why netconfig.LOWLATENCY_MAX_BYTES is what it is."""
-    import zenoh
-
-    configure_zenoh_runtime()
-    out = {}
-    for n in sizes_:
-        p, q = free_ports(2)
-        a = open_session(_base([f"tcp/127.0.0.1:{p}"], [], lowlatency))
-        b = open_session(_base([f"tcp/127.0.0.1:{q}"], [f"tcp/127.0.0.1:{p}"], lowlatency))
-        try:
-            got: list[int] = []
-            a.declare_subscriber("sizes/x", zenoh.handlers.Callback(
-                lambda s, got=got: got.append(len(s.payload.to_bytes()))))
-            token = a.liveliness().declare_token("sizes/a")  # noqa: F841 (kept alive while linking)
-            linked = b.liveliness().declare_subscriber("sizes/a", zenoh.handlers.FifoChannel(4), history=True)
-            deadline = time.monotonic() + 10.0
-            while linked.try_recv() is None:
-                if time.monotonic() > deadline:
-                    raise RuntimeError("the two sessions did not link")
-                time.sleep(0.02)
-            pub = b.declare_publisher("sizes/x", congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-            time.sleep(settle_s)  # the subscription's declaration reaches b
-            pub.put(bytes(n))
-            pub.put(b"after")
-            deadline = time.monotonic() + 5.0
-            while len(got) < 2 and time.monotonic() < deadline:
-                time.sleep(0.05)
-            out[str(n)] = {"arrived": n in got, "small_after_arrived": len(b"after") in got}
-        finally:
-            b.close()
-            a.close()
-    return {"lowlatency": lowlatency, "sizes": out}
-
-
-# ----------------------------------------------------------------------------- ping-pong (the floor)
-def pingpong(role: str, listen: str, connect: str, count: int, size: int, express: bool) -> dict:
-    """Raw Zenoh round trips between two processes, with the runtime's session settings."""
-    import queue
-
-    import zenoh
-
-    configure_zenoh_runtime()  # the agents' runtime settings
-    session = open_session(_base([listen], [connect] if role == "ping" else []))
-    q: queue.SimpleQueue = queue.SimpleQueue()
-    try:
-        mine, other = ("pp/ping", "pp/pong") if role == "ping" else ("pp/pong", "pp/ping")
-        session.declare_subscriber(mine, zenoh.handlers.Callback(lambda s: q.put(s.payload.to_bytes())))
-        live: queue.SimpleQueue = queue.SimpleQueue()
-        session.liveliness().declare_subscriber(f"pp/alive/{'pong' if role == 'ping' else 'ping'}",
-                                                zenoh.handlers.Callback(lambda s: live.put(1)), history=True)
-        token = session.liveliness().declare_token(f"pp/alive/{role}")  # noqa: F841 (kept alive)
-        live.get(timeout=20)
-        pub = session.declare_publisher(other, congestion_control=zenoh.CongestionControl.BLOCK, express=express)
-        payload = b"x" * size
-        if role == "pong":
-            while True:
-                m = q.get(timeout=30)
-                if m == b"stop":
-                    return {"role": "pong"}
-                pub.put(m)
-        for _ in range(50):  # warm-up (also makes sure the pong side's subscriber is known)
-            pub.put(payload)
-            q.get(timeout=10)
-        rtts = []
-        for _ in range(count):
-            t0 = time.perf_counter()
-            pub.put(payload)
-            q.get(timeout=10)
-            rtts.append(time.perf_counter() - t0)
-        pub.put(b"stop")
-        time.sleep(0.1)
-        a = np.asarray(rtts)
-        return {"role": "ping", "n": count, "size": size, "p50_s": float(np.percentile(a, 50)),
-                "p90_s": float(np.percentile(a, 90)), "p99_s": float(np.percentile(a, 99)), "mean_s": float(a.mean())}
-    finally:
-        session.close()
-
-
-def floor(kind: str, i: int, endpoints: list[str], count: int, size: int, lowlatency: bool = True) -> dict:
-    """The transport floor of the runtime's two exchange patterns, with minimal Python around Zenoh.
-
-    kind "ring": processes 0..n-1 on a ring do `count` sequential rounds, each sending `size` bytes to both
-    neighbours and waiting for both (a consensus round without the algorithm). kind "env": process 0 is a
-    server that waits for one message from each of processes 1..n-1 and answers each (an env step without the
-    env); `count` steps. Same session settings as the runtime (with Zenoh's low-latency transport, as a default run
-    has it: netconfig.read_run_config; lowlatency=False for the usual one). -> per-round (per-step) seconds,
-    measured by 0, with 0's CPU time per round (all threads, and its main thread's).
-    """
-    import queue
-
-    import zenoh
-
-    configure_zenoh_runtime()
-    n = len(endpoints)
-    if kind == "ring":
-        peers = sorted({(i - 1) % n, (i + 1) % n} - {i})
-        connect = [endpoints[j] for j in peers if j < i]
-    else:
-        peers = list(range(1, n)) if i == 0 else [0]
-        connect = [] if i == 0 else [endpoints[0]]
-    session = open_session(_base([endpoints[i]], connect, lowlatency))
-    q: queue.SimpleQueue = queue.SimpleQueue()
-    live: queue.SimpleQueue = queue.SimpleQueue()
-    try:
-        session.declare_subscriber(f"floor/*/{i}", zenoh.handlers.Callback(
-            lambda s: q.put((str(s.key_expr), s.payload.to_bytes()))))
-        session.liveliness().declare_subscriber("floor/alive/*", zenoh.handlers.Callback(
-            lambda s: live.put(str(s.key_expr))), history=True)
-        token = session.liveliness().declare_token(f"floor/alive/{i}")  # noqa: F841 (kept alive)
-        need = {f"floor/alive/{j}" for j in peers}
-        seen: set[str] = set()
-        while not need <= seen:
-            seen.add(live.get(timeout=30))
-        pubs = {j: session.declare_publisher(f"floor/{i}/{j}", congestion_control=zenoh.CongestionControl.BLOCK,
-                                             express=True) for j in peers}
-        pad = b"x" * size
-        buf: dict[int, int] = {}
-
-        def wait_round(r: int, k: int) -> None:
-            while buf.get(r, 0) < k:
-                _key, d = q.get(timeout=30)
-                rr = int.from_bytes(d[:4], "little")
-                buf[rr] = buf.get(rr, 0) + 1
-            del buf[r]
-
-        warm = 20
-        start = cpu0 = main0 = 0.0
-        for r in range(count + warm):
-            if r == warm:
-                start, cpu0, main0 = time.perf_counter(), time.process_time(), time.thread_time()
-            head = r.to_bytes(4, "little")
-            if kind == "ring":
-                for p in pubs.values():
-                    p.put(head + pad)
-                wait_round(r, len(peers))
-            elif i == 0:
-                wait_round(r, len(peers))
-                for p in pubs.values():
-                    p.put(head + pad)
-            else:
-                pubs[0].put(head + pad)
-                wait_round(r, 1)
-        per = (time.perf_counter() - start) / count
-        cpu, main = (time.process_time() - cpu0) / count, (time.thread_time() - main0) / count
-        time.sleep(0.3)  # let the neighbours finish their last round before this session goes
-    finally:
-        session.close()
-    # cpu: this process's CPU time (every thread: Zenoh's as well) per round, main_cpu: its main thread's
-    return {"kind": kind, "n": n, "i": i, "count": count, "per_round_s": per, "cpu_per_round_s": cpu,
-            "main_cpu_per_round_s": main}
-
-
-def run_floor(kind: str, n: int, count: int = 1000, size: int = 128, timeout: float = 120.0,
-              lowlatency: bool = True) -> dict:
-    """Spawn the n processes of `floor(kind, ...)`; the result of process 0."""
-
-    eps = ",".join(f"tcp/127.0.0.1:{p}" for p in free_ports(n))
-    procs = [subprocess.Popen([sys.executable, str(TOOL), "floor", "--kind", kind, "--i", str(i),
-                               "--endpoints", eps, "--count", str(count), "--size", str(size)]
-                              + ([] if lowlatency else ["--usual-transport"]),
-                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-                              start_new_session=True, text=True) for i in range(n)]
-    try:
-        out, _ = procs[0].communicate(timeout=timeout)
-        for p in procs[1:]:
-            p.wait(timeout=30)
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(timeout=5)
-    return json.loads(out.strip().splitlines()[-1])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -595,34 +293,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--run-config", type=Path, required=True)
     p.add_argument("--count", type=int, default=10_000)
     p.add_argument("--seed", type=int, default=0)
-    p = sub.add_parser("pingpong")
-    p.add_argument("--role", choices=["ping", "pong"], required=True)
-    p.add_argument("--listen", required=True)
-    p.add_argument("--connect", required=True)
-    p.add_argument("--count", type=int, default=2000)
-    p.add_argument("--size", type=int, default=128)
-    p.add_argument("--no-express", action="store_true")
-    p = sub.add_parser("sizes")
-    p.add_argument("sizes", type=int, nargs="+")
-    p.add_argument("--usual-transport", action="store_true", help="without Zenoh's low-latency transport")
-    p = sub.add_parser("floor")
-    p.add_argument("--kind", choices=["ring", "env"], required=True)
-    p.add_argument("--i", type=int, required=True)
-    p.add_argument("--endpoints", required=True, help="comma-separated, one per process")
-    p.add_argument("--count", type=int, default=1000)
-    p.add_argument("--size", type=int, default=128)
-    p.add_argument("--usual-transport", action="store_true", help="without Zenoh's low-latency transport")
     a = ap.parse_args(argv)
-    if a.cmd == "floor":
-        res = floor(a.kind, a.i, a.endpoints.split(","), a.count, a.size, not a.usual_transport)
-    elif a.cmd == "sizes":
-        res = sizes(a.sizes, not a.usual_transport)
-    elif a.cmd == "intruder":
+    if a.cmd == "intruder":
         res = intruder(a.run_config, a.connect, a.user, a.password, a.publish, a.duration, a.link_wait)
-    elif a.cmd == "fuzz":
-        res = fuzz(a.run_config, a.count, a.seed)
     else:
-        res = pingpong(a.role, a.listen, a.connect, a.count, a.size, not a.no_express)
+        res = fuzz(a.run_config, a.count, a.seed)
     print(json.dumps(res))
     return 0
 
@@ -631,4 +306,4 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["LaunchedRun", "RUN_CONFIG_FILE", "build_fuzz", "pid_alive", "run_tool", "wait_for"]
+__all__ = ["RUN_CONFIG_FILE", "build_fuzz"]
