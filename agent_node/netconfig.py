@@ -370,7 +370,7 @@ def read_run_config(path: Path) -> RunFile:
 
 # ----------------------------------------------------------------------------- Zenoh session configs
 # Zenoh's low-latency transport does not fragment. Measured with eclipse-zenoh 1.10.2 on tcp/ (`python
-# tests/zenoh_tools.py sizes ...`): messages of up to 49000 bytes arrive, one of 49152 (48 KiB) or more closes the
+# benchmarks/zenoh_floor.py sizes ...`): messages of up to 49000 bytes arrive, one of 49152 (48 KiB) or more closes the
 # link (the peers then lose each other). The margin below that is deliberate; tests/test_links.py sends a message
 # of this size over such a link.
 LOWLATENCY_MAX_BYTES = 32 * 1024
