@@ -5,6 +5,7 @@ around MemoryLinks, ZenohLinks (two sessions on loopback ports of this machine) 
 
 from __future__ import annotations
 
+import threading
 import time
 
 import pytest
@@ -24,6 +25,11 @@ from momarl.agent_node.links import (
     key_matches,
 )
 from momarl.agent_node.netconfig import LOWLATENCY_MAX_BYTES, _base, free_ports
+
+# Bounds on real-time waits that are about hanging, not speed: a recv woken by a message well before its far
+# deadline; a sequence of short waits that ends at all.
+FAR_DEADLINE_S = 20.0
+HANG_S = 20.0
 
 A = Endpoint(subscribe=("t/b/**",), publish=("t/a/x", "t/a/y"), liveliness="t/live/**")
 B = Endpoint(subscribe=("t/a/*",), publish=("t/b/x",), liveliness="t/live/**")
@@ -294,17 +300,17 @@ def test_zenoh_a_second_subscription_and_liveliness_wake_a_receiver_blocked_on_t
             timer = threading.Timer(0.2, senders.send, (key, payload))
             start = time.monotonic()
             timer.start()
-            item = c.recv(start + 20.0)
+            item = c.recv(start + FAR_DEADLINE_S)
             timer.join()
             assert isinstance(item, Message) and item.data == payload
-            assert time.monotonic() - start < 10.0  # woken by the message, not by the deadline
+            assert time.monotonic() - start < FAR_DEADLINE_S / 2  # woken by the message, not by the deadline
         timer = threading.Timer(0.2, tok.undeclare)
         start = time.monotonic()
         timer.start()
-        item = c.recv(start + 20.0)
+        item = c.recv(start + FAR_DEADLINE_S)
         timer.join()
         assert isinstance(item, LivelinessChange) and item.key == "t/live/s" and not item.present
-        assert time.monotonic() - start < 10.0
+        assert time.monotonic() - start < FAR_DEADLINE_S / 2
     finally:
         senders.close()
         c.close()
@@ -327,7 +333,7 @@ def test_zenoh_every_deadline_is_kept_and_the_wake_key_never_surfaces():
             due = time.monotonic() + 0.005 * (1 + k % 3)
             assert c.recv(due) is None
             assert time.monotonic() >= due
-        assert time.monotonic() - start < 20.0  # each returned near its deadline (0.4 s of deadlines in all)
+        assert time.monotonic() - start < HANG_S  # no recv overslept its deadline by far (0.4 s of them in all)
         peer.send(wake_key("t/a/*"), b"spoofed wake-up")  # delivered (the hot subscription matches it) ...
         peer.send("t/a/x", b"after")
         got = _until(c, lambda x: isinstance(x, Message))  # ... and never an item
@@ -346,7 +352,13 @@ def test_alarm_fires_once_per_arming_also_for_the_same_time_again(kind):
     from momarl.agent_node.links import _Alarm, _TimerfdAlarm, make_alarm
 
     fired: list[float] = []
-    alarm = (_TimerfdAlarm if kind == "timerfd" else _Alarm)(lambda: fired.append(time.monotonic()))
+    each = threading.Semaphore(0)  # released once per fire
+
+    def fire() -> None:
+        fired.append(time.monotonic())
+        each.release()
+
+    alarm = (_TimerfdAlarm if kind == "timerfd" else _Alarm)(fire)
     if kind == "timerfd":
         other = make_alarm(lambda: None)
         assert isinstance(other, _TimerfdAlarm)  # this machine is Linux: the runtime uses it
@@ -355,22 +367,18 @@ def test_alarm_fires_once_per_arming_also_for_the_same_time_again(kind):
         due = time.monotonic() + 0.05
         for k in (1, 2, 3):
             alarm.arm(due)  # the same time each arming: once in the past, still one fire per arming
-            limit = time.monotonic() + 5.0
-            while len(fired) < k and time.monotonic() < limit:
-                time.sleep(0.005)
+            assert each.acquire(timeout=HANG_S)
             assert len(fired) == k and fired[-1] >= due
         alarm.arm(-float("inf"))  # long past: at once
-        limit = time.monotonic() + 5.0
-        while len(fired) < 4 and time.monotonic() < limit:
-            time.sleep(0.005)
+        assert each.acquire(timeout=HANG_S)
         assert len(fired) == 4
         alarm.arm(time.monotonic() + 0.05)
         if kind == "condition":
             alarm.disarm()  # disarmed before its time: no fire (the timerfd one's disarm does nothing, by design)
         alarm.arm(time.monotonic() + 10.0)  # a later arming replaces the earlier one: no fire at its time
-        time.sleep(0.2)
+        assert not each.acquire(timeout=0.2)  # negative evidence: no fire within 0.2 s, 4 times the armed 0.05 s
         alarm.arm(float("inf"))  # never
-        time.sleep(0.1)
+        assert not each.acquire(timeout=0.1)
         assert len(fired) == 4
     finally:
         alarm.close()

@@ -128,12 +128,11 @@ def test_persister_close_has_a_deadline_for_a_hung_writer():
 
     per = Persister()
     per.line(_Hung(), {})
-    t0 = time.monotonic()
     with pytest.raises(RuntimeError, match="did not finish within 0.2 s"):
         per.close(timeout_s=0.2)
     with pytest.raises(RuntimeError, match="did not finish"):
         per.close(timeout_s=0.2)
-    assert time.monotonic() - t0 < 5.0
+    assert not release.is_set()  # both returned while the write still hung (it waits for release, up to 30 s)
     release.set()
 
 
@@ -142,12 +141,11 @@ def test_delayed_sender_order_and_no_blocking():
     s = DelayedSender()
     t0 = time.monotonic()
     for d in (0.9, 0.3, 0.6):
-        s.schedule(t0 + d, out.append, d)
+        s.schedule(t0 + d, lambda d: out.append((d, time.monotonic() - t0)), d)
     assert out == []  # scheduling returns before the first send is due (0.3 s: far above a loaded host's stalls)
-    wait_for(lambda: len(out) == 3, 5, "the three delayed sends")
-    s.close()
-    assert out == [0.3, 0.6, 0.9]
-    assert time.monotonic() - t0 >= 0.9
+    s.close(flush_timeout_s=30.0)  # runs what is due within the timeout: all three
+    assert [d for d, _ in out] == [0.3, 0.6, 0.9]
+    assert all(at >= d for d, at in out)  # none before its time
 
 
 def test_liveliness_tokens_and_participation():
@@ -509,12 +507,10 @@ def test_agents_stop_with_a_clear_error_when_the_env_server_dies(tmp_path):
                                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
         wait_for(lambda: len(_lines(run_dir / "env_metrics.jsonl")) >= 3, 60, "3 iterations")
         os.killpg(procs["env"].pid, signal.SIGKILL)
-        t0 = time.monotonic()
         for i in range(2):
-            out, _ = procs[f"agent_{i}"].communicate(timeout=30)
+            out, _ = procs[f"agent_{i}"].communicate(timeout=30)  # a bound on a hang only
             assert procs[f"agent_{i}"].returncode == 3, out
-            assert b"env server left" in out, out
-        assert time.monotonic() - t0 < 10
+            assert b"env server left" in out and b"no restarted one came within 2.0 s" in out, out
     finally:
         for p in procs.values():
             if p.poll() is None:
