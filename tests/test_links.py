@@ -272,8 +272,9 @@ def test_a_faulty_links_sender_is_a_send_without_a_route_so_never_faulted():
     b = net.endpoint(B)
     a.sender("t/a/x")(b"through")
     a.send("t/a/x", b"lost", Route(0, 1, 1, "relay", 0))
-    assert b.recv(time.monotonic() + 1.0).data == b"through"
-    assert b.recv(time.monotonic() + 0.05) is None and a.dropped == 1
+    # in memory, delivery happens within send: what is there is there at once, nothing waits
+    assert b.recv(float("-inf")).data == b"through"
+    assert b.recv(float("-inf")) is None and a.dropped == 1
 
 
 # ----------------------------------------------------------------------------- ZenohLinks' own receive path

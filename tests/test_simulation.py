@@ -65,6 +65,21 @@ def test_virtual_time_moves_only_when_every_thread_waits():
                    ("a", 1.5, b"\2"), ("b: nothing", 3.5)]
 
 
+def test_a_run_that_cannot_go_on_says_so_instead_of_hanging():
+    clock = VirtualClock()
+    a = MemoryNetwork(clock).endpoint(Endpoint(subscribe=("s/a",), publish=()))
+    errors = []
+
+    def waits_for_ever():
+        try:
+            a.recv(float("inf"))
+        except RuntimeError as e:
+            errors.append(str(e))
+
+    clock.run([waits_for_ever])
+    assert clock.stuck and len(errors) == 1 and "nothing is due" in errors[0]
+
+
 def test_a_faulty_adaptive_run_replays_exactly_from_its_seeds(tmp_path):
     a = _simulate(tmp_path / "a")
     b = _simulate(tmp_path / "b")
