@@ -1,7 +1,8 @@
 """The run configuration: one typed object per run, from defaults, a TOML file and CLI flags.
 
 It lives below every process that reads it (agent, env server, launcher); the environment itself is built
-from `EnvConfig` by env_server.factory.build_env, so an agent process never constructs one.
+from its `EnvConfig` (agent_node.envs, the environment registry) by env_server.factory.build_env, so an agent
+process never constructs one.
 
 Defaults reproduce the paper's setting (Section 5): N = 10 agents on a ring, kappa = 1, M = 3
 objectives, starts b1..b5, b1..b5. `RunConfig.model_dump()` is written to every run directory.
@@ -12,10 +13,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationError, field_validator, model_validator
 
+from momarl.agent_node.envs import EnvConfig, PathNetworkConfig, n_objectives, validate_env
 from momarl.agent_node.faults import FaultConfig
-from momarl.coordinator_free.graph import GRAPH_KINDS, Graph, build_graph, parse_edge_list
+from momarl.coordinator_free.graph import Graph, build_graph, parse_edge_list
 from momarl.coordinator_free.params import PRESETS, AlgorithmParams
 
 
@@ -32,53 +34,6 @@ def make_folder(path: Path, what: str = "folder") -> None:
         raise UserError(f"cannot create {what} {path}: {e.strerror or e}") from None
 
 
-class EnvConfig(BaseModel):
-    """The environment: the paper's robot path network (../shared/spec/path_network.md)."""
-
-    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
-
-    name: Literal["path_network"] = "path_network"
-    """Environment name; only the path network so far."""
-    n_agents: int = Field(10, ge=1, le=100_000)
-    """N: number of agents (robots); agent i starts at b_{(i mod 5)+1}."""
-    graph: str = "ring"
-    """Communication graph G: ring, line, grid, complete, random_geometric, edges."""
-    graph_radius: float | None = Field(None, gt=0)
-    """Connection radius of random_geometric (points uniform in the unit square)."""
-    graph_seed: int = 0
-    """Seed of the random_geometric point positions."""
-    edges_file: Path | None = None
-    """File of 'i j' lines (0-based agent ids) for graph = edges."""
-    p_block: float = Field(0.5, ge=0.0, le=1.0)
-    """Probability that a move onto a node occupied by a 1-hop neighbour is blocked."""
-    bonuses: tuple[float, float, float] = (0.5, 1.5, 1.0)
-    """Arrival bonus at e1, e2, e3 (objectives 1, 2, 3)."""
-    gamma: tuple[float, float, float] = (0.9, 0.9, 0.9)
-    """Discount factor gamma^m of each objective, in (0, 1)."""
-
-    @field_validator("graph")
-    @classmethod
-    def _known_graph(cls, v: str) -> str:
-        if v not in GRAPH_KINDS:
-            raise ValueError(f"unknown graph {v!r}; choose one of {', '.join(GRAPH_KINDS)}")
-        return v
-
-    @field_validator("gamma")
-    @classmethod
-    def _gamma_range(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
-        if not all(0.0 < g < 1.0 for g in v):
-            raise ValueError(f"every gamma must lie in (0, 1), got {v}")
-        return v
-
-    @model_validator(mode="after")
-    def _graph_options(self) -> EnvConfig:
-        if self.graph == "random_geometric" and self.graph_radius is None:
-            raise ValueError("graph = random_geometric needs graph_radius (e.g. 0.3)")
-        if self.graph == "edges" and self.edges_file is None:
-            raise ValueError("graph = edges needs edges_file")
-        return self
-
-
 class RunConfig(BaseModel):
     """Everything a training run needs; logged at the start of every run."""
 
@@ -92,8 +47,8 @@ class RunConfig(BaseModel):
     """Named algorithm parameters (coordinator_free.params.PRESETS) under [params] and the flags: default = the
     embedded defaults; paper = the algorithm as printed (constant eta_w, critic restarted from w = 0, Metropolis
     averaging, no trust region, theta_T-hat as the policy). config.json shows the resolved values."""
-    env: EnvConfig = EnvConfig()
-    """The environment."""
+    env: SerializeAsAny[EnvConfig] = PathNetworkConfig()
+    """The environment: [env] name selects its config model (agent_node.envs); default the path network."""
     params: AlgorithmParams = AlgorithmParams()
     """Algorithm hyper-parameters (coordinator_free.params.AlgorithmParams)."""
     faults: FaultConfig = FaultConfig()
@@ -105,6 +60,11 @@ class RunConfig(BaseModel):
     (the engine and its round schedule when not `train`'s, the injected faults when any: see run_name_tags)."""
     progress: bool = True
     """Show a progress bar."""
+
+    @field_validator("env", mode="before")
+    @classmethod
+    def _env_of_its_kind(cls, v):
+        return validate_env(v)
 
     @model_validator(mode="before")
     @classmethod
@@ -127,7 +87,7 @@ class RunConfig(BaseModel):
 
     @model_validator(mode="after")
     def _lambda_init_size(self) -> RunConfig:
-        m = len(self.env.bonuses)  # one objective per destination's bonus
+        m = n_objectives(self.env)
         if self.params.lambda_init is not None and len(self.params.lambda_init) != m:
             raise ValueError(f"params.lambda_init has {len(self.params.lambda_init)} entries; the environment has "
                              f"M = {m} objectives")

@@ -162,9 +162,9 @@ class NetworkConfig(BaseModel):
     """usrpwd authentication (None: off, every process accepts a session from anyone who reaches it)."""
     tls: TlsConfig | None = None
     """Mutual TLS with access control (None: off, links are plain tcp/ in clear text)."""
-    missing_action: int | None = Field(0, ge=0)
-    """Action the env server uses for an agent whose action missed the deadline (0 = stay in the path
-    network); null: the env server stops with an error instead."""
+    missing_action: int | Literal["stay"] | None = Field("stay", ge=0)
+    """Action the env server uses for an agent whose action missed the deadline ("stay": the environment's stay
+    action, agent_node.envs); null: the env server stops with an error instead."""
     max_message_bytes: int | None = Field(None, gt=0)
     """Receivers drop larger messages before decoding; None: a bound derived from the run's sizes."""
     express: bool = True

@@ -40,7 +40,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, command_line, machine_info, machine_line, md_table, mean_ci95, publish  # noqa: E402
 
-from momarl.agent_node.config import EnvConfig  # noqa: E402
+from momarl.agent_node.envs import PathNetworkConfig  # noqa: E402
 from momarl.coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
 from momarl.coordinator_free.policy import softmax_policy  # noqa: E402
 from momarl.env_server.rollout import monte_carlo_returns  # noqa: E402
@@ -204,7 +204,7 @@ def main() -> int:
     quick = args.quick
     seeds = list(range(1 if quick else args.seeds))
     info, cmd = machine_info(), command_line()
-    env = build_env(EnvConfig(n_agents=N_AGENTS))
+    env = build_env(PathNetworkConfig(n_agents=N_AGENTS))
     start = time.perf_counter()
     if not args.render_only:
         for c in configs:

@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, command_line, machine_info, machine_line, md_table, mean_ci95  # noqa: E402
 from bench_small_n import exact_ascent, gap_closed  # noqa: E402
 
-from momarl.agent_node.config import EnvConfig  # noqa: E402
+from momarl.agent_node.envs import PathNetworkConfig  # noqa: E402
 from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity  # noqa: E402
 from momarl.coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
 from momarl.env_server.factory import build_env  # noqa: E402
@@ -282,7 +282,7 @@ def main() -> int:
     sets = list(set_seeds)
     if any(s not in SETS for s in sets):
         ap.error(f"unknown set; choose from {list(SETS)}")
-    env = build_env(EnvConfig(n_agents=N_AGENTS))
+    env = build_env(PathNetworkConfig(n_agents=N_AGENTS))
     mdp = JointMDP(env)
     start = time.perf_counter()
     if not args.render_only:

@@ -30,7 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import command_line, machine_info, machine_line, md_table, publish  # noqa: E402
 
-from momarl.agent_node.config import EnvConfig  # noqa: E402
+from momarl.agent_node.envs import PathNetworkConfig  # noqa: E402
 from momarl.agent_node.transport import InMemoryTransport  # noqa: E402
 from momarl.coordinator_free.agent import DistributedAgent, NeighbourRequest  # noqa: E402
 from momarl.coordinator_free.minnorm import frank_wolfe_weights, min_norm_weights  # noqa: E402
@@ -170,7 +170,7 @@ def main() -> int:
     quick = args.quick
     info = machine_info()
     cmd = command_line()
-    env = build_env(EnvConfig())  # defaults: N = 10 ring
+    env = build_env(PathNetworkConfig())  # defaults: N = 10 ring
     defaults = AlgorithmParams()
     iterations = 20 if quick else defaults.iterations
     checkpoints = (1, 10, 20) if quick else (1, 10, 100, 300)

@@ -29,13 +29,13 @@ def measure(n: int, iterations: int) -> dict:
     """In this process: the numbers for one N."""
     import numpy as np
 
-    from momarl.agent_node.config import EnvConfig
+    from momarl.agent_node.envs import PathNetworkConfig
     from momarl.coordinator_free.exact import JointMDP, evaluate
     from momarl.coordinator_free.params import AlgorithmParams
     from momarl.env_server.factory import build_env
     from momarl.launch.engine import DistributedEngine
 
-    env = build_env(EnvConfig(n_agents=n))
+    env = build_env(PathNetworkConfig(n_agents=n))
     out: dict = {"N": n}
     t0 = time.perf_counter()
     try:

@@ -40,14 +40,14 @@ EVAL_EPISODES = 1000
 
 # ----------------------------------------------------------------------------- 1. in-process
 def inprocess_job(job: dict) -> dict:
-    from momarl.agent_node.config import EnvConfig
+    from momarl.agent_node.envs import PathNetworkConfig
     from momarl.agent_node.faults import FaultConfig, LinkFaults
     from momarl.coordinator_free.params import AlgorithmParams
     from momarl.env_server.factory import build_env
     from momarl.launch.engine import DistributedEngine
     from momarl.launch.run import final_evaluation
 
-    env = build_env(EnvConfig())
+    env = build_env(PathNetworkConfig())
     params = AlgorithmParams(iterations=job["T"], consensus_protocol=job["protocol"], consensus_rounds=job["L"],
                              relay_repeats=job.get("relay_repeats", 2),
                              lambda_consensus=job.get("lambda_consensus", AlgorithmParams.lambda_consensus))

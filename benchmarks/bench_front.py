@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, command_line, machine_info, machine_line, md_table, publish  # noqa: E402
 
 from momarl.agent_node.config import load_config  # noqa: E402
+from momarl.agent_node.envs import stay_action  # noqa: E402
 from momarl.coordinator_free.exact import JointMDP, evaluate  # noqa: E402
 from momarl.coordinator_free.minnorm import min_norm_weights  # noqa: E402
 from momarl.env_server.factory import build_env  # noqa: E402
@@ -152,8 +153,9 @@ def main() -> int:
         return 0
     info = machine_info()
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_front-"))
-    env3 = build_env(load_config(None, {"env": {"n_agents": 3}}).env)
-    ref_pt = stay_forever_value(env3)
+    env3_cfg = load_config(None, {"env": {"n_agents": 3}}).env
+    env3 = build_env(env3_cfg)
+    ref_pt = stay_forever_value(env3, stay_action(env3_cfg))
     weights = simplex_lattice(3, EU_DIVISIONS)
 
     cache = REF_CACHE if not args.quick else RESULTS / "quick" / REF_CACHE.name

@@ -48,12 +48,12 @@ def trained_theta(env, iterations: int, seed: int) -> np.ndarray:
 
 def truncation_case(n: int, graph: str, random_policies: int, train_iterations: int) -> dict:
     """Every policy of one (N, graph): errors (kappa, M, N), gradient norms (M, N), bounds (kappa, M)."""
-    from momarl.agent_node.config import EnvConfig
+    from momarl.agent_node.envs import PathNetworkConfig
     from momarl.coordinator_free.exact import JointMDP, evaluate, truncation_bound, truncation_error
     from momarl.coordinator_free.graph import diameter, eccentricity
     from momarl.env_server.factory import build_env
 
-    env = build_env(EnvConfig(n_agents=n, graph=graph))
+    env = build_env(PathNetworkConfig(n_agents=n, graph=graph))
     shape = (n, env.n_local_states, env.n_local_actions)
     t0 = time.perf_counter()
     mdp = JointMDP(env, max_joint_states=1_000_000, max_transitions=100_000_000)
@@ -197,13 +197,13 @@ def _timed_method(agent, acc: np.ndarray):
 
 def learning_run(n: int, kappa: int, seed: int, iterations: int, eval_episodes: int,
                  critic_episodes: int | None = None) -> dict:
-    from momarl.agent_node.config import EnvConfig
+    from momarl.agent_node.envs import PathNetworkConfig
     from momarl.coordinator_free.params import AlgorithmParams
     from momarl.env_server.factory import build_env
     from momarl.launch.engine import DistributedEngine
     from momarl.launch.run import final_evaluation
 
-    env = build_env(EnvConfig(n_agents=n, graph="ring"))
+    env = build_env(PathNetworkConfig(n_agents=n, graph="ring"))
     params = AlgorithmParams(kappa=kappa, iterations=iterations)
     if critic_episodes is not None:
         params = AlgorithmParams(kappa=kappa, iterations=iterations, critic_episodes=critic_episodes)

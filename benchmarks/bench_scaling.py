@@ -61,7 +61,7 @@ def worker(algorithm: str, n: int, kappa: int, warmup: int, min_iters: int, min_
     if gc_mode == "off":
         gc.disable()  # diagnostic only: how much of the cost is Python's cyclic garbage collector
 
-    from momarl.agent_node.config import EnvConfig
+    from momarl.agent_node.envs import PathNetworkConfig
     from momarl.coordinator_free.params import AlgorithmParams
     from momarl.env_server.factory import build_env
     from momarl.launch.engine import CentralizedEngine, DistributedEngine
@@ -69,7 +69,7 @@ def worker(algorithm: str, n: int, kappa: int, warmup: int, min_iters: int, min_
     rss_imports = rss_mb()
     peak_imports = peak_rss_mb()
     params = AlgorithmParams(kappa=kappa)
-    env = build_env(EnvConfig(n_agents=n, graph="ring"))
+    env = build_env(PathNetworkConfig(n_agents=n, graph="ring"))
     t0 = time.perf_counter()
     engine = (DistributedEngine if algorithm == "distributed" else CentralizedEngine)(env, params, 0)
     build_s = time.perf_counter() - t0

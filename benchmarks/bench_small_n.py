@@ -40,11 +40,16 @@ from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarit
 from momarl.coordinator_free.minnorm import min_norm_weights  # noqa: E402
 from momarl.coordinator_free.params import PRESETS, AlgorithmParams  # noqa: E402
 
-try:  # the config moved from launch/config.py to agent_node/config.py, the env factory to env_server/factory.py
-    from momarl.agent_node.config import EnvConfig  # noqa: E402
+try:  # the layouts this benchmark runs on (it compares checkouts side by side)
+    from momarl.agent_node.envs import PathNetworkConfig  # noqa: E402
     from momarl.env_server.factory import build_env  # noqa: E402
-except ImportError:  # before the move
-    from momarl.launch.config import EnvConfig, build_env  # noqa: E402
+except ImportError:
+    try:
+        from momarl.agent_node.config import EnvConfig as PathNetworkConfig  # noqa: E402
+        from momarl.env_server.factory import build_env  # noqa: E402
+    except ImportError:
+        from momarl.launch.config import EnvConfig as PathNetworkConfig  # noqa: E402
+        from momarl.launch.config import build_env  # noqa: E402
 from momarl.launch.engine import DistributedEngine  # noqa: E402
 
 NAME = "bench_small_n"
@@ -300,7 +305,7 @@ def main() -> int:
     n_agents = args.agents
     name = NAME if n_agents == N_AGENTS else f"{NAME}_n{n_agents}"  # its own results files and doc block
     name = args.publish_as or name
-    env = build_env(EnvConfig(n_agents=n_agents))  # ring by default
+    env = build_env(PathNetworkConfig(n_agents=n_agents))  # ring by default
     mdp_start = time.perf_counter()
     mdp = JointMDP(env)
     mdp_build_s = time.perf_counter() - mdp_start

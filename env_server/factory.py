@@ -1,26 +1,47 @@
 """Environments from their config, and the env-server core every engine uses.
 
 The one place where an `EnvConfig` becomes an environment object (the env-server process, the in-process
-engines and the evaluator call it; agent processes never do: they read the sizes from the run config).
+engines and the evaluator call it; agent processes never do: they read the sizes from the run config). The
+environment's kind (agent_node.envs) names its factory; the path network's is `path_network` below.
 """
 
 from __future__ import annotations
 
-from momarl.agent_node.config import EnvConfig, UserError, build_graph_from_config
+import importlib
+
+from momarl.agent_node.config import UserError, build_graph_from_config
+from momarl.agent_node.envs import EnvConfig, PathNetworkConfig, env_kind, n_objectives
 from momarl.coordinator_free.agent import STREAM_ENV, EnvSpec, agent_rng
+from momarl.coordinator_free.graph import Graph
 from momarl.coordinator_free.params import AlgorithmParams
 
+from .base import NetworkedMOEnv
 from .path_network import PathNetworkEnv
 from .server import EnvServerCore
 
 
-def build_env(env: EnvConfig) -> PathNetworkEnv:
+def path_network(env: PathNetworkConfig, graph: Graph) -> PathNetworkEnv:
+    return PathNetworkEnv(n_agents=env.n_agents, graph=graph, p_block=env.p_block, bonuses=env.bonuses,
+                          gamma=env.gamma)
+
+
+def build_env(env: EnvConfig) -> NetworkedMOEnv:
+    kind = env_kind(env.name)
+    module, _, attr = kind.factory.partition(":")
+    try:
+        factory = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as e:
+        raise UserError(f"env: environment {kind.name!r}: cannot load its factory {kind.factory} ({e})") from None
     graph = build_graph_from_config(env)
     try:
-        return PathNetworkEnv(n_agents=env.n_agents, graph=graph, p_block=env.p_block,
-                              bonuses=env.bonuses, gamma=env.gamma)
+        built = factory(env, graph)
     except ValueError as e:
         raise UserError(f"env: {e}") from None
+    m = n_objectives(env)
+    if built.n_objectives != m or built.n_agents != env.n_agents:
+        raise UserError(f"env: environment {kind.name!r} built an env with N = {built.n_agents}, M = "
+                        f"{built.n_objectives} from a config of N = {env.n_agents}, M = {m}")
+    return built
 
 
 def env_spec_of(env) -> EnvSpec:

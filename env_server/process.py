@@ -26,6 +26,7 @@ import numpy as np
 
 from momarl.agent_node import protocol as P
 from momarl.agent_node.config import UserError, build_graph_from_config
+from momarl.agent_node.envs import stay_action
 from momarl.agent_node.faults import crash_points
 from momarl.agent_node.links import Links, Message, MonotonicClock, ZenohLinks
 from momarl.agent_node.netconfig import RunFile, env_session_config
@@ -69,6 +70,8 @@ class EnvServerHost:
                                  EXIT_CONFIG)
         self.core = make_env_server(self.env, cfg.params, cfg.seed)
         self.n = cfg.env.n_agents
+        # the action that replaces a late one (None: stop instead); "stay" is the environment's (agent_node.envs)
+        self.missing_action = stay_action(cfg.env) if net.missing_action == "stay" else net.missing_action
         self.ctx = P.make_context(cfg, self.spec, self.rid, P.ENV_SENDER, net.max_message_bytes)
         self.dl = net.deadlines
         # scheduled crashes of this process: it dies early in each of these iterations (a restart drops the ones
@@ -191,14 +194,14 @@ class EnvServerHost:
         missing = [i for i in range(self.n) if i not in slot]
         if missing:
             self.counters.add("missing_actions", len(missing))
-            if self.net.missing_action is None:
+            if self.missing_action is None:
                 raise ProcessFailure(f"env server: no action from agents {missing} for iteration {t} step {h} "
                                      f"within the deadline", EXIT_ENV)
             if tuple(missing) != self._last_missing:
                 self.log.warning("iteration %d step %d: no action from agents %s (dead or late); using action %d",
-                                 t, h, missing, self.net.missing_action)
+                                 t, h, missing, self.missing_action)
             for i in missing:
-                slot[i] = None if h < 0 else np.full(self.cfg.params.episodes, self.net.missing_action)
+                slot[i] = None if h < 0 else np.full(self.cfg.params.episodes, self.missing_action)
         self._last_missing = tuple(missing)
         return slot
 

@@ -723,7 +723,7 @@ class RunReader:
                 "graph": env.get("graph"), "kappa": params.get("kappa"), "horizon": params.get("horizon"),
                 "actor_episodes": params.get("actor_episodes"), "consensus": params.get("consensus"),
                 "consensus_rounds": params.get("consensus_rounds"), "faults": faults,
-                "n_objectives": len(env.get("bonuses") or []) or None,
+                "n_objectives": next((len(j) for j in series["j"]["mean"] if j), None),  # M of the J it shows
             },
             "graph": {"nodes": [{"id": i, "x": x, "y": y} for i, (x, y) in enumerate(self.positions)],
                       "edges": [list(e) for e in (self.graph.edges if self.graph is not None else ())]},

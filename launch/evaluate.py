@@ -2,7 +2,8 @@
 
 The input is a policy .npz (see launch/run.py save_policy and ../shared/spec/path_network.md, "Saved
 policy format") or a run directory holding one. The environment is rebuilt from the npz's config_json
-when present, otherwise it is the default path network (ring) with N = theta.shape[0].
+when present (any registered environment, agent_node.envs), otherwise it is the default path network (ring)
+with N = theta.shape[0].
 
 Monte Carlo: env_server.rollout.monte_carlo_returns (mean and standard error per objective).
 Exact (--exact, N <= EXACT_MAX_AGENTS): coordinator_free.exact gives J^m, grad J^m and the
@@ -21,15 +22,14 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from momarl.agent_node.config import EnvConfig, RunConfig, UserError, format_validation_error
+from momarl.agent_node.config import RunConfig, UserError, format_validation_error
+from momarl.agent_node.envs import EnvConfig, PathNetworkConfig
 from momarl.agent_node.rundir import RunDir
 from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
 from momarl.env_server.factory import build_env
 from momarl.env_server.rollout import monte_carlo_returns
 
 EXACT_MAX_AGENTS = 4
-N_LOCAL_STATES = 18
-N_LOCAL_ACTIONS = 4
 
 
 @dataclass
@@ -49,7 +49,7 @@ class EvaluateConfig:
 @dataclass
 class LoadedPolicy:
     path: Path
-    theta: np.ndarray  # (N, 18, 4) float64, finite
+    theta: np.ndarray  # (N, |S_i|, |A_i|) float64, finite (the sizes are checked against the env it is run on)
     config: RunConfig | None  # from config_json, if the file has one
     meta: dict = field(default_factory=dict)  # algorithm, seed, iterations, graph, kappa, t_hat (if present)
 
@@ -97,9 +97,8 @@ def load_policy(path: Path) -> LoadedPolicy:
             raise UserError(msg.splitlines()[0]) from None
     if not (np.issubdtype(raw.dtype, np.floating) or np.issubdtype(raw.dtype, np.integer)):
         raise UserError(f"{p}: theta must be a real numeric array, got dtype {raw.dtype}")
-    if raw.ndim != 3 or raw.shape[0] < 1 or raw.shape[1:] != (N_LOCAL_STATES, N_LOCAL_ACTIONS):
-        want = f"(N, {N_LOCAL_STATES}, {N_LOCAL_ACTIONS})"
-        raise UserError(f"{p}: theta must have shape {want}, got {raw.shape}")
+    if raw.ndim != 3 or min(raw.shape) < 1:
+        raise UserError(f"{p}: theta must have shape (N, |S_i|, |A_i|), got {raw.shape}")
     theta = raw.astype(np.float64)
     if not np.all(np.isfinite(theta)):
         bad = int((~np.isfinite(theta)).sum())
@@ -130,7 +129,7 @@ def load_policy(path: Path) -> LoadedPolicy:
 def env_config_of(policy: LoadedPolicy) -> EnvConfig:
     if policy.config is not None:
         return policy.config.env
-    return EnvConfig(n_agents=policy.n_agents)
+    return PathNetworkConfig(n_agents=policy.n_agents)
 
 
 def monte_carlo(env, theta: np.ndarray, episodes: int, seed: int) -> dict:
@@ -154,7 +153,7 @@ def exact_evaluation(env, theta: np.ndarray) -> dict:
     n = theta.shape[0]
     if n > EXACT_MAX_AGENTS:
         raise UserError(f"--exact needs N <= {EXACT_MAX_AGENTS} agents (the joint state space grows like "
-                        f"{N_LOCAL_STATES}^N); this policy has N = {n}")
+                        f"{env.n_local_states}^N); this policy has N = {n}")
     try:
         mdp = JointMDP(env)
     except ValueError as e:
@@ -180,9 +179,12 @@ def evaluate_policy(cfg: EvaluateConfig) -> dict:
     policy = load_policy(cfg.path)
     if cfg.exact and policy.n_agents > EXACT_MAX_AGENTS:  # fail before the (long) Monte Carlo part
         raise UserError(f"--exact needs N <= {EXACT_MAX_AGENTS} agents (the joint state space grows like "
-                        f"{N_LOCAL_STATES}^N); this policy has N = {policy.n_agents}")
+                        f"|S_i|^N); this policy has N = {policy.n_agents}")
     env_cfg = env_config_of(policy)
     env = build_env(env_cfg)
+    if policy.theta.shape[1:] != (env.n_local_states, env.n_local_actions):
+        raise UserError(f"{policy.path}: theta must have shape (N, {env.n_local_states}, {env.n_local_actions}) for "
+                        f"its environment {env_cfg.name}, got {policy.theta.shape}")
     result: dict = {
         "policy": str(policy.path),
         "n_agents": policy.n_agents,

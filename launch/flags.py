@@ -1,10 +1,11 @@
 """Command-line flags generated from the config models: one documented field, one flag (as CleanRL's Args).
 
-Every field of `EnvConfig`, `AlgorithmParams` and the scalar fields of `RunConfig` becomes a flag named after
-it (`params.eta_theta` -> `--eta-theta`), typed from its annotation (bool fields get `--x/--no-x`, Literal fields
-`choices`) and documented by the field's docstring. A new config field therefore gets its flag and help text by
-being written down once. A few flags have short aliases kept for compatibility (`--agents` for `--n-agents`).
-The fault flags (`--drop`, `--delay`, ...) set `faults.links.*` and read durations such as 20ms.
+Every field of `PathNetworkConfig` (the built-in environment), `AlgorithmParams` and the scalar fields of
+`RunConfig` becomes a flag named after it (`params.eta_theta` -> `--eta-theta`), typed from its annotation (bool
+fields get `--x/--no-x`, Literal fields `choices`) and documented by the field's docstring. A new config field
+therefore gets its flag and help text by being written down once. A few flags have short aliases kept for
+compatibility (`--agents` for `--n-agents`). The fault flags (`--drop`, `--delay`, ...) set `faults.links.*` and
+read durations such as 20ms.
 
 `overrides(args)` turns the parsed flags into the nested dict `agent_node.config.load_config` layers over the
 defaults and the TOML file; a flag not given leaves the field alone.
@@ -29,13 +30,13 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from momarl.agent_node.config import (
-    EnvConfig,
     RunConfig,
     UserError,
     build_graph_from_config,
     format_validation_error,
     load_config,
 )
+from momarl.agent_node.envs import PathNetworkConfig
 from momarl.agent_node.faults import LINK_KINDS, FaultConfig, LinkFaultKind
 from momarl.agent_node.netconfig import Deadlines
 from momarl.coordinator_free.graph import diameter, eccentricity
@@ -90,8 +91,8 @@ class Flag:
 
 # Short names kept from earlier versions of the CLI (and used throughout the docs).
 ALIASES = {("env", "n_agents"): ("--agents",)}
-# Fields without a flag: a one-value Literal (nothing to choose) and what only a TOML file can say well.
-NO_FLAG = {("env", "name")}
+# Fields without a flag: what only a TOML file can say well (another environment comes with its own fields).
+NO_FLAG = {("env", "name"), ("env", "module")}
 
 
 def _strip_none(tp):
@@ -197,13 +198,14 @@ def _fault_flags() -> list[Flag]:
 def train_flags() -> tuple[Flag, ...]:
     """The flags of every command that runs a training (train, launch, compose)."""
     top = [f for f in _generated((), RunConfig) if f.path[0] not in ("env", "params", "faults")]
-    return tuple(top + _generated(("env",), EnvConfig) + _generated(("params",), AlgorithmParams) + _fault_flags())
+    env = _generated(("env",), PathNetworkConfig)  # the built-in's fields; another environment's: in a TOML file
+    return tuple(top + env + _generated(("params",), AlgorithmParams) + _fault_flags())
 
 
 def add_train_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, help="TOML file with top-level fields and [env], [params], [faults] tables "
                    "(flags override it)")
-    groups = {"": p.add_argument_group("run"), "env": p.add_argument_group("environment (EnvConfig)"),
+    groups = {"": p.add_argument_group("run"), "env": p.add_argument_group("environment (PathNetworkConfig)"),
               "params": p.add_argument_group("algorithm (AlgorithmParams)"),
               "faults": p.add_argument_group("injected faults (FaultConfig)")}
     for f in train_flags():

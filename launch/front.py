@@ -51,6 +51,7 @@ from typing import Literal
 import numpy as np
 
 from momarl.agent_node.config import RunConfig, UserError
+from momarl.agent_node.envs import n_objectives, stay_action
 from momarl.agent_node.rundir import RunDir, atomic_write_json
 from momarl.env_server.factory import build_env
 
@@ -122,7 +123,7 @@ class FrontConfig:
     def run_preference(self, k: int) -> tuple[float, ...] | None:
         if self.steer != "preference":
             return self.base.params.lambda_init
-        lattice = simplex_lattice(len(self.base.env.bonuses), self.preference_divisions)
+        lattice = simplex_lattice(n_objectives(self.base.env), self.preference_divisions)
         if self.runs <= len(lattice):  # K points spread evenly over the lattice's order, else every point in turn
             k = round(k * (len(lattice) - 1) / max(self.runs - 1, 1))
         return tuple(float(x) for x in lattice[k % len(lattice)])
@@ -202,7 +203,7 @@ def validate(cfg: FrontConfig) -> None:
         raise UserError(f"--eu-divisions must be >= 1, got {cfg.eu_divisions}")
     if cfg.eval_episodes < 1:
         raise UserError(f"--eval-episodes must be >= 1, got {cfg.eval_episodes}")
-    m = len(cfg.base.env.gamma)
+    m = n_objectives(cfg.base.env)
     if cfg.reference_point is not None and len(cfg.reference_point) != m:
         raise UserError(f"--reference-point needs {m} values (one per objective), got {len(cfg.reference_point)}")
 
@@ -412,7 +413,12 @@ def _reference_point(cfg: FrontConfig) -> tuple[list[float], str]:
     if cfg.reference_point is not None:
         return [float(x) for x in cfg.reference_point], "given (--reference-point)"
 
-    return stay_forever_value(build_env(cfg.base.env)).tolist(), REFERENCE_RULE
+    try:
+        return stay_forever_value(build_env(cfg.base.env), stay_action(cfg.base.env)).tolist(), REFERENCE_RULE
+    except ReferencePointError:
+        raise
+    except ValueError as e:
+        raise UserError(f"{e}; give --reference-point") from None
 
 
 def run_front(cfg: FrontConfig, log=print) -> dict:

@@ -90,8 +90,9 @@ def expected_utility(points, weights) -> float:
     return float((w @ p.T).max(axis=1).mean())
 
 
-def stay_forever_value(env) -> np.ndarray:
-    """J^m of the policy that never moves: (1/N) sum_i r_i^m(s_0, stay) / (1 - gamma^m), from the env.
+def stay_forever_value(env, stay: int | None) -> np.ndarray:
+    """J^m of the policy that never moves: (1/N) sum_i r_i^m(s_0, stay) / (1 - gamma^m), from the env; `stay` is
+    the env's stay action (agent_node.envs.stay_action; None: the env has none, a ValueError).
 
     Why it is the reference point: it is what a team gets by doing nothing, the "zero" of the task (a run
     whose policy collapses to standing still, a known stationary point of the algorithm, then scores 0), and it
@@ -100,11 +101,13 @@ def stay_forever_value(env) -> np.ndarray:
     policy: moving onto occupied nodes pays the collision penalty, so a policy can be worse than standing still;
     such points lie outside the reference box and add no hypervolume.
     """
+    if stay is None:
+        raise ValueError("the environment has no stay action: no stay-forever value")
     s0 = np.asarray(env.initial_states(), dtype=np.int64)[None, :]
-    stay = np.zeros_like(s0)
-    probs = np.asarray(env.next_state_probs(s0, stay))[0]  # (N, |S|)
+    actions = np.full_like(s0, stay)
+    probs = np.asarray(env.next_state_probs(s0, actions))[0]  # (N, |S|)
     if not np.allclose(probs[np.arange(s0.shape[1]), s0[0]], 1.0):
-        raise ValueError("action 0 does not keep every agent at s_0: no stay-forever value")
-    r = np.asarray(env.rewards(s0, stay), dtype=np.float64)[0].mean(axis=0)  # (M,)
+        raise ValueError(f"action {stay} does not keep every agent at s_0: no stay-forever value")
+    r = np.asarray(env.rewards(s0, actions), dtype=np.float64)[0].mean(axis=0)  # (M,)
     gamma = np.asarray(env.gamma, dtype=np.float64).reshape(-1)
     return r / (1.0 - gamma)

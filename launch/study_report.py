@@ -136,6 +136,7 @@ def collect(study: Study, root: Path, exact: bool = True) -> list[dict]:
 
 # ----------------------------------------------------------------------------------------------- aggregation
 def _hypervolume(points: list[list[float]], env_cfg) -> tuple[float | None, list[float] | None]:
+    from momarl.agent_node.envs import stay_action
     from momarl.env_server.factory import build_env
 
     from .pareto import ReferencePointError, hypervolume, stay_forever_value
@@ -143,7 +144,7 @@ def _hypervolume(points: list[list[float]], env_cfg) -> tuple[float | None, list
     if not points:
         return None, None
     try:
-        ref = stay_forever_value(build_env(env_cfg))
+        ref = stay_forever_value(build_env(env_cfg), stay_action(env_cfg))
     except ValueError:
         return None, None
     try:

@@ -14,6 +14,7 @@ import pytest
 pytest.importorskip("moocore")
 
 from momarl.agent_node.config import RunConfig, UserError, load_config  # noqa: E402
+from momarl.agent_node.envs import stay_action  # noqa: E402
 from momarl.launch.front import FrontConfig, build_front, run_front  # noqa: E402
 from momarl.launch.pareto import hypervolume, stay_forever_value  # noqa: E402
 
@@ -40,7 +41,8 @@ def test_front_end_to_end(tmp_path):
     # reference point = stay forever of the run's env (-0.5 / (1 - 0.9) = -5 per objective)
     from momarl.env_server.factory import build_env
 
-    np.testing.assert_allclose(on_disk["reference_point"], stay_forever_value(build_env(cfg.base.env)))
+    ref = stay_forever_value(build_env(cfg.base.env), stay_action(cfg.base.env))
+    np.testing.assert_allclose(on_disk["reference_point"], ref)
     np.testing.assert_allclose(on_disk["reference_point"], [-5.0, -5.0, -5.0])
 
     # every policy path resolves relative to front.json and re-evaluates exactly to its J
@@ -167,7 +169,7 @@ def test_monte_carlo_evaluation_above_the_exact_limit():
     theta[:, :, 0] = 60.0  # P(move) ~ 3e-26 per step
     ev = evaluate_theta(env, theta, episodes=20, seed=0)
     assert ev["evaluation"] == "monte_carlo"
-    np.testing.assert_allclose(ev["J"], stay_forever_value(env), atol=1e-5)
+    np.testing.assert_allclose(ev["J"], stay_forever_value(env, 0), atol=1e-5)
     np.testing.assert_allclose(ev["J_se"], 0.0, atol=1e-12)
     ev = evaluate_theta(env, np.zeros((5, 18, 4)), episodes=50, seed=0)  # uniform policy: noisy, SE > 0
     assert all(se > 0 for se in ev["J_se"])

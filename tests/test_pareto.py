@@ -97,11 +97,11 @@ def test_stay_forever_value_matches_the_exact_evaluator():
     from momarl.env_server.path_network import PathNetworkEnv
 
     env = PathNetworkEnv(n_agents=2, gamma=(0.9, 0.8, 0.5))
-    ref = stay_forever_value(env)
+    ref = stay_forever_value(env, 0)  # action 0: the path network's stay
     np.testing.assert_allclose(ref, [-0.5 / 0.1, -0.5 / 0.2, -0.5 / 0.5])
     probs = np.zeros((2, 18, 4))
     probs[:, :, 0] = 1.0  # stay everywhere
     ev = evaluate(JointMDP(env), probs=probs)
     np.testing.assert_allclose(ev.J, ref, rtol=1e-12)
     # N = 7 on a ring: agents 5, 6 start at b1, b2 like agents 0, 1; staying never collides, so -0.5 everywhere
-    np.testing.assert_allclose(stay_forever_value(PathNetworkEnv(n_agents=7)), [-5.0, -5.0, -5.0])
+    np.testing.assert_allclose(stay_forever_value(PathNetworkEnv(n_agents=7), 0), [-5.0, -5.0, -5.0])
