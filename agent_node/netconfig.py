@@ -16,7 +16,7 @@ import os
 import re
 import secrets
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import Annotated, Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -162,7 +162,7 @@ class NetworkConfig(BaseModel):
     """usrpwd authentication (None: off, every process accepts a session from anyone who reaches it)."""
     tls: TlsConfig | None = None
     """Mutual TLS with access control (None: off, links are plain tcp/ in clear text)."""
-    missing_action: int | Literal["stay"] | None = Field("stay", ge=0)
+    missing_action: Annotated[int, Field(ge=0)] | Literal["stay"] | None = "stay"
     """Action the env server uses for an agent whose action missed the deadline ("stay": the environment's stay
     action, agent_node.envs); null: the env server stops with an error instead."""
     max_message_bytes: int | None = Field(None, gt=0)
