@@ -5,6 +5,7 @@ its stay action taken from its EnvKind; a bad [env] table is one line and exit 2
 from __future__ import annotations
 
 import json
+import logging
 import math
 from pathlib import Path
 
@@ -126,3 +127,32 @@ def test_launch_on_the_toy_env_equals_train(tmp_path, monkeypatch):
     assert a["theta"].shape == (3, 3, 3) and np.abs(a["theta"] - b["theta"]).max() <= 1e-9
     rc = json.loads((out / "launch" / "run_config.json").read_text())
     assert rc["env"]["module"] == "toy_env" and rc["network"]["missing_action"] == "stay"
+
+
+def test_the_env_server_replaces_a_missing_action_by_the_envs_stay_action(tmp_path):
+    """missing_action = "stay" (the default): an agent whose action misses the step deadline stays, with the
+    toy env's stay action (1), not action 0."""
+    from momarl.agent_node import protocol as P
+    from momarl.agent_node.links import Endpoint, ManualClock, MemoryNetwork
+    from momarl.agent_node.netconfig import Deadlines, RunFile, default_network
+    from momarl.env_server.factory import env_spec_of
+    from momarl.env_server.process import EnvServerHost
+
+    cfg = load_config(None, {"env": {**TOY, "graph": "line"}, "params": {**SMALL, "iterations": 2}})
+    net_cfg = default_network(3, run_id="mem", deadlines=Deadlines(env_step_timeout_s=1.0, round_schedule="lockstep"))
+    assert net_cfg.missing_action == "stay"
+    clock = ManualClock()
+    net = MemoryNetwork(clock)
+    rid = net_cfg.run_id
+    host = EnvServerHost(RunFile(cfg, net_cfg, env_spec_of(build_env(cfg.env))), tmp_path, logging.getLogger("test"),
+                         net.endpoint(P.env_endpoint(rid, 3)))
+    agents = net.endpoint(Endpoint(subscribe=(f"momarl/{rid}/**",), publish=(f"momarl/{rid}/**",)))
+    for i in range(3):
+        agents.declare_token(P.live_key(rid, "alive", i))
+    host.receiver.drain()
+    host.ready_written, host.part = True, {0, 1, 2}
+    e = cfg.params.episodes
+    clock.call_at(0.1, agents.send, P.act_key(rid, 0), P.encode_act(rid, 0, 1, 0, np.full(e, 2), host.ctx.n_actions))
+    slot = host._collect(1, 0)
+    assert {i: list(a) for i, a in slot.items()} == {0: [2] * e, 1: [toy_env.STAY] * e, 2: [toy_env.STAY] * e}
+    assert host.counters.c["missing_actions"] == 2
