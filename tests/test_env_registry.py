@@ -156,3 +156,18 @@ def test_the_env_server_replaces_a_missing_action_by_the_envs_stay_action(tmp_pa
     slot = host._collect(1, 0)
     assert {i: list(a) for i, a in slot.items()} == {0: [2] * e, 1: [toy_env.STAY] * e, 2: [toy_env.STAY] * e}
     assert host.counters.c["missing_actions"] == 2
+
+
+def test_a_pareto_front_on_the_toy_env(tmp_path):
+    """`momarl front` steers by preference vectors of the env's M = 2 and evaluates each policy exactly."""
+    from momarl.launch.front import FrontConfig, run_front
+
+    base = load_config(None, {"env": TOY, "params": {**SMALL, "iterations": 2}, "out": str(tmp_path),
+                              "run_name": "f", "progress": False})
+    cfg = FrontConfig(base=base, runs=2, workers=1, eval_episodes=10, reference_point=(-2.0, -2.0))
+    assert [c.params.lambda_init for c in cfg.run_configs()] == [(0.0, 1.0), (1.0, 0.0)]
+    front = run_front(cfg, log=lambda *_: None)
+    points = front["points"] + front["dominated"]
+    assert front["evaluation"] == "exact" and len(points) == 2
+    assert all(len(p["J"]) == 2 and all(map(math.isfinite, p["J"])) for p in points)
+    assert math.isfinite(front["hypervolume"]) and (tmp_path / "f" / "front.png").exists()
