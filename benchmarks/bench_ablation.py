@@ -37,16 +37,16 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks._common import RESULTS, command_line, machine_info, machine_line, md_table, mean_ci95, publish
-from momarl.agent_node.config import EnvConfig
+from momarl.agent_node.envs import PathNetworkConfig
 from momarl.coordinator_free.params import PRESETS, AlgorithmParams
 from momarl.coordinator_free.policy import softmax_policy
 from momarl.env_server.rollout import monte_carlo_returns
 from momarl.launch.engine import DistributedEngine
 
 try:
-    from momarl.env_server.factory import build_env  # noqa: E402
+    from momarl.env_server.factory import build_env
 except ImportError:  # before the factory moved
-    from momarl.agent_node.config import build_env  # noqa: E402
+    from momarl.agent_node.config import build_env
 
 NAME = "bench_ablation"
 N_AGENTS = 10
@@ -201,7 +201,7 @@ def main() -> int:
     quick = args.quick
     seeds = list(range(1 if quick else args.seeds))
     info, cmd = machine_info(), command_line()
-    env = build_env(EnvConfig(n_agents=N_AGENTS))
+    env = build_env(PathNetworkConfig(n_agents=N_AGENTS))
     start = time.perf_counter()
     if not args.render_only:
         for c in configs:

@@ -35,7 +35,7 @@ import numpy as np
 
 from benchmarks._common import RESULTS, command_line, machine_info, machine_line, md_table, mean_ci95
 from benchmarks.bench_small_n import exact_ascent, gap_closed
-from momarl.agent_node.config import EnvConfig
+from momarl.agent_node.envs import PathNetworkConfig
 from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
 from momarl.coordinator_free.params import PRESETS, AlgorithmParams
 from momarl.env_server.factory import build_env
@@ -279,7 +279,7 @@ def main() -> int:
     sets = list(set_seeds)
     if any(s not in SETS for s in sets):
         ap.error(f"unknown set; choose from {list(SETS)}")
-    env = build_env(EnvConfig(n_agents=N_AGENTS))
+    env = build_env(PathNetworkConfig(n_agents=N_AGENTS))
     mdp = JointMDP(env)
     start = time.perf_counter()
     if not args.render_only:

@@ -26,14 +26,14 @@ import time
 import numpy as np
 
 from benchmarks._common import command_line, machine_info, machine_line, md_table, publish
-from momarl.agent_node.config import EnvConfig
+from momarl.agent_node.envs import PathNetworkConfig
 from momarl.agent_node.transport import InMemoryTransport
 from momarl.coordinator_free.agent import DistributedAgent, NeighbourRequest
 from momarl.coordinator_free.minnorm import frank_wolfe_weights, min_norm_weights
 from momarl.coordinator_free.params import AlgorithmParams
 from momarl.env_server.factory import (
-    build_env,  # noqa: E402
-    env_spec_of,  # noqa: E402
+    build_env,
+    env_spec_of,
 )
 from momarl.launch.engine import DistributedEngine, run_lockstep
 
@@ -166,7 +166,7 @@ def main() -> int:
     quick = args.quick
     info = machine_info()
     cmd = command_line()
-    env = build_env(EnvConfig())  # defaults: N = 10 ring
+    env = build_env(PathNetworkConfig())  # defaults: N = 10 ring
     defaults = AlgorithmParams()
     iterations = 20 if quick else defaults.iterations
     checkpoints = (1, 10, 20) if quick else (1, 10, 100, 300)

@@ -37,11 +37,16 @@ from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarit
 from momarl.coordinator_free.minnorm import min_norm_weights
 from momarl.coordinator_free.params import PRESETS, AlgorithmParams
 
-try:  # the config moved from launch/config.py to agent_node/config.py, the env factory to env_server/factory.py
-    from momarl.agent_node.config import EnvConfig  # noqa: E402
-    from momarl.env_server.factory import build_env  # noqa: E402
-except ImportError:  # before the move
-    from momarl.launch.config import EnvConfig, build_env  # noqa: E402
+try:  # the layouts this benchmark runs on (it compares checkouts side by side)
+    from momarl.agent_node.envs import PathNetworkConfig
+    from momarl.env_server.factory import build_env
+except ImportError:
+    try:
+        from momarl.agent_node.config import EnvConfig as PathNetworkConfig
+        from momarl.env_server.factory import build_env
+    except ImportError:
+        from momarl.launch.config import EnvConfig as PathNetworkConfig
+        from momarl.launch.config import build_env
 from momarl.launch.engine import DistributedEngine
 
 NAME = "bench_small_n"
@@ -297,7 +302,7 @@ def main() -> int:
     n_agents = args.agents
     name = NAME if n_agents == N_AGENTS else f"{NAME}_n{n_agents}"  # its own results files and doc block
     name = args.publish_as or name
-    env = build_env(EnvConfig(n_agents=n_agents))  # ring by default
+    env = build_env(PathNetworkConfig(n_agents=n_agents))  # ring by default
     mdp_start = time.perf_counter()
     mdp = JointMDP(env)
     mdp_build_s = time.perf_counter() - mdp_start
