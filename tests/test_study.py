@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -279,3 +280,29 @@ def test_every_shipped_study_file_is_valid(tmp_path, path):
     assert study.baseline in {c.name for c in study.conditions}
     assert len(cells) == len(study.conditions) * len(study.seeds) >= 2
     assert len({(c.condition, c.seed) for c in cells}) == len(cells)
+
+
+BENCH_STUDIES = Path(__file__).resolve().parents[1] / "benchmarks" / "studies"
+
+
+@pytest.mark.parametrize("path", sorted(BENCH_STUDIES.glob("*.toml")), ids=lambda p: p.name)
+def test_every_benchmark_study_file_is_valid_and_its_derived_studies_parse(tmp_path, path):
+    """The grids of the benchmarks on the study runner (benchmarks/_study.py): each file is a valid study, and the
+    TOML a benchmark writes for it with fewer seeds / iterations is the same study with those replaced."""
+    sys.path.insert(0, str(BENCH_STUDIES.parent))
+    try:
+        import _study
+    finally:
+        sys.path.remove(str(BENCH_STUDIES.parent))
+    study = load_study(path)
+    cells = cells_of(study, tmp_path)
+    assert study.baseline in {c.name for c in study.conditions}
+    assert len({(c.condition, c.seed) for c in cells}) == len(cells) >= 2
+    data = _study.read_study(path.stem)
+    same = parse_study(tomllib.loads(_study.toml_text(data)), path.name)
+    assert [(c.name, c.engine, c.config, c.launch) for c in same.conditions] == \
+        [(c.name, c.engine, c.config, c.launch) for c in study.conditions] and same.seeds == study.seeds
+    short = parse_study(tomllib.loads(_study.toml_text(_study.with_overrides(data, seeds=[7],
+                                                                                           iterations=3))), "x")
+    assert short.seeds == (7,) and [c.name for c in short.conditions] == [c.name for c in study.conditions]
+    assert {cell.config.params.iterations for cell in cells_of(short, tmp_path / "x")} == {3}
