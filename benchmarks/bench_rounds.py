@@ -1,40 +1,42 @@
-"""Benchmark: launched runs under link faults, the adaptive round schedule against lockstep (issue 10).
+"""Benchmark: launched runs under link faults, the adaptive round schedule against lockstep, on the study runner.
 
 Default setting (N = 10 ring, kappa = 1, Algorithm 2 with K_lambda = 10, L = 40: 402 neighbour rounds and 21 env
 steps per iteration), `momarl launch` on this machine (one process per agent + the env server over Zenoh, loopback),
-faults on every agent-agent link. Measured side by side in one run:
+faults on every agent-agent link:
 
-1. s/iteration (metrics.jsonl wall_time, the slowest agent's; median over iterations 2..T, the first includes the
-   start-up) for drops 0 / 10 / 30 / 50 % and fixed delays 20 / 100 ms, with --round-schedule adaptive, and for
-   lockstep at drop 0, 30 % (slot = faults.round_timeout_ms = 200 ms, the default) and delay 20 ms; a delay that
-   appears in mid-run (0, then 20 ms from iteration SHIFT_AT on, set by `momarl fault --delay 20ms --at SHIFT_AT`
-   while the run goes on; s/iteration = median over the iterations from the one it took effect in), where the
-   deadlines must follow a growing delay; and a jitter of U(0, 10 ms) per message, where they must not chase it.
-   Also the lambda-hat disagreement and the values the agents had to do without. With --before REF, every case
-   also runs the code of commit REF (a temporary git worktree), the two taking turns.
-2. --full SEEDS: full T = 300 launched runs at 30 % drop (adaptive) for SEEDS seeds, against fault-free in-process
-   runs of the same seeds (`momarl train`, which a fault-free lockstep launch equals bit for bit): final J^m
-   (Monte Carlo of theta_T), its change per objective, and lambda_{i,T} disagreement.
+1. The study benchmarks/studies/rounds.toml: s/iteration (metrics.jsonl wall_time, the slowest agent's; median over
+   iterations 2..T, the first includes the start-up) for drops 0 / 10 / 30 / 50 % and fixed delays 20 / 100 ms,
+   with the adaptive round schedule, and for lockstep at drop 0, 30 % (slot = faults.round_timeout_ms = 200 ms,
+   the default) and delay 20 ms; a jitter of U(0, 10 ms) per message, where the deadlines must not chase it. Also
+   the lambda-hat disagreement and the values the agents had to do without. And a delay that appears in mid-run
+   (0, then 20 ms from iteration SHIFT_AT on, set by `momarl fault --delay 20ms --at SHIFT_AT` while the run goes
+   on; s/iteration = median over the iterations from the one it took effect in), where the deadlines must follow
+   a growing delay: a live change, which a study file does not express, so this one run is launched directly
+   (into the same --out folder, rounds-shift/).
+2. --full SEEDS: the study rounds-full.toml, full T = 300 launched runs at 30 % drop (adaptive) for SEEDS seeds,
+   against fault-free in-process runs of the same seeds (`momarl train`, which a fault-free lockstep launch equals
+   bit for bit): final J^m (Monte Carlo of theta_T), its change per objective, and lambda_{i,T} disagreement.
+
+Every number is rendered from the study folders (and rounds-shift/): the cells' run directories (metrics.jsonl,
+net_metrics.jsonl, the agents' reports and summaries) and study.json. `--from DIR` renders without running.
 
     python benchmarks/bench_rounds.py                 # part 1 (about 10 min on 2 cores)
-    python benchmarks/bench_rounds.py --full 3        # and part 2 (about 35 min more)
-    python benchmarks/bench_rounds.py --quick         # smoke test: N = 4, short setting
-    python benchmarks/bench_rounds.py --before REF    # part 1, side by side with the code of commit REF
+    python benchmarks/bench_rounds.py --full 3        # and part 2 (about 35 min more; a larger SEEDS later runs
+                                                      #   only the new seeds' cells)
+    python benchmarks/bench_rounds.py --quick         # smoke test: N = 4, short setting (--full: T = 3)
+    python benchmarks/bench_rounds.py --from DIR      # render from finished study folders
 
---part1-from / --part2-from JSON take that part from an earlier results file (its command and machine are shown).
---full N --full-first-seed K --part2-add JSON: part 2 for seeds K .. K + N - 1, shown together with the (other) seeds
-of an earlier results file's part 2; each seed's launched and train runs come from the same run, whose command and
-machine are shown with its seeds.
+The study folders go to benchmarks/results/studies/<study>/ (--quick: benchmarks/results/quick/studies/), or
+DIR/<study>/ with --out DIR; running again continues where it stopped. The block is printed and written to
+benchmarks/results/bench_rounds.md; docs/BENCHMARKS.md is not touched. `--render-only JSON` re-renders a results
+file (also one of the earlier version of this benchmark).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -42,95 +44,116 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (  # noqa: E402
+    RESULTS,
     ROOT,
     command_line,
     machine_info,
     machine_line,
     md_table,
     mean_ci95,
-    publish,
-    worktree_of,
+)
+from _study import (  # noqa: E402
+    STUDY_OUT,
+    cells,
+    fail,
+    final_lambda_disagreement,
+    load_report,
+    publish_study,
+    read_study,
+    run_dir,
+    run_study,
+    with_overrides,
 )
 
 sys.path.insert(0, str(ROOT / "tests"))
 from zenoh_tools import LaunchedRun  # noqa: E402
 
 NAME = "bench_rounds"
+PROG = "bench_rounds"
 SHIFT_AT = 4  # the mid-run delay applies from this iteration (set once the agents are ready; --quick: QUICK_SHIFT_AT)
 QUICK_SHIFT_AT = 6  # its iterations take 0.1 s
+QUICK_BASE = {"env": {"n_agents": 4}, "params": {"k_lambda": 2, "consensus_rounds": 10}}
+SHIFT = "rounds-shift"
+SHIFT_MS = 20.0  # the mid-run delay
 
 
-def launched(tmp: Path, name: str, schedule: str, T: int, drop: float = 0.0, delay_ms: float = 0.0, seed: int = 0,
-             extra: list[str] | None = None, shift_ms: float = 0.0, shift_at: int = SHIFT_AT,
-             tree: Path | None = None, jitter_ms: float = 0.0) -> dict:
-    """One `momarl launch` run (from `tree`'s code if given); shift_ms: a delay set by `momarl fault` from iteration
-    shift_at (the iteration it took effect in is read from the run's fault history)."""
-    out = tmp / "runs"
-    args = ["--iterations", str(T), "--seed", str(seed), "--out", str(out), "--run-name", name, "--no-progress",
-            "--eval-episodes", "1000", "--round-schedule", schedule, *(extra or [])]
-    if drop:
-        args += ["--drop", str(drop)]
-    if delay_ms:
-        args += ["--delay", f"{delay_ms}ms"]
-    if jitter_ms:
-        args += ["--jitter", f"{jitter_ms}ms"]
-    if shift_ms:  # `momarl fault` in this process, warmed up: a new one starts too slowly beside 11 busy ones
-        from momarl.agent_node.config import load_config
-        from momarl.launch.cli import build_parser
-        from momarl.launch.cli import main as momarl
+def read_launched(rd: Path, shift_ms: float = 0.0) -> dict:
+    """One launched run's part-1 figures from its run directory."""
+    from momarl.agent_node.netconfig import Deadlines
 
-        build_parser()
-        load_config(None, {})
-    t0 = time.perf_counter()
-    with LaunchedRun(args, out / name, cwd=tree) as run:
-        if shift_ms:
-            run.wait_ready(timeout=600)
-            if momarl(["fault", str(out / name), "--delay", f"{shift_ms}ms", "--at", str(shift_at)]) != 0:
-                raise RuntimeError(f"momarl fault {out / name} failed")
-        rc = run.wait(timeout=7200)
-        if rc != 0:
-            raise RuntimeError(f"launch {name} failed:\n{run.output()[-3000:]}")
-    run_dir = out / name
-    metrics = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    net = [json.loads(x) for x in (run_dir / "net_metrics.jsonl").read_text().splitlines()]
-    summary = json.loads((run_dir / "summary.json").read_text())
-    n = json.loads((run_dir / "config.json").read_text())["env"]["n_agents"]
-    reports = [json.loads(x) for i in range(n) for x in (run_dir / "agents" / f"agent_{i}.jsonl").read_text()
-               .splitlines()]
-    last = [r for r in reports if r.get("t") == T and not r.get("skipped")]
-    totals = [json.loads((run_dir / "agents" / f"agent_{i}.summary.json").read_text())["counters"] for i in range(n)]
-    lam = np.array([r["lam"] for r in last]) if last else np.zeros((1, 3))
+    cfg = json.loads((rd / "config.json").read_text())
+    T, n, links = cfg["params"]["iterations"], cfg["env"]["n_agents"], cfg["faults"]["links"]
+    net = json.loads((rd / "run_config.json").read_text())["network"]  # the launcher's network settings
+    schedule = net.get("deadlines", {}).get("round_schedule", Deadlines().round_schedule)
+    metrics = [json.loads(x) for x in (rd / "metrics.jsonl").read_text().splitlines()]
+    net_lines = [json.loads(x) for x in (rd / "net_metrics.jsonl").read_text().splitlines()]
+    summary = json.loads((rd / "summary.json").read_text())
+    totals = [json.loads((rd / "agents" / f"agent_{i}.summary.json").read_text())["counters"] for i in range(n)]
     walls = [m["wall_time"] for m in metrics]
     applied = None
     if shift_ms:  # the iteration the agents applied it from (faults.jsonl: one event per override)
-        events = [json.loads(x) for x in (run_dir / "faults.jsonl").read_text().splitlines()]
+        events = [json.loads(x) for x in (rd / "faults.jsonl").read_text().splitlines()]
         applied = min(e["t"] for e in events if e.get("event") == "fault_override")
     first = applied - 1 if shift_ms else 1  # the iterations measured: 2..T, or those from the change on
     steady = walls[first:] if len(walls) > first else walls
     kept = metrics[first:] if shift_ms else metrics
-    return {"name": name, "schedule": schedule, "drop": drop, "delay_ms": delay_ms, "shift_ms": shift_ms,
-            "jitter_ms": jitter_ms,
-            "shift_applied_at": applied,
-            "seed": seed, "T": T, "wall_per_it": walls, "wall_per_it_median": float(np.median(steady)),
+    return {"name": rd.name, "run_dir": str(rd), "schedule": schedule, "drop": float(links.get("drop", 0.0)),
+            "delay_ms": 0.0 if shift_ms else float(links.get("delay_ms", 0.0)), "shift_ms": shift_ms,
+            "jitter_ms": float(links.get("jitter_ms", 0.0)), "shift_applied_at": applied,
+            "seed": cfg["seed"], "T": T, "wall_per_it": walls, "wall_per_it_median": float(np.median(steady)),
             "lam_hat_disagreement": [m["lam_disagreement"] for m in kept],
             "values_missing_per_it": float(np.mean([m["values_missing"] for m in kept])),
-            "round_deadline_misses_per_it": float(np.mean([n["round_deadline_misses"] for n in net])),
+            "round_deadline_misses_per_it": float(np.mean([x["round_deadline_misses"] for x in net_lines])),
             # over the whole run, all agents: late messages kept, and those whose one-way delay moved a deadline
             "late_received": sum(c.get("late_received", 0) for c in totals),
             "deadline_shifts": sum(c.get("deadline_shifts", 0) for c in totals),
             "final_J": summary["final_J"], "final_J_se": summary["final_J_se"],
-            "lam_i_disagreement_end": float(np.abs(lam - lam.mean(axis=0)).sum(axis=1).max()),
-            "launch_total_s": time.perf_counter() - t0}
+            "lam_i_disagreement_end": final_lambda_disagreement(rd), "code": None}
 
 
-def trained(tmp: Path, seed: int, T: int, extra: dict | None = None) -> dict:
+def launched_shift(out: Path, T: int, shift_ms: float, shift_at: int, extra: list[str]) -> Path:
+    """The mid-run delay: `momarl launch`, then `momarl fault --delay --at` while it runs (a live change). Skipped
+    when out/rounds-shift already holds a finished run."""
     from momarl.agent_node.config import load_config
-    from momarl.launch.run import train
+    from momarl.launch.cli import build_parser
+    from momarl.launch.cli import main as momarl
 
-    cfg = load_config(None, {"seed": seed, "out": tmp / "train", "run_name": f"train-s{seed}", "progress": False,
-                             "params": {"iterations": T, **(extra or {})}})
-    s = train(cfg, eval_episodes=1000, log=lambda *a: None)
-    return {"seed": seed, "final_J": s["final_J"], "final_J_se": s["final_J_se"]}
+    rd = out / SHIFT
+    if (rd / "summary.json").exists():
+        return rd
+    if rd.exists():
+        fail(PROG, f"{rd} holds an unfinished run; move it away and run again")
+    args = ["--iterations", str(T), "--seed", "0", "--out", str(out), "--run-name", SHIFT, "--no-progress",
+            "--eval-episodes", "1000", "--round-schedule", "adaptive", *extra]
+    build_parser()  # `momarl fault` in this process, warmed up: a new one starts too slowly beside 11 busy ones
+    load_config(None, {})
+    print(f"momarl launch {' '.join(args)}  (then momarl fault --delay {shift_ms:g}ms --at {shift_at})", flush=True)
+    with LaunchedRun(args, rd) as run:
+        run.wait_ready(timeout=600)
+        if momarl(["fault", str(rd), "--delay", f"{shift_ms}ms", "--at", str(shift_at)]) != 0:
+            raise RuntimeError(f"momarl fault {rd} failed")
+        rc = run.wait(timeout=7200)
+        if rc != 0:
+            raise RuntimeError(f"launch {rd} failed:\n{run.output()[-3000:]}")
+    return rd
+
+
+def read_folders(base: Path, full: bool) -> dict:
+    """part 1 (the rounds study and the mid-run delay run), part 2 (rounds-full) if asked."""
+    rep = load_report(PROG, base / "rounds")
+    part1 = [read_launched(run_dir(r, base / "rounds")) for rows in cells(rep).values() for r in rows]
+    shift = base / SHIFT
+    if (shift / "summary.json").exists():
+        part1.append(read_launched(shift, shift_ms=SHIFT_MS))
+    part2 = None
+    if full:
+        rep2 = load_report(PROG, base / "rounds-full")
+        by = cells(rep2)
+        part2 = {"launched": [read_launched(run_dir(r, base / "rounds-full")) for r in by["launched-drop-0.3"]],
+                 "train": [{"seed": r["seed"], "final_J": r["J"], "final_J_se": r["J_se"], "run_dir": r["run_dir"]}
+                           for r in by["train"]],
+                 "study": str(base / "rounds-full")}
+    return {"part1": part1, "part2": part2, "study": str(base / "rounds")}
 
 
 def render(data: dict) -> str:
@@ -222,106 +245,105 @@ def render(data: dict) -> str:
     return "\n".join(out)
 
 
+def _keep_cases(study: dict, cases: str) -> dict:
+    """--cases SCHEDULE:DROP:DELAY_MS,...: the conditions of the rounds study that are one of these cases."""
+    try:
+        want = {(sc, float(dr), float(dl)) for sc, dr, dl in (c.split(":") for c in cases.split(","))}
+    except ValueError:
+        fail(PROG, f"--cases {cases!r}: expected SCHEDULE:DROP:DELAY_MS,...")
+    out = []
+    for c in study["condition"]:
+        links = c.get("faults", {}).get("links", {})
+        sched = c.get("launch", {}).get("round_schedule", "adaptive")
+        drops = links.get("drop", 0.0)
+        drops = drops if isinstance(drops, list) else [drops]
+        kept = [d for d in drops if (sched, float(d), float(links.get("delay_ms", 0.0))) in want
+                and not links.get("jitter_ms")]
+        if kept:
+            if isinstance(links.get("drop"), list):
+                c = {**c, "faults": {**c["faults"], "links": {**links, "drop": kept}}}
+            out.append(c)
+    if not out:
+        fail(PROG, f"--cases {cases!r}: no case of benchmarks/studies/rounds.toml")
+    return {**study, "condition": out}
+
+
+def _merged(base: dict, over: dict) -> dict:
+    """base's tables with over's fields set."""
+    return {**base, **{k: {**base.get(k, {}), **v} for k, v in over.items()}}
+
+
+GONE = {"before": "--before REF: the study runner runs this tree's code; run the study in a worktree of REF "
+                  "(git worktree add DIR REF; momarl study benchmarks/studies/rounds.toml --out OUT) and render "
+                  "each folder with --from",
+        "part1_from": "--part1-from: the study folder keeps part 1; run again with the same --out (done cells are "
+                      "skipped) or render it with --from DIR",
+        "part2_from": "--part2-from: the study folder keeps part 2; --from DIR --full N renders it",
+        "part2_add": "--part2-add: a larger --full N with the same --out runs only the new seeds' cells"}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--full", type=int, default=0, metavar="SEEDS", help="also full T = 300 runs at 30 %% drop")
     ap.add_argument("--full-first-seed", type=int, default=0, metavar="K", help="part 2's seeds: K .. K + SEEDS - 1")
-    ap.add_argument("--T", type=int, default=4, help="iterations per part-1 run (default 4)")
-    ap.add_argument("--before", metavar="REF", help="part 1 also with the code of commit REF, side by side")
+    ap.add_argument("--T", type=int, default=4, help="iterations per part-1 run (default 4; the slowest cases 2)")
     ap.add_argument("--cases", metavar="LIST",
                     help="part 1 only for these cases, SCHEDULE:DROP:DELAY_MS comma-separated "
                          "(e.g. adaptive:0:0,lockstep:0:0,adaptive:0.3:0); default: the whole table")
+    ap.add_argument("--no-shift", action="store_true", help="part 1 without the mid-run delay run")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="cores' worth of cells at once (default: the CPU count; a launched cell counts N + 1)")
+    ap.add_argument("--out", type=Path, default=None, metavar="DIR",
+                    help="the study folders DIR/rounds, DIR/rounds-full and DIR/rounds-shift (default "
+                         "benchmarks/results/studies, --quick benchmarks/results/quick/studies)")
+    ap.add_argument("--from", dest="from_", type=Path, default=None, metavar="DIR",
+                    help="render from the finished study folders under DIR (with --full: part 2 too); run nothing")
     ap.add_argument("--render-only", type=Path, metavar="JSON")
-    ap.add_argument("--part1-from", type=Path, metavar="JSON",
-                    help="take part 1 from an earlier results file (measured then) and run part 2 only")
-    ap.add_argument("--part2-add", type=Path, metavar="JSON",
-                    help="part 2: this run's seeds and those of an earlier results file (other seeds), together")
-    ap.add_argument("--part2-from", type=Path, metavar="JSON",
-                    help="take part 2 (the full runs) from an earlier results file (measured then) and run part 1")
+    for flag in GONE:
+        ap.add_argument(f"--{flag.replace('_', '-')}", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    for flag, why in GONE.items():
+        if getattr(args, flag) is not None:
+            fail(PROG, why)
     if args.render_only:
         data = json.loads(args.render_only.read_text())
-        publish(NAME, data["quick"], data, render(data))
+        publish_study(NAME, data["quick"], data, render(data))
         return 0
     start = time.perf_counter()
     quick, T = args.quick, (2 if args.quick else args.T)
-    extra = ["--agents", "4", "--k-lambda", "2", "--consensus-rounds", "10"] if quick else []
-    rounds = 2 + (2 * 10 if quick else 10 * 40)
-    with tempfile.TemporaryDirectory(prefix="bench_rounds-") as d:
-        tmp = Path(d)
-        # (schedule, drop, fixed delay ms, mid-run delay ms, jitter ms)
-        cases = [("adaptive", 0.0, 0, 0, 0), ("lockstep", 0.0, 0, 0, 0), ("adaptive", 0.1, 0, 0, 0),
-                 ("adaptive", 0.3, 0, 0, 0), ("adaptive", 0.5, 0, 0, 0), ("adaptive", 0.0, 20, 0, 0),
-                 ("adaptive", 0.0, 100, 0, 0), ("adaptive", 0.0, 0, 20, 0), ("adaptive", 0.0, 0, 0, 10),
-                 ("lockstep", 0.0, 20, 0, 0), ("lockstep", 0.3, 0, 0, 0)]
-        if quick:
-            cases = [("adaptive", 0.0, 0, 0, 0), ("lockstep", 0.0, 0, 0, 0), ("adaptive", 0.3, 0, 0, 0),
-                     ("adaptive", 0.0, 0, 20, 0), ("adaptive", 0.0, 0, 0, 10)]
+    base = args.from_ or args.out or (RESULTS / "quick" / "studies" if quick else STUDY_OUT)
+    shift_at = QUICK_SHIFT_AT if quick else SHIFT_AT
+    if args.from_ is None:
+        study = with_overrides(read_study("rounds"), iterations=T)
+        if quick:  # N = 4, short: adaptive and lockstep fault-free, adaptive at 30 % drop
+            study = _keep_cases({**study, "base": _merged(study.get("base", {}), QUICK_BASE)},
+                                "adaptive:0:0,lockstep:0:0,adaptive:0.3:0")
         if args.cases:
-            try:
-                cases = [(sc, float(dr), float(dl), 0, 0)
-                         for sc, dr, dl in (c.split(":") for c in args.cases.split(","))]
-            except ValueError:
-                raise SystemExit(f"bench_rounds: --cases {args.cases!r}: expected SCHEDULE:DROP:DELAY_MS,...") from None
-        part1 = []
-        if args.part1_from:
-            earlier = json.loads(args.part1_from.read_text())
-            part1, T = earlier["part1"], earlier["T1"]
-            cases = []
-        trees: list[tuple[str | None, Path | None]] = [(None, None)]
-        before = earlier.get("before") if args.part1_from else None
-        with contextlib.ExitStack() as stack:
-            if args.before and cases:
-                before = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", args.before], check=True,
-                                        capture_output=True, text=True).stdout.strip()
-                trees = [("before", stack.enter_context(worktree_of(args.before, tmp / "before"))), ("after", None)]
-            for k, (schedule, drop, delay, shift, jitter) in enumerate(cases):
-                t_run = 2 if (schedule == "lockstep" and drop) or delay >= 100 else T  # the slow ones: fewer
-                shift_at = QUICK_SHIFT_AT if quick else SHIFT_AT
-                if shift:
-                    t_run = shift_at + 3
-                for code, tree in (trees if k % 2 == 0 else trees[::-1]):
-                    r = launched(tmp, f"{code or 'run'}-{schedule}-d{drop}-l{delay}-s{shift}-j{jitter}", schedule,
-                                 t_run, drop, delay, extra=extra, shift_ms=shift, shift_at=shift_at, tree=tree,
-                                 jitter_ms=jitter)
-                    r["code"] = code
-                    print(f"{code or '':6s} {schedule:9s} drop {drop:.0%} delay {delay} ms shift {shift} ms jitter "
-                          f"{jitter} ms: {r['wall_per_it_median']:.2f} s/it", flush=True)
-                    part1.append(r)
-        part2 = None
-        if args.part2_from:
-            later = json.loads(args.part2_from.read_text())
-            part2 = later["part2"]
-        elif args.full:
-            seeds = list(range(args.full_first_seed, args.full_first_seed + args.full))
-            part2 = {"launched": [launched(tmp, f"full-s{s}", "adaptive", 300, 0.3, seed=s) for s in seeds],
-                     "train": [trained(tmp, s, 300) for s in seeds]}
-    machine = machine_info()
-    sources = None  # part 2 from more than one run: which seeds each measured, with its command and machine
-    if part2 is not None and args.part2_add:
-        added = json.loads(args.part2_add.read_text())
-        old = added["part2"]
-        if {r["seed"] for r in old["launched"]} & {r["seed"] for r in part2["launched"]}:
-            raise SystemExit("bench_rounds: --part2-add holds some of this run's seeds")
-        sources = added.get("part2_sources") or [{
-            "seeds": [r["seed"] for r in old["launched"]],
-            **(added.get("part2_from") or {"command": added["command"], "machine": added["machine"]})}]
-        sources = [*sources, {"seeds": [r["seed"] for r in part2["launched"]], "command": command_line(),
-                              "machine": machine}]
-        part2 = {k: old[k] + part2[k] for k in ("launched", "train")}
-    data = {"quick": quick, "command": command_line(), "machine": machine, "T1": T,
-            "part1_from": None if not args.part1_from else {"command": earlier["command"],
-                                                            "machine": earlier["machine"]},
-            # where part 2 was measured: the file's own run, or where that file had it from
-            "part2_from": None if not args.part2_from else (
-                later.get("part2_from") or {"command": later["command"], "machine": later["machine"]}),
-            "setting": ("N = 4 ring, K_lambda = 2, L = 10" if quick else
+            study = _keep_cases(study, args.cases)
+        run_study(PROG, study, base / "rounds", args.workers)
+        if not args.no_shift and not args.cases:
+            extra = ["--agents", "4", "--k-lambda", "2", "--consensus-rounds", "10"] if quick else []
+            launched_shift(base, shift_at + 3, SHIFT_MS, shift_at, extra)
+        if args.full:
+            seeds = range(args.full_first_seed, args.full_first_seed + args.full)
+            full = with_overrides(read_study("rounds-full"), seeds=seeds, iterations=3 if quick else None)
+            if quick:  # the short setting of part 1
+                full["base"] = _merged(full.get("base", {}), QUICK_BASE)
+            run_study(PROG, full, base / "rounds-full", args.workers)
+    got = read_folders(base, bool(args.full))
+    T1 = max((r["T"] for r in got["part1"] if not r.get("shift_ms")), default=T)
+    cfg = json.loads((Path(got["part1"][0]["run_dir"]) / "config.json").read_text())
+    n = cfg["env"]["n_agents"]
+    rounds = 2 + cfg["params"]["k_lambda"] * cfg["params"]["consensus_rounds"]  # neighbour rounds per iteration
+    quick = quick or n != 10  # a short setting's block goes to results/quick/
+    data = {"quick": quick, "command": command_line(), "machine": machine_info(), "T1": T1,
+            "studies": {"rounds": got["study"], "rounds-full": (got["part2"] or {}).get("study")},
+            "setting": ("N = 4 ring, K_lambda = 2, L = 10" if n == 4 else
                         "defaults: N = 10 ring, kappa = 1, Algorithm 2, K_lambda = 10, L = 40"),
-            "rounds_per_iteration": rounds, "part1": part1, "part2": part2, "part2_sources": sources,
-            "shift_at": QUICK_SHIFT_AT if quick else SHIFT_AT, "before": before,
-            "total_min": (time.perf_counter() - start) / 60}
-    publish(NAME, quick, data, render(data))
+            "rounds_per_iteration": rounds, "part1": got["part1"], "part2": got["part2"],
+            "shift_at": shift_at, "before": None, "total_min": (time.perf_counter() - start) / 60}
+    publish_study(NAME, quick, data, render(data))
     return 0
 
 
