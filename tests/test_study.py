@@ -305,4 +305,8 @@ def test_every_benchmark_study_file_is_valid_and_its_derived_studies_parse(tmp_p
     short = parse_study(tomllib.loads(_study.toml_text(_study.with_overrides(data, seeds=[7],
                                                                                            iterations=3))), "x")
     assert short.seeds == (7,) and [c.name for c in short.conditions] == [c.name for c in study.conditions]
-    assert {cell.config.params.iterations for cell in cells_of(short, tmp_path / "x")} == {3}
+    base_t = data.get("base", {}).get("params", {}).get("iterations", 300)
+    old_t = {c.condition: c.config.params.iterations for c in cells}
+    for cell in cells_of(short, tmp_path / "x"):
+        own = old_t[cell.condition] != base_t  # a condition with its own T keeps it
+        assert cell.config.params.iterations == (old_t[cell.condition] if own else 3), cell.name
