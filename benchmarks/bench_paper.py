@@ -1,17 +1,21 @@
 """Benchmark a: paper reproduction (Section 5, Fig. 1(b,c)) — distributed Algorithm 3 vs the centralized
 MOAC baseline on the default setting (RunConfig defaults: N = 10 ring, kappa = 1, M = 3, T = 300).
 
-For every seed and both algorithms: `launch.run.train` (progress off) into a run directory under
-benchmarks/results/paper/runs/ (git-ignored), then from the run directories:
+The grid (three settings x both algorithms, and the centralized baseline alone over its eta_theta, 10 seeds) is
+the study benchmarks/studies/paper.toml, run by the study runner (`momarl study`, 2 cells at a time) into a
+study folder (default benchmarks/results/paper/runs/study/, git-ignored; running again continues it); then,
+from its cells' run directories alone (`--from DIR` renders without running):
   * per-iteration J^m estimate (metrics.jsonl j_mean, B actor episodes of pi_theta_t): mean over seeds with
     a 95% Student-t band -> J_curves.png; ||g_t|| -> grad_norm.png;
-  * final J^m of the final theta_T by Monte Carlo (env_server.rollout.monte_carlo_returns via train's
-    final evaluation, --eval-episodes episodes, to absorption) with a 95% CI across seeds, and for the
-    distributed runs also the uniformly drawn iterate theta_T-hat of Algorithm 3 line 17;
+  * final J^m of the final theta_T by Monte Carlo (summary.json: train's final evaluation, --eval-episodes
+    episodes, to absorption) with a 95% CI across seeds, and for the distributed runs also the uniformly drawn
+    iterate theta_T-hat of Algorithm 3 line 17 (policy.npz, evaluated here);
   * wall time per iteration (IterationRecord.wall_time), samples per iteration (checked equal).
+The block is printed and written to benchmarks/results/bench_paper.md; docs/BENCHMARKS.md is not touched.
 
     python benchmarks/bench_paper.py            # 10 seeds, T = 300, 2000 evaluation episodes
     python benchmarks/bench_paper.py --quick    # 2 seeds, T = 15, 200 episodes (smoke test)
+    python benchmarks/bench_paper.py --from DIR # the block of a finished study folder of paper.toml
 
 eta_theta grid mode (issue 11, item 4; its own block bench_paper_eta and result files): both algorithms over
 the same eta_theta grid on selection seeds, each one's best (mean over objectives of final J) reported on
@@ -44,16 +48,15 @@ from _common import (  # noqa: E402
     machine_line,
     md_table,
     mean_ci95,
-    publish,
     t_quantile_975,
     welch_ci95,
 )
+from _study import fail, load_report, publish_study, read_study, run_study, with_overrides  # noqa: E402
 
 from momarl.agent_node.config import RunConfig  # noqa: E402
 from momarl.coordinator_free.params import AlgorithmParams  # noqa: E402
 from momarl.env_server.factory import build_env  # noqa: E402
 from momarl.env_server.rollout import monte_carlo_returns  # noqa: E402
-from momarl.launch.run import train  # noqa: E402
 
 NAME = "bench_paper"
 ALGORITHMS = ("distributed", "centralized")
@@ -81,42 +84,31 @@ def finished_run(run_dir: Path, cfg: RunConfig, eval_episodes: int) -> dict | No
 
 
 def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, eval_episodes: int,
-            reuse: bool = False, name: str | None = None) -> dict:
-    """Train one run (or, with reuse, read a complete earlier run of the same config: its CPU time is then
-    unknown, NaN) and collect its curves and final J. name: the run directory's name (default <algorithm>-s<seed>)."""
+            reuse: bool = True, name: str | None = None) -> dict:
+    """Collect the curves and final J of a finished run (a study's cell) in runs_dir/name (default
+    <algorithm>-s<seed>), checked to be of exactly this config and evaluation. Its CPU time per iteration is not
+    measured (the cell ran in a process of its own): NaN; train_call_s: its summary.json wall time."""
     name = name or f"{algorithm}-s{seed}"
     run_dir = runs_dir / name
     cfg = RunConfig(algorithm=algorithm, seed=seed, out=runs_dir, run_name=name, progress=False, params=params)
-    summary = finished_run(run_dir, cfg, eval_episodes) if reuse else None
-    if summary is not None:
-        total = float("nan")
-        cpu_time = np.full(params.iterations, np.nan)
-    else:
-        if run_dir.exists():
-            shutil.rmtree(run_dir)  # results are regenerated from scratch
-        cpu_marks = [time.process_time()]  # process CPU time at the start and after every iteration
-
-        def on_iteration(_rec) -> None:
-            cpu_marks.append(time.process_time())
-
-        start = time.perf_counter()
-        summary = train(cfg, on_iteration=on_iteration, eval_episodes=eval_episodes, log=lambda *a, **k: None)
-        total = time.perf_counter() - start
-        # CPU time between consecutive iteration callbacks (iteration + writing its metrics line); unlike wall
-        # time it hardly depends on the other jobs sharing the cores.
-        cpu_time = np.diff(np.array(cpu_marks))
+    summary = finished_run(run_dir, cfg, eval_episodes)
+    if summary is None:
+        raise SystemExit(f"bench_paper: {run_dir} does not hold the finished run of {algorithm}, seed {seed}, "
+                         f"{eval_episodes} evaluation episodes with these parameters")
+    total = float(summary["wall_time_s"])
+    cpu_time = np.full(params.iterations, np.nan)
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     out = {
         "algorithm": algorithm,
         "seed": seed,
-        "run_dir": str(run_dir.relative_to(ROOT)),
+        "run_dir": _rel(run_dir),
         "summary": summary,
         "train_call_s": total,
         "j_mean": np.array([r["j_mean"] for r in records]),
         "g_norm": np.array([r["g_norm"] for r in records]),
         "wall_time": np.array([r["wall_time"] for r in records]),
         "cpu_time": cpu_time,
-        "reused": bool(np.isnan(total)),
+        "reused": reuse,
         "samples": np.array([r["samples"] for r in records]),
         "bytes_per_agent": np.array([r["bytes_per_agent"] for r in records]),
         "messages_per_agent": np.array([r["messages_per_agent"] for r in records]),
@@ -130,6 +122,13 @@ def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, 
         out["t_hat_J"] = res["mean"].tolist()
         out["t_hat_J_se"] = res["stderr"].tolist()
     return out
+
+
+def _rel(p: Path) -> str:
+    try:
+        return str(p.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(p)
 
 
 def band(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -207,18 +206,21 @@ SETTINGS = {
 }
 # Centralized baseline alone over its policy step size (cheap: a few s per run), compared with the
 # distributed runs of the "default" setting: does the comparison hinge on eta_theta?
-CENTRAL_SWEEP = [{"eta_theta": e} for e in (5.0, 2.0, 0.5)] + [{"eta_w_schedule": "constant", "eta_theta": 2.0}]
+# The conditions of benchmarks/studies/paper.toml: "<setting>-<algorithm>" for SETTINGS, and these for the sweep.
+SWEEP_CONDITIONS = {"central-sweep-5": {"eta_theta": 5.0}, "central-sweep-2": {"eta_theta": 2.0},
+                    "central-sweep-0.5": {"eta_theta": 0.5},
+                    "central-sweep-constant_eta_w-eta_theta2": {"eta_w_schedule": "constant", "eta_theta": 2.0}}
+CENTRAL_SWEEP = list(SWEEP_CONDITIONS.values())
 
 
-def central_sweep(n_seeds: int, iterations: int, eval_episodes: int, out_dir: Path, reference: dict | None) -> dict:
+def central_sweep(seeds: list[int], iterations: int, eval_episodes: int, folder: Path,
+                  reference: dict | None) -> dict:
     out = {"configs": []}
-    for overrides in CENTRAL_SWEEP:
+    for cond, overrides in SWEEP_CONDITIONS.items():
         params = AlgorithmParams(**{"iterations": iterations, **overrides})
-        runs_dir = out_dir / "runs" / ("central_sweep_" + "_".join(f"{k}_{v}" for k, v in overrides.items()))
-        runs_dir.mkdir(parents=True, exist_ok=True)
         finals, ses = [], []
-        for seed in range(n_seeds):
-            r = run_one("centralized", seed, params, runs_dir, eval_episodes)
+        for seed in seeds:
+            r = run_one("centralized", seed, params, folder / "runs", eval_episodes, name=f"{cond}-s{seed}")
             finals.append(r["summary"]["final_J"])
             ses.append(r["summary"]["final_J_se"])
         finals = np.array(finals)
@@ -260,19 +262,18 @@ def sweep_markdown(sweep: dict, reference: dict | None, n_seeds: int) -> str:
     ])
 
 
-def run_setting(setting: str, overrides: dict, n_seeds: int, iterations: int, eval_episodes: int,
-                out_dir: Path) -> tuple[dict, dict[str, list[dict]]]:
+def run_setting(setting: str, overrides: dict, seeds: list[int], iterations: int, eval_episodes: int,
+                folder: Path) -> tuple[dict, dict[str, list[dict]]]:
+    """One setting's statistics from its cells <setting>-<algorithm>-s<seed> of the study folder."""
     params = AlgorithmParams(**{"iterations": iterations, **overrides})
-    runs_dir = out_dir / "runs" / setting
-    runs_dir.mkdir(parents=True, exist_ok=True)
     runs: dict[str, list[dict]] = {a: [] for a in ALGORITHMS}
-    for seed in range(n_seeds):
+    for seed in seeds:
         for alg in ALGORITHMS:
-            r = run_one(alg, seed, params, runs_dir, eval_episodes)
+            r = run_one(alg, seed, params, folder / "runs", eval_episodes, name=f"{setting}-{alg}-s{seed}")
             runs[alg].append(r)
             j = r["summary"]["final_J"]
             print(f"[{setting}] {alg:12s} seed {seed}: final J = {np.round(j, 3).tolist()}, "
-                  f"{r['wall_time'].mean():.4f} s/it, train() {r['train_call_s']:.1f} s", flush=True)
+                  f"{r['wall_time'].mean():.4f} s/it, training {r['train_call_s']:.1f} s", flush=True)
 
     samples = {a: sorted({int(s) for r in runs[a] for s in r["samples"]}) for a in ALGORITHMS}
     equal_samples = all(len(v) == 1 for v in samples.values()) and len({v[0] for v in samples.values()}) == 1
@@ -301,6 +302,7 @@ def run_setting(setting: str, overrides: dict, n_seeds: int, iterations: int, ev
             "messages_per_agent_per_iteration": float(np.mean([r["messages_per_agent"].mean() for r in runs[alg]])),
             "bytes_per_agent_per_iteration": float(np.mean([r["bytes_per_agent"].mean() for r in runs[alg]])),
             "run_dirs": [r["run_dir"] for r in runs[alg]],
+            "seeds": [r["seed"] for r in runs[alg]],
         }
         if alg == "distributed" and "t_hat_J" in runs[alg][0]:
             th = np.array([r["t_hat_J"] for r in runs[alg]])
@@ -342,20 +344,19 @@ def setting_markdown(setting: str, title: str, stats: dict, pngs: list[Path], n_
         rows2.append([alg, ", ".join(str(s) for s in d["samples_per_iteration"]),
                       fmt_ci(*d["wall_time_per_iteration_s_mean_ci95"], digits=4),
                       fmt(d["wall_time_per_iteration_s_median_over_seeds"], 4),
-                      fmt_ci(*d["cpu_time_per_iteration_s_mean_ci95"], digits=4),
                       fmt(float(np.mean(d["train_call_s_per_seed"])), 1),
                       f"{d['g_norm_first_iteration_mean']:.3g}",
                       f"{d['g_norm_last20_mean_ci95'][0]:.3g} ± {d['g_norm_last20_mean_ci95'][1]:.2g}",
                       fmt(d["messages_per_agent_per_iteration"], 0), fmt(d["bytes_per_agent_per_iteration"], 0)])
     table_cost = md_table(["algorithm", "joint env steps / it.", "wall time / it. [s] (95% CI)",
-                           "wall time / it. [s], median over seeds", "CPU time / it. [s] (95% CI)",
-                           "train() incl. evaluation [s]", "‖g_1‖", "‖g_t‖, mean of last 20 it.",
+                           "wall time / it. [s], median over seeds",
+                           "training wall time [s] (summary.json)", "‖g_1‖", "‖g_t‖, mean of last 20 it.",
                            "messages / agent / it.", "bytes / agent / it."], rows2)
     rows3 = []
     for alg in ALGORITHMS:
         for s, (fj, se) in enumerate(zip(pa[alg]["final_J_per_seed"], pa[alg]["final_J_mc_se_per_seed"],
                                          strict=True)):
-            rows3.append([alg, s] + [f"{fj[m]:.3f} ± {1.96 * se[m]:.3f}" for m in range(n_obj)])
+            rows3.append([alg, pa[alg]["seeds"][s]] + [f"{fj[m]:.3f} ± {1.96 * se[m]:.3f}" for m in range(n_obj)])
     table_seeds = md_table(["algorithm", "seed", *[f"J^{m + 1} (MC ± 1.96 SE)" for m in range(n_obj)]], rows3)
     rel = ["../" + p.relative_to(ROOT).as_posix() for p in pngs]  # docs/BENCHMARKS.md -> the PNGs
     return "\n".join([
@@ -622,7 +623,7 @@ def main_eta_grid(args, quick: bool) -> int:
         "",
         section,
     ])
-    publish(ETA_NAME, quick, data, md)
+    publish_study(ETA_NAME, quick, data, md)
     return 0
 
 
@@ -639,8 +640,13 @@ def main() -> int:
                     f"{ETA_NAME}); the other options but --quick, --eval-episodes, --iterations are ignored")
     ap.add_argument("--select-seeds", default=",".join(map(str, SELECT_SEEDS)), help="grid mode: selection seeds")
     ap.add_argument("--report-seeds", default=",".join(map(str, REPORT_SEEDS)), help="grid mode: report seeds")
-    ap.add_argument("--iterations", type=int, default=None, help="grid mode: T (default 300; quick: 15)")
-    ap.add_argument("--workers", type=int, default=2, help="grid mode: worker processes")
+    ap.add_argument("--iterations", type=int, default=None, help="T (default 300; quick: 15)")
+    ap.add_argument("--workers", type=int, default=2, help="cells at once (default 2)")
+    ap.add_argument("--out", type=Path, default=None, metavar="DIR",
+                    help="the main grid's study folder (default benchmarks/results/paper/runs/study, --quick "
+                         "benchmarks/results/quick/paper/runs/study); running again continues it")
+    ap.add_argument("--from", dest="from_", type=Path, default=None, metavar="DIR",
+                    help="render the main grid's block from a finished study folder; run nothing")
     ap.add_argument("--reuse", action="store_true",
                     help="grid mode: read a complete earlier run of the same config and evaluation from its run "
                     "directory instead of training it again (e.g. after widening the grid)")
@@ -648,35 +654,57 @@ def main() -> int:
     quick = args.quick
     if args.eta_grid:
         return main_eta_grid(args, quick)
-    n_seeds = args.seeds or (2 if quick else 10)
-    eval_episodes = args.eval_episodes or (200 if quick else 2000)
-    iterations = 15 if quick else AlgorithmParams().iterations
-    out_dir = (RESULTS / "quick" / "paper") if quick else (RESULTS / "paper")
-    out_dir.mkdir(parents=True, exist_ok=True)
     settings = [s for s in args.settings.split(",") if s]
     unknown = [s for s in settings if s not in SETTINGS]
     if unknown:
-        ap.error(f"unknown setting(s) {unknown}; choose from {list(SETTINGS)}")
+        fail(NAME, f"unknown setting(s) {unknown}; choose from {list(SETTINGS)}")
+    out_dir = (RESULTS / "quick" / "paper") if quick else (RESULTS / "paper")  # the plots and result files
+    out_dir.mkdir(parents=True, exist_ok=True)
+    folder = args.from_ or args.out or (out_dir / "runs" / "study")
+    start = time.perf_counter()
+    if args.from_ is None:
+        wanted = {f"{st}-{a}" for st in settings for a in ALGORITHMS} | (set() if args.no_sweep else
+                                                                         set(SWEEP_CONDITIONS))
+        study = with_overrides(read_study("paper"), seeds=range(args.seeds or 2) if quick or args.seeds else None,
+                               iterations=args.iterations or (15 if quick else None),
+                               eval_episodes=args.eval_episodes or (200 if quick else None),
+                               keep=lambda c: _expanded(c) <= wanted)
+        if not any(c["name"] == study["baseline"] for c in study["condition"]):
+            study["baseline"] = study["condition"][0]["name"]
+        run_study(NAME, study, folder, args.workers)
+    report = load_report(NAME, folder)
+    seeds = report["seeds"]
+    ran = {r["condition"] for r in report["cell_rows"]}
+    first = next(r for r in report["cell_rows"])
+    run_cfg = json.loads((folder / "runs" / f"{first['condition']}-s{first['seed']}" / "config.json").read_text())
+    iterations = run_cfg["params"]["iterations"]
+    eval_episodes = json.loads((folder / "cells" / f"{first['condition']}-s{first['seed']}.json").read_text())[
+        "eval_episodes"]
+    settings = [st for st in settings if {f"{st}-{a}" for a in ALGORITHMS} <= ran]
+    quick = quick or iterations != AlgorithmParams().iterations  # a short grid's block goes to results/quick/
+    out_dir = (RESULTS / "quick" / "paper") if quick else (RESULTS / "paper")
+    out_dir.mkdir(parents=True, exist_ok=True)
     info = machine_info()
     cmd = command_line()
-    data: dict = {"benchmark": NAME, "command": cmd, "machine": info, "quick": quick, "seeds": list(range(n_seeds)),
-                  "iterations": iterations, "eval_episodes": eval_episodes, "settings": {}}
+    n_seeds = len(seeds)
+    data: dict = {"benchmark": NAME, "command": cmd, "machine": info, "quick": quick, "seeds": seeds,
+                  "iterations": iterations, "eval_episodes": eval_episodes, "study": _rel(folder), "settings": {}}
     sections = []
-    start = time.perf_counter()
     for setting in settings:
         overrides, title = SETTINGS[setting]
-        stats, runs = run_setting(setting, overrides, n_seeds, iterations, eval_episodes, out_dir)
+        stats, runs = run_setting(setting, overrides, seeds, iterations, eval_episodes, folder)
         pngs = plot(runs, out_dir, iterations, setting, title)
-        stats["plots"] = [str(p.relative_to(ROOT)) for p in pngs]
+        stats["plots"] = [_rel(p) for p in pngs]
         data["settings"][setting] = stats
         sections.append(setting_markdown(setting, title, stats, pngs, n_seeds))
-    if not args.no_sweep:
+    if set(SWEEP_CONDITIONS) <= ran:
         reference = data["settings"].get("default")
-        data["central_sweep"] = central_sweep(n_seeds, iterations, eval_episodes, out_dir, reference)
+        data["central_sweep"] = central_sweep(seeds, iterations, eval_episodes, folder, reference)
         sections.append(sweep_markdown(data["central_sweep"], reference, n_seeds))
     data["total_wall_s"] = time.perf_counter() - start
     md = "\n".join([
-        f"Command: `{cmd}` (total {data['total_wall_s'] / 60:.1f} min)",
+        f"Command: `{cmd}` (total {data['total_wall_s'] / 60:.1f} min); the cells are the study folder "
+        f"`{data['study']}` (benchmarks/studies/paper.toml; `--from` renders this block from it)",
         "",
         machine_line(info),
         "",
@@ -685,13 +713,19 @@ def main() -> int:
         f"J at t = 1 and the curves: the per-iteration estimate (metrics.jsonl j_mean, B actor episodes). Final "
         f"J^m: Monte Carlo with {eval_episodes} episodes of the final policy, run to absorption (train()'s "
         f"evaluation). ± is the 95% Student-t CI across seeds; wall time is IterationRecord.wall_time (it depends "
-        f"on the other jobs on the shared cores), CPU time the process CPU time per iteration (measured through "
-        f"train()'s on_iteration callback).",
+        f"on the other jobs on the shared cores; the cells ran {args.workers or 'CPU count'} at a time).",
         "",
         *[s + "\n" for s in sections],
     ])
-    publish(NAME, quick, data, md)
+    publish_study(NAME, quick, data, md)
     return 0
+
+
+def _expanded(cond: dict) -> set[str]:
+    """The names a condition table of paper.toml expands into."""
+    from momarl.launch.study import expand
+
+    return {name for name, _ in expand(cond)}
 
 
 if __name__ == "__main__":
