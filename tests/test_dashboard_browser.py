@@ -29,6 +29,7 @@ def start_browser(width: int = 1400, height: int = 1000):
               f"--window-size={width},{height}", "--disable-extensions", "--no-first-run"):
         opts.add_argument(a)
     opts.binary_location = CHROMIUM
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})  # the page's console: its JS errors
     driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
     driver.set_page_load_timeout(30)
     driver.set_script_timeout(30)
@@ -197,5 +198,53 @@ def test_finished_train_run_and_switching_runs(tmp_path, browser):
         assert curve_points(browser, "chart-j", "J1") == 1
         b.full_iteration(2)
         wait_for(browser, lambda d: curve_points(d, "chart-j", "J1") == 2, "run b's second point")
+    finally:
+        srv.close()
+
+
+def page_errors(driver) -> list[str]:
+    """The page's JS errors and failed loads so far (the console's SEVERE entries; the missing favicon aside)."""
+    return [e["message"] for e in driver.get_log("browser")
+            if e["level"] == "SEVERE" and "favicon.ico" not in e["message"]]
+
+
+def test_a_finished_study_as_seen_in_the_browser(tmp_path, browser):
+    """A tiny in-process study (two conditions, one seed, N = 3, T = 2) run by `momarl study`, then its folder in the
+    dashboard: the study panel names the study and its baseline, lists every cell with its condition and state,
+    shows the report's plots (comparison.png, curves.png) loaded; the cells are runs whose curves the run view
+    draws; no JS error."""
+    from momarl.launch.cli import main
+
+    study = tmp_path / "s.toml"
+    study.write_text('name = "tiny"\nbaseline = "fault-free"\nseeds = [0]\neval_episodes = 10\n'
+                     "[base.env]\nn_agents = 3\n[base.params]\niterations = 2\nhorizon = 5\nactor_episodes = 2\n"
+                     "critic_episodes = 2\nconsensus_rounds = 3\nk_lambda = 2\n"
+                     '[[condition]]\nname = "fault-free"\n[[condition]]\nname = "drop-0.3"\n'
+                     "faults = { links = { drop = 0.3 } }\n")
+    out = tmp_path / "study"
+    assert main(["study", str(study), "--out", str(out), "--no-progress", "--workers", "2"]) == 0
+    srv = start_in_thread(DashboardConfig(run_dirs=[out], port=0))
+
+    def rows(sel: str) -> list:  # the panel is redrawn on every poll: one script reads a whole drawing
+        return browser.execute_script(
+            "return [...document.querySelectorAll(arguments[0])].map(r => [...r.children].map(c => c.innerText))", sel)
+
+    try:
+        browser.get(srv.url)
+        wait_for(browser, lambda d: d.find_element("id", "study-panel").is_displayed(), "the study panel")
+        assert browser.find_element("id", "study-title").text == "Study tiny (baseline fault-free)"
+        wait_for(browser, lambda d: sorted(rows("#study-cells tr")[1:]) == [
+            ["drop-0.3-s0", "drop-0.3", "0", "train", "done", "2"],
+            ["fault-free-s0", "fault-free", "0", "train", "done", "2"]], "both cells with condition and state")
+        assert rows("#study-cells tr")[0] == ["cell", "condition", "seed", "engine", "state", "iterations"]
+        assert "2 done" in browser.execute_script("return document.getElementById('study-note').innerText")
+        # the report's plots, loaded (an image the server refused or the browser cannot decode has no width)
+        wait_for(browser, lambda d: sorted(d.execute_script(
+            "return [...document.querySelectorAll('#study-plots img')].filter(i => i.complete && i.naturalWidth > 0)"
+            ".map(i => i.alt)")) == ["comparison.png", "curves.png"], "the study's two plots loaded")
+        runs = browser.execute_script("return [...document.querySelectorAll('#runs button')].map(b => b.innerText)")
+        assert sorted(b.split(" · ")[0] for b in runs) == ["drop-0.3-s0", "fault-free-s0"]
+        wait_for(browser, lambda d: curve_points(d, "chart-j", "J1") == 2, "the selected cell's J curve")
+        assert page_errors(browser) == []
     finally:
         srv.close()
