@@ -57,6 +57,7 @@ from momarl.agent_node.config import RunConfig  # noqa: E402
 from momarl.coordinator_free.params import AlgorithmParams  # noqa: E402
 from momarl.env_server.factory import build_env  # noqa: E402
 from momarl.env_server.rollout import monte_carlo_returns  # noqa: E402
+from momarl.launch.run import train  # noqa: E402
 
 NAME = "bench_paper"
 ALGORITHMS = ("distributed", "centralized")
@@ -84,19 +85,31 @@ def finished_run(run_dir: Path, cfg: RunConfig, eval_episodes: int) -> dict | No
 
 
 def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, eval_episodes: int,
-            reuse: bool = True, name: str | None = None) -> dict:
-    """Collect the curves and final J of a finished run (a study's cell) in runs_dir/name (default
-    <algorithm>-s<seed>), checked to be of exactly this config and evaluation. Its CPU time per iteration is not
-    measured (the cell ran in a process of its own): NaN; train_call_s: its summary.json wall time."""
+            reuse: bool = False, name: str | None = None) -> dict:
+    """Train one run (or, with reuse, read a complete earlier run of the same config: its CPU time is then
+    unknown, NaN) and collect its curves and final J. name: the run directory's name (default <algorithm>-s<seed>)."""
     name = name or f"{algorithm}-s{seed}"
     run_dir = runs_dir / name
     cfg = RunConfig(algorithm=algorithm, seed=seed, out=runs_dir, run_name=name, progress=False, params=params)
-    summary = finished_run(run_dir, cfg, eval_episodes)
-    if summary is None:
-        raise SystemExit(f"bench_paper: {run_dir} does not hold the finished run of {algorithm}, seed {seed}, "
-                         f"{eval_episodes} evaluation episodes with these parameters")
-    total = float(summary["wall_time_s"])
-    cpu_time = np.full(params.iterations, np.nan)
+    summary = finished_run(run_dir, cfg, eval_episodes) if reuse else None
+    reused = summary is not None
+    if reused:  # its training time: summary.json's; its CPU time was not measured here
+        total = float(summary.get("wall_time_s", float("nan")))
+        cpu_time = np.full(params.iterations, np.nan)
+    else:
+        if run_dir.exists():
+            shutil.rmtree(run_dir)  # results are regenerated from scratch
+        cpu_marks = [time.process_time()]  # process CPU time at the start and after every iteration
+
+        def on_iteration(_rec) -> None:
+            cpu_marks.append(time.process_time())
+
+        start = time.perf_counter()
+        summary = train(cfg, on_iteration=on_iteration, eval_episodes=eval_episodes, log=lambda *a, **k: None)
+        total = time.perf_counter() - start
+        # CPU time between consecutive iteration callbacks (iteration + writing its metrics line); unlike wall
+        # time it hardly depends on the other jobs sharing the cores.
+        cpu_time = np.diff(np.array(cpu_marks))
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     out = {
         "algorithm": algorithm,
@@ -108,7 +121,7 @@ def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, 
         "g_norm": np.array([r["g_norm"] for r in records]),
         "wall_time": np.array([r["wall_time"] for r in records]),
         "cpu_time": cpu_time,
-        "reused": reuse,
+        "reused": reused,
         "samples": np.array([r["samples"] for r in records]),
         "bytes_per_agent": np.array([r["bytes_per_agent"] for r in records]),
         "messages_per_agent": np.array([r["messages_per_agent"] for r in records]),
@@ -122,6 +135,17 @@ def run_one(algorithm: str, seed: int, params: AlgorithmParams, runs_dir: Path, 
         out["t_hat_J"] = res["mean"].tolist()
         out["t_hat_J_se"] = res["stderr"].tolist()
     return out
+
+
+def study_run(algorithm: str, seed: int, params: AlgorithmParams, folder: Path, eval_episodes: int,
+              name: str) -> dict:
+    """run_one of a study cell's run directory, which must hold the finished run of exactly this config (never
+    trained here)."""
+    cfg = RunConfig(algorithm=algorithm, seed=seed, out=folder / "runs", run_name=name, progress=False, params=params)
+    if finished_run(folder / "runs" / name, cfg, eval_episodes) is None:
+        raise SystemExit(f"bench_paper: {folder / 'runs' / name} does not hold the finished run of {algorithm}, "
+                         f"seed {seed}, {eval_episodes} evaluation episodes with these parameters")
+    return run_one(algorithm, seed, params, folder / "runs", eval_episodes, reuse=True, name=name)
 
 
 def _rel(p: Path) -> str:
@@ -220,7 +244,7 @@ def central_sweep(seeds: list[int], iterations: int, eval_episodes: int, folder:
         params = AlgorithmParams(**{"iterations": iterations, **overrides})
         finals, ses = [], []
         for seed in seeds:
-            r = run_one("centralized", seed, params, folder / "runs", eval_episodes, name=f"{cond}-s{seed}")
+            r = study_run("centralized", seed, params, folder, eval_episodes, f"{cond}-s{seed}")
             finals.append(r["summary"]["final_J"])
             ses.append(r["summary"]["final_J_se"])
         finals = np.array(finals)
@@ -269,7 +293,7 @@ def run_setting(setting: str, overrides: dict, seeds: list[int], iterations: int
     runs: dict[str, list[dict]] = {a: [] for a in ALGORITHMS}
     for seed in seeds:
         for alg in ALGORITHMS:
-            r = run_one(alg, seed, params, folder / "runs", eval_episodes, name=f"{setting}-{alg}-s{seed}")
+            r = study_run(alg, seed, params, folder, eval_episodes, f"{setting}-{alg}-s{seed}")
             runs[alg].append(r)
             j = r["summary"]["final_J"]
             print(f"[{setting}] {alg:12s} seed {seed}: final J = {np.round(j, 3).tolist()}, "
