@@ -3,7 +3,8 @@
 Every script writes `benchmarks/results/<name>.json` and `<name>.md` (full runs) or the same under
 `benchmarks/results/quick/` (`--quick`, git-ignored), and a full run replaces its own block of
 `docs/BENCHMARKS.md` between the markers `<!-- <name>:begin -->` and `<!-- <name>:end -->`, so
-every number in that file is written by the script that measured it.
+every number in that file is written by the script that measured it. The benchmarks whose grid is a study
+(benchmarks/_study.py: bench_faults, bench_rounds, bench_paper) print their block and leave docs/ alone.
 """
 
 from __future__ import annotations
