@@ -94,8 +94,9 @@ def run_study(prog: str, study: dict, out: Path, workers: int | None) -> dict:
         argv = ["study", str(path), "--out", str(out), "--no-progress"]
         if workers is not None:
             argv += ["--workers", str(workers)]
-        print(f"momarl {' '.join(argv[:1])} {study['name']} --out {out}"
-              + (f" --workers {workers}" if workers is not None else ""), flush=True)
+        # the same cells by hand: the runner copies the study file into the folder
+        print(f"momarl study {out / 'study.toml'} --out {out}" + (f" --workers {workers}" if workers is not None
+                                                                   else ""), flush=True)
         rc = momarl(argv)
     if rc == 2:
         raise SystemExit(2)  # momarl printed the one line
