@@ -25,10 +25,82 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks._common import command_line, machine_info, machine_line, md_table, mean_ci95, publish
-from benchmarks.bench_faults import inprocess_job
 
 NAME = "bench_lambda_consensus"
 DROPS = (0.0, 0.3, 0.5)
+EVAL_EPISODES = 1000
+
+
+# One in-process run with the consensus runs recorded (the engine is unchanged; the wrapper only watches).
+def inprocess_job(job: dict) -> dict:
+    from momarl.agent_node.envs import PathNetworkConfig
+    from momarl.agent_node.faults import FaultConfig, LinkFaults
+    from momarl.coordinator_free.params import AlgorithmParams
+    from momarl.env_server.factory import build_env
+    from momarl.launch.engine import DistributedEngine
+    from momarl.launch.run import final_evaluation
+
+    env = build_env(PathNetworkConfig())
+    params = AlgorithmParams(iterations=job["T"], consensus_protocol=job["protocol"], consensus_rounds=job["L"],
+                             relay_repeats=job.get("relay_repeats", 2),
+                             lambda_consensus=job.get("lambda_consensus", AlgorithmParams.lambda_consensus))
+    faults = None
+    if job["drop"] > 0 or job.get("delay_ms", 0) > 0:
+        faults = FaultConfig(seed=job["seed"], links=LinkFaults(drop=job["drop"], delay_ms=job.get("delay_ms", 0)))
+    eng = DistributedEngine(env, params, job["seed"], faults)
+    calls: list = []
+    for a in eng.agents:
+        _capture_consensus(a, calls)
+    recs, errors = [], []
+    for t in range(1, job["T"] + 1):
+        recs.append(eng.run_iteration(t))
+        errors.append(_consensus_error(calls))
+        calls.clear()
+    lam = np.stack([a.lam for a in eng.agents])
+    theta = eng.theta()
+    out = {**job,
+           "lam_hat_disagreement": [r.lam_disagreement for r in recs],
+           "consensus_disagreement": [r.consensus_disagreement for r in recs],
+           "consensus_error": errors,
+           "lam_final_disagreement": float(np.abs(lam - lam.mean(axis=0)).sum(axis=1).max()),
+           "messages_lost_per_agent": float(np.mean([r.messages_lost for r in recs]) / env.n_agents),
+           "messages_per_agent": float(np.mean([r.messages_per_agent for r in recs])),
+           "wall_per_it": float(np.median([r.wall_time for r in recs])),
+           "theta_digest": float(np.abs(theta).sum())}
+    if job.get("evaluate", True):
+        ev = final_evaluation(env, theta, EVAL_EPISODES, job["seed"] + 1_000_003)
+        out["final_J"] = list(ev["mean"])
+    if not job.get("evaluate", True) or job.get("keep_theta"):
+        out["theta"] = theta
+    return out
+
+
+def _capture_consensus(agent, calls: list) -> None:
+    """Record every consensus run's input and output (the bench's view; the algorithm is unchanged)."""
+    orig = agent._consensus
+
+    def wrapped(t, phase, rnd0, value, key, missing):
+        out = yield from orig(t, phase, rnd0, value, key, missing)
+        calls.append((rnd0, agent.id, np.array(value, dtype=np.float64), np.array(out, dtype=np.float64)))
+        return out
+
+    agent._consensus = wrapped
+
+
+def _consensus_error(calls: list) -> float:
+    """Median over this iteration's consensus runs of max_i |out_i - exact mean of the inputs|_inf / |mean|_inf."""
+    runs: dict = {}
+    for rnd0, _i, v_in, v_out in calls:
+        runs.setdefault(rnd0, []).append((v_in, v_out))
+    errs = []
+    for items in runs.values():
+        mean = np.mean([v for v, _ in items], axis=0)
+        scale = float(np.abs(mean).max())
+        if scale > 0:
+            errs.append(max(float(np.abs(o - mean).max()) for _, o in items) / scale)
+    return float(np.median(errs)) if errs else 0.0
+
+
 
 
 def _job(job: dict) -> dict:
