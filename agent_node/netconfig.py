@@ -30,7 +30,7 @@ from .tls import CA_FILE, cert_file, endpoint_host, generate_run_pki, key_file
 ENV_PRINCIPAL = "env"
 INSECURE_WARNING = ("momarl {cmd}: warning: --insecure: no authentication; any process that reaches an endpoint "
                     "can read every message of the run and send its own")
-_RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # a run id, also the name of a compose run (launch.compose)
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic)/.+:\d{1,5}$")
 
 
@@ -178,8 +178,8 @@ class NetworkConfig(BaseModel):
     @field_validator("run_id")
     @classmethod
     def _run_id(cls, v: str) -> str:
-        if not _RUN_ID.match(v):
-            raise ValueError(f"run_id must match {_RUN_ID.pattern}, got {v!r}")
+        if not RUN_ID.match(v):
+            raise ValueError(f"run_id must match {RUN_ID.pattern}, got {v!r}")
         return v
 
     @field_validator("agents")

@@ -65,6 +65,7 @@ from pathlib import Path
 from momarl.agent_node.config import RunConfig, UserError, build_graph_from_config, fault_tags, make_folder
 from momarl.agent_node.netconfig import (
     INSECURE_WARNING,
+    RUN_ID,
     Deadlines,
     NetworkConfig,
     TlsConfig,
@@ -106,7 +107,6 @@ PLACEMENT_GROUPS = ("all", "agents", "processes")  # --constraint groups besides
 TASK_ENV = {"MOMARL_SERVICE_ID": "{{.Service.ID}}", "MOMARL_TASK_ID": "{{.Task.ID}}",
             "MOMARL_NODE": "{{.Node.Hostname}}", "MOMARL_NODE_ID": "{{.Node.ID}}"}
 _CONSTRAINT = re.compile(r"^\s*[A-Za-z][A-Za-z0-9_.-]*\s*(==|!=)\s*\S.*$")
-_RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
 @dataclass
@@ -384,8 +384,8 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
     graph = build_graph_from_config(cfg.env)  # also reads an edges file
     n = graph.n
     run_name = cfg.run_name or default_run_name(cfg)
-    if not _RUN_ID.match(run_name):
-        raise UserError(f"--run-name must match {_RUN_ID.pattern} for a compose run, got {run_name!r}")
+    if not RUN_ID.match(run_name):
+        raise UserError(f"--run-name must match {RUN_ID.pattern} for a compose run, got {run_name!r}")
     swarm = opts.swarm
     restart_policy = _swarm_restart_policy(opts.restart) if swarm else None
     mode, warnings = plan_networks(graph, opts.network_mode, opts.max_networks, swarm)
