@@ -8,7 +8,6 @@ hosts the centralized baseline with the same env-server core and sample budget.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,63 +19,7 @@ from momarl.coordinator_free.centralized import CentralizedMOAC
 from momarl.coordinator_free.params import AlgorithmParams
 from momarl.env_server.factory import env_spec_of, make_env_server
 
-
-@dataclass
-class IterationRecord:
-    """One line of metrics.jsonl."""
-
-    t: int
-    j_mean: list[float]  # per objective: estimate of J^m(theta_t) from the B actor episodes
-    j_se: list[float]  # its standard error
-    g_norm: float  # ||g_t||_2 over all agents, g_t = sum_m lambda_t^m g_t^m
-    lam_mean: list[float]  # mean over agents of lambda_{i,t}
-    lam_disagreement: float  # max_i ||lambda_hat_i - mean_j lambda_hat_j||_1
-    wall_time: float  # seconds spent in this iteration
-    samples: int  # joint environment steps used in this iteration
-    messages_per_agent: float  # agent-to-agent messages sent per agent in this iteration (mean)
-    bytes_per_agent: float  # agent-to-agent payload bytes sent per agent in this iteration (mean)
-    messages_lost: int = 0  # messages dropped, partitioned or late (injected faults) in this iteration
-    values_missing: int = 0  # neighbour values an agent had to do without at a round deadline (all agents)
-    lam_hat_mean: list[float] | None = None  # mean over agents of lambda-hat_{i,t}
-    consensus_disagreement: float = 0.0  # max_i |v_i - mean v|_inf / |mean v|_inf of the last averaged value
-
-    def to_json(self) -> dict:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
-
-
-def build_iteration_record(t: int, j_mean, j_se, samples: int, reports: list[dict], wall_time: float,
-                           messages_per_agent: float, bytes_per_agent: float, messages_lost: int) -> IterationRecord:
-    """One metrics line from the env server's returns and every agent's report (both engines use this).
-
-    reports[i]: lambda_hat, lam, g_sq_norm, missing (dict of counts), consensus_value (or None).
-    """
-    lam_hat = np.array([r["lambda_hat"] for r in reports], dtype=np.float64)
-    return IterationRecord(
-        t=t,
-        j_mean=[float(x) for x in j_mean],
-        j_se=[float(x) for x in j_se],
-        g_norm=float(np.sqrt(sum(float(r["g_sq_norm"]) for r in reports))),
-        lam_mean=np.mean([r["lam"] for r in reports], axis=0).tolist(),
-        lam_disagreement=float(np.abs(lam_hat - lam_hat.mean(axis=0)).sum(axis=1).max()),
-        wall_time=float(wall_time),
-        samples=int(samples),
-        messages_per_agent=float(messages_per_agent),
-        bytes_per_agent=float(bytes_per_agent),
-        messages_lost=int(messages_lost),
-        values_missing=int(sum(sum(r["missing"].values()) for r in reports)),
-        lam_hat_mean=lam_hat.mean(axis=0).tolist(),
-        consensus_disagreement=consensus_disagreement([r.get("consensus_value") for r in reports]),
-    )
-
-
-def consensus_disagreement(values: list) -> float:
-    """Relative spread of what the agents agreed on: max_i |v_i - mean v|_inf / |mean v|_inf."""
-    if not values or any(v is None for v in values):
-        return 0.0
-    v = np.stack([np.asarray(x, dtype=np.float64).ravel() for x in values])
-    mean = v.mean(axis=0)
-    scale = float(np.abs(mean).max())
-    return float(np.abs(v - mean).max() / scale) if scale > 0 else 0.0
+from .record import IterationRecord, build_iteration_record
 
 
 class LockstepError(RuntimeError):
@@ -207,12 +150,11 @@ class CentralizedEngine:
             current, rewards[:, h] = self.server.step(actions[:, h])
         self.learner.learn(t, states, actions, rewards)
         returns = self.server.finish()
-        return IterationRecord(
-            t=t, j_mean=returns.j_mean.tolist(), j_se=returns.j_se.tolist(),
-            g_norm=float(np.sqrt(self.learner.last_g_sq_norm)), lam_mean=self.learner.lam.tolist(),
-            lam_disagreement=0.0, wall_time=time.perf_counter() - start, samples=returns.env_steps,
-            messages_per_agent=0.0, bytes_per_agent=0.0, lam_hat_mean=self.learner.last_lambda_hat.tolist(),
-        )
+        report = {"lambda_hat": self.learner.last_lambda_hat, "lam": self.learner.lam,  # one learner, one report
+                  "g_sq_norm": self.learner.last_g_sq_norm, "missing": {}}
+        return build_iteration_record(t, returns.j_mean, returns.j_se, returns.env_steps, [report],
+                                      wall_time=time.perf_counter() - start, messages_per_agent=0.0,
+                                      bytes_per_agent=0.0, messages_lost=0)
 
     def theta(self) -> np.ndarray:
         return self.learner.theta.copy()

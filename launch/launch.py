@@ -13,7 +13,7 @@ summary.json), plus:
 It spawns the env server and N agent processes (subprocess, each in its own process group; the
 launcher never opens a Zenoh session), waits for the readiness handshake, shows progress from
 env_metrics.jsonl, merges the env's and agents' lines into metrics.jsonl (the keys of
-launch.engine.IterationRecord) and, on completion, Ctrl-C or the failure of any process, ends
+launch.record.IterationRecord) and, on completion, Ctrl-C or the failure of any process, ends
 them all (SIGTERM, then SIGKILL, to each process group).
 """
 
@@ -32,12 +32,10 @@ import numpy as np
 
 from momarl.agent_node.config import RunConfig, UserError
 from momarl.agent_node.netconfig import INSECURE_WARNING, Deadlines, default_network, read_run_config, write_run_config
-from momarl.agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_write_json
-from momarl.agent_node.runtime import MISSING_REASONS
+from momarl.agent_node.rundir import JsonlWriter, RunDir, atomic_write_json
 from momarl.env_server.factory import build_env, env_spec_of
 
 from .dashboard import DashboardConfig, DashboardError, DashboardServer, start_in_thread
-from .engine import IterationRecord, build_iteration_record
 from .flags import (
     add_deadline_flags,
     add_train_flags,
@@ -47,9 +45,10 @@ from .flags import (
     resume_conflicts,
 )
 from .procs import Child, LaunchError, ProcessGroup
+from .record import MetricsMerger, network_totals
 from .resume import check_launch as check_launch_resume
 from .resume import trim_outputs
-from .run import MetricsWriter, describe_config, final_evaluation, final_j_lines, prepare_run_dir, save_policy
+from .run import MetricsWriter, describe_config, final_j_lines, prepare_run_dir, write_results
 from .supervise import Supervisor, write_fault_history
 
 POLL_S = 0.02
@@ -69,93 +68,6 @@ class LaunchOptions:
     restarts: int = 0  # restarts of a crashed process (agent or env server) before the run fails (launch.supervise)
     resume: Path | None = None  # continue this run directory from its checkpoints (launch.resume)
     dashboard: DashboardServer | None = None  # --dashboard: serves this run's live page (launch.dashboard)
-
-
-class MetricsMerger:
-    """Joins the env server's line and the N agent reports of each iteration into one IterationRecord."""
-
-    def __init__(self, run_dir: Path, n: int):
-        self.n = n
-        files = RunDir(run_dir)
-        self.env_tail = JsonlTail(files.env_metrics)
-        self.agent_tails = [JsonlTail(files.agent_report(i)) for i in range(n)]
-        self.env: dict[int, dict] = {}
-        self.agents: dict[int, dict[int, dict]] = {}
-        self.next_t = 1
-        self.gone: set[int] = set()  # agents dead for good: not waited for (launch.supervise)
-
-    def poll(self) -> tuple[list[dict], list[IterationRecord], list[dict]]:
-        """-> (new env lines, newly complete records, their network lines) in order of t.
-
-        An iteration is complete when every agent reported it, sat it out (a restarted agent's "skipped" line)
-        or is gone for good; the record is built from the reports of the agents that took part."""
-        new_env = [e for e in self.env_tail.read() if e["t"] >= self.next_t]  # a resumed run: from next_t
-        for e in new_env:
-            self.env[e["t"]] = e
-        for i, tail in enumerate(self.agent_tails):
-            for r in tail.read():
-                if r["t"] >= self.next_t:
-                    self.agents.setdefault(r["t"], {})[i] = r
-        records, nets = [], []
-        while self.next_t in self.env and all(i in self.agents.get(self.next_t, {}) or i in self.gone
-                                              for i in range(self.n)):
-            t = self.next_t
-            got = self.agents.pop(t, {})
-            reports = [got[i] for i in sorted(got) if not got[i].get("skipped")]
-            env = self.env.pop(t)
-            self.next_t += 1
-            if not reports:
-                continue  # no agent took part (all dead): nothing to merge
-            rec, net = merge_iteration(env, reports)
-            net["agents_absent"] = [i for i in range(self.n) if i not in got or got[i].get("skipped")]
-            records.append(rec)
-            nets.append(net)
-        return new_env, records, nets
-
-
-def merge_iteration(env: dict, reports: list[dict]) -> tuple[IterationRecord, dict]:
-    n = len(reports)
-    rec = build_iteration_record(
-        env["t"], env["j_mean"], env["j_se"], env["samples"], reports,
-        wall_time=max(r["wall_time"] for r in reports),
-        messages_per_agent=sum(r["messages_sent"] for r in reports) / n,
-        bytes_per_agent=sum(r["bytes_sent"] for r in reports) / n,
-        messages_lost=sum(r["missing_messages"] for r in reports),
-    )
-    rtt_p50 = [r["env_rtt_s"].get("p50") for r in reports if r.get("env_rtt_s")]
-    net = {
-        "t": env["t"],
-        "messages_per_agent": rec.messages_per_agent,
-        "bytes_per_agent": rec.bytes_per_agent,
-        "env_messages_per_agent": sum(r["env_messages_sent"] for r in reports) / n,
-        "env_bytes_per_agent": sum(r["env_bytes_sent"] for r in reports) / n,
-        "env_server_messages_sent": env["messages_sent"],
-        "env_server_bytes_sent": env["bytes_sent"],
-        "rejected_agents": [r["rejected_total"] for r in reports],
-        "rejected_env_server": env["rejected_total"],
-        "rejected_total": sum(r["rejected_total"] for r in reports) + env["rejected_total"],
-        "rejected_by_reason": _sum_dicts([r["rejected"] for r in reports] + [env["rejected"]]),
-        "stale": sum(r["stale"] for r in reports) + env["stale"],
-        "duplicate": sum(r["duplicate"] for r in reports) + env["duplicate"],
-        "round_deadline_misses": sum(r["round_deadline_misses"] for r in reports),
-        "missing_messages": sum(r["missing_messages"] for r in reports),
-        "missing_by_reason": _sum_dicts([r.get("missing_by_reason", {}) for r in reports]),
-        "missing_actions": env["missing_actions"],
-        "inbound_dropped": sum(r.get("inbound_dropped", 0) for r in reports) + env.get("inbound_dropped", 0),
-        "agent_missing": _sum_dicts([r["missing"] for r in reports]),
-        "env_rtt_p50_s": float(np.median(rtt_p50)) if rtt_p50 else None,
-        "env_rtt_max_s": max((r["env_rtt_s"].get("max", 0.0) for r in reports if r.get("env_rtt_s")), default=None),
-        "env_wall_time": env["env_wall_time"],
-    }
-    return rec, net
-
-
-def _sum_dicts(ds: list[dict]) -> dict:
-    out: dict = {}
-    for d in ds:
-        for k, v in d.items():
-            out[k] = out.get(k, 0) + v
-    return out
 
 
 def engine_tags(deadlines: Deadlines) -> tuple[str, ...]:
@@ -346,8 +258,6 @@ def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | No
     if all(p.exists() for p in t_hat_files):
         theta_t_hat = np.stack([np.load(p) for p in t_hat_files])
         t_hat = json.loads(files.agent_summary(0).read_text())["t_hat"]
-    policy = save_policy(files.policy, theta, cfg, theta_t_hat, t_hat)
-    evaluation = final_evaluation(env, policy, eval_episodes, cfg.seed + 1_000_003)
     ready = json.loads(files.ready.read_text()) if files.ready.exists() else {}
     if wall_time_s is None:
         wall_time_s = float(json.loads(files.env_summary.read_text())["wall_time_s"])
@@ -355,48 +265,18 @@ def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | No
         startup_s = ready.get("ready_after_s")
     if spawned_epoch is None and ready:
         spawned_epoch = ready["time"] - ready["ready_after_s"]  # when the env server started
-    summary = {
-        "algorithm": cfg.algorithm,
-        "seed": cfg.seed,
-        "iterations": iterations,
-        "wall_time_s": wall_time_s,
-        "wall_time_per_iteration_s": wall_time_s / iterations,
-        "final_J": evaluation.get("mean"),
-        "final_J_se": evaluation.get("stderr"),
-        "final_eval": evaluation,
-        "final_policy": cfg.params.output_iterate,  # which iterate final_J scores (policy.npz theta)
-        "run_dir": str(run_dir),
+    extra = {
         "runtime": "zenoh",
         "startup_s": startup_s,
         "startup_to_first_step_s": None if spawned_epoch is None else _first_step(run_dir) - spawned_epoch,
         "network": network_totals(run_dir, n),
     }
-    atomic_write_json(files.summary, summary)
-    return summary
+    return write_results(files, cfg, env, theta, theta_t_hat, t_hat, eval_episodes, wall_time_s, extra)
 
 
 def _first_step(run_dir: Path) -> float:
     with open(RunDir(run_dir).env_metrics) as f:
         return float(json.loads(f.readline())["first_step_epoch"])
-
-
-def network_totals(run_dir: Path, n: int) -> dict:
-    files = RunDir(run_dir)
-    agents = [json.loads(files.agent_summary(i).read_text()) for i in range(n)]
-    env = json.loads(files.env_summary.read_text())
-    return {
-        "rejected_agents": [sum(a["rejected"].values()) for a in agents],
-        "rejected_env_server": sum(env["rejected"].values()),
-        "rejected_by_reason": _sum_dicts([a["rejected"] for a in agents] + [env["rejected"]]),
-        "stale": sum(a["counters"].get("stale", 0) for a in agents) + env["counters"].get("stale", 0),
-        "round_deadline_misses": sum(a["counters"].get("round_deadline_misses", 0) for a in agents),
-        "missing_messages": sum(a["counters"].get("missing_messages", 0) for a in agents),
-        "missing_by_reason": {k: sum(a["counters"].get("missing_" + k, 0) for a in agents) for k in MISSING_REASONS},
-        "missing_actions": env["counters"].get("missing_actions", 0),
-        "inbound_dropped": sum(a["counters"].get("inbound_dropped", 0) for a in agents)
-        + env["counters"].get("inbound_dropped", 0),
-        "agent_startup_s": [a["startup_s"] for a in agents],
-    }
 
 
 # ----------------------------------------------------------------------------- command line

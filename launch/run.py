@@ -256,19 +256,28 @@ def train(cfg: RunConfig | None, on_iteration: Callable[[IterationRecord], None]
     theta = engine.theta()
     t_hat_theta = engine.theta_at_t_hat()
     t_hat = engine.agents[0].t_hat if t_hat_theta is not None else None
-    policy = save_policy(files.policy, theta, cfg, t_hat_theta, t_hat)
+    return write_results(files, cfg, env, theta, t_hat_theta, t_hat, eval_episodes, wall)
+
+
+def write_results(files: RunDir, cfg: RunConfig, env, theta: np.ndarray, theta_t_hat: np.ndarray | None,
+                  t_hat: int | None, eval_episodes: int, wall_time_s: float, extra: dict | None = None) -> dict:
+    """The end of every run (train, launch, finalize): policy.npz, the Monte Carlo evaluation of its policy and
+    summary.json (the keys of every run, then extra: a multi-process run's startup and network totals). Returns
+    the summary."""
+    policy = save_policy(files.policy, theta, cfg, theta_t_hat, t_hat)
     evaluation = final_evaluation(env, policy, eval_episodes, cfg.seed + 1_000_003)
     summary = {
         "algorithm": cfg.algorithm,
         "seed": cfg.seed,
         "iterations": cfg.params.iterations,
-        "wall_time_s": wall,
-        "wall_time_per_iteration_s": wall / cfg.params.iterations,
+        "wall_time_s": wall_time_s,
+        "wall_time_per_iteration_s": wall_time_s / cfg.params.iterations,
         "final_J": evaluation.get("mean"),
         "final_J_se": evaluation.get("stderr"),
         "final_eval": evaluation,
         "final_policy": cfg.params.output_iterate,  # which iterate final_J scores (policy.npz theta)
-        "run_dir": str(run_dir),
+        "run_dir": str(files.root),
+        **(extra or {}),
     }
     atomic_write_json(files.summary, summary)
     return summary

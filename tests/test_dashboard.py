@@ -82,9 +82,9 @@ def test_nan_in_a_metrics_line_is_sent_as_null(tmp_path):
 
 # ----------------------------------------------------------------------------- multi-process runs
 def test_launch_aggregates_equal_the_launchers_merge(tmp_path):
-    """g_norm, lam_mean and lam_disagreement per iteration, as launch.launch.merge_iteration computes them for
+    """g_norm, lam_mean and lam_disagreement per iteration, as launch.record.merge_iteration computes them for
     metrics.jsonl (here from the same synthetic reports, one agent sitting out iteration 3)."""
-    from momarl.launch.launch import merge_iteration
+    from momarl.launch.record import merge_iteration
 
     run = LaunchRun(tmp_path / "r", n=5, iterations=4)
     run.ready()
