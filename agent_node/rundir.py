@@ -239,32 +239,108 @@ def _cut_torn_tail(fd: int) -> None:
     os.ftruncate(fd, 0)
 
 
+class JsonlError(ValueError):
+    """A line of a JSON-lines file that is not a JSON object; lineno counts from 1."""
+
+    def __init__(self, path: Path, lineno: int):
+        super().__init__(f"{path}:{lineno}: not a JSON object")
+        self.path, self.lineno = Path(path), lineno
+
+
 def read_jsonl(path: Path) -> list[dict]:
-    """The complete lines of a JSON-lines file ([] if absent); a torn last line is ignored."""
+    """The complete lines of a JSON-lines file, whole ([] if absent; resume, plot, the study report, finalize): a
+    torn last line (no newline yet) is ignored, blank lines are skipped, any other line that is not a JSON object
+    raises JsonlError (a corrupt file is refused, not half read)."""
     try:
         data = Path(path).read_bytes()
     except FileNotFoundError:
         return []
-    lines = data.split(b"\n")
-    return [json.loads(x) for x in lines[:-1] if x.strip()]
+    out = []
+    for k, raw in enumerate(data.split(b"\n")[:-1]):
+        if not raw.strip():
+            continue
+        try:
+            rec = json.loads(raw)
+        except ValueError:
+            rec = None
+        if not isinstance(rec, dict):
+            raise JsonlError(path, k + 1)
+        out.append(rec)
+    return out
 
 
 class JsonlTail:
-    """Reads the complete JSON lines appended to a file since the last call (a torn last line waits)."""
+    """The JSON lines of one file, read incrementally (the launcher's merger and supervisor, the dashboard): each
+    `read()` returns the whole lines appended since the last one (a line still being written waits for its
+    newline). A file that was replaced (another inode) or truncated is read again from the start, and that read
+    sets `reset` (drop what came before). Lines that are not a JSON object are skipped and counted in
+    `bad_lines`."""
 
     def __init__(self, path: Path):
-        self.path, self.offset, self.partial = Path(path), 0, b""
+        self.path = Path(path)
+        self._pos = 0
+        self._buf = b""
+        self._ino: int | None = None
+        self.reset = False
+        self.bad_lines = 0
 
     def read(self) -> list[dict]:
+        self.reset = False
+        try:
+            st = os.stat(self.path)
+        except OSError:
+            return []
+        if self._ino is not None and (st.st_ino != self._ino or st.st_size < self._pos):
+            self._pos, self._buf, self.reset = 0, b"", True
+        self._ino = st.st_ino
+        if st.st_size == self._pos:
+            return []
         try:
             with open(self.path, "rb") as f:
-                f.seek(self.offset)
+                f.seek(self._pos)
                 data = f.read()
-        except FileNotFoundError:
+        except OSError:
             return []
-        self.offset += len(data)
-        *lines, self.partial = (self.partial + data).split(b"\n")
-        return [json.loads(x) for x in lines if x.strip()]
+        self._pos += len(data)
+        *lines, self._buf = (self._buf + data).split(b"\n")
+        out = []
+        for raw in lines:
+            if not raw.strip():
+                continue
+            try:
+                rec = json.loads(raw)
+            except ValueError:
+                rec = None
+            if isinstance(rec, dict):
+                out.append(rec)
+            else:
+                self.bad_lines += 1
+        return out
+
+
+class JsonFile:
+    """A JSON file written atomically (summary.json, ready.json, ...), followed: `read()` parses it again only when
+    it changed; `value` is the last object read (None while the file is absent)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self._key = None
+        self.value: dict | None = None
+
+    def read(self) -> dict | None:
+        try:
+            st = os.stat(self.path)
+        except OSError:
+            self._key, self.value = None, None
+            return None
+        key = (st.st_ino, st.st_size, st.st_mtime_ns)
+        if key != self._key:
+            try:
+                value = json.loads(self.path.read_text())
+            except (OSError, ValueError):
+                return self.value  # caught mid-write by a writer that is not atomic: keep the last value
+            self._key, self.value = key, value if isinstance(value, dict) else None
+        return self.value
 
 
 def atomic_write(path: Path, data: bytes, mode: int = 0o644) -> None:

@@ -6,18 +6,11 @@
 
 Two parts, kept apart:
 
-- The data model (`RunReader`, `RunCollection`): reads a run directory incrementally (each file from where it
-  was left, whole lines only, starting over when a file is replaced) and turns what it has read into one JSON
-  snapshot (`RunReader.snapshot()`). It knows the three kinds of run directory:
-    train     (`momarl train`, in-process): config.json, metrics.jsonl, faults.jsonl, summary.json
-    launch    (`momarl launch`): run_config.json, env_metrics.jsonl, agents/agent_<i>.jsonl,
-              agents/faults_<i>.jsonl, agents/agent_<i>.summary.json, ready.json, pids.json, logs/, and
-              faults.jsonl (the launcher's crash and restart events), metrics.jsonl, summary.json
-    compose   (`momarl compose` containers): the launch files without the launcher's (no pids.json, logs/,
-              faults.jsonl or metrics.jsonl until `momarl finalize`)
-  For multi-process runs everything is derived from the processes' own files (env_metrics.jsonl and the
-  agents' reports), the same way `launch.launch.MetricsMerger` builds metrics.jsonl, so a compose run shows
-  the same page as a launched one.
+- The data model: what a run directory holds, read incrementally (`launch.rundata.RunData`: the three kinds of
+  run directory, train, launch and compose, and for multi-process runs the iteration records built from the
+  processes' own files by the function that builds metrics.jsonl, so a compose run shows the same page as a
+  launched one); the page of one run (`RunReader`: its agents' states, series, links and time line as one JSON
+  snapshot, `RunReader.snapshot()`); the runs followed (`RunCollection`).
 - The HTTP layer (`DashboardServer`): Python's http.server on 127.0.0.1 by default; `GET /` is one page (inline
   JavaScript drawing SVG by hand: no build step, no CDN, works offline), `GET /api/state?run=K` the JSON the
   page polls every second. Nothing from the run directories is served as a file. A study folder (`momarl
@@ -31,7 +24,6 @@ import argparse
 import errno
 import json
 import math
-import os
 import sys
 import threading
 import time
@@ -45,7 +37,8 @@ import numpy as np
 from momarl.agent_node.faults import LINK_KINDS, LOST_KEYS, TALLY_KEYS, TALLY_KINDS
 from momarl.agent_node.rundir import RunDir
 from momarl.agent_node.runtime import MISSING_REASONS
-from momarl.coordinator_free.graph import build_graph, parse_edge_list
+
+from .rundata import RunData
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
@@ -58,129 +51,7 @@ class DashboardError(Exception):
     """A user mistake (missing run directory, busy port): one line, exit status 2."""
 
 
-# ============================================================================ incremental reading
-class JsonLines:
-    """The JSON lines of one file, read incrementally: only whole lines (a line still being written waits for
-    its newline), from the offset reached last time. A file that was replaced (another inode) or truncated is
-    read again from the start; `read()` then says so with reset=True."""
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        self._pos = 0
-        self._buf = b""
-        self._ino: int | None = None
-        self.bad_lines = 0
-
-    def read(self) -> tuple[list[dict], bool]:
-        """-> (new records, reset): reset means the records start the file over (drop what came before)."""
-        try:
-            st = os.stat(self.path)
-        except OSError:
-            return [], False
-        reset = False
-        if self._ino is not None and (st.st_ino != self._ino or st.st_size < self._pos):
-            self._pos, self._buf, reset = 0, b"", True
-        self._ino = st.st_ino
-        if st.st_size == self._pos:
-            return [], reset
-        try:
-            with open(self.path, "rb") as f:
-                f.seek(self._pos)
-                data = f.read()
-        except OSError:
-            return [], reset
-        self._pos += len(data)
-        data = self._buf + data
-        cut = data.rfind(b"\n")
-        if cut < 0:
-            self._buf = data
-            return [], reset
-        self._buf = data[cut + 1:]
-        out = []
-        for raw in data[:cut].split(b"\n"):
-            if not raw.strip():
-                continue
-            try:
-                rec = json.loads(raw)
-            except ValueError:
-                self.bad_lines += 1
-                continue
-            if isinstance(rec, dict):
-                out.append(rec)
-        return out, reset
-
-
-class JsonFile:
-    """A JSON file written atomically (summary.json, ready.json, ...): read again only when it changed."""
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        self._key = None
-        self.value: dict | None = None
-
-    def read(self) -> dict | None:
-        try:
-            st = os.stat(self.path)
-        except OSError:
-            self._key, self.value = None, None
-            return None
-        key = (st.st_ino, st.st_size, st.st_mtime_ns)
-        if key != self._key:
-            try:
-                value = json.loads(self.path.read_text())
-            except (OSError, ValueError):
-                return self.value  # caught mid-write by a writer that is not atomic: keep the last value
-            self._key, self.value = key, value if isinstance(value, dict) else None
-        return self.value
-
-
-class TextScan:
-    """Whether a (log) file contains a marker, read incrementally."""
-
-    def __init__(self, path: Path, marker: bytes):
-        self.path, self.marker = Path(path), marker
-        self._pos = 0
-        self.found = False
-
-    def poll(self) -> bool:
-        if self.found:
-            return True
-        try:
-            with open(self.path, "rb") as f:
-                f.seek(max(0, self._pos - len(self.marker)))
-                data = f.read()
-        except OSError:
-            return False
-        self._pos = max(0, self._pos - len(self.marker)) + len(data)
-        self.found = self.marker in data
-        return self.found
-
-
 # ============================================================================ graph and layout
-def graph_of(config: dict, run_dir: Path):
-    """The communication graph of a run's config dict (coordinator_free.graph), or None if it cannot be built."""
-    env = config.get("env") or {}
-    n, kind = int(env.get("n_agents", 0) or 0), env.get("graph", "ring")
-    if n < 1:
-        return None
-    edges = None
-    if kind == "edges":
-        src = env.get("edges_file")
-        for p in ([Path(src), run_dir / Path(src).name] if src else []):
-            try:
-                edges = parse_edge_list(p.read_text())
-                break
-            except (OSError, ValueError):
-                continue
-        if edges is None:
-            return None
-    try:
-        return build_graph(kind, n, radius=env.get("graph_radius"), seed=int(env.get("graph_seed") or 0),
-                           edges=edges)
-    except (ValueError, TypeError):
-        return None
-
-
 def layout(kind: str, n: int, edges, config_env: dict | None = None) -> list[tuple[float, float]]:
     """Node positions in [0, 1]^2 for drawing: the grid's own cells, the random geometric graph's own points, a
     circle for rings and complete graphs, a (snaking) row for lines, a spring layout for edge lists."""
@@ -234,12 +105,6 @@ def _spring(n: int, edges, steps: int = 200) -> list[tuple[float, float]]:
     return [(float(x), float(y)) for x, y in pos]
 
 
-def _missing_by(v) -> dict | None:
-    if not isinstance(v, dict):
-        return None
-    return {k: int(v.get(k, 0) or 0) for k in MISSING_REASONS}
-
-
 def _sum_by(ds) -> dict:
     out = dict.fromkeys(MISSING_REASONS, 0)
     for d in ds:
@@ -249,28 +114,6 @@ def _sum_by(ds) -> dict:
 
 
 # ============================================================================ one run
-@dataclass
-class _Report:
-    """What the page needs of one agent report line (agents/agent_<i>.jsonl)."""
-
-    skipped: bool
-    lam: list | None = None
-    lambda_hat: list | None = None
-    g_sq: float = 0.0
-    messages: int = 0
-    missing: int = 0
-    missing_by: dict | None = None  # why (MISSING_REASONS -> count); None in reports written without it
-
-
-@dataclass
-class _Agg:
-    g_norm: float
-    lam_mean: list
-    lam_disagreement: float
-    lam_spread: float  # max_i ||lambda_i - mean_j lambda_j||_1 of the agents' own weights (not in metrics.jsonl)
-    absent: list
-
-
 def _num(x):
     """JSON has no inf/nan: None instead."""
     if x is None:
@@ -284,197 +127,47 @@ def _nums(xs):
 
 
 class RunReader:
-    """One run directory, read incrementally; `poll()` reads what is new, `snapshot()` is the page's JSON."""
+    """The page of one run: `poll()` reads what is new in its directory (launch.rundata.RunData), `snapshot()` is
+    the page's JSON."""
 
     def __init__(self, run_dir: Path):
-        self.run_dir = Path(run_dir)
-        self.name = self.run_dir.name
-        self.version = 0  # +1 whenever poll() read something new
-        self.config: dict | None = None
-        self.kind = "unknown"
-        self.graph = None
-        self.n = 0
-        self.positions: list = []
-        f = self.files = RunDir(self.run_dir)
-        self._cfg_json = JsonFile(f.config)
-        self._run_cfg_json = JsonFile(f.run_config)
-        self._summary = JsonFile(f.summary)
-        self._env_summary = JsonFile(f.env_summary)
-        self._ready = JsonFile(f.ready)
-        self._metrics = JsonLines(f.metrics)
-        self._faults = JsonLines(f.faults)
-        self._env = JsonLines(f.env_metrics)
-        self._reset_data()
-
-    def _reset_data(self) -> None:
-        self.metrics: dict[int, dict] = {}  # train: t -> metrics line
-        self.env_lines: dict[int, dict] = {}  # multi-process: t -> env server line
-        self.reports: list[dict[int, _Report]] = []  # agent -> t -> report
-        self.agent_faults: list[dict[int, dict]] = []  # agent -> t -> its tally line (multi-process)
-        self.agent_overrides: dict[int, dict] = {}  # version -> fault_override event (from the agents' files)
-        self.run_faults: list[dict] = []  # faults.jsonl lines, in order
-        self.agent_summaries: list[JsonFile] = []
-        self.agent_lines: list[JsonLines] = []
-        self.agent_fault_lines: list[JsonLines] = []
-        self.agent_ready_logs: list[TextScan] = []
-        self._agg: dict[int, _Agg] = {}
-
-    # ------------------------------------------------------------------ reading
-    def _load_config(self) -> bool:
-        rc = self._run_cfg_json.read()
-        cfg = rc if rc is not None else self._cfg_json.read()
-        if cfg is None:
-            return False
-        if self.config is not None:
-            return True
-        self.config = {k: v for k, v in cfg.items() if k != "network"}
-        multi = rc is not None
-        if multi:
-            launched = self.files.pids.exists() or self.files.logs.is_dir()
-            self.kind = "launch" if launched else "compose"
-        else:
-            self.kind = "train"
-        env = self.config.get("env") or {}
-        self.graph = graph_of(self.config, self.run_dir)
-        self.n = self.graph.n if self.graph is not None else int(env.get("n_agents", 0) or 0)
-        edges = self.graph.edges if self.graph is not None else ()
-        self.positions = layout(env.get("graph", "ring"), self.n, edges, env) if self.n else []
-        if multi:
-            f = self.files
-            self.reports = [{} for _ in range(self.n)]
-            self.agent_faults = [{} for _ in range(self.n)]
-            self.agent_lines = [JsonLines(f.agent_report(i)) for i in range(self.n)]
-            self.agent_fault_lines = [JsonLines(f.agent_faults(i)) for i in range(self.n)]
-            self.agent_summaries = [JsonFile(f.agent_summary(i)) for i in range(self.n)]
-            self.agent_ready_logs = [TextScan(f.process_log(f"agent_{i}"), b"ready after")
-                                     for i in range(self.n)]
-        return True
+        self.data = RunData(run_dir)
+        self._positions: list | None = None
 
     def poll(self) -> bool:
-        """Read whatever is new in the run directory. True if anything changed."""
-        changed = False
-        had_config = self.config is not None
-        if not self._load_config():
-            return False
-        changed |= not had_config
-        if self.kind == "launch" or self.kind == "compose":
-            if self.kind == "compose" and (self.files.pids.exists() or self.files.logs.is_dir()):
-                self.kind = "launch"
-            changed |= self._poll_multi()
-        else:
-            recs, reset = self._metrics.read()
-            if reset:
-                self.metrics.clear()
-            for r in recs:
-                if "t" in r:
-                    self.metrics[int(r["t"])] = r
-            changed |= bool(recs) or reset
-        recs, reset = self._faults.read()
-        if reset:
-            self.run_faults.clear()
-        self.run_faults.extend(recs)
-        changed |= bool(recs) or reset
-        for jf in [self._summary, self._env_summary, self._ready, *self.agent_summaries]:
-            before = jf.value
-            changed |= jf.read() != before
-        if changed:
-            self.version += 1
-        return changed
+        return self.data.poll()
 
-    def _poll_multi(self) -> bool:
-        changed = False
-        recs, reset = self._env.read()
-        if reset:
-            self.env_lines.clear()
-        for r in recs:
-            self.env_lines[int(r["t"])] = r
-        changed |= bool(recs) or reset
-        for i in range(self.n):
-            recs, reset = self.agent_lines[i].read()
-            if reset:
-                self.reports[i].clear()
-                self._agg.clear()
-            for r in recs:
-                t = int(r["t"])
-                if r.get("skipped"):
-                    rep = _Report(True)
-                else:
-                    rep = _Report(False, _nums(r.get("lam")), _nums(r.get("lambda_hat")),
-                                  float(r.get("g_sq_norm", 0.0)), int(r.get("messages_sent", 0)),
-                                  int(r.get("missing_messages", 0)), _missing_by(r.get("missing_by_reason")))
-                self.reports[i][t] = rep
-                self._agg.pop(t, None)  # a late report changes that iteration's aggregate
-            changed |= bool(recs) or reset
-            recs, reset = self.agent_fault_lines[i].read()
-            if reset:
-                self.agent_faults[i].clear()
-            for r in recs:
-                t = int(r["t"])
-                if r.get("event") == "fault_override":
-                    ev = self.agent_overrides.setdefault(int(r["version"]), {
-                        "t": t, "event": "fault_override", "version": int(r["version"]),
-                        "faults": r.get("faults"), "agents": []})
-                    if i not in ev["agents"]:
-                        ev["agents"].append(i)
-                elif "event" not in r:
-                    self.agent_faults[i][t] = r
-            changed |= bool(recs) or reset
-            if not self.agent_ready_logs[i].found:
-                changed |= self.agent_ready_logs[i].poll()
-        return changed
-
-    # ------------------------------------------------------------------ derived
     @property
-    def iterations_total(self) -> int:
-        return int(((self.config or {}).get("params") or {}).get("iterations", 0) or 0)
+    def positions(self) -> list:
+        """Node positions of the graph's drawing (once the config is read)."""
+        rd = self.data
+        if self._positions is None and rd.config is not None:
+            env = rd.config.get("env") or {}
+            edges = rd.graph.edges if rd.graph is not None else ()
+            self._positions = layout(env.get("graph", "ring"), rd.n, edges, env) if rd.n else []
+        return self._positions or []
 
     def _degree(self, i: int) -> int:
-        return self.graph.degree(i) if self.graph is not None else 0
-
-    def _events(self) -> list[dict]:
-        """Crash, restart and fault-override events in order of t (the launcher's and the agents' files)."""
-        out, versions = [], set()
-        for r in self.run_faults:
-            if "event" in r:
-                out.append(dict(r))
-                if r["event"] == "fault_override":
-                    versions.add(r.get("version"))
-        for v, ev in sorted(self.agent_overrides.items()):
-            if v not in versions:
-                out.append({**ev, "agents": sorted(ev["agents"])})
-        out.sort(key=lambda e: (int(e.get("t", 0)), e.get("time") or 0.0))
-        return out
-
-    def _tallies(self) -> dict[int, list[dict]]:
-        """t -> the fault tally lines of that iteration (one per sender for multi-process runs, one for train)."""
-        out: dict[int, list[dict]] = {}
-        if self.kind == "train":
-            for r in self.run_faults:
-                if "event" not in r and "t" in r:
-                    out.setdefault(int(r["t"]), []).append(r)
-        else:
-            for per_t in self.agent_faults:
-                for t, r in per_t.items():
-                    out.setdefault(t, []).append(r)
-        return out
+        return self.data.graph.degree(i) if self.data.graph is not None else 0
 
     def _agent_states(self, events: list[dict], finished: bool) -> list[dict]:
-        n, env_t = self.n, self._env_t()
-        ready_all = self._ready.value is not None
+        rd = self.data
+        n, env_t = rd.n, rd.env_t
+        ready_all = rd.ready.value is not None
         crashes: dict[int, list[dict]] = {}
         for e in events:
             if e.get("event") in ("crash", "restart") and "agent" in e:
                 crashes.setdefault(int(e["agent"]), []).append(e)
         out = []
         for i in range(n):
-            reps = self.reports[i] if self.kind != "train" else {}
-            summ = self.agent_summaries[i].value if self.kind != "train" else None
+            reps = rd.reports[i] if rd.kind != "train" else {}
+            summ = rd.agent_summaries[i].value if rd.kind != "train" else None
             evs = crashes.get(i, [])
             n_restart = sum(1 for e in evs if e["event"] == "restart")
             n_crash = sum(1 for e in evs if e["event"] == "crash")
             done_ts = [t for t, r in reps.items() if not r.skipped]
             skipped = sorted(t for t, r in reps.items() if r.skipped)
-            if self.kind != "train" and n_restart == 0 and skipped:  # a compose restart: no launcher events
+            if rd.kind != "train" and n_restart == 0 and skipped:  # a compose restart: no launcher events
                 n_restart = sum(1 for k, t in enumerate(skipped) if k == 0 or skipped[k - 1] != t - 1)
             last_t = max(reps) if reps else 0
             last = reps.get(last_t)
@@ -484,9 +177,9 @@ class RunReader:
                    "missing_by_reason": _sum_by(r.missing_by for r in reps.values() if not r.skipped)}
             if done_ts:
                 lr = reps[max(done_ts)]
-                rec["lam"], rec["lambda_hat"] = lr.lam, lr.lambda_hat
-            if self.kind == "train":
-                t = max(self.metrics, default=0)
+                rec["lam"], rec["lambda_hat"] = _nums(lr.lam), _nums(lr.lambda_hat)
+            if rd.kind == "train":
+                t = max(rd.metrics, default=0)
                 rec["t"] = t
                 state = "done" if finished else "running"  # the in-process engine starts right away
             elif summ is not None:
@@ -503,7 +196,7 @@ class RunReader:
                 else:
                     state = "running"
             elif last is None and not ready_all:  # up and waiting at the start barrier, or not up yet
-                state = "ready" if self.agent_ready_logs[i].found else "starting"
+                state = "ready" if rd.agent_ready_logs[i].found else "starting"
             elif last is None:
                 state = "running"  # every agent is ready: the run is in iteration 1
             elif last.skipped:
@@ -516,46 +209,22 @@ class RunReader:
             out.append(rec)
         return out
 
-    def _env_t(self) -> int:
-        return max(self.env_lines, default=0)
-
-    def _aggregate(self, t: int, final: bool) -> _Agg | None:
-        """g_norm, lam_mean, lam_disagreement of iteration t from the reports of the agents that took part
-        (launch.engine.build_iteration_record's formulas)."""
-        if t in self._agg:
-            return self._agg[t]
-        got = [(i, self.reports[i][t]) for i in range(self.n) if t in self.reports[i]]
-        reps = [r for _, r in got if not r.skipped and r.lambda_hat is not None]
-        if not reps:
-            return None
-        lam_hat = np.array([r.lambda_hat for r in reps], dtype=np.float64)
-        lam = np.array([r.lam for r in reps], dtype=np.float64)
-        agg = _Agg(
-            g_norm=float(np.sqrt(sum(r.g_sq for r in reps))),
-            lam_mean=np.mean([r.lam for r in reps], axis=0).tolist(),
-            lam_disagreement=float(np.abs(lam_hat - lam_hat.mean(axis=0)).sum(axis=1).max()),
-            lam_spread=float(np.abs(lam - lam.mean(axis=0)).sum(axis=1).max()),
-            absent=[i for i in range(self.n) if t not in self.reports[i] or self.reports[i][t].skipped],
-        )
-        if final:
-            self._agg[t] = agg
-        return agg
-
     def _series_multi(self, agents: list[dict], finished: bool) -> dict:
-        env_t = self._env_t()
+        rd = self.data
+        env_t = rd.env_t
         down = {a["id"] for a in agents if a["state"] in ("crashed", "lost", "silent", "restarted")}
         js = {"t": [], "mean": [], "se": []}
-        for t in sorted(self.env_lines):
-            e = self.env_lines[t]
+        for t in sorted(rd.env_lines):
+            e = rd.env_lines[t]
             js["t"].append(t)
             js["mean"].append(_nums(e.get("j_mean")))
             js["se"].append(_nums(e.get("j_se")))
         g = {"t": [], "g_norm": [], "lam_mean": [], "lam_disagreement": [], "lam_spread": [], "absent": []}
-        for t in sorted(self.env_lines):
-            complete = all(t in self.reports[i] or i in down for i in range(self.n))
+        for t in sorted(rd.env_lines):
+            complete = all(t in rd.reports[i] or i in down for i in range(rd.n))
             if not (complete or env_t >= t + 2 or finished):
-                break  # later iterations wait for this one, as in launch.launch.MetricsMerger
-            agg = self._aggregate(t, final=complete or env_t >= t + 3 or finished)
+                break  # later iterations wait for this one, as in launch.record.MetricsMerger
+            agg = rd.aggregate(t, final=complete or env_t >= t + 3 or finished)
             if agg is None:
                 continue
             g["t"].append(t)
@@ -567,10 +236,11 @@ class RunReader:
         return {"j": js, "g": g}
 
     def _series_train(self) -> dict:
+        rd = self.data
         js = {"t": [], "mean": [], "se": []}
         g = {"t": [], "g_norm": [], "lam_mean": [], "lam_disagreement": [], "lam_spread": None, "absent": []}
-        for t in sorted(self.metrics):
-            m = self.metrics[t]
+        for t in sorted(rd.metrics):
+            m = rd.metrics[t]
             js["t"].append(t)
             js["mean"].append(_nums(m.get("j_mean")))
             js["se"].append(_nums(m.get("j_se")))
@@ -584,7 +254,8 @@ class RunReader:
     def _links(self, tallies: dict[int, list[dict]]) -> tuple[list[dict], dict[int, int]]:
         """Per directed link (i -> j, both directions of every graph edge): messages sent (estimated, see
         DASHBOARD.md) and the fault history's counts, over the run and in the newest iteration with a tally."""
-        edges = list(self.graph.edges) if self.graph is not None else []
+        rd = self.data
+        edges = list(rd.graph.edges) if rd.graph is not None else []
         known = {(a, b) for a, b in edges} | {(b, a) for a, b in edges}
         tot: dict[tuple[int, int], dict] = {}
         last: dict[tuple[int, int], dict] = {}
@@ -604,17 +275,17 @@ class RunReader:
                         if kind in LOST_KINDS:
                             lost_per_t[t] = lost_per_t.get(t, 0) + int(c)
         sent: dict[tuple[int, int], float] = {}
-        if self.kind == "train":
+        if rd.kind == "train":
             n_dir = max(1, 2 * len(edges))
-            total = sum(float(m.get("messages_per_agent", 0.0)) for m in self.metrics.values()) * self.n
+            total = sum(float(m.get("messages_per_agent", 0.0)) for m in rd.metrics.values()) * rd.n
             for key in known:
                 sent[key] = total / n_dir
         else:
-            for i in range(self.n):
+            for i in range(rd.n):
                 deg = self._degree(i)
                 if deg:
-                    s = sum(r.messages for r in self.reports[i].values() if not r.skipped) / deg
-                    for j in self.graph.neighbours(i):
+                    s = sum(r.messages for r in rd.reports[i].values() if not r.skipped) / deg
+                    for j in rd.graph.neighbours(i):
                         sent[(i, j)] = s
         out = []
         for a, b in sorted(known):
@@ -630,8 +301,9 @@ class RunReader:
     def _missed_per_t(self) -> list[list[int]]:
         """[t, drop, late, gone]: the messages the agents' rounds closed without in iteration t, by why (a report
         without reasons counts its missing messages as late)."""
+        rd = self.data
         per_t: dict[int, list[int]] = {}
-        for reps in self.reports:
+        for reps in rd.reports:
             for t, r in reps.items():
                 if r.skipped:
                     continue
@@ -641,92 +313,53 @@ class RunReader:
                     row[n] += by.get(k, 0)
         return [[t, *row] for t, row in sorted(per_t.items())]
 
-    def status(self) -> str:
-        if self.config is None:
-            return "empty"
-        if self._summary.value is not None:
-            return "finished"
-        if self.kind == "train":
-            return "running" if self.metrics else "starting"
-        if self._env_summary.value is not None and all(a.value is not None for a in self.agent_summaries):
-            return "finalizing"  # every process is done; `momarl finalize` (or the launcher) writes the results
-        return "running" if self.env_lines else "starting"
-
     def brief(self) -> dict:
-        if self.kind == "train":
-            t = max(self.metrics, default=0)
+        rd = self.data
+        if rd.kind == "train":
+            t = max(rd.metrics, default=0)
         else:  # the newest iteration an agent has reported (the env server's line comes before the reports)
-            t = max((t for reps in self.reports for t, r in reps.items() if not r.skipped), default=0)
-        return {"name": self.name, "path": str(self.run_dir), "kind": self.kind, "status": self.status(),
-                "t": t, "iterations": self.iterations_total, "n_agents": self.n, "version": self.version}
+            t = max((t for reps in rd.reports for t, r in reps.items() if not r.skipped), default=0)
+        return {"name": rd.name, "path": str(rd.run_dir), "kind": rd.kind, "status": rd.status(),
+                "t": t, "iterations": rd.iterations_total, "n_agents": rd.n, "version": rd.version}
 
     def snapshot(self) -> dict:
         """Everything the page shows of this run, as JSON-able values."""
+        rd = self.data
         snap = self.brief()
-        if self.config is None:
+        if rd.config is None:
             return {**snap, "config": None}
         finished = snap["status"] in ("finished", "finalizing")
-        events = self._events()
+        events = rd.events()
         agents = self._agent_states(events, finished)
-        series = self._series_train() if self.kind == "train" else self._series_multi(agents, finished)
-        links, lost_per_t = self._links(self._tallies())
-        missed = self._missed_per_t() if self.kind != "train" else []
-        env = self.config.get("env") or {}
-        params = self.config.get("params") or {}
-        faults = self.config.get("faults") or {}
-        summ = self._summary.value or {}
-        # the time line: fault events, sat-out ranges, lost messages per iteration
-        timeline = []
-        for e in events:
-            item = {"t": int(e.get("t", 0)), "kind": e["event"], "time": e.get("time")}
-            if "agent" in e:
-                item["agent"] = int(e["agent"])
-            if e["event"] == "crash":
-                how = "scheduled SIGKILL" if e.get("scheduled") else f"exit {e.get('exit')}"
-                after = e.get("restart_after_s", None) if e.get("scheduled") else 0.0
-                again = "not restarted" if e.get("scheduled") and after is None else f"restart after {after} s"
-                item["text"] = f"agent {e['agent']} crashed ({how}; {again})"
-            elif e["event"] == "restart":
-                item["text"] = f"agent {e['agent']} restarted (attempt {e.get('attempt', '?')})"
-            elif e["event"] == "fault_override":
-                f = e.get("faults") or {}
-                item["text"] = (f"faults changed (version {e.get('version')}): "
-                                f"drop {((f.get('links') or {}).get('drop'))}")
-            else:
-                item["text"] = e["event"]
-            timeline.append(item)
-        for a in agents:
-            ts = a["sat_out"]
-            k = 0
-            while k < len(ts):
-                j = k
-                while j + 1 < len(ts) and ts[j + 1] == ts[j] + 1:
-                    j += 1
-                timeline.append({"t": ts[k], "t_end": ts[j], "kind": "sat_out", "agent": a["id"],
-                                 "text": f"agent {a['id']} sat out " + (f"{ts[k]}..{ts[j]}" if j > k else f"{ts[k]}")})
-                k = j + 1
-        timeline.sort(key=lambda x: (x["t"], x["kind"] == "sat_out", x.get("time") or 0.0))
-        ready = self._ready.value
+        series = self._series_train() if rd.kind == "train" else self._series_multi(agents, finished)
+        links, lost_per_t = self._links(rd.tallies())
+        missed = self._missed_per_t() if rd.kind != "train" else []
+        env = rd.config.get("env") or {}
+        params = rd.config.get("params") or {}
+        faults = rd.config.get("faults") or {}
+        summ = rd.summary.value or {}
+        timeline = time_line(events, agents)
+        ready = rd.ready.value
         started = None
-        if self.env_lines:
-            started = self.env_lines[min(self.env_lines)].get("begin_epoch")
+        if rd.env_lines:
+            started = rd.env_lines[min(rd.env_lines)].get("begin_epoch")
         elif ready:
             started = ready.get("time")
         report_ts = []
-        if self.kind != "train" and self.n <= 64:
-            for i in range(self.n):
-                report_ts.append(sorted(t for t, r in self.reports[i].items() if not r.skipped))
+        if rd.kind != "train" and rd.n <= 64:
+            for i in range(rd.n):
+                report_ts.append(sorted(t for t, r in rd.reports[i].items() if not r.skipped))
         return {
             **snap,
             "config": {
-                "algorithm": self.config.get("algorithm"), "seed": self.config.get("seed"),
+                "algorithm": rd.config.get("algorithm"), "seed": rd.config.get("seed"),
                 "graph": env.get("graph"), "kappa": params.get("kappa"), "horizon": params.get("horizon"),
                 "actor_episodes": params.get("actor_episodes"), "consensus": params.get("consensus"),
                 "consensus_rounds": params.get("consensus_rounds"), "faults": faults,
                 "n_objectives": len(env.get("bonuses") or []) or None,
             },
             "graph": {"nodes": [{"id": i, "x": x, "y": y} for i, (x, y) in enumerate(self.positions)],
-                      "edges": [list(e) for e in (self.graph.edges if self.graph is not None else ())]},
+                      "edges": [list(e) for e in (rd.graph.edges if rd.graph is not None else ())]},
             "agents": agents,
             "agent_report_ts": report_ts,
             "links": links,
@@ -737,7 +370,7 @@ class RunReader:
             # messages missing when their rounds closed, by why (agents' reports): [t, drop, late, gone] per
             # iteration, and the run's totals (None for train runs: the in-process engine misses only injected ones)
             "missed_per_t": missed,
-            "missed_total": None if self.kind == "train" else
+            "missed_total": None if rd.kind == "train" else
             {k: sum(row[1 + n] for row in missed) for n, k in enumerate(MISSING_REASONS)},
             "series": series,
             "timeline": timeline,
@@ -745,9 +378,44 @@ class RunReader:
             "ready": ready,
             "summary": {k: summ.get(k) for k in ("final_J", "final_J_se", "wall_time_s", "final_eval")}
             if summ else None,
-            "bad_lines": sum(t.bad_lines for t in [self._metrics, self._faults, self._env, *self.agent_lines,
-                                                   *self.agent_fault_lines]),
+            "bad_lines": rd.bad_lines,
         }
+
+
+def time_line(events: list[dict], agents: list[dict]) -> list[dict]:
+    """The page's time line: the fault events (crash, restart, fault override) and the sat-out ranges of each
+    agent, in order of t."""
+    timeline = []
+    for e in events:
+        item = {"t": int(e.get("t", 0)), "kind": e["event"], "time": e.get("time")}
+        if "agent" in e:
+            item["agent"] = int(e["agent"])
+        if e["event"] == "crash":
+            how = "scheduled SIGKILL" if e.get("scheduled") else f"exit {e.get('exit')}"
+            after = e.get("restart_after_s", None) if e.get("scheduled") else 0.0
+            again = "not restarted" if e.get("scheduled") and after is None else f"restart after {after} s"
+            item["text"] = f"agent {e['agent']} crashed ({how}; {again})"
+        elif e["event"] == "restart":
+            item["text"] = f"agent {e['agent']} restarted (attempt {e.get('attempt', '?')})"
+        elif e["event"] == "fault_override":
+            f = e.get("faults") or {}
+            item["text"] = (f"faults changed (version {e.get('version')}): "
+                            f"drop {((f.get('links') or {}).get('drop'))}")
+        else:
+            item["text"] = e["event"]
+        timeline.append(item)
+    for a in agents:
+        ts = a["sat_out"]
+        k = 0
+        while k < len(ts):
+            j = k
+            while j + 1 < len(ts) and ts[j + 1] == ts[j] + 1:
+                j += 1
+            timeline.append({"t": ts[k], "t_end": ts[j], "kind": "sat_out", "agent": a["id"],
+                             "text": f"agent {a['id']} sat out " + (f"{ts[k]}..{ts[j]}" if j > k else f"{ts[k]}")})
+            k = j + 1
+    timeline.sort(key=lambda x: (x["t"], x["kind"] == "sat_out", x.get("time") or 0.0))
+    return timeline
 
 
 def is_run_dir(p: Path) -> bool:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from momarl.agent_node.config import UserError, make_folder
-from momarl.agent_node.rundir import RunDir
+from momarl.agent_node.rundir import JsonlError, RunDir, read_jsonl
 
 REQUIRED_KEYS = ("t", "j_mean", "j_se", "g_norm")
 _FAMILIES = ("Blues", "Oranges", "Greens", "Reds", "Purples", "Greys")
@@ -135,7 +135,8 @@ def assign_groups(runs: list[RunMetrics], labels: list[str] | None = None, group
 def load_metrics(run_dir: Path) -> RunMetrics:
     """Parse a run directory's metrics.jsonl; UserError (one line) if it is missing, empty or malformed.
 
-    A malformed *last* line is skipped (a run killed mid-write); a malformed line elsewhere is an error.
+    A torn last line (a run killed mid-write, no newline yet) is skipped; any other malformed line is an error
+    (agent_node.rundir.read_jsonl).
     """
     run_dir = Path(run_dir)
     if not run_dir.exists():
@@ -143,29 +144,23 @@ def load_metrics(run_dir: Path) -> RunMetrics:
     if not run_dir.is_dir():
         raise UserError(f"{run_dir} is not a directory (pass run directories, not files)")
     path = RunDir(run_dir).metrics
+    if not path.exists():
+        raise UserError(f"{run_dir} has no {path.name} (not a run directory?)")
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise UserError(f"{run_dir} has no {path.name} (not a run directory?)") from None
+        lines = read_jsonl(path)
+    except JsonlError as e:
+        raise UserError(f"{path}:{e.lineno}: not a valid metrics record") from None
     except OSError as e:
         raise UserError(f"cannot read {path}: {e.strerror}") from None
-    lines = [(k + 1, ln) for k, ln in enumerate(text.splitlines()) if ln.strip()]
     records = []
-    for pos, (lineno, line) in enumerate(lines):
+    for lineno, rec in enumerate(lines, 1):
+        missing = [k for k in REQUIRED_KEYS if k not in rec]
+        if missing:
+            raise UserError(f"{path}:{lineno}: missing key(s) {', '.join(missing)}")
         try:
-            rec = json.loads(line)
-            if not isinstance(rec, dict):
-                raise ValueError("not an object")
-            missing = [k for k in REQUIRED_KEYS if k not in rec]
-            if missing:
-                raise UserError(f"{path}:{lineno}: missing key(s) {', '.join(missing)}")
             records.append((int(rec["t"]), [float(x) for x in rec["j_mean"]], [float(x) for x in rec["j_se"]],
                             float(rec["g_norm"])))
-        except UserError:
-            raise
         except (ValueError, TypeError):
-            if pos == len(lines) - 1 and records:
-                break  # truncated last line of an interrupted run
             raise UserError(f"{path}:{lineno}: not a valid metrics record") from None
     if not records:
         raise UserError(f"{path} is empty (the run has not finished an iteration yet)")

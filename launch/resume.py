@@ -29,7 +29,7 @@ from momarl.agent_node.checkpoint import load_checkpoint
 from momarl.agent_node.config import UserError, load_config
 from momarl.agent_node.netconfig import RunFile, read_run_config
 from momarl.agent_node.resume import load_env_checkpoint, version_stamp
-from momarl.agent_node.rundir import RunDir, atomic_write, read_jsonl
+from momarl.agent_node.rundir import JsonlError, RunDir, atomic_write, read_jsonl
 
 from .tblog import RunLogs
 
@@ -50,7 +50,9 @@ def _fail(run_dir: Path, why: str):
 def _lines(run_dir: Path, path: Path) -> list[dict]:
     try:
         return read_jsonl(path)
-    except (ValueError, OSError) as e:
+    except JsonlError as e:
+        _fail(run_dir, f"{path.name} is corrupt (line {e.lineno} is not a JSON object)")
+    except OSError as e:
         _fail(run_dir, f"{path.name} is corrupt ({type(e).__name__})")
 
 

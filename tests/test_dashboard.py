@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from dashboard_synth import LaunchRun, TrainRun, append
 
-from momarl.launch.dashboard import DashboardConfig, JsonLines, RunCollection, RunReader, layout, main, start_in_thread
+from momarl.agent_node.rundir import JsonlTail
+from momarl.launch.dashboard import DashboardConfig, RunCollection, RunReader, layout, main, start_in_thread
 
 
 def snap(reader: RunReader) -> dict:
@@ -25,19 +26,20 @@ def snap(reader: RunReader) -> dict:
 # ----------------------------------------------------------------------------- reading files incrementally
 def test_jsonlines_reads_whole_lines_only_and_restarts_on_a_replaced_file(tmp_path):
     p = tmp_path / "x.jsonl"
-    tail = JsonLines(p)
-    assert tail.read() == ([], False)  # not there yet
+    tail = JsonlTail(p)
+    assert tail.read() == [] and not tail.reset  # not there yet
     p.write_text('{"t": 1}\n{"t": 2')
-    assert tail.read() == ([{"t": 1}], False)  # the second line is still being written
+    assert tail.read() == [{"t": 1}] and not tail.reset  # the second line is still being written
     with open(p, "a") as f:
         f.write(', "x": 5}\nnot json\n')
-    assert tail.read() == ([{"t": 2, "x": 5}], False)
+    assert tail.read() == [{"t": 2, "x": 5}]
     assert tail.bad_lines == 1
-    assert tail.read() == ([], False)
+    assert tail.read() == []
     tmp = tmp_path / "y.jsonl"
     tmp.write_text('{"t": 9}\n')
     tmp.replace(p)  # as `momarl finalize` replaces metrics.jsonl / faults.jsonl
-    assert tail.read() == ([{"t": 9}], True)
+    assert tail.read() == [{"t": 9}] and tail.reset
+    assert tail.read() == [] and not tail.reset
 
 
 # ----------------------------------------------------------------------------- train runs
