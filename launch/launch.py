@@ -119,7 +119,7 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     group = ProcessGroup(children_for(run_dir, n, opts.python), files.pids)
     merger = MetricsMerger(run_dir, n)
     merger.next_t = through + 1
-    sup = Supervisor(run_dir, cfg, group, opts.restarts, log, resumed_through=through)
+    sup = Supervisor(run_dir, cfg, group, merger, opts.restarts, log, resumed_through=through)
     merger.gone = sup.gone
     writer = MetricsWriter(files.metrics)
     net_writer = JsonlWriter(files.net_metrics)

@@ -78,7 +78,9 @@ def consensus_disagreement(values: list) -> float:
 
 
 class MetricsMerger:
-    """Joins the env server's line and the N agent reports of each iteration into one IterationRecord."""
+    """Follows a launched run's process files (env_metrics.jsonl, agents/agent_<i>.jsonl) and joins the env server's
+    line and the N agent reports of each iteration into one IterationRecord (the launcher, `momarl finalize`).
+    What the processes have got to (env_t, reported) is the launcher's supervisor's view too."""
 
     def __init__(self, run_dir: Path, n: int):
         self.n = n
@@ -89,19 +91,30 @@ class MetricsMerger:
         self.agents: dict[int, dict[int, dict]] = {}
         self.next_t = 1
         self.gone: set[int] = set()  # agents dead for good: not waited for (launch.supervise)
+        self.env_t = 0  # the newest iteration the env server finished
+        self.reported = [0] * n  # the newest iteration each agent reported (or sat out)
+        self._new_env: list[dict] = []
+
+    def read(self) -> None:
+        """Take in the lines the processes appended since the last read (a resumed run's: from next_t)."""
+        for e in self.env_tail.read():
+            self.env_t = max(self.env_t, int(e["t"]))
+            if e["t"] >= self.next_t:
+                self.env[e["t"]] = e
+                self._new_env.append(e)
+        for i, tail in enumerate(self.agent_tails):
+            for r in tail.read():
+                self.reported[i] = max(self.reported[i], int(r["t"]))
+                if r["t"] >= self.next_t:
+                    self.agents.setdefault(r["t"], {})[i] = r
 
     def poll(self) -> tuple[list[dict], list[IterationRecord], list[dict]]:
-        """-> (new env lines, newly complete records, their network lines) in order of t.
+        """-> (env lines taken in since the last poll, newly complete records, their network lines) in order of t.
 
         An iteration is complete when every agent reported it, sat it out (a restarted agent's "skipped" line)
         or is gone for good; the record is built from the reports of the agents that took part."""
-        new_env = [e for e in self.env_tail.read() if e["t"] >= self.next_t]  # a resumed run: from next_t
-        for e in new_env:
-            self.env[e["t"]] = e
-        for i, tail in enumerate(self.agent_tails):
-            for r in tail.read():
-                if r["t"] >= self.next_t:
-                    self.agents.setdefault(r["t"], {})[i] = r
+        self.read()
+        new_env, self._new_env = self._new_env, []
         records, nets = [], []
         while self.next_t in self.env and all(i in self.agents.get(self.next_t, {}) or i in self.gone
                                               for i in range(self.n)):

@@ -36,6 +36,7 @@ from momarl.agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_save
 from momarl.coordinator_free.agent import uniform_iterate
 
 from .procs import LaunchError
+from .record import MetricsMerger
 
 KINDS = TALLY_KEYS  # the fault tally's keys (agent_node.faults.TALLY_KINDS)
 
@@ -104,7 +105,9 @@ class FaultHistory:
 class Supervisor:
     """Called from the launcher's poll loop: restarts, scheduled crashes, failures, completion."""
 
-    def __init__(self, run_dir: Path, cfg, group, restarts: int = 0, log=print, resumed_through: int = 0):
+    def __init__(self, run_dir: Path, cfg, group, merger: MetricsMerger, restarts: int = 0, log=print,
+                 resumed_through: int = 0):
+        """merger: the launcher's reader of the processes' files, which says how far each process got."""
         self.files = RunDir(run_dir)
         self.n = cfg.env.n_agents
         self.group = group
@@ -112,10 +115,7 @@ class Supervisor:
         self.restart_agents = restarts
         self.env_restarts = 0
         self.by_name = {c.name: c for c in group.children}
-        self.env_tail = JsonlTail(self.files.env_metrics)
-        self.env_t = 0  # iterations the env server has finished
-        self.report_tails = [JsonlTail(self.files.agent_report(i)) for i in range(self.n)]
-        self.reported = [0] * self.n  # last iteration each agent reported (or sat out)
+        self.merger = merger
         self.crashes = sorted((c for c in cfg.faults.crashes if c.process == "agent"),
                               key=lambda c: (c.at_iteration, c.agent))
         self.env_crashes = sorted((c for c in cfg.faults.crashes if c.process == "env_server"),
@@ -132,10 +132,17 @@ class Supervisor:
         return self.by_name[f"agent_{i}"]
 
     def _progress(self) -> None:
-        self.env_t = max([self.env_t] + [int(e["t"]) for e in self.env_tail.read()])
-        for i, tail in enumerate(self.report_tails):
-            for r in tail.read():
-                self.reported[i] = max(self.reported[i], int(r["t"]))
+        self.merger.read()
+
+    @property
+    def env_t(self) -> int:
+        """Iterations the env server has finished."""
+        return self.merger.env_t
+
+    @property
+    def reported(self) -> list[int]:
+        """The last iteration each agent reported (or sat out)."""
+        return self.merger.reported
 
     def _event(self, t: int | None = None, **rec) -> None:
         rec = {"t": self.env_t + 1 if t is None else t, **rec, "time": time.time()}
