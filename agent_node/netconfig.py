@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from momarl.coordinator_free.agent import EnvSpec
 
+from . import keys as K
 from .config import RunConfig, UserError, build_graph_from_config, format_validation_error
 from .rundir import atomic_write
 from .sizes import largest_message_bound
@@ -449,12 +450,6 @@ def tls_link_section(tls_dir: Path, me: str) -> dict:
 _PUT, _SUB, _TOKEN, _LIVE_SUB = "put", "declare_subscriber", "liveliness_token", "declare_liveliness_subscriber"
 
 
-def _tokens(run: str, who: str) -> list[str]:
-    """The liveliness keys of one process (`who` = agent/<i> or env): alive (with /from/<t>), ready, done."""
-    keys = [f"momarl/{run}/alive/{who}/**", f"momarl/{run}/done/{who}"]
-    return keys + ([f"momarl/{run}/ready/{who}"] if who != "env" else [])
-
-
 class _Acl:
     """Builds one `access_control` section: default deny, per remote principal the (message, flow, keys) allowed."""
 
@@ -482,26 +477,25 @@ def agent_access_control(run: str, i: int, neighbours: tuple[int, ...]) -> dict:
     """Agent i: with neighbour j only link/j/i/nb in and link/i/j/nb out; with the env server only env/i/obs in and
     env/i/act out; subscriptions and liveliness tokens restricted the same way. Anything else from anyone: denied."""
     acl = _Acl()
-    me = f"agent/{i}"
-    every = [f"momarl/{run}/**"]
+    every = [K.run_keys(run)]
     for j in neighbours:
         acl.peer(agent_principal(j), [
-            (_PUT, "ingress", [f"momarl/{run}/link/{j}/{i}/nb"]),
-            (_PUT, "egress", [f"momarl/{run}/link/{i}/{j}/nb"]),
-            (_SUB, "ingress", [f"momarl/{run}/link/*/{j}/nb"]),
-            (_SUB, "egress", [f"momarl/{run}/link/*/{i}/nb"]),
-            (_TOKEN, "ingress", _tokens(run, f"agent/{j}")),
-            (_TOKEN, "egress", _tokens(run, me)),
+            (_PUT, "ingress", [K.link_key(run, j, i)]),
+            (_PUT, "egress", [K.link_key(run, i, j)]),
+            (_SUB, "ingress", [K.link_sub_key(run, j)]),
+            (_SUB, "egress", [K.link_sub_key(run, i)]),
+            (_TOKEN, "ingress", K.token_keys(run, j)),
+            (_TOKEN, "egress", K.token_keys(run, i)),
             (_LIVE_SUB, "ingress", every),
             (_LIVE_SUB, "egress", every),
         ])
     acl.peer(ENV_PRINCIPAL, [
-        (_PUT, "ingress", [f"momarl/{run}/env/{i}/obs"]),
-        (_PUT, "egress", [f"momarl/{run}/env/{i}/act"]),
-        (_SUB, "ingress", [f"momarl/{run}/env/*/act"]),
-        (_SUB, "egress", [f"momarl/{run}/env/{i}/obs"]),
-        (_TOKEN, "ingress", _tokens(run, "env")),
-        (_TOKEN, "egress", _tokens(run, me)),
+        (_PUT, "ingress", [K.obs_key(run, i)]),
+        (_PUT, "egress", [K.act_key(run, i)]),
+        (_SUB, "ingress", [K.act_sub_key(run)]),
+        (_SUB, "egress", [K.obs_key(run, i)]),
+        (_TOKEN, "ingress", K.token_keys(run, None)),
+        (_TOKEN, "egress", K.token_keys(run, i)),
         (_LIVE_SUB, "ingress", every),
         (_LIVE_SUB, "egress", every),
     ])
@@ -511,15 +505,15 @@ def agent_access_control(run: str, i: int, neighbours: tuple[int, ...]) -> dict:
 def env_access_control(run: str, n: int) -> dict:
     """The env server: with agent i only env/i/act in and env/i/obs out (and i's own liveliness tokens)."""
     acl = _Acl()
-    every = [f"momarl/{run}/**"]
+    every = [K.run_keys(run)]
     for i in range(n):
         acl.peer(agent_principal(i), [
-            (_PUT, "ingress", [f"momarl/{run}/env/{i}/act"]),
-            (_PUT, "egress", [f"momarl/{run}/env/{i}/obs"]),
-            (_SUB, "ingress", [f"momarl/{run}/env/{i}/obs"]),
-            (_SUB, "egress", [f"momarl/{run}/env/*/act"]),
-            (_TOKEN, "ingress", _tokens(run, f"agent/{i}")),
-            (_TOKEN, "egress", _tokens(run, "env")),
+            (_PUT, "ingress", [K.act_key(run, i)]),
+            (_PUT, "egress", [K.obs_key(run, i)]),
+            (_SUB, "ingress", [K.obs_key(run, i)]),
+            (_SUB, "egress", [K.act_sub_key(run)]),
+            (_TOKEN, "ingress", K.token_keys(run, i)),
+            (_TOKEN, "egress", K.token_keys(run, None)),
             (_LIVE_SUB, "ingress", every),
             (_LIVE_SUB, "egress", every),
         ])

@@ -29,6 +29,20 @@ from momarl.coordinator_free.graph import khop
 from momarl.coordinator_free.schedule import PHASE_ALG2, PHASE_RELAY, PHASES, MessageSchedule, action_dtype, state_dtype
 
 from . import wire
+from .keys import (  # noqa: F401 - the protocol's names for them
+    LiveToken,
+    act_key,
+    act_sub_key,
+    key_kind,
+    link_key,
+    link_sub_key,
+    live_key,
+    liveliness_sub_key,
+    obs_key,
+    parse_env_key,
+    parse_link_key,
+    parse_live_key,
+)
 from .links import Endpoint
 from .sizes import RECEIVE_MARGIN, array_bound, message_bound
 
@@ -38,96 +52,7 @@ TS_MAX = 1e10  # an nb message's `ts`: a monotonic clock's seconds (Linux: since
 REJECT_REASONS = ("oversized", "not_msgpack", "version", "run_id", "schema", "sender", "range", "key")
 
 
-# ----------------------------------------------------------------------------- key expressions
-def link_key(run: str, src: int, dst: int) -> str:
-    return f"momarl/{run}/link/{src}/{dst}/nb"
-
-
-def link_sub_key(run: str, dst: int) -> str:
-    """What agent dst subscribes to: every link towards it (a non-neighbour sender is rejected)."""
-    return f"momarl/{run}/link/*/{dst}/nb"
-
-
-def act_key(run: str, i: int) -> str:
-    return f"momarl/{run}/env/{i}/act"
-
-
-def act_sub_key(run: str) -> str:
-    return f"momarl/{run}/env/*/act"
-
-
-def obs_key(run: str, i: int) -> str:
-    return f"momarl/{run}/env/{i}/obs"
-
-
-@dataclass(frozen=True)
-class LiveToken:
-    """A liveliness token of the run (docs/PROTOCOL.md, "Liveliness"), built by `live_key`, read by `parse_live_key`:
-
-    alive/env, alive/agent/<i>      the process is up (an agent's first process: from iteration 1)
-    alive/agent/<i>/from/<t>        a restarted agent i, taking part again from iteration t
-    alive/env/from/<t>/restart/<k>  the env server's k-th restart (k >= 1): every agent redoes iteration t from its
-                                    state after t - 1 (docs/PROTOCOL.md, "Crash and restart")
-    ready/agent/<i>                 agent i sees its neighbours and the env server (the start barrier)
-    done/env, done/agent/<i>        the process has sent everything it had to send (end of run)
-    """
-
-    state: Literal["alive", "ready", "done"]
-    agent: int | None  # None: the env server
-    t_from: int = 1
-    restart: int = 0  # the env server's restarts (0: its first process)
-
-    @property
-    def name(self) -> str:
-        return "env" if self.agent is None else f"agent/{self.agent}"
-
-
-def live_key(run: str, state: str, agent: int | None = None, t_from: int = 1, restart: int = 0) -> str:
-    who = "env" if agent is None else f"agent/{agent}"
-    if restart:
-        if agent is not None or state != "alive":
-            raise ValueError("only the env server's alive token names a restart")
-        return f"momarl/{run}/alive/env/from/{t_from}/restart/{restart}"
-    tail = f"/from/{t_from}" if t_from != 1 else ""
-    return f"momarl/{run}/{state}/{who}{tail}"
-
-
-def parse_live_key(key: str, run: str) -> LiveToken | None:
-    """The inverse of live_key; None for any other key."""
-    parts = key.split("/")
-    if len(parts) < 4 or parts[0] != "momarl" or parts[1] != run or parts[2] not in ("alive", "ready", "done"):
-        return None
-    state, rest = parts[2], parts[3:]
-    if rest == ["env"]:
-        return LiveToken(state, None) if state != "ready" else None
-    try:
-        if len(rest) == 5 and rest[0] == "env" and rest[1] == "from" and rest[3] == "restart" and state == "alive":
-            t_from, restart = int(rest[2]), int(rest[4])
-            return LiveToken(state, None, t_from, restart) if t_from >= 1 and restart >= 1 else None
-        if len(rest) == 2 and rest[0] == "agent":
-            return LiveToken(state, int(rest[1]))
-        if len(rest) == 4 and rest[0] == "agent" and rest[2] == "from" and state == "alive":
-            return LiveToken(state, int(rest[1]), int(rest[3]))
-    except ValueError:
-        return None
-    return None
-
-
-def liveliness_sub_key(run: str) -> str:
-    return f"momarl/{run}/**"
-
-
-def key_kind(key: str, run: str) -> str | None:
-    """"nb", "act" or "obs" for a message key of this run (see the key builders above), None for anything else."""
-    parts = key.split("/")
-    if len(parts) == 6 and parts[0] == "momarl" and parts[1] == run and parts[2] == "link" and parts[5] == "nb":
-        return "nb"
-    if len(parts) == 5 and parts[0] == "momarl" and parts[1] == run and parts[2] == "env" and parts[4] in ("act",
-                                                                                                          "obs"):
-        return parts[4]
-    return None
-
-
+# ----------------------------------------------------------------------------- key expressions (agent_node.keys)
 def agent_endpoint(run: str, i: int, neighbours) -> Endpoint:
     """What agent i subscribes to (every link towards it, its observations, the run's liveliness) and publishes on
     (its links to its neighbours, its actions)."""
@@ -139,26 +64,6 @@ def agent_endpoint(run: str, i: int, neighbours) -> Endpoint:
 def env_endpoint(run: str, n_agents: int) -> Endpoint:
     return Endpoint(subscribe=(act_sub_key(run),), publish=tuple(obs_key(run, i) for i in range(n_agents)),
                     liveliness=liveliness_sub_key(run))
-
-
-def parse_link_key(key: str, run: str) -> tuple[int, int] | None:
-    parts = key.split("/")
-    if len(parts) != 6 or parts[0] != "momarl" or parts[1] != run or parts[2] != "link" or parts[5] != "nb":
-        return None
-    try:
-        return int(parts[3]), int(parts[4])
-    except ValueError:
-        return None
-
-
-def parse_env_key(key: str, run: str, suffix: str) -> int | None:
-    parts = key.split("/")
-    if len(parts) != 5 or parts[0] != "momarl" or parts[1] != run or parts[2] != "env" or parts[4] != suffix:
-        return None
-    try:
-        return int(parts[3])
-    except ValueError:
-        return None
 
 
 # ----------------------------------------------------------------------------- validation context
