@@ -36,7 +36,7 @@ from .adaptive import RetransmitTimer
 from .checkpoint import Persister, encode_checkpoint, load_checkpoint
 from .config import UserError, build_graph_from_config
 from .faults import FaultConfig, FaultModel, OverrideWatcher, crash_points
-from .links import FaultyLinks, Links, Message, MonotonicClock, Route
+from .links import FaultyLinks, Links, Message, MonotonicClock
 from .netconfig import Deadlines, RunFile
 from .receive import Peers, Receiver
 from .resume import version_stamp
@@ -191,10 +191,8 @@ class RoundScheduler:
         self.restart_due: Callable[[int], bool] = _never  # t -> a restarted env server redoes t or earlier
         self._consensus_phase = self.schedule.consensus_phase
         self._consensus_position = PHASE_POSITION[self._consensus_phase]
-        self.direct = {j: links.sender(k) for j, k in self.keys.items()}  # the sends of a round without faults
+        self.sends = {j: links.link_sender(k, i, j) for j, k in self.keys.items()}
         receiver.handlers["nb"] = self.on_nb
-        for key in self.srcs:
-            receiver.fast[key] = self.on_nb_fast
 
     def reset(self, passed: tuple) -> None:
         """A roll back: forget every neighbour message; those after `passed` come again."""
@@ -220,17 +218,6 @@ class RoundScheduler:
         if msg.src != key_src:
             raise P.Rejected("sender", f"envelope src {msg.src} on the link of {key_src}")
         self._accept(msg.src, (msg.t, PHASE_POSITION[msg.phase], msg.rnd), msg.phase, msg.lag, msg.ts, msg.body)
-
-    def on_nb_fast(self, m: Message) -> bool:
-        """Receiver.fast for a neighbour's link: a consensus message in its sender's fixed layout that passes every
-        rule (protocol.read_nb_layout) is taken here; False leaves anything else to on_nb (decode's general way)."""
-        src = self.srcs[m.key]
-        v = P.read_nb_layout(m.data, self.ctx, src)
-        if v is None:
-            return False
-        t, rnd, lag, ts, body = v
-        self._accept(src, (t, self._consensus_position, rnd), self._consensus_phase, lag, ts, body)
-        return True
 
     def _accept(self, src: int, pos: tuple, phase: str, lag: float, ts: float, body: dict | None) -> None:
         """A valid message of neighbour src for round pos = (t, phase position, round)."""
@@ -296,13 +283,9 @@ class RoundScheduler:
                                  EXIT_ERROR)
         encoded = P.encode_nb_many(self.run, self.i, req.t, req.phase, req.rnd,
                                    {j: outgoing.get(j) for j in self.neighbours}, self.lag, self.now())
-        if self.fault_model() is None:  # FaultyLinks would pass every send through: straight to the publishers
-            direct = self.direct
-            for j, data in encoded.items():
-                direct[j](data)
-        else:
-            for j, data in encoded.items():
-                self.links.send(self.keys[j], data, Route(self.i, j, req.t, req.phase, req.rnd))
+        sends, t, phase, rnd = self.sends, req.t, req.phase, req.rnd
+        for j, data in encoded.items():
+            sends[j](data, t, phase, rnd)
         c = self.counters.c
         for j, data in encoded.items():
             if outgoing.get(j) is None:

@@ -170,6 +170,14 @@ class Links(ABC):
         implementations check the key here, once, instead of at every message (ValueError)."""
         return functools.partial(self.send, key)
 
+    def link_sender(self, key: str, src: int, dst: int) -> Callable[[bytes, int, str, int], None]:
+        """(data, t, phase, rnd) -> send(key, data, Route(src, dst, t, phase, rnd)): agent src's sends on its link
+        to dst."""
+        def send(data: bytes, t: int, phase: str, rnd: int) -> None:
+            self.send(key, data, Route(src, dst, t, phase, rnd))
+
+        return send
+
     @abstractmethod
     def declare_token(self, key: str) -> Token: ...
 
@@ -610,6 +618,20 @@ class FaultyLinks(Links):
 
     def sender(self, key: str) -> Callable[[bytes], None]:
         return self.inner.sender(key)  # no Route, no faults (as send(key, data) without one)
+
+    def link_sender(self, key: str, src: int, dst: int) -> Callable[[bytes, int, str, int], None]:
+        """As Links.link_sender; with no fault model the data goes straight to the inner sender (no Route made)."""
+        plain, model, inner_send = self.inner.sender(key), self.model, self.inner.send
+
+        def send(data: bytes, t: int, phase: str, rnd: int) -> None:
+            fm = model()
+            if fm is None:
+                plain(data)
+            elif not fm.apply(src, dst, t, phase, rnd, inner_send, self._later, key, data,
+                              Route(src, dst, t, phase, rnd)):
+                self.dropped += 1
+
+        return send
 
     def recv(self, deadline: float) -> Inbound | None:
         return self.inner.recv(deadline)

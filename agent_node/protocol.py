@@ -26,7 +26,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator, model_validator
 
 from momarl.coordinator_free.graph import khop
-from momarl.coordinator_free.schedule import PHASE_ALG2, PHASE_RELAY, PHASES, MessageSchedule, action_dtype, state_dtype
+from momarl.coordinator_free.schedule import PHASE_RELAY, PHASES, MessageSchedule, action_dtype, state_dtype
 
 from . import wire
 from .keys import (  # noqa: F401 - the protocol's names for them
@@ -86,6 +86,13 @@ class Context:
     max_arrays: int | None = None  # ext values (arrays) one message may hold (sizes.array_bound; None: any number)
     nb_layouts: dict = field(default_factory=dict, repr=False, compare=False)  # src -> _NbLayout (decode's memo)
     act_layouts: dict = field(default_factory=dict, repr=False, compare=False)  # src -> _ActLayout
+    # the schedule's declaration of a consensus body (MessageSchedule.consensus_fields), and its field names
+    body_fields: tuple = field(init=False, repr=False, compare=False)
+    body_names: frozenset = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        self.body_fields = self.schedule.consensus_fields(self.n_objectives)
+        self.body_names = frozenset(name for name, _ in self.body_fields)
 
 
 def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, graph=None) -> Context:
@@ -153,7 +160,7 @@ class NeighbourMsg(_Envelope):
     body None: "nothing for you this round" (the state machine sent dst no payload). Every agent sends
     every neighbour one message per round, so a receiver always knows whom to wait for. Payloads:
       relay             {"traj": {j: {"s": states (E, H), "r": rewards (critic E, H, M)}}, "have": [ids]}
-      alg2 / gram       metropolis: {"y": V} / {"G": V};  ratio: {"sy": V, "sz": float > 0}
+      alg2 / gram       schedule.consensus_fields: metropolis {"y": V} / {"G": V}; ratio {"sy": V, "sz": float > 0}
                         (V = schedule.consensus_shape(M): (M,) / (M, M), with lambda_consensus (2M,) / (M + 1, M))
     """
 
@@ -202,7 +209,7 @@ class NeighbourMsg(_Envelope):
             if not 0 <= self.rnd < sch.consensus_rounds:
                 raise ValueError(f"round {self.rnd} outside 0..{sch.consensus_rounds - 1}")
             if self.body is not None:
-                _consensus_body(self.body, c, self.phase)
+                _consensus_body(self.body, c)
         return self
 
 
@@ -223,19 +230,18 @@ def _relay_body(body: dict, c: Context, allowed: frozenset[int]) -> None:
         raise ValueError("have must be a list of agent ids")
 
 
-def _consensus_body(body: dict, c: Context, phase: str) -> None:
-    key, shape = "y" if phase == PHASE_ALG2 else "G", c.schedule.consensus_shape(c.n_objectives)
-    if c.schedule.consensus_protocol == "ratio":
-        if set(body) != {"sy", "sz"}:
-            raise ValueError("ratio consensus body must be {'sy', 'sz'}")
-        _array(body["sy"], "sy", np.dtype(np.float64), shape, finite=True)
-        sz = body["sz"]
-        if type(sz) is not float or not (0.0 < sz < float("inf")):
-            raise ValueError("sz must be a positive finite float")
-    else:
-        if set(body) != {key}:
-            raise ValueError(f"{phase} body must be {{'{key}'}}")
-        _array(body[key], key, np.dtype(np.float64), shape, finite=True)
+def _consensus_body(body: dict, c: Context) -> None:
+    """The body's fields as the schedule declares them (Context.body_fields)."""
+    if body.keys() != c.body_names:
+        raise ValueError(f"{c.schedule.consensus_protocol} {c.schedule.consensus_phase} body must be "
+                         f"{{{', '.join(repr(name) for name, _ in c.body_fields)}}}")
+    for name, shape in c.body_fields:
+        x = body[name]
+        if shape is None:
+            if type(x) is not float or not (0.0 < x < math.inf):
+                raise ValueError(f"{name} must be a positive finite float")
+        else:
+            _array(x, name, _F64, shape, finite=True)
 
 
 class ActMsg(_Envelope):
@@ -331,7 +337,7 @@ def _fast_nb(obj: dict, c: Context) -> NeighbourMsg | None:
         if type(body) is not dict:
             return None
         try:
-            _consensus_body(body, c, phase)
+            _consensus_body(body, c)
         except ValueError:
             return None
     return _model(NeighbourMsg, obj)
@@ -375,13 +381,14 @@ _FAST = {"nb": _fast_nb, "act": _fast_act, "obs": _fast_obs}
 
 # ----------------------------------------------------------------------------- the consensus round's fixed layout
 # encode_nb_many writes every neighbour message in one layout of the msgpack map: the keys in schema order, t and
-# rnd as uint32, lag and ts as float64 (and a ratio body as {"sy": its ext array, "sz": float64}). Any msgpack
-# decoder reads it as the same map, so every rule and the schema path stay as they are; a receiver that knows the
-# layout of a sender's consensus messages (run, sender, receiver, phase and body shape fixed) takes t, rnd, lag, ts,
-# the array and sz at their offsets in one struct call, compares the constant bytes between them, and checks the
-# rules on the values (the same rules as _fast_nb). Anything else (another layout, a relay round, a value outside a
-# rule) goes the general way: msgpack, then _fast_nb or the schema, which gives the rejection reason. The cost of
-# both paths: docs/BENCHMARKS.md, "Codec cost per message".
+# rnd as uint32, lag and ts as float64, a body as the schema declares it (schedule.consensus_fields: the array's ext
+# value, then a ratio weight's float64). Any msgpack decoder reads it as the same map, so every rule and the schema
+# path stay as they are; a receiver that knows the layout of a sender's consensus messages (run, sender, receiver,
+# phase and body shape fixed) takes t, rnd, lag, ts, the array and the weight at their offsets in one struct call,
+# compares the constant bytes between them, and checks the rules on the values (the same rules as _fast_nb).
+# Anything else (another layout, a relay round, a value outside a rule) goes the general way: msgpack, then _fast_nb
+# or the schema, which gives the rejection reason. The cost of both paths: docs/BENCHMARKS.md, "Codec cost per
+# message".
 
 
 @dataclass(frozen=True)
@@ -397,8 +404,8 @@ class _NbLayout:
     array: struct.Struct  # its values, native float64 (the layout is that of a native float64 array, as decoded)
     count: int
     shape: tuple[int, ...]
-    ratio: bool
-    body_key: str
+    array_key: str
+    float_key: str | None  # a ratio body's weight
 
 
 def _packb(x) -> bytes:
@@ -406,63 +413,59 @@ def _packb(x) -> bytes:
     return msgpack.packb(x, use_bin_type=True)
 
 
-def _nb_layout(run: str, src: int, dst: int, phase: str, shape: tuple[int, ...], ratio: bool,
-               body_key: str) -> _NbLayout:
+def _nb_layout(run: str, src: int, dst: int, phase: str, fields: tuple) -> _NbLayout:
+    """fields: the schedule's consensus_fields, an array and optionally a positive float (ValueError otherwise)."""
+    (array_key, shape), *rest = fields
+    float_key = rest[0][0] if rest else None
+    if shape is None or len(rest) > 1 or (rest and rest[0][1] is not None):
+        raise ValueError(f"no fixed layout for a body of {fields}")
     # the encoder's own pieces (encode_nb_many, _pack_body), so the two cannot drift apart
     a, b, c, c2 = _nb_head(run, src), _phase_part(phase)[0], _LAG, _TS
     n = int(np.prod(shape))
     zeros = wire.pack_array(np.zeros(shape))
     ext_head = zeros[:len(zeros) - 8 * n]
     d_common = _dst_part(dst)
-    if ratio:
-        d = d_common + _RATIO_SY + ext_head
-        e = _RATIO_SZ
+    if float_key is not None:
+        head, _, e = _array_float_parts(array_key, float_key)
+        d = d_common + head + ext_head
         fmt = f">{len(a)}sI{len(b)}sI{len(c)}sd{len(c2)}sd{len(d)}s{8 * n}x{len(e)}sd"
         consts = (a, b, c, c2, d, e)
     else:
-        d = d_common + b"\x81" + _packb(body_key) + ext_head
+        d = d_common + b"\x81" + _packb(array_key) + ext_head
         fmt = f">{len(a)}sI{len(b)}sI{len(c)}sd{len(c2)}sd{len(d)}s{8 * n}x"
         consts = (a, b, c, c2, d)
     d0 = d_common + b"\xc0"
     empty = struct.Struct(f">{len(a)}sI{len(b)}sI{len(c)}sd{len(c2)}sd{len(d0)}s")
     array_at = len(a) + 4 + len(b) + 4 + len(c) + 8 + len(c2) + 8 + len(d)
-    return _NbLayout(struct.Struct(fmt), empty, consts, d0, array_at, struct.Struct(f"={n}d"), n, shape, ratio,
-                     body_key)
+    return _NbLayout(struct.Struct(fmt), empty, consts, d0, array_at, struct.Struct(f"={n}d"), n, shape, array_key,
+                     float_key)
 
 
-_LAYOUT_PATH = True  # tests switch it off to compare with the general path
-
-
-def read_nb_layout(data: bytes, c: Context, src: int) -> tuple | None:
-    """(t, rnd, lag, ts, body) of a consensus message from src in the fixed layout that passes every rule (no
-    larger than the run's max_message_bytes), else None: then `decode` decides, and names the rejection. The
-    receive path's fast way (RoundScheduler): what decode gives on this path, without the model around it."""
+def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
+    """The model of a consensus message from src in the fixed layout that passes every rule, else None (then the
+    general way decides, and names the rejection). decode has checked the size."""
     sch = c.schedule
     lay = c.nb_layouts.get(src)
     if lay is None:
         if not 0 <= src < c.n_agents:
             return None
-        lay = c.nb_layouts[src] = _nb_layout(c.run, src, c.me, sch.consensus_phase,
-                                             sch.consensus_shape(c.n_objectives), sch.consensus_protocol == "ratio",
-                                             "y" if sch.consensus_phase == PHASE_ALG2 else "G")
+        lay = c.nb_layouts[src] = _nb_layout(c.run, src, c.me, sch.consensus_phase, c.body_fields)
     n = len(data)
-    if n > c.max_bytes:
-        return None
     if n == lay.body.size:
         v = lay.body.unpack_from(data)
-        body_parts = v[8:9] + v[9:10] if lay.ratio else v[8:9]
+        body_parts = v[8:10] if lay.float_key is not None else v[8:9]
         if (v[0], v[2], v[4], v[6]) + body_parts != lay.consts:
             return None
         if not all(map(math.isfinite, lay.array.unpack_from(data, lay.array_at))):
             return None
         arr = np.frombuffer(data, _F64, lay.count, lay.array_at).reshape(lay.shape).copy()
-        if lay.ratio:
-            sz = v[10]
-            if not 0.0 < sz < math.inf:
+        if lay.float_key is not None:
+            w = v[10]
+            if not 0.0 < w < math.inf:
                 return None
-            body = {"sy": arr, "sz": sz}
+            body = {lay.array_key: arr, lay.float_key: w}
         else:
-            body = {lay.body_key: arr}
+            body = {lay.array_key: arr}
     elif n == lay.empty.size:
         v = lay.empty.unpack_from(data)
         if (v[0], v[2], v[4], v[6], v[8]) != lay.consts[:4] + (lay.empty_d,):
@@ -473,25 +476,16 @@ def read_nb_layout(data: bytes, c: Context, src: int) -> tuple | None:
     t, rnd, lag, ts = v[1], v[3], v[5], v[7]
     if not (1 <= t <= c.iterations and rnd < sch.consensus_rounds and 0.0 <= lag <= 3600.0 and 0.0 <= ts <= TS_MAX):
         return None  # (NaN fails the comparisons)
-    return t, rnd, lag, ts, body
-
-
-def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
-    """The model of a consensus message from src in the fixed layout that passes every rule, else None."""
-    v = read_nb_layout(data, c, src)
-    if v is None:
-        return None
-    t, rnd, lag, ts, body = v
     return _model(NeighbourMsg, {"v": PROTOCOL_VERSION, "kind": "nb", "run": c.run, "src": src, "t": t,
-                                 "phase": c.schedule.consensus_phase, "rnd": rnd, "lag": lag, "ts": ts, "dst": c.me,
+                                 "phase": sch.consensus_phase, "rnd": rnd, "lag": lag, "ts": ts, "dst": c.me,
                                  "body": body})
 
 
 # ----------------------------------------------------------------------------- an act message's layout
 # encode_act writes a sender's act messages as the same bytes but for t's and h's values (msgpack ints of the
-# smallest width) and the actions' raw bytes. The env server's fast way (EnvServerHost._on_act_fast) compares the
-# constant parts, reads the two ints and the array in place, and checks the rules of _fast_act; anything else (another
-# layout, a value outside a rule) goes the general way, which names the rejection.
+# smallest width) and the actions' raw bytes. decode's fast way for an act message from the sender its key names
+# (_layout_act) compares the constant parts, reads the two ints and the array in place, and checks the rules of
+# _fast_act; anything else (another layout, a value outside a rule) goes the general way, which names the rejection.
 @dataclass(frozen=True)
 class _ActLayout:
     head: bytes  # the map of 7 entries up to t's value (v, kind, run, src, the key "t")
@@ -518,9 +512,9 @@ def _msgpack_int(data: bytes, i: int) -> tuple[int, int]:
     return int.from_bytes(data[i + 1:i + 1 + n], "big"), i + 1 + n
 
 
-def read_act_layout(data: bytes, c: Context, src: int) -> tuple | None:
-    """(t, h, a) of an act message from src in encode_act's layout that passes every rule (no larger than the run's
-    max_message_bytes), else None: then `decode` decides, and names the rejection."""
+def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
+    """The model of an act message from src in encode_act's layout that passes every rule, else None (then the
+    general way decides, and names the rejection). decode has checked the size."""
     lay = c.act_layouts.get(src)
     if lay is None:
         if not 0 <= src < c.n_agents:
@@ -530,7 +524,7 @@ def read_act_layout(data: bytes, c: Context, src: int) -> tuple | None:
         packed = wire.pack_array(zeros)
         lay = c.act_layouts[src] = _ActLayout(_env_head("act", c.run, src, 7) + _K_T,
                                               packed[:len(packed) - zeros.nbytes], dtype, c.episodes, zeros.nbytes)
-    if len(data) > c.max_bytes or not data.startswith(lay.head):
+    if not data.startswith(lay.head):
         return None
     try:
         t, i = _msgpack_int(data, len(lay.head))
@@ -543,15 +537,22 @@ def read_act_layout(data: bytes, c: Context, src: int) -> tuple | None:
         return None
     i += len(_K_A)
     if h < 0:
-        return (t, h, None) if len(data) == i + 1 and data[i] == 0xc0 else None
-    if len(data) != i + len(lay.array_head) + lay.nbytes or not data.startswith(lay.array_head, i):
-        return None
-    a = np.frombuffer(data, lay.dtype, lay.count, i + len(lay.array_head)).copy()
-    try:
-        _array(a, "a", lay.dtype, (c.episodes,), upper=c.n_actions)
-    except ValueError:
-        return None
-    return t, h, a
+        if len(data) != i + 1 or data[i] != 0xc0:
+            return None
+        a = None
+    else:
+        if len(data) != i + len(lay.array_head) + lay.nbytes or not data.startswith(lay.array_head, i):
+            return None
+        a = np.frombuffer(data, lay.dtype, lay.count, i + len(lay.array_head)).copy()
+        try:
+            _array(a, "a", lay.dtype, (c.episodes,), upper=c.n_actions)
+        except ValueError:
+            return None
+    return _model(ActMsg, {"v": PROTOCOL_VERSION, "kind": "act", "run": c.run, "src": src, "t": t, "h": h, "a": a})
+
+
+# kind -> its fixed-layout reader (data, ctx, the sender the key names) -> the model, or None: the general way
+_LAYOUTS = {"nb": _layout_nb, "act": _layout_act}
 
 
 class Rejected(Exception):
@@ -571,18 +572,28 @@ def _shown(x) -> str:
 
 
 def decode(data: bytes, kind: str, ctx: Context, src: int | None = None) -> _Envelope:
-    """bytes -> validated message of `kind`, or raise Rejected(reason). Never raises anything else.
+    """bytes -> validated message of `kind`, or raise Rejected(reason). Never raises anything else. The only way
+    in: every receiver calls it.
 
-    src: the sender the key names (an "nb" message in the fixed layout of that sender is read at its offsets)."""
+    src: the sender the key names. A message of that sender in its kind's fixed layout (an nb consensus round, an
+    act) is read at its offsets (_LAYOUTS); anything else goes the general way (msgpack, _FAST or the schema), which
+    names the rejection."""
     if len(data) > ctx.max_bytes:
         raise Rejected("oversized", f"{len(data)} bytes")
-    if src is not None and kind == "nb" and _LAYOUT_PATH:
-        try:
-            msg = _layout_nb(data, ctx, src)
-        except Exception:  # noqa: BLE001 - anything odd: the general path decides
-            msg = None
-        if msg is not None:
-            return msg
+    if src is not None:
+        layout = _LAYOUTS.get(kind)
+        if layout is not None:
+            try:
+                msg = layout(data, ctx, src)
+            except Exception:  # noqa: BLE001 - anything odd: the general path decides
+                msg = None
+            if msg is not None:
+                return msg
+    return _decode_general(data, kind, ctx)
+
+
+def _decode_general(data: bytes, kind: str, ctx: Context) -> _Envelope:
+    """decode without the fixed layouts (size checked)."""
     try:
         obj = wire.unpack(data, max_arrays=ctx.max_arrays)
     except wire.TooManyArrays as e:
@@ -664,18 +675,31 @@ def _dst_part(dst: int) -> bytes:
 
 
 def _pack_body(body: dict | None) -> bytes:
-    """wire.pack(body), the same bytes; a ratio body {"sy": float64 array, "sz": float} without the general packer."""
+    """wire.pack(body), the same bytes; a body {name: float64 array, name: float} (ratio consensus) without the
+    general packer."""
     if type(body) is dict and len(body) == 2:
-        sy, sz = body.get("sy"), body.get("sz")
-        if (type(sy) is np.ndarray and sy.dtype == _F64 and sy.ndim and sy.flags.c_contiguous
-                and isinstance(sz, float) and next(iter(body)) == "sy"):
-            return _RATIO_SY + wire.pack_array(sy) + _SZ.pack(_RATIO_SZ, sz)
+        k0, k1 = body
+        x, w = body[k0], body[k1]
+        if (type(x) is np.ndarray and x.dtype == _F64 and x.ndim and x.flags.c_contiguous and isinstance(w, float)
+                and type(k0) is str and type(k1) is str):
+            head, st, tail = _array_float_parts(k0, k1)
+            return head + wire.pack_array(x) + st.pack(tail, w)
     return wire.pack(body)
 
 
-_RATIO_SY = b"\x82" + _packb("sy")
-_RATIO_SZ = _packb("sz") + b"\xcb"
-_SZ = struct.Struct(f">{len(_RATIO_SZ)}sd")
+def _array_float_parts(k0: str, k1: str) -> tuple[bytes, struct.Struct, bytes]:
+    """The map {k0: array, k1: float64} up to the array's ext value; the struct that packs the key k1 with the
+    float64 marker and the float; that key with its marker."""
+    parts = _ARRAY_FLOAT_PARTS.get((k0, k1))
+    if parts is None:
+        tail = _packb(k1) + b"\xcb"
+        parts = (b"\x82" + _packb(k0), struct.Struct(f">{len(tail)}sd"), tail)
+        if len(_ARRAY_FLOAT_PARTS) < 64:
+            _ARRAY_FLOAT_PARTS[(k0, k1)] = parts
+    return parts
+
+
+_ARRAY_FLOAT_PARTS: dict[tuple[str, str], tuple[bytes, struct.Struct, bytes]] = {}
 _NB_HEADS: dict[tuple[str, int], bytes] = {}
 _PHASE_PARTS: dict[str, tuple[bytes, struct.Struct]] = {}
 _LAG = _packb("lag") + b"\xcb"

@@ -160,9 +160,6 @@ class Receiver:
         self.links, self.peers, self.counters, self.log, self.handlers = links, peers, counters, log, handlers
         self.run = peers.run
         self.on_item: Callable[[], None] | None = None  # called after every item (e.g. the env server's barrier)
-        # key -> a handler that takes a message on that key in one step, or returns False and leaves it to the
-        # general way (handlers[kind], which names the rejection): the hot keys' messages skip the kind lookup
-        self.fast: dict[str, Callable[[Message], bool]] = {}
         self._kinds: dict[str, str | None] = {}  # key -> P.key_kind(key, run), for the keys seen (bounded)
         self._now = links.clock.now
         self._past_left = PAST_DEADLINE_ITEMS  # items a wait may still take after its deadline (reset before it)
@@ -217,13 +214,6 @@ class Receiver:
             return False
         if past:
             self._past_left -= 1
-        if type(item) is Message:
-            fast = self.fast.get(item.key)
-            if fast is not None and fast(item):
-                self.counters.c["received"] += 1
-                if self.on_item is not None:
-                    self.on_item()
-                return True
         self.handle(item)
         return True
 

@@ -2,8 +2,9 @@
 
 Default setting (N = 10 ring, Algorithm 2 with ratio consensus): one consensus message decoded by the fixed-layout
 path (`protocol.decode(..., src)`, as an agent's receiver calls it) and by the general path (msgpack, then the dict
-checks: the same call without the sender), `encode_nb_many` for the agent's two neighbours, and `act` / `obs`
-decode and encode. Median of `--repeats` timeit runs of `--number` calls each.
+checks: the same call without the sender), `encode_nb_many` for the agent's two neighbours, `act` decode by both
+paths (the env server's receiver names the sender), `obs` decode, and encode of both. Median of `--repeats`
+timeit runs of `--number` calls each.
 
     python benchmarks/bench_codec.py
     python benchmarks/bench_codec.py --quick     # smoke test, fewer calls
@@ -44,14 +45,14 @@ def cases() -> list[tuple[str, object]]:
     act = P.encode_act("r1", 3, 5, 7, acts, spec.n_local_actions)
     obs = P.encode_obs("r1", 3, 5, 7, states, rewards, spec.n_local_states)
     assert P.decode(nb, "nb", ctx, 2).t == P.decode(nb, "nb", ctx).t == 5
-    assert P.read_act_layout(act, env_ctx, 3)[:2] == (P.decode(act, "act", env_ctx).t, 7)
+    assert P.decode(act, "act", env_ctx, 3).t == P.decode(act, "act", env_ctx).t == 5
     return [
         (f"decode nb, fixed-layout path ({len(nb)} bytes)", lambda: P.decode(nb, "nb", ctx, 2)),
         ("decode nb, general path (msgpack + dict checks)", lambda: P.decode(nb, "nb", ctx)),
         ("encode_nb_many, 2 neighbours, one shared body",
          lambda: P.encode_nb_many("r1", 2, 5, sch.consensus_phase, 7, {1: body, 3: body}, 0.001)),
-        (f"decode act ({len(act)} bytes)", lambda: P.decode(act, "act", env_ctx)),
-        ("read act, fixed-layout path (protocol.read_act_layout)", lambda: P.read_act_layout(act, env_ctx, 3)),
+        (f"decode act, fixed-layout path ({len(act)} bytes)", lambda: P.decode(act, "act", env_ctx, 3)),
+        ("decode act, general path (msgpack + dict checks)", lambda: P.decode(act, "act", env_ctx)),
         (f"decode obs ({len(obs)} bytes)", lambda: P.decode(obs, "obs", ctx)),
         ("encode act", lambda: P.encode_act("r1", 3, 5, 7, acts, spec.n_local_actions)),
         ("encode obs", lambda: P.encode_obs("r1", 3, 5, 7, states, rewards, spec.n_local_states)),

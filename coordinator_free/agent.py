@@ -37,7 +37,7 @@ from .graph import Graph, khop, metropolis_row
 from .minnorm import frank_wolfe_update, frank_wolfe_weights, min_norm_weights
 from .params import AlgorithmParams
 from .policy import exploration_policy, kl_trust_region_scale, sample_actions, softmax_policy
-from .schedule import PHASE_ALG2, PHASE_GRAM, PHASE_RELAY, relay_plan, state_dtype
+from .schedule import CONSENSUS_VALUE, PHASE_ALG2, PHASE_GRAM, PHASE_RELAY, relay_plan, state_dtype
 
 # Seed-sequence spawn keys: one independent stream per purpose (and per agent).
 STREAM_ENV = 0
@@ -312,8 +312,8 @@ class DistributedAgent:
         for k in range(p.k_lambda):
             x = lam @ g_flat  # x_{i,t}(k) = sum_m lambda_{i,m}(k) g_{i,t}^m
             y = g_flat @ x  # y_{i,t}^m(k, 0) = <x_{i,t}(k), g_{i,t}^m>, the M runs side by side
-            y, lam_prev = yield from self._consensus_with_lambda(t, PHASE_ALG2, k * p.consensus_rounds, y, "y",
-                                                                 lam_prev, missing)
+            y, lam_prev = yield from self._consensus_with_lambda(t, PHASE_ALG2, k * p.consensus_rounds, y,
+                                                                 CONSENSUS_VALUE[PHASE_ALG2], lam_prev, missing)
             lam = frank_wolfe_update(lam, y, k)
         return lam, lam_prev
 
@@ -324,7 +324,8 @@ class DistributedAgent:
         averaged as an extra row of the Gram matrix."""
         missing = {} if missing is None else missing
         local = g_flat @ g_flat.T
-        gram, lam_prev = yield from self._consensus_with_lambda(t, PHASE_GRAM, 0, local, "G", self.lam, missing)
+        gram, lam_prev = yield from self._consensus_with_lambda(t, PHASE_GRAM, 0, local, CONSENSUS_VALUE[PHASE_GRAM],
+                                                                self.lam, missing)
         if not _sane(gram):  # only a neighbour's absurd values get here: solve on what this agent knows itself
             self.insane_consensus += 1
             gram = local if _sane(local) else np.eye(len(local))

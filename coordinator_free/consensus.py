@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+RATIO_SUM, RATIO_WEIGHT = "sy", "sz"  # a ratio-consensus message: the running sums of the value and of the weight
+
 
 def metropolis_step(agent_id: int, own: np.ndarray, received: dict[int, np.ndarray],
                     weights: dict[int, float]) -> np.ndarray:
@@ -47,16 +49,16 @@ class RatioConsensus:
         self.z = self.z * self.share
         self.sigma_y = self.sigma_y + self.y
         self.sigma_z = self.sigma_z + self.z
-        return {"sy": self.sigma_y, "sz": self.sigma_z}
+        return {RATIO_SUM: self.sigma_y, RATIO_WEIGHT: self.sigma_z}
 
     def receive(self, received: dict[int, dict]) -> None:
         """Absorb the running sums that arrived (in increasing sender id, so every host gets the same bits)."""
         for j in sorted(received):
             msg = received[j]
-            sz = float(msg["sz"])
+            sz = float(msg[RATIO_WEIGHT])
             if j not in self.rho_z or sz <= self.rho_z[j]:
                 continue  # not a neighbour, a duplicate or an out-of-date sum: nothing new
-            sy = np.asarray(msg["sy"], dtype=np.float64)
+            sy = np.asarray(msg[RATIO_SUM], dtype=np.float64)
             self.y = self.y + (sy - self.rho_y[j])
             self.z = self.z + (sz - self.rho_z[j])
             self.rho_y[j] = sy

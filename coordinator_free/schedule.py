@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .consensus import RATIO_SUM, RATIO_WEIGHT
 from .graph import Graph, hop_distances
 from .params import AlgorithmParams
 
@@ -34,6 +35,8 @@ PHASE_POSITION = {PHASE_RELAY: 0, PHASE_ALG2: 1, PHASE_GRAM: 1}
 PHASE_AFTER_LAST = max(PHASE_POSITION.values()) + 1  # a position after every round of an iteration
 # A phase's number in the fault model's hash of (seed, link, t, phase, round): fixed, part of replayable scenarios.
 PHASE_CODE = {PHASE_RELAY: 0, PHASE_ALG2: 1, PHASE_GRAM: 2}
+# The name of the averaged value in a metropolis consensus message of each consensus phase.
+CONSENSUS_VALUE = {PHASE_ALG2: "y", PHASE_GRAM: "G"}
 
 
 def consensus_phase(params: AlgorithmParams) -> str:
@@ -119,6 +122,14 @@ class MessageSchedule:
         """The shape of the value a consensus message carries (y or G, or their running sums sy)."""
         m, extra = n_objectives, int(self.lambda_consensus)
         return ((1 + extra) * m,) if self.consensus_phase == PHASE_ALG2 else (m + extra, m)
+
+    def consensus_fields(self, n_objectives: int) -> tuple[tuple[str, tuple[int, ...] | None], ...]:
+        """The fields of a consensus message's body, in the order the state machine builds it: (name, shape) of a
+        float64 array of finite values, or (name, None) for a positive finite float (ratio's weight sum)."""
+        shape = self.consensus_shape(n_objectives)
+        if self.consensus_protocol == "ratio":
+            return (RATIO_SUM, shape), (RATIO_WEIGHT, None)
+        return ((CONSENSUS_VALUE[self.consensus_phase], shape),)
 
     @property
     def relay_rounds(self) -> int:

@@ -83,8 +83,6 @@ class EnvServerHost:
         self.obs_keys = [P.obs_key(self.rid, i) for i in range(self.n)]
         self.send_obs = [links.sender(k) for k in self.obs_keys]
         self.act_srcs = {P.act_key(self.rid, i): i for i in range(self.n)}  # the keys of the agents of this run
-        for key in self.act_srcs:
-            self.receiver.fast[key] = self._on_act_fast
         self.part: set[int] = set()  # agents taking part in the current iteration (their s_0 request came)
         self._last_missing: tuple = ()
         self.acts = RoundBuffer(MAX_FUTURE_ACTS, passed=(0, -2))  # actions by (t, h), then agent
@@ -105,24 +103,12 @@ class EnvServerHost:
             raise P.Rejected("key", m.key[:80])
         if not 0 <= key_src < self.n:
             raise P.Rejected("sender", f"agent {key_src} is not in this run")
-        msg = P.decode(m.data, "act", self.ctx)
+        msg = P.decode(m.data, "act", self.ctx, key_src)
         if msg.src != key_src:
             raise P.Rejected("sender", f"envelope src {msg.src} on the key of agent {key_src}")
         refused = self.acts.offer((msg.t, msg.h), msg.src, msg.a)
         if refused:
             self.counters.add(refused)
-
-    def _on_act_fast(self, m: Message) -> bool:
-        """Receiver.fast for an agent's act key: a message in encode_act's layout that passes every rule
-        (protocol.read_act_layout) is taken here; False leaves anything else to _on_act (decode's general way)."""
-        src = self.act_srcs[m.key]
-        v = P.read_act_layout(m.data, self.ctx, src)
-        if v is None:
-            return False
-        refused = self.acts.offer((v[0], v[1]), src, v[2])
-        if refused:
-            self.counters.add(refused)
-        return True
 
     def _not_ready(self) -> list[int]:
         return [i for i in range(self.n) if not self.peers.ready(i)]

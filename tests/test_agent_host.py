@@ -378,9 +378,9 @@ def test_receive_path_rejects_and_counts():
 
 
 def test_the_fast_receive_path_takes_what_decode_takes_and_leaves_the_rest_to_it(monkeypatch):
-    """Receiver.fast: a consensus message in its sender's fixed layout is buffered by RoundScheduler.on_nb_fast
-    (protocol.read_nb_layout), counted as received once; anything else on a link key goes the general way and
-    gets decode's rejection reason. The same messages handled through the general path only end the same."""
+    """A consensus message in its sender's fixed layout is read by decode's fast way (protocol._layout_nb, the key
+    naming the sender) and buffered, counted as received once; anything else on a link key goes decode's general way
+    and gets its rejection reason. The same messages with the layout reader refusing everything end the same."""
     y = {"sy": np.arange(float(np.prod(V))).reshape(V), "sz": 0.5}
     msgs = [P.encode_nb("r", 0, 1, 1, "alg2", 0, y), P.encode_nb("r", 2, 1, 1, "alg2", 0, None),
             P.encode_nb("r", 0, 1, 1, "alg2", 0, y),  # a second copy: a duplicate
@@ -391,12 +391,11 @@ def test_the_fast_receive_path_takes_what_decode_takes_and_leaves_the_rest_to_it
 
     def run(fast: bool):
         p = Part()
-        if not fast:
-            p.receiver.fast.clear()
         took, general = [], []
+        layout = P._layout_nb
+        monkeypatch.setitem(P._LAYOUTS, "nb", lambda d, c, s: (
+            None if not fast or (m := layout(d, c, s)) is None else m) or general.append(d))
         monkeypatch.setattr(p.rounds, "_accept", lambda *a, f=p.rounds._accept: (took.append(a[1]), f(*a))[1])
-        on_nb = p.receiver.handlers["nb"]
-        p.receiver.handlers["nb"] = lambda m: (general.append(m.data), on_nb(m))[1]
         for key, data in zip(keys, msgs, strict=True):
             p.peer.send(key, data)
         p.receiver.drain()
@@ -406,16 +405,16 @@ def test_the_fast_receive_path_takes_what_decode_takes_and_leaves_the_rest_to_it
     fast_c, fast_took, fast_buf, fast_general = run(True)
     slow_c, slow_took, slow_buf, slow_general = run(False)
     assert fast_buf == slow_buf and fast_took == slow_took == [(1, 1, 0), (1, 1, 0), (1, 1, 0), (1, 0, 0)]
-    assert fast_general == msgs[3:] and slow_general == msgs  # the three in the layout never reached on_nb
+    assert fast_general == msgs[3:] and slow_general == msgs  # the three in the layout: not the general way
     assert fast_c == slow_c
     assert fast_c["received"] == 6 and fast_c["duplicate"] == 1
     assert fast_c["rejected.range"] == 1 and fast_c["rejected.schema"] == 1
 
 
 def test_the_env_servers_fast_path_takes_what_decode_takes_and_leaves_the_rest_to_it(tmp_path, monkeypatch):
-    """Receiver.fast on the env server: an act message in encode_act's layout is buffered by
-    EnvServerHost._on_act_fast (protocol.read_act_layout); anything else on an act key goes the general way and gets
-    decode's rejection reason. The same messages handled through the general path only end the same."""
+    """The env server: an act message in encode_act's layout is read by decode's fast way (protocol._layout_act, the
+    key naming the sender) and buffered; anything else on an act key goes decode's general way and gets its rejection
+    reason. The same messages with the layout reader refusing everything end the same."""
     cfg = load_config(None, {"env": {"n_agents": 3, "graph": "line"}, "params": {**SMALL, "iterations": 300}})
     e = cfg.params.episodes
     rid = "mem"
@@ -439,11 +438,10 @@ def test_the_env_servers_fast_path_takes_what_decode_takes_and_leaves_the_rest_t
         net = MemoryNetwork(ManualClock())
         host = EnvServerHost(_run_file(cfg), tmp_path, LOG, net.endpoint(P.env_endpoint(rid, 3)))
         peer = net.endpoint(Endpoint(subscribe=("none",), publish=(f"momarl/{rid}/**",)))
-        if not fast:
-            host.receiver.fast.clear()
         general = []
-        on_act = host.receiver.handlers["act"]
-        host.receiver.handlers["act"] = lambda m: (general.append(m.data), on_act(m))[1]
+        layout = P._layout_act
+        monkeypatch.setitem(P._LAYOUTS, "act", lambda d, c, s: (
+            None if not fast or (m := layout(d, c, s)) is None else m) or general.append(d))
         for key, data in msgs:
             peer.send(key, data)
         host.receiver.drain()

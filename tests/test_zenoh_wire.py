@@ -278,8 +278,9 @@ def _byte_mutations(base: list[bytes], seed: int, count: int = 3000) -> dict[str
                                                 ("ratio", "gram")])
 def test_the_fixed_layout_path_agrees_with_the_general_path(protocol, consensus, monkeypatch):
     """decode(..., src) reads a consensus message in encode_nb's fixed layout at its offsets: on valid messages, on
-    every border of the rules and on thousands of byte mutations it gives what msgpack + the dict checks or the
-    schema give (the same model, or the same rejection reason), and it takes every valid one."""
+    every border of the rules and on thousands of byte mutations it gives what the general way (decode without a
+    sender: msgpack, then the dict checks or the schema) gives (the same model, or the same rejection reason), and it
+    takes every valid one."""
     cfg, env, ctx = _ctx({"env": {"n_agents": 4}, "params": {
         "horizon": 3, "actor_episodes": 2, "critic_episodes": 2, "iterations": 5, "consensus_protocol": protocol,
         "consensus": consensus}})
@@ -314,13 +315,11 @@ def test_the_fixed_layout_path_agrees_with_the_general_path(protocol, consensus,
     layout = P._layout_nb
     took: list[str] = []
     for name, data in msgs.items():
-        monkeypatch.setattr(P, "_LAYOUT_PATH", False)
         try:
-            want = P.decode(data, "nb", ctx, 0 if name != "empty" else 2)
+            want = P.decode(data, "nb", ctx)  # no sender named: the general way only
         except P.Rejected as e:
             want = e.reason
-        monkeypatch.setattr(P, "_LAYOUT_PATH", True)
-        monkeypatch.setattr(P, "_layout_nb", lambda d, c, s, name=name: (
+        monkeypatch.setitem(P._LAYOUTS, "nb", lambda d, c, s, name=name: (
             took.append(name) if (m := layout(d, c, s)) is not None else None) or m)
         try:
             got = P.decode(data, "nb", ctx, 0 if name != "empty" else 2)
@@ -339,9 +338,10 @@ def test_the_fixed_layout_path_agrees_with_the_general_path(protocol, consensus,
 
 
 def test_the_act_layout_reader_takes_only_what_decode_takes():
-    """protocol.read_act_layout (the env server's fast way) on valid act messages, on every border of the rules and on
-    thousands of byte mutations: whatever it takes, decode takes with the same t, h and actions; whatever decode
-    rejects, it leaves (None); and it takes every valid message in encode_act's layout."""
+    """decode's fast way for an act message (protocol._layout_act, used when the key names the sender) on valid act
+    messages, on every border of the rules and on thousands of byte mutations: whatever it takes, the general way
+    (decode without a sender) takes with the same model; whatever that rejects, it leaves (None); and it takes every
+    valid message in encode_act's layout."""
     cfg, env, _ = _ctx()
     ctx = P.make_context(cfg, env_spec_of(env), RUN, P.ENV_SENDER)
     e, n_actions, horizon = ctx.episodes, ctx.n_actions, ctx.horizon
@@ -368,13 +368,14 @@ def test_the_act_layout_reader_takes_only_what_decode_takes():
             want = P.decode(data, "act", ctx)
         except P.Rejected:
             want = None
-        got = P.read_act_layout(data, ctx, 0)
+        got = P._layout_act(data, ctx, 0) if len(data) <= ctx.max_bytes else None  # decode checks the size first
         if got is None:
             continue
         took.append(name)
         assert want is not None and want.src == 0, name
-        assert got[:2] == (want.t, want.h), name
-        assert (got[2] is None and want.a is None) or wire.pack(got[2]) == wire.pack(want.a), name
+        assert type(got) is type(want) and got.model_fields_set == want.model_fields_set, name
+        for f in type(want).model_fields:
+            assert wire.pack(getattr(got, f)) == wire.pack(getattr(want, f)), (name, f)
     assert {"valid", "s0", "t1h-1", "t5h0", f"t5h{horizon - 1}", "wide_ints", f"value{n_actions - 1}"} <= set(took)
     assert not {"t0h0", "t6h0", "t1h-2", f"t1h{horizon}", "t-1h0", f"value{n_actions}", "value255", "s0_with_actions",
                 "short", "int64", "other_src", "other_run", "bool_t"} & set(took)
