@@ -536,3 +536,30 @@ def test_network_config_rejects_bad_values(tmp_path):
     path.write_text(json.dumps(json.loads(load_config(None, {}).model_dump_json())))
     with pytest.raises(UserError, match="network"):
         read_run_config(path)
+
+
+def test_keys_parse_what_they_build_and_the_access_rules_name_the_same_keys():
+    """agent_node.keys is the one layout: each parser inverts its builder, refuses another run's keys, and the
+    access-control rules' put keys are the protocol's endpoint keys (both built there)."""
+    from momarl.agent_node import keys as K
+    from momarl.agent_node.netconfig import agent_access_control, env_access_control
+
+    assert K.parse_link_key(K.link_key(RUN, 3, 7), RUN) == (3, 7) and K.key_kind(K.link_key(RUN, 3, 7), RUN) == "nb"
+    assert K.parse_link_key(K.link_key("other", 3, 7), RUN) is None and K.key_kind(K.link_key(RUN, 3, 7), "x") is None
+    for kind, build in (("act", K.act_key), ("obs", K.obs_key)):
+        assert K.parse_env_key(build(RUN, 4), RUN, kind) == 4 and K.key_kind(build(RUN, 4), RUN) == kind
+        assert K.parse_env_key(build(RUN, "*"), RUN, kind) is None
+    for tok in (K.LiveToken("alive", None), K.LiveToken("alive", 2, 5), K.LiveToken("ready", 2),
+                K.LiveToken("done", None), K.LiveToken("alive", None, 7, 2)):
+        assert K.parse_live_key(K.live_key(RUN, tok.state, tok.agent, tok.t_from, tok.restart), RUN) == tok
+    assert K.parse_live_key(K.live_key(RUN, "ready", None), RUN) is None  # the env server has no ready token
+
+    def puts(acl, flow):
+        return {k for r in acl["rules"] if r["messages"] == ["put"] and r["flows"] == [flow] for k in r["key_exprs"]}
+
+    ep = P.agent_endpoint(RUN, 1, (0, 2))
+    acl = agent_access_control(RUN, 1, (0, 2))
+    assert puts(acl, "egress") == set(ep.publish)
+    assert puts(acl, "ingress") == {K.link_key(RUN, 0, 1), K.link_key(RUN, 2, 1), K.obs_key(RUN, 1)}
+    env = P.env_endpoint(RUN, 3)
+    assert puts(env_access_control(RUN, 3), "egress") == set(env.publish)
