@@ -307,13 +307,22 @@ _F64 = np.dtype(np.float64)
 
 def _model(cls: type[_Envelope], obj: dict) -> _Envelope:
     """What cls.model_validate(obj) gives for an obj (just decoded, owned by nobody else) whose keys are the fields
-    of cls and that has been checked against every rule: cls.model_construct, less its overhead."""
-    m = object.__new__(cls)
-    object.__setattr__(m, "__dict__", obj)
-    object.__setattr__(m, "__pydantic_fields_set__", set(obj))
-    object.__setattr__(m, "__pydantic_extra__", None)
-    object.__setattr__(m, "__pydantic_private__", None)
+    of cls and that has been checked against every rule: cls.model_construct, less its overhead (the slots set
+    through their descriptors)."""
+    m = _new(cls)
+    _setattr(m, "__dict__", obj)
+    _set_fields(m, _ALL_FIELDS[cls])
+    _set_extra(m, None)
+    _set_private(m, None)
     return m
+
+
+_new, _setattr = object.__new__, object.__setattr__
+_set_fields, _set_extra, _set_private = (BaseModel.__dict__[k].__set__ for k in (
+    "__pydantic_fields_set__", "__pydantic_extra__", "__pydantic_private__"))
+# Every field is set in a message decode builds: one set per class, shared by its messages (frozen models, so
+# pydantic never adds to it; model_copy copies it before an update).
+_ALL_FIELDS = {cls: set(cls.model_fields) for cls in (NeighbourMsg, ActMsg, ObsMsg)}
 
 
 def _envelope_ok(obj: dict, c: Context) -> bool:
