@@ -22,27 +22,29 @@ services:
         if [ -d "$$d" ] && [ -n "$$(ls -A "$$d")" ]; then
           # refused: the other services print the reason and start nothing (v1 shows `up`'s output only if prepare exits 0)
           echo "the run directory ./runs/compose-N10-ring-k1-T300-s0 already holds a run (this up at $$(date -u +%FT%TZ) started nothing): move it away, or generate the compose file with another --run-name" > "$$m"
-          chown 1000:1000 "$$m"
+          o="$$(stat -c %u:%g /home/momarl/runs)"; if [ "$${o%%:*}" = 0 ]; then o=1000:1000; fi; chown "$$o" "$$m"
           echo "prepare: $$(cat "$$m")" >&2
           exit 0
         fi
         mkdir -p "$$d"
         cp /etc/momarl/run_config.json "$$d/run_config.json"
         python -m momarl.agent_node.provision "$$d/run_config.json"
-        chown -R 1000:1000 "$$d"
-        chmod 0600 "$$d/run_config.json"
         # the runs folder keeps its owner; one the engine created for the bind mount (root's) gets the owner of the
-        # config folder (whoever cloned or generated these files)
+        # config folder (whoever cloned or generated these files); the run belongs to the runs folder's owner
         if [ "$$(stat -c %u /home/momarl/runs)" = 0 ] && [ "$$(stat -c %u /etc/momarl)" != 0 ]; then
           chown "$$(stat -c %u:%g /etc/momarl)" /home/momarl/runs
         fi
+        o="$$(stat -c %u:%g /home/momarl/runs)"; if [ "$${o%%:*}" = 0 ]; then o=1000:1000; fi
+        chown -R "$$o" "$$d"
+        chmod 0600 "$$d/run_config.json"
         echo "prepare: $$d ready"
     network_mode: "none"
     volumes: ["./compose:/etc/momarl:ro", "./runs:/home/momarl/runs"]
   env-server:
     image: "momarl:latest"
+    user: "0:0"
     hostname: "env-server"
-    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
+    entrypoint: ["sh", "-c", "d=/home/momarl/runs/compose-N10-ring-k1-T300-s0; m=\"$$d/up_refused.txt\"; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; u=\"$$(stat -c %u:%g \"$$d\")\"; export HOME=/tmp; exec setpriv --reuid=\"$${u%:*}\" --regid=\"$${u#*:}\" --clear-groups momarl \"$$@\"", "momarl"]
     command: ["env-server", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["env-0", "env-1", "env-2", "env-3", "env-4", "env-5", "env-6", "env-7", "env-8", "env-9"]
@@ -51,8 +53,9 @@ services:
         condition: "service_completed_successfully"
   agent-0:
     image: "momarl:latest"
+    user: "0:0"
     hostname: "agent-0"
-    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
+    entrypoint: ["sh", "-c", "d=/home/momarl/runs/compose-N10-ring-k1-T300-s0; m=\"$$d/up_refused.txt\"; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; u=\"$$(stat -c %u:%g \"$$d\")\"; export HOME=/tmp; exec setpriv --reuid=\"$${u%:*}\" --regid=\"$${u#*:}\" --clear-groups momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "0"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-0-1", "edge-0-9", "env-0"]
@@ -61,8 +64,9 @@ services:
         condition: "service_completed_successfully"
   agent-1:
     image: "momarl:latest"
+    user: "0:0"
     hostname: "agent-1"
-    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
+    entrypoint: ["sh", "-c", "d=/home/momarl/runs/compose-N10-ring-k1-T300-s0; m=\"$$d/up_refused.txt\"; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; u=\"$$(stat -c %u:%g \"$$d\")\"; export HOME=/tmp; exec setpriv --reuid=\"$${u%:*}\" --regid=\"$${u#*:}\" --clear-groups momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "1"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-0-1", "edge-1-2", "env-1"]
@@ -71,8 +75,9 @@ services:
         condition: "service_completed_successfully"
   agent-2:
     image: "momarl:latest"
+    user: "0:0"
     hostname: "agent-2"
-    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
+    entrypoint: ["sh", "-c", "d=/home/momarl/runs/compose-N10-ring-k1-T300-s0; m=\"$$d/up_refused.txt\"; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; u=\"$$(stat -c %u:%g \"$$d\")\"; export HOME=/tmp; exec setpriv --reuid=\"$${u%:*}\" --regid=\"$${u#*:}\" --clear-groups momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "2"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-1-2", "edge-2-3", "env-2"]
@@ -81,8 +86,9 @@ services:
         condition: "service_completed_successfully"
   agent-3:
     image: "momarl:latest"
+    user: "0:0"
     hostname: "agent-3"
-    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
+    entrypoint: ["sh", "-c", "d=/home/momarl/runs/compose-N10-ring-k1-T300-s0; m=\"$$d/up_refused.txt\"; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; u=\"$$(stat -c %u:%g \"$$d\")\"; export HOME=/tmp; exec setpriv --reuid=\"$${u%:*}\" --regid=\"$${u#*:}\" --clear-groups momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "3"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-2-3", "edge-3-4", "env-3"]
@@ -91,8 +97,9 @@ services:
         condition: "service_completed_successfully"
   agent-4:
     image: "momarl:latest"
+    user: "0:0"
     hostname: "agent-4"
-    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
+    entrypoint: ["sh", "-c", "d=/home/momarl/runs/compose-N10-ring-k1-T300-s0; m=\"$$d/up_refused.txt\"; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; u=\"$$(stat -c %u:%g \"$$d\")\"; export HOME=/tmp; exec setpriv --reuid=\"$${u%:*}\" --regid=\"$${u#*:}\" --clear-groups momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "4"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-3-4", "edge-4-5", "env-4"]
@@ -101,8 +108,9 @@ services:
         condition: "service_completed_successfully"
   agent-5:
     image: "momarl:latest"
+    user: "0:0"
     hostname: "agent-5"
-    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
+    entrypoint: ["sh", "-c", "d=/home/momarl/runs/compose-N10-ring-k1-T300-s0; m=\"$$d/up_refused.txt\"; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; u=\"$$(stat -c %u:%g \"$$d\")\"; export HOME=/tmp; exec setpriv --reuid=\"$${u%:*}\" --regid=\"$${u#*:}\" --clear-groups momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "5"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-4-5", "edge-5-6", "env-5"]
@@ -111,8 +119,9 @@ services:
         condition: "service_completed_successfully"
   agent-6:
     image: "momarl:latest"
+    user: "0:0"
     hostname: "agent-6"
-    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
+    entrypoint: ["sh", "-c", "d=/home/momarl/runs/compose-N10-ring-k1-T300-s0; m=\"$$d/up_refused.txt\"; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; u=\"$$(stat -c %u:%g \"$$d\")\"; export HOME=/tmp; exec setpriv --reuid=\"$${u%:*}\" --regid=\"$${u#*:}\" --clear-groups momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "6"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-5-6", "edge-6-7", "env-6"]
@@ -121,8 +130,9 @@ services:
         condition: "service_completed_successfully"
   agent-7:
     image: "momarl:latest"
+    user: "0:0"
     hostname: "agent-7"
-    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
+    entrypoint: ["sh", "-c", "d=/home/momarl/runs/compose-N10-ring-k1-T300-s0; m=\"$$d/up_refused.txt\"; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; u=\"$$(stat -c %u:%g \"$$d\")\"; export HOME=/tmp; exec setpriv --reuid=\"$${u%:*}\" --regid=\"$${u#*:}\" --clear-groups momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "7"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-6-7", "edge-7-8", "env-7"]
@@ -131,8 +141,9 @@ services:
         condition: "service_completed_successfully"
   agent-8:
     image: "momarl:latest"
+    user: "0:0"
     hostname: "agent-8"
-    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
+    entrypoint: ["sh", "-c", "d=/home/momarl/runs/compose-N10-ring-k1-T300-s0; m=\"$$d/up_refused.txt\"; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; u=\"$$(stat -c %u:%g \"$$d\")\"; export HOME=/tmp; exec setpriv --reuid=\"$${u%:*}\" --regid=\"$${u#*:}\" --clear-groups momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "8"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-7-8", "edge-8-9", "env-8"]
@@ -141,8 +152,9 @@ services:
         condition: "service_completed_successfully"
   agent-9:
     image: "momarl:latest"
+    user: "0:0"
     hostname: "agent-9"
-    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; exec momarl \"$$@\"", "momarl"]
+    entrypoint: ["sh", "-c", "d=/home/momarl/runs/compose-N10-ring-k1-T300-s0; m=\"$$d/up_refused.txt\"; if [ -e \"$$m\" ]; then echo \"not started: $$(cat \"$$m\")\"; exit 0; fi; u=\"$$(stat -c %u:%g \"$$d\")\"; export HOME=/tmp; exec setpriv --reuid=\"$${u%:*}\" --regid=\"$${u#*:}\" --clear-groups momarl \"$$@\"", "momarl"]
     command: ["agent", "--run-config", "/home/momarl/runs/compose-N10-ring-k1-T300-s0/run_config.json", "--agent", "9"]
     volumes: ["./runs:/home/momarl/runs"]
     networks: ["edge-0-9", "edge-8-9", "env-9"]
@@ -151,7 +163,8 @@ services:
         condition: "service_completed_successfully"
   finalize:
     image: "momarl:latest"
-    entrypoint: ["sh", "-c", "m=/home/momarl/runs/compose-N10-ring-k1-T300-s0/up_refused.txt; if [ -e \"$$m\" ]; then echo \"not finalized: $$(cat \"$$m\")\" >&2; exit 2; fi; exec momarl \"$$@\"", "momarl"]
+    user: "0:0"
+    entrypoint: ["sh", "-c", "d=/home/momarl/runs/compose-N10-ring-k1-T300-s0; m=\"$$d/up_refused.txt\"; if [ -e \"$$m\" ]; then echo \"not finalized: $$(cat \"$$m\")\" >&2; exit 2; fi; u=\"$$(stat -c %u:%g \"$$d\")\"; export HOME=/tmp; exec setpriv --reuid=\"$${u%:*}\" --regid=\"$${u#*:}\" --clear-groups momarl \"$$@\"", "momarl"]
     command: ["finalize", "/home/momarl/runs/compose-N10-ring-k1-T300-s0", "--eval-episodes", "500", "--host-path", "./runs/compose-N10-ring-k1-T300-s0"]
     network_mode: "none"
     volumes: ["./runs:/home/momarl/runs"]

@@ -12,8 +12,9 @@ line and hold no secret: the `prepare` service generates the run's passwords (us
 of this repository are exactly its output for the defaults (the paper's setting: N = 10 on a ring).
 
 Services (all from one image, momarl:latest by default; entry point `momarl`):
-  prepare      one-shot, root: creates <runs>/<run name> owned by uid 1000 (the image's user), copies the
-               run config (and an edges file) into it, generates passwords and certificates there;
+  prepare      one-shot, root: creates <runs>/<run name> owned by the runs folder's owner (uid 1000, the image's
+               user, if that is root), copies the run config (and an edges file) into it, generates passwords
+               and certificates there;
                a run directory that already holds a run is refused: prepare writes the reason to
                <run name>/up_refused.txt and exits 0, every other service prints it and starts nothing
                (docker-compose v1 shows the output of `up` only when every dependency succeeded)
@@ -22,6 +23,8 @@ Services (all from one image, momarl:latest by default; entry point `momarl`):
   finalize     one-shot, after every other service exited 0 (depends_on: service_completed_successfully):
                `momarl finalize` -> metrics.jsonl, net_metrics.jsonl, policy.npz, summary.json; prints the
                run directory as the host sees it (relative to the compose file's folder)
+The other services start as root only to take on the run directory's owner (setpriv) before anything else
+they write, so every file of a run belongs to whoever owns the runs folder.
 Every process listens on tcp/0.0.0.0:7447 (tls/ with --tls) in its own container and is reached as
 tcp/<service>:7447 through Docker's DNS; with --tls the certificate of a service names it (SAN = the service
 name, CN = agent-<i> or env).
@@ -90,7 +93,7 @@ DEFAULT_MAX_NETWORKS = 30  # Docker's default address pools minus the default br
 PORT = 7447
 CONTAINER_RUNS = "/home/momarl/runs"  # the image's user's home (Dockerfile)
 CONTAINER_CONFIG = "/etc/momarl"
-IMAGE_UID = 1000
+IMAGE_UID = 1000  # the image's user: the run's owner when the runs folder is root's
 NETWORK_MODES = ("auto", "per-link", "shared")
 RESTART_POLICIES = ("no", "on-failure", "unless-stopped", "always")
 # --swarm
@@ -107,6 +110,16 @@ TASK_ENV = {"MOMARL_SERVICE_ID": "{{.Service.ID}}", "MOMARL_TASK_ID": "{{.Task.I
             "MOMARL_NODE": "{{.Node.Hostname}}", "MOMARL_NODE_ID": "{{.Node.ID}}"}
 _CONSTRAINT = re.compile(r"^\s*[A-Za-z][A-Za-z0-9_.-]*\s*(==|!=)\s*\S.*$")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+# sh: the owner (uid:gid) every file of the run gets, from the runs folder (after prepare's adoption of a root one)
+_RUN_OWNER = (f"o=\"$(stat -c %u:%g {CONTAINER_RUNS})\"; "
+              f"if [ \"${{o%%:*}}\" = 0 ]; then o={IMAGE_UID}:{IMAGE_UID}; fi")
+
+
+def _as_run_owner(command: str) -> str:
+    """sh: exec `command` as the owner of the run directory $d (prepared), not as root: a service starts as root
+    only so that it can take on an owner the image does not know. HOME: one that owner may write (matplotlib)."""
+    return (f"u=\"$(stat -c %u:%g \"$d\")\"; export HOME=/tmp; "
+            f"exec setpriv --reuid=\"${{u%:*}}\" --regid=\"${{u#*:}}\" --clear-groups {command}")
 
 
 @dataclass
@@ -262,7 +275,7 @@ def _prepare_script(run_name: str, extra_files: list[str], provision: bool = Fal
         " exits 0)",
         f"  echo \"the run directory {host_dir or run_name} already holds a run (this {this} at $(date -u +%FT%TZ) "
         f"started nothing): move it away, or generate the {kind} file with another --run-name\" > \"$m\"",
-        f"  chown {IMAGE_UID}:{IMAGE_UID} \"$m\"",
+        f"  {_RUN_OWNER}; chown \"$o\" \"$m\"",
         "  echo \"prepare: $(cat \"$m\")\" >&2",
         "  exit 0",
         "fi",
@@ -270,14 +283,15 @@ def _prepare_script(run_name: str, extra_files: list[str], provision: bool = Fal
         *copies,
         *([f"python -m momarl.agent_node.provision \"$d/{RUN_CONFIG_FILE}\""] if provision else []),
         *([f"mkdir \"$d/{CLAIMS_DIR}\"", *_task_record("prepare")] if swarm else []),
-        f"chown -R {IMAGE_UID}:{IMAGE_UID} \"$d\"",
-        f"chmod 0600 \"$d/{RUN_CONFIG_FILE}\"",
         "# the runs folder keeps its owner; one the engine created for the bind mount (root's) gets the owner of the",
-        "# config folder (whoever cloned or generated these files)",
+        "# config folder (whoever cloned or generated these files); the run belongs to the runs folder's owner",
         f"if [ \"$(stat -c %u {CONTAINER_RUNS})\" = 0 ] && [ \"$(stat -c %u {CONTAINER_CONFIG})\" != 0 ]; then",
         f"  chown \"$(stat -c %u:%g {CONTAINER_CONFIG})\" {CONTAINER_RUNS}",
         "fi",
-        *([f"touch \"$d/{PREPARED_FILE}\"", f"chown {IMAGE_UID}:{IMAGE_UID} \"$d/{PREPARED_FILE}\""] if swarm else []),
+        _RUN_OWNER,
+        "chown -R \"$o\" \"$d\"",
+        f"chmod 0600 \"$d/{RUN_CONFIG_FILE}\"",
+        *([f"touch \"$d/{PREPARED_FILE}\"", f"chown \"$o\" \"$d/{PREPARED_FILE}\""] if swarm else []),
         "echo \"prepare: $d ready\"",
     ])
 
@@ -287,7 +301,8 @@ def _guard(run_name: str, finalize: bool = False) -> list[str]:
     its reason: a process exits 0 so that finalize, which exits 2, still runs and v1 shows the output)."""
     say = ("echo \"not finalized: $(cat \"$m\")\" >&2; exit 2" if finalize
            else "echo \"not started: $(cat \"$m\")\"; exit 0")
-    script = f"m={CONTAINER_RUNS}/{run_name}/{REFUSED_FILE}; if [ -e \"$m\" ]; then {say}; fi; exec momarl \"$@\""
+    script = (f"d={CONTAINER_RUNS}/{run_name}; m=\"$d/{REFUSED_FILE}\"; if [ -e \"$m\" ]; then {say}; fi; "
+              + _as_run_owner("momarl \"$@\""))
     return ["sh", "-c", script.replace("$", "$$"), "momarl"]
 
 
@@ -311,20 +326,25 @@ def _swarm_guard(run_name: str, service: str, n: int | None = None) -> list[str]
     """The entrypoint of a swarm service (no depends_on): wait for prepare's marker (or its refusal); refuse a run
     directory whose <service> was started by another deployment (another service ID; a task that swarm restarts
     keeps its service's ID); claim it; finalize (n = the number of agents) then waits until every process has left
-    its results; `exec momarl "$@"`."""
+    its results; `exec momarl "$@"`. The wait runs as root, the rest (from the claim on) as the run's owner: it is
+    the script's first argument, run by `sh -c` under setpriv."""
     finalize = n is not None
     d = f"{CONTAINER_RUNS}/{run_name}"
     ticks = int(SWARM_WAIT_S / 0.2)
     refuse = "exit 2" if finalize else "exit 0"
     verb = "not finalized" if finalize else "not started"
-    lines = [
-        f"d={d}; m=\"$d/{REFUSED_FILE}\"; c=\"$d/{CLAIMS_DIR}/{service}\"; i=0",
+    wait = [
+        f"d={d}; m=\"$d/{REFUSED_FILE}\"; r=$1; shift; i=0",
         f"while [ ! -e \"$d/{PREPARED_FILE}\" ] && [ ! -e \"$m\" ]; do",
         f"  i=$((i+1)); if [ $i -gt {ticks} ]; then echo \"{verb}: $d was not prepared within {SWARM_WAIT_S} s "
         "(see the prepare service's logs: docker service logs <stack>_prepare)\" >&2; exit 3; fi",
         "  sleep 0.2",
         "done",
         f"if [ -e \"$m\" ]; then echo \"{verb}: $(cat \"$m\")\" >&2; {refuse}; fi",
+        _as_run_owner("sh -c \"$r\" momarl \"$@\""),
+    ]
+    lines = [
+        f"d={d}; c=\"$d/{CLAIMS_DIR}/{service}\"",
         "if [ -e \"$c\" ] && [ \"$(cat \"$c\")\" != \"$MOMARL_SERVICE_ID\" ]; then",
         f"  echo \"{verb}: the run directory $d holds a run of another deployment ({service} was service "
         "$(cat \"$c\"), this is $MOMARL_SERVICE_ID): move it away, or generate the stack file with another "
@@ -350,7 +370,7 @@ def _swarm_guard(run_name: str, service: str, n: int | None = None) -> list[str]
             "done",
         ]
     lines.append("exec momarl \"$@\"")
-    return ["sh", "-c", "\n".join(lines).replace("$", "$$"), "momarl"]
+    return ["sh", "-c", "\n".join(wait).replace("$", "$$"), "momarl", "\n".join(lines).replace("$", "$$")]
 
 
 def _swarm_restart_policy(restart: str) -> dict:
@@ -426,10 +446,11 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
 
     def proc_service(host: str, command: list[str], networks: list[str]) -> dict:
         if swarm:
-            return {"image": opts.image, "hostname": host, "entrypoint": _swarm_guard(run_name, host),
+            return {"image": opts.image, "user": "0:0", "hostname": host, "entrypoint": _swarm_guard(run_name, host),
                     "command": command, "environment": service_id, "volumes": [runs_mount], "networks": networks,
                     "deploy": {"restart_policy": restart_policy}}
-        s = {"image": opts.image, "hostname": host, "entrypoint": _guard(run_name), "command": command,
+        s = {"image": opts.image, "user": "0:0", "hostname": host, "entrypoint": _guard(run_name),
+             "command": command,
              "volumes": [runs_mount], "networks": networks, "depends_on": after_prepare}
         if opts.restart != "no":
             s["restart"] = opts.restart
@@ -455,11 +476,11 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
         services[f"agent-{i}"] = proc_service(f"agent-{i}", ["agent", "--run-config", rc, "--agent", str(i)], nets)
     fin_cmd = ["finalize", run_dir, "--eval-episodes", str(opts.eval_episodes), "--host-path", host_dir]
     if swarm:
-        services["finalize"] = {"image": opts.image, "entrypoint": _swarm_guard(run_name, "finalize", n),
+        services["finalize"] = {"image": opts.image, "user": "0:0", "entrypoint": _swarm_guard(run_name, "finalize", n),
                                 "command": fin_cmd, "environment": service_id, "volumes": [runs_mount], **oneshot}
     else:
         services["finalize"] = {
-            "image": opts.image, "entrypoint": _guard(run_name, finalize=True), "command": fin_cmd,
+            "image": opts.image, "user": "0:0", "entrypoint": _guard(run_name, finalize=True), "command": fin_cmd,
             "network_mode": "none", "volumes": [runs_mount],
             "depends_on": {s: {"condition": "service_completed_successfully"} for s in services if s != "prepare"},
         }

@@ -57,12 +57,17 @@ def train_in_image(image: str, root: Path, args: list[str], timeout: float = 600
 
 
 def recording_bin(tmp_path: Path) -> dict:
-    """An environment whose `momarl` only appends its arguments to tmp_path/started, and whose `python` is this
-    interpreter (python -m momarl.agent_node.provision): for running the generated entrypoints with sh."""
+    """An environment whose `momarl` only appends its arguments to tmp_path/started, whose `setpriv` appends the
+    uid and gid it was given to tmp_path/owners, and whose `python` is this interpreter (python -m
+    momarl.agent_node.provision): for running the generated entrypoints with sh."""
     bindir = tmp_path / "bin"
     bindir.mkdir()
     (bindir / "momarl").write_text(f"#!/bin/sh\necho \"$@\" >> {tmp_path}/started\n")
     (bindir / "momarl").chmod(0o755)
     (bindir / "python").write_text(f"#!/bin/sh\nexec {sys.executable} \"$@\"\n")
     (bindir / "python").chmod(0o755)
+    # setpriv --reuid=U --regid=G --clear-groups CMD...: records the owner a service takes on, runs CMD as is (a
+    # process of another uid could not reach this test's folders)
+    (bindir / "setpriv").write_text(f"#!/bin/sh\necho \"$1 $2\" >> {tmp_path}/owners\nshift 3\nexec \"$@\"\n")
+    (bindir / "setpriv").chmod(0o755)
     return {**os.environ, "PATH": f"{bindir}:{os.environ['PATH']}"}

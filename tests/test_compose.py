@@ -213,13 +213,14 @@ def _local(script: str, tmp_path: Path) -> str:
             .replace(CONTAINER_CONFIG, str(tmp_path / "compose")))
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="the prepare script chowns to uid 1000 (it runs as root)")
+@pytest.mark.skipif(os.geteuid() != 0, reason="the prepare script chowns the run directory (it runs as root)")
 def test_prepare_and_guards_refuse_a_second_up_and_say_why(tmp_path):
     """The generated prepare script and service entrypoints, run by sh outside Docker (paths moved under tmp_path,
     `momarl` a stub that records its arguments): a first `up` prepares the run directory and starts the processes;
     a second one, with a run in the directory, starts nothing, and every service prints the reason (prepare and the
     processes exit 0, finalize 2: docker-compose v1 shows the output of `up` only when every dependency succeeded).
-    The runs folder keeps its owner; one the engine created (root's) gets the config folder's."""
+    The runs folder keeps its owner; one the engine created (root's) gets the config folder's; the run directory
+    and every process belong to the runs folder's owner."""
     cfg = load_config(None, {"env": {"n_agents": 3}, "run_name": "r1"})
     compose, *_ = build_compose(ComposeOptions(run=cfg))
     svc = compose["services"]
@@ -237,13 +238,15 @@ def test_prepare_and_guards_refuse_a_second_up_and_say_why(tmp_path):
 
     def service(name: str) -> subprocess.CompletedProcess:
         entry = svc[name]["entrypoint"]
-        return sh([*entry[:2], _local(entry[2], tmp_path), *entry[3:], *svc[name]["command"]])
+        return sh([*entry[:2], *(_local(x, tmp_path) for x in entry[2:]), *svc[name]["command"]])
 
     run = tmp_path / "runs" / "r1"
     r = prepare()
     assert r.returncode == 0 and f"prepare: {tmp_path}/runs/r1 ready" in r.stdout, r.stderr
-    assert (run / "run_config.json").stat().st_uid == 1000 and (tmp_path / "runs").stat().st_uid == 4321
+    assert (tmp_path / "runs").stat().st_uid == 4321
+    assert {(p.stat().st_uid, p.stat().st_gid) for p in [run, *run.rglob("*")]} == {(4321, 4321)}
     assert [service(s).returncode for s in ("env-server", "agent-1", "finalize")] == [0, 0, 0]
+    assert (tmp_path / "owners").read_text().splitlines() == ["--reuid=4321 --regid=4321"] * 3
     started = (tmp_path / "started").read_text().splitlines()
     assert [ln.split()[0] for ln in started] == ["env-server", "agent", "finalize"]
     assert started[2].endswith("--host-path ./runs/r1")
@@ -256,11 +259,20 @@ def test_prepare_and_guards_refuse_a_second_up_and_say_why(tmp_path):
     assert a.returncode == 0 and a.stdout.startswith("not started: the run directory ./runs/r1 already holds a run")
     assert f.returncode == 2 and f.stderr.startswith("not finalized: the run directory ./runs/r1 already holds")
     assert not (tmp_path / "started").exists()
-    assert (run / "up_refused.txt").stat().st_uid == 1000
-    # a runs folder of the user's keeps its owner
+    assert (run / "up_refused.txt").stat().st_uid == 4321
+    # a runs folder of the user's keeps its owner, and the run is the user's
     shutil.rmtree(run)
     os.chown(tmp_path / "runs", 1234, 1234)
     assert prepare().returncode == 0 and (tmp_path / "runs").stat().st_uid == 1234
+    assert (run / "run_config.json").stat().st_uid == 1234
+    # a runs folder of root's: the run is the image's user's (no process runs as root)
+    shutil.rmtree(run)
+    os.chown(tmp_path / "runs", 0, 0)
+    os.chown(tmp_path / "compose", 0, 0)
+    (tmp_path / "owners").unlink()
+    assert prepare().returncode == 0 and (run / "run_config.json").stat().st_uid == 1000
+    assert service("agent-1").returncode == 0
+    assert (tmp_path / "owners").read_text().splitlines() == ["--reuid=1000 --regid=1000"]
     assert not (run / "up_refused.txt").exists()
 
 
@@ -492,6 +504,8 @@ def test_compose_up_equals_train(image, tmp_path, n):
     with ComposeProject(tmp_path / "c", ["--eval-episodes", "20"], {**SMALL, "iterations": iterations},
                         {"n_agents": n}, default_schedule=True) as p:
         assert json.loads(p.compose.read_text())["network"]["deadlines"]["round_schedule"] == "adaptive"
+        # the compose folder as a checkout by uid 4321 (neither root nor the image's user)
+        os.chown(p.folder / "compose", 4321, 4321)
         t0 = time.perf_counter()
         r = p.up()
         wall = time.perf_counter() - t0
@@ -506,11 +520,12 @@ def test_compose_up_equals_train(image, tmp_path, n):
         assert "final J: J1 = " in r.stdout
         assert f"run directory ./runs/{p.run_dir.name} (on the host, relative to the folder of the compose" in r.stdout
         assert "env-server INFO iteration 3/3: J estimate (horizon 4) " in r.stdout and " WARNING " not in r.stdout
-        # the results belong to the image's user, who may write them; the run config is private; ./runs, which the
-        # engine created for the bind mount, has the owner of the compose folder
-        st = (p.run_dir / "policy.npz").stat()
-        assert st.st_uid == 1000 and (p.run_dir / "run_config.json").stat().st_mode & 0o777 == 0o600
-        assert p.run_dir.parent.stat().st_uid == (p.folder / "compose").stat().st_uid
+        # ./runs, which the engine created for the bind mount, has the owner of the compose folder, and every file
+        # of the run (the processes' and finalize's) is that owner's; the run config is private
+        assert p.run_dir.parent.stat().st_uid == 4321
+        owners = {(q.stat().st_uid, q.stat().st_gid) for q in [p.run_dir, *p.run_dir.rglob("*")]}
+        assert owners == {(4321, 4321)}, owners
+        assert (p.run_dir / "run_config.json").stat().st_mode & 0o777 == 0o600
         # a second `up` refuses to mix runs in one run directory, and its own output says why
         before = (p.run_dir / "metrics.jsonl").read_bytes()
         again = p.up()

@@ -130,7 +130,7 @@ def _wait(cond, timeout: float, what: str) -> None:
         time.sleep(0.05)
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="the prepare script chowns to uid 1000 (it runs as root)")
+@pytest.mark.skipif(os.geteuid() != 0, reason="the prepare script chowns the run directory (it runs as root)")
 @pytest.mark.timeout(120)
 def test_swarm_entrypoints_wait_for_prepare_claim_and_refuse_another_deployment(tmp_path):
     """The stack file's scripts run by sh with the paths moved under tmp_path (`momarl` a stub that records its
@@ -150,7 +150,7 @@ def test_swarm_entrypoints_wait_for_prepare_claim_and_refuse_another_deployment(
     def service(name: str, service_id: str) -> subprocess.Popen:
         entry = svc[name]["entrypoint"]
         task = {"MOMARL_TASK_ID": f"t{next(tasks)}", "MOMARL_NODE": "node-a", "MOMARL_NODE_ID": "nid-a"}
-        return subprocess.Popen([*entry[:2], _local(entry[2], tmp_path), *entry[3:], *svc[name]["command"]],
+        return subprocess.Popen([*entry[:2], *(_local(x, tmp_path) for x in entry[2:]), *svc[name]["command"]],
                                 env={**env, **task, "MOMARL_SERVICE_ID": service_id}, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
 
@@ -172,12 +172,15 @@ def test_swarm_entrypoints_wait_for_prepare_claim_and_refuse_another_deployment(
         assert started.read_text().splitlines() == [f"agent --run-config {CONTAINER_RUNS}/s1/run_config.json "
                                                     "--agent 1"]
         assert (run / ".services" / "agent-1").read_text().strip() == "svcA1"
+        # it waited as root and claimed and ran as the run's owner (the runs folder is root's: the image's user)
+        assert set((tmp_path / "owners").read_text().splitlines()) == {"--reuid=1000 --regid=1000"}
+        # (finalize's task recorded itself once prepared: its record comes before the restarted task's)
+        _wait(lambda: (run / ".services" / "tasks" / "t1.json").exists(), 30, "record of finalize's task")
         # swarm restarts the task: same service, same ID -> starts again (and restores its checkpoint)
         again = service("agent-1", "svcA1")
         procs.append(again)
         assert again.wait(timeout=30) == 0 and len(started.read_text().splitlines()) == 2
         # each task that started left its record (service, task, node): finalize's placement.json
-        _wait(lambda: (run / ".services" / "tasks" / "t1.json").exists(), 30, "record of finalize's task")
         recs = [json.loads(p.read_text()) for p in sorted((run / ".services" / "tasks").glob("*.json"))]
         assert [(r["service"], r["task"], r["node"], r["node_id"], r["service_id"]) for r in recs] == [
             ("agent-1", "t0", "node-a", "nid-a", "svcA1"), ("finalize", "t1", "node-a", "nid-a", "svcF"),
