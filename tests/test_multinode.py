@@ -41,6 +41,7 @@ ENV_NODES = (1, 3)  # the env server runs on one of them (swarm's choice), the o
 # the agents wait this long for a new env server (and every process for its peers at the start): the lost node's
 # detection and a new container's start, on 2 loaded cores
 LOSS_ARGS = ["--startup-timeout", "150"]
+SLOW_CPUS = 0.05  # the env server's CPU quota while lost agents come back: iterations of seconds
 HEARTBEAT = "2s"  # the dispatcher's heartbeat: a node is down after ~3 missed ones
 PLACE = ["--constraint", "agents=node.labels.momarl==agents", "--constraint", "env-server=node.labels.momarl==env",
          "--constraint", "finalize=node.role==manager"]  # finalize has no restart policy: not on a node we stop
@@ -93,26 +94,26 @@ class Cluster:
         run_cmd(["docker", "network", "create", "--internal", "--label", self.prefix, "-o",
                  "com.docker.network.driver.mtu=1500", self.network])
         for k in range(NODES):
-            d = self.base / f"node-{k}"
             for sub in ("data", "sock"):
-                (d / sub).mkdir(parents=True)
-            # what a privileged container gets, minus the capabilities this host's engine may lack itself
-            # (CAP_SYS_RESOURCE here: --privileged fails with "unable to apply caps"), which dockerd does not need
-            run_cmd(["docker", "run", "-d", "--name", self.names[k], "--hostname", self.hostnames[k], "--label",
-                     self.prefix, "--init", "--network", self.network, "--cap-add", "ALL", "--cap-drop",
-                     "SYS_RESOURCE", "--security-opt", "seccomp=unconfined", "--security-opt", "apparmor=unconfined",
-                     "--security-opt", "systempaths=unconfined", "--device-cgroup-rule", "a *:* rwm",
-                     "-v", "/sys/fs/cgroup:/sys/fs/cgroup", "-v", f"{d}/data:/var/lib/docker",
-                     "-v", f"{d}/sock:/momarl-sock", "-v", f"{self.shared}:{self.shared}", "--tmpfs", "/run",
-                     NODE_IMAGE, "dockerd", "--host", "unix:///momarl-sock/docker.sock", "--storage-driver",
-                     "overlay2", "--cgroup-parent", f"/{self.names[k]}", "--pidfile", "/run/docker.pid"])
+                (self.base / f"node-{k}" / sub).mkdir(parents=True)
+        # the image goes into node 0's engine once; the others start with its image store (below)
+        self._run_node(MANAGER)
+        self._wait_engine(MANAGER)
+        t_engine0 = time.perf_counter() - t0
+        self._load(image, MANAGER)
+        t_load = time.perf_counter() - t0 - t_engine0
+        self._copy_images(MANAGER, [k for k in range(NODES) if k != MANAGER])
+        t_copy = time.perf_counter() - t0 - t_engine0 - t_load
         for k in range(NODES):
-            _wait(lambda k=k: run_cmd([*self.cli(k), "info"], check=False).returncode == 0, 60, f"engine {k}")
+            if k != MANAGER:
+                self._run_node(k)
+        for k in range(NODES):
+            self._wait_engine(k)
+            run_cmd([*self.cli(k), "image", "inspect", image])
         self.ips = [run_cmd(["docker", "inspect", "-f", f'{{{{(index .NetworkSettings.Networks "{self.network}")'
                              '.IPAddress}}', n]).stdout.strip() for n in self.names]
-        t_engines = time.perf_counter() - t0
-        self._load(image)
-        t_images = time.perf_counter() - t0 - t_engines
+        t_engines = time.perf_counter() - t0 - t_load - t_copy
+        t1 = time.perf_counter()
         run_cmd([*self.manager, "swarm", "init", "--advertise-addr", self.ips[MANAGER], "--listen-addr",
                  f"{self.ips[MANAGER]}:2377", "--dispatcher-heartbeat", HEARTBEAT])
         token = run_cmd([*self.manager, "swarm", "join-token", "-q", "worker"]).stdout.strip()
@@ -124,28 +125,45 @@ class Cluster:
               "swarm of every node ready")
         for k, label in LABELS.items():
             run_cmd([*self.manager, "node", "update", "--label-add", f"momarl={label}", self.hostnames[k]])
-        print(f"\n{NODES} engines up in {t_engines:.1f} s, {image} loaded into each in {t_images:.1f} s, swarm "
-              f"joined in {time.perf_counter() - t0 - t_engines - t_images:.1f} s")
+        print(f"\n{NODES} engines up in {t_engines:.1f} s, {image} loaded into node {MANAGER}'s in {t_load:.1f} s "
+              f"and its image store copied to the others in {t_copy:.1f} s, swarm joined in "
+              f"{time.perf_counter() - t1:.1f} s")
 
-    def _load(self, image: str) -> None:
-        """`docker save IMAGE` read once, streamed into `docker load` on every engine at once."""
+    def _run_node(self, k: int) -> None:
+        d = self.base / f"node-{k}"
+        # what a privileged container gets, minus the capabilities this host's engine may lack itself
+        # (CAP_SYS_RESOURCE here: --privileged fails with "unable to apply caps"), which dockerd does not need
+        run_cmd(["docker", "run", "-d", "--name", self.names[k], "--hostname", self.hostnames[k], "--label",
+                 self.prefix, "--init", "--network", self.network, "--cap-add", "ALL", "--cap-drop",
+                 "SYS_RESOURCE", "--security-opt", "seccomp=unconfined", "--security-opt", "apparmor=unconfined",
+                 "--security-opt", "systempaths=unconfined", "--device-cgroup-rule", "a *:* rwm",
+                 "-v", "/sys/fs/cgroup:/sys/fs/cgroup", "-v", f"{d}/data:/var/lib/docker",
+                 "-v", f"{d}/sock:/momarl-sock", "-v", f"{self.shared}:{self.shared}", "--tmpfs", "/run",
+                 NODE_IMAGE, "dockerd", "--host", "unix:///momarl-sock/docker.sock", "--storage-driver",
+                 "overlay2", "--cgroup-parent", f"/{self.names[k]}", "--pidfile", "/run/docker.pid"])
+
+    def _wait_engine(self, k: int) -> None:
+        _wait(lambda: run_cmd([*self.cli(k), "info"], check=False).returncode == 0, 60, f"engine {k}")
+
+    def _load(self, image: str, k: int) -> None:
+        """`docker save IMAGE | docker load` into engine k."""
         save = subprocess.Popen(["docker", "save", image], stdout=subprocess.PIPE)
-        loads = [subprocess.Popen([*self.cli(k), "load", "-q"], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.PIPE) for k in range(NODES)]
         try:
-            while chunk := save.stdout.read(1 << 20):
-                for p in loads:
-                    p.stdin.write(chunk)
+            load = run_cmd([*self.cli(k), "load", "-q"], BUILD_TIMEOUT, stdin=save.stdout)
         finally:
-            for p in loads:
-                p.stdin.close()
-            errs = [p.stderr.read().decode(errors="replace")[-500:] for p in loads]  # (a few lines at most)
-            for p in loads:
-                p.wait(BUILD_TIMEOUT)
+            save.stdout.close()
             save.wait(BUILD_TIMEOUT)
-        assert save.returncode == 0 and all(p.returncode == 0 for p in loads), (save.returncode, errs)
-        for k in range(NODES):
-            run_cmd([*self.cli(k), "image", "inspect", image])
+        assert save.returncode == 0, (save.returncode, load.stdout)
+
+    def _copy_images(self, src: int, dsts: list[int]) -> None:
+        """Engine src's image store (its metadata `image/` and the layers' `overlay2/`) into the data roots of
+        engines that have not started yet, as hard links: a layer's files are never written after the load (a
+        container writes to its own upper directory), so the engines can share them, and linking costs no copy of
+        the layers' bytes. Loading into every engine instead unpacks and hashes the image once per engine."""
+        root = self.base / f"node-{src}" / "data"
+        for k in dsts:
+            for sub in ("image", "overlay2"):
+                run_cmd(["cp", "-a", "-l", str(root / sub), str(self.base / f"node-{k}" / "data")], BUILD_TIMEOUT)
 
     def nodes(self) -> dict[str, str]:
         """hostname -> status (ready, down, unknown) as the manager sees it."""
@@ -218,6 +236,15 @@ def _running_on(st: Stack) -> dict[str, str]:
     return out
 
 
+def _container(cluster: Cluster, st: Stack, where: dict[str, str], service: str) -> tuple[int, str]:
+    """(node, container ID) of the service's running task (where: _running_on)."""
+    k = cluster.hostnames.index(where[service])
+    ids = run_cmd([*cluster.cli(k), "ps", "-q", "--filter",
+                   f"label=com.docker.swarm.service.name={st.name}_{service}"]).stdout.split()
+    assert len(ids) == 1, (service, ids)
+    return k, ids[0]
+
+
 def _placement(st: Stack, cluster: Cluster, n: int) -> dict:
     """placement.json, checked against swarm's own account (`docker stack ps`): the same tasks on the same nodes."""
     placement = json.loads((st.run_dir / "placement.json").read_text())
@@ -267,35 +294,43 @@ def test_run_across_engines_tls_equals_train_and_overlay_isolation(cluster, tmp_
         assert agents == {cluster.hostnames[MANAGER], cluster.hostnames[AGENT_WORKER]}, where
         assert where["env-server"] in {cluster.hostnames[k] for k in ENV_NODES}, where
         # the probe, from agent 0's container on its engine
-        def container(service: str) -> tuple[int, str]:
-            k = cluster.hostnames.index(where[service])
-            ids = run_cmd([*cluster.cli(k), "ps", "-q", "--filter",
-                           f"label=com.docker.swarm.service.name={st.name}_{service}"]).stdout.split()
-            return k, ids[0]
-
         def task_ips(service: str) -> list[str]:
-            k, cid = container(service)
+            k, cid = _container(cluster, st, where, service)
             return run_cmd([*cluster.cli(k), "inspect", "-f",
                             "{{range .NetworkSettings.Networks}}{{.IPAddress}} {{end}}", cid]).stdout.split()
 
-        k0, a0 = container("agent-0")
+        k0, a0 = _container(cluster, st, where, "agent-0")
         ips = {s: task_ips(s) for s in ("agent-1", "agent-3", "env-server", "agent-2")}
-        vips = run_cmd([*cluster.manager, "service", "inspect", "-f",
-                        "{{range .Endpoint.VirtualIPs}}{{.Addr}} {{end}}", f"{st.name}_agent-2"]).stdout.split()
-        vips = [v.split("/")[0] for v in vips]
+        def service_vips(service: str) -> list[str]:
+            out = run_cmd([*cluster.manager, "service", "inspect", "-f",
+                           "{{range .Endpoint.VirtualIPs}}{{.Addr}} {{end}}", f"{st.name}_{service}"]).stdout.split()
+            return [v.split("/")[0] for v in out]
+
+        all_vips = {s: service_vips(s) for s in ips}
+        vips = all_vips["agent-2"]
         assert len(ips["agent-2"]) == 3 and len(vips) == 3, (ips, vips)  # two edges and its env link
         targets = [["agent-1", 7447], ["agent-3", 7447], ["env-server", 7447], ["agent-2", 7447]]
-        targets += [[ip, 7447] for s in ips for ip in ips[s]] + [[ip, 7447] for ip in vips]
+        targets += [[ip, 7447] for s in ips for ip in ips[s] + all_vips[s]]
         r = run_cmd([*cluster.cli(k0), "exec", "-e", RES_OPTIONS, a0, "python", "-c", _probe_script(targets)])
         seen = json.loads(r.stdout.strip().splitlines()[-1])
+        # Swarm's service addresses (VIPs) are IPVS rules in the containers' namespaces: a kernel without IPVS (no
+        # /proc/net/ip_vs; dockerd logs "Could not get ipvs family information from the kernel") forwards nothing to
+        # them. A name resolves to its service's VIP and to its task's address (the network alias each task gets),
+        # and the processes' links reach the task address.
+        ipvs = Path("/proc/net/ip_vs").exists()
+        vip_answers = {}
         for host in ("agent-1", "agent-3", "env-server"):
-            assert seen[host]["resolve"], (host, seen)  # (a service address: a VIP)
+            assert seen[host]["resolve"], (host, seen)
             # its task's address on the network it shares with agent 0 answers (across engines for some)
             assert any(seen[ip]["connect"] for ip in ips[host]), (host, ips[host], seen)
+            shared_vip = [v for v in all_vips[host] if v in seen[host]["ips"]]
+            assert len(shared_vip) == 1 and set(seen[host]["ips"]) - set(shared_vip) <= set(ips[host]), (host, seen)
+            vip_answers[host] = seen[shared_vip[0]]["connect"]
+        if not ipvs:
+            assert not any(vip_answers.values()), f"a VIP answered without IPVS in the kernel: {vip_answers}"
         assert not seen["agent-2"]["resolve"], seen
         for ip in ips["agent-2"] + vips:
             assert not seen[ip]["connect"], (ip, seen)
-        vip_answers = {h: seen[h].get("connect") for h in ("agent-1", "agent-3", "env-server")}
         crossing = {where[h] for h in ("agent-1", "agent-3", "env-server")} - {where["agent-0"]}
         assert crossing, f"no probe crossed engines: {where}"
         assert st.run_dir.joinpath("env_metrics.jsonl").read_bytes().count(b"\n") < iterations, \
@@ -307,7 +342,8 @@ def test_run_across_engines_tls_equals_train_and_overlay_isolation(cluster, tmp_
         assert sorted(k.stem for k in (st.run_dir / "tls").glob("*.key")) == ["agent-0", "agent-1", "agent-2",
                                                                               "agent-3", "env"]
     assert np.array_equal(np.load(st.run_dir / "policy.npz")["theta"], _train_theta(st, tmp_path))
-    print(f"\nplacement: {where}; a TCP connect to the neighbours' service addresses (VIPs): {vip_answers}")
+    print(f"\nplacement: {where}; IPVS in the kernel: {ipvs}; a TCP connect to the neighbours' service addresses "
+          f"(VIPs): {vip_answers}")
 
 
 def _lose_node_mid_run(cluster: Cluster, st: Stack, k: int, at: int) -> tuple[dict, int, float]:
@@ -325,38 +361,72 @@ def _lose_node_mid_run(cluster: Cluster, st: Stack, k: int, at: int) -> tuple[di
     return before, t_loss, time.monotonic() - t0
 
 
+def _reports(st: Stack, i: int) -> list[dict]:
+    path = st.run_dir / "agents" / f"agent_{i}.jsonl"
+    return [json.loads(x) for x in path.read_text().splitlines()] if path.exists() else []
+
+
+def _took_part_again(recs: list[dict]) -> bool:
+    """A restarted agent's report: iterations it sat out ("skipped"), then one it took part in."""
+    sat_out = [r["t"] for r in recs if r.get("skipped")]
+    return bool(sat_out) and any(not r.get("skipped") and r["t"] > max(sat_out) for r in recs)
+
+
 def test_a_worker_running_agents_lost_mid_run(cluster, tmp_path):
     """The worker that runs agents is lost at t >= 3 of 60: swarm starts those agents' tasks on the other agents'
-    node, each restores its checkpoint from the shared run directory and reports every iteration (those it missed
-    as sat out); the run completes (every iteration reported once), and placement.json records each moved agent's
-    second task on the other node. The env server and the neighbours go on without the lost agents (a dead agent
-    is not waited for), so whether a moved agent takes part again before the run ends depends on how fast the
-    node is detected and the new container starts: printed, not asserted (here the run was over first)."""
+    node, each restores its checkpoint from the shared run directory, sits out the iterations it missed and takes
+    part again; the run completes (every iteration reported once by every agent).
+
+    The run does not wait for a dead agent, and a new task on a loaded engine takes tens of seconds to start, so at
+    the loss the env server's container gets a small CPU quota (`docker update --cpus`), which slows each iteration
+    to seconds (its deadlines are far longer) until the moved agents have taken part again; then the quota is
+    lifted and the run ends at full speed. Checked from the run
+    directory: each moved agent's summary names the checkpoint it restored and the iteration it rejoined at (after
+    the loss); its report sits out exactly the iterations before that and takes part in every one from it on; the
+    env server had every agent's actions in each iteration from the last rejoin on (missing_actions 0) and missed
+    some between the loss and the rejoin; placement.json (== `docker stack ps`) has each moved agent's second task
+    on the manager."""
     n, iterations = 4, 60
     lost = cluster.hostnames[AGENT_WORKER]
     with _stack(cluster, "worker", iterations, LOSS_ARGS) as st:
         before, t_loss, t_down = _lose_node_mid_run(cluster, st, AGENT_WORKER, 3)
-        moved = sorted(s for s, node in before.items() if node == lost and s.startswith("agent-"))
+        t0 = time.monotonic()
+        moved = sorted(int(s.removeprefix("agent-")) for s, node in before.items()
+                       if node == lost and s.startswith("agent-"))
         assert moved and before["env-server"] != lost, before
+        k_env, env_cid = _container(cluster, st, before, "env-server")
+        run_cmd([*cluster.cli(k_env), "update", "--cpus", str(SLOW_CPUS), env_cid])
+        _wait(lambda: all(_took_part_again(_reports(st, i)) for i in moved), RUN_TIMEOUT,
+              f"agents {moved} taking part again", 1.0)
+        t_rejoin, t_back = st.run_dir.joinpath("env_metrics.jsonl").read_bytes().count(b"\n"), time.monotonic() - t0
+        assert t_rejoin < iterations, f"the run ended at t={t_rejoin} before the moved agents were back"
+        run_cmd([*cluster.cli(k_env), "update", "--cpus", str(os.cpu_count()), env_cid])  # (no "unset": all CPUs)
         states = st.wait_finalized(ignore_nodes=frozenset({lost}))
         _completed(st, states, n, iterations)
         placement = _placement(st, cluster, n)
-        assert placement["restarts"] == {s: 1 for s in moved}, (placement, moved)
-        for s in moved:
+        assert placement["restarts"] == {f"agent-{i}": 1 for i in moved}, (placement, moved)
+        rejoined = {}
+        for i in moved:
+            s = f"agent-{i}"
             runs = [t["node"] for t in placement["tasks"] if t["service"] == s]
             assert runs == [lost, cluster.hostnames[MANAGER]], (s, runs)
-        for s in moved:
-            assert "restarted: restored the checkpoint of iteration" in st.logs(s, 400), (s, st.logs(s, 50))
-        rejoined = {}
-        for s in moved:  # its report: the iterations it sat out after the restore, then it takes part again
-            i = int(s.removeprefix("agent-"))
-            recs = [json.loads(x) for x in (st.run_dir / "agents" / f"agent_{i}.jsonl").read_text().splitlines()]
-            assert [r["t"] for r in recs] == list(range(1, iterations + 1)), s
-            assert any("restored_from" in r for r in recs), (s, recs[-3:])
-            rejoined[s] = sum(1 for r in recs if r["t"] > t_loss and "restored_from" in r and not r.get("skipped"))
+            summary = json.loads((st.run_dir / "agents" / f"agent_{i}.summary.json").read_text())
+            c, r = summary["restored_from"], summary["rejoined_at"]
+            assert c is not None and r is not None and 1 <= c < r <= iterations and r > t_loss, (s, summary, t_loss)
+            assert f"restarted: restored the checkpoint of iteration {c}" in st.logs(s, 400), (s, st.logs(s, 50))
+            recs = _reports(st, i)
+            assert [x["t"] for x in recs] == list(range(1, iterations + 1)), s
+            sat_out = [x["t"] for x in recs if x.get("skipped")]
+            assert sat_out == summary["skipped"] == list(range(sat_out[0], r)) and sat_out[0] > c, (s, sat_out, c)
+            assert all(not x.get("skipped") for x in recs if x["t"] >= r), s
+            rejoined[s] = (c, r)
+        env = [json.loads(x) for x in (st.run_dir / "env_metrics.jsonl").read_text().splitlines()]
+        last_rejoin = max(r for _, r in rejoined.values())
+        assert all(x["missing_actions"] == 0 for x in env if x["t"] >= last_rejoin), env[last_rejoin - 1:]
+        assert any(x["missing_actions"] > 0 for x in env if t_loss < x["t"] < last_rejoin), env[t_loss:last_rejoin]
         assert t_loss < iterations - 15, "the run was nearly over at the loss; raise iterations"
-    print(f"\nnode {lost} lost at t={t_loss} of {iterations} (marked down after {t_down:.1f} s); iterations "
-          f"they took part in after the restore: {rejoined}")
+    print(f"\nnode {lost} lost at t={t_loss} of {iterations} (marked down after {t_down:.1f} s); the moved agents "
+          f"(restored checkpoint, rejoined at): {rejoined}, all back {t_back:.1f} s after the loss, at t={t_rejoin}")
 
 
 def test_the_env_servers_node_lost_mid_run_theta_equals_train(cluster, tmp_path):
