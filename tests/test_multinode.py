@@ -30,6 +30,8 @@ from dockerutil import IMAGE, docker_unusable_reason, image_build_env, run_cmd, 
 from test_compose import RES_OPTIONS, _probe_script
 from test_swarm import Stack
 
+from momarl.launch.cli import main as cli_main
+
 ROOT = Path(__file__).resolve().parents[1]
 NODE_IMAGE = os.environ.get("MOMARL_NODE_IMAGE", "momarl-node:bookworm")
 BUILD_TIMEOUT = 1800  # s, per build script
@@ -41,7 +43,7 @@ ENV_NODES = (1, 3)  # the env server runs on one of them (swarm's choice), the o
 # the agents wait this long for a new env server (and every process for its peers at the start): the lost node's
 # detection and a new container's start, on 2 loaded cores
 LOSS_ARGS = ["--startup-timeout", "150"]
-SLOW_CPUS = 0.05  # the env server's CPU quota while lost agents come back: iterations of seconds
+SLOW_DELAY_MS = 190  # under the round deadline (200 ms): every round waits for it, no message is lost
 HEARTBEAT = "2s"  # the dispatcher's heartbeat: a node is down after ~3 missed ones
 PLACE = ["--constraint", "agents=node.labels.momarl==agents", "--constraint", "env-server=node.labels.momarl==env",
          "--constraint", "finalize=node.role==manager"]  # finalize has no restart policy: not on a node we stop
@@ -184,8 +186,10 @@ class Cluster:
 
     def close(self) -> None:
         errors = []
+        t0 = time.perf_counter()
         for name in self.names:
             run_cmd(["docker", "rm", "-f", "-v", name], check=False)
+        t_nodes = time.perf_counter() - t0
         run_cmd(["docker", "network", "rm", self.network], check=False)
         for k in range(NODES):  # the engines' cgroup folders (their containers are gone with the node's)
             for ctrl in Path("/sys/fs/cgroup").iterdir():
@@ -196,6 +200,7 @@ class Cluster:
                             sub.rmdir()
                     top.rmdir()
         shutil.rmtree(self.base, ignore_errors=True)
+        print(f"\ncluster removed in {time.perf_counter() - t0:.1f} s (the node containers in {t_nodes:.1f} s)")
         left = run_cmd(["docker", "ps", "-aq", "--filter", f"label={self.prefix}"]).stdout.split()
         left += run_cmd(["docker", "network", "ls", "-q", "--filter", f"label={self.prefix}"]).stdout.split()
         if left:
@@ -373,34 +378,36 @@ def _took_part_again(recs: list[dict]) -> bool:
 
 
 def test_a_worker_running_agents_lost_mid_run(cluster, tmp_path):
-    """The worker that runs agents is lost at t >= 3 of 60: swarm starts those agents' tasks on the other agents'
+    """The worker that runs agents is lost at t >= 3 of 80: swarm starts those agents' tasks on the other agents'
     node, each restores its checkpoint from the shared run directory, sits out the iterations it missed and takes
     part again; the run completes (every iteration reported once by every agent).
 
     The run does not wait for a dead agent, and a new task on a loaded engine takes tens of seconds to start, so at
-    the loss the env server's container gets a small CPU quota (`docker update --cpus`), which slows each iteration
-    to seconds (its deadlines are far longer) until the moved agents have taken part again; then the quota is
-    lifted and the run ends at full speed. Checked from the run
+    the loss every link gets a delay just under the round deadline (`momarl fault --delay`): agents 0 and 1 stay on
+    the manager (pinned there), are neighbours, and so wait for each other's delayed messages every round, which
+    slows each iteration to seconds until the moved agents have taken part again; then `momarl fault --clear` and
+    the run ends at full speed. Checked from the run
     directory: each moved agent's summary names the checkpoint it restored and the iteration it rejoined at (after
     the loss); its report sits out exactly the iterations before that and takes part in every one from it on; the
     env server had every agent's actions in each iteration from the last rejoin on (missing_actions 0) and missed
     some between the loss and the rejoin; placement.json (== `docker stack ps`) has each moved agent's second task
     on the manager."""
-    n, iterations = 4, 60
+    n, iterations = 4, 80
     lost = cluster.hostnames[AGENT_WORKER]
-    with _stack(cluster, "worker", iterations, LOSS_ARGS) as st:
+    pin = ["--constraint", "agent-0=node.role==manager", "--constraint", "agent-1=node.role==manager"]
+    with _stack(cluster, "worker", iterations, LOSS_ARGS + pin) as st:
         before, t_loss, t_down = _lose_node_mid_run(cluster, st, AGENT_WORKER, 3)
         t0 = time.monotonic()
         moved = sorted(int(s.removeprefix("agent-")) for s, node in before.items()
                        if node == lost and s.startswith("agent-"))
         assert moved and before["env-server"] != lost, before
-        k_env, env_cid = _container(cluster, st, before, "env-server")
-        run_cmd([*cluster.cli(k_env), "update", "--cpus", str(SLOW_CPUS), env_cid])
+        assert {0, 1}.isdisjoint(moved), before
+        assert cli_main(["fault", str(st.run_dir), "--delay", str(SLOW_DELAY_MS)]) == 0
         _wait(lambda: all(_took_part_again(_reports(st, i)) for i in moved), RUN_TIMEOUT,
               f"agents {moved} taking part again", 1.0)
         t_rejoin, t_back = st.run_dir.joinpath("env_metrics.jsonl").read_bytes().count(b"\n"), time.monotonic() - t0
         assert t_rejoin < iterations, f"the run ended at t={t_rejoin} before the moved agents were back"
-        run_cmd([*cluster.cli(k_env), "update", "--cpus", str(os.cpu_count()), env_cid])  # (no "unset": all CPUs)
+        assert cli_main(["fault", str(st.run_dir), "--clear"]) == 0
         states = st.wait_finalized(ignore_nodes=frozenset({lost}))
         _completed(st, states, n, iterations)
         placement = _placement(st, cluster, n)
