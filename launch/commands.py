@@ -87,9 +87,10 @@ def cmd_finalize(args) -> int:
 def cmd_fault(args) -> int:
     """Change the faults of a running (or about to run) training: <run_dir>/faults_override.json."""
     files = RunDir(args.run_dir)
-    if not files.config.exists():
-        raise UserError(f"{files.root} is not a run directory (no {files.config.name})")
-    base = load_config(None, {k: v for k, v in json.loads(files.config.read_text()).items() if k == "faults"}).faults
+    config = files.config if files.config.exists() else files.run_config  # (a compose or swarm run has the latter)
+    if not config.exists():
+        raise UserError(f"{files.root} is not a run directory (no {files.config.name} or {files.run_config.name})")
+    base = load_config(None, {k: v for k, v in json.loads(config.read_text()).items() if k == "faults"}).faults
     flags = {}
     for f in fault_flags():
         v = getattr(args, f.dest)

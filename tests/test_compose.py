@@ -276,6 +276,18 @@ def test_prepare_and_guards_refuse_a_second_up_and_say_why(tmp_path):
     assert not (run / "up_refused.txt").exists()
 
 
+def test_fault_changes_a_compose_run(tmp_path):
+    """`momarl fault` on a compose (or swarm) run directory, which holds run_config.json and no config.json."""
+    assert cli_main(["compose", "--agents", "3", "--run-name", "r1", "--output", str(tmp_path / "dc.yml")]) == 0
+    run = tmp_path / "runs" / "r1"
+    run.mkdir(parents=True)
+    shutil.copy(tmp_path / "compose" / "run_config.json", run / "run_config.json")
+    assert cli_main(["fault", str(run), "--delay", "5", "--at", "2"]) == 0
+    ov = json.loads((run / "faults_override.json").read_text())
+    assert ov["version"] == 1 and ov["from_iteration"] == 2 and ov["faults"]["links"]["delay_ms"] == 5.0
+    assert cli_main(["fault", str(tmp_path / "runs"), "--clear"]) == 2
+
+
 def test_edges_file_travels_with_the_run_config(tmp_path):
     edges = tmp_path / "e.txt"
     edges.write_text("0 1\n1 2\n")
