@@ -383,10 +383,10 @@ def test_a_worker_running_agents_lost_mid_run(cluster, tmp_path):
     part again; the run completes (every iteration reported once by every agent).
 
     The run does not wait for a dead agent, and a new task on a loaded engine takes tens of seconds to start, so at
-    the loss every link gets a delay just under the round deadline (`momarl fault --delay`): agents 0 and 1 stay on
-    the manager (pinned there), are neighbours, and so wait for each other's delayed messages every round, which
-    slows each iteration to seconds until the moved agents have taken part again; then `momarl fault --clear` and
-    the run ends at full speed. Checked from the run
+    the run starts with a delay on every link just under the round deadline (`--delay`): agents 0 and 1 stay on the
+    manager (pinned there), are neighbours, and so wait for each other's delayed messages every round, which slows
+    each iteration to seconds until the moved agents have taken part again; then `momarl fault --clear` and the run
+    ends at full speed. Checked from the run
     directory: each moved agent's summary names the checkpoint it restored and the iteration it rejoined at (after
     the loss); its report sits out exactly the iterations before that and takes part in every one from it on; the
     env server had every agent's actions in each iteration from the last rejoin on (missing_actions 0) and missed
@@ -395,14 +395,15 @@ def test_a_worker_running_agents_lost_mid_run(cluster, tmp_path):
     n, iterations = 4, 80
     lost = cluster.hostnames[AGENT_WORKER]
     pin = ["--constraint", "agent-0=node.role==manager", "--constraint", "agent-1=node.role==manager"]
-    with _stack(cluster, "worker", iterations, LOSS_ARGS + pin) as st:
+    # slow from the start: the run must not race ahead while the node is being marked down
+    slow = ["--delay", str(SLOW_DELAY_MS)]
+    with _stack(cluster, "worker", iterations, LOSS_ARGS + pin + slow) as st:
         before, t_loss, t_down = _lose_node_mid_run(cluster, st, AGENT_WORKER, 3)
         t0 = time.monotonic()
         moved = sorted(int(s.removeprefix("agent-")) for s, node in before.items()
                        if node == lost and s.startswith("agent-"))
         assert moved and before["env-server"] != lost, before
         assert {0, 1}.isdisjoint(moved), before
-        assert cli_main(["fault", str(st.run_dir), "--delay", str(SLOW_DELAY_MS)]) == 0
         _wait(lambda: all(_took_part_again(_reports(st, i)) for i in moved), RUN_TIMEOUT,
               f"agents {moved} taking part again", 1.0)
         t_rejoin, t_back = st.run_dir.joinpath("env_metrics.jsonl").read_bytes().count(b"\n"), time.monotonic() - t0
