@@ -14,7 +14,19 @@ from __future__ import annotations
 import argparse
 import time
 
-from benchmarks._common import RESULTS, command_line, fmt_ci, machine_info, machine_line, md_table, write_results
+import numpy as np
+from scipy import stats
+
+from benchmarks._common import (
+    RESULTS,
+    command_line,
+    fmt_ci,
+    machine_info,
+    machine_line,
+    md_table,
+    mean_ci95,
+    write_results,
+)
 from benchmarks.bench_paper import grid_cell, parse_floats, parse_ints, run_one
 from momarl.coordinator_free.params import AlgorithmParams
 
@@ -69,6 +81,17 @@ def main() -> int:
                               fmt_ci(*report["mean_over_objectives_ci95"]),
                               f"{report['deterministic_final_policy_seeds']}/{len(report['seeds'])}"])
     js = ["J^1", "J^2", "J^3"]
+    paired_rows = []
+    for kl in krs:  # distributed - centralized, each at its own best, paired by report seed
+        d, c = data["cells"].get(f"distributed/{kl}"), data["cells"].get(f"centralized/{kl}")
+        if d and c and d["report"]["seeds"] == c["report"]["seeds"]:
+            diff = np.array(d["report"]["final_J_per_seed"]) - np.array(c["report"]["final_J_per_seed"])
+            diff = np.c_[diff, diff.mean(axis=1)]
+            cols = [mean_ci95(diff[:, k]) + (float(stats.ttest_1samp(diff[:, k], 0.0).pvalue),)
+                    for k in range(diff.shape[1])]
+            data["cells"][f"paired/{kl}"] = {"diff_mean_ci95_p": cols}
+            paired_rows.append([kl, f"{d['best']:g} − {c['best']:g}",
+                                *[f"{m:+.3f} ± {h:.3f} (p = {pv:.2g})" for m, h, pv in cols]])
     md = "\n".join([
         f"Command: `{data['command']}` ({(time.perf_counter() - start) / 60:.1f} min)", "",
         machine_line(data["machine"]), "",
@@ -81,6 +104,8 @@ def main() -> int:
         f"Each at its own best, seeds {rep}:", "",
         md_table(["algorithm", "trust region", "eta_theta", *js, "mean over objectives", "deterministic final policy"],
                  best_rows),
+        *(["", f"Distributed − centralized, each at its own best, paired by seed ({rep}; paired t, 95% CI):", "",
+           md_table(["trust region", "eta_theta", *js, "mean over objectives"], paired_rows)] if paired_rows else []),
     ])
     print(md)
     write_results(NAME, False, data, md)
