@@ -2,7 +2,7 @@
 
 import sys
 
-import momarl.agent_node.lean  # noqa: F401 - first: keeps OpenSSL's libcrypto out of the process
+import momarl.agent_node.runtime.lean  # noqa: F401 - first: keeps OpenSSL's libcrypto out of the process
 from momarl.agent_node.process import main
 
 sys.exit(main())

@@ -7,10 +7,10 @@ Named parts, each testable on its own on in-memory Links with a manual clock (te
   Rejoin          a restarted agent: restore the checkpoint, find the run's iteration, sit out, take part again
   AgentHost       the run: start barrier, iterations, checkpoints, reports, fault overrides, the end of run
 
-The receive path (agent_node.receive.Receiver) validates every message before a part sees it. The host is
+The receive path (agent_node.runtime.receive.Receiver) validates every message before a part sees it. The host is
 the same for `momarl launch` (ZenohLinks, agent_node.process) and for in-memory runs (MemoryLinks).
 
-Outputs in the run directory (agent_node.rundir.RunDir): agents/agent_<i>.jsonl (one report per iteration;
+Outputs in the run directory (agent_node.runtime.rundir.RunDir): agents/agent_<i>.jsonl (one report per iteration;
 {"t", "agent", "skipped": true} for an iteration a restarted agent sat out), agents/faults_<i>.jsonl (the faults
 injected on its outgoing links per iteration, and fault-override events), agents/ckpt_<i>.msgpack (checkpoint
 after every iteration), agents/theta_<i>.npy and agents/theta_t_hat_<i>.npy (written atomically at the end),
@@ -31,17 +31,15 @@ import numpy as np
 from momarl.coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, NeighbourRequest
 from momarl.coordinator_free.schedule import PHASE_AFTER_LAST, PHASE_POSITION
 
-from . import protocol as P
-from .adaptive import RetransmitTimer
 from .checkpoint import Persister, encode_checkpoint, load_checkpoint
-from .config import UserError, build_graph_from_config
-from .faults import FaultConfig, FaultModel, OverrideWatcher, crash_points
-from .links import FaultyLinks, Links, Message, MonotonicClock
-from .netconfig import Deadlines, RunFile
-from .receive import Peers, Receiver
-from .resume import version_stamp
-from .rundir import JsonlWriter, RunDir, atomic_save_npy, atomic_write, atomic_write_json, read_jsonl
-from .runtime import (
+from .runtime import protocol as P
+from .runtime.adaptive import RetransmitTimer
+from .runtime.checkpoint_format import version_stamp
+from .runtime.config import UserError, build_graph_from_config
+from .runtime.faults import FaultConfig, FaultModel, OverrideWatcher, crash_points
+from .runtime.links import FaultyLinks, Links, Message, MonotonicClock
+from .runtime.netconfig import Deadlines, RunFile
+from .runtime.process_frame import (
     EXIT_CONFIG,
     EXIT_ENV,
     EXIT_ERROR,
@@ -54,6 +52,8 @@ from .runtime import (
     rejected_view,
     scheduled_crash,
 )
+from .runtime.receive import Peers, Receiver
+from .runtime.rundir import JsonlWriter, RunDir, atomic_save_npy, atomic_write, atomic_write_json, read_jsonl
 
 MAX_FUTURE_NB = 4096  # buffered future-round messages per neighbour (beyond: dropped as overflow); an honest one
 # runs at most about an iteration ahead (the env steps hold every agent together): 402 rounds at the defaults

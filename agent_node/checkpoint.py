@@ -1,6 +1,6 @@
 """Crash and restart of an agent process: checkpoint files and a background writer for durable outputs.
 
-`<run_dir>/agents/ckpt_<i>.msgpack` (agent_node.wire: msgpack, numpy arrays as raw bytes) holds, after
+`<run_dir>/agents/ckpt_<i>.msgpack` (agent_node.runtime.wire: msgpack, numpy arrays as raw bytes) holds, after
 every iteration c, `DistributedAgent.checkpoint()` (theta, critic weights, lambda, counters, RNG state)
 plus what the process needs to continue its output files: the report line and the fault-history line of
 iteration c. Written as temp file + fsync + rename, so a SIGKILL at any moment leaves either the previous
@@ -18,8 +18,8 @@ import queue
 import threading
 from pathlib import Path
 
-from . import wire
-from .rundir import JsonlWriter, atomic_write
+from .runtime import wire
+from .runtime.rundir import JsonlWriter, atomic_write
 
 CHECKPOINT_FORMAT = 1
 

@@ -14,14 +14,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from . import protocol as P
 from .agent_host import AgentHost
-from .config import UserError, build_graph_from_config
-from .links import MonotonicClock, ZenohLinks
-from .netconfig import RunFile, agent_session_config
-from .rundir import RunDir
-from .runtime import EXIT_CONFIG, ProcessFailure, run_process, run_profiled
-from .sizes import transport_limit
+from .runtime import protocol as P
+from .runtime.config import UserError, build_graph_from_config
+from .runtime.links import MonotonicClock, ZenohLinks
+from .runtime.netconfig import RunFile, agent_session_config
+from .runtime.process_frame import EXIT_CONFIG, ProcessFailure, run_process, run_profiled
+from .runtime.rundir import RunDir
+from .runtime.sizes import transport_limit
 
 
 def add_agent_flags(p: argparse.ArgumentParser) -> None:

@@ -2,7 +2,7 @@
 
 A run config may ask for usrpwd authentication with no passwords yet (`network.auth.passwords` = {}) and for
 mutual TLS with no certificates yet (`network.tls.dir` without ca.pem). This fills in both, once: random
-passwords, a new run CA and one certificate per process (agent_node/tls.py). The compose file's `prepare`
+passwords, a new run CA and one certificate per process (agent_node/runtime/tls.py). The compose file's `prepare`
 service runs it at `docker-compose up`, so that the checked-in run config carries no secret. It prints one
 line without any secret in it.
 """
@@ -13,9 +13,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from .config import UserError
-from .netconfig import random_passwords, read_run_config, write_run_config
-from .tls import CA_FILE, generate_run_pki
+from .runtime.config import UserError
+from .runtime.netconfig import random_passwords, read_run_config, write_run_config
+from .runtime.tls import CA_FILE, generate_run_pki
 
 
 def provision_run_config(path: Path) -> str:

@@ -141,7 +141,7 @@ def run_dir(row: dict, root: Path | None = None) -> Path:
 
 
 def metrics(rd: Path) -> list[dict]:
-    from momarl.agent_node.rundir import RunDir, read_jsonl
+    from momarl.agent_node.runtime.rundir import RunDir, read_jsonl
 
     return read_jsonl(RunDir(rd).metrics)
 
@@ -149,7 +149,7 @@ def metrics(rd: Path) -> list[dict]:
 def final_lambda_disagreement(rd: Path) -> float:
     """max_i ||lambda_{i,T} - mean_j lambda_{j,T}||_1 of update (17) at the end: the in-process engine's last
     checkpoint (every agent's lambda), or a launched run's last agent reports."""
-    from momarl.agent_node.rundir import RunDir
+    from momarl.agent_node.runtime.rundir import RunDir
 
     files = RunDir(rd)
     if files.train_checkpoint.exists():
@@ -175,7 +175,7 @@ def last_agent_reports(rd: Path, key: str) -> list:
 
 
 def theta(rd: Path) -> np.ndarray:
-    from momarl.agent_node.rundir import RunDir
+    from momarl.agent_node.runtime.rundir import RunDir
 
     with np.load(RunDir(rd).policy, allow_pickle=False) as z:
         return np.asarray(z["theta"], dtype=np.float64)

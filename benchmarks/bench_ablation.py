@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks._common import RESULTS, command_line, machine_info, machine_line, md_table, mean_ci95, publish
-from momarl.agent_node.envs import PathNetworkConfig
+from momarl.agent_node.runtime.envs import PathNetworkConfig
 from momarl.coordinator_free.params import PRESETS, AlgorithmParams
 from momarl.coordinator_free.policy import softmax_policy
 from momarl.env_server.rollout import monte_carlo_returns
@@ -46,7 +46,7 @@ from momarl.launch.engine import DistributedEngine
 try:
     from momarl.env_server.factory import build_env
 except ImportError:  # before the factory moved
-    from momarl.agent_node.config import build_env
+    from momarl.agent_node.runtime.config import build_env
 
 NAME = "bench_ablation"
 N_AGENTS = 10

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from momarl.agent_node.config import load_config
+from momarl.agent_node.runtime.config import load_config
 from momarl.coordinator_free.graph import hop_distances
 from momarl.coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM
 from momarl.env_server.factory import build_env

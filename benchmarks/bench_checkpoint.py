@@ -20,8 +20,8 @@ import time
 from pathlib import Path
 
 from momarl.agent_node.checkpoint import encode_checkpoint
-from momarl.agent_node.config import load_config
-from momarl.agent_node.rundir import atomic_write
+from momarl.agent_node.runtime.config import load_config
+from momarl.agent_node.runtime.rundir import atomic_write
 from momarl.env_server.factory import build_env
 from momarl.launch.engine import DistributedEngine
 from momarl.launch.run import write_train_checkpoint

@@ -21,8 +21,8 @@ import timeit
 import numpy as np
 
 from benchmarks._common import command_line, machine_info, machine_line, md_table, publish
-from momarl.agent_node import protocol as P
-from momarl.agent_node.config import RunConfig, build_graph_from_config
+from momarl.agent_node.runtime import protocol as P
+from momarl.agent_node.runtime.config import RunConfig, build_graph_from_config
 from momarl.env_server.factory import build_env, env_spec_of
 
 NAME = "bench_codec"

@@ -35,7 +35,7 @@ import numpy as np
 
 from benchmarks._common import RESULTS, command_line, machine_info, machine_line, md_table, mean_ci95
 from benchmarks.bench_small_n import exact_ascent, gap_closed
-from momarl.agent_node.envs import PathNetworkConfig
+from momarl.agent_node.runtime.envs import PathNetworkConfig
 from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
 from momarl.coordinator_free.params import PRESETS, AlgorithmParams
 from momarl.env_server.factory import build_env

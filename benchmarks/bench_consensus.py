@@ -26,8 +26,7 @@ import time
 import numpy as np
 
 from benchmarks._common import command_line, machine_info, machine_line, md_table, publish
-from momarl.agent_node.envs import PathNetworkConfig
-from momarl.agent_node.transport import InMemoryTransport
+from momarl.agent_node.runtime.envs import PathNetworkConfig
 from momarl.coordinator_free.agent import DistributedAgent, NeighbourRequest
 from momarl.coordinator_free.minnorm import frank_wolfe_weights, min_norm_weights
 from momarl.coordinator_free.params import AlgorithmParams
@@ -36,6 +35,7 @@ from momarl.env_server.factory import (
     env_spec_of,
 )
 from momarl.launch.engine import DistributedEngine, run_lockstep
+from momarl.launch.memory_exchange import InMemoryTransport
 
 NAME = "bench_consensus"
 L_VALUES = (0, 1, 2, 5, 10, 20, 40, 80, 160)

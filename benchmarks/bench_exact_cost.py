@@ -29,7 +29,7 @@ def measure(n: int, iterations: int) -> dict:
     """In this process: the numbers for one N."""
     import numpy as np
 
-    from momarl.agent_node.envs import PathNetworkConfig
+    from momarl.agent_node.runtime.envs import PathNetworkConfig
     from momarl.coordinator_free.exact import JointMDP, evaluate
     from momarl.coordinator_free.params import AlgorithmParams
     from momarl.env_server.factory import build_env

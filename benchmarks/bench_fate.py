@@ -9,9 +9,9 @@ import time
 
 import numpy as np
 
-from momarl.agent_node.faults import FaultConfig, FaultModel, LinkFaults
-from momarl.agent_node.links import FaultyLinks, ManualClock, Route
-from momarl.agent_node.transport import InMemoryTransport
+from momarl.agent_node.runtime.faults import FaultConfig, FaultModel, LinkFaults
+from momarl.agent_node.runtime.links import FaultyLinks, ManualClock, Route
+from momarl.launch.memory_exchange import InMemoryTransport
 
 
 class Null:

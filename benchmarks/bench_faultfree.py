@@ -34,7 +34,7 @@ QUICK_PARAMS = ["--k-lambda", "2", "--consensus-rounds", "4"]
 
 
 def _train(out: Path, n: int, T: int, seed: int, quick: bool) -> Path:
-    from momarl.agent_node.config import load_config
+    from momarl.agent_node.runtime.config import load_config
     from momarl.launch.run import train
 
     params = {"iterations": T, **({"k_lambda": 2, "consensus_rounds": 4} if quick else {})}

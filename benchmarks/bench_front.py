@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks._common import RESULTS, command_line, machine_info, machine_line, md_table, publish
-from momarl.agent_node.config import load_config
-from momarl.agent_node.envs import stay_action
+from momarl.agent_node.runtime.config import load_config
+from momarl.agent_node.runtime.envs import stay_action
 from momarl.coordinator_free.exact import JointMDP, evaluate
 from momarl.coordinator_free.minnorm import min_norm_weights
 from momarl.env_server.factory import build_env

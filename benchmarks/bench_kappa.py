@@ -49,7 +49,7 @@ def trained_theta(env, iterations: int, seed: int) -> np.ndarray:
 
 def truncation_case(n: int, graph: str, random_policies: int, train_iterations: int) -> dict:
     """Every policy of one (N, graph): errors (kappa, M, N), gradient norms (M, N), bounds (kappa, M)."""
-    from momarl.agent_node.envs import PathNetworkConfig
+    from momarl.agent_node.runtime.envs import PathNetworkConfig
     from momarl.coordinator_free.exact import JointMDP, evaluate, truncation_bound, truncation_error
     from momarl.coordinator_free.graph import diameter, eccentricity
     from momarl.env_server.factory import build_env
@@ -198,7 +198,7 @@ def _timed_method(agent, acc: np.ndarray):
 
 def learning_run(n: int, kappa: int, seed: int, iterations: int, eval_episodes: int,
                  critic_episodes: int | None = None) -> dict:
-    from momarl.agent_node.envs import PathNetworkConfig
+    from momarl.agent_node.runtime.envs import PathNetworkConfig
     from momarl.coordinator_free.params import AlgorithmParams
     from momarl.env_server.factory import build_env
     from momarl.launch.engine import DistributedEngine

@@ -33,8 +33,8 @@ EVAL_EPISODES = 1000
 
 # One in-process run with the consensus runs recorded (the engine is unchanged; the wrapper only watches).
 def inprocess_job(job: dict) -> dict:
-    from momarl.agent_node.envs import PathNetworkConfig
-    from momarl.agent_node.faults import FaultConfig, LinkFaults
+    from momarl.agent_node.runtime.envs import PathNetworkConfig
+    from momarl.agent_node.runtime.faults import FaultConfig, LinkFaults
     from momarl.coordinator_free.params import AlgorithmParams
     from momarl.env_server.factory import build_env
     from momarl.launch.engine import DistributedEngine

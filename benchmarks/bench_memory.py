@@ -45,7 +45,7 @@ def _hwm_kb(pid: int) -> int | None:
     return None
 
 
-_FLOOR_STEPS = [("interpreter", "pass"), ("momarl.agent_node.lean", "import momarl.agent_node.lean"),
+_FLOOR_STEPS = [("interpreter", "pass"), ("momarl.agent_node.runtime.lean", "import momarl.agent_node.runtime.lean"),
                 ("numpy", "import numpy"),
                 ("msgpack", "import msgpack"), ("zenoh", "import zenoh"), ("pydantic", "import pydantic"),
                 ("pydantic.BaseModel and a first model",

@@ -50,7 +50,7 @@ from benchmarks._common import (
     welch_ci95,
 )
 from benchmarks._study import fail, load_report, publish_study, read_study, run_study, with_overrides
-from momarl.agent_node.config import RunConfig
+from momarl.agent_node.runtime.config import RunConfig
 from momarl.coordinator_free.params import AlgorithmParams
 from momarl.env_server.factory import build_env
 from momarl.env_server.rollout import monte_carlo_returns

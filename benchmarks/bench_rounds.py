@@ -75,7 +75,7 @@ SHIFT_MS = 20.0  # the mid-run delay
 
 def read_launched(rd: Path, shift_ms: float = 0.0) -> dict:
     """One launched run's part-1 figures from its run directory."""
-    from momarl.agent_node.netconfig import Deadlines
+    from momarl.agent_node.runtime.netconfig import Deadlines
 
     cfg = json.loads((rd / "config.json").read_text())
     T, n, links = cfg["params"]["iterations"], cfg["env"]["n_agents"], cfg["faults"]["links"]
@@ -110,7 +110,7 @@ def read_launched(rd: Path, shift_ms: float = 0.0) -> dict:
 def launched_shift(out: Path, T: int, shift_ms: float, shift_at: int, extra: list[str]) -> Path:
     """The mid-run delay: `momarl launch`, then `momarl fault --delay --at` while it runs (a live change). Skipped
     when out/rounds-shift already holds a finished run."""
-    from momarl.agent_node.config import load_config
+    from momarl.agent_node.runtime.config import load_config
     from momarl.launch.cli import build_parser
     from momarl.launch.cli import main as momarl
 

@@ -60,7 +60,7 @@ def worker(algorithm: str, n: int, kappa: int, warmup: int, min_iters: int, min_
     if gc_mode == "off":
         gc.disable()  # diagnostic only: how much of the cost is Python's cyclic garbage collector
 
-    from momarl.agent_node.envs import PathNetworkConfig
+    from momarl.agent_node.runtime.envs import PathNetworkConfig
     from momarl.coordinator_free.params import AlgorithmParams
     from momarl.env_server.factory import build_env
     from momarl.launch.engine import CentralizedEngine, DistributedEngine

@@ -38,11 +38,11 @@ from momarl.coordinator_free.minnorm import min_norm_weights
 from momarl.coordinator_free.params import PRESETS, AlgorithmParams
 
 try:  # the layouts this benchmark runs on (it compares checkouts side by side)
-    from momarl.agent_node.envs import PathNetworkConfig
+    from momarl.agent_node.runtime.envs import PathNetworkConfig
     from momarl.env_server.factory import build_env
 except ImportError:
     try:
-        from momarl.agent_node.config import EnvConfig as PathNetworkConfig
+        from momarl.agent_node.runtime.config import EnvConfig as PathNetworkConfig
         from momarl.env_server.factory import build_env
     except ImportError:
         from momarl.launch.config import EnvConfig as PathNetworkConfig

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from momarl.agent_node.netconfig import _base, free_ports, open_session
-from momarl.agent_node.runtime import configure_zenoh_runtime
+from momarl.agent_node.runtime.netconfig import _base, free_ports, open_session
+from momarl.agent_node.runtime.process_frame import configure_zenoh_runtime
 
 TOOL = Path(__file__).resolve()  # run as a script in its own process: `python TOOL ...`
 

@@ -1,7 +1,7 @@
 """The message schedule of one policy iteration: phases, rounds, the relay plan and the wire dtypes.
 
 The agent state machine (coordinator_free.agent) sends by this schedule, and every host and validator
-(agent_node.protocol, the Zenoh agent process, the fault model) reads it from here, so the schedule exists once.
+(agent_node.runtime.protocol, the Zenoh agent process, the fault model) reads it from here, so the schedule exists once.
 
 One iteration t of `DistributedAgent.iteration(t)`:
 

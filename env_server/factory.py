@@ -2,15 +2,15 @@
 
 The one place where an `EnvConfig` becomes an environment object (the env-server process, the in-process
 engines and the evaluator call it; agent processes never do: they read the sizes from the run config). The
-environment's kind (agent_node.envs) names its factory; the path network's is `path_network` below.
+environment's kind (agent_node.runtime.envs) names its factory; the path network's is `path_network` below.
 """
 
 from __future__ import annotations
 
 import importlib
 
-from momarl.agent_node.config import UserError, build_graph_from_config
-from momarl.agent_node.envs import EnvConfig, PathNetworkConfig, env_kind, n_objectives
+from momarl.agent_node.runtime.config import UserError, build_graph_from_config
+from momarl.agent_node.runtime.envs import EnvConfig, PathNetworkConfig, env_kind, n_objectives
 from momarl.coordinator_free.agent import STREAM_ENV, EnvSpec, agent_rng
 from momarl.coordinator_free.graph import Graph
 from momarl.coordinator_free.params import AlgorithmParams

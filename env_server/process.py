@@ -8,8 +8,8 @@ it waits for every agent's action (deadline), steps the joint transition once fo
 and sends each agent one message with only its own local states and rewards. It never relays
 anything between agents. Protocol: docs/PROTOCOL.md.
 
-`EnvServerHost` runs on any Links (agent_node.links): ZenohLinks here, MemoryLinks in unit tests; its receive
-path is the agent's (agent_node.receive). Outputs in the run directory: env_metrics.jsonl (one line per
+`EnvServerHost` runs on any Links (agent_node.runtime.links): ZenohLinks here, MemoryLinks in unit tests; its receive
+path is the agent's (agent_node.runtime.receive). Outputs in the run directory: env_metrics.jsonl (one line per
 iteration: EnvServerCore.finish() and the server's network counters), ready.json (when every agent is ready),
 env_server.summary.json.
 """
@@ -24,16 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from momarl.agent_node import protocol as P
-from momarl.agent_node.config import UserError, build_graph_from_config
-from momarl.agent_node.envs import stay_action
-from momarl.agent_node.faults import crash_points
-from momarl.agent_node.links import Links, Message, MonotonicClock, ZenohLinks
-from momarl.agent_node.netconfig import RunFile, env_session_config
-from momarl.agent_node.receive import Peers, Receiver
-from momarl.agent_node.resume import load_env_checkpoint, set_rng_state, write_env_checkpoint
-from momarl.agent_node.rundir import JsonlWriter, RunDir, atomic_write_json, read_jsonl
-from momarl.agent_node.runtime import (
+from momarl.agent_node.runtime import protocol as P
+from momarl.agent_node.runtime.checkpoint_format import set_rng_state
+from momarl.agent_node.runtime.config import UserError, build_graph_from_config
+from momarl.agent_node.runtime.envs import stay_action
+from momarl.agent_node.runtime.faults import crash_points
+from momarl.agent_node.runtime.links import Links, Message, MonotonicClock, ZenohLinks
+from momarl.agent_node.runtime.netconfig import RunFile, env_session_config
+from momarl.agent_node.runtime.process_frame import (
     EXIT_CONFIG,
     EXIT_ENV,
     EXIT_STARTUP,
@@ -45,8 +43,11 @@ from momarl.agent_node.runtime import (
     run_profiled,
     scheduled_crash,
 )
-from momarl.agent_node.sizes import transport_limit
+from momarl.agent_node.runtime.receive import Peers, Receiver
+from momarl.agent_node.runtime.rundir import JsonlWriter, RunDir, atomic_write_json, read_jsonl
+from momarl.agent_node.runtime.sizes import transport_limit
 
+from .checkpoint import load_env_checkpoint, write_env_checkpoint
 from .factory import build_env, env_spec_of, make_env_server
 from .progress import ProgressLog
 
@@ -70,7 +71,7 @@ class EnvServerHost:
                                  EXIT_CONFIG)
         self.core = make_env_server(self.env, cfg.params, cfg.seed)
         self.n = cfg.env.n_agents
-        # the action that replaces a late one (None: stop instead); "stay" is the environment's (agent_node.envs)
+        # the action that replaces a late one (None: stop instead); "stay" is the environment's (runtime.envs)
         self.missing_action = stay_action(cfg.env) if net.missing_action == "stay" else net.missing_action
         self.ctx = P.make_context(cfg, self.spec, self.rid, P.ENV_SENDER, net.max_message_bytes)
         self.dl = net.deadlines

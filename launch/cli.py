@@ -1,10 +1,10 @@
 """`momarl` command line: a thin layer that parses flags into configs and calls each command's main(config).
 
 The training flags are generated from the config models (launch.flags); each command module owns the flags of
-its own options (launch.commands assembles them). A user mistake (agent_node.config.UserError) prints one line
+its own options (launch.commands assembles them). A user mistake (agent_node.runtime.config.UserError) prints one line
 and exits with status 2 however the CLI is started (`momarl`, `python -m momarl.launch.cli`). `momarl agent` and
 `momarl env-server` (the processes of a run, one per container in compose) import only what a process needs:
-not the evaluator, scipy, plotting or the other commands (agent_node/lean.py; benchmarks/bench_memory.py).
+not the evaluator, scipy, plotting or the other commands (agent_node/runtime/lean.py; benchmarks/bench_memory.py).
 """
 
 from __future__ import annotations
@@ -51,8 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     process = bool(argv) and argv[0] in PROCESS_COMMANDS
     if process:
-        import momarl.agent_node.lean  # noqa: F401 - before pydantic imports hashlib (see there)
-    from momarl.agent_node.config import UserError
+        import momarl.agent_node.runtime.lean  # noqa: F401 - before pydantic imports hashlib (see there)
+    from momarl.agent_node.runtime.config import UserError
 
     try:
         args = build_parser(processes_only=process).parse_args(argv)

@@ -9,9 +9,9 @@ import json
 import sys
 from pathlib import Path
 
-from momarl.agent_node.config import RunConfig, UserError, load_config
-from momarl.agent_node.faults import changed_faults, write_override
-from momarl.agent_node.rundir import RunDir
+from momarl.agent_node.runtime.config import RunConfig, UserError, load_config
+from momarl.agent_node.runtime.faults import changed_faults, write_override
+from momarl.agent_node.runtime.rundir import RunDir
 
 from . import compose, dashboard, evaluate, front, launch, plot, study, study_report
 from .flags import add_train_flags, check_eval_episodes, fault_flags, load_run_config, resume_conflicts

@@ -65,8 +65,8 @@ import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from momarl.agent_node.config import RunConfig, UserError, build_graph_from_config, fault_tags, make_folder
-from momarl.agent_node.netconfig import (
+from momarl.agent_node.runtime.config import RunConfig, UserError, build_graph_from_config, fault_tags, make_folder
+from momarl.agent_node.runtime.netconfig import (
     INSECURE_WARNING,
     RUN_ID,
     Deadlines,
@@ -75,7 +75,7 @@ from momarl.agent_node.netconfig import (
     UsrPwdAuth,
     write_run_config,
 )
-from momarl.agent_node.rundir import (
+from momarl.agent_node.runtime.rundir import (
     CLAIMS_DIR,
     EDGES_FILE,
     PREPARED_FILE,

@@ -34,15 +34,15 @@ from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
-from momarl.agent_node.faults import LINK_KINDS, LOST_KEYS, TALLY_KEYS, TALLY_KINDS
-from momarl.agent_node.rundir import RunDir
-from momarl.agent_node.runtime import MISSING_REASONS
+from momarl.agent_node.runtime.faults import LINK_KINDS, LOST_KEYS, TALLY_KEYS, TALLY_KINDS
+from momarl.agent_node.runtime.process_frame import MISSING_REASONS
+from momarl.agent_node.runtime.rundir import RunDir
 
 from .rundata import RunData
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
-KINDS = TALLY_KEYS  # the fault tally's keys (agent_node.faults.TALLY_KINDS)
+KINDS = TALLY_KEYS  # the fault tally's keys (agent_node.runtime.faults.TALLY_KINDS)
 LOST_KINDS = LOST_KEYS  # a copy that did not arrive in its round
 MIN_POLL_S = 0.2  # the files are read at most this often, however many pages poll
 
@@ -363,7 +363,7 @@ class RunReader:
             "agents": agents,
             "agent_report_ts": report_ts,
             "links": links,
-            # the fault kinds (agent_node.faults): the per-link count keys of "links", and the link parameters
+            # the fault kinds (agent_node.runtime.faults): the per-link count keys of "links", and the link parameters
             "fault_kinds": {"tally": [{"key": k.key, "lost": k.lost} for k in TALLY_KINDS],
                             "link": [{"field": k.field, "label": k.label, "unit": k.unit} for k in LINK_KINDS]},
             "lost_per_t": [[t, c] for t, c in sorted(lost_per_t.items())],

@@ -11,14 +11,14 @@ import time
 
 import numpy as np
 
-from momarl.agent_node.faults import FaultConfig, FaultModel, FaultTally
-from momarl.agent_node.resume import rng_state_text, set_rng_state
-from momarl.agent_node.transport import InMemoryTransport
+from momarl.agent_node.runtime.checkpoint_format import rng_state_text, set_rng_state
+from momarl.agent_node.runtime.faults import FaultConfig, FaultModel, FaultTally
 from momarl.coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, NeighbourRequest
 from momarl.coordinator_free.centralized import CentralizedMOAC
 from momarl.coordinator_free.params import AlgorithmParams
 from momarl.env_server.factory import env_spec_of, make_env_server
 
+from .memory_exchange import InMemoryTransport
 from .record import IterationRecord, build_iteration_record
 
 

@@ -2,7 +2,7 @@
 
 The input is a policy .npz (see launch/run.py save_policy and ../shared/spec/path_network.md, "Saved
 policy format") or a run directory holding one. The environment is rebuilt from the npz's config_json
-when present (any registered environment, agent_node.envs), otherwise it is the default path network (ring)
+when present (any registered environment, agent_node.runtime.envs), otherwise it is the default path network (ring)
 with N = theta.shape[0].
 
 Monte Carlo: env_server.rollout.monte_carlo_returns (mean and standard error per objective).
@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from momarl.agent_node.config import RunConfig, UserError, format_validation_error
-from momarl.agent_node.envs import EnvConfig, PathNetworkConfig
-from momarl.agent_node.rundir import RunDir
+from momarl.agent_node.runtime.config import RunConfig, UserError, format_validation_error
+from momarl.agent_node.runtime.envs import EnvConfig, PathNetworkConfig
+from momarl.agent_node.runtime.rundir import RunDir
 from momarl.coordinator_free.exact import JointMDP, evaluate, pareto_stationarity
 from momarl.env_server.factory import build_env
 from momarl.env_server.rollout import monte_carlo_returns

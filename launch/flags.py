@@ -7,7 +7,7 @@ therefore gets its flag and help text by being written down once. A few flags ha
 compatibility (`--agents` for `--n-agents`). The fault flags (`--drop`, `--delay`, ...) set `faults.links.*` and
 read durations such as 20ms.
 
-`overrides(args)` turns the parsed flags into the nested dict `agent_node.config.load_config` layers over the
+`overrides(args)` turns the parsed flags into the nested dict `agent_node.runtime.config.load_config` layers over the
 defaults and the TOML file; a flag not given leaves the field alone.
 """
 
@@ -29,16 +29,16 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from momarl.agent_node.config import (
+from momarl.agent_node.runtime.config import (
     RunConfig,
     UserError,
     build_graph_from_config,
     format_validation_error,
     load_config,
 )
-from momarl.agent_node.envs import PathNetworkConfig
-from momarl.agent_node.faults import LINK_KINDS, FaultConfig, LinkFaultKind
-from momarl.agent_node.netconfig import Deadlines
+from momarl.agent_node.runtime.envs import PathNetworkConfig
+from momarl.agent_node.runtime.faults import LINK_KINDS, FaultConfig, LinkFaultKind
+from momarl.agent_node.runtime.netconfig import Deadlines
 from momarl.coordinator_free.graph import diameter, eccentricity
 from momarl.coordinator_free.params import AlgorithmParams
 
@@ -169,7 +169,7 @@ def _kind_flag(k: LinkFaultKind) -> Flag:
 
 @cache
 def fault_flags() -> tuple[Flag, ...]:
-    """The fault flags, one per fault kind (agent_node.faults.LINK_KINDS) plus FaultConfig's seed and round
+    """The fault flags, one per fault kind (agent_node.runtime.faults.LINK_KINDS) plus FaultConfig's seed and round
     deadline: `momarl fault` takes them all, the training commands those of `train_fault_flags` (the rest via
     --config / --fault-schedule)."""
     fault = field_docs(FaultConfig)
@@ -251,7 +251,8 @@ def check_eval_episodes(args) -> int:
 
 
 # ----------------------------------------------------------------------------- deadlines (launch, compose)
-# Generated from momarl.agent_node.netconfig.Deadlines like the train flags; a field named x_s gets the flag --x.
+# Generated from momarl.agent_node.runtime.netconfig.Deadlines like the train flags; a field named x_s gets the
+# flag --x.
 DEADLINE_ALIASES = {"neighbour_round_timeout_s": ("--neighbour-timeout",)}
 
 
@@ -270,7 +271,7 @@ def deadline_flags() -> tuple[Flag, ...]:
 
 
 def add_deadline_flags(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("deadlines (momarl.agent_node.netconfig.Deadlines)")
+    g = p.add_argument_group("deadlines (momarl.agent_node.runtime.netconfig.Deadlines)")
     for f in deadline_flags():
         g.add_argument(*f.names, dest="deadline__" + f.path[-1], default=None, **f.kwargs)
 

@@ -50,9 +50,9 @@ from typing import Literal
 
 import numpy as np
 
-from momarl.agent_node.config import RunConfig, UserError
-from momarl.agent_node.envs import n_objectives, stay_action
-from momarl.agent_node.rundir import RunDir, atomic_write_json
+from momarl.agent_node.runtime.config import RunConfig, UserError
+from momarl.agent_node.runtime.envs import n_objectives, stay_action
+from momarl.agent_node.runtime.rundir import RunDir, atomic_write_json
 from momarl.env_server.factory import build_env
 
 from .evaluate import exact_evaluation, monte_carlo

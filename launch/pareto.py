@@ -92,7 +92,7 @@ def expected_utility(points, weights) -> float:
 
 def stay_forever_value(env, stay: int | None) -> np.ndarray:
     """J^m of the policy that never moves: (1/N) sum_i r_i^m(s_0, stay) / (1 - gamma^m), from the env; `stay` is
-    the env's stay action (agent_node.envs.stay_action; None: the env has none, a ValueError).
+    the env's stay action (agent_node.runtime.envs.stay_action; None: the env has none, a ValueError).
 
     Why it is the reference point: it is what a team gets by doing nothing, the "zero" of the task (a run
     whose policy collapses to standing still, a known stationary point of the algorithm, then scores 0), and it

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from momarl.agent_node.config import UserError, make_folder
-from momarl.agent_node.rundir import JsonlError, RunDir, read_jsonl
+from momarl.agent_node.runtime.config import UserError, make_folder
+from momarl.agent_node.runtime.rundir import JsonlError, RunDir, read_jsonl
 
 REQUIRED_KEYS = ("t", "j_mean", "j_se", "g_norm")
 _FAMILIES = ("Blues", "Oranges", "Greens", "Reds", "Purples", "Greys")
@@ -136,7 +136,7 @@ def load_metrics(run_dir: Path) -> RunMetrics:
     """Parse a run directory's metrics.jsonl; UserError (one line) if it is missing, empty or malformed.
 
     A torn last line (a run killed mid-write, no newline yet) is skipped; any other malformed line is an error
-    (agent_node.rundir.read_jsonl).
+    (agent_node.runtime.rundir.read_jsonl).
     """
     run_dir = Path(run_dir)
     if not run_dir.exists():

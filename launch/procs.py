@@ -9,8 +9,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from momarl.agent_node.rundir import atomic_write_json
-from momarl.agent_node.runtime import PARENT_ENV
+from momarl.agent_node.runtime.process_frame import PARENT_ENV
+from momarl.agent_node.runtime.rundir import atomic_write_json
 
 TERM_GRACE_S = 3.0
 

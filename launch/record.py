@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from momarl.agent_node.rundir import JsonlTail, RunDir
-from momarl.agent_node.runtime import MISSING_REASONS
+from momarl.agent_node.runtime.process_frame import MISSING_REASONS
+from momarl.agent_node.runtime.rundir import JsonlTail, RunDir
 
 
 @dataclass

@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from momarl.agent_node import wire
-from momarl.agent_node.config import RunConfig, UserError, make_folder
-from momarl.agent_node.faults import LINK_KINDS, OverrideWatcher
-from momarl.agent_node.resume import unpack_checkpoint, version_stamp
-from momarl.agent_node.rundir import JsonlWriter, RunDir, atomic_write, atomic_write_json
+from momarl.agent_node.runtime import wire
+from momarl.agent_node.runtime.checkpoint_format import unpack_checkpoint, version_stamp
+from momarl.agent_node.runtime.config import RunConfig, UserError, make_folder
+from momarl.agent_node.runtime.faults import LINK_KINDS, OverrideWatcher
+from momarl.agent_node.runtime.rundir import JsonlWriter, RunDir, atomic_write, atomic_write_json
 from momarl.env_server.factory import build_env
 from momarl.env_server.rollout import monte_carlo_returns
 

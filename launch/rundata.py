@@ -1,8 +1,8 @@
 """What a run directory holds, read incrementally: the data model of the dashboard.
 
 `RunData(run_dir).poll()` reads what is new in every file of the run (each JSON-lines file from where it was left,
-whole lines only, starting over when a file is replaced: agent_node.rundir.JsonlTail; each JSON file again when it
-changed: JsonFile) and keeps it by iteration. It knows the three kinds of run directory:
+whole lines only, starting over when a file is replaced: agent_node.runtime.rundir.JsonlTail; each JSON file again
+when it changed: JsonFile) and keeps it by iteration. It knows the three kinds of run directory:
   train     (`momarl train`, in-process): config.json, metrics.jsonl, faults.jsonl, summary.json
   launch    (`momarl launch`): run_config.json, env_metrics.jsonl, agents/agent_<i>.jsonl, agents/faults_<i>.jsonl,
             agents/agent_<i>.summary.json, ready.json, pids.json, logs/, and faults.jsonl (the launcher's crash and
@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from momarl.agent_node.rundir import JsonFile, JsonlTail, RunDir
-from momarl.agent_node.runtime import MISSING_REASONS
+from momarl.agent_node.runtime.process_frame import MISSING_REASONS
+from momarl.agent_node.runtime.rundir import JsonFile, JsonlTail, RunDir
 from momarl.coordinator_free.graph import build_graph, parse_edge_list
 
 from .record import RECORD_REPORT_KEYS, launched_record

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from momarl.agent_node.config import UserError, load_config
-from momarl.agent_node.rundir import RunDir, atomic_write, atomic_write_json, read_jsonl
+from momarl.agent_node.runtime.config import UserError, load_config
+from momarl.agent_node.runtime.rundir import RunDir, atomic_write, atomic_write_json, read_jsonl
 
 from .study import Runner, RunnerOptions, Study, StudyDir, cells_of, load_study
 
@@ -136,7 +136,7 @@ def collect(study: Study, root: Path, exact: bool = True) -> list[dict]:
 
 # ----------------------------------------------------------------------------------------------- aggregation
 def _hypervolume(points: list[list[float]], env_cfg) -> tuple[float | None, list[float] | None]:
-    from momarl.agent_node.envs import stay_action
+    from momarl.agent_node.runtime.envs import stay_action
     from momarl.env_server.factory import build_env
 
     from .pareto import ReferencePointError, hypervolume, stay_forever_value

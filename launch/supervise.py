@@ -31,14 +31,21 @@ from pathlib import Path
 import numpy as np
 
 from momarl.agent_node.checkpoint import load_checkpoint
-from momarl.agent_node.faults import TALLY_KEYS
-from momarl.agent_node.rundir import JsonlTail, JsonlWriter, RunDir, atomic_save_npy, atomic_write_json, read_jsonl
+from momarl.agent_node.runtime.faults import TALLY_KEYS
+from momarl.agent_node.runtime.rundir import (
+    JsonlTail,
+    JsonlWriter,
+    RunDir,
+    atomic_save_npy,
+    atomic_write_json,
+    read_jsonl,
+)
 from momarl.coordinator_free.agent import uniform_iterate
 
 from .procs import LaunchError
 from .record import MetricsMerger
 
-KINDS = TALLY_KEYS  # the fault tally's keys (agent_node.faults.TALLY_KINDS)
+KINDS = TALLY_KEYS  # the fault tally's keys (agent_node.runtime.faults.TALLY_KINDS)
 
 
 def merge_tallies(lines: list[dict]) -> dict:
@@ -152,7 +159,7 @@ class Supervisor:
     def _scheduled(self, rc: int, agent: int | None):
         """The crash of the schedule that a death with exit status rc is, or None (an unplanned death). A process
         kills itself with SIGKILL at its crash point, once the line of the iteration before is on disk
-        (agent_node.runtime.scheduled_crash)."""
+        (agent_node.runtime.process_frame.scheduled_crash)."""
         if rc != -signal.SIGKILL:
             return None
         self._progress()  # the line before the crash point may have come after this check's first read

@@ -29,7 +29,7 @@ import os
 import uuid
 from pathlib import Path
 
-from momarl.agent_node.rundir import RunDir
+from momarl.agent_node.runtime.rundir import RunDir
 
 HPARAMS_TAG = "hyperparameters"
 

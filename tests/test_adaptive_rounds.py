@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from test_agent_host import Part
 
-from momarl.agent_node import protocol as P
-from momarl.agent_node.adaptive import RetransmitTimer
-from momarl.agent_node.links import LivelinessChange
-from momarl.agent_node.netconfig import Deadlines
+from momarl.agent_node.runtime import protocol as P
+from momarl.agent_node.runtime.adaptive import RetransmitTimer
+from momarl.agent_node.runtime.links import LivelinessChange
+from momarl.agent_node.runtime.netconfig import Deadlines
 from momarl.coordinator_free.agent import NeighbourRequest
 from momarl.coordinator_free.consensus import RatioConsensus
 from momarl.coordinator_free.graph import build_graph
@@ -197,7 +197,7 @@ def test_late_messages_never_cross_a_consensus_run_and_metropolis_never_absorbs(
 
 
 def load_metropolis_schedule():
-    from momarl.agent_node.config import load_config
+    from momarl.agent_node.runtime.config import load_config
     from momarl.coordinator_free.schedule import MessageSchedule
 
     cfg = load_config(None, {"params": {"consensus_protocol": "metropolis"}})

@@ -1,4 +1,4 @@
-"""The agent host and the env-server host without processes: on in-memory Links (agent_node.links.MemoryNetwork).
+"""The agent host and the env-server host without processes: on in-memory Links (runtime.links.MemoryNetwork).
 
 - A whole run of N agent hosts and the env-server host, each on its own thread, gives the theta of the in-process
   engine bit for bit (fault-free, and under drops and delays in the lockstep slot model).
@@ -16,17 +16,24 @@ import numpy as np
 import pytest
 from conftest import SMALL
 
-from momarl.agent_node import protocol as P
-from momarl.agent_node import wire
 from momarl.agent_node.agent_host import AgentHost, EnvClient, Rejoin, RoundScheduler
 from momarl.agent_node.checkpoint import Persister, load_checkpoint
-from momarl.agent_node.config import load_config
-from momarl.agent_node.faults import FaultModel
-from momarl.agent_node.links import Endpoint, LivelinessChange, ManualClock, MemoryNetwork, Message, VirtualClock
-from momarl.agent_node.netconfig import Deadlines, RunFile, default_network
-from momarl.agent_node.receive import Peers, Receiver
-from momarl.agent_node.rundir import JsonlWriter, atomic_write, read_jsonl
-from momarl.agent_node.runtime import Counters, ProcessFailure
+from momarl.agent_node.runtime import protocol as P
+from momarl.agent_node.runtime import wire
+from momarl.agent_node.runtime.config import load_config
+from momarl.agent_node.runtime.faults import FaultModel
+from momarl.agent_node.runtime.links import (
+    Endpoint,
+    LivelinessChange,
+    ManualClock,
+    MemoryNetwork,
+    Message,
+    VirtualClock,
+)
+from momarl.agent_node.runtime.netconfig import Deadlines, RunFile, default_network
+from momarl.agent_node.runtime.process_frame import Counters, ProcessFailure
+from momarl.agent_node.runtime.receive import Peers, Receiver
+from momarl.agent_node.runtime.rundir import JsonlWriter, atomic_write, read_jsonl
 from momarl.coordinator_free.agent import EnvRequest, NeighbourRequest
 from momarl.coordinator_free.graph import build_graph
 from momarl.coordinator_free.params import AlgorithmParams
@@ -104,8 +111,8 @@ def test_a_scheduled_crash_falls_where_the_schedule_says_however_fast_the_run(tm
     """faults.crashes: each process dies at its crash point itself (here `die` records instead of killing): the env
     server at the start of iteration 2 with its checkpoint before 2 and the line of 1 on disk, agent 1 early in
     iteration 3 with its line of 2 on disk; once each, in a run far faster than any launcher's poll."""
-    from momarl.agent_node.resume import load_env_checkpoint
-    from momarl.agent_node.rundir import RunDir
+    from momarl.agent_node.runtime.rundir import RunDir
+    from momarl.env_server.checkpoint import load_env_checkpoint
     cfg = load_config(None, {"env": {"n_agents": 3}, "params": {**SMALL, "iterations": 4}, "out": tmp_path,
                              "progress": False, "faults": {"crashes": [
                                  {"process": "env_server", "at_iteration": 2}, {"agent": 1, "at_iteration": 3}]}})
@@ -216,7 +223,7 @@ class _FloodLinks:
 def test_a_flood_does_not_keep_a_wait_open_past_its_deadline():
     """Every wait ends: after its deadline a wait handles at most PAST_DEADLINE_ITEMS more items, however fast a
     peer sends (a 1 ms wait under a flood of one message per us: about 1000 before it, that many after)."""
-    from momarl.agent_node.receive import PAST_DEADLINE_ITEMS
+    from momarl.agent_node.runtime.receive import PAST_DEADLINE_ITEMS
 
     links = _FloodLinks()
     counters = Counters()
@@ -237,7 +244,7 @@ def test_a_flood_slower_than_the_oversleep_window_does_not_restart_a_watched_wai
     """pump_watched starts a deadline's window again when the process slept through it (SIGSTOP); time spent
     handling a flood is no sleep: at 1 ms per garbage message, PAST_DEADLINE_ITEMS of them past the deadline take
     8 s, far beyond OVERSLEPT_S, and the wait must still end (the env server's collect, an agent's env reply)."""
-    from momarl.agent_node.receive import PAST_DEADLINE_ITEMS
+    from momarl.agent_node.runtime.receive import PAST_DEADLINE_ITEMS
 
     class SlowFlood(_FloodLinks):
         def recv(self, deadline):

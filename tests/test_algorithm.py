@@ -7,7 +7,6 @@ import itertools
 import numpy as np
 import pytest
 
-from momarl.agent_node.transport import InMemoryTransport
 from momarl.coordinator_free.actor import policy_gradient_estimate
 from momarl.coordinator_free.agent import DistributedAgent, EnvSpec, NeighbourRequest
 from momarl.coordinator_free.consensus import metropolis_step
@@ -20,6 +19,7 @@ from momarl.coordinator_free.policy import score_function, softmax_policy
 from momarl.coordinator_free.schedule import MessageSchedule
 from momarl.env_server.path_network import PathNetworkEnv
 from momarl.launch.engine import DistributedEngine, run_lockstep
+from momarl.launch.memory_exchange import InMemoryTransport
 
 
 def test_one_hot_keys_are_a_bijection_onto_0_to_d():
@@ -209,7 +209,7 @@ def test_relay_delivers_exactly_the_kappa_hop_trajectories(graph, kappa):
 
 
 def test_checkpoint_restore_continues_bit_for_bit():
-    from momarl.agent_node import wire
+    from momarl.agent_node.runtime import wire
 
     env = PathNetworkEnv(n_agents=4)
     params = _tiny_params(iterations=4)

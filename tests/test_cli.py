@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from momarl.agent_node.config import RunConfig, UserError, load_config
+from momarl.agent_node.runtime.config import RunConfig, UserError, load_config
 from momarl.launch.cli import main
 
 TINY = ["--iterations", "2", "--no-progress", "--eval-episodes", "20"]
@@ -127,7 +127,7 @@ def test_edges_file_graph(tmp_path):
                                   ["train", "--agents", "0"], ["train", "--kappa", "x"]])
 def test_user_errors_are_one_line_however_the_cli_starts(how, argv, tmp_path):
     """`python -m momarl.launch.cli` runs cli.py as __main__: a user mistake raised in another module must still be
-    caught (one error type, agent_node.config.UserError), print one line and exit 2."""
+    caught (one error type, agent_node.runtime.config.UserError), print one line and exit 2."""
     import subprocess
     import sys
 
@@ -196,7 +196,7 @@ def test_kappa_beyond_the_diameter_gets_a_one_line_notice(argv, diameter, tmp_pa
 def test_default_run_names_tell_engine_schedule_and_faults_apart():
     """train, train --drop 0.3 and launch of one seed never share a default folder; the fault seed follows the run
     seed unless given (and then the name says so)."""
-    from momarl.agent_node.netconfig import Deadlines
+    from momarl.agent_node.runtime.netconfig import Deadlines
     from momarl.launch.launch import engine_tags
 
     base = {"seed": 2, "env": {"n_agents": 3}, "params": {"iterations": 3}}

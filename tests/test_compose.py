@@ -24,8 +24,8 @@ from dockerutil import (
     train_in_image,
 )
 
-from momarl.agent_node.config import load_config
-from momarl.agent_node.netconfig import Deadlines, NetworkConfig, agent_session_config, env_session_config
+from momarl.agent_node.runtime.config import load_config
+from momarl.agent_node.runtime.netconfig import Deadlines, NetworkConfig, agent_session_config, env_session_config
 from momarl.launch.cli import main as cli_main
 from momarl.launch.compose import ComposeOptions, build_compose
 from momarl.launch.engine import IterationRecord
@@ -147,7 +147,7 @@ def _services_networks(compose: dict) -> dict[str, set[str]]:
 def test_per_link_networks_are_the_graph(graph, n, kappa):
     cfg = load_config(None, {"env": {"n_agents": n, "graph": graph}, "params": {"kappa": kappa}})
     compose, run_cfg, net, res, _ = build_compose(ComposeOptions(run=cfg))
-    from momarl.agent_node.config import build_graph_from_config
+    from momarl.agent_node.runtime.config import build_graph_from_config
 
     g = build_graph_from_config(cfg.env)
     nets = _services_networks(compose)
@@ -557,7 +557,7 @@ def test_compose_up_equals_train(image, tmp_path, n):
 def test_compose_tls_up_equals_train(image, tmp_path):
     """`momarl compose --tls`: the prepare service generates the passwords, the run CA and one certificate per
     service (SAN = the service name) in the run directory; the run over tls/ links equals `momarl train`."""
-    from momarl.agent_node.tls import describe
+    from momarl.agent_node.runtime.tls import describe
 
     n, iterations = 4, 2
     with ComposeProject(tmp_path / "c", ["--eval-episodes", "5", "--tls"], {**SMALL, "iterations": iterations},

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from dashboard_synth import LaunchRun, TrainRun, append
 
-from momarl.agent_node.rundir import JsonlTail
+from momarl.agent_node.runtime.rundir import JsonlTail
 from momarl.launch.dashboard import DashboardConfig, RunCollection, RunReader, layout, main, start_in_thread
 
 

@@ -1,4 +1,4 @@
-"""The environment registry (agent_node.envs): an environment registered from a module of the user's own (here
+"""The environment registry (agent_node.runtime.envs): an environment registered from a module of the user's own (here
 tests/toy_env.py, 2 objectives, stay = action 1) is trained on by `momarl train` and `momarl launch`, with M and
 its stay action taken from its EnvKind; a bad [env] table is one line and exit 2."""
 
@@ -14,9 +14,9 @@ import pytest
 import toy_env
 from conftest import SMALL
 
-from momarl.agent_node import envs
-from momarl.agent_node.config import UserError, load_config
-from momarl.agent_node.envs import EnvKind, PathNetworkConfig, env_kind, n_objectives, register_env, stay_action
+from momarl.agent_node.runtime import envs
+from momarl.agent_node.runtime.config import UserError, load_config
+from momarl.agent_node.runtime.envs import EnvKind, PathNetworkConfig, env_kind, n_objectives, register_env, stay_action
 from momarl.env_server.base import NetworkedMOEnv, check_env_conformance
 from momarl.env_server.factory import build_env
 from momarl.launch.cli import main
@@ -132,9 +132,9 @@ def test_launch_on_the_toy_env_equals_train(tmp_path, monkeypatch):
 def test_the_env_server_replaces_a_missing_action_by_the_envs_stay_action(tmp_path):
     """missing_action = "stay" (the default): an agent whose action misses the step deadline stays, with the
     toy env's stay action (1), not action 0."""
-    from momarl.agent_node import protocol as P
-    from momarl.agent_node.links import Endpoint, ManualClock, MemoryNetwork
-    from momarl.agent_node.netconfig import Deadlines, RunFile, default_network
+    from momarl.agent_node.runtime import protocol as P
+    from momarl.agent_node.runtime.links import Endpoint, ManualClock, MemoryNetwork
+    from momarl.agent_node.runtime.netconfig import Deadlines, RunFile, default_network
     from momarl.env_server.factory import env_spec_of
     from momarl.env_server.process import EnvServerHost
 

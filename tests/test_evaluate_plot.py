@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from momarl.agent_node.config import load_config
+from momarl.agent_node.runtime.config import load_config
 from momarl.launch.cli import main as cli_main
 from momarl.launch.run import train
 

@@ -1,4 +1,4 @@
-"""Message reordering, the fault kind added through the fault-kind table (agent_node.faults.LINK_KINDS /
+"""Message reordering, the fault kind added through the fault-kind table (agent_node.runtime.faults.LINK_KINDS /
 TALLY_KINDS) and the fate function alone: its flag, tally, history and both engines follow from them."""
 
 from __future__ import annotations
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from conftest import SMALL, LaunchedRun
 
-from momarl.agent_node.config import load_config
-from momarl.agent_node.faults import FaultConfig, FaultModel, changed_faults
-from momarl.agent_node.links import Endpoint, FaultyLinks, ManualClock, MemoryNetwork, Route
-from momarl.agent_node.rundir import read_jsonl
+from momarl.agent_node.runtime.config import load_config
+from momarl.agent_node.runtime.faults import FaultConfig, FaultModel, changed_faults
+from momarl.agent_node.runtime.links import Endpoint, FaultyLinks, ManualClock, MemoryNetwork, Route
+from momarl.agent_node.runtime.rundir import read_jsonl
 from momarl.launch.cli import build_parser
 from momarl.launch.flags import fault_flags
 from momarl.launch.run import train

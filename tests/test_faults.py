@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from momarl.agent_node.config import load_config
-from momarl.agent_node.faults import FaultConfig, FaultModel, LinkFaults, Partition
+from momarl.agent_node.runtime.config import load_config
+from momarl.agent_node.runtime.faults import FaultConfig, FaultModel, LinkFaults, Partition
 from momarl.coordinator_free.consensus import RatioConsensus, metropolis_step
 from momarl.coordinator_free.graph import metropolis_row, ring
 from momarl.coordinator_free.params import AlgorithmParams

@@ -13,8 +13,8 @@ import pytest
 
 pytest.importorskip("moocore")
 
-from momarl.agent_node.config import RunConfig, UserError, load_config  # noqa: E402
-from momarl.agent_node.envs import stay_action  # noqa: E402
+from momarl.agent_node.runtime.config import RunConfig, UserError, load_config  # noqa: E402
+from momarl.agent_node.runtime.envs import stay_action  # noqa: E402
 from momarl.launch.front import FrontConfig, build_front, run_front  # noqa: E402
 from momarl.launch.pareto import hypervolume, stay_forever_value  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""The Links conformance suite (agent_node.links): every implementation passes the same tests, as PettingZoo ships
+"""The Links conformance suite (runtime.links): every implementation passes the same tests, as PettingZoo ships
 its API test. Implementations: MemoryLinks (real clock), MemoryLinks on a ManualClock and on a VirtualClock (used
 from one thread, outside VirtualClock.run: it jumps like a ManualClock), FaultyLinks without faults
 around MemoryLinks, ZenohLinks (two sessions on loopback ports of this machine) and FaultyLinks around it."""
@@ -10,8 +10,8 @@ import time
 
 import pytest
 
-from momarl.agent_node.faults import FaultConfig, FaultModel
-from momarl.agent_node.links import (
+from momarl.agent_node.runtime.faults import FaultConfig, FaultModel
+from momarl.agent_node.runtime.links import (
     Endpoint,
     FaultyLinks,
     LivelinessChange,
@@ -24,7 +24,7 @@ from momarl.agent_node.links import (
     ZenohLinks,
     key_matches,
 )
-from momarl.agent_node.netconfig import LOWLATENCY_MAX_BYTES, _base, free_ports
+from momarl.agent_node.runtime.netconfig import LOWLATENCY_MAX_BYTES, _base, free_ports
 
 # Bounds on real-time waits that are about hanging, not speed: a recv woken by a message well before its far
 # deadline; a sequence of short waits that ends at all.
@@ -320,7 +320,7 @@ def test_zenoh_a_second_subscription_and_liveliness_wake_a_receiver_blocked_on_t
 def test_zenoh_every_deadline_is_kept_and_the_wake_key_never_surfaces():
     """Many short deadlines in a row (as the adaptive rounds arm them), each kept by the alarm thread; a message
     on the receiver's own wake key (here from a peer) is a wake-up, never an item."""
-    from momarl.agent_node.links import wake_key
+    from momarl.agent_node.runtime.links import wake_key
 
     p, q = free_ports(2)
     c = _zenoh_links(C, p, q, True)
@@ -350,7 +350,7 @@ def test_alarm_fires_once_per_arming_also_for_the_same_time_again(kind):
     """A fire() that found the receiver not blocked yet is no wake-up: the receiver that then arms the same
     deadline again and blocks must be woken too (a lost wake-up would leave it waiting for the next message).
     Both implementations: the timerfd one (Linux, what make_alarm gives here) and the portable one."""
-    from momarl.agent_node.links import _Alarm, _TimerfdAlarm, make_alarm
+    from momarl.agent_node.runtime.links import _Alarm, _TimerfdAlarm, make_alarm
 
     fired: list[float] = []
     each = threading.Semaphore(0)  # released once per fire
@@ -388,7 +388,7 @@ def test_alarm_fires_once_per_arming_also_for_the_same_time_again(kind):
 def test_zenoh_a_flood_of_wake_ups_does_not_hold_the_receiver_past_its_deadline():
     """The receiver's loop over its channel: wake-ups without end (a peer may publish on the wake key where no
     access control forbids it) still let recv return at its deadline."""
-    from momarl.agent_node.links import wake_key
+    from momarl.agent_node.runtime.links import wake_key
 
     class Sample:
         key_expr = wake_key(C.subscribe[0])
@@ -417,7 +417,7 @@ def test_zenoh_a_flood_of_wake_ups_does_not_hold_the_receiver_past_its_deadline(
 def test_zenoh_a_flood_on_a_callback_subscription_is_bounded_and_keeps_the_newest():
     """The queue of the callback subscriptions (an agent's observations, liveliness) holds at most SIDE_CAPACITY
     items for a receiver that does not read: a flood costs the oldest items (counted), not unbounded memory."""
-    from momarl.agent_node.links import SIDE_CAPACITY
+    from momarl.agent_node.runtime.links import SIDE_CAPACITY
 
     p, q = free_ports(2)
     c = _zenoh_links(C, p, q, True)
@@ -449,8 +449,8 @@ def test_a_receiver_counts_what_its_links_dropped_and_warns_once(caplog):
     import logging
     from types import SimpleNamespace
 
-    from momarl.agent_node.receive import Peers, Receiver
-    from momarl.agent_node.runtime import Counters
+    from momarl.agent_node.runtime.process_frame import Counters
+    from momarl.agent_node.runtime.receive import Peers, Receiver
 
     links = SimpleNamespace(clock=MonotonicClock(), inbound_dropped=0)
     counters, log = Counters(), logging.getLogger("test-inbound")

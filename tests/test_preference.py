@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import SMALL
 
-from momarl.agent_node.config import UserError, load_config
+from momarl.agent_node.runtime.config import UserError, load_config
 from momarl.env_server.factory import build_env
 from momarl.launch.engine import DistributedEngine
 from momarl.launch.front import FrontConfig

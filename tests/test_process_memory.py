@@ -10,8 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from momarl.agent_node.netconfig import _base, agent_session_config, default_network, env_session_config
-from momarl.agent_node.runtime import percentile_sorted, percentiles
+from momarl.agent_node.runtime.netconfig import _base, agent_session_config, default_network, env_session_config
+from momarl.agent_node.runtime.process_frame import percentile_sorted, percentiles
 
 
 @pytest.mark.parametrize("auth", [False, True])
@@ -41,13 +41,13 @@ def test_percentiles_equal_numpy():
 
 
 def test_agent_process_imports_no_libcrypto_numpy_ma_nor_importlib_metadata():
-    """agent_node.lean: no _hashlib, pydantic without its plugin scan (importlib.metadata); models still validate."""
-    code = ("import momarl.agent_node.lean, momarl.agent_node.process, sys, hashlib, hmac, secrets\n"
-            "from momarl.agent_node.runtime import percentiles\n"
+    """runtime.lean: no _hashlib, pydantic without its plugin scan (importlib.metadata); models still validate."""
+    code = ("import momarl.agent_node.runtime.lean, momarl.agent_node.process, sys, hashlib, hmac, secrets\n"
+            "from momarl.agent_node.runtime.process_frame import percentiles\n"
             "percentiles([0.1, 0.3, 0.2])\n"
             "assert hashlib.sha256(b'').hexdigest().startswith('e3b0c442') and len(secrets.token_hex(4)) == 8\n"
             "assert hmac.new(b'k', b'm', 'sha256').hexdigest()\n"
-            "from momarl.agent_node.config import RunConfig\n"
+            "from momarl.agent_node.runtime.config import RunConfig\n"
             "import pydantic\n"
             "assert RunConfig.model_validate({'seed': 7}).seed == 7\n"
             "try:\n    RunConfig.model_validate({'seed': 'x'})\nexcept pydantic.ValidationError:\n    pass\n"
@@ -63,9 +63,9 @@ def test_an_agent_process_imports_neither_tempfile_socket_nor_tomllib(tmp_path):
     usrpwd dictionary is a new private file made without tempfile, only the launcher looks for free ports, and a
     run config is JSON."""
     net = default_network(4, run_id="mem", auth=True)  # here: finding free ports is the launcher's part
-    code = ("import momarl.agent_node.lean, momarl.agent_node.process, sys, os, stat\n"
+    code = ("import momarl.agent_node.runtime.lean, momarl.agent_node.process, sys, os, stat\n"
             "from pathlib import Path\n"
-            "from momarl.agent_node.netconfig import NetworkConfig, agent_session_config\n"
+            "from momarl.agent_node.runtime.netconfig import NetworkConfig, agent_session_config\n"
             f"net = NetworkConfig.model_validate_json({net.model_dump_json()!r})\n"
             f"conf, f = agent_session_config(net, 2, (1, 3), Path({str(tmp_path)!r}))\n"
             "mode = stat.S_IMODE(os.stat(f).st_mode)\n"

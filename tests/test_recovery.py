@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from conftest import SMALL, LaunchedRun, pid_alive, wait_for
 
-from momarl.agent_node import wire
-from momarl.agent_node.config import load_config
+from momarl.agent_node.runtime import wire
+from momarl.agent_node.runtime.config import load_config
 from momarl.launch.run import train
 
 SEED = 3
@@ -235,9 +235,10 @@ def _fake_launch_run(tmp_path):
     """A launch run directory as a killed run leaves it, built without processes: run_config.json, the env
     server's checkpoint before iteration 3 and agent checkpoints after 2 (prev 1), the lines of 1..2."""
     from momarl.agent_node.checkpoint import encode_checkpoint
-    from momarl.agent_node.netconfig import default_network, write_run_config
-    from momarl.agent_node.resume import version_stamp, write_env_checkpoint
+    from momarl.agent_node.runtime.checkpoint_format import version_stamp
+    from momarl.agent_node.runtime.netconfig import default_network, write_run_config
     from momarl.coordinator_free.agent import DistributedAgent
+    from momarl.env_server.checkpoint import write_env_checkpoint
     from momarl.env_server.factory import build_env, env_spec_of, make_env_server
 
     cfg = load_config(_toml(tmp_path, 6, n=2), {"seed": SEED, "out": tmp_path / "runs", "run_name": "fake",

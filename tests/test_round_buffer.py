@@ -3,7 +3,7 @@
 from hypothesis import given
 from hypothesis import strategies as st
 
-from momarl.agent_node.runtime import RoundBuffer
+from momarl.agent_node.runtime.process_frame import RoundBuffer
 
 
 def test_stale_duplicate_overflow_and_take():

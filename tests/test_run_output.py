@@ -1,5 +1,5 @@
 """What a run prints while it goes and at its end: the env server's progress line (env_server.progress), no WARNING
-at a normal finish (agent_node.receive.Peers: a process that declared done and then left is the normal end)."""
+at a normal finish (agent_node.runtime.receive.Peers: a process that declared done and then left is the normal end)."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import pytest
 from conftest import SMALL
 from test_agent_host import run_in_memory
 
-from momarl.agent_node import protocol as P
-from momarl.agent_node.config import load_config
-from momarl.agent_node.links import LivelinessChange
-from momarl.agent_node.receive import Peers
+from momarl.agent_node.runtime import protocol as P
+from momarl.agent_node.runtime.config import load_config
+from momarl.agent_node.runtime.links import LivelinessChange
+from momarl.agent_node.runtime.receive import Peers
 from momarl.env_server.progress import ProgressLog
 
 

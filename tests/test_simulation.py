@@ -1,4 +1,4 @@
-"""Whole runs in virtual time (agent_node.links.VirtualClock): the env-server host and every agent host on one
+"""Whole runs in virtual time (agent_node.runtime.links.VirtualClock): the env-server host and every agent host on one
 MemoryNetwork, taking turns, with time moving only when all of them wait. A run under the adaptive round schedule
 with a seeded fault model (drops, delays, jitter, a partition) waits for nothing real, and replays exactly: the
 same config and seeds give the same theta, the same fault tallies and the same per-iteration misses, deadline
@@ -13,10 +13,10 @@ import pytest
 from conftest import SMALL
 from test_agent_host import _engine_theta, run_in_memory
 
-from momarl.agent_node.config import load_config
-from momarl.agent_node.links import Endpoint, MemoryNetwork, VirtualClock
-from momarl.agent_node.netconfig import Deadlines
-from momarl.agent_node.rundir import read_jsonl
+from momarl.agent_node.runtime.config import load_config
+from momarl.agent_node.runtime.links import Endpoint, MemoryNetwork, VirtualClock
+from momarl.agent_node.runtime.netconfig import Deadlines
+from momarl.agent_node.runtime.rundir import read_jsonl
 
 N, ITERATIONS = 4, 4
 # delays far above the adaptive floor, a partition of the ring's halves in iteration 2, drops everywhere

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from momarl.agent_node.config import UserError
-from momarl.agent_node.rundir import RunDir, atomic_write_json
+from momarl.agent_node.runtime.config import UserError
+from momarl.agent_node.runtime.rundir import RunDir, atomic_write_json
 from momarl.launch.cli import main
 from momarl.launch.study import Runner, RunnerOptions, StudyDir, cells_of, load_study, parse_study, study_lock
 from momarl.launch.study_report import aggregate, collect, csv_text, write_report

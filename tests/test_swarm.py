@@ -16,7 +16,7 @@ import pytest
 from conftest import SMALL
 from dockerutil import IMAGE, docker_unusable_reason, image_build_env, recording_bin, run_cmd, train_in_image
 
-from momarl.agent_node.config import build_graph_from_config, load_config
+from momarl.agent_node.runtime.config import build_graph_from_config, load_config
 from momarl.launch.cli import main as cli_main
 from momarl.launch.compose import CONTAINER_CONFIG, CONTAINER_RUNS, TASK_ENV, ComposeOptions, build_compose
 from momarl.launch.launch import write_placement

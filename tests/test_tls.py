@@ -23,8 +23,9 @@ import numpy as np
 import pytest
 from conftest import LaunchedRun, run_tool
 
-from momarl.agent_node.config import load_config
-from momarl.agent_node.netconfig import (
+from momarl.agent_node.provision import provision_run_config
+from momarl.agent_node.runtime.config import load_config
+from momarl.agent_node.runtime.netconfig import (
     Deadlines,
     NetworkConfig,
     TlsConfig,
@@ -35,8 +36,7 @@ from momarl.agent_node.netconfig import (
     read_run_config,
     write_run_config,
 )
-from momarl.agent_node.provision import provision_run_config
-from momarl.agent_node.tls import CA_FILE, describe, endpoint_host, generate_run_pki, key_file
+from momarl.agent_node.runtime.tls import CA_FILE, describe, endpoint_host, generate_run_pki, key_file
 from momarl.env_server.factory import build_env, env_spec_of
 from momarl.launch.cli import main as cli_main
 from momarl.launch.run import train
@@ -119,7 +119,7 @@ def test_provision_fills_in_passwords_and_certificates(tmp_path):
                         auth=UsrPwdAuth(), tls=TlsConfig(dir=str(tls_dir)))
     rc = tmp_path / "run_config.json"
     write_run_config(rc, cfg, net, env_spec_of(build_env(cfg.env)))
-    from momarl.agent_node.config import UserError
+    from momarl.agent_node.runtime.config import UserError
 
     with pytest.raises(UserError, match="no password for agent-1: provision"):
         agent_session_config(read_run_config(rc).net, 1, (0, 2), tmp_path)

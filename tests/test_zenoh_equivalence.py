@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import SMALL, LaunchedRun, pid_alive
 
-from momarl.agent_node.config import load_config
+from momarl.agent_node.runtime.config import load_config
 from momarl.launch.run import train
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(150)]

@@ -19,13 +19,13 @@ import pytest
 from conftest import SMALL, LaunchedRun, pid_alive, wait_for
 
 from momarl.agent_node.checkpoint import Persister, encode_checkpoint, load_checkpoint
-from momarl.agent_node.config import load_config
-from momarl.agent_node.faults import FaultConfig, LinkFaults, OverrideWatcher, changed_faults, write_override
-from momarl.agent_node.linkfaults import DelayedSender
-from momarl.agent_node.links import LivelinessChange
-from momarl.agent_node.protocol import LiveToken, live_key, parse_live_key
-from momarl.agent_node.receive import LOGGED_DEPARTURES, MAX_TOKENS_PER_PROCESS, Peers
-from momarl.agent_node.rundir import JsonlWriter, RunDir, read_jsonl
+from momarl.agent_node.runtime.config import load_config
+from momarl.agent_node.runtime.faults import FaultConfig, LinkFaults, OverrideWatcher, changed_faults, write_override
+from momarl.agent_node.runtime.linkfaults import DelayedSender
+from momarl.agent_node.runtime.links import LivelinessChange
+from momarl.agent_node.runtime.protocol import LiveToken, live_key, parse_live_key
+from momarl.agent_node.runtime.receive import LOGGED_DEPARTURES, MAX_TOKENS_PER_PROCESS, Peers
+from momarl.agent_node.runtime.rundir import JsonlWriter, RunDir, read_jsonl
 from momarl.launch.run import train
 
 SMALL_2EP = {**SMALL, "actor_episodes": 2, "critic_episodes": 2}  # 2 + 2 episodes: the fault runs are long
@@ -488,7 +488,7 @@ def test_agents_stop_with_a_clear_error_when_the_env_server_dies(tmp_path):
     """No launcher: the env server and two agents by hand; SIGKILL the env server; each agent waits
     env_return_timeout_s (2 s here) for a restarted one, then exits by itself (status 3) naming the env server, well
     before any long deadline."""
-    from momarl.agent_node.netconfig import Deadlines, default_network, write_run_config
+    from momarl.agent_node.runtime.netconfig import Deadlines, default_network, write_run_config
     from momarl.env_server.factory import build_env, env_spec_of
 
     cfg = load_config(None, {"env": {"n_agents": 2, "graph": "line"}, "params": {**SMALL_2EP, "iterations": 100000},

@@ -15,9 +15,9 @@ import pytest
 from conftest import LaunchedRun, run_tool
 from zenoh_tools import build_fuzz
 
-from momarl.agent_node import protocol as P
-from momarl.agent_node.config import build_graph_from_config, load_config
-from momarl.agent_node.netconfig import read_run_config
+from momarl.agent_node.runtime import protocol as P
+from momarl.agent_node.runtime.config import build_graph_from_config, load_config
+from momarl.agent_node.runtime.netconfig import read_run_config
 from momarl.launch.run import train
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(180)]

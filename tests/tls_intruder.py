@@ -16,7 +16,7 @@ from pathlib import Path
 
 from zenoh_tools import probe  # run as a script: tests/ is on sys.path
 
-from momarl.agent_node.netconfig import _base, read_run_config, tls_link_section
+from momarl.agent_node.runtime.netconfig import _base, read_run_config, tls_link_section
 
 TOOL = Path(__file__).resolve()
 

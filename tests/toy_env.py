@@ -15,7 +15,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from momarl.agent_node.envs import EnvConfig, EnvKind, register_env
+from momarl.agent_node.runtime.envs import EnvConfig, EnvKind, register_env
 from momarl.coordinator_free.graph import Graph
 
 LEFT, STAY, RIGHT = 0, 1, 2

@@ -6,7 +6,7 @@ Three kinds (docs/PROTOCOL.md is the normative description):
   act  agent i  -> env server   momarl/<run>/env/<i>/act           the actions of step h (all E episodes)
   obs  env      -> agent i      momarl/<run>/env/<i>/obs           own next state and reward (all E episodes)
 
-Every message is a msgpack map (agent_node.wire: numpy arrays as raw bytes with dtype and shape)
+Every message is a msgpack map (agent_node.runtime.wire: numpy arrays as raw bytes with dtype and shape)
 with the envelope v (protocol version), kind, run (run id), src (sender; -1 = env server), t.
 A receiver validates in this order and counts a rejection by its reason: size (`oversized`),
 msgpack (`not_msgpack`), `version`, `run_id`, `schema` (pydantic, with the run's sizes as
@@ -52,7 +52,7 @@ TS_MAX = 1e10  # an nb message's `ts`: a monotonic clock's seconds (Linux: since
 REJECT_REASONS = ("oversized", "not_msgpack", "version", "run_id", "schema", "sender", "range", "key")
 
 
-# ----------------------------------------------------------------------------- key expressions (agent_node.keys)
+# ---------------------------------------------------------------------- key expressions (agent_node.runtime.keys)
 def agent_endpoint(run: str, i: int, neighbours) -> Endpoint:
     """What agent i subscribes to (every link towards it, its observations, the run's liveliness) and publishes on
     (its links to its neighbours, its actions)."""
@@ -176,7 +176,7 @@ class NeighbourMsg(_Envelope):
     ts: float = 0.0
     """The sender's clock when it sent the message (seconds, any origin): the receiver's arrival time minus it is the
     link's one-way delay up to a constant offset, whose changes tell a link that got slower from a sender that
-    waited (agent_node.adaptive.RetransmitTimer.late)."""
+    waited (agent_node.runtime.adaptive.RetransmitTimer.late)."""
 
     @field_validator("lag")
     @classmethod

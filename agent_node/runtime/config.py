@@ -1,7 +1,7 @@
 """The run configuration: one typed object per run, from defaults, a TOML file and CLI flags.
 
 It lives below every process that reads it (agent, env server, launcher); the environment itself is built
-from its `EnvConfig` (agent_node.envs, the environment registry) by env_server.factory.build_env, so an agent
+from its `EnvConfig` (agent_node.runtime.envs, the environment registry) by env_server.factory.build_env, so an agent
 process never constructs one.
 
 Defaults reproduce the paper's setting (Section 5): N = 10 agents on a ring, kappa = 1, M = 3
@@ -15,8 +15,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationError, field_validator, model_validator
 
-from momarl.agent_node.envs import EnvConfig, PathNetworkConfig, n_objectives, validate_env
-from momarl.agent_node.faults import FaultConfig
+from momarl.agent_node.runtime.envs import EnvConfig, PathNetworkConfig, n_objectives, validate_env
+from momarl.agent_node.runtime.faults import FaultConfig
 from momarl.coordinator_free.graph import Graph, build_graph, parse_edge_list
 from momarl.coordinator_free.params import PRESETS, AlgorithmParams
 
@@ -48,7 +48,7 @@ class RunConfig(BaseModel):
     embedded defaults; paper = the algorithm as printed (constant eta_w, critic restarted from w = 0, Metropolis
     averaging, no trust region, theta_T-hat as the policy). config.json shows the resolved values."""
     env: SerializeAsAny[EnvConfig] = PathNetworkConfig()
-    """The environment: [env] name selects its config model (agent_node.envs); default the path network."""
+    """The environment: [env] name selects its config model (agent_node.runtime.envs); default the path network."""
     params: AlgorithmParams = AlgorithmParams()
     """Algorithm hyper-parameters (coordinator_free.params.AlgorithmParams)."""
     faults: FaultConfig = FaultConfig()

@@ -737,7 +737,7 @@ class FaultyLinks(Links):
     Delayed copies are handed to the clock (`call_at`), so a delay never blocks the sender."""
 
     inner: Links
-    model: Callable[[], object | None]  # -> agent_node.faults.FaultModel | None
+    model: Callable[[], object | None]  # -> agent_node.runtime.faults.FaultModel | None
     delayed: int = 0
     dropped: int = 0
     _pending: set = field(default_factory=set)

@@ -13,7 +13,7 @@ receiver treats it as missing (the algorithm then uses its stale-value / running
 
 The fault kinds are one table (LINK_KINDS: the per-link parameters with their flags; TALLY_KINDS: what the
 tally counts), read by the flags, `momarl fault`, the supervisor's fault history and the dashboard. Users: the
-in-memory transport (agent_node.transport) and the Zenoh agents' link layer (agent_node.links.FaultyLinks) both
+in-memory transport (launch.memory_exchange) and the Zenoh agents' link layer (runtime.links.FaultyLinks) both
 carry out a message's fate with `FaultModel.apply`. Live changes: `<run_dir>/faults_override.json`
 (`FaultOverride`, written by `momarl fault`), read at iteration boundaries through `OverrideWatcher`.
 """
@@ -159,7 +159,7 @@ class Crash(BaseModel):
 
 def crash_points(crashes: list[Crash], agent: int | None) -> frozenset[int]:
     """The iterations at which agent `agent` (None: the env server) is to crash: the process kills itself early in
-    each, once it has finished the one before (multi-process runtime; agent_node.runtime.scheduled_crash)."""
+    each, once it has finished the one before (multi-process runtime; process_frame.scheduled_crash)."""
     process = "env_server" if agent is None else "agent"
     return frozenset(c.at_iteration for c in crashes if c.process == process and c.agent == agent)
 
@@ -170,7 +170,7 @@ class FaultConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
 
     seed: int = Field(0, ge=0)
-    """Seed of every fault decision; not given in a run config: the run's seed (agent_node.config.RunConfig), so
+    """Seed of every fault decision; not given in a run config: the run's seed (agent_node.runtime.config.RunConfig), so
     each seed of a sweep meets its own fault realization."""
     links: LinkFaults = LinkFaults()
     """Faults of every agent-to-agent link."""
@@ -332,8 +332,8 @@ class FaultModel:
               send_later: Callable[..., object], *args) -> int:
         """Apply the fate of one message (`send_fate`): send(*args) for each copy without delay,
         send_later(delay_s, *args) for each delayed one. Returns the number of copies (0 = lost). The one place a
-        fate is carried out: the Zenoh agents' links (agent_node.links.FaultyLinks) and the in-memory exchange
-        (agent_node.transport); `args` rather than a closure per message keeps it cheap."""
+        fate is carried out: the Zenoh agents' links (agent_node.runtime.links.FaultyLinks) and the in-memory exchange
+        (launch.memory_exchange); `args` rather than a closure per message keeps it cheap."""
         delays = self._fate(src, dst, t, phase, rnd, self.tally)  # send_fate, inlined: it runs per message
         deadline = self._deadline
         late = False

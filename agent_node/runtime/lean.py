@@ -18,6 +18,6 @@ import types
 sys.modules.setdefault("_hashlib", None)  # `import _hashlib` raises ImportError; hashlib and hmac fall back
 
 if "pydantic.plugin._loader" not in sys.modules:
-    _no_plugins = types.ModuleType("pydantic.plugin._loader", "No pydantic plugins (momarl.agent_node.lean).")
+    _no_plugins = types.ModuleType("pydantic.plugin._loader", "No pydantic plugins (momarl.agent_node.runtime.lean).")
     _no_plugins.get_plugins = lambda: ()
     sys.modules["pydantic.plugin._loader"] = _no_plugins

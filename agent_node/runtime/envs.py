@@ -35,9 +35,9 @@ class EnvConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, frozen=True)
 
     name: str = BUILTIN
-    """Environment name (agent_node.envs registry)."""
+    """Environment name (agent_node.runtime.envs registry)."""
     module: str | None = None
-    """Python module that registers this environment (agent_node.envs.register_env), imported by every process
+    """Python module that registers this environment (agent_node.runtime.envs.register_env), imported by every process
     before the table is read; None: a built-in environment."""
     n_agents: int = Field(10, ge=1, le=100_000)
     """N: number of agents."""
@@ -78,7 +78,7 @@ class PathNetworkConfig(EnvConfig):
     """The paper's robot path network (../shared/spec/path_network.md), the built-in environment."""
 
     name: Literal["path_network"] = "path_network"
-    """Environment name; path_network is the built-in, others are registered (agent_node.envs)."""
+    """Environment name; path_network is the built-in, others are registered (agent_node.runtime.envs)."""
     n_agents: int = Field(10, ge=1, le=100_000)
     """N: number of agents (robots); agent i starts at b_{(i mod 5)+1}."""
     p_block: float = Field(0.5, ge=0.0, le=1.0)

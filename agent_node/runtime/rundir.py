@@ -25,7 +25,7 @@ class RunDir:
                         env_metrics.jsonl and env_server.summary.json (env server), agents/ (agents),
                         net_metrics.jsonl, and on completion the files of train (finalize)
     momarl fault:       faults_override.json (read by every agent at iteration boundaries)
-    launch --tls:       tls/ (the run CA and certificates, agent_node.tls)
+    launch --tls:       tls/ (the run CA and certificates, agent_node.runtime.tls)
     train / finalize:   progress.csv and TensorBoard's events.out.tfevents.* (launch.tblog)
     compose:            edges.txt (a copy of the edge list), up_refused.txt, and with --swarm .prepared and
                         .services/ (the prepare service's marks, launch.compose)
@@ -80,7 +80,7 @@ class RunDir:
 
     @property
     def env_checkpoint(self) -> Path:
-        """The env server's checkpoint (agent_node.resume): written before each iteration starts."""
+        """The env server's checkpoint (env_server.checkpoint): written before each iteration starts."""
         return self.root / "env_checkpoint.msgpack"
 
     @property
@@ -110,7 +110,7 @@ class RunDir:
 
     @property
     def tls(self) -> Path:
-        """The run's certificates (`launch --tls`; agent_node.tls names the files in it)."""
+        """The run's certificates (`launch --tls`; agent_node.runtime.tls names the files in it)."""
         return self.root / TLS_DIR
 
     @property

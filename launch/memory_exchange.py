@@ -1,6 +1,6 @@
 """In-memory transport for the in-process engine: delivers one round of neighbour messages.
 
-Every payload goes through the wire codec (agent_node.wire), so byte counts are real and the
+Every payload goes through the wire codec (agent_node.runtime.wire), so byte counts are real and the
 receiver gets exactly what a network peer would.
 """
 
@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import wire
+from momarl.agent_node.runtime import wire
 
 
 class InMemoryTransport:
     def __init__(self, n_agents: int, neighbours: list[tuple[int, ...]], fault_model=None):
         self.n_agents = n_agents
-        self.fault_model = fault_model  # agent_node.faults.FaultModel or None
+        self.fault_model = fault_model  # agent_node.runtime.faults.FaultModel or None
         self._neighbours = [set(nb) for nb in neighbours]
         self.messages_sent = np.zeros(n_agents, dtype=np.int64)
         self.bytes_sent = np.zeros(n_agents, dtype=np.int64)

@@ -1,7 +1,7 @@
 """The receive path shared by the agent host and the env-server host.
 
 `Receiver.pump(deadline)` takes one inbound item from the Links: a liveliness change goes to `Peers`, a message is
-validated (agent_node.protocol.decode against the run's context, then the checks of its kind's handler) and handed
+validated (runtime.protocol.decode against the run's context, then the checks of its kind's handler) and handed
 to that handler; a rejection is counted by its reason (docs/PROTOCOL.md, "Validation") and the first three of each
 reason are logged. Nothing a peer sends raises out of `pump`.
 """
@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 from . import protocol as P
 from .links import HOT_CAPACITY, Links, LivelinessChange, Message
-from .runtime import Counters
+from .process_frame import Counters
 
 # Woken this long after a deadline, the process was not running when it passed (SIGSTOP, swap, a VM pause): the
 # silence it did not watch is no evidence that a peer is silent, so a watched wait starts its window again.

@@ -1,6 +1,6 @@
 """The multi-process runtime's run-config file: the RunConfig plus `env_spec` and `network` sections.
 
-`<run_dir>/run_config.json` holds the fields of agent_node.config.RunConfig at the top level and two
+`<run_dir>/run_config.json` holds the fields of agent_node.runtime.config.RunConfig at the top level and two
 extra keys: `env_spec` (the sizes an agent needs, EnvSpecModel below) and `network` (NetworkConfig below:
 the run id, every process's listen endpoint, the deadlines, usrpwd authentication and optional mutual TLS).
 Every process of a run (env server, agents) reads this one file, so agents may sit on different hosts:
@@ -127,7 +127,7 @@ class TlsConfig(BaseModel):
     enabled: bool = True
     """Turn TLS on."""
     dir: str
-    """Absolute path of the folder holding ca.pem, <principal>.pem and <principal>.key (agent_node/tls.py), as
+    """Absolute path of the folder holding ca.pem, <principal>.pem and <principal>.key (agent_node/runtime/tls.py), as
     the processes see it; empty files: not provisioned yet (`python -m momarl.agent_node.provision FILE`)."""
     access_control: bool = True
     """Zenoh access control by certificate common name: each process accepts from, and sends to, a neighbour
@@ -165,7 +165,7 @@ class NetworkConfig(BaseModel):
     """Mutual TLS with access control (None: off, links are plain tcp/ in clear text)."""
     missing_action: Annotated[int, Field(ge=0)] | Literal["stay"] | None = "stay"
     """Action the env server uses for an agent whose action missed the deadline ("stay": the environment's stay
-    action, agent_node.envs); null: the env server stops with an error instead."""
+    action, agent_node.runtime.envs); null: the env server stops with an error instead."""
     max_message_bytes: int | None = Field(None, gt=0)
     """Receivers drop larger messages before decoding; None: a bound derived from the run's sizes."""
     express: bool = True
@@ -283,7 +283,7 @@ def random_passwords(principals: list[str]) -> UsrPwdAuth:
 def default_network(n_agents: int, run_id: str | None = None, host: str = "127.0.0.1", auth: bool = False,
                     deadlines: Deadlines | None = None, tls_dir: Path | None = None, **kw) -> NetworkConfig:
     """Loopback (or `host`) endpoints on free ports; random passwords when auth is on; with tls_dir, tls/
-    endpoints and a new run CA + one certificate per process written there (agent_node/tls.py)."""
+    endpoints and a new run CA + one certificate per process written there (agent_node/runtime/tls.py)."""
     ports = free_ports(n_agents + 1, host)
     proto = "tls" if tls_dir is not None else "tcp"
     shown = f"[{host}]" if ":" in host else host

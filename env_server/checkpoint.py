@@ -1,4 +1,4 @@
-"""Checkpoints for crash and restart of the env server and for resuming a whole run (docs/PROTOCOL.md,
+"""The env server's checkpoint: crash and restart of the env server, and resuming a whole run (docs/PROTOCOL.md,
 "Crash and restart").
 
 The env server's checkpoint, `<run_dir>/env_checkpoint.msgpack`, is written (temp file + fsync + rename) once
@@ -7,8 +7,6 @@ EnvServerCore before t, t itself, its env_metrics.jsonl line of t - 1 (so that a
 that line loses nothing) and how often it was restarted. Since an agent sends its s_0 request of t only after its
 own checkpoint of t - 1 is on disk, that checkpoint names an iteration every process can redo: each agent holds
 its state after t - 1 (as its newest checkpoint or the one before it).
-
-`version_stamp()` names the software a checkpoint was written by; a checkpoint of another version is refused.
 """
 
 from __future__ import annotations
@@ -18,24 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, wire
-from .rundir import atomic_write
+from momarl.agent_node.runtime import wire
+from momarl.agent_node.runtime.checkpoint_format import rng_state_text, unpack_checkpoint, version_stamp
+from momarl.agent_node.runtime.rundir import atomic_write
 
 ENV_CHECKPOINT_FORMAT = 1
-
-
-def version_stamp() -> str:
-    """The software version a checkpoint belongs to: the package version and the wire protocol version."""
-    return f"momarl {__version__}, protocol {wire.PROTOCOL_VERSION}"
-
-
-def rng_state_text(rng: np.random.Generator) -> str:
-    """A generator's state as JSON text (its 128-bit words do not fit msgpack integers)."""
-    return json.dumps(rng.bit_generator.state)
-
-
-def set_rng_state(rng: np.random.Generator, text: str) -> None:
-    rng.bit_generator.state = json.loads(text)
 
 
 def write_env_checkpoint(path: Path, run_id: str, next_t: int, rng: np.random.Generator, line: dict | None,
@@ -43,20 +28,6 @@ def write_env_checkpoint(path: Path, run_id: str, next_t: int, rng: np.random.Ge
     atomic_write(Path(path), wire.pack({
         "format": ENV_CHECKPOINT_FORMAT, "version": version_stamp(), "run_id": run_id, "next_t": int(next_t),
         "rng": rng_state_text(rng), "line": None if line is None else json.dumps(line), "restarts": int(restarts)}))
-
-
-def unpack_checkpoint(data: bytes, name: str, kind: str, fmt: str, required: str) -> dict:
-    """A checkpoint of format `fmt` (a `kind` one, holding `required`) written by this version; ValueError naming
-    `name` otherwise."""
-    try:
-        ck = wire.unpack(data)
-    except Exception as e:  # noqa: BLE001 - msgpack raises several types for garbage
-        raise ValueError(f"{name} is not a checkpoint ({type(e).__name__})") from None
-    if not isinstance(ck, dict) or ck.get("format") != fmt or required not in ck:
-        raise ValueError(f"{name} is not a {kind} checkpoint of format {fmt}")
-    if ck.get("version") != version_stamp():
-        raise ValueError(f"{name} was written by {ck.get('version')}, this is {version_stamp()}")
-    return ck
 
 
 def load_env_checkpoint(path: Path, run_id: str) -> dict | None:

@@ -1,0 +1,1 @@
+"""What the agent and env-server processes share: links, sessions, codec, receive, faults, run directory."""
