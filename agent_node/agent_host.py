@@ -38,7 +38,7 @@ from .runtime.checkpoint_format import version_stamp
 from .runtime.config import UserError, build_graph_from_config
 from .runtime.faults import FaultConfig, FaultModel, OverrideWatcher, crash_points
 from .runtime.links import FaultyLinks, Links, Message, MonotonicClock
-from .runtime.netconfig import Deadlines, RunFile
+from .runtime.netmodels import Deadlines
 from .runtime.process_frame import (
     EXIT_CONFIG,
     EXIT_ENV,
@@ -53,6 +53,7 @@ from .runtime.process_frame import (
     scheduled_crash,
 )
 from .runtime.receive import Peers, Receiver
+from .runtime.runconfig import RunFile
 from .runtime.rundir import JsonlWriter, RunDir, atomic_save_npy, atomic_write, atomic_write_json, read_jsonl
 
 MAX_FUTURE_NB = 4096  # buffered future-round messages per neighbour (beyond: dropped as overflow); an honest one

@@ -18,9 +18,10 @@ from .agent_host import AgentHost
 from .runtime import protocol as P
 from .runtime.config import UserError, build_graph_from_config
 from .runtime.links import MonotonicClock, ZenohLinks
-from .runtime.netconfig import RunFile, agent_session_config
 from .runtime.process_frame import EXIT_CONFIG, ProcessFailure, run_process, run_profiled
+from .runtime.runconfig import RunFile
 from .runtime.rundir import RunDir
+from .runtime.sessions import agent_session_config
 from .runtime.sizes import transport_limit
 
 

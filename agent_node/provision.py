@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from .runtime.config import UserError
-from .runtime.netconfig import random_passwords, read_run_config, write_run_config
+from .runtime.runconfig import random_passwords, read_run_config, write_run_config
 from .runtime.tls import CA_FILE, generate_run_pki
 
 

@@ -75,7 +75,7 @@ SHIFT_MS = 20.0  # the mid-run delay
 
 def read_launched(rd: Path, shift_ms: float = 0.0) -> dict:
     """One launched run's part-1 figures from its run directory."""
-    from momarl.agent_node.runtime.netconfig import Deadlines
+    from momarl.agent_node.runtime.netmodels import Deadlines
 
     cfg = json.loads((rd / "config.json").read_text())
     T, n, links = cfg["params"]["iterations"], cfg["env"]["n_agents"], cfg["faults"]["links"]

@@ -39,7 +39,7 @@ import numpy as np
 from benchmarks.processes import run_tool
 from benchmarks.zenoh_floor import TOOL, run_floor
 from momarl.agent_node.runtime.config import load_config
-from momarl.agent_node.runtime.netconfig import free_ports
+from momarl.agent_node.runtime.runconfig import free_ports
 from momarl.launch.launch import LaunchOptions, launch
 from momarl.launch.run import train
 
@@ -60,7 +60,7 @@ SECURITY_MODES = {"--insecure": {"auth": False}, "usrpwd (default)": {}, "--tls"
 
 def _lockstep() -> dict:
     """Rounds that wait for every neighbour (theta == train in every run), where the runtime has that choice."""
-    from momarl.agent_node.runtime.netconfig import Deadlines
+    from momarl.agent_node.runtime.netmodels import Deadlines
 
     return {"deadlines": Deadlines(round_schedule="lockstep")} if "round_schedule" in Deadlines.model_fields else {}
 

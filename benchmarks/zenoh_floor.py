@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from momarl.agent_node.runtime.netconfig import _base, free_ports, open_session
 from momarl.agent_node.runtime.process_frame import configure_zenoh_runtime
+from momarl.agent_node.runtime.runconfig import free_ports
+from momarl.agent_node.runtime.sessions import _base, open_session
 
 TOOL = Path(__file__).resolve()  # run as a script in its own process: `python TOOL ...`
 
@@ -28,7 +29,7 @@ TOOL = Path(__file__).resolve()  # run as a script in its own process: `python T
 def sizes(sizes_: list[int], lowlatency: bool, settle_s: float = 1.0) -> dict:
     """For each size: a fresh pair of sessions on loopback (with Zenoh's low-latency transport or the usual one),
     a message of that size and a small one after it. -> per size: whether each arrived (a link that the large
-    message closed loses the small one too). Why netconfig.LOWLATENCY_MAX_BYTES is what it is."""
+    message closed loses the small one too). Why runconfig.LOWLATENCY_MAX_BYTES is what it is."""
     import zenoh
 
     configure_zenoh_runtime()
@@ -113,7 +114,7 @@ def floor(kind: str, i: int, endpoints: list[str], count: int, size: int, lowlat
     neighbours and waiting for both (a consensus round without the algorithm). kind "env": process 0 is a
     server that waits for one message from each of processes 1..n-1 and answers each (an env step without the
     env); `count` steps. Same session settings as the runtime (with Zenoh's low-latency transport, as a default run
-    has it: netconfig.read_run_config; lowlatency=False for the usual one). -> per-round (per-step) seconds,
+    has it: runconfig.read_run_config; lowlatency=False for the usual one). -> per-round (per-step) seconds,
     measured by 0, with 0's CPU time per round (all threads, and its main thread's).
     """
     import queue

@@ -30,7 +30,6 @@ from momarl.agent_node.runtime.config import UserError, build_graph_from_config
 from momarl.agent_node.runtime.envs import stay_action
 from momarl.agent_node.runtime.faults import crash_points
 from momarl.agent_node.runtime.links import Links, Message, MonotonicClock, ZenohLinks
-from momarl.agent_node.runtime.netconfig import RunFile, env_session_config
 from momarl.agent_node.runtime.process_frame import (
     EXIT_CONFIG,
     EXIT_ENV,
@@ -44,7 +43,9 @@ from momarl.agent_node.runtime.process_frame import (
     scheduled_crash,
 )
 from momarl.agent_node.runtime.receive import Peers, Receiver
+from momarl.agent_node.runtime.runconfig import RunFile
 from momarl.agent_node.runtime.rundir import JsonlWriter, RunDir, atomic_write_json, read_jsonl
+from momarl.agent_node.runtime.sessions import env_session_config
 from momarl.agent_node.runtime.sizes import transport_limit
 
 from .checkpoint import load_env_checkpoint, write_env_checkpoint

@@ -66,15 +66,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from momarl.agent_node.runtime.config import RunConfig, UserError, build_graph_from_config, fault_tags, make_folder
-from momarl.agent_node.runtime.netconfig import (
+from momarl.agent_node.runtime.netmodels import (
     INSECURE_WARNING,
     RUN_ID,
     Deadlines,
     NetworkConfig,
     TlsConfig,
     UsrPwdAuth,
-    write_run_config,
 )
+from momarl.agent_node.runtime.runconfig import write_run_config
 from momarl.agent_node.runtime.rundir import (
     CLAIMS_DIR,
     EDGES_FILE,

@@ -38,7 +38,7 @@ from momarl.agent_node.runtime.config import (
 )
 from momarl.agent_node.runtime.envs import PathNetworkConfig
 from momarl.agent_node.runtime.faults import LINK_KINDS, FaultConfig, LinkFaultKind
-from momarl.agent_node.runtime.netconfig import Deadlines
+from momarl.agent_node.runtime.netmodels import Deadlines
 from momarl.coordinator_free.graph import diameter, eccentricity
 from momarl.coordinator_free.params import AlgorithmParams
 
@@ -251,7 +251,7 @@ def check_eval_episodes(args) -> int:
 
 
 # ----------------------------------------------------------------------------- deadlines (launch, compose)
-# Generated from momarl.agent_node.runtime.netconfig.Deadlines like the train flags; a field named x_s gets the
+# Generated from momarl.agent_node.runtime.netmodels.Deadlines like the train flags; a field named x_s gets the
 # flag --x.
 DEADLINE_ALIASES = {"neighbour_round_timeout_s": ("--neighbour-timeout",)}
 
@@ -271,7 +271,7 @@ def deadline_flags() -> tuple[Flag, ...]:
 
 
 def add_deadline_flags(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("deadlines (momarl.agent_node.runtime.netconfig.Deadlines)")
+    g = p.add_argument_group("deadlines (momarl.agent_node.runtime.netmodels.Deadlines)")
     for f in deadline_flags():
         g.add_argument(*f.names, dest="deadline__" + f.path[-1], default=None, **f.kwargs)
 

@@ -31,13 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from momarl.agent_node.runtime.config import RunConfig, UserError
-from momarl.agent_node.runtime.netconfig import (
-    INSECURE_WARNING,
-    Deadlines,
-    default_network,
-    read_run_config,
-    write_run_config,
-)
+from momarl.agent_node.runtime.netmodels import INSECURE_WARNING, Deadlines
+from momarl.agent_node.runtime.runconfig import default_network, read_run_config, write_run_config
 from momarl.agent_node.runtime.rundir import JsonlWriter, RunDir, atomic_write_json
 from momarl.env_server.factory import build_env, env_spec_of
 

@@ -28,7 +28,7 @@ from pathlib import Path
 from momarl.agent_node.checkpoint import load_checkpoint
 from momarl.agent_node.runtime.checkpoint_format import version_stamp
 from momarl.agent_node.runtime.config import UserError, load_config
-from momarl.agent_node.runtime.netconfig import RunFile, read_run_config
+from momarl.agent_node.runtime.runconfig import RunFile, read_run_config
 from momarl.agent_node.runtime.rundir import JsonlError, RunDir, atomic_write, read_jsonl
 from momarl.env_server.checkpoint import load_env_checkpoint
 

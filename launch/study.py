@@ -10,7 +10,7 @@ The study file (TOML):
   eval_episodes = 500            # Monte Carlo episodes of each run's summary.json (optional)
   [base]                         # the run config of `momarl train --config` (algorithm, preset, [env], [params],
   [base.env]                     #   [faults]) and [base.launch]: the launch options (tls, insecure, restarts, host
-  n_agents = 10                  #   and the deadline fields of runtime.netconfig.Deadlines, e.g. round_schedule)
+  n_agents = 10                  #   and the deadline fields of runtime.netmodels.Deadlines, e.g. round_schedule)
   [base.params]
   iterations = 300
   [[condition]]
@@ -70,7 +70,7 @@ from momarl.agent_node.runtime.config import (
     load_config,
     make_folder,
 )
-from momarl.agent_node.runtime.netconfig import Deadlines
+from momarl.agent_node.runtime.netmodels import Deadlines
 from momarl.agent_node.runtime.rundir import RunDir, atomic_write, atomic_write_json
 
 from .flags import _model_fields, _strip_none, read_toml

@@ -17,7 +17,7 @@ from test_agent_host import Part
 from momarl.agent_node.runtime import protocol as P
 from momarl.agent_node.runtime.adaptive import RetransmitTimer
 from momarl.agent_node.runtime.links import LivelinessChange
-from momarl.agent_node.runtime.netconfig import Deadlines
+from momarl.agent_node.runtime.netmodels import Deadlines
 from momarl.coordinator_free.agent import NeighbourRequest
 from momarl.coordinator_free.consensus import RatioConsensus
 from momarl.coordinator_free.graph import build_graph

@@ -30,9 +30,10 @@ from momarl.agent_node.runtime.links import (
     Message,
     VirtualClock,
 )
-from momarl.agent_node.runtime.netconfig import Deadlines, RunFile, default_network
+from momarl.agent_node.runtime.netmodels import Deadlines
 from momarl.agent_node.runtime.process_frame import Counters, ProcessFailure
 from momarl.agent_node.runtime.receive import Peers, Receiver
+from momarl.agent_node.runtime.runconfig import RunFile, default_network
 from momarl.agent_node.runtime.rundir import JsonlWriter, atomic_write, read_jsonl
 from momarl.coordinator_free.agent import EnvRequest, NeighbourRequest
 from momarl.coordinator_free.graph import build_graph

@@ -196,7 +196,7 @@ def test_kappa_beyond_the_diameter_gets_a_one_line_notice(argv, diameter, tmp_pa
 def test_default_run_names_tell_engine_schedule_and_faults_apart():
     """train, train --drop 0.3 and launch of one seed never share a default folder; the fault seed follows the run
     seed unless given (and then the name says so)."""
-    from momarl.agent_node.runtime.netconfig import Deadlines
+    from momarl.agent_node.runtime.netmodels import Deadlines
     from momarl.launch.launch import engine_tags
 
     base = {"seed": 2, "env": {"n_agents": 3}, "params": {"iterations": 3}}

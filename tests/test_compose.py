@@ -25,7 +25,8 @@ from dockerutil import (
 )
 
 from momarl.agent_node.runtime.config import load_config
-from momarl.agent_node.runtime.netconfig import Deadlines, NetworkConfig, agent_session_config, env_session_config
+from momarl.agent_node.runtime.netmodels import Deadlines, NetworkConfig
+from momarl.agent_node.runtime.sessions import agent_session_config, env_session_config
 from momarl.launch.cli import main as cli_main
 from momarl.launch.compose import ComposeOptions, build_compose
 from momarl.launch.engine import IterationRecord

@@ -13,7 +13,7 @@ import urllib.request
 
 import pytest
 
-from momarl.agent_node.runtime.netconfig import free_ports
+from momarl.agent_node.runtime.runconfig import free_ports
 
 pytestmark = pytest.mark.zenoh
 

@@ -134,7 +134,8 @@ def test_the_env_server_replaces_a_missing_action_by_the_envs_stay_action(tmp_pa
     toy env's stay action (1), not action 0."""
     from momarl.agent_node.runtime import protocol as P
     from momarl.agent_node.runtime.links import Endpoint, ManualClock, MemoryNetwork
-    from momarl.agent_node.runtime.netconfig import Deadlines, RunFile, default_network
+    from momarl.agent_node.runtime.netmodels import Deadlines
+    from momarl.agent_node.runtime.runconfig import RunFile, default_network
     from momarl.env_server.factory import env_spec_of
     from momarl.env_server.process import EnvServerHost
 

@@ -24,7 +24,8 @@ from momarl.agent_node.runtime.links import (
     ZenohLinks,
     key_matches,
 )
-from momarl.agent_node.runtime.netconfig import LOWLATENCY_MAX_BYTES, _base, free_ports
+from momarl.agent_node.runtime.runconfig import LOWLATENCY_MAX_BYTES, free_ports
+from momarl.agent_node.runtime.sessions import _base
 
 # Bounds on real-time waits that are about hanging, not speed: a recv woken by a message well before its far
 # deadline; a sequence of short waits that ends at all.
@@ -130,7 +131,7 @@ def test_no_delivery_to_a_non_subscriber_nor_to_oneself(pair):
 
 def test_a_message_of_the_lowlatency_limit_crosses_a_lowlatency_link_and_the_link_stays():
     """Zenoh's low-latency transport does not fragment (a too large message closes the link), so the runtime uses
-    it only for runs whose messages stay within LOWLATENCY_MAX_BYTES (netconfig.read_run_config): a message of
+    it only for runs whose messages stay within LOWLATENCY_MAX_BYTES (runconfig.read_run_config): a message of
     that size, and one after it, must arrive."""
     p = ZenohPair(lowlatency=True)
     a, b = p.open(A), p.open(B)
@@ -149,7 +150,7 @@ def test_a_message_of_the_lowlatency_limit_crosses_a_lowlatency_link_and_the_lin
 
 
 def test_a_message_above_the_sessions_size_limit_is_dropped_on_arrival_and_the_link_stays():
-    """transport.link.rx.max_message_size (netconfig._base, sizes.transport_limit), on the usual transport: a
+    """transport.link.rx.max_message_size (sessions._base, sizes.transport_limit), on the usual transport: a
     neighbour cannot make the receiver take in a message larger than the run's bound (Zenoh's default: 1 GiB)."""
     p, q = free_ports(2)
     limit = 100_000

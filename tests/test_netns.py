@@ -24,8 +24,9 @@ import numpy as np
 import pytest
 
 from momarl.agent_node.runtime.config import build_graph_from_config, load_config
-from momarl.agent_node.runtime.netconfig import Deadlines, NetworkConfig, TlsConfig, random_passwords, write_run_config
+from momarl.agent_node.runtime.netmodels import Deadlines, NetworkConfig, TlsConfig
 from momarl.agent_node.runtime.process_frame import PARENT_ENV
+from momarl.agent_node.runtime.runconfig import random_passwords, write_run_config
 from momarl.agent_node.runtime.rundir import RunDir
 from momarl.agent_node.runtime.tls import generate_run_pki
 from momarl.env_server.factory import build_env, env_spec_of

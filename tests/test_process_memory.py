@@ -10,8 +10,9 @@ import sys
 import numpy as np
 import pytest
 
-from momarl.agent_node.runtime.netconfig import _base, agent_session_config, default_network, env_session_config
 from momarl.agent_node.runtime.process_frame import percentile_sorted, percentiles
+from momarl.agent_node.runtime.runconfig import default_network
+from momarl.agent_node.runtime.sessions import _base, agent_session_config, env_session_config
 
 
 @pytest.mark.parametrize("auth", [False, True])
@@ -65,7 +66,8 @@ def test_an_agent_process_imports_neither_tempfile_socket_nor_tomllib(tmp_path):
     net = default_network(4, run_id="mem", auth=True)  # here: finding free ports is the launcher's part
     code = ("import momarl.agent_node.runtime.lean, momarl.agent_node.process, sys, os, stat\n"
             "from pathlib import Path\n"
-            "from momarl.agent_node.runtime.netconfig import NetworkConfig, agent_session_config\n"
+            "from momarl.agent_node.runtime.netmodels import NetworkConfig\n"
+            "from momarl.agent_node.runtime.sessions import agent_session_config\n"
             f"net = NetworkConfig.model_validate_json({net.model_dump_json()!r})\n"
             f"conf, f = agent_session_config(net, 2, (1, 3), Path({str(tmp_path)!r}))\n"
             "mode = stat.S_IMODE(os.stat(f).st_mode)\n"

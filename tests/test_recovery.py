@@ -236,7 +236,7 @@ def _fake_launch_run(tmp_path):
     server's checkpoint before iteration 3 and agent checkpoints after 2 (prev 1), the lines of 1..2."""
     from momarl.agent_node.checkpoint import encode_checkpoint
     from momarl.agent_node.runtime.checkpoint_format import version_stamp
-    from momarl.agent_node.runtime.netconfig import default_network, write_run_config
+    from momarl.agent_node.runtime.runconfig import default_network, write_run_config
     from momarl.coordinator_free.agent import DistributedAgent
     from momarl.env_server.checkpoint import write_env_checkpoint
     from momarl.env_server.factory import build_env, env_spec_of, make_env_server

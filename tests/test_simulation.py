@@ -15,7 +15,7 @@ from test_agent_host import _engine_theta, run_in_memory
 
 from momarl.agent_node.runtime.config import load_config
 from momarl.agent_node.runtime.links import Endpoint, MemoryNetwork, VirtualClock
-from momarl.agent_node.runtime.netconfig import Deadlines
+from momarl.agent_node.runtime.netmodels import Deadlines
 from momarl.agent_node.runtime.rundir import read_jsonl
 
 N, ITERATIONS = 4, 4

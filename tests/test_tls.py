@@ -25,17 +25,9 @@ from conftest import LaunchedRun, run_tool
 
 from momarl.agent_node.provision import provision_run_config
 from momarl.agent_node.runtime.config import load_config
-from momarl.agent_node.runtime.netconfig import (
-    Deadlines,
-    NetworkConfig,
-    TlsConfig,
-    UsrPwdAuth,
-    agent_session_config,
-    default_network,
-    env_session_config,
-    read_run_config,
-    write_run_config,
-)
+from momarl.agent_node.runtime.netmodels import Deadlines, NetworkConfig, TlsConfig, UsrPwdAuth
+from momarl.agent_node.runtime.runconfig import default_network, read_run_config, write_run_config
+from momarl.agent_node.runtime.sessions import agent_session_config, env_session_config
 from momarl.agent_node.runtime.tls import CA_FILE, describe, endpoint_host, generate_run_pki, key_file
 from momarl.env_server.factory import build_env, env_spec_of
 from momarl.launch.cli import main as cli_main

@@ -75,7 +75,7 @@ def test_launch_equals_train_n4(tmp_path):
 
 
 def test_launch_equals_train_over_the_usual_transport_when_messages_exceed_the_lowlatency_limit(tmp_path):
-    """Relay messages of this run can exceed netconfig.LOWLATENCY_MAX_BYTES (4 agents on a complete graph, 40
+    """Relay messages of this run can exceed runconfig.LOWLATENCY_MAX_BYTES (4 agents on a complete graph, 40
     episodes of 12 steps), so its sessions keep Zenoh's usual transport; still == train."""
     a, b = run_both(tmp_path, {"n_agents": 4, "graph": "complete"},
                     {**SMALL, "iterations": 2, "horizon": 12, "actor_episodes": 20, "critic_episodes": 20})

@@ -488,7 +488,8 @@ def test_agents_stop_with_a_clear_error_when_the_env_server_dies(tmp_path):
     """No launcher: the env server and two agents by hand; SIGKILL the env server; each agent waits
     env_return_timeout_s (2 s here) for a restarted one, then exits by itself (status 3) naming the env server, well
     before any long deadline."""
-    from momarl.agent_node.runtime.netconfig import Deadlines, default_network, write_run_config
+    from momarl.agent_node.runtime.netmodels import Deadlines
+    from momarl.agent_node.runtime.runconfig import default_network, write_run_config
     from momarl.env_server.factory import build_env, env_spec_of
 
     cfg = load_config(None, {"env": {"n_agents": 2, "graph": "line"}, "params": {**SMALL_2EP, "iterations": 100000},

@@ -17,7 +17,7 @@ from zenoh_tools import build_fuzz
 
 from momarl.agent_node.runtime import protocol as P
 from momarl.agent_node.runtime.config import build_graph_from_config, load_config
-from momarl.agent_node.runtime.netconfig import read_run_config
+from momarl.agent_node.runtime.runconfig import read_run_config
 from momarl.launch.run import train
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(180)]

@@ -19,7 +19,7 @@ import pytest
 from conftest import LaunchedRun, run_tool
 
 from momarl.agent_node.runtime.config import load_config
-from momarl.agent_node.runtime.netconfig import read_run_config
+from momarl.agent_node.runtime.runconfig import read_run_config
 from momarl.launch.run import train
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(150)]

@@ -13,16 +13,9 @@ from hypothesis import strategies as st
 from momarl.agent_node.runtime import protocol as P
 from momarl.agent_node.runtime import wire
 from momarl.agent_node.runtime.config import UserError, build_graph_from_config, load_config
-from momarl.agent_node.runtime.netconfig import (
-    LOWLATENCY_MAX_BYTES,
-    Deadlines,
-    NetworkConfig,
-    agent_session_config,
-    default_network,
-    env_session_config,
-    read_run_config,
-    write_run_config,
-)
+from momarl.agent_node.runtime.netmodels import Deadlines, NetworkConfig
+from momarl.agent_node.runtime.runconfig import LOWLATENCY_MAX_BYTES, default_network, read_run_config, write_run_config
+from momarl.agent_node.runtime.sessions import agent_session_config, env_session_config
 from momarl.agent_node.runtime.sizes import largest_message_bound
 from momarl.coordinator_free.graph import build_graph, khop
 from momarl.coordinator_free.schedule import MessageSchedule, relay_expectations, relay_plan
@@ -542,7 +535,7 @@ def test_keys_parse_what_they_build_and_the_access_rules_name_the_same_keys():
     """agent_node.runtime.keys is the one layout: each parser inverts its builder, refuses another run's keys, and the
     access-control rules' put keys are the protocol's endpoint keys (both built there)."""
     from momarl.agent_node.runtime import keys as K
-    from momarl.agent_node.runtime.netconfig import agent_access_control, env_access_control
+    from momarl.agent_node.runtime.sessions import agent_access_control, env_access_control
 
     assert K.parse_link_key(K.link_key(RUN, 3, 7), RUN) == (3, 7) and K.key_kind(K.link_key(RUN, 3, 7), RUN) == "nb"
     assert K.parse_link_key(K.link_key("other", 3, 7), RUN) is None and K.key_kind(K.link_key(RUN, 3, 7), "x") is None

@@ -16,7 +16,8 @@ from pathlib import Path
 
 from zenoh_tools import probe  # run as a script: tests/ is on sys.path
 
-from momarl.agent_node.runtime.netconfig import _base, read_run_config, tls_link_section
+from momarl.agent_node.runtime.runconfig import read_run_config
+from momarl.agent_node.runtime.sessions import _base, tls_link_section
 
 TOOL = Path(__file__).resolve()
 

@@ -19,8 +19,9 @@ import numpy as np
 from momarl.agent_node.runtime import protocol as P
 from momarl.agent_node.runtime import wire
 from momarl.agent_node.runtime.config import build_graph_from_config
-from momarl.agent_node.runtime.netconfig import _base, open_session, read_run_config
+from momarl.agent_node.runtime.runconfig import read_run_config
 from momarl.agent_node.runtime.rundir import RUN_CONFIG_FILE
+from momarl.agent_node.runtime.sessions import _base, open_session
 from momarl.coordinator_free.schedule import PHASE_ALG2, PHASE_GRAM, MessageSchedule
 
 TOOL = Path(__file__).resolve()  # run as a script in its own process: `python TOOL ...`

@@ -1,6 +1,6 @@
 """The key expressions of a run (docs/PROTOCOL.md, "Keys"): every message kind's key, the subscriptions, the
 liveliness tokens, and their parsing. The only place that knows the layout: the protocol (runtime.protocol) and the
-access-control rules (runtime.netconfig) both build their keys here.
+access-control rules (runtime.sessions) both build their keys here.
 
   nb    momarl/<run>/link/<src>/<dst>/nb   agent src -> agent dst
   act   momarl/<run>/env/<i>/act           agent i -> env server

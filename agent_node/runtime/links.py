@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from .linkfaults import DelayedSender
-from .netconfig import open_session
+from .sessions import open_session
 
 
 # ----------------------------------------------------------------------------- what travels

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import UserError
-from .netconfig import read_run_config
+from .runconfig import read_run_config
 
 PARENT_ENV = "MOMARL_PARENT_PID"
 

@@ -1,5 +1,5 @@
 """Upper bounds on the sizes of a run's messages, from its sizes alone (no I/O): the receive limit of
-protocol.make_context and the transport choice of netconfig (Zenoh's low-latency transport does not fragment)."""
+protocol.make_context and the transport choice of runconfig (Zenoh's low-latency transport does not fragment)."""
 
 from __future__ import annotations
 
