@@ -31,9 +31,9 @@ import numpy as np
 from momarl.coordinator_free.agent import DistributedAgent, EnvRequest, EnvResponse, NeighbourRequest
 from momarl.coordinator_free.schedule import PHASE_AFTER_LAST, PHASE_POSITION
 
+from .adaptive import RetransmitTimer
 from .checkpoint import Persister, encode_checkpoint, load_checkpoint
 from .runtime import protocol as P
-from .runtime.adaptive import RetransmitTimer
 from .runtime.checkpoint_format import version_stamp
 from .runtime.config import UserError, build_graph_from_config
 from .runtime.faults import FaultConfig, FaultModel, OverrideWatcher, crash_points

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from test_agent_host import Part
 
+from momarl.agent_node.adaptive import RetransmitTimer
 from momarl.agent_node.runtime import protocol as P
-from momarl.agent_node.runtime.adaptive import RetransmitTimer
 from momarl.agent_node.runtime.links import LivelinessChange
 from momarl.agent_node.runtime.netmodels import Deadlines
 from momarl.coordinator_free.agent import NeighbourRequest

@@ -176,7 +176,7 @@ class NeighbourMsg(_Envelope):
     ts: float = 0.0
     """The sender's clock when it sent the message (seconds, any origin): the receiver's arrival time minus it is the
     link's one-way delay up to a constant offset, whose changes tell a link that got slower from a sender that
-    waited (agent_node.runtime.adaptive.RetransmitTimer.late)."""
+    waited (agent_node.adaptive.RetransmitTimer.late)."""
 
     @field_validator("lag")
     @classmethod
