@@ -65,17 +65,17 @@ import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from momarl.agent_node.config import RunConfig, UserError, build_graph_from_config, fault_tags, make_folder
-from momarl.agent_node.netconfig import (
+from momarl.agent_node.runtime.config import RunConfig, UserError, build_graph_from_config, fault_tags, make_folder
+from momarl.agent_node.runtime.netmodels import (
     INSECURE_WARNING,
     RUN_ID,
     Deadlines,
     NetworkConfig,
     TlsConfig,
     UsrPwdAuth,
-    write_run_config,
 )
-from momarl.agent_node.rundir import (
+from momarl.agent_node.runtime.runconfig import write_run_config
+from momarl.agent_node.runtime.rundir import (
     CLAIMS_DIR,
     EDGES_FILE,
     PREPARED_FILE,
