@@ -27,6 +27,18 @@ def _tiny(seed: int = 0):
     return p, theta, q
 
 
+def _closed_form(pi, p, q, horizon):
+    """sum_h gamma^h sum_s d_h(s) pi(.|s) (Q(s, .) - V(s)): the estimate's expectation, from the exact occupancy."""
+    occupancy = np.zeros((horizon, 3))
+    occupancy[0, 0] = 1.0
+    for h in range(1, horizon):
+        occupancy[h] = np.einsum("s,sa,sat->t", occupancy[h - 1], pi, p)
+    closed = np.zeros((2, 3, 2))
+    for m, h, s in itertools.product(range(2), range(horizon), range(3)):
+        closed[m, s] += GAMMA[m] ** h * occupancy[h, s] * pi[s] * (q[m, s] - pi[s] @ q[m, s])
+    return closed
+
+
 def test_baseline_estimate_matches_its_definition_per_sample():
     rng = np.random.default_rng(1)
     s_n, a_n, b, h = 4, 3, 3, 5
@@ -65,13 +77,7 @@ def test_baseline_leaves_the_exact_expectation_unchanged():
         prob = pi[0, a0] * p[0, a0, s1] * pi[s1, a1] * p[s1, a1, s2] * pi[s2, a2]
         exp_plain += prob * _estimates(theta, q, states, actions, baseline=False)
         exp_base += prob * _estimates(theta, q, states, actions, baseline=True)
-    occupancy = np.zeros((horizon, 3))
-    occupancy[0, 0] = 1.0
-    for h in range(1, horizon):
-        occupancy[h] = np.einsum("s,sa,sat->t", occupancy[h - 1], pi, p)
-    closed = np.zeros((2, 3, 2))
-    for m, h, s in itertools.product(range(2), range(horizon), range(3)):
-        closed[m, s] += GAMMA[m] ** h * occupancy[h, s] * pi[s] * (q[m, s] - pi[s] @ q[m, s])
+    closed = _closed_form(pi, p, q, horizon)
     np.testing.assert_allclose(exp_plain, closed, atol=1e-12)
     np.testing.assert_allclose(exp_base, closed, atol=1e-12)
 
@@ -90,13 +96,7 @@ def test_baseline_estimate_is_unbiased_to_sampling_error_and_has_less_variance()
             states[:, h + 1] = np.minimum((rng.random(n)[:, None] > cdf).sum(1), 2)
     per_ep = {b: np.stack([_estimates(theta, q, states[e:e + 1], actions[e:e + 1], b) for e in range(n)])
               for b in (False, True)}
-    occupancy = np.zeros((horizon, 3))
-    occupancy[0, 0] = 1.0
-    for h in range(1, horizon):
-        occupancy[h] = np.einsum("s,sa,sat->t", occupancy[h - 1], pi, p)
-    closed = np.zeros((2, 3, 2))
-    for m, h, s in itertools.product(range(2), range(horizon), range(3)):
-        closed[m, s] += GAMMA[m] ** h * occupancy[h, s] * pi[s] * (q[m, s] - pi[s] @ q[m, s])
+    closed = _closed_form(pi, p, q, horizon)
     for b in (False, True):
         mean, se = per_ep[b].mean(0), per_ep[b].std(0, ddof=1) / np.sqrt(n)
         assert np.all(np.abs(mean - closed) <= 4.5 * se + 1e-12), b
