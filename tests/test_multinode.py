@@ -289,9 +289,14 @@ def test_run_across_engines_tls_equals_train_and_overlay_isolation(cluster, tmp_
     0's container, its neighbours and the env server answer through the overlay networks (VXLAN between engines),
     agent 2 (a non-neighbour, on another engine or the same) neither resolves nor answers at any of its task's
     addresses or its service address; every task Complete, placement.json == swarm's account, theta == `momarl
-    train` bit for bit."""
-    n, iterations = 4, 150  # (the probe takes a while: the run must still be on; ~0.3 s an iteration here)
-    with _stack(cluster, "tls", iterations, ["--tls"]) as st:
+    train` bit for bit.
+
+    The probe needs the run's tasks alive, however fast the machine: the run starts with a delay on every link
+    just under the round deadline (lockstep waits for it, so theta is unchanged), which makes an iteration take
+    seconds, and `momarl fault --clear` after the probe lets it end at full speed."""
+    n, iterations = 4, 60
+    slow = ["--delay", str(SLOW_DELAY_MS)]
+    with _stack(cluster, "tls", iterations, ["--tls", *slow]) as st:
         st.deploy()
         st.wait_iterations(1, timeout=180)
         where = _running_on(st)
@@ -340,6 +345,7 @@ def test_run_across_engines_tls_equals_train_and_overlay_isolation(cluster, tmp_
         assert crossing, f"no probe crossed engines: {where}"
         assert st.run_dir.joinpath("env_metrics.jsonl").read_bytes().count(b"\n") < iterations, \
             "the run ended before the probe; raise iterations"
+        assert cli_main(["fault", str(st.run_dir), "--clear"]) == 0
         states = st.wait_finalized()
         _completed(st, states, n, iterations)
         placement = _placement(st, cluster, n)
