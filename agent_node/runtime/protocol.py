@@ -18,12 +18,23 @@ from __future__ import annotations
 
 import math
 import struct
+import types
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args, get_origin
 
 import msgpack
 import numpy as np
-from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    create_model,
+    field_validator,
+    model_validator,
+)
 
 from momarl.coordinator_free.graph import khop
 from momarl.coordinator_free.schedule import PHASE_RELAY, PHASES, MessageSchedule, action_dtype, state_dtype
@@ -112,12 +123,71 @@ def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, 
     )
 
 
-# ----------------------------------------------------------------------------- schemas
+# ----------------------------------------------------------------------------- the declaration of each kind
+# Each kind's fields and rules are written once, in NB, ACT and OBS below; the rest follows from them: the pydantic
+# schemas (NeighbourMsg, ActMsg, ObsMsg, built by _schema: the general way, which names a rejection), decode's dict
+# check (_FAST, one generic check: the same rules without pydantic's machinery), the keys' order on the wire
+# (Kind.wire, which the encoders write and tests/test_zenoh_wire.py holds them to), and the checks of the values the
+# fixed-layout readers take from the bytes (the same Rule objects). Adding a field: one F in its kind, and its value
+# in the encoder.
 def _ctx(info: ValidationInfo) -> Context:
     ctx = info.context
     if not isinstance(ctx, Context):
         raise ValueError("validation needs a protocol Context")
     return ctx
+
+
+@dataclass(frozen=True)
+class Rule:
+    """A rule on one value: ok(v, ctx), which every path calls, and the schema's message when it fails (one that says
+    "outside" is a `range` rejection, any other a `schema` one)."""
+
+    ok: Callable[[Any, Context], bool]
+    says: Callable[[Any, Context], str]
+
+    def check(self, v: Any, c: Context) -> Any:
+        if not self.ok(v, c):
+            raise ValueError(self.says(v, c))
+        return v
+
+
+# NaN fails every comparison, and an infinite lag or ts is outside its bounds: they need no test of finiteness.
+T = Rule(lambda v, c: 1 <= v <= c.iterations, lambda v, c: f"t = {v} outside 1..T")
+H = Rule(lambda v, c: -1 <= v < c.horizon, lambda v, c: f"h = {v} outside -1..H-1")
+LAG = Rule(lambda v, c: 0.0 <= v <= 3600.0, lambda v, c: f"lag = {v!r:.20} outside 0..3600")
+TS = Rule(lambda v, c: 0.0 <= v <= TS_MAX, lambda v, c: f"ts = {v!r:.20} outside 0..{TS_MAX:g}")
+TO_ME = Rule(lambda v, c: v == c.me, lambda v, c: f"dst {v} is not this agent ({c.me})")
+RELAY_ROUND = Rule(lambda v, c: 0 <= v < c.schedule.relay_rounds,
+                   lambda v, c: f"relay round {v} outside 0..{c.schedule.relay_rounds - 1}")
+ROUND = Rule(lambda v, c: 0 <= v < c.schedule.consensus_rounds,
+             lambda v, c: f"round {v} outside 0..{c.schedule.consensus_rounds - 1}")
+_F64 = np.dtype(np.float64)
+
+
+def _weight_ok(x: Any) -> bool:
+    """A ratio body's weight sum: a positive finite float."""
+    return type(x) is float and 0.0 < x < math.inf
+
+
+@dataclass(frozen=True)
+class Array:
+    """An array's rule: its dtype and shape (from the Context: the run's sizes and the schedule's dtypes), finite:
+    every value finite, upper: every value in 0..upper - 1."""
+
+    dtype: Callable[[Context], np.dtype]
+    shape: Callable[[Context], tuple[int, ...]]
+    finite: bool = False
+    upper: Callable[[Context], int] | None = None
+
+    def check(self, x: Any, what: str, c: Context) -> None:
+        _array(x, what, self.dtype(c), self.shape(c), self.finite, None if self.upper is None else self.upper(c))
+
+
+ACTIONS = Array(lambda c: c.schedule.action_dtype, lambda c: (c.episodes,), upper=lambda c: c.n_actions)
+STATES = Array(lambda c: c.schedule.state_dtype, lambda c: (c.episodes,), upper=lambda c: c.n_states)
+REWARDS = Array(lambda c: _F64, lambda c: (c.episodes, c.n_objectives), finite=True)
+TRAJ_STATES = Array(lambda c: c.schedule.state_dtype, lambda c: (c.episodes, c.horizon), upper=lambda c: c.n_states)
+TRAJ_REWARDS = Array(lambda c: _F64, lambda c: (c.critic_episodes, c.horizon, c.n_objectives), finite=True)
 
 
 def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: bool = False,
@@ -138,79 +208,54 @@ def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: b
     return x
 
 
-class _Envelope(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, arbitrary_types_allowed=True, frozen=True)
+@dataclass(frozen=True)
+class F:
+    """A field: its name, the schema's (strict) type, of which the dict check takes exactly the types (bool is no int
+    there either), and a Rule of its own value alone (a pydantic field validator: reported even when another field is
+    missing; rules that need the whole message are the kind's)."""
 
-    v: Literal[2]  # wire.PROTOCOL_VERSION
-    run: str
-    src: int
-    t: int
-
-    @field_validator("t")
-    @classmethod
-    def _t_range(cls, v: int, info: ValidationInfo) -> int:
-        if not 1 <= v <= _ctx(info).iterations:
-            raise ValueError(f"t = {v} outside 1..T")
-        return v
+    name: str
+    type: Any
+    rule: Rule | None = None
+    default: Any = ...  # ...: required
+    doc: str | None = None
+    last: bool = False  # on the wire after every field without it (nb: the part that differs per destination)
 
 
-class NeighbourMsg(_Envelope):
-    """One round of one phase from agent src to its neighbour dst.
+_ENVELOPE = (F("v", Literal[2]), F("run", str), F("src", int), F("t", int, T))  # Literal[wire.PROTOCOL_VERSION]
 
-    body None: "nothing for you this round" (the state machine sent dst no payload). Every agent sends
-    every neighbour one message per round, so a receiver always knows whom to wait for. Payloads:
-      relay             {"traj": {j: {"s": states (E, H), "r": rewards (critic E, H, M)}}, "have": [ids]}
-      alg2 / gram       schedule.consensus_fields: metropolis {"y": V} / {"G": V}; ratio {"sy": V, "sz": float > 0}
-                        (V = schedule.consensus_shape(M): (M,) / (M, M), with lambda_consensus (2M,) / (M + 1, M))
-    """
 
-    kind: Literal["nb"]
-    dst: int
-    phase: Literal[PHASES]  # the schedule's phase names (coordinator_free.schedule)
-    rnd: int
-    body: dict | None
-    lag: float = 0.0
-    """Seconds the sender's previous round stayed open waiting for messages that did not come: a receiver's
-    adaptive deadline subtracts it from the measured arrival time, so one agent's wait does not inflate its
-    neighbours' deadlines (agent_node.agent_host.RoundScheduler)."""
-    ts: float = 0.0
-    """The sender's clock when it sent the message (seconds, any origin): the receiver's arrival time minus it is the
-    link's one-way delay up to a constant offset, whose changes tell a link that got slower from a sender that
-    waited (agent_node.adaptive.RetransmitTimer.late)."""
+def _on(name: str, rule: Rule) -> Callable[[dict, Context], None]:
+    """The kind rule that checks field `name` by `rule` (once the message has every field)."""
+    return lambda m, c: rule.check(m[name], c)
 
-    @field_validator("lag")
-    @classmethod
-    def _lag_range(cls, v: float) -> float:
-        if not (math.isfinite(v) and 0.0 <= v <= 3600.0):
-            raise ValueError(f"lag = {v!r:.20} outside 0..3600")
-        return v
 
-    @field_validator("ts")
-    @classmethod
-    def _ts_range(cls, v: float) -> float:
-        if not (math.isfinite(v) and 0.0 <= v <= TS_MAX):
-            raise ValueError(f"ts = {v!r:.20} outside 0..{TS_MAX:g}")
-        return v
-
-    @model_validator(mode="after")
-    def _body(self, info: ValidationInfo) -> NeighbourMsg:
-        c = _ctx(info)
-        sch = c.schedule
-        if self.dst != c.me:
-            raise ValueError(f"dst {self.dst} is not this agent ({c.me})")
-        if self.phase == PHASE_RELAY:
-            if not 0 <= self.rnd < sch.relay_rounds:
-                raise ValueError(f"relay round {self.rnd} outside 0..{sch.relay_rounds - 1}")
-            if self.body is not None:
-                _relay_body(self.body, c, sch.relay_expect.get((self.src, self.rnd // sch.relay_repeats), frozenset()))
+def _array_rule(name: str, spec: Array, s0: str | None = None) -> Callable[[dict, Context], None]:
+    """The kind rule of array field `name`; s0: what it carries, which h = -1 (ask for s_0) carries not (None)."""
+    def rule(m: dict, c: Context) -> None:
+        x = m[name]
+        if s0 is not None and m["h"] < 0:
+            if x is not None:
+                raise ValueError(f"h = -1 carries no {s0}")
         else:
-            if self.phase != sch.consensus_phase:
-                raise ValueError(f"phase {self.phase} is not this run's consensus ({sch.consensus_phase})")
-            if not 0 <= self.rnd < sch.consensus_rounds:
-                raise ValueError(f"round {self.rnd} outside 0..{sch.consensus_rounds - 1}")
-            if self.body is not None:
-                _consensus_body(self.body, c)
-        return self
+            spec.check(x, name, c)
+    return rule
+
+
+def _round_and_body(m: dict, c: Context) -> None:
+    """The round in its phase's range; the body as the phase has it (a relay hop: the trajectories the relay plan
+    routes over this link; the consensus: the schedule's declaration of its fields)."""
+    sch, rnd, body = c.schedule, m["rnd"], m["body"]
+    if m["phase"] == PHASE_RELAY:
+        RELAY_ROUND.check(rnd, c)
+        if body is not None:
+            _relay_body(body, c, sch.relay_expect.get((m["src"], rnd // sch.relay_repeats), frozenset()))
+    else:
+        if m["phase"] != sch.consensus_phase:
+            raise ValueError(f"phase {m['phase']} is not this run's consensus ({sch.consensus_phase})")
+        ROUND.check(rnd, c)
+        if body is not None:
+            _consensus_body(body, c)
 
 
 def _relay_body(body: dict, c: Context, allowed: frozenset[int]) -> None:
@@ -221,9 +266,8 @@ def _relay_body(body: dict, c: Context, allowed: frozenset[int]) -> None:
             raise ValueError(f"trajectory of agent {j!r:.20} may not come over this link in this round")
         if not isinstance(tr, dict) or set(tr) != {"s", "r"}:
             raise ValueError(f"trajectory of {j} must be {{'s', 'r'}}")
-        _array(tr["s"], f"traj[{j}].s", c.schedule.state_dtype, (c.episodes, c.horizon), upper=c.n_states)
-        _array(tr["r"], f"traj[{j}].r", np.dtype(np.float64), (c.critic_episodes, c.horizon, c.n_objectives),
-               finite=True)
+        TRAJ_STATES.check(tr["s"], f"traj[{j}].s", c)
+        TRAJ_REWARDS.check(tr["r"], f"traj[{j}].r", c)
     have = body["have"]
     if (not isinstance(have, list) or len(have) > c.n_agents
             or not all(type(x) is int and 0 <= x < c.n_agents for x in have)):
@@ -238,71 +282,143 @@ def _consensus_body(body: dict, c: Context) -> None:
     for name, shape in c.body_fields:
         x = body[name]
         if shape is None:
-            if type(x) is not float or not (0.0 < x < math.inf):
+            if not _weight_ok(x):
                 raise ValueError(f"{name} must be a positive finite float")
         else:
             _array(x, name, _F64, shape, finite=True)
 
 
-class ActMsg(_Envelope):
-    """Agent src's actions for step h of iteration t (h = -1: ask for s_0, no actions)."""
+@dataclass
+class Kind:
+    """A message kind: its fields in the schema's order (the envelope's, then its own: pydantic reports the first
+    failing field in this order, and decode names that field's reason), and its rules on the whole message, in order
+    (each raises ValueError with the schema's message). fast: which valid messages the dict check takes (the others
+    go through the schema)."""
 
-    kind: Literal["act"]
-    h: int
-    a: Any
+    name: str
+    doc: str
+    fields: tuple[F, ...]
+    rules: tuple[Callable[[dict, Context], None], ...]
+    fast: Callable[[dict, Context], bool] | None = None
+    model: type[_Envelope] = field(init=False)
+    wire: tuple[str, ...] = field(init=False)  # the keys in the order the encoders write them: v, kind, then the rest
 
-    @model_validator(mode="after")
-    def _actions(self, info: ValidationInfo) -> ActMsg:
-        c = _ctx(info)
-        if not -1 <= self.h < c.horizon:
-            raise ValueError(f"h = {self.h} outside -1..H-1")
-        if self.h < 0:
-            if self.a is not None:
-                raise ValueError("h = -1 carries no actions")
-        else:
-            _array(self.a, "a", c.schedule.action_dtype, (c.episodes,), upper=c.n_actions)
+    def __post_init__(self) -> None:
+        rest = [f.name for f in self.fields if f.name not in ("v", "kind") and not f.last]
+        self.wire = ("v", "kind", *rest, *(f.name for f in self.fields if f.last))
+
+    def check(self, m: dict, c: Context) -> None:
+        for rule in self.rules:
+            rule(m, c)
+
+
+class _Envelope(BaseModel):
+    """The schemas' base (_schema builds each from its Kind): strict, no extra fields, frozen."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, arbitrary_types_allowed=True, frozen=True)
+
+
+NB = Kind("nb", """One round of one phase from agent src to its neighbour dst.
+
+    body None: "nothing for you this round" (the state machine sent dst no payload). Every agent sends
+    every neighbour one message per round, so a receiver always knows whom to wait for. Payloads:
+      relay             {"traj": {j: {"s": states (E, H), "r": rewards (critic E, H, M)}}, "have": [ids]}
+      alg2 / gram       schedule.consensus_fields: metropolis {"y": V} / {"G": V}; ratio {"sy": V, "sz": float > 0}
+                        (V = schedule.consensus_shape(M): (M,) / (M, M), with lambda_consensus (2M,) / (M + 1, M))
+    """, (*_ENVELOPE, F("kind", Literal["nb"]), F("dst", int, last=True), F("phase", Literal[PHASES]), F("rnd", int),
+          F("body", dict | None, last=True),
+          F("lag", float, LAG, 0.0, "Seconds the sender's previous round stayed open waiting for messages that did "
+            "not come: a receiver's adaptive deadline subtracts it from the measured arrival time, so one agent's "
+            "wait does not inflate its neighbours' deadlines (agent_node.agent_host.RoundScheduler)."),
+          F("ts", float, TS, 0.0, "The sender's clock when it sent the message (seconds, any origin): the receiver's "
+            "arrival time minus it is the link's one-way delay up to a constant offset, whose changes tell a link "
+            "that got slower from a sender that waited (agent_node.adaptive.RetransmitTimer.late).")),
+          (_on("dst", TO_ME), _round_and_body),
+          fast=lambda m, c: m["phase"] != PHASE_RELAY)  # a relay round (large, rare): the schema
+ACT = Kind("act", "Agent src's actions for step h of iteration t (h = -1: ask for s_0, no actions).",
+           (*_ENVELOPE, F("kind", Literal["act"]), F("h", int), F("a", Any)),
+           (_on("h", H), _array_rule("a", ACTIONS, "actions")))
+OBS = Kind("obs", "The env server's reply to agent dst for step h: own next local states and rewards.",
+           (*_ENVELOPE, F("kind", Literal["obs"]), F("dst", int), F("h", int), F("s", Any), F("r", Any)),
+           (_on("dst", TO_ME), _on("h", H), _array_rule("s", STATES), _array_rule("r", REWARDS, "rewards")))
+KINDS = {k.name: k for k in (NB, ACT, OBS)}
+
+
+def _schema(kind: Kind, name: str) -> type[_Envelope]:
+    """The pydantic model of a kind: its fields, each F's rule as a field validator, the kind's rules after."""
+    def field_rule(cls, v: Any, info: ValidationInfo) -> Any:
+        return by_name[info.field_name].rule.check(v, _ctx(info))
+
+    def kind_rules(self, info: ValidationInfo) -> _Envelope:
+        kind.check(self.__dict__, _ctx(info))
         return self
 
-
-class ObsMsg(_Envelope):
-    """The env server's reply to agent dst for step h: own next local states and rewards."""
-
-    kind: Literal["obs"]
-    dst: int
-    h: int
-    s: Any
-    r: Any
-
-    @model_validator(mode="after")
-    def _obs(self, info: ValidationInfo) -> ObsMsg:
-        c = _ctx(info)
-        if self.dst != c.me:
-            raise ValueError(f"dst {self.dst} is not this agent ({c.me})")
-        if not -1 <= self.h < c.horizon:
-            raise ValueError(f"h = {self.h} outside -1..H-1")
-        _array(self.s, "s", c.schedule.state_dtype, (c.episodes,), upper=c.n_states)
-        if self.h < 0:
-            if self.r is not None:
-                raise ValueError("h = -1 carries no rewards")
-        else:
-            _array(self.r, "r", np.dtype(np.float64), (c.episodes, c.n_objectives), finite=True)
-        return self
+    by_name = {f.name: f for f in kind.fields}
+    validators = {"kind_rules": model_validator(mode="after")(kind_rules)}
+    ruled = [f.name for f in kind.fields if f.rule is not None]
+    if ruled:
+        validators["field_rules"] = field_validator(*ruled)(field_rule)
+    model = create_model(name, __base__=_Envelope, __module__=__name__, __doc__=kind.doc, __validators__=validators,
+                         **{f.name: (f.type, Field(f.default, description=f.doc)) for f in kind.fields})
+    kind.model = model
+    return model
 
 
-SCHEMAS: dict[str, type[_Envelope]] = {"nb": NeighbourMsg, "act": ActMsg, "obs": ObsMsg}
+NeighbourMsg = _schema(NB, "NeighbourMsg")
+ActMsg = _schema(ACT, "ActMsg")
+ObsMsg = _schema(OBS, "ObsMsg")
+SCHEMAS: dict[str, type[_Envelope]] = {name: k.model for name, k in KINDS.items()}
 
 
-# ----------------------------------------------------------------------------- the fast path of decode
-# The messages of a run's schedule, checked by the very rules of the schemas above but without pydantic's machinery
-# (most of a small message's decode; docs/BENCHMARKS.md, "Codec cost per message"). Each `_fast_*` accepts a subset
-# of what its schema accepts: exactly the field set, exact types (strict), every range and body rule of the
-# validators; it returns the model the schema would give, or None for anything else (a relay body, a missing `lag`,
-# anything invalid), which then goes through the schema and gets its rejection reason there. tests/test_zenoh_wire.py
-# checks that both paths agree on valid and broken messages.
-_NB_FIELDS = frozenset(NeighbourMsg.model_fields)
-_ACT_FIELDS = frozenset(ActMsg.model_fields)
-_OBS_FIELDS = frozenset(ObsMsg.model_fields)
-_F64 = np.dtype(np.float64)
+# ----------------------------------------------------------------------------- the dict check of decode
+# The messages of a run's schedule, checked by the kind's declaration without pydantic's machinery (most of a small
+# message's decode; docs/BENCHMARKS.md, "Codec cost per message"). It accepts a subset of what the schema accepts:
+# exactly the field set, exactly the declared types, every field's and the kind's rule; it returns the model the
+# schema would give, or None for anything else (a relay round, a missing `lag`, anything invalid), which then goes
+# through the schema and gets its rejection reason there. tests/test_zenoh_wire.py checks that both paths agree on
+# valid and broken messages.
+def _exact(tp: Any) -> tuple[tuple[type, ...] | None, frozenset | None]:
+    """The types the dict check takes for a field of the schema's type tp (None: any, the kind's rules decide), and
+    a Literal's values."""
+    if tp is Any:
+        return None, None
+    if get_origin(tp) is Literal:
+        return tuple({type(x) for x in get_args(tp)}), frozenset(get_args(tp))
+    if isinstance(tp, types.UnionType):
+        return get_args(tp), None
+    return (tp,), None
+
+
+def _dict_check(kind: Kind) -> Callable[[dict, Context], _Envelope | None]:
+    names, model, check, takes = frozenset(f.name for f in kind.fields), kind.model, kind.check, kind.fast
+    typed, ruled = [], []
+    for f in kind.fields:
+        exact, values = _exact(f.type)
+        if exact is not None:
+            typed.append((f.name, exact))
+        if values is not None:
+            ruled.append((f.name, lambda v, c, values=values: v in values))
+        if f.rule is not None:
+            ruled.append((f.name, f.rule.ok))
+
+    def fast(obj: dict, c: Context) -> _Envelope | None:
+        if obj.keys() != names:
+            return None
+        for name, exact in typed:
+            if type(obj[name]) not in exact:
+                return None
+        for name, ok in ruled:
+            if not ok(obj[name], c):
+                return None
+        if takes is not None and not takes(obj, c):
+            return None
+        try:
+            check(obj, c)
+        except ValueError:
+            return None
+        return _model(model, obj)
+
+    return fast
 
 
 def _model(cls: type[_Envelope], obj: dict) -> _Envelope:
@@ -322,71 +438,8 @@ _set_fields, _set_extra, _set_private = (BaseModel.__dict__[k].__set__ for k in 
     "__pydantic_fields_set__", "__pydantic_extra__", "__pydantic_private__"))
 # Every field is set in a message decode builds: one set per class, shared by its messages (frozen models, so
 # pydantic never adds to it; model_copy copies it before an update).
-_ALL_FIELDS = {cls: set(cls.model_fields) for cls in (NeighbourMsg, ActMsg, ObsMsg)}
-
-
-def _envelope_ok(obj: dict, c: Context) -> bool:
-    """v, run, kind already compared by decode; the types (strict) and t's range."""
-    t = obj["t"]
-    return (type(obj["v"]) is int and type(obj["run"]) is str and type(obj["kind"]) is str
-            and type(obj["src"]) is int and type(t) is int and 1 <= t <= c.iterations)
-
-
-def _fast_nb(obj: dict, c: Context) -> NeighbourMsg | None:
-    if obj.keys() != _NB_FIELDS or not _envelope_ok(obj, c):
-        return None
-    sch = c.schedule
-    dst, phase, rnd, lag, ts, body = obj["dst"], obj["phase"], obj["rnd"], obj["lag"], obj["ts"], obj["body"]
-    if not (type(dst) is int and dst == c.me and type(phase) is str and phase == sch.consensus_phase
-            and type(rnd) is int and 0 <= rnd < sch.consensus_rounds
-            and type(lag) is float and math.isfinite(lag) and 0.0 <= lag <= 3600.0
-            and type(ts) is float and math.isfinite(ts) and 0.0 <= ts <= TS_MAX):
-        return None  # a relay round or anything else: the schema
-    if body is not None:
-        if type(body) is not dict:
-            return None
-        try:
-            _consensus_body(body, c)
-        except ValueError:
-            return None
-    return _model(NeighbourMsg, obj)
-
-
-def _fast_act(obj: dict, c: Context) -> ActMsg | None:
-    if obj.keys() != _ACT_FIELDS or not _envelope_ok(obj, c):
-        return None
-    h, a = obj["h"], obj["a"]
-    if not (type(h) is int and -1 <= h < c.horizon):
-        return None
-    if h < 0:
-        if a is not None:
-            return None
-    else:
-        try:
-            _array(a, "a", c.schedule.action_dtype, (c.episodes,), upper=c.n_actions)
-        except ValueError:
-            return None
-    return _model(ActMsg, obj)
-
-
-def _fast_obs(obj: dict, c: Context) -> ObsMsg | None:
-    if obj.keys() != _OBS_FIELDS or not _envelope_ok(obj, c):
-        return None
-    dst, h, r = obj["dst"], obj["h"], obj["r"]
-    if not (type(dst) is int and dst == c.me and type(h) is int and -1 <= h < c.horizon):
-        return None
-    try:
-        _array(obj["s"], "s", c.schedule.state_dtype, (c.episodes,), upper=c.n_states)
-        if h >= 0:
-            _array(r, "r", _F64, (c.episodes, c.n_objectives), finite=True)
-        elif r is not None:
-            return None
-    except ValueError:
-        return None
-    return _model(ObsMsg, obj)
-
-
-_FAST = {"nb": _fast_nb, "act": _fast_act, "obs": _fast_obs}
+_ALL_FIELDS = {k.model: set(k.model.model_fields) for k in KINDS.values()}
+_FAST = {name: _dict_check(k) for name, k in KINDS.items()}
 
 # ----------------------------------------------------------------------------- the consensus round's fixed layout
 # encode_nb_many writes every neighbour message in one layout of the msgpack map: the keys in schema order, t and
@@ -470,7 +523,7 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
         arr = np.frombuffer(data, _F64, lay.count, lay.array_at).reshape(lay.shape).copy()
         if lay.float_key is not None:
             w = v[10]
-            if not 0.0 < w < math.inf:
+            if not _weight_ok(w):
                 return None
             body = {lay.array_key: arr, lay.float_key: w}
         else:
@@ -483,8 +536,8 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
     else:
         return None
     t, rnd, lag, ts = v[1], v[3], v[5], v[7]
-    if not (1 <= t <= c.iterations and rnd < sch.consensus_rounds and 0.0 <= lag <= 3600.0 and 0.0 <= ts <= TS_MAX):
-        return None  # (NaN fails the comparisons)
+    if not (T.ok(t, c) and ROUND.ok(rnd, c) and LAG.ok(lag, c) and TS.ok(ts, c)):
+        return None
     return _model(NeighbourMsg, {"v": PROTOCOL_VERSION, "kind": "nb", "run": c.run, "src": src, "t": t,
                                  "phase": sch.consensus_phase, "rnd": rnd, "lag": lag, "ts": ts, "dst": c.me,
                                  "body": body})
@@ -542,7 +595,7 @@ def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
         h, i = _msgpack_int(data, i + len(_K_H))
     except (ValueError, IndexError):
         return None
-    if not (1 <= t <= c.iterations and -1 <= h < c.horizon and data.startswith(_K_A, i)):
+    if not (T.ok(t, c) and H.ok(h, c) and data.startswith(_K_A, i)):
         return None
     i += len(_K_A)
     if h < 0:
@@ -554,7 +607,7 @@ def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
             return None
         a = np.frombuffer(data, lay.dtype, lay.count, i + len(lay.array_head)).copy()
         try:
-            _array(a, "a", lay.dtype, (c.episodes,), upper=c.n_actions)
+            ACTIONS.check(a, "a", c)
         except ValueError:
             return None
     return _model(ActMsg, {"v": PROTOCOL_VERSION, "kind": "act", "run": c.run, "src": src, "t": t, "h": h, "a": a})
