@@ -97,6 +97,7 @@ class Context:
     max_arrays: int | None = None  # ext values (arrays) one message may hold (sizes.array_bound; None: any number)
     nb_layouts: dict = field(default_factory=dict, repr=False, compare=False)  # src -> _NbLayout (decode's memo)
     act_layouts: dict = field(default_factory=dict, repr=False, compare=False)  # src -> _ActLayout
+    arrays: dict = field(init=False, repr=False, compare=False)  # Array (of the kinds' rules) -> Array.of(self)
     # the schedule's declaration of a consensus body (MessageSchedule.consensus_fields), and its field names
     body_fields: tuple = field(init=False, repr=False, compare=False)
     body_names: frozenset = field(init=False, repr=False, compare=False)
@@ -104,6 +105,7 @@ class Context:
     def __post_init__(self) -> None:
         self.body_fields = self.schedule.consensus_fields(self.n_objectives)
         self.body_names = frozenset(name for name, _ in self.body_fields)
+        self.arrays = {spec: spec.of(self) for spec in _ARRAYS}
 
 
 def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, graph=None) -> Context:
@@ -169,7 +171,7 @@ def _weight_ok(x: Any) -> bool:
     return type(x) is float and 0.0 < x < math.inf
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # eq=False: hashed by identity (Context.arrays)
 class Array:
     """An array's rule: its dtype and shape (from the Context: the run's sizes and the schedule's dtypes), finite:
     every value finite, upper: every value in 0..upper - 1."""
@@ -179,8 +181,12 @@ class Array:
     finite: bool = False
     upper: Callable[[Context], int] | None = None
 
+    def of(self, c: Context) -> tuple:
+        """_array's arguments after `what` in Context c (Context.arrays holds them)."""
+        return self.dtype(c), self.shape(c), self.finite, None if self.upper is None else self.upper(c)
+
     def check(self, x: Any, what: str, c: Context) -> None:
-        _array(x, what, self.dtype(c), self.shape(c), self.finite, None if self.upper is None else self.upper(c))
+        _array(x, what, *c.arrays[self])
 
 
 ACTIONS = Array(lambda c: c.schedule.action_dtype, lambda c: (c.episodes,), upper=lambda c: c.n_actions)
@@ -188,6 +194,7 @@ STATES = Array(lambda c: c.schedule.state_dtype, lambda c: (c.episodes,), upper=
 REWARDS = Array(lambda c: _F64, lambda c: (c.episodes, c.n_objectives), finite=True)
 TRAJ_STATES = Array(lambda c: c.schedule.state_dtype, lambda c: (c.episodes, c.horizon), upper=lambda c: c.n_states)
 TRAJ_REWARDS = Array(lambda c: _F64, lambda c: (c.critic_episodes, c.horizon, c.n_objectives), finite=True)
+_ARRAYS = (ACTIONS, STATES, REWARDS, TRAJ_STATES, TRAJ_REWARDS)
 
 
 def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: bool = False,
@@ -227,7 +234,12 @@ _ENVELOPE = (F("v", Literal[2]), F("run", str), F("src", int), F("t", int, T))  
 
 def _on(name: str, rule: Rule) -> Callable[[dict, Context], None]:
     """The kind rule that checks field `name` by `rule` (once the message has every field)."""
-    return lambda m, c: rule.check(m[name], c)
+    ok, says = rule.ok, rule.says
+
+    def check(m: dict, c: Context) -> None:
+        if not ok(m[name], c):
+            raise ValueError(says(m[name], c))
+    return check
 
 
 def _array_rule(name: str, spec: Array, s0: str | None = None) -> Callable[[dict, Context], None]:
@@ -238,7 +250,7 @@ def _array_rule(name: str, spec: Array, s0: str | None = None) -> Callable[[dict
             if x is not None:
                 raise ValueError(f"h = -1 carries no {s0}")
         else:
-            spec.check(x, name, c)
+            _array(x, name, *c.arrays[spec])
     return rule
 
 
@@ -390,22 +402,31 @@ def _exact(tp: Any) -> tuple[tuple[type, ...] | None, frozenset | None]:
 
 
 def _dict_check(kind: Kind) -> Callable[[dict, Context], _Envelope | None]:
-    names, model, check, takes = frozenset(f.name for f in kind.fields), kind.model, kind.check, kind.fast
-    typed, ruled = [], []
+    """The dict check of a kind (_FAST). decode calls it once it has compared v, run and kind (their types too)."""
+    names, model, rules, takes = frozenset(f.name for f in kind.fields), kind.model, kind.rules, kind.fast
+    typed, union, chosen, ruled = [], [], [], []  # (name, type) / (name, types) / (name, a Literal's values) / rules
     for f in kind.fields:
         exact, values = _exact(f.type)
+        if f.name in ("v", "run", "kind"):
+            continue
         if exact is not None:
-            typed.append((f.name, exact))
+            (typed.append((f.name, exact[0])) if len(exact) == 1 else union.append((f.name, exact)))
         if values is not None:
-            ruled.append((f.name, lambda v, c, values=values: v in values))
+            chosen.append((f.name, values))
         if f.rule is not None:
             ruled.append((f.name, f.rule.ok))
 
     def fast(obj: dict, c: Context) -> _Envelope | None:
         if obj.keys() != names:
             return None
-        for name, exact in typed:
+        for name, tp in typed:
+            if type(obj[name]) is not tp:
+                return None
+        for name, exact in union:
             if type(obj[name]) not in exact:
+                return None
+        for name, values in chosen:
+            if obj[name] not in values:
                 return None
         for name, ok in ruled:
             if not ok(obj[name], c):
@@ -413,7 +434,8 @@ def _dict_check(kind: Kind) -> Callable[[dict, Context], _Envelope | None]:
         if takes is not None and not takes(obj, c):
             return None
         try:
-            check(obj, c)
+            for rule in rules:
+                rule(obj, c)
         except ValueError:
             return None
         return _model(model, obj)
