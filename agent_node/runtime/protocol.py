@@ -141,11 +141,20 @@ def _ctx(info: ValidationInfo) -> Context:
 
 @dataclass(frozen=True)
 class Rule:
-    """A rule on one value: ok(v, ctx), which every path calls, and the schema's message when it fails (one that says
-    "outside" is a `range` rejection, any other a `schema` one)."""
+    """A rule on one value: `test`, a Python expression of {v} (the value) and c (the Context), and the schema's
+    message when it fails (one that says "outside" is a `range` rejection, any other a `schema` one). ok(v, c) is the
+    test as a function; the dict check and the layout readers put the expression itself inline (_all_of)."""
 
-    ok: Callable[[Any, Context], bool]
+    test: str
     says: Callable[[Any, Context], str]
+    ok: Callable[[Any, Context], bool] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "ok", _all_of("v, c", [self.on("v")]))
+
+    def on(self, value: str) -> str:
+        """The test of the value the expression `value` gives."""
+        return f"({self.test.format(v=value)})"
 
     def check(self, v: Any, c: Context) -> Any:
         if not self.ok(v, c):
@@ -153,22 +162,24 @@ class Rule:
         return v
 
 
+def _all_of(params: str, tests: list[str], names: dict | None = None) -> Callable[..., bool]:
+    """The function of params that is the conjunction of the tests (expressions over the module's names and `names`):
+    several declared rules in one call, not one call each (docs/BENCHMARKS.md, "Codec cost per message")."""
+    return eval(f"lambda {params}: {' and '.join(tests) or 'True'}", {**globals(), **(names or {})})  # noqa: S307
+
+
 # NaN fails every comparison, and an infinite lag or ts is outside its bounds: they need no test of finiteness.
-T = Rule(lambda v, c: 1 <= v <= c.iterations, lambda v, c: f"t = {v} outside 1..T")
-H = Rule(lambda v, c: -1 <= v < c.horizon, lambda v, c: f"h = {v} outside -1..H-1")
-LAG = Rule(lambda v, c: 0.0 <= v <= 3600.0, lambda v, c: f"lag = {v!r:.20} outside 0..3600")
-TS = Rule(lambda v, c: 0.0 <= v <= TS_MAX, lambda v, c: f"ts = {v!r:.20} outside 0..{TS_MAX:g}")
-TO_ME = Rule(lambda v, c: v == c.me, lambda v, c: f"dst {v} is not this agent ({c.me})")
-RELAY_ROUND = Rule(lambda v, c: 0 <= v < c.schedule.relay_rounds,
+T = Rule("1 <= {v} <= c.iterations", lambda v, c: f"t = {v} outside 1..T")
+H = Rule("-1 <= {v} < c.horizon", lambda v, c: f"h = {v} outside -1..H-1")
+LAG = Rule("0.0 <= {v} <= 3600.0", lambda v, c: f"lag = {v!r:.20} outside 0..3600")
+TS = Rule("0.0 <= {v} <= TS_MAX", lambda v, c: f"ts = {v!r:.20} outside 0..{TS_MAX:g}")
+TO_ME = Rule("{v} == c.me", lambda v, c: f"dst {v} is not this agent ({c.me})")
+RELAY_ROUND = Rule("0 <= {v} < c.schedule.relay_rounds",
                    lambda v, c: f"relay round {v} outside 0..{c.schedule.relay_rounds - 1}")
-ROUND = Rule(lambda v, c: 0 <= v < c.schedule.consensus_rounds,
+ROUND = Rule("0 <= {v} < c.schedule.consensus_rounds",
              lambda v, c: f"round {v} outside 0..{c.schedule.consensus_rounds - 1}")
+WEIGHT = Rule("type({v}) is float and 0.0 < {v} < math.inf", lambda v, c: "a positive finite float")  # ratio's sz
 _F64 = np.dtype(np.float64)
-
-
-def _weight_ok(x: Any) -> bool:
-    """A ratio body's weight sum: a positive finite float."""
-    return type(x) is float and 0.0 < x < math.inf
 
 
 @dataclass(frozen=True, eq=False)  # eq=False: hashed by identity (Context.arrays)
@@ -232,14 +243,16 @@ class F:
 _ENVELOPE = (F("v", Literal[2]), F("run", str), F("src", int), F("t", int, T))  # Literal[wire.PROTOCOL_VERSION]
 
 
-def _on(name: str, rule: Rule) -> Callable[[dict, Context], None]:
-    """The kind rule that checks field `name` by `rule` (once the message has every field)."""
-    ok, says = rule.ok, rule.says
+@dataclass(frozen=True)
+class On:
+    """The kind rule that checks field `name` by `rule` (once the message has every field; the dict check, which
+    only takes or leaves a message, checks it with the field's type)."""
 
-    def check(m: dict, c: Context) -> None:
-        if not ok(m[name], c):
-            raise ValueError(says(m[name], c))
-    return check
+    name: str
+    rule: Rule
+
+    def __call__(self, m: dict, c: Context) -> None:
+        self.rule.check(m[self.name], c)
 
 
 def _array_rule(name: str, spec: Array, s0: str | None = None) -> Callable[[dict, Context], None]:
@@ -294,7 +307,7 @@ def _consensus_body(body: dict, c: Context) -> None:
     for name, shape in c.body_fields:
         x = body[name]
         if shape is None:
-            if not _weight_ok(x):
+            if not WEIGHT.ok(x, c):
                 raise ValueError(f"{name} must be a positive finite float")
         else:
             _array(x, name, _F64, shape, finite=True)
@@ -345,14 +358,14 @@ NB = Kind("nb", """One round of one phase from agent src to its neighbour dst.
           F("ts", float, TS, 0.0, "The sender's clock when it sent the message (seconds, any origin): the receiver's "
             "arrival time minus it is the link's one-way delay up to a constant offset, whose changes tell a link "
             "that got slower from a sender that waited (agent_node.adaptive.RetransmitTimer.late).")),
-          (_on("dst", TO_ME), _round_and_body),
+          (On("dst", TO_ME), _round_and_body),
           fast=lambda m, c: m["phase"] != PHASE_RELAY)  # a relay round (large, rare): the schema
 ACT = Kind("act", "Agent src's actions for step h of iteration t (h = -1: ask for s_0, no actions).",
            (*_ENVELOPE, F("kind", Literal["act"]), F("h", int), F("a", Any)),
-           (_on("h", H), _array_rule("a", ACTIONS, "actions")))
+           (On("h", H), _array_rule("a", ACTIONS, "actions")))
 OBS = Kind("obs", "The env server's reply to agent dst for step h: own next local states and rewards.",
            (*_ENVELOPE, F("kind", Literal["obs"]), F("dst", int), F("h", int), F("s", Any), F("r", Any)),
-           (_on("dst", TO_ME), _on("h", H), _array_rule("s", STATES), _array_rule("r", REWARDS, "rewards")))
+           (On("dst", TO_ME), On("h", H), _array_rule("s", STATES), _array_rule("r", REWARDS, "rewards")))
 KINDS = {k.name: k for k in (NB, ACT, OBS)}
 
 
@@ -403,35 +416,26 @@ def _exact(tp: Any) -> tuple[tuple[type, ...] | None, frozenset | None]:
 
 def _dict_check(kind: Kind) -> Callable[[dict, Context], _Envelope | None]:
     """The dict check of a kind (_FAST). decode calls it once it has compared v, run and kind (their types too)."""
-    names, model, rules, takes = frozenset(f.name for f in kind.fields), kind.model, kind.rules, kind.fast
-    typed, union, chosen, ruled = [], [], [], []  # (name, type) / (name, types) / (name, a Literal's values) / rules
-    for f in kind.fields:
-        exact, values = _exact(f.type)
+    names, model, takes = frozenset(f.name for f in kind.fields), kind.model, kind.fast
+    on = {r.name: r.rule for r in kind.rules if isinstance(r, On)}
+    rules = tuple(r for r in kind.rules if not isinstance(r, On))
+    tests, objects = [], {}  # every field's type and rules as one expression of obj and c; the objects it names
+    for k, f in enumerate(kind.fields):
         if f.name in ("v", "run", "kind"):
             continue
+        exact, values = _exact(f.type)
+        v = f"obj[{f.name!r}]"
         if exact is not None:
-            (typed.append((f.name, exact[0])) if len(exact) == 1 else union.append((f.name, exact)))
+            objects[f"_t{k}"] = exact[0] if len(exact) == 1 else exact
+            tests.append(f"type({v}) is _t{k}" if len(exact) == 1 else f"type({v}) in _t{k}")
         if values is not None:
-            chosen.append((f.name, values))
-        if f.rule is not None:
-            ruled.append((f.name, f.rule.ok))
+            objects[f"_v{k}"] = values
+            tests.append(f"{v} in _v{k}")
+        tests += [rule.on(v) for rule in (f.rule, on.get(f.name)) if rule is not None]
+    fields_ok = _all_of("obj, c", tests, objects)
 
     def fast(obj: dict, c: Context) -> _Envelope | None:
-        if obj.keys() != names:
-            return None
-        for name, tp in typed:
-            if type(obj[name]) is not tp:
-                return None
-        for name, exact in union:
-            if type(obj[name]) not in exact:
-                return None
-        for name, values in chosen:
-            if obj[name] not in values:
-                return None
-        for name, ok in ruled:
-            if not ok(obj[name], c):
-                return None
-        if takes is not None and not takes(obj, c):
+        if obj.keys() != names or not fields_ok(obj, c) or (takes is not None and not takes(obj, c)):
             return None
         try:
             for rule in rules:
@@ -525,6 +529,10 @@ def _nb_layout(run: str, src: int, dst: int, phase: str, fields: tuple) -> _NbLa
                      float_key)
 
 
+# the rules of the values the layout reads (the array's and the weight's: the consensus body's)
+_NB_READ_OK = _all_of("t, rnd, lag, ts, c", [T.on("t"), ROUND.on("rnd"), LAG.on("lag"), TS.on("ts")])
+
+
 def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
     """The model of a consensus message from src in the fixed layout that passes every rule, else None (then the
     general way decides, and names the rejection). decode has checked the size."""
@@ -545,7 +553,7 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
         arr = np.frombuffer(data, _F64, lay.count, lay.array_at).reshape(lay.shape).copy()
         if lay.float_key is not None:
             w = v[10]
-            if not _weight_ok(w):
+            if not WEIGHT.ok(w, c):
                 return None
             body = {lay.array_key: arr, lay.float_key: w}
         else:
@@ -558,7 +566,7 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
     else:
         return None
     t, rnd, lag, ts = v[1], v[3], v[5], v[7]
-    if not (T.ok(t, c) and ROUND.ok(rnd, c) and LAG.ok(lag, c) and TS.ok(ts, c)):
+    if not _NB_READ_OK(t, rnd, lag, ts, c):
         return None
     return _model(NeighbourMsg, {"v": PROTOCOL_VERSION, "kind": "nb", "run": c.run, "src": src, "t": t,
                                  "phase": sch.consensus_phase, "rnd": rnd, "lag": lag, "ts": ts, "dst": c.me,
@@ -596,6 +604,9 @@ def _msgpack_int(data: bytes, i: int) -> tuple[int, int]:
     return int.from_bytes(data[i + 1:i + 1 + n], "big"), i + 1 + n
 
 
+_ACT_READ_OK = _all_of("t, h, c", [T.on("t"), H.on("h")])  # (the actions': ACTIONS)
+
+
 def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
     """The model of an act message from src in encode_act's layout that passes every rule, else None (then the
     general way decides, and names the rejection). decode has checked the size."""
@@ -617,7 +628,7 @@ def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
         h, i = _msgpack_int(data, i + len(_K_H))
     except (ValueError, IndexError):
         return None
-    if not (T.ok(t, c) and H.ok(h, c) and data.startswith(_K_A, i)):
+    if not (_ACT_READ_OK(t, h, c) and data.startswith(_K_A, i)):
         return None
     i += len(_K_A)
     if h < 0:
