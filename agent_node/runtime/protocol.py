@@ -317,14 +317,14 @@ def _consensus_body(body: dict, c: Context) -> None:
 class Kind:
     """A message kind: its fields in the schema's order (the envelope's, then its own: pydantic reports the first
     failing field in this order, and decode names that field's reason), and its rules on the whole message, in order
-    (each raises ValueError with the schema's message). fast: which valid messages the dict check takes (the others
-    go through the schema)."""
+    (each raises ValueError with the schema's message). fast: which valid messages the dict check takes, an expression
+    of obj (the decoded map) and c (the others go through the schema)."""
 
     name: str
     doc: str
     fields: tuple[F, ...]
     rules: tuple[Callable[[dict, Context], None], ...]
-    fast: Callable[[dict, Context], bool] | None = None
+    fast: str = "True"
     model: type[_Envelope] = field(init=False)
     wire: tuple[str, ...] = field(init=False)  # the keys in the order the encoders write them: v, kind, then the rest
 
@@ -359,7 +359,7 @@ NB = Kind("nb", """One round of one phase from agent src to its neighbour dst.
             "arrival time minus it is the link's one-way delay up to a constant offset, whose changes tell a link "
             "that got slower from a sender that waited (agent_node.adaptive.RetransmitTimer.late).")),
           (On("dst", TO_ME), _round_and_body),
-          fast=lambda m, c: m["phase"] != PHASE_RELAY)  # a relay round (large, rare): the schema
+          fast="obj['phase'] != PHASE_RELAY")  # a relay round (large, rare): the schema
 ACT = Kind("act", "Agent src's actions for step h of iteration t (h = -1: ask for s_0, no actions).",
            (*_ENVELOPE, F("kind", Literal["act"]), F("h", int), F("a", Any)),
            (On("h", H), _array_rule("a", ACTIONS, "actions")))
@@ -416,7 +416,7 @@ def _exact(tp: Any) -> tuple[tuple[type, ...] | None, frozenset | None]:
 
 def _dict_check(kind: Kind) -> Callable[[dict, Context], _Envelope | None]:
     """The dict check of a kind (_FAST). decode calls it once it has compared v, run and kind (their types too)."""
-    names, model, takes = frozenset(f.name for f in kind.fields), kind.model, kind.fast
+    names, model = frozenset(f.name for f in kind.fields), kind.model
     on = {r.name: r.rule for r in kind.rules if isinstance(r, On)}
     rules = tuple(r for r in kind.rules if not isinstance(r, On))
     tests, objects = [], {}  # every field's type and rules as one expression of obj and c; the objects it names
@@ -432,10 +432,10 @@ def _dict_check(kind: Kind) -> Callable[[dict, Context], _Envelope | None]:
             objects[f"_v{k}"] = values
             tests.append(f"{v} in _v{k}")
         tests += [rule.on(v) for rule in (f.rule, on.get(f.name)) if rule is not None]
-    fields_ok = _all_of("obj, c", tests, objects)
+    fields_ok = _all_of("obj, c", [*tests, f"({kind.fast})"], objects)
 
     def fast(obj: dict, c: Context) -> _Envelope | None:
-        if obj.keys() != names or not fields_ok(obj, c) or (takes is not None and not takes(obj, c)):
+        if obj.keys() != names or not fields_ok(obj, c):
             return None
         try:
             for rule in rules:
@@ -529,8 +529,8 @@ def _nb_layout(run: str, src: int, dst: int, phase: str, fields: tuple) -> _NbLa
                      float_key)
 
 
-# the rules of the values the layout reads (the array's and the weight's: the consensus body's)
-_NB_READ_OK = _all_of("t, rnd, lag, ts, c", [T.on("t"), ROUND.on("rnd"), LAG.on("lag"), TS.on("ts")])
+# the rules of the values the layout reads (w: a ratio body's weight; 1.0, which passes, without one)
+_NB_READ_OK = _all_of("t, rnd, lag, ts, w, c", [T.on("t"), ROUND.on("rnd"), LAG.on("lag"), TS.on("ts"), WEIGHT.on("w")])
 
 
 def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
@@ -553,20 +553,18 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
         arr = np.frombuffer(data, _F64, lay.count, lay.array_at).reshape(lay.shape).copy()
         if lay.float_key is not None:
             w = v[10]
-            if not WEIGHT.ok(w, c):
-                return None
             body = {lay.array_key: arr, lay.float_key: w}
         else:
-            body = {lay.array_key: arr}
+            w, body = 1.0, {lay.array_key: arr}
     elif n == lay.empty.size:
         v = lay.empty.unpack_from(data)
         if (v[0], v[2], v[4], v[6], v[8]) != lay.consts[:4] + (lay.empty_d,):
             return None
-        body = None
+        w, body = 1.0, None
     else:
         return None
     t, rnd, lag, ts = v[1], v[3], v[5], v[7]
-    if not _NB_READ_OK(t, rnd, lag, ts, c):
+    if not _NB_READ_OK(t, rnd, lag, ts, w, c):
         return None
     return _model(NeighbourMsg, {"v": PROTOCOL_VERSION, "kind": "nb", "run": c.run, "src": src, "t": t,
                                  "phase": sch.consensus_phase, "rnd": rnd, "lag": lag, "ts": ts, "dst": c.me,
@@ -585,6 +583,7 @@ class _ActLayout:
     dtype: np.dtype
     count: int  # E
     nbytes: int
+    actions: tuple  # ACTIONS.of(ctx): the actions' rule
 
 
 _UINT_WIDTH = {0xcc: 1, 0xcd: 2, 0xce: 4}  # msgpack's uint 8 / 16 / 32 markers
@@ -618,7 +617,8 @@ def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
         zeros = np.zeros(c.episodes, dtype)
         packed = wire.pack_array(zeros)
         lay = c.act_layouts[src] = _ActLayout(_env_head("act", c.run, src, 7) + _K_T,
-                                              packed[:len(packed) - zeros.nbytes], dtype, c.episodes, zeros.nbytes)
+                                              packed[:len(packed) - zeros.nbytes], dtype, c.episodes, zeros.nbytes,
+                                              c.arrays[ACTIONS])
     if not data.startswith(lay.head):
         return None
     try:
@@ -640,7 +640,7 @@ def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
             return None
         a = np.frombuffer(data, lay.dtype, lay.count, i + len(lay.array_head)).copy()
         try:
-            ACTIONS.check(a, "a", c)
+            _array(a, "a", *lay.actions)
         except ValueError:
             return None
     return _model(ActMsg, {"v": PROTOCOL_VERSION, "kind": "act", "run": c.run, "src": src, "t": t, "h": h, "a": a})
