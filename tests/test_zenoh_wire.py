@@ -395,6 +395,69 @@ def test_act_and_obs_encoders_give_the_bytes_of_packing_the_map():
                 assert P.encode_obs(RUN, src, t, h, s, rew, n_states) == want
 
 
+def test_the_encoders_write_the_declared_key_order_and_the_bytes_they_always_wrote():
+    """Kind.wire (from the kinds' declaration) is the order of the keys every encoder writes; two nb messages of the
+    fixed layout pinned byte for byte (act and obs: the bytes of wire.pack of the map, the test above)."""
+    nb = P.encode_nb("r1", 2, 3, 5, "alg2", 7, {"sy": np.arange(4.0), "sz": 0.5}, 0.25, 12.5)
+    assert nb.hex() == (
+        "8ba17602a46b696e64a26e62a372756ea27231a373726302a174ce00000005a57068617365a4616c6732a3726e64ce00000007a36c6167"
+        "cb3fd0000000000000a27473cb4029000000000000a364737403a4626f647982a27379c7290193a33c66389104c4200000000000000000"
+        "000000000000f03f00000000000000400000000000000840a2737acb3fe0000000000000")
+    assert P.encode_nb("r1", 2, 3, 5, "gram", 7, None).hex() == (
+        "8ba17602a46b696e64a26e62a372756ea27231a373726302a174ce00000005a57068617365a46772616da3726e64ce00000007a36c6167"
+        "cb0000000000000000a27473cb0000000000000000a364737403a4626f6479c0")
+    act = P.encode_act("r1", 2, 5, 1, np.zeros(3, int), 4)
+    obs = P.encode_obs("r1", 2, 5, 1, np.zeros(3, int), np.zeros((3, 2)), 5)
+    for kind, data in (("nb", nb), ("act", act), ("obs", obs)):
+        assert tuple(wire.unpack(data)) == P.KINDS[kind].wire
+        assert tuple(P.SCHEMAS[kind].model_fields) == tuple(f.name for f in P.KINDS[kind].fields)
+
+
+@pytest.mark.parametrize("protocol", ["ratio", "metropolis"])
+def test_the_dict_check_and_the_schema_agree_on_every_declared_rules_borders(protocol):
+    """Every field with a Rule (its own or the kind's On), set to the values at and around its bounds (and of another
+    type): decode gives the same model or the same reason with the dict check and without it."""
+    cfg, env, ctx = _ctx({"env": {"n_agents": 4}, "params": {
+        "horizon": 3, "actor_episodes": 2, "critic_episodes": 2, "iterations": 5, "consensus_protocol": protocol}})
+    env_ctx = P.make_context(cfg, env_spec_of(env), RUN, P.ENV_SENDER, None)
+    sch, e, m = ctx.schedule, ctx.episodes, ctx.n_objectives
+    valid = {
+        "nb": {"v": 2, "kind": "nb", "run": RUN, "src": 0, "t": 2, "phase": sch.consensus_phase, "rnd": 1,
+               "lag": 0.5, "ts": 3.0, "dst": 1, "body": _cons_body(cfg, m)},
+        "act": {"v": 2, "kind": "act", "run": RUN, "src": 0, "t": 2, "h": 1, "a": np.zeros(e, np.uint8)},
+        "obs": {"v": 2, "kind": "obs", "run": RUN, "src": -1, "t": 2, "dst": 1, "h": 1, "s": np.zeros(e, np.uint8),
+                "r": np.zeros((e, m))},
+    }
+    borders = {"t": (0, 1, 5, 6, True, 2.0), "h": (-2, -1, 2, 3, True), "lag": (-0.0, -1e-300, 0, 3600.0, 3600.5,
+               float("inf"), float("nan")), "ts": (0.0, -1e-300, 1e10, 1.5e10, float("nan"), 1),
+               "dst": (0, 1, 2, True), "rnd": (-1, 0, sch.consensus_rounds - 1, sch.consensus_rounds),
+               "src": (0, True, "0")}
+    took = 0
+    for kind, msg in valid.items():
+        c = env_ctx if kind == "act" else ctx
+        ruled = {f.name for f in P.KINDS[kind].fields if f.rule is not None}
+        ruled |= {r.name for r in P.KINDS[kind].rules if isinstance(r, P.On)}
+        assert ruled <= set(borders)
+        for name in ruled | {"src"}:
+            for value in borders[name]:
+                data = wire.pack({**msg, name: value})
+                try:
+                    want = _schema_decode(data, kind, c)
+                except P.Rejected as err:
+                    want = err.reason
+                try:
+                    got = P.decode(data, kind, c)
+                except P.Rejected as err:
+                    got = err.reason
+                if isinstance(want, str) or isinstance(got, str):
+                    assert got == want, (kind, name, value)
+                    continue
+                took += 1
+                for f in type(want).model_fields:
+                    assert wire.pack(getattr(got, f)) == wire.pack(getattr(want, f)), (kind, name, value, f)
+    assert took > 10
+
+
 def test_encode_nb_many_decodes_like_encode_nb():
     body = {"sy": np.arange(3.0), "sz": 0.5}
     many = P.encode_nb_many(RUN, 3, 2, "alg2", 7, {2: body, 4: body, 5: None})

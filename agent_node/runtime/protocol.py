@@ -473,9 +473,9 @@ _FAST = {name: _dict_check(k) for name, k in KINDS.items()}
 # value, then a ratio weight's float64). Any msgpack decoder reads it as the same map, so every rule and the schema
 # path stay as they are; a receiver that knows the layout of a sender's consensus messages (run, sender, receiver,
 # phase and body shape fixed) takes t, rnd, lag, ts, the array and the weight at their offsets in one struct call,
-# compares the constant bytes between them, and checks the rules on the values (the same rules as _fast_nb).
-# Anything else (another layout, a relay round, a value outside a rule) goes the general way: msgpack, then _fast_nb
-# or the schema, which gives the rejection reason. The cost of both paths: docs/BENCHMARKS.md, "Codec cost per
+# compares the constant bytes between them, and checks the values by the kind's declared rules (_NB_READ_OK).
+# Anything else (another layout, a relay round, a value outside a rule) goes the general way: msgpack, then the dict
+# check or the schema, which gives the rejection reason. The cost of both paths: docs/BENCHMARKS.md, "Codec cost per
 # message".
 
 
@@ -574,8 +574,9 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
 # ----------------------------------------------------------------------------- an act message's layout
 # encode_act writes a sender's act messages as the same bytes but for t's and h's values (msgpack ints of the
 # smallest width) and the actions' raw bytes. decode's fast way for an act message from the sender its key names
-# (_layout_act) compares the constant parts, reads the two ints and the array in place, and checks the rules of
-# _fast_act; anything else (another layout, a value outside a rule) goes the general way, which names the rejection.
+# (_layout_act) compares the constant parts, reads the two ints and the array in place, and checks them by the
+# declared rules; anything else (another layout, a value outside a rule) goes the general way, which names the
+# rejection.
 @dataclass(frozen=True)
 class _ActLayout:
     head: bytes  # the map of 7 entries up to t's value (v, kind, run, src, the key "t")
@@ -616,7 +617,7 @@ def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
         dtype = c.schedule.action_dtype
         zeros = np.zeros(c.episodes, dtype)
         packed = wire.pack_array(zeros)
-        lay = c.act_layouts[src] = _ActLayout(_env_head("act", c.run, src, 7) + _K_T,
+        lay = c.act_layouts[src] = _ActLayout(_env_head("act", c.run, src) + _K_T,
                                               packed[:len(packed) - zeros.nbytes], dtype, c.episodes, zeros.nbytes,
                                               c.arrays[ACTIONS])
     if not data.startswith(lay.head):
@@ -806,7 +807,7 @@ def _nb_head(run: str, src: int) -> bytes:
     marker (packed once per process and sender)."""
     head = _NB_HEADS.get((run, src))
     if head is None:
-        head = (b"\x8b" + _packb({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src})[1:] + _packb("t")
+        head = (_env_head("nb", run, src) + _packb("t")
                 + b"\xce")
         if len(_NB_HEADS) < 4096:
             _NB_HEADS[(run, src)] = head
@@ -824,10 +825,12 @@ _ENV_HEADS: dict[tuple[str, str, int], bytes] = {}
 _K_T, _K_H, _K_A, _K_DST, _K_S, _K_R = (_packb(k) for k in ("t", "h", "a", "dst", "s", "r"))
 
 
-def _env_head(kind: str, run: str, src: int, entries: int) -> bytes:
+def _env_head(kind: str, run: str, src: int) -> bytes:
+    """The map of the kind's fields up to src's value (the envelope's first entries, Kind.wire)."""
     head = _ENV_HEADS.get((kind, run, src))
     if head is None:
-        head = bytes([0x80 | entries]) + _packb({"v": PROTOCOL_VERSION, "kind": kind, "run": run, "src": src})[1:]
+        head = bytes([0x80 | len(KINDS[kind].fields)]) + _packb(dict(zip(KINDS[kind].wire[:4], (
+            PROTOCOL_VERSION, kind, run, src), strict=True)))[1:]
         if len(_ENV_HEADS) < 4096:
             _ENV_HEADS[(kind, run, src)] = head
     return head
@@ -835,14 +838,14 @@ def _env_head(kind: str, run: str, src: int, entries: int) -> bytes:
 
 def encode_act(run: str, src: int, t: int, h: int, actions: np.ndarray | None, n_actions: int) -> bytes:
     a = _NIL if actions is None else wire.pack_array(np.asarray(actions).astype(action_dtype(n_actions)))
-    return _env_head("act", run, int(src), 7) + _K_T + _packb(int(t)) + _K_H + _packb(int(h)) + _K_A + a
+    return _env_head("act", run, int(src)) + _K_T + _packb(int(t)) + _K_H + _packb(int(h)) + _K_A + a
 
 
 def encode_obs(run: str, dst: int, t: int, h: int, states: np.ndarray, rewards: np.ndarray | None,
                n_states: int) -> bytes:
     s = wire.pack_array(np.asarray(states).astype(state_dtype(n_states)))
     r = _NIL if rewards is None else wire.pack_array(np.ascontiguousarray(rewards, dtype=np.float64))
-    return (_env_head("obs", run, ENV_SENDER, 9) + _K_T + _packb(int(t)) + _K_DST + _packb(int(dst)) + _K_H
+    return (_env_head("obs", run, ENV_SENDER) + _K_T + _packb(int(t)) + _K_DST + _packb(int(dst)) + _K_H
             + _packb(int(h)) + _K_S + s + _K_R + r)
 
 
