@@ -216,14 +216,24 @@ def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: b
         raise ValueError(f"{what} must have dtype {dtype}, got {x.dtype}")
     if x.shape != shape:
         raise ValueError(f"{what} must have shape {shape}, got {x.shape}")
-    if finite and not (all(map(math.isfinite, x.ravel().tolist())) if x.size <= 64 else np.isfinite(x).all()):
+    if finite and not (_finite(x.ravel().tolist()) if x.size <= 64 else np.isfinite(x).all()):
         raise ValueError(f"{what} has non-finite values")
-    if upper is not None and x.size and (max(x.tobytes()) if x.dtype.kind == "u" and x.dtype.itemsize == 1
-                                         else int(x.max())) >= upper:
-        raise ValueError(f"{what} has values >= {upper}")
-    if upper is not None and x.size and x.dtype.kind == "i" and int(x.min()) < 0:
-        raise ValueError(f"{what} has negative values")
+    if upper is not None and x.size:
+        # uint8 (states and actions of up to 256): what is left of the bytes without those below upper, no numpy
+        if (upper < 256 and x.tobytes().translate(None, _BELOW[upper])) if x.dtype is _U8 else int(x.max()) >= upper:
+            raise ValueError(f"{what} has values >= {upper}")
+        if x.dtype.kind == "i" and int(x.min()) < 0:
+            raise ValueError(f"{what} has negative values")
     return x
+
+
+def _finite(values) -> bool:
+    """Every float finite: a finite sum has no inf or NaN in it; only one that overflows needs a test of each."""
+    return math.isfinite(sum(values)) or all(map(math.isfinite, values))
+
+
+_U8 = np.dtype(np.uint8)
+_BELOW = [bytes(range(n)) for n in range(256)]
 
 
 @dataclass(frozen=True)
@@ -548,7 +558,7 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
         body_parts = v[8:10] if lay.float_key is not None else v[8:9]
         if (v[0], v[2], v[4], v[6]) + body_parts != lay.consts:
             return None
-        if not all(map(math.isfinite, lay.array.unpack_from(data, lay.array_at))):
+        if not _finite(lay.array.unpack_from(data, lay.array_at)):
             return None
         arr = np.frombuffer(data, _F64, lay.count, lay.array_at).reshape(lay.shape).copy()
         if lay.float_key is not None:
