@@ -431,7 +431,7 @@ def test_the_dict_check_and_the_schema_agree_on_every_declared_rules_borders(pro
     borders = {"t": (0, 1, 5, 6, True, 2.0), "h": (-2, -1, 2, 3, True), "lag": (-0.0, -1e-300, 0, 3600.0, 3600.5,
                float("inf"), float("nan")), "ts": (0.0, -1e-300, 1e10, 1.5e10, float("nan"), 1),
                "dst": (0, 1, 2, True), "rnd": (-1, 0, sch.consensus_rounds - 1, sch.consensus_rounds),
-               "src": (0, True, "0")}
+               "src": (0, True, "0"), "phase": ("relay", "alg2", "gram", "x")}
     took = 0
     for kind, msg in valid.items():
         c = env_ctx if kind == "act" else ctx

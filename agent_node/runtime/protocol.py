@@ -162,10 +162,14 @@ class Rule:
         return v
 
 
-def _all_of(params: str, tests: list[str], names: dict | None = None) -> Callable[..., bool]:
-    """The function of params that is the conjunction of the tests (expressions over the module's names and `names`):
-    several declared rules in one call, not one call each (docs/BENCHMARKS.md, "Codec cost per message")."""
-    return eval(f"lambda {params}: {' and '.join(tests) or 'True'}", {**globals(), **(names or {})})  # noqa: S307
+def _all_of(params: str, tests: list[str], names: dict | None = None, bind: tuple[str, ...] = ()) -> Callable:
+    """The function of params that is the conjunction of the tests (expressions over the module's names, `names`,
+    and m_<field> for each field in bind, read from the map m once): several declared rules in one call, not one
+    call each (docs/BENCHMARKS.md, "Codec cost per message")."""
+    namespace = {**globals(), **(names or {})}
+    reads = "".join(f"    m_{name} = m[{name!r}]\n" for name in bind)
+    exec(f"def all_of({params}):\n{reads}    return {' and '.join(tests) or 'True'}\n", namespace)  # noqa: S102
+    return namespace["all_of"]
 
 
 # NaN fails every comparison, and an infinite lag or ts is outside its bounds: they need no test of finiteness.
@@ -178,6 +182,8 @@ RELAY_ROUND = Rule("0 <= {v} < c.schedule.relay_rounds",
                    lambda v, c: f"relay round {v} outside 0..{c.schedule.relay_rounds - 1}")
 ROUND = Rule("0 <= {v} < c.schedule.consensus_rounds",
              lambda v, c: f"round {v} outside 0..{c.schedule.consensus_rounds - 1}")
+CONSENSUS = Rule("{v} == c.schedule.consensus_phase",
+                 lambda v, c: f"phase {v} is not this run's consensus ({c.schedule.consensus_phase})")
 WEIGHT = Rule("type({v}) is float and 0.0 < {v} < math.inf", lambda v, c: "a positive finite float")  # ratio's sz
 _F64 = np.dtype(np.float64)
 
@@ -255,14 +261,23 @@ _ENVELOPE = (F("v", Literal[2]), F("run", str), F("src", int), F("t", int, T))  
 
 @dataclass(frozen=True)
 class On:
-    """The kind rule that checks field `name` by `rule` (once the message has every field; the dict check, which
-    only takes or leaves a message, checks it with the field's type)."""
+    """The kind rule that checks field `name` by `rule` once the message has every field, if `when` (an expression
+    of m, the message's fields, and c) holds. The dict check, which only takes or leaves a message, puts it inline."""
 
     name: str
     rule: Rule
+    when: str = "True"
+    applies: Callable[[dict, Context], bool] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "applies", _all_of("m, c", [f"({self.when})"]))
 
     def __call__(self, m: dict, c: Context) -> None:
-        self.rule.check(m[self.name], c)
+        if self.applies(m, c):
+            self.rule.check(m[self.name], c)
+
+    def on(self, value: str) -> str:
+        return self.rule.on(value) if self.when == "True" else f"(not ({self.when}) or {self.rule.on(value)})"
 
 
 def _array_rule(name: str, spec: Array, s0: str | None = None) -> Callable[[dict, Context], None]:
@@ -277,19 +292,15 @@ def _array_rule(name: str, spec: Array, s0: str | None = None) -> Callable[[dict
     return rule
 
 
-def _round_and_body(m: dict, c: Context) -> None:
-    """The round in its phase's range; the body as the phase has it (a relay hop: the trajectories the relay plan
-    routes over this link; the consensus: the schedule's declaration of its fields)."""
-    sch, rnd, body = c.schedule, m["rnd"], m["body"]
-    if m["phase"] == PHASE_RELAY:
-        RELAY_ROUND.check(rnd, c)
-        if body is not None:
-            _relay_body(body, c, sch.relay_expect.get((m["src"], rnd // sch.relay_repeats), frozenset()))
-    else:
-        if m["phase"] != sch.consensus_phase:
-            raise ValueError(f"phase {m['phase']} is not this run's consensus ({sch.consensus_phase})")
-        ROUND.check(rnd, c)
-        if body is not None:
+def _body(m: dict, c: Context) -> None:
+    """The body as its phase has it: a relay hop's, the trajectories the relay plan routes over this link; the
+    consensus's, the schedule's declaration of its fields."""
+    body = m["body"]
+    if body is not None:
+        if m["phase"] == PHASE_RELAY:
+            sch = c.schedule
+            _relay_body(body, c, sch.relay_expect.get((m["src"], m["rnd"] // sch.relay_repeats), frozenset()))
+        else:
             _consensus_body(body, c)
 
 
@@ -328,7 +339,7 @@ class Kind:
     """A message kind: its fields in the schema's order (the envelope's, then its own: pydantic reports the first
     failing field in this order, and decode names that field's reason), and its rules on the whole message, in order
     (each raises ValueError with the schema's message). fast: which valid messages the dict check takes, an expression
-    of obj (the decoded map) and c (the others go through the schema)."""
+    of m (the decoded map) and c (the others go through the schema)."""
 
     name: str
     doc: str
@@ -353,6 +364,7 @@ class _Envelope(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, arbitrary_types_allowed=True, frozen=True)
 
 
+_RELAY = "m['phase'] == PHASE_RELAY"
 NB = Kind("nb", """One round of one phase from agent src to its neighbour dst.
 
     body None: "nothing for you this round" (the state machine sent dst no payload). Every agent sends
@@ -368,8 +380,9 @@ NB = Kind("nb", """One round of one phase from agent src to its neighbour dst.
           F("ts", float, TS, 0.0, "The sender's clock when it sent the message (seconds, any origin): the receiver's "
             "arrival time minus it is the link's one-way delay up to a constant offset, whose changes tell a link "
             "that got slower from a sender that waited (agent_node.adaptive.RetransmitTimer.late).")),
-          (On("dst", TO_ME), _round_and_body),
-          fast="obj['phase'] != PHASE_RELAY")  # a relay round (large, rare): the schema
+          (On("dst", TO_ME), On("rnd", RELAY_ROUND, _RELAY), On("phase", CONSENSUS, f"not {_RELAY}"),
+           On("rnd", ROUND, f"not {_RELAY}"), _body),
+          fast=f"not {_RELAY}")  # a relay round (large, rare): the schema
 ACT = Kind("act", "Agent src's actions for step h of iteration t (h = -1: ask for s_0, no actions).",
            (*_ENVELOPE, F("kind", Literal["act"]), F("h", int), F("a", Any)),
            (On("h", H), _array_rule("a", ACTIONS, "actions")))
@@ -427,22 +440,25 @@ def _exact(tp: Any) -> tuple[tuple[type, ...] | None, frozenset | None]:
 def _dict_check(kind: Kind) -> Callable[[dict, Context], _Envelope | None]:
     """The dict check of a kind (_FAST). decode calls it once it has compared v, run and kind (their types too)."""
     names, model = frozenset(f.name for f in kind.fields), kind.model
-    on = {r.name: r.rule for r in kind.rules if isinstance(r, On)}
+    on = [r for r in kind.rules if isinstance(r, On)]
     rules = tuple(r for r in kind.rules if not isinstance(r, On))
-    tests, objects = [], {}  # every field's type and rules as one expression of obj and c; the objects it names
+    tests, objects = [], {}  # every field's type and rules as one expression of m and c; the objects it names
     for k, f in enumerate(kind.fields):
         if f.name in ("v", "run", "kind"):
             continue
         exact, values = _exact(f.type)
-        v = f"obj[{f.name!r}]"
+        v = f"m_{f.name}"
         if exact is not None:
             objects[f"_t{k}"] = exact[0] if len(exact) == 1 else exact
             tests.append(f"type({v}) is _t{k}" if len(exact) == 1 else f"type({v}) in _t{k}")
         if values is not None:
             objects[f"_v{k}"] = values
             tests.append(f"{v} in _v{k}")
-        tests += [rule.on(v) for rule in (f.rule, on.get(f.name)) if rule is not None]
-    fields_ok = _all_of("obj, c", [*tests, f"({kind.fast})"], objects)
+        ruled = [r for r in on if r.name == f.name] + ([f.rule] if f.rule is not None else [])
+        assert not ruled or (exact is not None and len(exact) == 1), "a rule on a field of one type"
+        tests += [rule.on(v) for rule in ruled]
+    bound = tuple(f.name for f in kind.fields if f.name not in ("v", "run", "kind"))
+    fields_ok = _all_of("m, c", [*tests, f"({kind.fast})"], objects, bound)
 
     def fast(obj: dict, c: Context) -> _Envelope | None:
         if obj.keys() != names or not fields_ok(obj, c):
