@@ -17,6 +17,7 @@ on that key), `range` (t, h, round or array values out of range).
 from __future__ import annotations
 
 import math
+import operator
 import struct
 import types
 from collections.abc import Callable
@@ -513,7 +514,8 @@ class _NbLayout:
     # place)
     empty: struct.Struct  # (A, t, B, rnd, C, lag, C2, ts, D0): body None
     consts: tuple[bytes, ...]  # A, B, C, C2, D[, E]
-    empty_d: bytes  # D0
+    consts_of: Callable[[tuple], tuple]  # those of what body unpacks
+    empty_consts: tuple[bytes, ...]  # A, B, C, C2, D0: those of what empty unpacks (_EVEN)
     array_at: int  # offset of the array's raw bytes in a message with a body
     array: struct.Struct  # its values, native float64 (the layout is that of a native float64 array, as decoded)
     count: int
@@ -551,8 +553,11 @@ def _nb_layout(run: str, src: int, dst: int, phase: str, fields: tuple) -> _NbLa
     d0 = d_common + b"\xc0"
     empty = struct.Struct(f">{len(a)}sI{len(b)}sI{len(c)}sd{len(c2)}sd{len(d0)}s")
     array_at = len(a) + 4 + len(b) + 4 + len(c) + 8 + len(c2) + 8 + len(d)
-    return _NbLayout(struct.Struct(fmt), empty, consts, d0, array_at, struct.Struct(f"={n}d"), n, shape, array_key,
-                     float_key)
+    return _NbLayout(struct.Struct(fmt), empty, consts, _EVEN_AND_E if float_key is not None else _EVEN,
+                     (a, b, c, c2, d0), array_at, struct.Struct(f"={n}d"), n, shape, array_key, float_key)
+
+
+_EVEN, _EVEN_AND_E = operator.itemgetter(0, 2, 4, 6, 8), operator.itemgetter(0, 2, 4, 6, 8, 9)
 
 
 # the rules of the values the layout reads (w: a ratio body's weight; 1.0, which passes, without one)
@@ -571,8 +576,7 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
     n = len(data)
     if n == lay.body.size:
         v = lay.body.unpack_from(data)
-        body_parts = v[8:10] if lay.float_key is not None else v[8:9]
-        if (v[0], v[2], v[4], v[6]) + body_parts != lay.consts:
+        if lay.consts_of(v) != lay.consts:
             return None
         if not _finite(lay.array.unpack_from(data, lay.array_at)):
             return None
@@ -584,7 +588,7 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
             w, body = 1.0, {lay.array_key: arr}
     elif n == lay.empty.size:
         v = lay.empty.unpack_from(data)
-        if (v[0], v[2], v[4], v[6], v[8]) != lay.consts[:4] + (lay.empty_d,):
+        if _EVEN(v) != lay.empty_consts:
             return None
         w, body = 1.0, None
     else:
