@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import operator
+import re
 import struct
 import types
 from collections.abc import Callable
@@ -173,6 +174,11 @@ def _all_of(params: str, tests: list[str], names: dict | None = None, bind: tupl
     return namespace["all_of"]
 
 
+def _fields_in(expr: str) -> tuple[str, ...]:
+    """The fields m_<field> an expression reads."""
+    return tuple(dict.fromkeys(re.findall(r"\bm_(\w+)", expr)))
+
+
 # NaN fails every comparison, and an infinite lag or ts is outside its bounds: they need no test of finiteness.
 T = Rule("1 <= {v} <= c.iterations", lambda v, c: f"t = {v} outside 1..T")
 H = Rule("-1 <= {v} < c.horizon", lambda v, c: f"h = {v} outside -1..H-1")
@@ -263,7 +269,8 @@ _ENVELOPE = (F("v", Literal[2]), F("run", str), F("src", int), F("t", int, T))  
 @dataclass(frozen=True)
 class On:
     """The kind rule that checks field `name` by `rule` once the message has every field, if `when` (an expression
-    of m, the message's fields, and c) holds. The dict check, which only takes or leaves a message, puts it inline."""
+    of m_<field>, the message's fields, and c) holds. The dict check, which only takes or leaves a message, puts it
+    inline."""
 
     name: str
     rule: Rule
@@ -271,7 +278,7 @@ class On:
     applies: Callable[[dict, Context], bool] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "applies", _all_of("m, c", [f"({self.when})"]))
+        object.__setattr__(self, "applies", _all_of("m, c", [f"({self.when})"], bind=_fields_in(self.when)))
 
     def __call__(self, m: dict, c: Context) -> None:
         if self.applies(m, c):
@@ -340,7 +347,7 @@ class Kind:
     """A message kind: its fields in the schema's order (the envelope's, then its own: pydantic reports the first
     failing field in this order, and decode names that field's reason), and its rules on the whole message, in order
     (each raises ValueError with the schema's message). fast: which valid messages the dict check takes, an expression
-    of m (the decoded map) and c (the others go through the schema)."""
+    of m_<field> and c (the others go through the schema)."""
 
     name: str
     doc: str
@@ -365,7 +372,7 @@ class _Envelope(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, arbitrary_types_allowed=True, frozen=True)
 
 
-_RELAY = "m['phase'] == PHASE_RELAY"
+_RELAY = f"m_phase == {PHASE_RELAY!r}"
 NB = Kind("nb", """One round of one phase from agent src to its neighbour dst.
 
     body None: "nothing for you this round" (the state machine sent dst no payload). Every agent sends
