@@ -585,9 +585,12 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
         v = lay.body.unpack_from(data)
         if lay.consts_of(v) != lay.consts:
             return None
-        if not _finite(lay.array.unpack_from(data, lay.array_at)):
+        values = lay.array.unpack_from(data, lay.array_at)
+        if not _finite(values):
             return None
-        arr = np.frombuffer(data, _F64, lay.count, lay.array_at).reshape(lay.shape).copy()
+        arr = np.array(values, _F64)  # (from the values read: fewer numpy calls than a copy of the bytes)
+        if len(lay.shape) > 1:
+            arr = arr.reshape(lay.shape)
         if lay.float_key is not None:
             w = v[10]
             body = {lay.array_key: arr, lay.float_key: w}
