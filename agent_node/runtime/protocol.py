@@ -229,7 +229,7 @@ def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: b
         raise ValueError(f"{what} must have dtype {dtype}, got {x.dtype}")
     if x.shape != shape:
         raise ValueError(f"{what} must have shape {shape}, got {x.shape}")
-    if finite and not (_finite(x.ravel().tolist()) if x.size <= 64 else np.isfinite(x).all()):
+    if finite and not (_finite((x if x.ndim == 1 else x.ravel()).tolist()) if x.size <= 64 else np.isfinite(x).all()):
         raise ValueError(f"{what} has non-finite values")
     if upper is not None and x.size:
         # uint8 (states and actions of up to 256): what is left of the bytes without those below upper, no numpy
