@@ -164,14 +164,23 @@ class Rule:
         return v
 
 
-def _all_of(params: str, tests: list[str], names: dict | None = None, bind: tuple[str, ...] = ()) -> Callable:
-    """The function of params that is the conjunction of the tests (expressions over the module's names, `names`,
-    and m_<field> for each field in bind, read from the map m once): several declared rules in one call, not one
-    call each (docs/BENCHMARKS.md, "Codec cost per message")."""
+def _compiled(source: str, names: dict | None = None) -> Callable:
+    """The function `source` defines (over the module's names and `names`): declared rules put inline, one call in
+    all rather than one each (docs/BENCHMARKS.md, "Codec cost per message")."""
     namespace = {**globals(), **(names or {})}
-    reads = "".join(f"    m_{name} = m[{name!r}]\n" for name in bind)
-    exec(f"def all_of({params}):\n{reads}    return {' and '.join(tests) or 'True'}\n", namespace)  # noqa: S102
-    return namespace["all_of"]
+    exec(source, namespace)  # noqa: S102
+    return namespace[source[4:source.index("(")]]
+
+
+def _reads(fields: tuple[str, ...]) -> str:
+    """Statements that read the fields of the map m into m_<field>, once each."""
+    return "".join(f"    m_{name} = m[{name!r}]\n" for name in fields)
+
+
+def _all_of(params: str, tests: list[str], bind: tuple[str, ...] = ()) -> Callable:
+    """The function of params that is the conjunction of the tests (expressions of params, the module's names and
+    m_<field> for the fields in bind)."""
+    return _compiled(f"def all_of({params}):\n{_reads(bind)}    return {' and '.join(tests) or 'True'}\n")
 
 
 def _fields_in(expr: str) -> tuple[str, ...]:
@@ -278,7 +287,7 @@ class On:
     applies: Callable[[dict, Context], bool] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "applies", _all_of("m, c", [f"({self.when})"], bind=_fields_in(self.when)))
+        object.__setattr__(self, "applies", _all_of("m, c", [f"({self.when})"], _fields_in(self.when)))
 
     def __call__(self, m: dict, c: Context) -> None:
         if self.applies(m, c):
@@ -448,7 +457,7 @@ def _exact(tp: Any) -> tuple[tuple[type, ...] | None, frozenset | None]:
 def _dict_check(kind: Kind) -> Callable[[dict, Context], _Envelope | None]:
     """The dict check of a kind (_FAST). decode calls it once it has compared v, run and kind (their types too)."""
     names, model = frozenset(f.name for f in kind.fields), kind.model
-    on = [r for r in kind.rules if isinstance(r, On)]
+    on = [r for r in kind.rules if isinstance(r, On)]  # inline; the other rules called, ValueError: None
     rules = tuple(r for r in kind.rules if not isinstance(r, On))
     tests, objects = [], {}  # every field's type and rules as one expression of m and c; the objects it names
     for k, f in enumerate(kind.fields):
@@ -466,19 +475,12 @@ def _dict_check(kind: Kind) -> Callable[[dict, Context], _Envelope | None]:
         assert not ruled or (exact is not None and len(exact) == 1), "a rule on a field of one type"
         tests += [rule.on(v) for rule in ruled]
     bound = tuple(f.name for f in kind.fields if f.name not in ("v", "run", "kind"))
-    fields_ok = _all_of("m, c", [*tests, f"({kind.fast})"], objects, bound)
-
-    def fast(obj: dict, c: Context) -> _Envelope | None:
-        if obj.keys() != names or not fields_ok(obj, c):
-            return None
-        try:
-            for rule in rules:
-                rule(obj, c)
-        except ValueError:
-            return None
-        return _model(model, obj)
-
-    return fast
+    objects.update({f"_r{k}": rule for k, rule in enumerate(rules)}, _names=names, _cls=model)
+    return _compiled(
+        f"def fast(m, c):\n    if m.keys() != _names:\n        return None\n{_reads(bound)}"
+        f"    if not ({' and '.join([*tests, f'({kind.fast})'])}):\n        return None\n"
+        "    try:\n" + "".join(f"        _r{k}(m, c)\n" for k in range(len(rules))) + "        pass\n"
+        "    except ValueError:\n        return None\n    return _model(_cls, m)\n", objects)
 
 
 def _model(cls: type[_Envelope], obj: dict) -> _Envelope:
