@@ -27,16 +27,8 @@ from typing import Any, Literal, get_args, get_origin
 
 import msgpack
 import numpy as np
-from pydantic import (
-    BaseModel,
-    ConfigDict,
-    Field,
-    ValidationError,
-    ValidationInfo,
-    create_model,
-    field_validator,
-    model_validator,
-)
+import pydantic
+from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator, model_validator
 
 from momarl.coordinator_free.graph import khop
 from momarl.coordinator_free.schedule import PHASE_RELAY, PHASES, MessageSchedule, action_dtype, state_dtype
@@ -99,7 +91,7 @@ class Context:
     max_arrays: int | None = None  # ext values (arrays) one message may hold (sizes.array_bound; None: any number)
     nb_layouts: dict = field(default_factory=dict, repr=False, compare=False)  # src -> _NbLayout (decode's memo)
     act_layouts: dict = field(default_factory=dict, repr=False, compare=False)  # src -> _ActLayout
-    arrays: dict = field(init=False, repr=False, compare=False)  # Array (of the kinds' rules) -> Array.of(self)
+    arrays: dict = field(init=False, repr=False, compare=False)  # name -> an array's rule here (_ARRAYS)
     # the schedule's declaration of a consensus body (MessageSchedule.consensus_fields), and its field names
     body_fields: tuple = field(init=False, repr=False, compare=False)
     body_names: frozenset = field(init=False, repr=False, compare=False)
@@ -107,7 +99,7 @@ class Context:
     def __post_init__(self) -> None:
         self.body_fields = self.schedule.consensus_fields(self.n_objectives)
         self.body_names = frozenset(name for name, _ in self.body_fields)
-        self.arrays = {spec: spec.of(self) for spec in _ARRAYS}
+        self.arrays = {name: of(self) for name, of in _ARRAYS.items()}
 
 
 def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, graph=None) -> Context:
@@ -128,12 +120,9 @@ def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, 
 
 
 # ----------------------------------------------------------------------------- the declaration of each kind
-# Each kind's fields and rules are written once, in NB, ACT and OBS below; the rest follows from them: the pydantic
-# schemas (NeighbourMsg, ActMsg, ObsMsg, built by _schema: the general way, which names a rejection), decode's dict
-# check (_FAST, one generic check: the same rules without pydantic's machinery), the keys' order on the wire
-# (Kind.wire, which the encoders write and tests/test_zenoh_wire.py holds them to), and the checks of the values the
-# fixed-layout readers take from the bytes (the same Rule objects). Adding a field: one F in its kind, and its value
-# in the encoder.
+# Each kind's fields and rules are written once (NB, ACT, OBS); from them follow the pydantic schemas (the general
+# way, which names a rejection), decode's dict check (_FAST), the keys' order on the wire (Kind.wire) and the value
+# checks of the fixed-layout readers. Adding a field: one F in its kind, and its value in the encoder.
 def _ctx(info: ValidationInfo) -> Context:
     ctx = info.context
     if not isinstance(ctx, Context):
@@ -143,9 +132,9 @@ def _ctx(info: ValidationInfo) -> Context:
 
 @dataclass(frozen=True)
 class Rule:
-    """A rule on one value: `test`, a Python expression of {v} (the value) and c (the Context), and the schema's
-    message when it fails (one that says "outside" is a `range` rejection, any other a `schema` one). ok(v, c) is the
-    test as a function; the dict check and the layout readers put the expression itself inline (_all_of)."""
+    """A rule on one value: `test`, an expression of {v} (the value) and c (the Context), and the schema's message
+    when it fails (with "outside" in it a `range` rejection, else `schema`). The dict check and the layout readers
+    put the test inline; ok(v, c) is it as a function."""
 
     test: str
     says: Callable[[Any, Context], str]
@@ -155,36 +144,31 @@ class Rule:
         object.__setattr__(self, "ok", _all_of("v, c", [self.on("v")]))
 
     def on(self, value: str) -> str:
-        """The test of the value the expression `value` gives."""
         return f"({self.test.format(v=value)})"
 
-    def check(self, v: Any, c: Context) -> Any:
+    def check(self, v: Any, c: Context) -> None:
         if not self.ok(v, c):
             raise ValueError(self.says(v, c))
-        return v
 
 
 def _compiled(source: str, names: dict | None = None) -> Callable:
-    """The function `source` defines (over the module's names and `names`): declared rules put inline, one call in
-    all rather than one each (docs/BENCHMARKS.md, "Codec cost per message")."""
+    """The function `source` defines: rules inline, one call rather than one each (docs/BENCHMARKS.md, "Codec cost
+    per message")."""
     namespace = {**globals(), **(names or {})}
     exec(source, namespace)  # noqa: S102
     return namespace[source[4:source.index("(")]]
 
 
-def _reads(fields: tuple[str, ...]) -> str:
-    """Statements that read the fields of the map m into m_<field>, once each."""
+def _reads(fields: tuple[str, ...]) -> str:  # statements: m_<field> = m[<field>]
     return "".join(f"    m_{name} = m[{name!r}]\n" for name in fields)
 
 
 def _all_of(params: str, tests: list[str], bind: tuple[str, ...] = ()) -> Callable:
-    """The function of params that is the conjunction of the tests (expressions of params, the module's names and
-    m_<field> for the fields in bind)."""
+    """The conjunction of the tests as a function of params (and of m, the fields in bind read as m_<field>)."""
     return _compiled(f"def all_of({params}):\n{_reads(bind)}    return {' and '.join(tests) or 'True'}\n")
 
 
-def _fields_in(expr: str) -> tuple[str, ...]:
-    """The fields m_<field> an expression reads."""
+def _fields_in(expr: str) -> tuple[str, ...]:  # the fields m_<field> expr reads
     return tuple(dict.fromkeys(re.findall(r"\bm_(\w+)", expr)))
 
 
@@ -200,34 +184,19 @@ ROUND = Rule("0 <= {v} < c.schedule.consensus_rounds",
              lambda v, c: f"round {v} outside 0..{c.schedule.consensus_rounds - 1}")
 CONSENSUS = Rule("{v} == c.schedule.consensus_phase",
                  lambda v, c: f"phase {v} is not this run's consensus ({c.schedule.consensus_phase})")
-WEIGHT = Rule("type({v}) is float and 0.0 < {v} < math.inf", lambda v, c: "a positive finite float")  # ratio's sz
+WEIGHT = Rule("type({v}) is float and 0.0 < {v} < math.inf", lambda v, c: "a positive finite float")  # ratio's
 _F64 = np.dtype(np.float64)
 
 
-@dataclass(frozen=True, eq=False)  # eq=False: hashed by identity (Context.arrays)
-class Array:
-    """An array's rule: its dtype and shape (from the Context: the run's sizes and the schedule's dtypes), finite:
-    every value finite, upper: every value in 0..upper - 1."""
-
-    dtype: Callable[[Context], np.dtype]
-    shape: Callable[[Context], tuple[int, ...]]
-    finite: bool = False
-    upper: Callable[[Context], int] | None = None
-
-    def of(self, c: Context) -> tuple:
-        """_array's arguments after `what` in Context c (Context.arrays holds them)."""
-        return self.dtype(c), self.shape(c), self.finite, None if self.upper is None else self.upper(c)
-
-    def check(self, x: Any, what: str, c: Context) -> None:
-        _array(x, what, *c.arrays[self])
-
-
-ACTIONS = Array(lambda c: c.schedule.action_dtype, lambda c: (c.episodes,), upper=lambda c: c.n_actions)
-STATES = Array(lambda c: c.schedule.state_dtype, lambda c: (c.episodes,), upper=lambda c: c.n_states)
-REWARDS = Array(lambda c: _F64, lambda c: (c.episodes, c.n_objectives), finite=True)
-TRAJ_STATES = Array(lambda c: c.schedule.state_dtype, lambda c: (c.episodes, c.horizon), upper=lambda c: c.n_states)
-TRAJ_REWARDS = Array(lambda c: _F64, lambda c: (c.critic_episodes, c.horizon, c.n_objectives), finite=True)
-_ARRAYS = (ACTIONS, STATES, REWARDS, TRAJ_STATES, TRAJ_REWARDS)
+# The arrays' rules: in a Context c, _array's dtype, shape, finite (every value) and upper (every value below it);
+# Context.arrays holds them by name.
+_ARRAYS = {
+    "actions": lambda c: (c.schedule.action_dtype, (c.episodes,), False, c.n_actions),
+    "states": lambda c: (c.schedule.state_dtype, (c.episodes,), False, c.n_states),
+    "rewards": lambda c: (_F64, (c.episodes, c.n_objectives), True, None),
+    "traj_states": lambda c: (c.schedule.state_dtype, (c.episodes, c.horizon), False, c.n_states),
+    "traj_rewards": lambda c: (_F64, (c.critic_episodes, c.horizon, c.n_objectives), True, None),
+}
 
 
 def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: bool = False,
@@ -260,9 +229,8 @@ _BELOW = [bytes(range(n)) for n in range(256)]
 
 @dataclass(frozen=True)
 class F:
-    """A field: its name, the schema's (strict) type, of which the dict check takes exactly the types (bool is no int
-    there either), and a Rule of its own value alone (a pydantic field validator: reported even when another field is
-    missing; rules that need the whole message are the kind's)."""
+    """A field: its name, the schema's (strict) type, whose exact types the dict check takes (no bool for int), and a
+    Rule of its value alone (a field validator, reported even when another field is missing)."""
 
     name: str
     type: Any
@@ -277,9 +245,8 @@ _ENVELOPE = (F("v", Literal[2]), F("run", str), F("src", int), F("t", int, T))  
 
 @dataclass(frozen=True)
 class On:
-    """The kind rule that checks field `name` by `rule` once the message has every field, if `when` (an expression
-    of m_<field>, the message's fields, and c) holds. The dict check, which only takes or leaves a message, puts it
-    inline."""
+    """A kind rule: field `name` by `rule` once the message has every field, if `when` (an expression of c and the
+    fields as m_<field>) holds."""
 
     name: str
     rule: Rule
@@ -294,11 +261,11 @@ class On:
             self.rule.check(m[self.name], c)
 
     def on(self, value: str) -> str:
-        return self.rule.on(value) if self.when == "True" else f"(not ({self.when}) or {self.rule.on(value)})"
+        return f"(not ({self.when}) or {self.rule.on(value)})" if self.when != "True" else self.rule.on(value)
 
 
-def _array_rule(name: str, spec: Array, s0: str | None = None) -> Callable[[dict, Context], None]:
-    """The kind rule of array field `name`; s0: what it carries, which h = -1 (ask for s_0) carries not (None)."""
+def _array_rule(name: str, spec: str, s0: str | None = None) -> Callable[[dict, Context], None]:
+    """The kind rule of array field `name` (rule: _ARRAYS); s0: what it carries, which h = -1 carries not (None)."""
     def rule(m: dict, c: Context) -> None:
         x = m[name]
         if s0 is not None and m["h"] < 0:
@@ -329,8 +296,8 @@ def _relay_body(body: dict, c: Context, allowed: frozenset[int]) -> None:
             raise ValueError(f"trajectory of agent {j!r:.20} may not come over this link in this round")
         if not isinstance(tr, dict) or set(tr) != {"s", "r"}:
             raise ValueError(f"trajectory of {j} must be {{'s', 'r'}}")
-        TRAJ_STATES.check(tr["s"], f"traj[{j}].s", c)
-        TRAJ_REWARDS.check(tr["r"], f"traj[{j}].r", c)
+        _array(tr["s"], f"traj[{j}].s", *c.arrays["traj_states"])
+        _array(tr["r"], f"traj[{j}].r", *c.arrays["traj_rewards"])
     have = body["have"]
     if (not isinstance(have, list) or len(have) > c.n_agents
             or not all(type(x) is int and 0 <= x < c.n_agents for x in have)):
@@ -346,17 +313,16 @@ def _consensus_body(body: dict, c: Context) -> None:
         x = body[name]
         if shape is None:
             if not WEIGHT.ok(x, c):
-                raise ValueError(f"{name} must be a positive finite float")
+                raise ValueError(f"{name} must be {WEIGHT.says(x, c)}")
         else:
             _array(x, name, _F64, shape, finite=True)
 
 
 @dataclass
 class Kind:
-    """A message kind: its fields in the schema's order (the envelope's, then its own: pydantic reports the first
-    failing field in this order, and decode names that field's reason), and its rules on the whole message, in order
-    (each raises ValueError with the schema's message). fast: which valid messages the dict check takes, an expression
-    of m_<field> and c (the others go through the schema)."""
+    """A message kind: its fields in the schema's order (pydantic reports the first failing field in it, decode names
+    that one's reason), its rules on the whole message in order (raising ValueError with the schema's message), and
+    fast: which valid messages the dict check takes (an expression of m_<field> and c; the others: the schema)."""
 
     name: str
     doc: str
@@ -369,10 +335,6 @@ class Kind:
     def __post_init__(self) -> None:
         rest = [f.name for f in self.fields if f.name not in ("v", "kind") and not f.last]
         self.wire = ("v", "kind", *rest, *(f.name for f in self.fields if f.last))
-
-    def check(self, m: dict, c: Context) -> None:
-        for rule in self.rules:
-            rule(m, c)
 
 
 class _Envelope(BaseModel):
@@ -402,20 +364,22 @@ NB = Kind("nb", """One round of one phase from agent src to its neighbour dst.
           fast=f"not {_RELAY}")  # a relay round (large, rare): the schema
 ACT = Kind("act", "Agent src's actions for step h of iteration t (h = -1: ask for s_0, no actions).",
            (*_ENVELOPE, F("kind", Literal["act"]), F("h", int), F("a", Any)),
-           (On("h", H), _array_rule("a", ACTIONS, "actions")))
+           (On("h", H), _array_rule("a", "actions", "actions")))
 OBS = Kind("obs", "The env server's reply to agent dst for step h: own next local states and rewards.",
            (*_ENVELOPE, F("kind", Literal["obs"]), F("dst", int), F("h", int), F("s", Any), F("r", Any)),
-           (On("dst", TO_ME), On("h", H), _array_rule("s", STATES), _array_rule("r", REWARDS, "rewards")))
+           (On("dst", TO_ME), On("h", H), _array_rule("s", "states"), _array_rule("r", "rewards", "rewards")))
 KINDS = {k.name: k for k in (NB, ACT, OBS)}
 
 
 def _schema(kind: Kind, name: str) -> type[_Envelope]:
     """The pydantic model of a kind: its fields, each F's rule as a field validator, the kind's rules after."""
     def field_rule(cls, v: Any, info: ValidationInfo) -> Any:
-        return by_name[info.field_name].rule.check(v, _ctx(info))
+        by_name[info.field_name].rule.check(v, _ctx(info))
+        return v
 
     def kind_rules(self, info: ValidationInfo) -> _Envelope:
-        kind.check(self.__dict__, _ctx(info))
+        for rule in kind.rules:
+            rule(self.__dict__, _ctx(info))
         return self
 
     by_name = {f.name: f for f in kind.fields}
@@ -423,10 +387,10 @@ def _schema(kind: Kind, name: str) -> type[_Envelope]:
     ruled = [f.name for f in kind.fields if f.rule is not None]
     if ruled:
         validators["field_rules"] = field_validator(*ruled)(field_rule)
-    model = create_model(name, __base__=_Envelope, __module__=__name__, __doc__=kind.doc, __validators__=validators,
-                         **{f.name: (f.type, Field(f.default, description=f.doc)) for f in kind.fields})
-    kind.model = model
-    return model
+    kind.model = pydantic.create_model(name, __base__=_Envelope, __module__=__name__, __doc__=kind.doc,
+                                       __validators__=validators, **{f.name: (f.type, pydantic.Field(
+                                           f.default, description=f.doc)) for f in kind.fields})
+    return kind.model
 
 
 NeighbourMsg = _schema(NB, "NeighbourMsg")
@@ -436,15 +400,12 @@ SCHEMAS: dict[str, type[_Envelope]] = {name: k.model for name, k in KINDS.items(
 
 
 # ----------------------------------------------------------------------------- the dict check of decode
-# The messages of a run's schedule, checked by the kind's declaration without pydantic's machinery (most of a small
-# message's decode; docs/BENCHMARKS.md, "Codec cost per message"). It accepts a subset of what the schema accepts:
-# exactly the field set, exactly the declared types, every field's and the kind's rule; it returns the model the
-# schema would give, or None for anything else (a relay round, a missing `lag`, anything invalid), which then goes
-# through the schema and gets its rejection reason there. tests/test_zenoh_wire.py checks that both paths agree on
-# valid and broken messages.
+# The messages of a run's schedule, checked by their kind's declaration without pydantic's machinery (most of a small
+# message's decode; docs/BENCHMARKS.md, "Codec cost per message"). It takes a subset of what the schema takes: the
+# exact field set and types, every rule; it gives the schema's model, or None for anything else (a relay round, a
+# missing `lag`, anything invalid), which the schema then rejects by reason. tests/test_zenoh_wire.py: both agree.
 def _exact(tp: Any) -> tuple[tuple[type, ...] | None, frozenset | None]:
-    """The types the dict check takes for a field of the schema's type tp (None: any, the kind's rules decide), and
-    a Literal's values."""
+    """The types the dict check takes for the schema's type tp (None: any), and a Literal's values."""
     if tp is Any:
         return None, None
     if get_origin(tp) is Literal:
@@ -626,7 +587,7 @@ class _ActLayout:
     dtype: np.dtype
     count: int  # E
     nbytes: int
-    actions: tuple  # ACTIONS.of(ctx): the actions' rule
+    actions: tuple  # the actions' rule (Context.arrays)
 
 
 _UINT_WIDTH = {0xcc: 1, 0xcd: 2, 0xce: 4}  # msgpack's uint 8 / 16 / 32 markers
@@ -646,7 +607,7 @@ def _msgpack_int(data: bytes, i: int) -> tuple[int, int]:
     return int.from_bytes(data[i + 1:i + 1 + n], "big"), i + 1 + n
 
 
-_ACT_READ_OK = _all_of("t, h, c", [T.on("t"), H.on("h")])  # (the actions': ACTIONS)
+_ACT_READ_OK = _all_of("t, h, c", [T.on("t"), H.on("h")])  # (the actions': _ARRAYS)
 
 
 def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
@@ -661,7 +622,7 @@ def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
         packed = wire.pack_array(zeros)
         lay = c.act_layouts[src] = _ActLayout(_env_head("act", c.run, src) + _K_T,
                                               packed[:len(packed) - zeros.nbytes], dtype, c.episodes, zeros.nbytes,
-                                              c.arrays[ACTIONS])
+                                              c.arrays["actions"])
     if not data.startswith(lay.head):
         return None
     try:
