@@ -12,6 +12,10 @@ A receiver validates in this order and counts a rejection by its reason: size (`
 msgpack (`not_msgpack`), `version`, `run_id`, `schema` (pydantic, with the run's sizes as
 context), `sender` (the sender named by the key and by the envelope must agree and be allowed
 on that key), `range` (t, h, round or array values out of range).
+
+Each kind's fields and rules are declared once (NB, ACT, OBS: fields F with their types and Rules, kind rules On and
+the array and body rules); the pydantic schemas, decode's dict check, the keys' order on the wire and the checks of
+the values the fixed-layout readers take all follow from that declaration.
 """
 
 from __future__ import annotations
