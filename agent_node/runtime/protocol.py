@@ -244,7 +244,7 @@ class F:
     last: bool = False  # on the wire after every field without it (nb: the part that differs per destination)
 
 
-_ENVELOPE = (F("v", Literal[2]), F("run", str), F("src", int), F("t", int, T))  # Literal[wire.PROTOCOL_VERSION]
+_ENVELOPE = (F("v", Literal[PROTOCOL_VERSION]), F("run", str), F("src", int), F("t", int, T))
 
 
 @dataclass(frozen=True)
