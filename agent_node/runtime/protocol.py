@@ -469,7 +469,7 @@ _ALL_FIELDS = {k.model: set(k.model.model_fields) for k in KINDS.values()}
 _FAST = {name: _dict_check(k) for name, k in KINDS.items()}
 
 # ----------------------------------------------------------------------------- the consensus round's fixed layout
-# encode_nb_many writes every neighbour message in one layout of the msgpack map: the keys in schema order, t and
+# encode_nb_many writes every neighbour message in one layout of the msgpack map: the keys in NB.wire order, t and
 # rnd as uint32, lag and ts as float64, a body as the schema declares it (schedule.consensus_fields: the array's ext
 # value, then a ratio weight's float64). Any msgpack decoder reads it as the same map, so every rule and the schema
 # path stay as they are; a receiver that knows the layout of a sender's consensus messages (run, sender, receiver,
