@@ -12,17 +12,26 @@ A receiver validates in this order and counts a rejection by its reason: size (`
 msgpack (`not_msgpack`), `version`, `run_id`, `schema` (pydantic, with the run's sizes as
 context), `sender` (the sender named by the key and by the envelope must agree and be allowed
 on that key), `range` (t, h, round or array values out of range).
+
+Each kind's fields and rules are declared once (NB, ACT, OBS: fields F with their types and Rules, kind rules On and
+the array and body rules); the pydantic schemas, decode's dict check, the keys' order on the wire and the checks of
+the values the fixed-layout readers take all follow from that declaration.
 """
 
 from __future__ import annotations
 
 import math
+import operator
+import re
 import struct
+import types
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args, get_origin
 
 import msgpack
 import numpy as np
+import pydantic
 from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator, model_validator
 
 from momarl.coordinator_free.graph import khop
@@ -86,6 +95,7 @@ class Context:
     max_arrays: int | None = None  # ext values (arrays) one message may hold (sizes.array_bound; None: any number)
     nb_layouts: dict = field(default_factory=dict, repr=False, compare=False)  # src -> _NbLayout (decode's memo)
     act_layouts: dict = field(default_factory=dict, repr=False, compare=False)  # src -> _ActLayout
+    arrays: dict = field(init=False, repr=False, compare=False)  # name -> an array's rule here (_ARRAYS)
     # the schedule's declaration of a consensus body (MessageSchedule.consensus_fields), and its field names
     body_fields: tuple = field(init=False, repr=False, compare=False)
     body_names: frozenset = field(init=False, repr=False, compare=False)
@@ -93,6 +103,7 @@ class Context:
     def __post_init__(self) -> None:
         self.body_fields = self.schedule.consensus_fields(self.n_objectives)
         self.body_names = frozenset(name for name, _ in self.body_fields)
+        self.arrays = {name: of(self) for name, of in _ARRAYS.items()}
 
 
 def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, graph=None) -> Context:
@@ -112,12 +123,84 @@ def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, 
     )
 
 
-# ----------------------------------------------------------------------------- schemas
+# ----------------------------------------------------------------------------- the declaration of each kind
+# Each kind's fields and rules are written once (NB, ACT, OBS); from them follow the pydantic schemas (the general
+# way, which names a rejection), decode's dict check (_FAST), the keys' order on the wire (Kind.wire) and the value
+# checks of the fixed-layout readers. Adding a field: one F in its kind, and its value in the encoder.
 def _ctx(info: ValidationInfo) -> Context:
     ctx = info.context
     if not isinstance(ctx, Context):
         raise ValueError("validation needs a protocol Context")
     return ctx
+
+
+@dataclass(frozen=True)
+class Rule:
+    """A rule on one value: `test`, an expression of {v} (the value) and c (the Context), and the schema's message
+    when it fails (with "outside" in it a `range` rejection, else `schema`). The dict check and the layout readers
+    put the test inline; ok(v, c) is it as a function."""
+
+    test: str
+    says: Callable[[Any, Context], str]
+    ok: Callable[[Any, Context], bool] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "ok", _all_of("v, c", [self.on("v")]))
+
+    def on(self, value: str) -> str:
+        return f"({self.test.format(v=value)})"
+
+    def check(self, v: Any, c: Context) -> None:
+        if not self.ok(v, c):
+            raise ValueError(self.says(v, c))
+
+
+def _compiled(source: str, names: dict | None = None) -> Callable:
+    """The function `source` defines: rules inline, one call rather than one each (docs/BENCHMARKS.md, "Codec cost
+    per message")."""
+    namespace = {**globals(), **(names or {})}
+    exec(source, namespace)  # noqa: S102
+    return namespace[source[4:source.index("(")]]
+
+
+def _reads(fields: tuple[str, ...]) -> str:  # statements: m_<field> = m[<field>]
+    return "".join(f"    m_{name} = m[{name!r}]\n" for name in fields)
+
+
+def _all_of(params: str, tests: list[str], bind: tuple[str, ...] = ()) -> Callable:
+    """The conjunction of the tests as a function of params (and of m, the fields in bind read as m_<field>)."""
+    return _compiled(f"def all_of({params}):\n{_reads(bind)}    return {' and '.join(tests) or 'True'}\n")
+
+
+def _fields_in(expr: str) -> tuple[str, ...]:  # the fields m_<field> expr reads
+    return tuple(dict.fromkeys(re.findall(r"\bm_(\w+)", expr)))
+
+
+# NaN fails every comparison, and an infinite lag or ts is outside its bounds: they need no test of finiteness.
+T = Rule("1 <= {v} <= c.iterations", lambda v, c: f"t = {v} outside 1..T")
+H = Rule("-1 <= {v} < c.horizon", lambda v, c: f"h = {v} outside -1..H-1")
+LAG = Rule("0.0 <= {v} <= 3600.0", lambda v, c: f"lag = {v!r:.20} outside 0..3600")
+TS = Rule("0.0 <= {v} <= TS_MAX", lambda v, c: f"ts = {v!r:.20} outside 0..{TS_MAX:g}")
+TO_ME = Rule("{v} == c.me", lambda v, c: f"dst {v} is not this agent ({c.me})")
+RELAY_ROUND = Rule("0 <= {v} < c.schedule.relay_rounds",
+                   lambda v, c: f"relay round {v} outside 0..{c.schedule.relay_rounds - 1}")
+ROUND = Rule("0 <= {v} < c.schedule.consensus_rounds",
+             lambda v, c: f"round {v} outside 0..{c.schedule.consensus_rounds - 1}")
+CONSENSUS = Rule("{v} == c.schedule.consensus_phase",
+                 lambda v, c: f"phase {v} is not this run's consensus ({c.schedule.consensus_phase})")
+WEIGHT = Rule("type({v}) is float and 0.0 < {v} < math.inf", lambda v, c: "a positive finite float")  # ratio's
+_F64 = np.dtype(np.float64)
+
+
+# The arrays' rules: in a Context c, _array's dtype, shape, finite (every value) and upper (every value below it);
+# Context.arrays holds them by name.
+_ARRAYS = {
+    "actions": lambda c: (c.schedule.action_dtype, (c.episodes,), False, c.n_actions),
+    "states": lambda c: (c.schedule.state_dtype, (c.episodes,), False, c.n_states),
+    "rewards": lambda c: (_F64, (c.episodes, c.n_objectives), True, None),
+    "traj_states": lambda c: (c.schedule.state_dtype, (c.episodes, c.horizon), False, c.n_states),
+    "traj_rewards": lambda c: (_F64, (c.critic_episodes, c.horizon, c.n_objectives), True, None),
+}
 
 
 def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: bool = False,
@@ -128,89 +211,85 @@ def _array(x: Any, what: str, dtype: np.dtype, shape: tuple[int, ...], finite: b
         raise ValueError(f"{what} must have dtype {dtype}, got {x.dtype}")
     if x.shape != shape:
         raise ValueError(f"{what} must have shape {shape}, got {x.shape}")
-    if finite and not (all(map(math.isfinite, x.ravel().tolist())) if x.size <= 64 else np.isfinite(x).all()):
+    if finite and not (_finite((x if x.ndim == 1 else x.ravel()).tolist()) if x.size <= 64 else np.isfinite(x).all()):
         raise ValueError(f"{what} has non-finite values")
-    if upper is not None and x.size and (max(x.tobytes()) if x.dtype.kind == "u" and x.dtype.itemsize == 1
-                                         else int(x.max())) >= upper:
-        raise ValueError(f"{what} has values >= {upper}")
-    if upper is not None and x.size and x.dtype.kind == "i" and int(x.min()) < 0:
-        raise ValueError(f"{what} has negative values")
+    if upper is not None and x.size:
+        # uint8 (states and actions of up to 256): what is left of the bytes without those below upper, no numpy
+        if (upper < 256 and x.tobytes().translate(None, _BELOW[upper])) if x.dtype is _U8 else int(x.max()) >= upper:
+            raise ValueError(f"{what} has values >= {upper}")
+        if x.dtype.kind == "i" and int(x.min()) < 0:
+            raise ValueError(f"{what} has negative values")
     return x
 
 
-class _Envelope(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, arbitrary_types_allowed=True, frozen=True)
-
-    v: Literal[2]  # wire.PROTOCOL_VERSION
-    run: str
-    src: int
-    t: int
-
-    @field_validator("t")
-    @classmethod
-    def _t_range(cls, v: int, info: ValidationInfo) -> int:
-        if not 1 <= v <= _ctx(info).iterations:
-            raise ValueError(f"t = {v} outside 1..T")
-        return v
+def _finite(values) -> bool:
+    """Every float finite: a finite sum has no inf or NaN in it; only one that overflows needs a test of each."""
+    return math.isfinite(sum(values)) or all(map(math.isfinite, values))
 
 
-class NeighbourMsg(_Envelope):
-    """One round of one phase from agent src to its neighbour dst.
+_U8 = np.dtype(np.uint8)
+_BELOW = [bytes(range(n)) for n in range(256)]
 
-    body None: "nothing for you this round" (the state machine sent dst no payload). Every agent sends
-    every neighbour one message per round, so a receiver always knows whom to wait for. Payloads:
-      relay             {"traj": {j: {"s": states (E, H), "r": rewards (critic E, H, M)}}, "have": [ids]}
-      alg2 / gram       schedule.consensus_fields: metropolis {"y": V} / {"G": V}; ratio {"sy": V, "sz": float > 0}
-                        (V = schedule.consensus_shape(M): (M,) / (M, M), with lambda_consensus (2M,) / (M + 1, M))
-    """
 
-    kind: Literal["nb"]
-    dst: int
-    phase: Literal[PHASES]  # the schedule's phase names (coordinator_free.schedule)
-    rnd: int
-    body: dict | None
-    lag: float = 0.0
-    """Seconds the sender's previous round stayed open waiting for messages that did not come: a receiver's
-    adaptive deadline subtracts it from the measured arrival time, so one agent's wait does not inflate its
-    neighbours' deadlines (agent_node.agent_host.RoundScheduler)."""
-    ts: float = 0.0
-    """The sender's clock when it sent the message (seconds, any origin): the receiver's arrival time minus it is the
-    link's one-way delay up to a constant offset, whose changes tell a link that got slower from a sender that
-    waited (agent_node.adaptive.RetransmitTimer.late)."""
+@dataclass(frozen=True)
+class F:
+    """A field: its name, the schema's (strict) type, whose exact types the dict check takes (no bool for int), and a
+    Rule of its value alone (a field validator, reported even when another field is missing)."""
 
-    @field_validator("lag")
-    @classmethod
-    def _lag_range(cls, v: float) -> float:
-        if not (math.isfinite(v) and 0.0 <= v <= 3600.0):
-            raise ValueError(f"lag = {v!r:.20} outside 0..3600")
-        return v
+    name: str
+    type: Any
+    rule: Rule | None = None
+    default: Any = ...  # ...: required
+    doc: str | None = None
+    last: bool = False  # on the wire after every field without it (nb: the part that differs per destination)
 
-    @field_validator("ts")
-    @classmethod
-    def _ts_range(cls, v: float) -> float:
-        if not (math.isfinite(v) and 0.0 <= v <= TS_MAX):
-            raise ValueError(f"ts = {v!r:.20} outside 0..{TS_MAX:g}")
-        return v
 
-    @model_validator(mode="after")
-    def _body(self, info: ValidationInfo) -> NeighbourMsg:
-        c = _ctx(info)
-        sch = c.schedule
-        if self.dst != c.me:
-            raise ValueError(f"dst {self.dst} is not this agent ({c.me})")
-        if self.phase == PHASE_RELAY:
-            if not 0 <= self.rnd < sch.relay_rounds:
-                raise ValueError(f"relay round {self.rnd} outside 0..{sch.relay_rounds - 1}")
-            if self.body is not None:
-                _relay_body(self.body, c, sch.relay_expect.get((self.src, self.rnd // sch.relay_repeats), frozenset()))
+_ENVELOPE = (F("v", Literal[PROTOCOL_VERSION]), F("run", str), F("src", int), F("t", int, T))
+
+
+@dataclass(frozen=True)
+class On:
+    """A kind rule: field `name` by `rule` once the message has every field, if `when` (an expression of c and the
+    fields as m_<field>) holds."""
+
+    name: str
+    rule: Rule
+    when: str = "True"
+    applies: Callable[[dict, Context], bool] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "applies", _all_of("m, c", [f"({self.when})"], _fields_in(self.when)))
+
+    def __call__(self, m: dict, c: Context) -> None:
+        if self.applies(m, c):
+            self.rule.check(m[self.name], c)
+
+    def on(self, value: str) -> str:
+        return f"(not ({self.when}) or {self.rule.on(value)})" if self.when != "True" else self.rule.on(value)
+
+
+def _array_rule(name: str, spec: str, s0: str | None = None) -> Callable[[dict, Context], None]:
+    """The kind rule of array field `name` (rule: _ARRAYS); s0: what it carries, which h = -1 carries not (None)."""
+    def rule(m: dict, c: Context) -> None:
+        x = m[name]
+        if s0 is not None and m["h"] < 0:
+            if x is not None:
+                raise ValueError(f"h = -1 carries no {s0}")
         else:
-            if self.phase != sch.consensus_phase:
-                raise ValueError(f"phase {self.phase} is not this run's consensus ({sch.consensus_phase})")
-            if not 0 <= self.rnd < sch.consensus_rounds:
-                raise ValueError(f"round {self.rnd} outside 0..{sch.consensus_rounds - 1}")
-            if self.body is not None:
-                _consensus_body(self.body, c)
-        return self
+            _array(x, name, *c.arrays[spec])
+    return rule
+
+
+def _body(m: dict, c: Context) -> None:
+    """The body as its phase has it: a relay hop's, the trajectories the relay plan routes over this link; the
+    consensus's, the schedule's declaration of its fields."""
+    body = m["body"]
+    if body is not None:
+        if m["phase"] == PHASE_RELAY:
+            sch = c.schedule
+            _relay_body(body, c, sch.relay_expect.get((m["src"], m["rnd"] // sch.relay_repeats), frozenset()))
+        else:
+            _consensus_body(body, c)
 
 
 def _relay_body(body: dict, c: Context, allowed: frozenset[int]) -> None:
@@ -221,9 +300,8 @@ def _relay_body(body: dict, c: Context, allowed: frozenset[int]) -> None:
             raise ValueError(f"trajectory of agent {j!r:.20} may not come over this link in this round")
         if not isinstance(tr, dict) or set(tr) != {"s", "r"}:
             raise ValueError(f"trajectory of {j} must be {{'s', 'r'}}")
-        _array(tr["s"], f"traj[{j}].s", c.schedule.state_dtype, (c.episodes, c.horizon), upper=c.n_states)
-        _array(tr["r"], f"traj[{j}].r", np.dtype(np.float64), (c.critic_episodes, c.horizon, c.n_objectives),
-               finite=True)
+        _array(tr["s"], f"traj[{j}].s", *c.arrays["traj_states"])
+        _array(tr["r"], f"traj[{j}].r", *c.arrays["traj_rewards"])
     have = body["have"]
     if (not isinstance(have, list) or len(have) > c.n_agents
             or not all(type(x) is int and 0 <= x < c.n_agents for x in have)):
@@ -238,71 +316,136 @@ def _consensus_body(body: dict, c: Context) -> None:
     for name, shape in c.body_fields:
         x = body[name]
         if shape is None:
-            if type(x) is not float or not (0.0 < x < math.inf):
-                raise ValueError(f"{name} must be a positive finite float")
+            if not WEIGHT.ok(x, c):
+                raise ValueError(f"{name} must be {WEIGHT.says(x, c)}")
         else:
             _array(x, name, _F64, shape, finite=True)
 
 
-class ActMsg(_Envelope):
-    """Agent src's actions for step h of iteration t (h = -1: ask for s_0, no actions)."""
+@dataclass
+class Kind:
+    """A message kind: its fields in the schema's order (pydantic reports the first failing field in it, decode names
+    that one's reason), its rules on the whole message in order (raising ValueError with the schema's message), and
+    fast: which valid messages the dict check takes (an expression of m_<field> and c; the others: the schema)."""
 
-    kind: Literal["act"]
-    h: int
-    a: Any
+    name: str
+    doc: str
+    fields: tuple[F, ...]
+    rules: tuple[Callable[[dict, Context], None], ...]
+    fast: str = "True"
+    model: type[_Envelope] = field(init=False)
+    wire: tuple[str, ...] = field(init=False)  # the keys in the order the encoders write them: v, kind, then the rest
 
-    @model_validator(mode="after")
-    def _actions(self, info: ValidationInfo) -> ActMsg:
-        c = _ctx(info)
-        if not -1 <= self.h < c.horizon:
-            raise ValueError(f"h = {self.h} outside -1..H-1")
-        if self.h < 0:
-            if self.a is not None:
-                raise ValueError("h = -1 carries no actions")
-        else:
-            _array(self.a, "a", c.schedule.action_dtype, (c.episodes,), upper=c.n_actions)
+    def __post_init__(self) -> None:
+        rest = [f.name for f in self.fields if f.name not in ("v", "kind") and not f.last]
+        self.wire = ("v", "kind", *rest, *(f.name for f in self.fields if f.last))
+
+
+class _Envelope(BaseModel):
+    """The schemas' base (_schema builds each from its Kind): strict, no extra fields, frozen."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, arbitrary_types_allowed=True, frozen=True)
+
+
+_RELAY = f"m_phase == {PHASE_RELAY!r}"
+NB = Kind("nb", """One round of one phase from agent src to its neighbour dst.
+
+    body None: "nothing for you this round" (the state machine sent dst no payload). Every agent sends
+    every neighbour one message per round, so a receiver always knows whom to wait for. Payloads:
+      relay             {"traj": {j: {"s": states (E, H), "r": rewards (critic E, H, M)}}, "have": [ids]}
+      alg2 / gram       schedule.consensus_fields: metropolis {"y": V} / {"G": V}; ratio {"sy": V, "sz": float > 0}
+                        (V = schedule.consensus_shape(M): (M,) / (M, M), with lambda_consensus (2M,) / (M + 1, M))
+    """, (*_ENVELOPE, F("kind", Literal["nb"]), F("dst", int, last=True), F("phase", Literal[PHASES]), F("rnd", int),
+          F("body", dict | None, last=True),
+          F("lag", float, LAG, 0.0, "Seconds the sender's previous round stayed open waiting for messages that did "
+            "not come: a receiver's adaptive deadline subtracts it from the measured arrival time, so one agent's "
+            "wait does not inflate its neighbours' deadlines (agent_node.agent_host.RoundScheduler)."),
+          F("ts", float, TS, 0.0, "The sender's clock when it sent the message (seconds, any origin): the receiver's "
+            "arrival time minus it is the link's one-way delay up to a constant offset, whose changes tell a link "
+            "that got slower from a sender that waited (agent_node.adaptive.RetransmitTimer.late).")),
+          (On("dst", TO_ME), On("rnd", RELAY_ROUND, _RELAY), On("phase", CONSENSUS, f"not {_RELAY}"),
+           On("rnd", ROUND, f"not {_RELAY}"), _body),
+          fast=f"not {_RELAY}")  # a relay round (large, rare): the schema
+ACT = Kind("act", "Agent src's actions for step h of iteration t (h = -1: ask for s_0, no actions).",
+           (*_ENVELOPE, F("kind", Literal["act"]), F("h", int), F("a", Any)),
+           (On("h", H), _array_rule("a", "actions", "actions")))
+OBS = Kind("obs", "The env server's reply to agent dst for step h: own next local states and rewards.",
+           (*_ENVELOPE, F("kind", Literal["obs"]), F("dst", int), F("h", int), F("s", Any), F("r", Any)),
+           (On("dst", TO_ME), On("h", H), _array_rule("s", "states"), _array_rule("r", "rewards", "rewards")))
+KINDS = {k.name: k for k in (NB, ACT, OBS)}
+
+
+def _schema(kind: Kind, name: str) -> type[_Envelope]:
+    """The pydantic model of a kind: its fields, each F's rule as a field validator, the kind's rules after."""
+    def field_rule(cls, v: Any, info: ValidationInfo) -> Any:
+        by_name[info.field_name].rule.check(v, _ctx(info))
+        return v
+
+    def kind_rules(self, info: ValidationInfo) -> _Envelope:
+        for rule in kind.rules:
+            rule(self.__dict__, _ctx(info))
         return self
 
-
-class ObsMsg(_Envelope):
-    """The env server's reply to agent dst for step h: own next local states and rewards."""
-
-    kind: Literal["obs"]
-    dst: int
-    h: int
-    s: Any
-    r: Any
-
-    @model_validator(mode="after")
-    def _obs(self, info: ValidationInfo) -> ObsMsg:
-        c = _ctx(info)
-        if self.dst != c.me:
-            raise ValueError(f"dst {self.dst} is not this agent ({c.me})")
-        if not -1 <= self.h < c.horizon:
-            raise ValueError(f"h = {self.h} outside -1..H-1")
-        _array(self.s, "s", c.schedule.state_dtype, (c.episodes,), upper=c.n_states)
-        if self.h < 0:
-            if self.r is not None:
-                raise ValueError("h = -1 carries no rewards")
-        else:
-            _array(self.r, "r", np.dtype(np.float64), (c.episodes, c.n_objectives), finite=True)
-        return self
+    by_name = {f.name: f for f in kind.fields}
+    validators = {"kind_rules": model_validator(mode="after")(kind_rules)}
+    ruled = [f.name for f in kind.fields if f.rule is not None]
+    if ruled:
+        validators["field_rules"] = field_validator(*ruled)(field_rule)
+    kind.model = pydantic.create_model(name, __base__=_Envelope, __module__=__name__, __doc__=kind.doc,
+                                       __validators__=validators, **{f.name: (f.type, pydantic.Field(
+                                           f.default, description=f.doc)) for f in kind.fields})
+    return kind.model
 
 
-SCHEMAS: dict[str, type[_Envelope]] = {"nb": NeighbourMsg, "act": ActMsg, "obs": ObsMsg}
+NeighbourMsg = _schema(NB, "NeighbourMsg")
+ActMsg = _schema(ACT, "ActMsg")
+ObsMsg = _schema(OBS, "ObsMsg")
+SCHEMAS: dict[str, type[_Envelope]] = {name: k.model for name, k in KINDS.items()}
 
 
-# ----------------------------------------------------------------------------- the fast path of decode
-# The messages of a run's schedule, checked by the very rules of the schemas above but without pydantic's machinery
-# (most of a small message's decode; docs/BENCHMARKS.md, "Codec cost per message"). Each `_fast_*` accepts a subset
-# of what its schema accepts: exactly the field set, exact types (strict), every range and body rule of the
-# validators; it returns the model the schema would give, or None for anything else (a relay body, a missing `lag`,
-# anything invalid), which then goes through the schema and gets its rejection reason there. tests/test_zenoh_wire.py
-# checks that both paths agree on valid and broken messages.
-_NB_FIELDS = frozenset(NeighbourMsg.model_fields)
-_ACT_FIELDS = frozenset(ActMsg.model_fields)
-_OBS_FIELDS = frozenset(ObsMsg.model_fields)
-_F64 = np.dtype(np.float64)
+# ----------------------------------------------------------------------------- the dict check of decode
+# The messages of a run's schedule, checked by their kind's declaration without pydantic's machinery (most of a small
+# message's decode; docs/BENCHMARKS.md, "Codec cost per message"). It takes a subset of what the schema takes: the
+# exact field set and types, every rule; it gives the schema's model, or None for anything else (a relay round, a
+# missing `lag`, anything invalid), which the schema then rejects by reason. tests/test_zenoh_wire.py: both agree.
+def _exact(tp: Any) -> tuple[tuple[type, ...] | None, frozenset | None]:
+    """The types the dict check takes for the schema's type tp (None: any), and a Literal's values."""
+    if tp is Any:
+        return None, None
+    if get_origin(tp) is Literal:
+        return tuple({type(x) for x in get_args(tp)}), frozenset(get_args(tp))
+    if isinstance(tp, types.UnionType):
+        return get_args(tp), None
+    return (tp,), None
+
+
+def _dict_check(kind: Kind) -> Callable[[dict, Context], _Envelope | None]:
+    """The dict check of a kind (_FAST). decode calls it once it has compared v, run and kind (their types too)."""
+    names, model = frozenset(f.name for f in kind.fields), kind.model
+    on = [r for r in kind.rules if isinstance(r, On)]  # inline; the other rules called, ValueError: None
+    rules = tuple(r for r in kind.rules if not isinstance(r, On))
+    tests, objects = [], {}  # every field's type and rules as one expression of m and c; the objects it names
+    for k, f in enumerate(kind.fields):
+        if f.name in ("v", "run", "kind"):
+            continue
+        exact, values = _exact(f.type)
+        v = f"m_{f.name}"
+        if exact is not None:
+            objects[f"_t{k}"] = exact[0] if len(exact) == 1 else exact
+            tests.append(f"type({v}) is _t{k}" if len(exact) == 1 else f"type({v}) in _t{k}")
+        if values is not None:
+            objects[f"_v{k}"] = values
+            tests.append(f"{v} in _v{k}")
+        ruled = [r for r in on if r.name == f.name] + ([f.rule] if f.rule is not None else [])
+        assert not ruled or (exact is not None and len(exact) == 1), "a rule on a field of one type"
+        tests += [rule.on(v) for rule in ruled]
+    bound = tuple(f.name for f in kind.fields if f.name not in ("v", "run", "kind"))
+    objects.update({f"_r{k}": rule for k, rule in enumerate(rules)}, _names=names, _cls=model)
+    return _compiled(
+        f"def fast(m, c):\n    if m.keys() != _names:\n        return None\n{_reads(bound)}"
+        f"    if not ({' and '.join([*tests, f'({kind.fast})'])}):\n        return None\n"
+        "    try:\n" + "".join(f"        _r{k}(m, c)\n" for k in range(len(rules))) + "        pass\n"
+        "    except ValueError:\n        return None\n    return _model(_cls, m)\n", objects)
 
 
 def _model(cls: type[_Envelope], obj: dict) -> _Envelope:
@@ -322,81 +465,18 @@ _set_fields, _set_extra, _set_private = (BaseModel.__dict__[k].__set__ for k in 
     "__pydantic_fields_set__", "__pydantic_extra__", "__pydantic_private__"))
 # Every field is set in a message decode builds: one set per class, shared by its messages (frozen models, so
 # pydantic never adds to it; model_copy copies it before an update).
-_ALL_FIELDS = {cls: set(cls.model_fields) for cls in (NeighbourMsg, ActMsg, ObsMsg)}
-
-
-def _envelope_ok(obj: dict, c: Context) -> bool:
-    """v, run, kind already compared by decode; the types (strict) and t's range."""
-    t = obj["t"]
-    return (type(obj["v"]) is int and type(obj["run"]) is str and type(obj["kind"]) is str
-            and type(obj["src"]) is int and type(t) is int and 1 <= t <= c.iterations)
-
-
-def _fast_nb(obj: dict, c: Context) -> NeighbourMsg | None:
-    if obj.keys() != _NB_FIELDS or not _envelope_ok(obj, c):
-        return None
-    sch = c.schedule
-    dst, phase, rnd, lag, ts, body = obj["dst"], obj["phase"], obj["rnd"], obj["lag"], obj["ts"], obj["body"]
-    if not (type(dst) is int and dst == c.me and type(phase) is str and phase == sch.consensus_phase
-            and type(rnd) is int and 0 <= rnd < sch.consensus_rounds
-            and type(lag) is float and math.isfinite(lag) and 0.0 <= lag <= 3600.0
-            and type(ts) is float and math.isfinite(ts) and 0.0 <= ts <= TS_MAX):
-        return None  # a relay round or anything else: the schema
-    if body is not None:
-        if type(body) is not dict:
-            return None
-        try:
-            _consensus_body(body, c)
-        except ValueError:
-            return None
-    return _model(NeighbourMsg, obj)
-
-
-def _fast_act(obj: dict, c: Context) -> ActMsg | None:
-    if obj.keys() != _ACT_FIELDS or not _envelope_ok(obj, c):
-        return None
-    h, a = obj["h"], obj["a"]
-    if not (type(h) is int and -1 <= h < c.horizon):
-        return None
-    if h < 0:
-        if a is not None:
-            return None
-    else:
-        try:
-            _array(a, "a", c.schedule.action_dtype, (c.episodes,), upper=c.n_actions)
-        except ValueError:
-            return None
-    return _model(ActMsg, obj)
-
-
-def _fast_obs(obj: dict, c: Context) -> ObsMsg | None:
-    if obj.keys() != _OBS_FIELDS or not _envelope_ok(obj, c):
-        return None
-    dst, h, r = obj["dst"], obj["h"], obj["r"]
-    if not (type(dst) is int and dst == c.me and type(h) is int and -1 <= h < c.horizon):
-        return None
-    try:
-        _array(obj["s"], "s", c.schedule.state_dtype, (c.episodes,), upper=c.n_states)
-        if h >= 0:
-            _array(r, "r", _F64, (c.episodes, c.n_objectives), finite=True)
-        elif r is not None:
-            return None
-    except ValueError:
-        return None
-    return _model(ObsMsg, obj)
-
-
-_FAST = {"nb": _fast_nb, "act": _fast_act, "obs": _fast_obs}
+_ALL_FIELDS = {k.model: set(k.model.model_fields) for k in KINDS.values()}
+_FAST = {name: _dict_check(k) for name, k in KINDS.items()}
 
 # ----------------------------------------------------------------------------- the consensus round's fixed layout
-# encode_nb_many writes every neighbour message in one layout of the msgpack map: the keys in schema order, t and
+# encode_nb_many writes every neighbour message in one layout of the msgpack map: the keys in NB.wire order, t and
 # rnd as uint32, lag and ts as float64, a body as the schema declares it (schedule.consensus_fields: the array's ext
 # value, then a ratio weight's float64). Any msgpack decoder reads it as the same map, so every rule and the schema
 # path stay as they are; a receiver that knows the layout of a sender's consensus messages (run, sender, receiver,
 # phase and body shape fixed) takes t, rnd, lag, ts, the array and the weight at their offsets in one struct call,
-# compares the constant bytes between them, and checks the rules on the values (the same rules as _fast_nb).
-# Anything else (another layout, a relay round, a value outside a rule) goes the general way: msgpack, then _fast_nb
-# or the schema, which gives the rejection reason. The cost of both paths: docs/BENCHMARKS.md, "Codec cost per
+# compares the constant bytes between them, and checks the values by the kind's declared rules (_NB_READ_OK).
+# Anything else (another layout, a relay round, a value outside a rule) goes the general way: msgpack, then the dict
+# check or the schema, which gives the rejection reason. The cost of both paths: docs/BENCHMARKS.md, "Codec cost per
 # message".
 
 
@@ -408,7 +488,8 @@ class _NbLayout:
     # place)
     empty: struct.Struct  # (A, t, B, rnd, C, lag, C2, ts, D0): body None
     consts: tuple[bytes, ...]  # A, B, C, C2, D[, E]
-    empty_d: bytes  # D0
+    consts_of: Callable[[tuple], tuple]  # those of what body unpacks
+    empty_consts: tuple[bytes, ...]  # A, B, C, C2, D0: those of what empty unpacks (_EVEN)
     array_at: int  # offset of the array's raw bytes in a message with a body
     array: struct.Struct  # its values, native float64 (the layout is that of a native float64 array, as decoded)
     count: int
@@ -446,8 +527,15 @@ def _nb_layout(run: str, src: int, dst: int, phase: str, fields: tuple) -> _NbLa
     d0 = d_common + b"\xc0"
     empty = struct.Struct(f">{len(a)}sI{len(b)}sI{len(c)}sd{len(c2)}sd{len(d0)}s")
     array_at = len(a) + 4 + len(b) + 4 + len(c) + 8 + len(c2) + 8 + len(d)
-    return _NbLayout(struct.Struct(fmt), empty, consts, d0, array_at, struct.Struct(f"={n}d"), n, shape, array_key,
-                     float_key)
+    return _NbLayout(struct.Struct(fmt), empty, consts, _EVEN_AND_E if float_key is not None else _EVEN,
+                     (a, b, c, c2, d0), array_at, struct.Struct(f"={n}d"), n, shape, array_key, float_key)
+
+
+_EVEN, _EVEN_AND_E = operator.itemgetter(0, 2, 4, 6, 8), operator.itemgetter(0, 2, 4, 6, 8, 9)
+
+
+# the rules of the values the layout reads (w: a ratio body's weight; 1.0, which passes, without one)
+_NB_READ_OK = _all_of("t, rnd, lag, ts, w, c", [T.on("t"), ROUND.on("rnd"), LAG.on("lag"), TS.on("ts"), WEIGHT.on("w")])
 
 
 def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
@@ -462,29 +550,29 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
     n = len(data)
     if n == lay.body.size:
         v = lay.body.unpack_from(data)
-        body_parts = v[8:10] if lay.float_key is not None else v[8:9]
-        if (v[0], v[2], v[4], v[6]) + body_parts != lay.consts:
+        if lay.consts_of(v) != lay.consts:
             return None
-        if not all(map(math.isfinite, lay.array.unpack_from(data, lay.array_at))):
+        values = lay.array.unpack_from(data, lay.array_at)
+        if not _finite(values):
             return None
-        arr = np.frombuffer(data, _F64, lay.count, lay.array_at).reshape(lay.shape).copy()
+        arr = np.array(values, _F64)  # (from the values read: fewer numpy calls than a copy of the bytes)
+        if len(lay.shape) > 1:
+            arr = arr.reshape(lay.shape)
         if lay.float_key is not None:
             w = v[10]
-            if not 0.0 < w < math.inf:
-                return None
             body = {lay.array_key: arr, lay.float_key: w}
         else:
-            body = {lay.array_key: arr}
+            w, body = 1.0, {lay.array_key: arr}
     elif n == lay.empty.size:
         v = lay.empty.unpack_from(data)
-        if (v[0], v[2], v[4], v[6], v[8]) != lay.consts[:4] + (lay.empty_d,):
+        if _EVEN(v) != lay.empty_consts:
             return None
-        body = None
+        w, body = 1.0, None
     else:
         return None
     t, rnd, lag, ts = v[1], v[3], v[5], v[7]
-    if not (1 <= t <= c.iterations and rnd < sch.consensus_rounds and 0.0 <= lag <= 3600.0 and 0.0 <= ts <= TS_MAX):
-        return None  # (NaN fails the comparisons)
+    if not _NB_READ_OK(t, rnd, lag, ts, w, c):
+        return None
     return _model(NeighbourMsg, {"v": PROTOCOL_VERSION, "kind": "nb", "run": c.run, "src": src, "t": t,
                                  "phase": sch.consensus_phase, "rnd": rnd, "lag": lag, "ts": ts, "dst": c.me,
                                  "body": body})
@@ -493,8 +581,9 @@ def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
 # ----------------------------------------------------------------------------- an act message's layout
 # encode_act writes a sender's act messages as the same bytes but for t's and h's values (msgpack ints of the
 # smallest width) and the actions' raw bytes. decode's fast way for an act message from the sender its key names
-# (_layout_act) compares the constant parts, reads the two ints and the array in place, and checks the rules of
-# _fast_act; anything else (another layout, a value outside a rule) goes the general way, which names the rejection.
+# (_layout_act) compares the constant parts, reads the two ints and the array in place, and checks them by the
+# declared rules; anything else (another layout, a value outside a rule) goes the general way, which names the
+# rejection.
 @dataclass(frozen=True)
 class _ActLayout:
     head: bytes  # the map of 7 entries up to t's value (v, kind, run, src, the key "t")
@@ -502,6 +591,7 @@ class _ActLayout:
     dtype: np.dtype
     count: int  # E
     nbytes: int
+    actions: tuple  # the actions' rule (Context.arrays)
 
 
 _UINT_WIDTH = {0xcc: 1, 0xcd: 2, 0xce: 4}  # msgpack's uint 8 / 16 / 32 markers
@@ -521,6 +611,9 @@ def _msgpack_int(data: bytes, i: int) -> tuple[int, int]:
     return int.from_bytes(data[i + 1:i + 1 + n], "big"), i + 1 + n
 
 
+_ACT_READ_OK = _all_of("t, h, c", [T.on("t"), H.on("h")])  # (the actions': _ARRAYS)
+
+
 def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
     """The model of an act message from src in encode_act's layout that passes every rule, else None (then the
     general way decides, and names the rejection). decode has checked the size."""
@@ -531,8 +624,9 @@ def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
         dtype = c.schedule.action_dtype
         zeros = np.zeros(c.episodes, dtype)
         packed = wire.pack_array(zeros)
-        lay = c.act_layouts[src] = _ActLayout(_env_head("act", c.run, src, 7) + _K_T,
-                                              packed[:len(packed) - zeros.nbytes], dtype, c.episodes, zeros.nbytes)
+        lay = c.act_layouts[src] = _ActLayout(_env_head("act", c.run, src) + _K_T,
+                                              packed[:len(packed) - zeros.nbytes], dtype, c.episodes, zeros.nbytes,
+                                              c.arrays["actions"])
     if not data.startswith(lay.head):
         return None
     try:
@@ -542,7 +636,7 @@ def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
         h, i = _msgpack_int(data, i + len(_K_H))
     except (ValueError, IndexError):
         return None
-    if not (1 <= t <= c.iterations and -1 <= h < c.horizon and data.startswith(_K_A, i)):
+    if not (_ACT_READ_OK(t, h, c) and data.startswith(_K_A, i)):
         return None
     i += len(_K_A)
     if h < 0:
@@ -554,7 +648,7 @@ def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
             return None
         a = np.frombuffer(data, lay.dtype, lay.count, i + len(lay.array_head)).copy()
         try:
-            _array(a, "a", lay.dtype, (c.episodes,), upper=c.n_actions)
+            _array(a, "a", *lay.actions)
         except ValueError:
             return None
     return _model(ActMsg, {"v": PROTOCOL_VERSION, "kind": "act", "run": c.run, "src": src, "t": t, "h": h, "a": a})
@@ -720,7 +814,7 @@ def _nb_head(run: str, src: int) -> bytes:
     marker (packed once per process and sender)."""
     head = _NB_HEADS.get((run, src))
     if head is None:
-        head = (b"\x8b" + _packb({"v": PROTOCOL_VERSION, "kind": "nb", "run": run, "src": src})[1:] + _packb("t")
+        head = (_env_head("nb", run, src) + _packb("t")
                 + b"\xce")
         if len(_NB_HEADS) < 4096:
             _NB_HEADS[(run, src)] = head
@@ -738,10 +832,12 @@ _ENV_HEADS: dict[tuple[str, str, int], bytes] = {}
 _K_T, _K_H, _K_A, _K_DST, _K_S, _K_R = (_packb(k) for k in ("t", "h", "a", "dst", "s", "r"))
 
 
-def _env_head(kind: str, run: str, src: int, entries: int) -> bytes:
+def _env_head(kind: str, run: str, src: int) -> bytes:
+    """The map of the kind's fields up to src's value (the envelope's first entries, Kind.wire)."""
     head = _ENV_HEADS.get((kind, run, src))
     if head is None:
-        head = bytes([0x80 | entries]) + _packb({"v": PROTOCOL_VERSION, "kind": kind, "run": run, "src": src})[1:]
+        head = bytes([0x80 | len(KINDS[kind].fields)]) + _packb(dict(zip(KINDS[kind].wire[:4], (
+            PROTOCOL_VERSION, kind, run, src), strict=True)))[1:]
         if len(_ENV_HEADS) < 4096:
             _ENV_HEADS[(kind, run, src)] = head
     return head
@@ -749,14 +845,14 @@ def _env_head(kind: str, run: str, src: int, entries: int) -> bytes:
 
 def encode_act(run: str, src: int, t: int, h: int, actions: np.ndarray | None, n_actions: int) -> bytes:
     a = _NIL if actions is None else wire.pack_array(np.asarray(actions).astype(action_dtype(n_actions)))
-    return _env_head("act", run, int(src), 7) + _K_T + _packb(int(t)) + _K_H + _packb(int(h)) + _K_A + a
+    return _env_head("act", run, int(src)) + _K_T + _packb(int(t)) + _K_H + _packb(int(h)) + _K_A + a
 
 
 def encode_obs(run: str, dst: int, t: int, h: int, states: np.ndarray, rewards: np.ndarray | None,
                n_states: int) -> bytes:
     s = wire.pack_array(np.asarray(states).astype(state_dtype(n_states)))
     r = _NIL if rewards is None else wire.pack_array(np.ascontiguousarray(rewards, dtype=np.float64))
-    return (_env_head("obs", run, ENV_SENDER, 9) + _K_T + _packb(int(t)) + _K_DST + _packb(int(dst)) + _K_H
+    return (_env_head("obs", run, ENV_SENDER) + _K_T + _packb(int(t)) + _K_DST + _packb(int(dst)) + _K_H
             + _packb(int(h)) + _K_S + s + _K_R + r)
 
 
