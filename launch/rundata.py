@@ -122,6 +122,45 @@ class Aggregate:
     absent: list  # agents without a report of it, or that sat it out
 
 
+class AgentFaultFiles:
+    """The agents' fault files (agents/faults_<i>.jsonl) read as one, incrementally: each agent's tally line per
+    iteration, and the fault_override events, one per iteration and version, with the agents that applied it (an
+    override whose iteration had passed applies at each agent's next boundary). The one reader of these files:
+    the launcher's faults.jsonl (launch.supervise.FaultHistory) and the dashboard (RunData) both use it."""
+
+    def __init__(self, files: RunDir, n: int):
+        self._tails = [JsonlTail(files.agent_faults(i)) for i in range(n)]
+        self.tallies: list[dict[int, dict]] = [{} for _ in range(n)]  # agent -> t -> its tally line
+        self.overrides: dict[tuple[int, int], dict] = {}  # (t, version) -> the event, its "agents" in arrival order
+
+    def poll(self) -> bool:
+        """Read what is new; True if anything changed."""
+        changed = False
+        for i, tail in enumerate(self._tails):
+            recs = tail.read()
+            if tail.reset:
+                self.tallies[i].clear()
+            for r in recs:
+                t = int(r["t"])
+                if r.get("event") == "fault_override":
+                    v = int(r["version"])
+                    ev = self.overrides.setdefault((t, v), {"t": t, "event": "fault_override", "version": v,
+                                                            "faults": r.get("faults"), "agents": []})
+                    if i not in ev["agents"]:
+                        ev["agents"].append(i)
+                elif "event" not in r:
+                    self.tallies[i][t] = r
+            changed |= bool(recs) or tail.reset
+        return changed
+
+    def iterations(self) -> set[int]:
+        return {t for per_t in self.tallies for t in per_t} | {t for t, _ in self.overrides}
+
+    @property
+    def bad_lines(self) -> int:
+        return sum(t.bad_lines for t in self._tails)
+
+
 class RunData:
     """One run directory, followed: `poll()` reads what is new; the attributes hold everything read so far."""
 
@@ -145,13 +184,11 @@ class RunData:
         self.metrics: dict[int, dict] = {}  # train: t -> metrics line
         self.env_lines: dict[int, dict] = {}  # multi-process: t -> env server line
         self.reports: list[dict[int, Report]] = []  # agent -> t -> report
-        self.agent_faults: list[dict[int, dict]] = []  # agent -> t -> its tally line (multi-process)
-        self.agent_overrides: dict[int, dict] = {}  # version -> fault_override event (from the agents' files)
+        self.agent_faults: AgentFaultFiles | None = None  # the agents' tallies and overrides (multi-process)
         self.run_faults: list[dict] = []  # faults.jsonl lines, in order
         self.agent_summaries: list[JsonFile] = []
         self.agent_ready_logs: list[TextScan] = []
         self._agent_lines: list[JsonlTail] = []
-        self._agent_fault_lines: list[JsonlTail] = []
         self._agg: dict[int, Aggregate] = {}
 
     # ------------------------------------------------------------------ reading
@@ -171,9 +208,8 @@ class RunData:
         if multi:
             f = self.files
             self.reports = [{} for _ in range(self.n)]
-            self.agent_faults = [{} for _ in range(self.n)]
+            self.agent_faults = AgentFaultFiles(f, self.n)
             self._agent_lines = [JsonlTail(f.agent_report(i)) for i in range(self.n)]
-            self._agent_fault_lines = [JsonlTail(f.agent_faults(i)) for i in range(self.n)]
             self.agent_summaries = [JsonFile(f.agent_summary(i)) for i in range(self.n)]
             self.agent_ready_logs = [TextScan(f.process_log(f"agent_{i}"), b"ready after") for i in range(self.n)]
         return True
@@ -218,9 +254,9 @@ class RunData:
         for r in recs:
             self.env_lines[int(r["t"])] = r
         changed = bool(recs) or self._env.reset
+        changed |= self.agent_faults.poll()
         for i in range(self.n):
             changed |= self._poll_reports(i)
-            changed |= self._poll_agent_faults(i)
             if not self.agent_ready_logs[i].found:
                 changed |= self.agent_ready_logs[i].poll()
         return changed
@@ -241,28 +277,11 @@ class RunData:
             self._agg.pop(t, None)  # a late report changes that iteration's aggregate
         return bool(recs) or tail.reset
 
-    def _poll_agent_faults(self, i: int) -> bool:
-        tail = self._agent_fault_lines[i]
-        recs = tail.read()
-        if tail.reset:
-            self.agent_faults[i].clear()
-        for r in recs:
-            t = int(r["t"])
-            if r.get("event") == "fault_override":
-                ev = self.agent_overrides.setdefault(int(r["version"]), {
-                    "t": t, "event": "fault_override", "version": int(r["version"]),
-                    "faults": r.get("faults"), "agents": []})
-                if i not in ev["agents"]:
-                    ev["agents"].append(i)
-            elif "event" not in r:
-                self.agent_faults[i][t] = r
-        return bool(recs) or tail.reset
-
     @property
     def bad_lines(self) -> int:
         """Lines of the JSON-lines files read that were no JSON object."""
-        return sum(t.bad_lines for t in [self._metrics, self._faults, self._env, *self._agent_lines,
-                                         *self._agent_fault_lines])
+        return (sum(t.bad_lines for t in [self._metrics, self._faults, self._env, *self._agent_lines])
+                + (self.agent_faults.bad_lines if self.agent_faults is not None else 0))
 
     # ------------------------------------------------------------------ what it says
     @property
@@ -293,7 +312,7 @@ class RunData:
                 out.append(dict(r))
                 if r["event"] == "fault_override":
                     versions.add(r.get("version"))
-        for v, ev in sorted(self.agent_overrides.items()):
+        for (_, v), ev in sorted(self.agent_faults.overrides.items() if self.agent_faults is not None else ()):
             if v not in versions:
                 out.append({**ev, "agents": sorted(ev["agents"])})
         out.sort(key=lambda e: (int(e.get("t", 0)), e.get("time") or 0.0))
@@ -307,7 +326,7 @@ class RunData:
                 if "event" not in r and "t" in r:
                     out.setdefault(int(r["t"]), []).append(r)
         else:
-            for per_t in self.agent_faults:
+            for per_t in self.agent_faults.tallies if self.agent_faults is not None else ():
                 for t, r in per_t.items():
                     out.setdefault(t, []).append(r)
         return out

@@ -33,7 +33,6 @@ import numpy as np
 from momarl.agent_node.checkpoint import load_checkpoint
 from momarl.agent_node.runtime.faults import TALLY_KEYS
 from momarl.agent_node.runtime.rundir import (
-    JsonlTail,
     JsonlWriter,
     RunDir,
     atomic_save_npy,
@@ -44,6 +43,7 @@ from momarl.coordinator_free.agent import uniform_iterate
 
 from .procs import LaunchError
 from .record import MetricsMerger
+from .rundata import AgentFaultFiles
 
 KINDS = TALLY_KEYS  # the fault tally's keys (agent_node.runtime.faults.TALLY_KINDS)
 
@@ -54,15 +54,16 @@ def merge_tallies(lines: list[dict]) -> dict:
 
 
 class FaultHistory:
-    """Builds <run_dir>/faults.jsonl from the agents' files (and the supervisor's own events)."""
+    """Builds <run_dir>/faults.jsonl from the agents' files (launch.rundata.AgentFaultFiles) and the supervisor's own
+    events: an iteration's lines once its metrics are complete, and any line that comes later for it at the end."""
 
     def __init__(self, run_dir: Path, n: int, resumed_through: int = 0):
         """resumed_through: a resumed run's faults.jsonl holds the lines of iterations up to this one already."""
         files = RunDir(run_dir)
         self.path = files.faults
-        self.tails = [JsonlTail(files.agent_faults(i)) for i in range(n)]
-        self.tallies: dict[int, dict[int, dict]] = {}
-        self.overrides: dict[int, dict[int, dict]] = {}  # t -> version -> event
+        self.agents = AgentFaultFiles(files, n)
+        self._written_tallies: set[tuple[int, int]] = set()  # (t, agent)
+        self._written_agents: dict[tuple[int, int], set[int]] = {}  # (t, version) -> agents already in a line
         self._writer = None
         self.resumed_through = resumed_through
 
@@ -71,39 +72,30 @@ class FaultHistory:
             self._writer = JsonlWriter(self.path)
         self._writer.write(rec)
 
-    def _read(self) -> None:
-        for i, tail in enumerate(self.tails):
-            for ln in tail.read():
-                t = int(ln["t"])
-                if ln.get("event") == "fault_override":
-                    ev = self.overrides.setdefault(t, {}).setdefault(
-                        int(ln["version"]), {"t": t, "event": "fault_override", "version": int(ln["version"]),
-                                             "faults": ln["faults"], "agents": []})
-                    ev["agents"].append(i)
-                else:
-                    self.tallies.setdefault(t, {})[i] = ln
-        for t in [t for t in set(self.tallies) | set(self.overrides) if t <= self.resumed_through]:
-            self.tallies.pop(t, None)
-            self.overrides.pop(t, None)
-
     def event(self, rec: dict) -> None:
         self._write(rec)
 
     def iterations_done(self, ts) -> None:
         """Write the lines of iterations whose metrics are complete (their agents' fault lines precede them)."""
-        self._read()
+        self.agents.poll()
         for t in ts:
-            for _, ev in sorted(self.overrides.pop(t, {}).items()):
-                ev["agents"].sort()
-                self._write(ev)
-            lines = self.tallies.pop(t, {})
+            if t <= self.resumed_through:
+                continue
+            for key in sorted(k for k in self.agents.overrides if k[0] == t):
+                ev, done = self.agents.overrides[key], self._written_agents.setdefault(key, set())
+                new = sorted(set(ev["agents"]) - done)
+                if new:
+                    self._write({**ev, "agents": new})
+                    done.update(new)
+            lines = [(i, per_t[t]) for i, per_t in enumerate(self.agents.tallies)
+                     if t in per_t and (t, i) not in self._written_tallies]
             if lines:
-                self._write({"t": t, **merge_tallies([lines[i] for i in sorted(lines)])})
+                self._write({"t": t, **merge_tallies([ln for _, ln in lines])})
+                self._written_tallies.update((t, i) for i, _ in lines)
 
     def close(self) -> None:
-        self._read()
-        for t in sorted(set(self.tallies) | set(self.overrides)):  # iterations never completed: still history
-            self.iterations_done([t])
+        self.agents.poll()
+        self.iterations_done(sorted(self.agents.iterations()))  # iterations never completed: still history
         if self._writer is not None:
             self._writer.close()
             self._writer = None
