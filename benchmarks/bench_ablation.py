@@ -25,6 +25,7 @@ be built up over several invocations (`--configs`, `--seeds`) and rendered from 
     nice -n 10 python -m benchmarks.bench_ablation --seeds 5 --configs default,paper
     python -m benchmarks.bench_ablation --seeds 5 --render-only
     python -m benchmarks.bench_ablation --quick                                   # smoke test
+    python -m benchmarks.bench_ablation --cost                                    # the critic budgets' cost
 """
 
 from __future__ import annotations
@@ -187,6 +188,50 @@ def render(results: list[dict], configs: list[str], seeds: list[int], cmd: str, 
     ])
 
 
+COST_BUDGETS = (("paper", 10), ("paper_critic_40", 40), ("paper_critic_160", 160), ("paper_critic_640", 640))
+COST_ITERATIONS = 3
+
+
+def cost_of(env, config: str, seed: int = 0) -> dict:
+    """The first COST_ITERATIONS iterations of a configuration: process CPU time and bytes per agent of each, joint
+    env steps, and the critic's distinct feature keys per agent after the last (the paper preset restarts it every
+    iteration: the keys one iteration's samples reach)."""
+    eng = DistributedEngine(env, AlgorithmParams(**{**CONFIGS[config][0], "iterations": COST_ITERATIONS}), seed)
+    cpu, recs = [], []
+    for t in range(1, COST_ITERATIONS + 1):
+        c0 = time.process_time()
+        recs.append(eng.run_iteration(t))
+        cpu.append(time.process_time() - c0)
+    p = eng.params
+    return {"config": config, "critic_episodes": p.critic_episodes, "td_samples": p.critic_episodes * (p.horizon - 1),
+            "env_steps": [r.samples for r in recs], "cpu_s": cpu, "bytes_per_agent": [r.bytes_per_agent for r in recs],
+            "messages_per_agent": [r.messages_per_agent for r in recs],
+            "critic_keys": [a.critic.n_keys for a in eng.agents]}
+
+
+def render_cost(rows: list[dict], cmd: str, info: dict, d_i: int) -> str:
+    table = [[r["critic_episodes"], f"{r['td_samples']:,}", f"{int(np.median(r['env_steps'])):,}",
+              f"{min(r['cpu_s']):.2f}-{max(r['cpu_s']):.2f}", f"{int(np.median(r['bytes_per_agent'])):,}",
+              f"{int(np.median(r['messages_per_agent']))}", f"{int(np.median(r['critic_keys'])):,}"] for r in rows]
+    return "\n".join([
+        f"Command: `{cmd}`", "", machine_line(info), "",
+        f"N = {N_AGENTS} ring, the paper preset with each critic budget, seed 0, iterations 1..{COST_ITERATIONS} "
+        f"(in-process engine; CPU = this process's CPU time per iteration; B = 10 actor episodes throughout).", "",
+        md_table(["critic episodes / iteration", "TD samples K per agent", "joint env steps / it.", "CPU s / it.",
+                  "bytes / agent / it.", "messages / agent / it.",
+                  f"distinct critic keys per agent after it. {COST_ITERATIONS} (median; of d_i = {d_i:,})"], table)])
+
+
+def main_cost(quick: bool) -> int:
+    info, cmd = machine_info(), command_line()
+    env = build_env(PathNetworkConfig(n_agents=N_AGENTS))
+    rows = [cost_of(env, c) for c, _ in (COST_BUDGETS[:2] if quick else COST_BUDGETS)]
+    d_i = DistributedEngine(env, AlgorithmParams(**CONFIGS["paper"][0]), 0).agents[0].features.dim
+    publish(NAME + "_cost", quick, {"benchmark": NAME + "_cost", "command": cmd, "machine": info, "rows": rows},
+            render_cost(rows, cmd, info, d_i))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=5, help="seeds 0..n-1 (default 5)")
@@ -194,7 +239,11 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="1 seed, 5 iterations (smoke test)")
     ap.add_argument("--render-only", action="store_true", help="only build the table from the cached runs")
     ap.add_argument("--rerun", action="store_true", help="ignore cached runs")
+    ap.add_argument("--cost", action="store_true", help="only the cost per iteration of the paper preset's critic "
+                    "budgets (10, 40, 160, 640 episodes), first iterations")
     args = ap.parse_args()
+    if args.cost:
+        return main_cost(args.quick)
     configs = [c for c in args.configs.split(",") if c]
     if any(c not in CONFIGS for c in configs):
         ap.error(f"unknown configuration; choose from {list(CONFIGS)}")
