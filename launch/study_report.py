@@ -3,7 +3,8 @@
 Per cell (study.csv, one row each): J1..JM = its summary.json final_J (Monte Carlo of the final policy), J1_se..
 their standard errors, J1_exact.. the exact J^m where N <= 4 (coordinator_free.exact through
 launch.evaluate.exact_evaluation, cached in cells/<cell>.exact.json), the mean over objectives and the worst
-objective of final_J, lambda disagreement of the last metrics.jsonl line, s/iteration (summary.json
+objective of final_J, lambda-hat disagreement of the last metrics.jsonl line (max_i ||lambda-hat_i - mean||_1: the
+agents' Frank-Wolfe vertices of that iteration, not lambda_{i,t}), s/iteration (summary.json
 wall_time_per_iteration_s), messages lost and values missing (metrics.jsonl messages_lost and values_missing
 summed over iterations: messages the fault model dropped, partitioned or made late; neighbour values an agent had
 to do without at a round deadline).
@@ -270,8 +271,8 @@ def summary_md(report: dict, study: Study) -> str:
               "Final J^m is the Monte Carlo J of each run's final policy (summary.json); ± is the 95 % interval "
               "half-width over seeds (Student t).", "",
               "| condition | engine | seeds | " + " | ".join(f"J{k + 1}" for k in range(m))
-              + " | mean over objectives | worst objective | hypervolume | λ disagreement | s/iteration | "
-                "messages lost | values missing |",
+              + " | mean over objectives | worst objective | hypervolume | λ-hat disagreement (last iteration) | "
+                "s/iteration | messages lost | values missing |",
               "|" + "---|" * (m + 10)]
     for name, c in conds.items():
         lines.append(f"| {name} | {c['engine']} | {len(c['seeds'])}/{c['cells']} | "
@@ -326,7 +327,7 @@ def summary_md(report: dict, study: Study) -> str:
 
 def plot_report(report: dict, study: Study, root: Path) -> list[Path]:
     """curves.png: J^m and ||g_t|| over t per condition (mean over seeds, 95 % band); comparison.png: final J^m,
-    the mean over objectives, lambda disagreement and s/iteration per condition (mean, 95 % interval)."""
+    the mean over objectives, lambda-hat disagreement and s/iteration per condition (mean, 95 % interval)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -378,8 +379,8 @@ def plot_report(report: dict, study: Study, root: Path) -> list[Path]:
 
     panels = [(f"final $J^{{{k + 1}}}$", lambda c, k=k: (c["J_mean"][k], c["J_ci95"][k])) for k in range(m)]
     panels += [("mean over objectives", lambda c: (c["mean_objective"]["mean"], c["mean_objective"]["ci95"])),
-               (r"$\lambda$ disagreement (end)", lambda c: (c["lam_disagreement"]["mean"],
-                                                            c["lam_disagreement"]["ci95"])),
+               (r"$\hat\lambda$ disagreement (last iteration)", lambda c: (c["lam_disagreement"]["mean"],
+                                                                          c["lam_disagreement"]["ci95"])),
                ("s / iteration", lambda c: (c["s_per_iteration"]["mean"], c["s_per_iteration"]["ci95"]))]
     fig, axes = plt.subplots(1, len(panels), figsize=(3.3 * len(panels), 3.6), squeeze=False)
     x = np.arange(len(names))
