@@ -61,8 +61,7 @@ class FaultHistory:
         """resumed_through: a resumed run's faults.jsonl holds the lines of iterations up to this one already."""
         files = RunDir(run_dir)
         self.path = files.faults
-        self.agents = AgentFaultFiles(files, n)
-        self._written_tallies: set[tuple[int, int]] = set()  # (t, agent)
+        self.agents = AgentFaultFiles(files, n)  # a tally line is dropped from it once written (a run can be long)
         self._written_agents: dict[tuple[int, int], set[int]] = {}  # (t, version) -> agents already in a line
         self._writer = None
         self.resumed_through = resumed_through
@@ -87,11 +86,9 @@ class FaultHistory:
                 if new:
                     self._write({**ev, "agents": new})
                     done.update(new)
-            lines = [(i, per_t[t]) for i, per_t in enumerate(self.agents.tallies)
-                     if t in per_t and (t, i) not in self._written_tallies]
+            lines = [per_t.pop(t) for per_t in self.agents.tallies if t in per_t]
             if lines:
-                self._write({"t": t, **merge_tallies([ln for _, ln in lines])})
-                self._written_tallies.update((t, i) for i, _ in lines)
+                self._write({"t": t, **merge_tallies(lines)})
 
     def close(self) -> None:
         self.agents.poll()
