@@ -238,7 +238,7 @@ class RunReader:
     def _series_train(self) -> dict:
         rd = self.data
         js = {"t": [], "mean": [], "se": []}
-        g = {"t": [], "g_norm": [], "lam_mean": [], "lam_disagreement": [], "lam_spread": None, "absent": []}
+        g = {"t": [], "g_norm": [], "lam_mean": [], "lam_disagreement": [], "lam_spread": [], "absent": []}
         for t in sorted(rd.metrics):
             m = rd.metrics[t]
             js["t"].append(t)
@@ -248,6 +248,7 @@ class RunReader:
             g["g_norm"].append(_num(m.get("g_norm")))
             g["lam_mean"].append(_nums(m.get("lam_mean")))
             g["lam_disagreement"].append(_num(m.get("lam_disagreement")))
+            g["lam_spread"].append(_num(m.get("lam_spread")))  # None in records written before it was recorded
             g["absent"].append([])
         return {"j": js, "g": g}
 

@@ -37,6 +37,7 @@ class IterationRecord:
     values_missing: int = 0  # neighbour values an agent had to do without at a round deadline (all agents)
     lam_hat_mean: list[float] | None = None  # mean over agents of lambda-hat_{i,t}
     consensus_disagreement: float = 0.0  # max_i |v_i - mean v|_inf / |mean v|_inf of the last averaged value
+    lam_spread: float = 0.0  # max_i ||lambda_{i,t} - mean_j lambda_{j,t}||_1: how far the agents' own weights agree
 
     def to_json(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -49,12 +50,13 @@ def build_iteration_record(t: int, j_mean, j_se, samples: int, reports: list[dic
     reports[i]: lambda_hat, lam, g_sq_norm, missing (dict of counts), consensus_value (or None).
     """
     lam_hat = np.array([r["lambda_hat"] for r in reports], dtype=np.float64)
+    lam = np.array([r["lam"] for r in reports], dtype=np.float64)
     return IterationRecord(
         t=t,
         j_mean=[float(x) for x in j_mean],
         j_se=[float(x) for x in j_se],
         g_norm=float(np.sqrt(sum(float(r["g_sq_norm"]) for r in reports))),
-        lam_mean=np.mean([r["lam"] for r in reports], axis=0).tolist(),
+        lam_mean=lam.mean(axis=0).tolist(),
         lam_disagreement=float(np.abs(lam_hat - lam_hat.mean(axis=0)).sum(axis=1).max()),
         wall_time=float(wall_time),
         samples=int(samples),
@@ -64,6 +66,7 @@ def build_iteration_record(t: int, j_mean, j_se, samples: int, reports: list[dic
         values_missing=int(sum(sum(r["missing"].values()) for r in reports)),
         lam_hat_mean=lam_hat.mean(axis=0).tolist(),
         consensus_disagreement=consensus_disagreement([r.get("consensus_value") for r in reports]),
+        lam_spread=float(np.abs(lam - lam.mean(axis=0)).sum(axis=1).max()),
     )
 
 

@@ -118,7 +118,7 @@ class Aggregate:
     g_norm: float
     lam_mean: list
     lam_disagreement: float
-    lam_spread: float  # max_i ||lambda_i - mean_j lambda_j||_1 of the agents' own weights (not in metrics.jsonl)
+    lam_spread: float  # max_i ||lambda_i - mean_j lambda_j||_1 of the agents' own weights (IterationRecord.lam_spread)
     absent: list  # agents without a report of it, or that sat it out
 
 
@@ -343,12 +343,11 @@ class RunData:
             return None
         try:
             rec = launched_record(self.env_lines[t], reps)
-            lam = np.array([r["lam"] for r in reps], dtype=np.float64)
         except (KeyError, TypeError, ValueError):  # a report or env line without the keys of a record
             return None
         agg = Aggregate(
             g_norm=rec.g_norm, lam_mean=rec.lam_mean, lam_disagreement=rec.lam_disagreement,
-            lam_spread=float(np.abs(lam - lam.mean(axis=0)).sum(axis=1).max()),
+            lam_spread=rec.lam_spread,
             absent=[i for i in range(self.n) if t not in self.reports[i] or self.reports[i][t].skipped],
         )
         if final:

@@ -3,8 +3,9 @@
 Per cell (study.csv, one row each): J1..JM = its summary.json final_J (Monte Carlo of the final policy), J1_se..
 their standard errors, J1_exact.. the exact J^m where N <= 4 (coordinator_free.exact through
 launch.evaluate.exact_evaluation, cached in cells/<cell>.exact.json), the mean over objectives and the worst
-objective of final_J, lambda-hat disagreement of the last metrics.jsonl line (max_i ||lambda-hat_i - mean||_1: the
-agents' Frank-Wolfe vertices of that iteration, not lambda_{i,t}), s/iteration (summary.json
+objective of final_J, the agents' disagreement on lambda at the end (the last metrics.jsonl line's lam_spread: max_i
+||lambda_{i,T} - mean_j lambda_{j,T}||_1 of the weights of update (17)) and on lambda-hat (its lam_disagreement: the
+agents' Frank-Wolfe vertices of that iteration), s/iteration (summary.json
 wall_time_per_iteration_s), messages lost and values missing (metrics.jsonl messages_lost and values_missing
 summed over iterations: messages the fault model dropped, partitioned or made late; neighbour values an agent had
 to do without at a round deadline).
@@ -127,6 +128,7 @@ def collect(study: Study, root: Path, exact: bool = True) -> list[dict]:
                         "wall_time_s": float(s["wall_time_s"])})
             recs = read_jsonl(files.metrics)
             row["lam_disagreement"] = float(recs[-1]["lam_disagreement"]) if recs else None
+            row["lam_spread"] = float(recs[-1]["lam_spread"]) if recs and "lam_spread" in recs[-1] else None
             row["messages_lost"] = int(sum(r.get("messages_lost", 0) for r in recs))
             row["values_missing"] = int(sum(r.get("values_missing", 0) for r in recs))
             row["J_exact"] = (_exact_j(d, cell.name, build_env(cell.config.env), run_dir)
@@ -177,6 +179,7 @@ def aggregate(study: Study, rows: list[dict]) -> dict:
                "worst_objective": mean_ci([cond[s]["worst_objective"] for s in seeds]),
                "lam_disagreement": mean_ci([cond[s]["lam_disagreement"] for s in seeds
                                             if cond[s]["lam_disagreement"] is not None]),
+               "lam_spread": mean_ci([cond[s]["lam_spread"] for s in seeds if cond[s].get("lam_spread") is not None]),
                "s_per_iteration": mean_ci([cond[s]["s_per_iteration"] for s in seeds]),
                "messages_lost": mean_ci([cond[s]["messages_lost"] for s in seeds]),
                "values_missing": mean_ci([cond[s]["values_missing"] for s in seeds])}
@@ -225,7 +228,7 @@ def csv_text(rows: list[dict]) -> str:
     any_exact = any(r.get("J_exact") is not None for r in rows)
     cols = (["condition", "seed", "status", "run_dir"] + [f"J{k + 1}" for k in range(m)]
             + [f"J{k + 1}_se" for k in range(m)] + ([f"J{k + 1}_exact" for k in range(m)] if any_exact else [])
-            + ["mean_objective", "worst_objective", "lam_disagreement", "s_per_iteration", "messages_lost",
+            + ["mean_objective", "worst_objective", "lam_spread", "lam_disagreement", "s_per_iteration", "messages_lost",
                "values_missing"])
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -247,6 +250,10 @@ def _pm(mean, ci, digits: int = 4) -> str:
     if mean is None:
         return "—"
     return f"{mean:.{digits}f}" + (f" ± {ci:.{digits}f}" if ci is not None else "")
+
+
+def _sci(mean) -> str:
+    return "—" if mean is None else f"{mean:.2g}"
 
 
 def _diff(mean, ci, pct, resolved) -> str:
@@ -271,9 +278,9 @@ def summary_md(report: dict, study: Study) -> str:
               "Final J^m is the Monte Carlo J of each run's final policy (summary.json); ± is the 95 % interval "
               "half-width over seeds (Student t).", "",
               "| condition | engine | seeds | " + " | ".join(f"J{k + 1}" for k in range(m))
-              + " | mean over objectives | worst objective | hypervolume | λ-hat disagreement (last iteration) | "
-                "s/iteration | messages lost | values missing |",
-              "|" + "---|" * (m + 10)]
+              + " | mean over objectives | worst objective | hypervolume | λ_{i,T} disagreement | "
+                "λ-hat disagreement (last iteration) | s/iteration | messages lost | values missing |",
+              "|" + "---|" * (m + 11)]
     for name, c in conds.items():
         lines.append(f"| {name} | {c['engine']} | {len(c['seeds'])}/{c['cells']} | "
                      + " | ".join(_pm(a, b) for a, b in zip(c["J_mean"], c["J_ci95"], strict=True))
@@ -281,6 +288,7 @@ def summary_md(report: dict, study: Study) -> str:
                      + f" | {_pm(c['mean_objective']['mean'], c['mean_objective']['ci95'])}"
                      f" | {_pm(c['worst_objective']['mean'], c['worst_objective']['ci95'])}"
                      f" | {'—' if c['hypervolume'] is None else format(c['hypervolume'], '.4g')}"
+                     f" | {_sci(c['lam_spread']['mean'])}"
                      f" | {_pm(c['lam_disagreement']['mean'], c['lam_disagreement']['ci95'], 3)}"
                      f" | {_pm(c['s_per_iteration']['mean'], c['s_per_iteration']['ci95'], 3)}"
                      f" | {_pm(c['messages_lost']['mean'], None, 0)} | {_pm(c['values_missing']['mean'], None, 0)} |")
@@ -327,7 +335,7 @@ def summary_md(report: dict, study: Study) -> str:
 
 def plot_report(report: dict, study: Study, root: Path) -> list[Path]:
     """curves.png: J^m and ||g_t|| over t per condition (mean over seeds, 95 % band); comparison.png: final J^m,
-    the mean over objectives, lambda-hat disagreement and s/iteration per condition (mean, 95 % interval)."""
+    the mean over objectives, lambda_{i,T} and lambda-hat disagreement and s/iteration per condition (mean, 95 % interval)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -379,6 +387,7 @@ def plot_report(report: dict, study: Study, root: Path) -> list[Path]:
 
     panels = [(f"final $J^{{{k + 1}}}$", lambda c, k=k: (c["J_mean"][k], c["J_ci95"][k])) for k in range(m)]
     panels += [("mean over objectives", lambda c: (c["mean_objective"]["mean"], c["mean_objective"]["ci95"])),
+               (r"$\lambda_{i,T}$ disagreement", lambda c: (c["lam_spread"]["mean"], c["lam_spread"]["ci95"])),
                (r"$\hat\lambda$ disagreement (last iteration)", lambda c: (c["lam_disagreement"]["mean"],
                                                                           c["lam_disagreement"]["ci95"])),
                ("s / iteration", lambda c: (c["s_per_iteration"]["mean"], c["s_per_iteration"]["ci95"]))]

@@ -37,6 +37,7 @@ HPARAMS_TAG = "hyperparameters"
 _SCALAR_TAGS = {
     "g_norm": "charts/grad_norm",
     "lam_disagreement": "charts/lambda_disagreement",
+    "lam_spread": "charts/lambda_spread",
     "consensus_disagreement": "charts/consensus_disagreement",
     "wall_time": "perf/wall_time",
     "samples": "perf/samples",

@@ -106,7 +106,7 @@ def _fake_cell(root: Path, name: str, j: list[float], lam: float = 0.01, lost: i
     atomic_write_json(files.summary, {"final_J": j, "final_J_se": [0.01] * len(j), "wall_time_s": 2 * wall,
                                       "wall_time_per_iteration_s": wall})
     recs = [{"t": t, "j_mean": j, "j_se": [0.0] * 3, "g_norm": 1.0, "lam_disagreement": lam,
-             "messages_lost": lost, "values_missing": lost + 1} for t in (1, 2)]
+             "lam_spread": lam * t / 100, "messages_lost": lost, "values_missing": lost + 1} for t in (1, 2)]
     files.metrics.write_text("".join(json.dumps(r) + "\n" for r in recs))
 
 
@@ -131,6 +131,7 @@ def test_aggregation_against_hand_computed_values(tmp_path):
     assert math.isclose(b["mean_objective"]["mean"], -2.0) and math.isclose(b["worst_objective"]["mean"], -3.0)
     assert math.isclose(b["messages_lost"]["mean"], 2 * 1.0) and math.isclose(b["values_missing"]["mean"], 2 * 2.0)
     assert math.isclose(b["lam_disagreement"]["mean"], 0.01) and math.isclose(b["s_per_iteration"]["mean"], 1.0)
+    assert math.isclose(b["lam_spread"]["mean"], 0.0002)  # of the last line (t = 2): 0.01 * 2 / 100
     # the end points of `base`: (-0.8, -1.8, -2.8) dominates the others; reference = stay forever (-5, -5, -5)
     ref = np.array(b["reference_point"])
     assert np.allclose(ref, [-5.0, -5.0, -5.0])
