@@ -19,8 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from momarl.agent_node.runtime.process_frame import MISSING_REASONS
 from momarl.agent_node.runtime.rundir import JsonFile, JsonlTail, RunDir
 from momarl.coordinator_free.graph import build_graph, parse_edge_list

@@ -32,8 +32,10 @@ DIR holds:
   study.toml           the study file as last run
   study.json, study.csv, summary.md, curves.png, comparison.png   the report (launch.study_report)
 
-Running: each cell is a child process (`python -m momarl.launch.study --cell SPEC`) in its own session, so a cell never
-sees the terminal's Ctrl-C; the runner ends them all (SIGTERM, which a launched cell turns into ending its own
+Running: each cell is a child process in its own session, so a cell never sees the terminal's Ctrl-C, forked
+from the study's fork server (multiprocessing "forkserver" with the cell's modules preloaded: the Python start and
+imports are paid once per study, not once per cell; `python -m momarl.launch.study --cell SPEC --run-dir DIR`
+runs one cell by hand the same way); the runner ends them all (SIGTERM, which a launched cell turns into ending its own
 processes, then SIGKILL). At most W cores' worth of cells run at once (default: the CPU count): an in-process
 cell counts 1, a launched cell its N + 1 processes. The same command again skips the cells with a summary.json,
 continues an interrupted cell with the existing `--resume` (its checkpoints) and starts one without a checkpoint
@@ -50,6 +52,7 @@ import dataclasses
 import fcntl
 import itertools
 import json
+import multiprocessing
 import os
 import shutil
 import signal
@@ -81,7 +84,7 @@ TOP_KEYS = ("name", "description", "baseline", "seeds", "engine", "eval_episodes
 CONFIG_KEYS = ("algorithm", "preset", "env", "params", "faults")  # RunConfig fields a study sets
 CONDITION_KEYS = ("name", "engine", "eval_episodes", "launch", *CONFIG_KEYS)
 LAUNCH_OPTIONS = {"tls": bool, "insecure": bool, "restarts": int, "host": str}  # LaunchOptions a study sets
-CELL_ARGV = ("-m", "momarl.launch.study", "--cell")
+CELL_PRELOAD = ["momarl.launch.study", "momarl.launch.run", "momarl.launch.launch"]  # what a cell imports
 TERM_GRACE_S = 10.0  # a launched cell ends its N + 1 processes within launch.procs' grace (3 s) and finalizes nothing
 POLL_S = 0.2
 LOG_TAIL_LINES = 15
@@ -419,12 +422,59 @@ def check_specs(d: StudyDir, cells: list[Cell], study_path: str) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- the runner
+class CellProcess:
+    """One cell's process, forked from the study's fork server: its own session (the runner's killpg(pid) ends it
+    and every process it started), stdin /dev/null, stdout and stderr appended to its log. poll() and wait() as
+    subprocess.Popen's (a negative code: the signal that ended it)."""
+
+    _ctx = None
+
+    def __init__(self, spec: Path, run_dir: Path, resume: bool, log: Path):
+        if CellProcess._ctx is None:
+            CellProcess._ctx = multiprocessing.get_context("forkserver")
+            CellProcess._ctx.set_forkserver_preload(CELL_PRELOAD)
+        argv = ["--cell", str(spec), "--run-dir", str(run_dir)] + (["--resume"] if resume else [])
+        self._proc = CellProcess._ctx.Process(target=_forked_cell, args=(argv, str(log)), name=run_dir.name)
+        self._proc.start()
+        self.pid: int = self._proc.pid
+
+    def poll(self) -> int | None:
+        return self._proc.exitcode
+
+    def wait(self, timeout: float | None = None) -> int:
+        self._proc.join(timeout)
+        if self._proc.exitcode is None:
+            raise subprocess.TimeoutExpired(f"cell process {self.pid}", timeout or 0.0)
+        return self._proc.exitcode
+
+    def signal(self, sig: int) -> None:
+        """sig to the cell's session, and to the process itself in case it has not made its session yet."""
+        killpg(self.pid, sig)
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.kill(self.pid, sig)
+
+
+def _forked_cell(argv: list[str], log: str) -> None:
+    """The fork server's child of one cell: its session, its log as stdout and stderr, then the cell."""
+    os.setsid()
+    fd = os.open(log, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    null = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(null, 0)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    os.close(null)
+    sys.stdout = open(1, "w", buffering=1, closefd=False)  # noqa: SIM115 (the process's own stdout until it ends)
+    sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115
+    os.environ["PYTHONUNBUFFERED"] = "1"  # the processes a launched cell starts write their lines as they go
+    sys.exit(_cell_main(argv))
+
+
 @dataclass
 class Running:
     cell: Cell
-    proc: subprocess.Popen
+    proc: CellProcess
     started: float
-    log: typing.IO
     resumed: bool
 
 
@@ -435,7 +485,6 @@ class RunnerOptions:
     """Cores' worth of cells at once (default: the CPU count); a launched cell counts N + 1."""
     fail_fast: bool = False
     progress: bool = True
-    python: str = sys.executable
     log: typing.Callable[[str], None] = field(default=lambda s: print(s, flush=True))
     on_cell_done: typing.Callable[[], None] | None = None
     """Called after each finished cell while others remain (the command refreshes the report with it)."""
@@ -489,21 +538,14 @@ class Runner:
         make_folder(d.spec(cell.name).parent)
         make_folder(d.log(cell.name).parent)
         atomic_write_json(d.spec(cell.name), cell.spec())
-        argv = [self.opts.python, *CELL_ARGV, str(d.spec(cell.name)), "--run-dir", str(run_dir)]
-        if status == "resume":
-            argv.append("--resume")
-        log = open(d.log(cell.name), "ab")
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                start_new_session=True, env=env)
-        self.running[cell.name] = Running(cell, proc, time.perf_counter(), log, status == "resume")
+        proc = CellProcess(d.spec(cell.name), run_dir, status == "resume", d.log(cell.name))
+        self.running[cell.name] = Running(cell, proc, time.perf_counter(), status == "resume")
         self.state[cell.name].update({"state": "running", "pid": proc.pid, "started": time.time(),
                                       "resumed": status == "resume"})
         self.state[cell.name].pop("log_tail", None)
         self._save_state()
 
     def _finish(self, r: Running, rc: int) -> str:
-        r.log.close()
         del self.running[r.cell.name]
         st = self.state[r.cell.name]
         wall = time.perf_counter() - r.started
@@ -528,7 +570,7 @@ class Runner:
     def stop_all(self, why: str = "interrupted") -> None:
         """End every running cell: SIGTERM to each (a launched cell ends its own processes), then SIGKILL."""
         for r in self.running.values():
-            killpg(r.proc.pid, signal.SIGTERM)
+            r.proc.signal(signal.SIGTERM)
         deadline = time.monotonic() + TERM_GRACE_S
         for r in self.running.values():
             try:
@@ -536,12 +578,11 @@ class Runner:
             except subprocess.TimeoutExpired:
                 pass
         for r in list(self.running.values()):
-            killpg(r.proc.pid, signal.SIGKILL)
+            r.proc.signal(signal.SIGKILL)
             try:
                 r.proc.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 pass
-            r.log.close()
             self.state[r.cell.name].update({"state": why, "finished": time.time()})
             self.state[r.cell.name].pop("pid", None)
         self.running.clear()
@@ -623,7 +664,7 @@ class Runner:
                         bar.n = n_now
                         bar.set_postfix_str(post)  # refreshes; tqdm's own estimate of the time left
                 time.sleep(POLL_S)
-        except KeyboardInterrupt:
+        except BaseException:  # Ctrl-C, SIGTERM, or the runner's own failure: no cell outlives it
             self.stop_all("interrupted")
             raise
         finally:

@@ -228,8 +228,8 @@ def csv_text(rows: list[dict]) -> str:
     any_exact = any(r.get("J_exact") is not None for r in rows)
     cols = (["condition", "seed", "status", "run_dir"] + [f"J{k + 1}" for k in range(m)]
             + [f"J{k + 1}_se" for k in range(m)] + ([f"J{k + 1}_exact" for k in range(m)] if any_exact else [])
-            + ["mean_objective", "worst_objective", "lam_spread", "lam_disagreement", "s_per_iteration", "messages_lost",
-               "values_missing"])
+            + ["mean_objective", "worst_objective", "lam_spread", "lam_disagreement", "s_per_iteration",
+               "messages_lost", "values_missing"])
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
@@ -335,7 +335,8 @@ def summary_md(report: dict, study: Study) -> str:
 
 def plot_report(report: dict, study: Study, root: Path) -> list[Path]:
     """curves.png: J^m and ||g_t|| over t per condition (mean over seeds, 95 % band); comparison.png: final J^m,
-    the mean over objectives, lambda_{i,T} and lambda-hat disagreement and s/iteration per condition (mean, 95 % interval)."""
+    the mean over objectives, lambda_{i,T} and lambda-hat disagreement and s/iteration per condition (mean, 95 %
+    interval)."""
     import matplotlib
 
     matplotlib.use("Agg")

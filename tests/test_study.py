@@ -163,6 +163,14 @@ def _wait(pred, timeout: float, what: str):
         time.sleep(0.05)
 
 
+def _alive(pid: int) -> bool:
+    """pid exists and is not a zombie (a zombie of a dead fork server is reaped by init)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
 @pytest.mark.slow
 def test_resume_after_a_killed_study(tmp_path):
     """Killed while cell b runs: a done is not run again, b continues from its checkpoint to the theta of an
@@ -180,8 +188,11 @@ def test_resume_after_a_killed_study(tmp_path):
         assert RunDir(d.run_dir("a-s0")).summary.exists() and not RunDir(d.run_dir("b-s0")).summary.exists()
         with pytest.raises(UserError, match="being run by another momarl study"), study_lock(d):
             pass  # one runner per folder (what `momarl study` takes first)
+        cell_pid = json.loads(d.state.read_text())["cells"]["b-s0"]["pid"]
+        assert os.getpgid(cell_pid) == cell_pid != proc.pid  # the cell runs in its own session
         os.killpg(proc.pid, signal.SIGTERM)  # as Ctrl-C: the runner ends its cells
         proc.wait(timeout=60)
+        _wait(lambda: not _alive(cell_pid), 30, "the cell's process to end")
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
