@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SMALL
+from conftest import SMALL, wait_for
 from dockerutil import (
     CMD_TIMEOUT,
     IMAGE,
@@ -665,7 +665,7 @@ def test_network_disconnect_and_connect_mid_run(image, tmp_path):
         a1, net = p.container("agent-1"), p.network("edge-1-2")
         run_cmd(["docker", "network", "disconnect", net, a1])
         t_cut = (p.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
-        time.sleep(6)
+        time.sleep(6)  # the fault's duration (not a wait for a state): several 1 s deadlines, under the 10 s lease
         # compose gave the container its service name as an alias on each network; connect puts it back
         run_cmd(["docker", "network", "connect", "--alias", "agent-1", net, a1])
         t_back = (p.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
@@ -702,7 +702,8 @@ def test_docker_kill_and_start_an_agent_mid_run(image, tmp_path):
         victim = p.container("agent-2")
         run_cmd(["docker", "kill", victim])
         t_kill = (p.run_dir / "env_metrics.jsonl").read_bytes().count(b"\n")
-        time.sleep(1)
+        wait_for(lambda: run_cmd(["docker", "inspect", "-f", "{{.State.Running}}", victim]).stdout.strip() == "false",
+                 30, "the killed container to stop")  # `docker start` of a container still running does nothing
         run_cmd(["docker", "start", victim])
         deadline = time.monotonic() + RUN_TIMEOUT
         while any(v == "running" for k, v in p.exit_codes().items() if k in procs):
