@@ -85,6 +85,7 @@ from momarl.agent_node.runtime.rundir import (
     TLS_DIR,
     RunDir,
 )
+from momarl.coordinator_free.graph import Graph
 from momarl.env_server.factory import build_env, env_spec_of
 
 from .flags import add_deadline_flags, add_train_flags, deadlines_from_args, load_run_config
@@ -103,6 +104,7 @@ DEFAULT_STACK_FILE = "docker-stack.yml"
 DEFAULT_STACK_NAME = "momarl"
 SWARM_DEFAULT_RESTART = "on-failure:3"
 SWARM_MAX_NETWORKS = 65535  # swarm's default address pool 10.0.0.0/8 in /24 subnets, less the ingress network's
+SHARED_NETWORK = "momarl"  # --network-mode shared: the one network of every process
 ONESHOT_NETWORK = "oneshot"  # swarm: prepare's and finalize's network (no network_mode: none in swarm)
 SWARM_WAIT_S = 600  # a swarm service waits this long for prepare, then exits 3 (its restart policy decides)
 PLACEMENT_GROUPS = ("all", "agents", "processes")  # --constraint groups besides a service's own name
@@ -384,8 +386,69 @@ def _swarm_restart_policy(restart: str) -> dict:
     return {"condition": "on-failure", "delay": "1s", **({"max_attempts": int(m[1])} if m[1] else {})}
 
 
+@dataclass
+class _Plan:
+    """The checked options of one compose file and what follows from them: what its services, networks and header
+    are built from."""
+    opts: ComposeOptions
+    graph: Graph
+    run_name: str
+    mode: str
+    """per-link or shared (plan_networks)."""
+    warnings: list[str]
+    auth: bool
+    restart_policy: dict | None
+    """swarm: the processes' deploy.restart_policy."""
+    edge_networks: dict[tuple[int, int], str]
+    """graph edge -> its network (per-link)."""
+
+    @property
+    def n(self) -> int:
+        return self.graph.n
+
+    @property
+    def swarm(self) -> bool:
+        return self.opts.swarm
+
+    @property
+    def run_dir(self) -> str:
+        """The run directory as the containers see it."""
+        return f"{CONTAINER_RUNS}/{self.run_name}"
+
+    @property
+    def host_dir(self) -> str:
+        """The run directory as the host sees it, relative to the compose file."""
+        return f"{_mount_path(self.opts.runs_dir)}/{self.run_name}"
+
+    @property
+    def runs_mount(self) -> str:
+        return f"{_mount_path(self.opts.runs_dir)}:{CONTAINER_RUNS}"
+
+
 def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig, ComposeResult, list[str]]:
     """-> (compose dict, run config, network config, result, header comment lines). Raises UserError."""
+    plan = _plan(opts)
+    run_cfg, extra_files = _container_run_config(plan)
+    net = _network_config(plan)
+    services = {"prepare": _prepare_service(plan, extra_files, net.secured), **_process_services(plan)}
+    services["finalize"] = _finalize_service(plan, after=[s for s in services if s != "prepare"])
+    _place(services, opts.constraints, plan.swarm)
+    networks = _networks(plan)
+    n_networks = len(networks)  # the run's own (not swarm's one-shot network)
+    if plan.swarm:
+        networks[ONESHOT_NETWORK] = _network_definition(swarm=True)
+        compose = {"version": STACK_VERSION, "services": services, "networks": networks}
+    else:
+        compose = {"services": services, "networks": networks}
+    header = _header(plan, n_networks, net.tls_on)
+    result = ComposeResult(compose_file=opts.output, run_config=_config_dir(opts) / RUN_CONFIG_FILE,
+                           network_mode=plan.mode, networks=n_networks, services=len(services),
+                           run_name=plan.run_name, warnings=plan.warnings, swarm=plan.swarm)
+    return compose, run_cfg, net, result, header
+
+
+def _check_options(opts: ComposeOptions) -> None:
+    """The checks that need no graph (UserError)."""
     cfg = opts.run
     if cfg.algorithm != "distributed":
         raise UserError("momarl compose runs algorithm = distributed only (use `momarl train` for centralized)")
@@ -401,14 +464,17 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
         raise UserError("--max-networks must be >= 0")
     if opts.eval_episodes < 1:
         raise UserError("--eval-episodes must be >= 1")
-    graph = build_graph_from_config(cfg.env)  # also reads an edges file
-    n = graph.n
-    run_name = cfg.run_name or default_run_name(cfg)
+
+
+def _plan(opts: ComposeOptions) -> _Plan:
+    """Checks the options (UserError) and settles the run name, the networks and the authentication."""
+    _check_options(opts)
+    graph = build_graph_from_config(opts.run.env)  # also reads an edges file
+    run_name = opts.run.run_name or default_run_name(opts.run)
     if not RUN_ID.match(run_name):
         raise UserError(f"--run-name must match {RUN_ID.pattern} for a compose run, got {run_name!r}")
-    swarm = opts.swarm
-    restart_policy = _swarm_restart_policy(opts.restart) if swarm else None
-    mode, warnings = plan_networks(graph, opts.network_mode, opts.max_networks, swarm)
+    restart_policy = _swarm_restart_policy(opts.restart) if opts.swarm else None
+    mode, warnings = plan_networks(graph, opts.network_mode, opts.max_networks, opts.swarm)
     auth = opts.auth if opts.auth is not None else True
     if opts.tls and not auth:
         raise UserError("--tls keeps usrpwd on; it cannot be combined with --insecure or --no-auth")
@@ -418,134 +484,157 @@ def build_compose(opts: ComposeOptions) -> tuple[dict, RunConfig, NetworkConfig,
     elif not auth:
         warnings.append("no authentication: any container attached to one of the run's networks can read the "
                         "messages on it and send its own")
+    return _Plan(opts=opts, graph=graph, run_name=run_name, mode=mode, warnings=warnings, auth=auth,
+                 restart_policy=restart_policy, edge_networks={(a, b): f"edge-{a}-{b}" for a, b in graph.edges})
 
-    # The run config the containers read: paths as the containers see them.
+
+def _container_run_config(plan: _Plan) -> tuple[RunConfig, list[str]]:
+    """-> (the run config the containers read, with paths as they see them; the files prepare copies beside it)."""
+    cfg = plan.opts.run
     extra_files = []
     env_over = {}
     if cfg.env.graph == "edges":
         extra_files.append(EDGES_FILE)
-        env_over["edges_file"] = Path(f"{CONTAINER_RUNS}/{run_name}/{EDGES_FILE}")
-    run_cfg = cfg.model_copy(update={"out": Path(CONTAINER_RUNS), "run_name": run_name, "progress": False,
+        env_over["edges_file"] = Path(f"{plan.run_dir}/{EDGES_FILE}")
+    run_cfg = cfg.model_copy(update={"out": Path(CONTAINER_RUNS), "run_name": plan.run_name, "progress": False,
                                      "env": cfg.env.model_copy(update=env_over)})
-    run_dir = f"{CONTAINER_RUNS}/{run_name}"
+    return run_cfg, extra_files
+
+
+def _network_config(plan: _Plan) -> NetworkConfig:
+    """The `network` section of the run config: every process listens on PORT and is reached by its service name.
+    No secret: the prepare service fills in passwords and certificates (provision)."""
+    n, opts = plan.n, plan.opts
     proto = "tls" if opts.tls else "tcp"
-    # no secret in the generated file: the prepare service fills in passwords and certificates (provision)
-    net = NetworkConfig(run_id=run_name, agents=[f"{proto}/agent-{i}:{PORT}" for i in range(n)],
-                        env_server=f"{proto}/env-server:{PORT}", agents_listen=[f"{proto}/0.0.0.0:{PORT}"] * n,
-                        env_server_listen=f"{proto}/0.0.0.0:{PORT}", deadlines=opts.deadlines,
-                        auth=UsrPwdAuth() if auth else None,
-                        tls=TlsConfig(dir=f"{run_dir}/{TLS_DIR}") if opts.tls else None)
+    return NetworkConfig(run_id=plan.run_name, agents=[f"{proto}/agent-{i}:{PORT}" for i in range(n)],
+                         env_server=f"{proto}/env-server:{PORT}", agents_listen=[f"{proto}/0.0.0.0:{PORT}"] * n,
+                         env_server_listen=f"{proto}/0.0.0.0:{PORT}", deadlines=opts.deadlines,
+                         auth=UsrPwdAuth() if plan.auth else None,
+                         tls=TlsConfig(dir=f"{plan.run_dir}/{TLS_DIR}") if opts.tls else None)
 
-    rc = f"{run_dir}/{RUN_CONFIG_FILE}"
-    host_dir = f"{_mount_path(opts.runs_dir)}/{run_name}"  # as the host sees it, relative to the compose file
-    runs_mount = f"{_mount_path(opts.runs_dir)}:{CONTAINER_RUNS}"
-    after_prepare = {"prepare": {"condition": "service_completed_successfully"}}
-    edge_nets = {(a, b): f"edge-{a}-{b}" for a, b in graph.edges}
 
-    service_id = dict(TASK_ENV)  # swarm's templates, filled in per task
-
-    def proc_service(host: str, command: list[str], networks: list[str]) -> dict:
-        if swarm:
-            return {"image": opts.image, "user": "0:0", "hostname": host, "entrypoint": _swarm_guard(run_name, host),
-                    "command": command, "environment": service_id, "volumes": [runs_mount], "networks": networks,
-                    "deploy": {"restart_policy": restart_policy}}
-        s = {"image": opts.image, "user": "0:0", "hostname": host, "entrypoint": _guard(run_name),
-             "command": command,
-             "volumes": [runs_mount], "networks": networks, "depends_on": after_prepare}
-        if opts.restart != "no":
-            s["restart"] = opts.restart
-        return s
-
-    oneshot = ({"networks": [ONESHOT_NETWORK], "deploy": {"restart_policy": {"condition": "none"}}} if swarm
-               else {"network_mode": "none"})
-    services: dict = {
-        "prepare": {"image": opts.image, "user": "0:0", "entrypoint": ["sh", "-c"],
-                    **({"environment": dict(service_id)} if swarm else {}),
-                    # compose interpolates $VAR: $$ is a literal $
-                    "command": [_prepare_script(run_name, extra_files, net.secured, host_dir, swarm)
-                                .replace("$", "$$")],
-                    **oneshot,
-                    "volumes": [f"{_mount_path(opts.config_dir)}:{CONTAINER_CONFIG}:ro", runs_mount]},
-    }
-    shared = ["momarl"]
-    services["env-server"] = proc_service("env-server", ["env-server", "--run-config", rc],
-                                          [f"env-{i}" for i in range(n)] if mode == "per-link" else shared)
-    for i in range(n):
-        nets = ([edge_nets[(min(i, j), max(i, j))] for j in graph.neighbours(i)] + [f"env-{i}"]
-                if mode == "per-link" else shared)
-        services[f"agent-{i}"] = proc_service(f"agent-{i}", ["agent", "--run-config", rc, "--agent", str(i)], nets)
-    fin_cmd = ["finalize", run_dir, "--eval-episodes", str(opts.eval_episodes), "--host-path", host_dir]
+def _oneshot_options(swarm: bool) -> dict:
+    """prepare's and finalize's network and (swarm) restart policy: they run once and reach no one."""
     if swarm:
-        services["finalize"] = {"image": opts.image, "user": "0:0", "entrypoint": _swarm_guard(run_name, "finalize", n),
-                                "command": fin_cmd, "environment": service_id, "volumes": [runs_mount], **oneshot}
-    else:
-        services["finalize"] = {
-            "image": opts.image, "user": "0:0", "entrypoint": _guard(run_name, finalize=True), "command": fin_cmd,
-            "network_mode": "none", "volumes": [runs_mount],
-            "depends_on": {s: {"condition": "service_completed_successfully"} for s in services if s != "prepare"},
-        }
-    _place(services, opts.constraints, swarm)
-    net_def = {"driver": "overlay", "internal": True} if swarm else {"internal": True}
-    if mode == "per-link":
-        networks = {name: dict(net_def) for name in edge_nets.values()}
-        networks.update({f"env-{i}": dict(net_def) for i in range(n)})
-    else:
-        networks = {"momarl": dict(net_def)}
-    n_networks = len(networks)
-    if swarm:
-        networks[ONESHOT_NETWORK] = dict(net_def)
-        compose = {"version": STACK_VERSION, "services": services, "networks": networks}
-    else:
-        compose = {"services": services, "networks": networks}
+        return {"networks": [ONESHOT_NETWORK], "deploy": {"restart_policy": {"condition": "none"}}}
+    return {"network_mode": "none"}
 
-    e, p = cfg.env, cfg.params
+
+def _prepare_service(plan: _Plan, extra_files: list[str], provision: bool) -> dict:
+    opts = plan.opts
+    script = _prepare_script(plan.run_name, extra_files, provision, plan.host_dir, plan.swarm)
+    return {"image": opts.image, "user": "0:0", "entrypoint": ["sh", "-c"],
+            **({"environment": dict(TASK_ENV)} if plan.swarm else {}),
+            "command": [script.replace("$", "$$")],  # compose interpolates $VAR: $$ is a literal $
+            **_oneshot_options(plan.swarm),
+            "volumes": [f"{_mount_path(opts.config_dir)}:{CONTAINER_CONFIG}:ro", plan.runs_mount]}
+
+
+def _process_service(plan: _Plan, host: str, command: list[str], networks: list[str]) -> dict:
+    """The service of the env server or of an agent (hostname = service name)."""
+    opts = plan.opts
+    if plan.swarm:
+        return {"image": opts.image, "user": "0:0", "hostname": host, "entrypoint": _swarm_guard(plan.run_name, host),
+                "command": command, "environment": dict(TASK_ENV), "volumes": [plan.runs_mount],
+                "networks": networks, "deploy": {"restart_policy": plan.restart_policy}}
+    s = {"image": opts.image, "user": "0:0", "hostname": host, "entrypoint": _guard(plan.run_name),
+         "command": command, "volumes": [plan.runs_mount], "networks": networks,
+         "depends_on": {"prepare": {"condition": "service_completed_successfully"}}}
+    if opts.restart != "no":
+        s["restart"] = opts.restart
+    return s
+
+
+def _process_services(plan: _Plan) -> dict[str, dict]:
+    """env-server and agent-<i>, on their networks: per-link, agent i's graph edges and its link to the env
+    server (env-<i>), the env server's N links; shared, the one network."""
+    rc = f"{plan.run_dir}/{RUN_CONFIG_FILE}"
+    per_link = plan.mode == "per-link"
+    env_networks = [f"env-{i}" for i in range(plan.n)] if per_link else [SHARED_NETWORK]
+    services = {"env-server": _process_service(plan, "env-server", ["env-server", "--run-config", rc], env_networks)}
+    for i in range(plan.n):
+        nets = ([plan.edge_networks[(min(i, j), max(i, j))] for j in plan.graph.neighbours(i)] + [f"env-{i}"]
+                if per_link else [SHARED_NETWORK])
+        services[f"agent-{i}"] = _process_service(plan, f"agent-{i}", ["agent", "--run-config", rc, "--agent", str(i)],
+                                                  nets)
+    return services
+
+
+def _finalize_service(plan: _Plan, after: list[str]) -> dict:
+    """after: the services finalize waits for (compose: depends_on; swarm: its entrypoint waits for their files)."""
+    opts = plan.opts
+    command = ["finalize", plan.run_dir, "--eval-episodes", str(opts.eval_episodes), "--host-path", plan.host_dir]
+    if plan.swarm:
+        return {"image": opts.image, "user": "0:0", "entrypoint": _swarm_guard(plan.run_name, "finalize", plan.n),
+                "command": command, "environment": dict(TASK_ENV), "volumes": [plan.runs_mount],
+                **_oneshot_options(swarm=True)}
+    return {"image": opts.image, "user": "0:0", "entrypoint": _guard(plan.run_name, finalize=True), "command": command,
+            "network_mode": "none", "volumes": [plan.runs_mount],
+            "depends_on": {s: {"condition": "service_completed_successfully"} for s in after}}
+
+
+def _network_definition(swarm: bool) -> dict:
+    return {"driver": "overlay", "internal": True} if swarm else {"internal": True}
+
+
+def _networks(plan: _Plan) -> dict[str, dict]:
+    """The run's networks: per-link, one per graph edge and one per agent-env link; shared, one for all."""
+    if plan.mode != "per-link":
+        return {SHARED_NETWORK: _network_definition(plan.swarm)}
+    names = [*plan.edge_networks.values(), *(f"env-{i}" for i in range(plan.n))]
+    return {name: _network_definition(plan.swarm) for name in names}
+
+
+def _header(plan: _Plan, n_networks: int, tls_on: bool) -> list[str]:
+    """The compose file's header comment: what it runs, its networks and security, and how to run it."""
+    opts, cfg = plan.opts, plan.opts.run
     header = [
         "Generated by `momarl compose` (launch/compose.py); regenerate it rather than edit it.",
-        f"Distributed training: {n} agents, graph {e.graph}, kappa {p.kappa}, {p.iterations} iterations, seed "
-        f"{cfg.seed}, as containers of {opts.image}.",
+        f"Distributed training: {plan.n} agents, graph {cfg.env.graph}, kappa {cfg.params.kappa}, "
+        f"{cfg.params.iterations} iterations, seed {cfg.seed}, as containers of {opts.image}.",
     ]
-    if swarm:
+    if plan.swarm:
         header.append("Docker Swarm stack file (`momarl compose --swarm`): overlay networks, deploy.restart_policy "
                       f"({opts.restart}), no depends_on (every service waits for prepare's marker in the run "
                       "directory).")
-    if mode == "per-link":
+    if plan.mode == "per-link":
         header.append(f"Networks: one per graph edge and one per agent-env link ({n_networks}), so an agent "
                       "container can reach only its graph neighbours and the env server"
-                      + (f"; prepare and finalize have one of their own ({ONESHOT_NETWORK})." if swarm else "."))
+                      + (f"; prepare and finalize have one of their own ({ONESHOT_NETWORK})." if plan.swarm else "."))
     else:
-        header += [f"WARNING: {w}." for w in warnings if "shared network" in w] or [
+        header += [f"WARNING: {w}." for w in plan.warnings if "shared network" in w] or [
             "Networks: one shared network; Zenoh usrpwd authentication enforces neighbour-only links."]
-    if net.tls_on:
-        header.append("Security: mutual TLS (tls/ links only) with Zenoh access control per certificate, and usrpwd; "
-                      "the prepare service generates the run CA, the certificates and the passwords into the run "
-                      "directory.")
-    elif auth:
-        header.append("Security: Zenoh usrpwd authentication (a process accepts links from its graph neighbours "
-                      "only); the prepare service generates the passwords into the run directory. Messages travel "
-                      "in clear text: use --tls across hosts.")
-    else:
-        header += [f"WARNING: {w}." for w in warnings if "shared network" not in w]
-    if swarm:
-        f = Path(opts.output).name
-        header += [
+    return header + _header_security(plan, tls_on) + _header_how_to_run(plan)
+
+
+def _header_security(plan: _Plan, tls_on: bool) -> list[str]:
+    if tls_on:
+        return ["Security: mutual TLS (tls/ links only) with Zenoh access control per certificate, and usrpwd; the "
+                "prepare service generates the run CA, the certificates and the passwords into the run directory."]
+    if plan.auth:
+        return ["Security: Zenoh usrpwd authentication (a process accepts links from its graph neighbours only); "
+                "the prepare service generates the passwords into the run directory. Messages travel in clear text: "
+                "use --tls across hosts."]
+    return [f"WARNING: {w}." for w in plan.warnings if "shared network" not in w]
+
+
+def _header_how_to_run(plan: _Plan) -> list[str]:
+    if plan.swarm:
+        f = Path(plan.opts.output).name
+        return [
             f"Run:      docker/build-image.sh && docker swarm init && docker stack deploy --resolve-image never -c {f} "
             f"{DEFAULT_STACK_NAME}     (on a manager node, in this folder)",
             f"Progress: docker service logs -f {DEFAULT_STACK_NAME}_env-server",
-            f"Results:  {host_dir}/ (metrics.jsonl, policy.npz, summary.json) once the finalize service has "
+            f"Results:  {plan.host_dir}/ (metrics.jsonl, policy.npz, summary.json) once the finalize service has "
             f"completed; `docker stack rm {DEFAULT_STACK_NAME}` afterwards. Several nodes: the runs folder shared "
             "at the same path on every node, the image in a registry (docs/DOCKER.md, \"Swarm\").",
         ]
-    else:
-        header += [
-            "Run:      docker/build-image.sh && docker-compose up     (or `docker compose up`)",
-            "Progress: docker-compose logs -f env-server     (a line every few seconds)",
-            f"Results:  {host_dir}/ (metrics.jsonl, policy.npz, summary.json); `docker-compose down` afterwards. A "
-            "second `up` starts nothing while that directory holds a run, and says so.",
-        ]
-    result = ComposeResult(compose_file=opts.output, run_config=_config_dir(opts) / RUN_CONFIG_FILE,
-                           network_mode=mode, networks=n_networks, services=len(services), run_name=run_name,
-                           warnings=warnings, swarm=swarm)
-    return compose, run_cfg, net, result, header
+    return [
+        "Run:      docker/build-image.sh && docker-compose up     (or `docker compose up`)",
+        "Progress: docker-compose logs -f env-server     (a line every few seconds)",
+        f"Results:  {plan.host_dir}/ (metrics.jsonl, policy.npz, summary.json); `docker-compose down` afterwards. A "
+        "second `up` starts nothing while that directory holds a run, and says so.",
+    ]
 
 
 def _place(services: dict, constraints: list[tuple[str, str]], swarm: bool) -> None:
@@ -562,7 +651,7 @@ def _place(services: dict, constraints: list[tuple[str, str]], swarm: bool) -> N
         if not _CONSTRAINT.match(expr):
             raise UserError(f"--constraint {group}={expr}: a placement constraint is ATTRIBUTE==VALUE or "
                             "ATTRIBUTE!=VALUE (e.g. node.role==worker, node.labels.momarl==agents)")
-        for t in targets:  # (copies: prepare and finalize start from one dict)
+        for t in targets:  # (copies: no other service's deploy changes with this one's)
             deploy = services[t]["deploy"] = dict(services[t].get("deploy", {}))
             place = deploy["placement"] = dict(deploy.get("placement", {}))
             place["constraints"] = [*place.get("constraints", []), expr.strip()]
