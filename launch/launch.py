@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from momarl.agent_node.runtime.config import RunConfig, UserError
-from momarl.agent_node.runtime.netmodels import INSECURE_WARNING, Deadlines
+from momarl.agent_node.runtime.netmodels import INSECURE_WARNING, Deadlines, NetworkConfig
 from momarl.agent_node.runtime.runconfig import default_network, read_run_config, write_run_config
 from momarl.agent_node.runtime.rundir import JsonlWriter, RunDir, atomic_write_json
 from momarl.env_server.factory import build_env, env_spec_of
@@ -87,8 +87,101 @@ def children_for(run_dir: Path, n: int, python: str) -> list[Child]:
     return out
 
 
+@dataclass
+class _PreparedRun:
+    """A run directory ready for its processes: a new one with its run config, or a resumed one trimmed to its
+    last iteration that every process reported."""
+    cfg: RunConfig
+    dir: Path
+    files: RunDir
+    net: NetworkConfig
+    through: int
+    """The iterations metrics.jsonl holds already (0 for a new run)."""
+    resumed: bool
+
+
+class _LiveOutputs:
+    """What the launcher writes while the run goes: metrics.jsonl and net_metrics.jsonl (the merged iterations),
+    and the progress bar (cfg.progress)."""
+
+    def __init__(self, files: RunDir, cfg: RunConfig, through: int):
+        self.metrics = MetricsWriter(files.metrics)
+        self.net = JsonlWriter(files.net_metrics)
+        self.bar = None
+        if cfg.progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=cfg.params.iterations, initial=through, desc="launch", unit="it", file=sys.stderr,
+                            dynamic_ncols=True)
+
+    def write(self, records: list, nets: list[dict], on_iteration=None) -> None:
+        for rec, netrec in zip(records, nets, strict=True):
+            self.metrics.write(rec.to_json())
+            self.net.write(netrec)
+            if on_iteration:
+                on_iteration(rec)
+
+    def show(self, new_env: list[dict]) -> None:
+        if self.bar is not None:
+            for e in new_env:
+                self.bar.set_postfix_str("J=" + ",".join(f"{j:.3f}" for j in e["j_mean"]))
+                self.bar.update(1)
+
+    def close(self) -> None:
+        self.metrics.close()
+        self.net.close()
+        if self.bar is not None:
+            self.bar.close()
+
+
+class _StartBarrier:
+    """The wait for ready.json (the env server writes it once every agent is ready): the startup timeout, and
+    10 s more for the processes' own start."""
+
+    def __init__(self, files: RunDir, n: int, startup_timeout_s: float, start: float, log):
+        self.files, self.n, self.timeout_s, self.start, self.log = files, n, startup_timeout_s, start, log
+        self.deadline = time.monotonic() + startup_timeout_s + 10.0
+        self.ready_at: float | None = None
+        """Seconds from the start to the run's readiness; None until then."""
+
+    def check(self) -> None:
+        """Raises LaunchError past the deadline."""
+        if self.files.ready.exists():
+            self.ready_at = time.perf_counter() - self.start
+            self.log(f"all {self.n} agents and the env server ready after {self.ready_at:.2f} s")
+        elif time.monotonic() > self.deadline:
+            raise LaunchError(f"the run was not ready within {self.timeout_s:.0f} s; see {self.files.logs}")
+
+
 def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     """Run per opts; writes the run directory and returns the summary dict. Raises LaunchError."""
+    run = _prepare_run(opts, log)
+    n = run.cfg.env.n_agents
+    group = ProcessGroup(children_for(run.dir, n, opts.python), run.files.pids)
+    merger = MetricsMerger(run.dir, n)
+    merger.next_t = run.through + 1
+    sup = Supervisor(run.dir, run.cfg, group, merger, opts.restarts, log, resumed_through=run.through)
+    merger.gone = sup.gone
+    out = _LiveOutputs(run.files, run.cfg, run.through)
+    start = time.perf_counter()
+    barrier = _StartBarrier(run.files, n, opts.deadlines.startup_timeout_s, start, log)
+    spawned_epoch = time.time()
+    try:
+        group.start(append=run.resumed)
+        atomic_write_json(run.files.pids, {c.name: c.pid for c in group.children})
+        _supervise(sup, merger, out, barrier, opts.deadlines.finish_timeout_s, on_iteration)
+    finally:
+        group.kill_all()
+        sup.close()
+        out.close()
+    wall = time.perf_counter() - start
+    return _finish_launched_run(run, merger, sup, opts.eval_episodes, log, wall_time_s=wall,
+                                startup_s=barrier.ready_at, spawned_epoch=spawned_epoch)
+
+
+def _prepare_run(opts: LaunchOptions, log) -> _PreparedRun:
+    """The run directory with its run config (a resumed run: its own, and opts take on its config and deadlines).
+    Raises before any process starts."""
     resumed = None
     if opts.resume is not None:  # a UserError (one line, exit 2) leaves the directory as it is
         resumed = check_launch_resume(opts.resume)
@@ -98,7 +191,6 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     if cfg.algorithm != "distributed":
         raise LaunchError("momarl launch runs algorithm = distributed only (use `momarl train` for centralized)")
     spec = env_spec_of(build_env(cfg.env))  # also fails early on a bad graph, before any process starts
-    n = cfg.env.n_agents
     run_dir = prepare_run_dir(cfg, engine_tags(opts.deadlines)) if resumed is None else Path(opts.resume)
     if opts.dashboard is not None:
         opts.dashboard.add_run(run_dir)
@@ -106,8 +198,8 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     files = RunDir(run_dir)
     through = 0
     if resumed is None:
-        net = default_network(n, run_id=opts.run_id, host=opts.host, auth=opts.auth, deadlines=opts.deadlines,
-                              express=opts.express, tls_dir=files.tls if opts.tls else None)
+        net = default_network(cfg.env.n_agents, run_id=opts.run_id, host=opts.host, auth=opts.auth,
+                              deadlines=opts.deadlines, express=opts.express, tls_dir=files.tls if opts.tls else None)
         write_run_config(files.run_config, cfg, net, spec)
     else:
         net, through = resumed.run_file.net, resumed.metrics_through
@@ -117,71 +209,45 @@ def launch(opts: LaunchOptions, log=print, on_iteration=None) -> dict:
     log(f"run directory: {run_dir} (config.json there: the whole config)")
     for line in describe_config(cfg, opts.deadlines.round_schedule):
         log(line)
-    group = ProcessGroup(children_for(run_dir, n, opts.python), files.pids)
-    merger = MetricsMerger(run_dir, n)
-    merger.next_t = through + 1
-    sup = Supervisor(run_dir, cfg, group, merger, opts.restarts, log, resumed_through=through)
-    merger.gone = sup.gone
-    writer = MetricsWriter(files.metrics)
-    net_writer = JsonlWriter(files.net_metrics)
-    bar = None
-    if cfg.progress:
-        from tqdm import tqdm
+    return _PreparedRun(cfg=cfg, dir=run_dir, files=files, net=net, through=through, resumed=resumed is not None)
 
-        bar = tqdm(total=cfg.params.iterations, initial=through, desc="launch", unit="it", file=sys.stderr,
-                   dynamic_ncols=True)
-    start = time.perf_counter()
-    ready_at = None
-    ready_deadline = time.monotonic() + opts.deadlines.startup_timeout_s + 10.0
-    spawned_epoch = time.time()
-    try:
-        group.start(append=resumed is not None)
-        atomic_write_json(files.pids, {c.name: c.pid for c in group.children})
-        while True:
-            sup.check(ready_at is not None)  # failures (restart policy), the crash schedule
-            sup.check_finish(opts.deadlines.finish_timeout_s)  # no process outlives the run's end for long
-            if ready_at is None:
-                if files.ready.exists():
-                    ready_at = time.perf_counter() - start
-                    log(f"all {n} agents and the env server ready after {ready_at:.2f} s")
-                elif time.monotonic() > ready_deadline:
-                    raise LaunchError(f"the run was not ready within {opts.deadlines.startup_timeout_s:.0f} s; "
-                                      f"see {files.logs}")
-            new_env, records, nets = merger.poll()
-            sup.iterations_done([rec.t for rec in records])
-            for rec, netrec in zip(records, nets, strict=True):
-                writer.write(rec.to_json())
-                net_writer.write(netrec)
-                if on_iteration:
-                    on_iteration(rec)
-            if bar is not None:
-                for e in new_env:
-                    bar.set_postfix_str("J=" + ",".join(f"{j:.3f}" for j in e["j_mean"]))
-                    bar.update(1)
-            if sup.all_done():
-                new_env, records, nets = merger.poll()
-                sup.iterations_done([rec.t for rec in records])
-                for rec, netrec in zip(records, nets, strict=True):
-                    writer.write(rec.to_json())
-                    net_writer.write(netrec)
-                break
-            time.sleep(POLL_S)
-    finally:
-        group.kill_all()
-        sup.close()
-        writer.close()
-        net_writer.close()
-        if bar is not None:
-            bar.close()
-    wall = time.perf_counter() - start
-    if merger.next_t != cfg.params.iterations + 1:
-        raise LaunchError(f"every process exited but only {merger.next_t - 1} of {cfg.params.iterations} "
+
+def _merge_new_iterations(merger: MetricsMerger, sup: Supervisor, out: _LiveOutputs, on_iteration=None) -> list:
+    """Writes the iterations that every process has reported since the last call. -> the env server's new lines."""
+    new_env, records, nets = merger.poll()
+    sup.iterations_done([rec.t for rec in records])
+    out.write(records, nets, on_iteration)
+    return new_env
+
+
+def _supervise(sup: Supervisor, merger: MetricsMerger, out: _LiveOutputs, barrier: _StartBarrier,
+               finish_timeout_s: float, on_iteration) -> None:
+    """Polls until every process is done: failures and restarts, the start barrier, the merged iterations."""
+    while True:
+        sup.check(barrier.ready_at is not None)  # failures (restart policy), the crash schedule
+        sup.check_finish(finish_timeout_s)  # no process outlives the run's end for long
+        if barrier.ready_at is None:
+            barrier.check()
+        out.show(_merge_new_iterations(merger, sup, out, on_iteration))
+        if sup.all_done():
+            _merge_new_iterations(merger, sup, out)  # what the processes wrote after the last poll
+            return
+        time.sleep(POLL_S)
+
+
+def _finish_launched_run(run: _PreparedRun, merger: MetricsMerger, sup: Supervisor, eval_episodes: int, log, *,
+                         wall_time_s: float, startup_s: float | None, spawned_epoch: float) -> dict:
+    """After every process exited: a complete run (LaunchError if not), lost agents' policy from their
+    checkpoints, then policy.npz and summary.json."""
+    iterations = run.cfg.params.iterations
+    if merger.next_t != iterations + 1:
+        raise LaunchError(f"every process exited but only {merger.next_t - 1} of {iterations} "
                           "iterations were reported")
-    lost = sup.finish_lost_agents(cfg, net.run_id)
+    lost = sup.finish_lost_agents(run.cfg, run.net.run_id)
     if lost:
         log(f"agents {lost} were lost for good; policy.npz holds their last checkpoint's theta")
-    return finalize_run(run_dir, opts.eval_episodes, cfg=cfg, merge=False, wall_time_s=wall, startup_s=ready_at,
-                        spawned_epoch=spawned_epoch)
+    return finalize_run(run.dir, eval_episodes, cfg=run.cfg, merge=False, wall_time_s=wall_time_s,
+                        startup_s=startup_s, spawned_epoch=spawned_epoch)
 
 
 def write_placement(run_dir: Path) -> dict | None:
@@ -234,21 +300,7 @@ def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | No
         raise LaunchError(f"{run_dir} is not a finished run: {', '.join(absent[:6])}"
                           + (f" and {len(absent) - 6} more" if len(absent) > 6 else "") + " missing")
     if merge:
-        merger = MetricsMerger(run_dir, n)
-        _, records, nets = merger.poll()
-        if merger.next_t != iterations + 1:
-            raise LaunchError(f"{run_dir}: only {merger.next_t - 1} of {iterations} iterations were reported "
-                              "by the env server and every agent")
-        for path, lines, cls in ((files.metrics, [r.to_json() for r in records], MetricsWriter),
-                                 (files.net_metrics, nets, JsonlWriter)):
-            tmp = path.with_name(path.name + ".tmp")
-            tmp.unlink(missing_ok=True)  # the writer appends
-            writer = cls(tmp)
-            for line in lines:
-                writer.write(line)
-            writer.close()
-            os.replace(tmp, path)
-        write_fault_history(run_dir, n)  # faults.jsonl from agents/faults_<i>.jsonl, if the run had faults
+        _write_merged_metrics(run_dir, n, iterations)
     write_placement(run_dir)
     if not files.config.exists():
         atomic_write_json(files.config, json.loads(cfg.model_dump_json()))
@@ -273,6 +325,26 @@ def finalize_run(run_dir: Path, eval_episodes: int = 500, *, cfg: RunConfig | No
         "network": network_totals(run_dir, n),
     }
     return write_results(files, cfg, env, theta, theta_t_hat, t_hat, eval_episodes, wall_time_s, extra)
+
+
+def _write_merged_metrics(run_dir: Path, n: int, iterations: int) -> None:
+    """metrics.jsonl, net_metrics.jsonl (each replaced whole) and faults.jsonl from the processes' files."""
+    files = RunDir(run_dir)
+    merger = MetricsMerger(run_dir, n)
+    _, records, nets = merger.poll()
+    if merger.next_t != iterations + 1:
+        raise LaunchError(f"{run_dir}: only {merger.next_t - 1} of {iterations} iterations were reported "
+                          "by the env server and every agent")
+    for path, lines, cls in ((files.metrics, [r.to_json() for r in records], MetricsWriter),
+                             (files.net_metrics, nets, JsonlWriter)):
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.unlink(missing_ok=True)  # the writer appends
+        writer = cls(tmp)
+        for line in lines:
+            writer.write(line)
+        writer.close()
+        os.replace(tmp, path)
+    write_fault_history(run_dir, n)  # faults.jsonl from agents/faults_<i>.jsonl, if the run had faults
 
 
 def _first_step(run_dir: Path) -> float:
