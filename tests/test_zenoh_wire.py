@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -396,8 +398,9 @@ def test_act_and_obs_encoders_give_the_bytes_of_packing_the_map():
 
 
 def test_the_encoders_write_the_declared_key_order_and_the_bytes_they_always_wrote():
-    """Kind.wire (from the kinds' declaration) is the order of the keys every encoder writes; two nb messages of the
-    fixed layout pinned byte for byte (act and obs: the bytes of wire.pack of the map, the test above)."""
+    """Kind.wire (from the kinds' declaration) is the order of the keys every encoder writes (they are generated from
+    it; the next test changes it); two nb messages of the fixed layout pinned byte for byte (act and obs: the bytes
+    of wire.pack of the map, the test above)."""
     nb = P.encode_nb("r1", 2, 3, 5, "alg2", 7, {"sy": np.arange(4.0), "sz": 0.5}, 0.25, 12.5)
     assert nb.hex() == (
         "8ba17602a46b696e64a26e62a372756ea27231a373726302a174ce00000005a57068617365a4616c6732a3726e64ce00000007a36c6167"
@@ -411,6 +414,66 @@ def test_the_encoders_write_the_declared_key_order_and_the_bytes_they_always_wro
     for kind, data in (("nb", nb), ("act", act), ("obs", obs)):
         assert tuple(wire.unpack(data)) == P.KINDS[kind].wire
         assert tuple(P.SCHEMAS[kind].model_fields) == tuple(f.name for f in P.KINDS[kind].fields)
+
+
+def _reordered(kind: P.Kind, order: tuple[str, ...]) -> P.Kind:
+    """kind with its fields declared in `order`, the rest of its declaration as it is."""
+    by_name = {f.name: f for f in kind.fields}
+    return dataclasses.replace(kind, fields=tuple(by_name[name] for name in order))
+
+
+def _same_map(a: bytes, b: bytes) -> bool:
+    """The same msgpack map, whatever the order of its keys."""
+    pa, pb = ({k: wire.pack(v) for k, v in wire.unpack(x).items()} for x in (a, b))
+    return pa == pb
+
+
+@pytest.mark.parametrize("protocol", ["ratio", "metropolis"])
+def test_the_encoders_and_the_layout_readers_follow_the_declared_key_order(protocol):
+    """The encoders and the fixed-layout readers are built from each kind's declaration (Kind.wire): with the fields
+    declared in another order, the encoders write the same maps with the keys in the new order, the readers built
+    from it take those bytes as the messages decode gives for the declared order's, and not the declared order's."""
+    cfg, env, ctx = _ctx({"env": {"n_agents": 4}, "params": {
+        "horizon": 3, "actor_episodes": 2, "critic_episodes": 2, "iterations": 5, "consensus_protocol": protocol}})
+    env_ctx = P.make_context(cfg, env_spec_of(env), RUN, P.ENV_SENDER, None)
+    phase, e, m = ctx.schedule.consensus_phase, ctx.episodes, ctx.n_objectives
+
+    def same_model(got, want):
+        assert got is not None and type(got) is type(want)
+        for f in type(want).model_fields:
+            assert wire.pack(getattr(got, f)) == wire.pack(getattr(want, f)), f
+
+    nb = _reordered(P.NB, ("ts", "body", "rnd", "kind", "t", "dst", "src", "lag", "phase", "run", "v"))
+    assert nb.wire == ("v", "kind", "ts", "rnd", "t", "src", "lag", "phase", "run", "body", "dst")
+    encode_nb_many, layout_nb = P._nb_encoder(nb), P._nb_reader(nb)
+    for body in (_cons_body(cfg, m), None):
+        got = encode_nb_many(RUN, 0, 2, phase, 3, {ctx.me: body, 3: body}, 0.25, 7.5)
+        want = P.encode_nb_many(RUN, 0, 2, phase, 3, {ctx.me: body, 3: body}, 0.25, 7.5)
+        for dst in (ctx.me, 3):
+            assert tuple(wire.unpack(got[dst])) == nb.wire and tuple(wire.unpack(want[dst])) == P.NB.wire
+            assert got[dst] != want[dst] and len(got[dst]) == len(want[dst]) and _same_map(got[dst], want[dst])
+        same_model(layout_nb(got[ctx.me], ctx, 0), P.decode(want[ctx.me], "nb", ctx))
+        assert layout_nb(want[ctx.me], ctx, 0) is None
+
+    act = _reordered(P.ACT, ("a", "h", "src", "t", "kind", "run", "v"))
+    assert act.wire == ("v", "kind", "h", "src", "t", "run", "a")  # (a: F.last)
+    encode_act, layout_act = P._act_encoder(act), P._act_reader(act)
+    for t, h, actions in ((1, -1, None), (5, 2, np.arange(e) % ctx.n_actions)):
+        got, want = (enc(RUN, 3, t, h, actions, ctx.n_actions) for enc in (encode_act, P.encode_act))
+        assert tuple(wire.unpack(got)) == act.wire and got != want and _same_map(got, want)
+        same_model(layout_act(got, env_ctx, 3), P.decode(want, "act", env_ctx))
+        assert layout_act(want, env_ctx, 3) is None
+    with pytest.raises(ValueError, match="no act layout reader"):  # the actions before the ints: not the reader's
+        P._act_reader(dataclasses.replace(act, fields=(P.F("a", Any), *act.fields[1:])))
+
+    obs = _reordered(P.OBS, ("r", "s", "h", "dst", "t", "src", "run", "kind", "v"))
+    encode_obs = P._obs_encoder(obs)
+    for h, rewards in ((-1, None), (2, np.ones((e, m)))):
+        got, want = (enc(RUN, ctx.me, 4, h, np.zeros(e, int), rewards, ctx.n_states) for enc in (encode_obs,
+                                                                                                P.encode_obs))
+        assert tuple(wire.unpack(got)) == obs.wire == ("v", "kind", "r", "s", "h", "dst", "t", "src", "run")
+        assert got != want and _same_map(got, want)
+        same_model(P.decode(got, "obs", ctx), P.decode(want, "obs", ctx))
 
 
 @pytest.mark.parametrize("protocol", ["ratio", "metropolis"])

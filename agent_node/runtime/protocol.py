@@ -14,8 +14,9 @@ context), `sender` (the sender named by the key and by the envelope must agree a
 on that key), `range` (t, h, round or array values out of range).
 
 Each kind's fields and rules are declared once (NB, ACT, OBS: fields F with their types and Rules, kind rules On and
-the array and body rules); the pydantic schemas, decode's dict check, the keys' order on the wire and the checks of
-the values the fixed-layout readers take all follow from that declaration.
+the array and body rules, the fixed widths on the wire); the pydantic schemas, decode's dict check, the keys' order
+on the wire (Kind.wire), the encoders (generated from that order at import) and the fixed-layout readers (their
+constant bytes, the places of the values and their checks) all follow from that declaration.
 """
 
 from __future__ import annotations
@@ -35,7 +36,13 @@ import pydantic
 from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator, model_validator
 
 from momarl.coordinator_free.graph import khop
-from momarl.coordinator_free.schedule import PHASE_RELAY, PHASES, MessageSchedule, action_dtype, state_dtype
+from momarl.coordinator_free.schedule import (  # noqa: F401 - action_dtype, state_dtype: the generated encoders'
+    PHASE_RELAY,
+    PHASES,
+    MessageSchedule,
+    action_dtype,
+    state_dtype,
+)
 
 from . import wire
 from .keys import (  # noqa: F401 - the protocol's names for them
@@ -125,8 +132,10 @@ def make_context(cfg, spec, run_id: str, me: int, max_bytes: int | None = None, 
 
 # ----------------------------------------------------------------------------- the declaration of each kind
 # Each kind's fields and rules are written once (NB, ACT, OBS); from them follow the pydantic schemas (the general
-# way, which names a rejection), decode's dict check (_FAST), the keys' order on the wire (Kind.wire) and the value
-# checks of the fixed-layout readers. Adding a field: one F in its kind, and its value in the encoder.
+# way, which names a rejection), decode's dict check (_FAST), the keys' order on the wire (Kind.wire), the encoders
+# and the fixed-layout readers (both laid out by _pieces in that order) and the readers' value checks. Adding a
+# field: one F in its kind, and the expression of its value in its encoder's builder (_NB_VALUES, _act_encoder,
+# _obs_encoder: without it the import fails).
 def _ctx(info: ValidationInfo) -> Context:
     ctx = info.context
     if not isinstance(ctx, Context):
@@ -241,7 +250,8 @@ class F:
     rule: Rule | None = None
     default: Any = ...  # ...: required
     doc: str | None = None
-    last: bool = False  # on the wire after every field without it (nb: the part that differs per destination)
+    last: bool = False  # on the wire after every field without it (nb: the part that differs per destination; act:
+    # the actions, after the ints _layout_act reads)
 
 
 _ENVELOPE = (F("v", Literal[PROTOCOL_VERSION]), F("run", str), F("src", int), F("t", int, T))
@@ -322,6 +332,10 @@ def _consensus_body(body: dict, c: Context) -> None:
             _array(x, name, _F64, shape, finite=True)
 
 
+# a fixed width on the wire, by its struct code -> the msgpack marker before the value: uint 32, float 64
+_MARKERS = {"I": b"\xce", "d": b"\xcb"}
+
+
 @dataclass
 class Kind:
     """A message kind: its fields in the schema's order (pydantic reports the first failing field in it, decode names
@@ -333,12 +347,16 @@ class Kind:
     fields: tuple[F, ...]
     rules: tuple[Callable[[dict, Context], None], ...]
     fast: str = "True"
+    fixed: dict[str, str] = field(default_factory=dict)  # field -> its fixed width on the wire (_MARKERS); the others
+    # as msgpack packs them (ints of the smallest width)
     model: type[_Envelope] = field(init=False)
     wire: tuple[str, ...] = field(init=False)  # the keys in the order the encoders write them: v, kind, then the rest
 
     def __post_init__(self) -> None:
         rest = [f.name for f in self.fields if f.name not in ("v", "kind") and not f.last]
         self.wire = ("v", "kind", *rest, *(f.name for f in self.fields if f.last))
+        if not self.fixed.keys() <= set(self.wire) or not set(self.fixed.values()) <= _MARKERS.keys():
+            raise ValueError(f"{self.name}: fixed widths {self.fixed} of no field or of no width of _MARKERS")
 
 
 class _Envelope(BaseModel):
@@ -365,9 +383,10 @@ NB = Kind("nb", """One round of one phase from agent src to its neighbour dst.
             "that got slower from a sender that waited (agent_node.adaptive.RetransmitTimer.late).")),
           (On("dst", TO_ME), On("rnd", RELAY_ROUND, _RELAY), On("phase", CONSENSUS, f"not {_RELAY}"),
            On("rnd", ROUND, f"not {_RELAY}"), _body),
-          fast=f"not {_RELAY}")  # a relay round (large, rare): the schema
+          fast=f"not {_RELAY}",  # a relay round (large, rare): the schema
+          fixed={"t": "I", "rnd": "I", "lag": "d", "ts": "d"})  # the layout's (_NbLayout), one struct call
 ACT = Kind("act", "Agent src's actions for step h of iteration t (h = -1: ask for s_0, no actions).",
-           (*_ENVELOPE, F("kind", Literal["act"]), F("h", int), F("a", Any)),
+           (*_ENVELOPE, F("kind", Literal["act"]), F("h", int), F("a", Any, last=True)),
            (On("h", H), _array_rule("a", "actions", "actions")))
 OBS = Kind("obs", "The env server's reply to agent dst for step h: own next local states and rewards.",
            (*_ENVELOPE, F("kind", Literal["obs"]), F("dst", int), F("h", int), F("s", Any), F("r", Any)),
@@ -468,28 +487,83 @@ _set_fields, _set_extra, _set_private = (BaseModel.__dict__[k].__set__ for k in 
 _ALL_FIELDS = {k.model: set(k.model.model_fields) for k in KINDS.values()}
 _FAST = {name: _dict_check(k) for name, k in KINDS.items()}
 
+# ----------------------------------------------------------------------------- a kind's layout on the wire
+# A msgpack map is its entries one after the other: a message is the map's head (its size), then each field's packed
+# key and value in its kind's key order (Kind.wire). _pieces lays a message out in that order, with the values an
+# encoder knows ahead packed (the envelope's constants, the run and sender, an nb message's phase, a destination)
+# and the others named. The encoders are generated from it once, at import (as the dict check is), and write per
+# message the values between its constant bytes, held in caches _pieces fills; the fixed-layout readers take their
+# constant bytes and the places of the values from the same _pieces. So both follow the declared order, by
+# construction, and cannot drift apart.
+def _packb(x) -> bytes:
+    """wire.pack for plain values and ext-encoded arrays (no numpy left inside): the same bytes."""
+    return msgpack.packb(x, use_bin_type=True)
+
+
+def _pieces(kind: Kind, known: dict[str, Any], part: str = "all") -> list[bytes | str]:
+    """A message of kind in Kind.wire order: bytes for the map's head, the keys and the values known (the envelope's
+    v and kind always), a field's name where its value goes (after its marker if kind.fixed gives it a fixed width);
+    consecutive bytes joined. part: "all", or "common" (the fields without F.last, with the map's head) or "last"
+    (those with it: nb's part per destination)."""
+    last = {f.name for f in kind.fields if f.last}
+    known = {"v": PROTOCOL_VERSION, "kind": kind.name, **known}
+    out: list[bytes | str] = [bytes([0x80 | len(kind.wire)])] if part != "last" else []
+    for name in kind.wire:
+        if part == "all" or (name in last) == (part == "last"):
+            out.append(_packb(name))
+            if name in known:
+                out.append(_packb(known[name]))
+            elif name in kind.fixed:
+                out += [_MARKERS[kind.fixed[name]], name]
+            else:
+                out.append(name)
+    return _joined(out)
+
+
+def _joined(pieces) -> list:
+    out: list = []
+    for p in pieces:
+        if type(p) is bytes and out and type(out[-1]) is bytes:
+            out[-1] += p
+        else:
+            out.append(p)
+    return out
+
+
+def _format(pieces: list, codes: dict[str, str]) -> str:
+    """The struct format of pieces: bytes as themselves (`s`), a name by its code, an int as that many bytes
+    skipped."""
+    return ">" + "".join(f"{len(p)}s" if type(p) is bytes else f"{p}x" if type(p) is int else codes[p] for p in pieces)
+
+
+def _getter(indices: list[int]) -> Callable[[tuple], tuple]:  # the items at indices, as a tuple
+    return operator.itemgetter(*indices) if len(indices) > 1 else lambda v, i=indices[0]: (v[i],)
+
+
 # ----------------------------------------------------------------------------- the consensus round's fixed layout
-# encode_nb_many writes every neighbour message in one layout of the msgpack map: the keys in NB.wire order, t and
-# rnd as uint32, lag and ts as float64, a body as the schema declares it (schedule.consensus_fields: the array's ext
-# value, then a ratio weight's float64). Any msgpack decoder reads it as the same map, so every rule and the schema
-# path stay as they are; a receiver that knows the layout of a sender's consensus messages (run, sender, receiver,
-# phase and body shape fixed) takes t, rnd, lag, ts, the array and the weight at their offsets in one struct call,
-# compares the constant bytes between them, and checks the values by the kind's declared rules (_NB_READ_OK).
-# Anything else (another layout, a relay round, a value outside a rule) goes the general way: msgpack, then the dict
-# check or the schema, which gives the rejection reason. The cost of both paths: docs/BENCHMARKS.md, "Codec cost per
-# message".
+# encode_nb_many writes every neighbour message in one layout of the msgpack map: the keys in NB.wire order, the
+# fields of NB.fixed at their fixed widths (t and rnd uint32, lag and ts float64), a body as the schema declares it
+# (schedule.consensus_fields: the array's ext value, then a ratio weight's float64). Any msgpack decoder reads it as
+# the same map, so every rule and the schema path stay as they are; a receiver that knows the layout of a sender's
+# consensus messages (run, sender, receiver, phase and body shape fixed) takes t, rnd, lag, ts, the array and the
+# weight at their offsets in one struct call, compares the constant bytes between them, and checks the values by the
+# kind's declared rules (_NB_READ_OK). Anything else (another layout, a relay round, a value outside a rule) goes the
+# general way: msgpack, then the dict check or the schema, which gives the rejection reason. The cost of both paths:
+# docs/BENCHMARKS.md, "Codec cost per message".
 
 
 @dataclass(frozen=True)
 class _NbLayout:
     """The byte layout of src's consensus messages to me: constant parts and the struct that reads the values."""
 
-    body: struct.Struct  # (A, t, B, rnd, C, lag, C2, ts, D, [E, sz]) with a body; the array's bytes skipped (read in
-    # place)
-    empty: struct.Struct  # (A, t, B, rnd, C, lag, C2, ts, D0): body None
-    consts: tuple[bytes, ...]  # A, B, C, C2, D[, E]
+    body: struct.Struct  # the constant parts and the values with a body; the array's bytes skipped (read in place)
+    empty: struct.Struct  # the same for body None
+    consts: tuple[bytes, ...]  # the constant parts with a body
     consts_of: Callable[[tuple], tuple]  # those of what body unpacks
-    empty_consts: tuple[bytes, ...]  # A, B, C, C2, D0: those of what empty unpacks (_EVEN)
+    empty_consts: tuple[bytes, ...]  # the constant parts with body None
+    empty_consts_of: Callable[[tuple], tuple]  # those of what empty unpacks
+    at: dict[str, int]  # where the values are in what body unpacks (t, rnd, lag, ts, a ratio body's weight: _WEIGHT)
+    empty_at: dict[str, int]  # in what empty unpacks
     array_at: int  # offset of the array's raw bytes in a message with a body
     array: struct.Struct  # its values, native float64 (the layout is that of a native float64 array, as decoded)
     count: int
@@ -498,100 +572,145 @@ class _NbLayout:
     float_key: str | None  # a ratio body's weight
 
 
-def _packb(x) -> bytes:
-    """wire.pack for plain values and ext-encoded arrays (no numpy left inside): the same bytes."""
-    return msgpack.packb(x, use_bin_type=True)
+_WEIGHT = "body's weight"  # its name in a layout's pieces (no field's)
 
 
-def _nb_layout(run: str, src: int, dst: int, phase: str, fields: tuple) -> _NbLayout:
+def _nb_layout(run: str, src: int, dst: int, phase: str, fields: tuple, kind: Kind = NB) -> _NbLayout:
     """fields: the schedule's consensus_fields, an array and optionally a positive float (ValueError otherwise)."""
     (array_key, shape), *rest = fields
     float_key = rest[0][0] if rest else None
     if shape is None or len(rest) > 1 or (rest and rest[0][1] is not None):
         raise ValueError(f"no fixed layout for a body of {fields}")
-    # the encoder's own pieces (encode_nb_many, _pack_body), so the two cannot drift apart
-    a, b, c, c2 = _nb_head(run, src), _phase_part(phase)[0], _LAG, _TS
+    # the encoder's own pieces (encode_nb_many's: _nb_common, _nb_last, _pack_body), so the two cannot drift apart
     n = int(np.prod(shape))
     zeros = wire.pack_array(np.zeros(shape))
     ext_head = zeros[:len(zeros) - 8 * n]
-    d_common = _dst_part(dst)
     if float_key is not None:
-        head, _, e = _array_float_parts(array_key, float_key)
-        d = d_common + head + ext_head
-        fmt = f">{len(a)}sI{len(b)}sI{len(c)}sd{len(c2)}sd{len(d)}s{8 * n}x{len(e)}sd"
-        consts = (a, b, c, c2, d, e)
+        head, _, tail = _array_float_parts(array_key, float_key)
+        body = [head + ext_head, 8 * n, tail, _WEIGHT]
     else:
-        d = d_common + b"\x81" + _packb(array_key) + ext_head
-        fmt = f">{len(a)}sI{len(b)}sI{len(c)}sd{len(c2)}sd{len(d)}s{8 * n}x"
-        consts = (a, b, c, c2, d)
-    d0 = d_common + b"\xc0"
-    empty = struct.Struct(f">{len(a)}sI{len(b)}sI{len(c)}sd{len(c2)}sd{len(d0)}s")
-    array_at = len(a) + 4 + len(b) + 4 + len(c) + 8 + len(c2) + 8 + len(d)
-    return _NbLayout(struct.Struct(fmt), empty, consts, _EVEN_AND_E if float_key is not None else _EVEN,
-                     (a, b, c, c2, d0), array_at, struct.Struct(f"={n}d"), n, shape, array_key, float_key)
+        body = [b"\x81" + _packb(array_key) + ext_head, 8 * n]
+    common, last = _nb_common(kind, run, src, phase), _nb_last(kind, dst)
+    full = _joined([*common, *(q for p in last for q in (body if p == "body" else (p,)))])
+    empty = _joined([*common, *(_NIL if p == "body" else p for p in last)])
+    codes = {**kind.fixed, _WEIGHT: "d"}
+    (st, consts, consts_of, at, array_at), (est, econsts, econsts_of, eat, _) = (_reading(full, codes),
+                                                                                  _reading(empty, codes))
+    return _NbLayout(st, est, consts, consts_of, econsts, econsts_of, at, eat, array_at, struct.Struct(f"={n}d"), n,
+                     shape, array_key, float_key)
 
 
-_EVEN, _EVEN_AND_E = operator.itemgetter(0, 2, 4, 6, 8), operator.itemgetter(0, 2, 4, 6, 8, 9)
+def _reading(pieces: list, codes: dict[str, str]) -> tuple:
+    """The struct that reads a message laid out as pieces (bytes compared, names read by their codes, an int skipped),
+    its constant bytes, their getter from what it unpacks, the names' places in that, the offset of the skipped
+    bytes."""
+    at, consts, skip_at, k = {}, [], None, 0
+    for i, p in enumerate(pieces):
+        if type(p) is int:
+            skip_at = struct.calcsize(_format(pieces[:i], codes))
+            continue
+        if type(p) is bytes:
+            consts.append(k)
+        else:
+            at[p] = k
+        k += 1
+    return (struct.Struct(_format(pieces, codes)), tuple(p for p in pieces if type(p) is bytes), _getter(consts), at,
+            skip_at)
 
 
 # the rules of the values the layout reads (w: a ratio body's weight; 1.0, which passes, without one)
 _NB_READ_OK = _all_of("t, rnd, lag, ts, w, c", [T.on("t"), ROUND.on("rnd"), LAG.on("lag"), TS.on("ts"), WEIGHT.on("w")])
 
 
-def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
-    """The model of a consensus message from src in the fixed layout that passes every rule, else None (then the
-    general way decides, and names the rejection). decode has checked the size."""
-    sch = c.schedule
-    lay = c.nb_layouts.get(src)
-    if lay is None:
-        if not 0 <= src < c.n_agents:
-            return None
-        lay = c.nb_layouts[src] = _nb_layout(c.run, src, c.me, sch.consensus_phase, c.body_fields)
-    n = len(data)
-    if n == lay.body.size:
-        v = lay.body.unpack_from(data)
-        if lay.consts_of(v) != lay.consts:
-            return None
-        values = lay.array.unpack_from(data, lay.array_at)
-        if not _finite(values):
-            return None
-        arr = np.array(values, _F64)  # (from the values read: fewer numpy calls than a copy of the bytes)
-        if len(lay.shape) > 1:
-            arr = arr.reshape(lay.shape)
-        if lay.float_key is not None:
-            w = v[10]
-            body = {lay.array_key: arr, lay.float_key: w}
+def _nb_reader(kind: Kind = NB) -> Callable[[bytes, Context, int], NeighbourMsg | None]:
+    """_layout_nb for kind's layout: where the values are in what its structs unpack is the same in every layout of
+    the kind (a sample's: the run, the sender, the phase and the body's shape change the constant bytes, not their
+    places)."""
+    ratio, metropolis = (_nb_layout("", 0, 0, "", fields, kind) for fields in ((("x", (1,)), ("w", None)),
+                                                                              (("x", (1,)),)))
+    read = ("t", "rnd", "lag", "ts")
+    places = [tuple(at[k] for k in read) for at in (ratio.at, metropolis.at, ratio.empty_at)]
+    if places.count(places[0]) != len(places):
+        raise ValueError(f"the values of the nb layout of {kind.wire} are not in the same places with every body")
+    (i_t, i_rnd, i_lag, i_ts), i_w = places[0], ratio.at[_WEIGHT]
+
+    def _layout_nb(data: bytes, c: Context, src: int) -> NeighbourMsg | None:
+        """The model of a consensus message from src in the fixed layout that passes every rule, else None (then the
+        general way decides, and names the rejection). decode has checked the size."""
+        sch = c.schedule
+        lay = c.nb_layouts.get(src)
+        if lay is None:
+            if not 0 <= src < c.n_agents:
+                return None
+            lay = c.nb_layouts[src] = _nb_layout(c.run, src, c.me, sch.consensus_phase, c.body_fields, kind)
+        n = len(data)
+        if n == lay.body.size:
+            v = lay.body.unpack_from(data)
+            if lay.consts_of(v) != lay.consts:
+                return None
+            values = lay.array.unpack_from(data, lay.array_at)
+            if not _finite(values):
+                return None
+            arr = np.array(values, _F64)  # (from the values read: fewer numpy calls than a copy of the bytes)
+            if len(lay.shape) > 1:
+                arr = arr.reshape(lay.shape)
+            if lay.float_key is not None:
+                w = v[i_w]
+                body = {lay.array_key: arr, lay.float_key: w}
+            else:
+                w, body = 1.0, {lay.array_key: arr}
+        elif n == lay.empty.size:
+            v = lay.empty.unpack_from(data)
+            if lay.empty_consts_of(v) != lay.empty_consts:
+                return None
+            w, body = 1.0, None
         else:
-            w, body = 1.0, {lay.array_key: arr}
-    elif n == lay.empty.size:
-        v = lay.empty.unpack_from(data)
-        if _EVEN(v) != lay.empty_consts:
             return None
-        w, body = 1.0, None
-    else:
-        return None
-    t, rnd, lag, ts = v[1], v[3], v[5], v[7]
-    if not _NB_READ_OK(t, rnd, lag, ts, w, c):
-        return None
-    return _model(NeighbourMsg, {"v": PROTOCOL_VERSION, "kind": "nb", "run": c.run, "src": src, "t": t,
-                                 "phase": sch.consensus_phase, "rnd": rnd, "lag": lag, "ts": ts, "dst": c.me,
-                                 "body": body})
+        t, rnd, lag, ts = v[i_t], v[i_rnd], v[i_lag], v[i_ts]
+        if not _NB_READ_OK(t, rnd, lag, ts, w, c):
+            return None
+        return _model(NeighbourMsg, {"v": PROTOCOL_VERSION, "kind": "nb", "run": c.run, "src": src, "t": t,
+                                     "phase": sch.consensus_phase, "rnd": rnd, "lag": lag, "ts": ts, "dst": c.me,
+                                     "body": body})
+
+    return _layout_nb
 
 
 # ----------------------------------------------------------------------------- an act message's layout
 # encode_act writes a sender's act messages as the same bytes but for t's and h's values (msgpack ints of the
 # smallest width) and the actions' raw bytes. decode's fast way for an act message from the sender its key names
-# (_layout_act) compares the constant parts, reads the two ints and the array in place, and checks them by the
-# declared rules; anything else (another layout, a value outside a rule) goes the general way, which names the
-# rejection.
+# (_layout_act) compares the constant parts (_pieces: the same as the encoder's), reads the ints in their order on
+# the wire and the array in place, and checks them by the declared rules; anything else (another layout, a value
+# outside a rule) goes the general way, which names the rejection.
 @dataclass(frozen=True)
 class _ActLayout:
-    head: bytes  # the map of 7 entries up to t's value (v, kind, run, src, the key "t")
+    head: bytes  # the message up to the first int's value (the map's head, v, kind, run, src, ..., its key)
+    mid: bytes  # the bytes between the two ints' values (t's and h's, in their order on the wire)
+    tail: bytes  # the bytes between the second int's value and the actions' (the key "a")
     array_head: bytes  # the actions' ext value up to their raw bytes (dtype, shape (E,))
     dtype: np.dtype
     count: int  # E
     nbytes: int
     actions: tuple  # the actions' rule (Context.arrays)
+
+
+def _act_order(pieces: list) -> list[str]:
+    """The values of an act message laid out as pieces, in their order; ValueError for a layout _layout_act does not
+    read (it reads two ints, t and h in either order, then the actions, last)."""
+    names = pieces[1::2]
+    if names[-1:] != ["a"] or sorted(names[:-1]) != ["h", "t"] or not all(type(p) is bytes for p in pieces[::2]):
+        raise ValueError(f"no act layout reader for the order {names}")
+    return names
+
+
+def _act_layout(c: Context, src: int, kind: Kind = ACT) -> _ActLayout:
+    dtype = c.schedule.action_dtype
+    zeros = np.zeros(c.episodes, dtype)
+    packed = wire.pack_array(zeros)
+    pieces = _pieces(kind, {"run": c.run, "src": src})
+    _act_order(pieces)
+    return _ActLayout(pieces[0], pieces[2], pieces[4], packed[:len(packed) - zeros.nbytes], dtype, c.episodes,
+                      zeros.nbytes, c.arrays["actions"])
 
 
 _UINT_WIDTH = {0xcc: 1, 0xcd: 2, 0xce: 4}  # msgpack's uint 8 / 16 / 32 markers
@@ -614,48 +733,50 @@ def _msgpack_int(data: bytes, i: int) -> tuple[int, int]:
 _ACT_READ_OK = _all_of("t, h, c", [T.on("t"), H.on("h")])  # (the actions': _ARRAYS)
 
 
-def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
-    """The model of an act message from src in encode_act's layout that passes every rule, else None (then the
-    general way decides, and names the rejection). decode has checked the size."""
-    lay = c.act_layouts.get(src)
-    if lay is None:
-        if not 0 <= src < c.n_agents:
+def _act_reader(kind: Kind = ACT) -> Callable[[bytes, Context, int], ActMsg | None]:
+    """_layout_act for kind's layout (t or h first, as its order has them)."""
+    t_first = _act_order(_pieces(kind, {"run": "", "src": 0}))[0] == "t"
+
+    def _layout_act(data: bytes, c: Context, src: int) -> ActMsg | None:
+        """The model of an act message from src in encode_act's layout that passes every rule, else None (then the
+        general way decides, and names the rejection). decode has checked the size."""
+        lay = c.act_layouts.get(src)
+        if lay is None:
+            if not 0 <= src < c.n_agents:
+                return None
+            lay = c.act_layouts[src] = _act_layout(c, src, kind)
+        if not data.startswith(lay.head):
             return None
-        dtype = c.schedule.action_dtype
-        zeros = np.zeros(c.episodes, dtype)
-        packed = wire.pack_array(zeros)
-        lay = c.act_layouts[src] = _ActLayout(_env_head("act", c.run, src) + _K_T,
-                                              packed[:len(packed) - zeros.nbytes], dtype, c.episodes, zeros.nbytes,
-                                              c.arrays["actions"])
-    if not data.startswith(lay.head):
-        return None
-    try:
-        t, i = _msgpack_int(data, len(lay.head))
-        if not data.startswith(_K_H, i):
-            return None
-        h, i = _msgpack_int(data, i + len(_K_H))
-    except (ValueError, IndexError):
-        return None
-    if not (_ACT_READ_OK(t, h, c) and data.startswith(_K_A, i)):
-        return None
-    i += len(_K_A)
-    if h < 0:
-        if len(data) != i + 1 or data[i] != 0xc0:
-            return None
-        a = None
-    else:
-        if len(data) != i + len(lay.array_head) + lay.nbytes or not data.startswith(lay.array_head, i):
-            return None
-        a = np.frombuffer(data, lay.dtype, lay.count, i + len(lay.array_head)).copy()
         try:
-            _array(a, "a", *lay.actions)
-        except ValueError:
+            x, i = _msgpack_int(data, len(lay.head))
+            if not data.startswith(lay.mid, i):
+                return None
+            y, i = _msgpack_int(data, i + len(lay.mid))
+        except (ValueError, IndexError):
             return None
-    return _model(ActMsg, {"v": PROTOCOL_VERSION, "kind": "act", "run": c.run, "src": src, "t": t, "h": h, "a": a})
+        if t_first:
+            t, h = x, y
+        else:
+            t, h = y, x
+        if not (_ACT_READ_OK(t, h, c) and data.startswith(lay.tail, i)):
+            return None
+        i += len(lay.tail)
+        if h < 0:
+            if len(data) != i + 1 or data[i] != 0xc0:
+                return None
+            a = None
+        else:
+            if len(data) != i + len(lay.array_head) + lay.nbytes or not data.startswith(lay.array_head, i):
+                return None
+            a = np.frombuffer(data, lay.dtype, lay.count, i + len(lay.array_head)).copy()
+            try:
+                _array(a, "a", *lay.actions)
+            except ValueError:
+                return None
+        return _model(ActMsg, {"v": PROTOCOL_VERSION, "kind": "act", "run": c.run, "src": src, "t": t, "h": h,
+                               "a": a})
 
-
-# kind -> its fixed-layout reader (data, ctx, the sender the key names) -> the model, or None: the general way
-_LAYOUTS = {"nb": _layout_nb, "act": _layout_act}
+    return _layout_act
 
 
 class Rejected(Exception):
@@ -730,51 +851,101 @@ def _decode_general(data: bytes, kind: str, ctx: Context) -> _Envelope:
 
 
 # ----------------------------------------------------------------------------- encoders
+# Generated at import from each kind's layout (_pieces, Kind.wire order): per message, the values between constant
+# bytes held in a cache filled by _pieces, one struct call for nb's fixed widths, concatenation.
 def encode_nb(run: str, src: int, dst: int, t: int, phase: str, rnd: int, body: dict | None,
               lag: float = 0.0, ts: float = 0.0) -> bytes:
     return encode_nb_many(run, src, t, phase, rnd, {dst: body}, lag, ts)[dst]
 
 
-def encode_nb_many(run: str, src: int, t: int, phase: str, rnd: int,
-                   bodies: dict[int, dict | None], lag: float = 0.0, ts: float = 0.0) -> dict[int, bytes]:
-    """One neighbour message per destination, in the fixed layout (see _NbLayout); a body object shared by several
-    destinations is packed once.
-
-    A msgpack map is its entries one after the other, so the envelope is assembled from packed pieces (the part
-    that names the run and the sender packed once per process).
-    """
-    if not (0 <= t < 1 << 32 and 0 <= rnd < 1 << 32):
-        raise ValueError(f"t = {t}, rnd = {rnd}: outside the uint32 of the layout")
-    mid, fields = _phase_part(phase)
-    common = _nb_head(run, src) + fields.pack(t, mid, rnd, _LAG, float(lag), _TS, float(ts))
-    packed: dict[int, bytes] = {}
-    out = {}
-    for dst, body in bodies.items():
-        b = packed.get(id(body))
-        if b is None:
-            b = packed[id(body)] = _pack_body(body)
-        out[dst] = common + _dst_part(dst) + b
-    return out
+def _nb_common(kind: Kind, run: str, src: int, phase: str) -> list[bytes | str]:
+    """An nb message up to its part per destination (_pieces): run, src and phase known, the others named."""
+    return _pieces(kind, {"run": run, "src": src, "phase": phase}, "common")
 
 
-def _phase_part(phase: str) -> tuple[bytes, struct.Struct]:
-    """The bytes between t's and rnd's values ("phase", its name, "rnd", the uint32 marker), and the struct that
-    packs t, them, rnd, the "lag" key with its float64 marker, lag, the "ts" key with its marker, and ts."""
-    part = _PHASE_PARTS.get(phase)
-    if part is None:
-        mid = _packb("phase") + _packb(phase) + _packb("rnd") + b"\xce"
-        part = _PHASE_PARTS[phase] = (mid, struct.Struct(f">I{len(mid)}sI{len(_LAG)}sd{len(_TS)}sd"))
-    return part
+def _nb_last(kind: Kind, dst: int) -> list[bytes | str]:
+    """An nb message's part per destination (_pieces): dst known, the body named."""
+    return _pieces(kind, {"dst": dst}, "last")
 
 
-def _dst_part(dst: int) -> bytes:
-    """The entry dst and the key "body" (once per destination)."""
-    d = _DSTS.get(dst)
-    if d is None:
-        d = _DST + wire.pack(dst) + _BODY
-        if len(_DSTS) < 4096:
-            _DSTS[dst] = d
-    return d
+# encode_nb_many's expression of the value of each field it writes per message (its argument of the field's name,
+# or as here)
+_NB_VALUES = {"t": "t", "rnd": "rnd", "lag": "float(lag)", "ts": "float(ts)"}
+
+
+def _nb_encoder(kind: Kind = NB) -> Callable:
+    """encode_nb_many for kind's layout: the part before the destination's (_nb_common) in one struct call, from the
+    constant bytes of its run, sender and phase (packed once) and the fixed-width values; for each destination its
+    part (_nb_last, packed once per destination) with the packed body in its place."""
+    # which pieces are bytes is the same whatever the values: the layout's shape
+    common, last = _nb_common(kind, "", 0, ""), _nb_last(kind, 0)
+    named = [p for p in common if type(p) is str]
+    if not set(named) <= kind.fixed.keys() & _NB_VALUES.keys() or [p for p in last if type(p) is str] != ["body"]:
+        raise ValueError(f"no nb encoder for the key order {kind.wire} (the fixed widths {kind.fixed})")
+    consts = iter(f"k{i}" for i in range(len(common)))
+    args = [next(consts) if type(p) is bytes else _NB_VALUES[p] for p in common]
+    dsts = iter(f"d{i}" for i in range(len(last)))
+    tail = [next(dsts) if type(p) is bytes else "b" for p in last]
+    wide = [p for p in named if kind.fixed[p] == "I"]
+    parts: dict[tuple[str, int, str], tuple] = {}
+    per_dst: dict[int, tuple[bytes, ...]] = {}
+
+    def part(run: str, src: int, phase: str) -> tuple:
+        pieces = _nb_common(kind, run, src, phase)
+        got = (struct.Struct(_format(pieces, kind.fixed)), *(p for p in pieces if type(p) is bytes))
+        if len(parts) < 4096:
+            parts[(run, src, phase)] = got
+        return got
+
+    def dst_part(dst: int) -> tuple[bytes, ...]:
+        got = tuple(p for p in _nb_last(kind, dst) if type(p) is bytes)
+        if len(per_dst) < 4096:
+            per_dst[dst] = got
+        return got
+
+    return _compiled(
+        "def encode_nb_many(run: str, src: int, t: int, phase: str, rnd: int, bodies: dict[int, dict | None],\n"
+        "                   lag: float = 0.0, ts: float = 0.0) -> dict[int, bytes]:\n"
+        f"    if not ({' and '.join(f'0 <= {k} < {1 << 32}' for k in wide) or 'True'}):\n"
+        f"        raise ValueError(f\"{', '.join(f'{k} = {{{k}}}' for k in wide)}: outside the uint32 of the "
+        "layout\")\n"
+        f"    fields, {', '.join(a for a, p in zip(args, common, strict=True) if type(p) is bytes)}, = "
+        "_parts.get((run, src, phase)) or _part(run, src, phase)\n"
+        f"    common = fields.pack({', '.join(args)})\n"
+        "    packed = {}\n"
+        "    out = {}\n"
+        "    for dst, body in bodies.items():\n"
+        "        b = packed.get(id(body))\n"
+        "        if b is None:\n"
+        "            b = packed[id(body)] = _pack_body(body)\n"
+        f"        {', '.join(d for d in tail if d != 'b')}, = _per_dst.get(dst) or _dst_part(dst)\n"
+        f"        out[dst] = common + {' + '.join(tail)}\n"
+        "    return out\n", {"_parts": parts, "_part": part, "_per_dst": per_dst, "_dst_part": dst_part})
+
+
+def _env_encoder(kind: Kind, signature: str, prelude: tuple[str, ...], key: str, known: dict[str, str],
+                 values: dict[str, str]) -> Callable:
+    """The encoder of an act or obs message for kind's layout (_pieces): the constant bytes between the values, packed
+    once per cache key (an expression of the arguments: known's values, the expressions of the fields it packs
+    ahead), and each other field's packed value, the expression values gives, after the prelude's statements."""
+    if set(kind.wire) != {"v", "kind", *known, *values}:
+        raise ValueError(f"{kind.name}: the encoder writes {sorted({*known, *values})}, the kind has {kind.wire}")
+    layout = _pieces(kind, dict.fromkeys(known, 0))  # the layout's shape (the same whatever the values)
+    consts = iter(f"k{i}" for i in range(len(layout)))
+    args = [next(consts) if type(p) is bytes else values[p] for p in layout]
+    cache: dict = {}
+
+    def fill(key, known: dict[str, Any]) -> tuple[bytes, ...]:
+        got = tuple(p for p in _pieces(kind, known) if type(p) is bytes)
+        if len(cache) < 4096:
+            cache[key] = got
+        return got
+
+    return _compiled(
+        f"def {signature}:\n" + "".join(f"    {line}\n" for line in prelude)
+        + f"    {', '.join(a for a, p in zip(args, layout, strict=True) if type(p) is bytes)}, = _cache.get({key}) or "
+        f"_fill({key}, {{{', '.join(f'{k!r}: {e}' for k, e in known.items())}}})\n"
+        f"    return {' + '.join(args)}\n", {"_cache": cache, "_fill": fill})
 
 
 def _pack_body(body: dict | None) -> bytes:
@@ -803,57 +974,33 @@ def _array_float_parts(k0: str, k1: str) -> tuple[bytes, struct.Struct, bytes]:
 
 
 _ARRAY_FLOAT_PARTS: dict[tuple[str, str], tuple[bytes, struct.Struct, bytes]] = {}
-_NB_HEADS: dict[tuple[str, int], bytes] = {}
-_PHASE_PARTS: dict[str, tuple[bytes, struct.Struct]] = {}
-_LAG = _packb("lag") + b"\xcb"
-_TS = _packb("ts") + b"\xcb"
-
-
-def _nb_head(run: str, src: int) -> bytes:
-    """A neighbour message up to t's value: the map of 11 entries, v, kind, run, src, the key "t" and the uint32
-    marker (packed once per process and sender)."""
-    head = _NB_HEADS.get((run, src))
-    if head is None:
-        head = (_env_head("nb", run, src) + _packb("t")
-                + b"\xce")
-        if len(_NB_HEADS) < 4096:
-            _NB_HEADS[(run, src)] = head
-    return head
-
-
-_DSTS: dict[int, bytes] = {}
-_DST = wire.pack("dst")
-_BODY = wire.pack("body")
-
-
-# act and obs are assembled from packed pieces as encode_nb_many is (a map is its entries one after the other): the
-# bytes of wire.pack of the map {v, kind, run, src, t, h, a} / {v, kind, run, src, t, dst, h, s, r}
-_ENV_HEADS: dict[tuple[str, str, int], bytes] = {}
-_K_T, _K_H, _K_A, _K_DST, _K_S, _K_R = (_packb(k) for k in ("t", "h", "a", "dst", "s", "r"))
-
-
-def _env_head(kind: str, run: str, src: int) -> bytes:
-    """The map of the kind's fields up to src's value (the envelope's first entries, Kind.wire)."""
-    head = _ENV_HEADS.get((kind, run, src))
-    if head is None:
-        head = bytes([0x80 | len(KINDS[kind].fields)]) + _packb(dict(zip(KINDS[kind].wire[:4], (
-            PROTOCOL_VERSION, kind, run, src), strict=True)))[1:]
-        if len(_ENV_HEADS) < 4096:
-            _ENV_HEADS[(kind, run, src)] = head
-    return head
-
-
-def encode_act(run: str, src: int, t: int, h: int, actions: np.ndarray | None, n_actions: int) -> bytes:
-    a = _NIL if actions is None else wire.pack_array(np.asarray(actions).astype(action_dtype(n_actions)))
-    return _env_head("act", run, int(src)) + _K_T + _packb(int(t)) + _K_H + _packb(int(h)) + _K_A + a
-
-
-def encode_obs(run: str, dst: int, t: int, h: int, states: np.ndarray, rewards: np.ndarray | None,
-               n_states: int) -> bytes:
-    s = wire.pack_array(np.asarray(states).astype(state_dtype(n_states)))
-    r = _NIL if rewards is None else wire.pack_array(np.ascontiguousarray(rewards, dtype=np.float64))
-    return (_env_head("obs", run, ENV_SENDER) + _K_T + _packb(int(t)) + _K_DST + _packb(int(dst)) + _K_H
-            + _packb(int(h)) + _K_S + s + _K_R + r)
-
-
 _NIL = _packb(None)
+
+
+def _act_encoder(kind: Kind = ACT) -> Callable:
+    """encode_act for kind's layout: the run's and sender's bytes packed once, t and h as msgpack packs them."""
+    return _env_encoder(
+        kind, "encode_act(run: str, src: int, t: int, h: int, actions: np.ndarray | None, n_actions: int) -> bytes",
+        ("src = int(src)",
+         "a = _NIL if actions is None else wire.pack_array(np.asarray(actions).astype(action_dtype(n_actions)))"),
+        "(run, src)", {"run": "run", "src": "src"}, {"t": "_packb(int(t))", "h": "_packb(int(h))", "a": "a"})
+
+
+def _obs_encoder(kind: Kind = OBS) -> Callable:
+    """encode_obs for kind's layout: the run's bytes packed once (the sender: the env server's)."""
+    return _env_encoder(
+        kind, "encode_obs(run: str, dst: int, t: int, h: int, states: np.ndarray, rewards: np.ndarray | None, "
+        "n_states: int) -> bytes",
+        ("s = wire.pack_array(np.asarray(states).astype(state_dtype(n_states)))",
+         "r = _NIL if rewards is None else wire.pack_array(np.ascontiguousarray(rewards, dtype=np.float64))"),
+        "run", {"run": "run", "src": "ENV_SENDER"},
+        {"t": "_packb(int(t))", "dst": "_packb(int(dst))", "h": "_packb(int(h))", "s": "s", "r": "r"})
+
+
+encode_nb_many = _nb_encoder()
+encode_nb_many.__doc__ = """One neighbour message per destination, in the fixed layout (see _NbLayout); a body object
+    shared by several destinations is packed once. Generated from NB's layout (_nb_encoder)."""
+encode_act, encode_obs = _act_encoder(), _obs_encoder()
+_layout_nb, _layout_act = _nb_reader(), _act_reader()
+# kind -> its fixed-layout reader (data, ctx, the sender the key names) -> the model, or None: the general way
+_LAYOUTS = {"nb": _layout_nb, "act": _layout_act}
