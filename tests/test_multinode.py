@@ -274,8 +274,12 @@ def _train_theta(st: Stack, tmp_path: Path) -> np.ndarray:
     return np.load(tmp_path / "inproc" / st.name / "policy.npz")["theta"]
 
 
-def _completed(st: Stack, states: dict[str, list[str]], n: int, iterations: int) -> None:
+def _completed(st: Stack, states: dict[str, list[str]], n: int, iterations: int,
+               lost: frozenset[str] = frozenset()) -> None:
+    """Every service's task ended Complete (states: Stack.wait_finalized's, without the tasks on the lost nodes)."""
     services = ["prepare", "env-server", "finalize"] + [f"agent-{i}" for i in range(n)]
+    if lost and "prepare" not in states:  # its one task ran on a lost node, and ended before the loss
+        states = {**states, "prepare": st.states()["prepare"]}
     assert sorted(states) == sorted(services), states
     assert all("Complete" in states[s] for s in services), (states, st.logs("finalize"))
     metrics = [json.loads(x) for x in (st.run_dir / "metrics.jsonl").read_text().splitlines()]
@@ -416,7 +420,7 @@ def test_a_worker_running_agents_lost_mid_run(cluster, tmp_path):
         assert t_rejoin < iterations, f"the run ended at t={t_rejoin} before the moved agents were back"
         assert cli_main(["fault", str(st.run_dir), "--clear"]) == 0
         states = st.wait_finalized(ignore_nodes=frozenset({lost}))
-        _completed(st, states, n, iterations)
+        _completed(st, states, n, iterations, lost=frozenset({lost}))
         placement = _placement(st, cluster, n)
         assert placement["restarts"] == {f"agent-{i}": 1 for i in moved}, (placement, moved)
         rejoined = {}
@@ -457,7 +461,7 @@ def test_the_env_servers_node_lost_mid_run_theta_equals_train(cluster, tmp_path)
         before, t_loss, t_down = _lose_node_mid_run(cluster, st, k, 5)
         assert before["env-server"] == lost and all(v != lost for s, v in before.items() if s != "env-server")
         states = st.wait_finalized(ignore_nodes=frozenset({lost}))
-        _completed(st, states, n, iterations)
+        _completed(st, states, n, iterations, lost=frozenset({lost}))
         placement = _placement(st, cluster, n)
         assert placement["restarts"] == {"env-server": 1}, placement
         runs = [t["node"] for t in placement["tasks"] if t["service"] == "env-server"]
