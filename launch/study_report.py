@@ -283,8 +283,8 @@ def summary_md(report: dict, study: Study) -> str:
               "|" + "---|" * (m + 11)]
     for name, c in conds.items():
         lines.append(f"| {name} | {c['engine']} | {len(c['seeds'])}/{c['cells']} | "
-                     + " | ".join(_pm(a, b) for a, b in zip(c["J_mean"], c["J_ci95"], strict=True))
-                     + (" | —" * (m - len(c["J_mean"])))
+                     + " | ".join([_pm(a, b) for a, b in zip(c["J_mean"], c["J_ci95"], strict=True)]
+                                  + ["—"] * (m - len(c["J_mean"])))  # a condition with no cell done yet: none
                      + f" | {_pm(c['mean_objective']['mean'], c['mean_objective']['ci95'])}"
                      f" | {_pm(c['worst_objective']['mean'], c['worst_objective']['ci95'])}"
                      f" | {'—' if c['hypervolume'] is None else format(c['hypervolume'], '.4g')}"
@@ -303,11 +303,12 @@ def summary_md(report: dict, study: Study) -> str:
                   "|" + "---|" * (m + 6)]
         for name, c in others:
             v = c["vs_baseline"]
-            need = ", ".join("—" if x is None else str(x) for x in v["J_seeds_for_5pct"])
+            need = ", ".join("—" if x is None else str(x) for x in v["J_seeds_for_5pct"]) or "—"
             mo_need = v["mean_objective_seeds_for_5pct"]
             lines.append(f"| {name} | {len(v['paired_seeds'])} | "
-                         + " | ".join(_diff(*t) for t in zip(v["J_diff"], v["J_diff_ci95"], v["J_diff_pct"],
-                                                             v["J_resolved"], strict=True))
+                         + " | ".join([_diff(*t) for t in zip(v["J_diff"], v["J_diff_ci95"], v["J_diff_pct"],
+                                                              v["J_resolved"], strict=True)]
+                                      + ["—"] * (m - len(v["J_diff"])))
                          + f" | {_diff(v['mean_objective_diff'], v['mean_objective_diff_ci95'], v['mean_objective_diff_pct'], v['mean_objective_resolved'])}"  # noqa: E501
                          f" | {_diff(v['worst_objective_diff'], v['worst_objective_diff_ci95'], v['worst_objective_diff_pct'], v['worst_objective_resolved'])}"  # noqa: E501
                          f" | {'—' if v['hypervolume_diff'] is None else format(v['hypervolume_diff'], '+.4g')}"

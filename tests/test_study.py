@@ -21,7 +21,7 @@ from momarl.agent_node.runtime.config import UserError
 from momarl.agent_node.runtime.rundir import RunDir, atomic_write_json
 from momarl.launch.cli import main
 from momarl.launch.study import Runner, RunnerOptions, StudyDir, cells_of, load_study, parse_study, study_lock
-from momarl.launch.study_report import aggregate, collect, csv_text, write_report
+from momarl.launch.study_report import aggregate, collect, csv_text, summary_md, write_report
 
 TINY = ("[base.env]\nn_agents = 3\n[base.params]\niterations = 2\nhorizon = 5\nactor_episodes = 2\n"
         "critic_episodes = 2\nconsensus_rounds = 3\nk_lambda = 2\n")
@@ -322,3 +322,18 @@ def test_every_benchmark_study_file_is_valid_and_its_derived_studies_parse(tmp_p
     for cell in cells_of(short, tmp_path / "x"):
         own = old_t[cell.condition] != base_t  # a condition with its own T keeps it
         assert cell.config.params.iterations == (old_t[cell.condition] if own else 3), cell.name
+
+
+def test_a_condition_with_no_cell_done_keeps_the_tables_columns(tmp_path):
+    """summary.md while a study runs: a condition none of whose cells has finished yet has a row of dashes, as
+    wide as the header, in both tables."""
+    study = parse_study({"name": "w", "seeds": [0, 1], "base": {"env": {"n_agents": 5}},
+                         "condition": [{"name": "base"}, {"name": "later", "params": {"kappa": 2}}]}, "w.toml")
+    for s in (0, 1):
+        _fake_cell(tmp_path, f"base-s{s}", [-1.0 - s / 10, -2.0, -3.0])
+    text = summary_md(aggregate(study, collect(study, tmp_path, exact=False)), study)
+    tables = [ln for ln in text.splitlines() if ln.startswith("|")]
+    head_main, head_vs = tables[0], next(ln for ln in tables if ln.startswith("| condition | paired seeds"))
+    later = [ln for ln in tables if ln.startswith("| later |")]
+    assert len(later) == 2
+    assert later[0].count("|") == head_main.count("|") and later[1].count("|") == head_vs.count("|"), later
