@@ -342,12 +342,13 @@ def load_study(path: Path) -> Study:
 
 
 def cells_of(study: Study, out: Path) -> list[Cell]:
-    """Every (condition, seed), conditions in the file's order; the baseline first so that comparisons fill early."""
+    """Every (condition, seed), seed by seed and in each seed the baseline first, then the file's order: a study
+    stopped part way has every condition at the seeds done, paired with the baseline."""
     runs = Path(out) / "runs"
     order = sorted(study.conditions, key=lambda c: c.name != study.baseline)
     cells = []
-    for c in order:
-        for s in study.seeds:
+    for s in study.seeds:
+        for c in order:
             cfg = load_config(None, {**c.config, "seed": s, "out": str(runs), "run_name": cell_name(c.name, s),
                                      "progress": False})
             cells.append(Cell(c.name, s, c.engine, cfg, c.launch, c.eval_episodes))

@@ -92,8 +92,9 @@ def test_lists_expand_into_named_conditions_and_cells_are_run_directories(tmp_pa
                      "grid-kappa2-enginetrain", "grid-kappa2-enginelaunch", "lam-1_0_0", "lam-0_1_0", "bon"]
     assert study.baseline == "free" and study.condition("grid-kappa2-enginelaunch").engine == "launch"
     cells = cells_of(study, tmp_path / "out")
-    assert [c.name for c in cells[:3]] == ["free-s3", "free-s4", "drop-0.1-s3"]
-    c = cells[2]
+    assert [c.name for c in cells[:3]] == ["free-s3", "drop-0.1-s3", "drop-0.3-s3"]  # seed by seed, baseline first
+    assert [c.name for c in cells[10:12]] == ["free-s4", "drop-0.1-s4"] and len(cells) == 20
+    c = cells[1]
     assert c.config.run_dir() == tmp_path / "out" / "runs" / "drop-0.1-s3"
     assert c.config.seed == 3 and c.config.faults.seed == 3 and c.config.faults.links.drop == 0.1  # follows the seed
     assert c.cost == 1 and next(x for x in cells if x.engine == "launch").cost == 4  # N + 1 processes
