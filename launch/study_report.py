@@ -111,7 +111,8 @@ def collect(study: Study, root: Path, exact: bool = True) -> list[dict]:
     except (OSError, ValueError, AttributeError):
         states = {}
     rows = []
-    for cell in cells_of(study, d.root):
+    rank = {c.name: (c.name != study.baseline, i) for i, c in enumerate(study.conditions)}
+    for cell in sorted(cells_of(study, d.root), key=lambda c: rank[c.condition]):  # the tables: condition by condition
         run_dir = d.run_dir(cell.name)
         files = RunDir(run_dir)
         st = states.get(cell.name, {})

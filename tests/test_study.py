@@ -123,6 +123,8 @@ def test_aggregation_against_hand_computed_values(tmp_path):
         _fake_cell(tmp_path, f"other-s{s}", j)
     rows = collect(study, tmp_path, exact=False)
     assert [r["status"] for r in rows] == ["done"] * 5 + ["pending"]
+    assert [(r["condition"], r["seed"]) for r in rows] == [("base", 0), ("base", 1), ("base", 2), ("other", 0),
+                                                           ("other", 1), ("other", 2)]  # condition by condition
     rep = aggregate(study, rows)
     b, o = rep["conditions"]["base"], rep["conditions"]["other"]
     t2 = 4.302652729911275
