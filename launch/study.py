@@ -341,11 +341,16 @@ def load_study(path: Path) -> Study:
     return parse_study(data, str(path), path.read_text())
 
 
+def conditions_baseline_first(study: Study) -> list[Condition]:
+    """The study's conditions, the baseline first, then the file's order (the order of cells and of the tables)."""
+    return sorted(study.conditions, key=lambda c: c.name != study.baseline)
+
+
 def cells_of(study: Study, out: Path) -> list[Cell]:
     """Every (condition, seed), seed by seed and in each seed the baseline first, then the file's order: a study
     stopped part way has every condition at the seeds done, paired with the baseline."""
     runs = Path(out) / "runs"
-    order = sorted(study.conditions, key=lambda c: c.name != study.baseline)
+    order = conditions_baseline_first(study)
     cells = []
     for s in study.seeds:
         for c in order:

@@ -35,7 +35,7 @@ import numpy as np
 from momarl.agent_node.runtime.config import UserError, load_config
 from momarl.agent_node.runtime.rundir import RunDir, atomic_write, atomic_write_json, read_jsonl
 
-from .study import Runner, RunnerOptions, Study, StudyDir, cells_of, load_study
+from .study import Runner, RunnerOptions, Study, StudyDir, cells_of, conditions_baseline_first, load_study
 
 EXACT_MAX_AGENTS = 4
 RESOLVE_PCT = 5.0
@@ -111,7 +111,7 @@ def collect(study: Study, root: Path, exact: bool = True) -> list[dict]:
     except (OSError, ValueError, AttributeError):
         states = {}
     rows = []
-    rank = {c.name: (c.name != study.baseline, i) for i, c in enumerate(study.conditions)}
+    rank = {c.name: i for i, c in enumerate(conditions_baseline_first(study))}
     for cell in sorted(cells_of(study, d.root), key=lambda c: rank[c.condition]):  # the tables: condition by condition
         run_dir = d.run_dir(cell.name)
         files = RunDir(run_dir)
